@@ -1,0 +1,38 @@
+# The two commands of the README: `make demo` (the main job) and `make test` (the tests).
+# Both set up what they need on first use: a Python venv with torch==2.13.0 (libtorch for
+# tch) and the ImageNet weights, kept under ~/.cache/terrasense and linked here as .venv.
+SHELL := /bin/bash
+export VIRTUAL_ENV := $(CURDIR)/.venv
+export PATH := $(CURDIR)/.venv/bin:$(PATH)
+export LIBTORCH_USE_PYTORCH := 1
+export TERRASENSE_WEIGHTS ?= $(CURDIR)/.venv/share/terrasense/efficientnet-lite0.safetensors
+# Deterministic, and avoids the OpenMP spin-waits measured on 2 cores (shared/NOTES.md).
+export OMP_NUM_THREADS ?= 1
+
+CARGO ?= cargo
+
+.PHONY: setup build release test lint demo bench clean-venv
+
+setup: .venv/.terrasense-ready
+
+.venv/.terrasense-ready: scripts/requirements.txt scripts/convert_weights.py scripts/setup-venv.sh
+	bash scripts/setup-venv.sh
+
+build: setup
+	$(CARGO) build
+
+release: setup
+	$(CARGO) build --release
+
+lint: setup
+	$(CARGO) fmt --check
+	$(CARGO) clippy --all-targets -- -D warnings
+
+test: setup lint
+	$(CARGO) test --all-targets
+
+demo: release
+	bash scripts/demo.sh
+
+bench: release
+	bash scripts/bench.sh

@@ -1,0 +1,38 @@
+//! Command-line definitions; each subcommand's module parses its options and calls into the
+//! library or the service.
+
+use clap::{Parser, Subcommand};
+
+#[derive(Debug, Parser)]
+#[command(
+    name = "terrasense",
+    version,
+    about = "Self-supervised terrain classification from wheel sounds"
+)]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Prints which torch device `--device auto` picks on this machine.
+    Device(DeviceArgs),
+}
+
+#[derive(Debug, clap::Args)]
+pub struct DeviceArgs {
+    /// `auto` (CUDA when available), `cpu` or `cuda`.
+    #[arg(long, default_value = "auto", env = "TERRASENSE_DEVICE")]
+    pub device: terrasense::device::DeviceChoice,
+}
+
+pub fn run(cli: Cli) -> anyhow::Result<()> {
+    match cli.command {
+        Command::Device(args) => {
+            let device = args.device.resolve()?;
+            println!("{device:?} (cuda available: {})", tch::Cuda::is_available());
+            Ok(())
+        }
+    }
+}

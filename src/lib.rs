@@ -1,0 +1,11 @@
+//! terrasense: self-supervised visual terrain classification from unsupervised acoustic
+//! feature learning (Zürn, Burgard and Valada, IEEE T-RO 2020), as a library and a service.
+//!
+//! The method's stages are library modules with no HTTP or SQL in them; the service
+//! (`api`, `store`, `jobs`) is a thin layer over them. Data flows one way: recording →
+//! preprocessing artifacts → embeddings → clusters → labels → models → maps → routes.
+
+pub mod device;
+pub mod geometry;
+pub mod recording;
+pub mod store;
