@@ -29,7 +29,7 @@ lint: setup
 	$(CARGO) clippy --all-targets -- -D warnings
 
 test: setup lint
-	$(CARGO) test --all-targets
+	$(CARGO) test
 
 demo: release
 	bash scripts/demo.sh

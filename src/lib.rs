@@ -5,7 +5,9 @@
 //! (`api`, `store`, `jobs`) is a thin layer over them. Data flows one way: recording →
 //! preprocessing artifacts → embeddings → clusters → labels → models → maps → routes.
 
+pub mod audio;
 pub mod device;
 pub mod geometry;
 pub mod recording;
 pub mod store;
+pub mod vision;

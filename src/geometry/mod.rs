@@ -7,6 +7,7 @@
 
 pub mod bev;
 pub mod camera;
+pub mod path;
 pub mod pose;
 
 pub use bev::{BevCell, BevGrid};

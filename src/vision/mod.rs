@@ -1,0 +1,9 @@
+//! Vision on the ground plane: camera frames warped into bird's-eye views, the terrain
+//! patches under each audio clip's ground point (the visual side of the triplets, paper
+//! §III-C), and later the CNN features of those patches.
+
+pub mod bev_warp;
+pub mod patches;
+
+pub use bev_warp::{BevImage, BevWarp, WarpError};
+pub use patches::{choose_patch, PatchWindow, VisibilityIndex};
