@@ -17,8 +17,10 @@ done
 import json, statistics, sys
 rs = [json.loads(l)["seconds"] for l in open(sys.argv[1])]
 py = [json.loads(l)["seconds"] for l in open(sys.argv[2])]
-r, p = statistics.median(rs), statistics.median(py)
-print(f"terrasense median {r:.3f} s  runs {rs}")
-print(f"scipy      median {p:.3f} s  runs {py}")
-print(f"speed-up (scipy / terrasense): {p / r:.2f}x")
+pd = [json.loads(l)["seconds_rfft"] for l in open(sys.argv[2])]
+r, p, d = statistics.median(rs), statistics.median(py), statistics.median(pd)
+print(f"terrasense          median {r:.3f} s  runs {rs}")
+print(f"scipy.signal.stft   median {p:.3f} s  runs {py}")
+print(f"scipy.fft.rfft      median {d:.3f} s  runs {pd}")
+print(f"speed-up vs scipy.signal.stft: {p / r:.2f}x, vs framed scipy.fft.rfft: {d / r:.2f}x")
 PY
