@@ -8,6 +8,7 @@
 pub mod audio;
 pub mod device;
 pub mod geometry;
+pub mod preprocess;
 pub mod recording;
 pub mod store;
 pub mod vision;

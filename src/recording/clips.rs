@@ -16,6 +16,12 @@ impl ClipSpan {
     pub fn t_mid(&self) -> f64 {
         0.5 * (self.t_start + self.t_end)
     }
+
+    /// The contract skips clips "outside the trajectory's time span"; a clip is kept when its
+    /// whole span lies inside [t_first_pose, t_last_pose], so that every instant of it has a pose.
+    pub fn within(&self, t_first: f64, t_last: f64) -> bool {
+        self.t_start >= t_first && self.t_end <= t_last
+    }
 }
 
 /// Every complete clip of an audio stream of `total_samples` at `sample_rate` Hz starting at
