@@ -8,4 +8,5 @@
 pub mod device;
 pub mod geometry;
 pub mod recording;
+pub mod simulate;
 pub mod store;

@@ -3,6 +3,8 @@
 
 use clap::{Parser, Subcommand};
 
+mod simulate;
+
 #[derive(Debug, Parser)]
 #[command(
     name = "terrasense",
@@ -18,6 +20,8 @@ pub struct Cli {
 pub enum Command {
     /// Prints which torch device `--device auto` picks on this machine.
     Device(DeviceArgs),
+    /// Writes a simulated drive: a recording bundle and its ground truth.
+    Simulate(simulate::SimulateArgs),
 }
 
 #[derive(Debug, clap::Args)]
@@ -34,5 +38,6 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
             println!("{device:?} (cuda available: {})", tch::Cuda::is_available());
             Ok(())
         }
+        Command::Simulate(args) => simulate::run(args),
     }
 }

@@ -1,0 +1,67 @@
+//! `terrasense simulate`: writes a simulated drive (bundle, bundle.tar, ground truth).
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use terrasense::simulate::{simulate, Condition, SimParams};
+
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+pub enum ConditionArg {
+    Day,
+    Dusk,
+}
+
+#[derive(Debug, clap::Args)]
+pub struct SimulateArgs {
+    /// Seed of every random choice; the same seed and options give byte-identical output.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Length of the drive in minutes.
+    #[arg(long, default_value_t = 10.0)]
+    pub minutes: f64,
+    /// Lighting: `day`, or `dusk` (darker, colour cast, more noise, motion blur).
+    #[arg(long, value_enum, default_value = "day")]
+    pub condition: ConditionArg,
+    /// Output folder: bundle/, bundle.tar and gt/ are written inside it.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Also write the dense BEV class mask of every frame (gt/masks/).
+    #[arg(long)]
+    pub dense_gt: bool,
+    /// Wheel sound over background and disturbances, dB.
+    #[arg(long, default_value_t = 20.0)]
+    pub snr_db: f64,
+    /// Also write the figures of docs/simulator.md into this folder.
+    #[arg(long)]
+    pub doc_images: Option<PathBuf>,
+}
+
+pub fn run(args: SimulateArgs) -> anyhow::Result<()> {
+    let params = SimParams {
+        seed: args.seed,
+        minutes: args.minutes,
+        condition: match args.condition {
+            ConditionArg::Day => Condition::Day,
+            ConditionArg::Dusk => Condition::Dusk,
+        },
+        dense_gt: args.dense_gt,
+        snr_db: args.snr_db,
+    };
+    let started = std::time::Instant::now();
+    let summary = simulate(&params, &args.out)
+        .with_context(|| format!("simulating into {}", args.out.display()))?;
+    eprintln!(
+        "simulated {:.1} s: {} frames, {} clips, {} poses in {:.1} s",
+        summary.duration_s,
+        summary.frames,
+        summary.clips,
+        summary.poses,
+        started.elapsed().as_secs_f64()
+    );
+    println!("{}", serde_json::to_string_pretty(&summary)?);
+    if let Some(dir) = args.doc_images {
+        terrasense::simulate::doc_images::write_all(&params, &args.out, &dir)
+            .with_context(|| format!("writing figures into {}", dir.display()))?;
+    }
+    Ok(())
+}

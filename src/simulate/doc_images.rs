@@ -1,0 +1,223 @@
+//! Figures of docs/simulator.md, made from a simulator run so a reader can see what it makes:
+//! frames next to their dense BEV masks, a top view of the world with the drive, and a
+//! spectrogram of each class's wheel sound (from a small STFT here, not the audio stage's).
+
+use std::path::Path;
+
+use image::{Rgb, RgbImage};
+
+use super::drive::PlanarState;
+use super::gt::{GroundTruth, UNSEEN};
+use super::sound::class_sample;
+use super::texture::flat_colour;
+use super::{SimError, SimParams, TerrainClass};
+use crate::geometry::pose::Trajectory;
+use rand::Rng;
+
+/// An sRGB display colour per class (the flat debug colours, gamma-encoded).
+pub fn class_rgb(class: u8) -> Rgb<u8> {
+    match TerrainClass::from_index(class) {
+        Some(c) => Rgb(flat_colour(c).map(|l| (255.0 * l.powf(1.0 / 2.2)).round() as u8)),
+        None => Rgb([0, 0, 0]),
+    }
+}
+
+fn image_err(path: &Path) -> impl FnOnce(image::ImageError) -> SimError + '_ {
+    move |source| SimError::Image {
+        path: path.to_path_buf(),
+        source,
+    }
+}
+
+fn gt_err(e: super::gt::GtError) -> SimError {
+    SimError::Io {
+        path: "gt".into(),
+        source: std::io::Error::other(e.to_string()),
+    }
+}
+
+/// Writes every figure for the run in `out_dir` into `dir`; names carry the condition.
+pub fn write_all(params: &SimParams, out_dir: &Path, dir: &Path) -> Result<(), SimError> {
+    std::fs::create_dir_all(dir).map_err(|source| SimError::Io {
+        path: dir.to_path_buf(),
+        source,
+    })?;
+    let gt = GroundTruth::load(&out_dir.join("gt")).map_err(gt_err)?;
+    let cond = params.condition.name();
+    let n = gt.frames.len();
+    let picks = [n / 5, n / 2, (4 * n) / 5];
+    for &k in picks.iter().filter(|&&k| k < n) {
+        let src = out_dir.join("bundle").join(super::frame_file(k));
+        let frame = image::open(&src).map_err(image_err(&src))?;
+        let path = dir.join(format!("frame_{cond}_{k:06}.png"));
+        frame.save(&path).map_err(image_err(&path))?;
+        if let Some(mask) = gt.mask(k).map_err(gt_err)? {
+            let (w, h) = (gt.meta.bev.width() as u32, gt.meta.bev.height() as u32);
+            let img = RgbImage::from_fn(w, h, |x, y| {
+                let c = mask[(y * w + x) as usize];
+                if c == UNSEEN {
+                    Rgb([40, 40, 40])
+                } else {
+                    class_rgb(c)
+                }
+            });
+            let path = dir.join(format!("mask_{cond}_{k:06}.png"));
+            img.save(&path).map_err(image_err(&path))?;
+        }
+    }
+    let poses_path = out_dir.join("gt").join("poses_true.tum");
+    let text = std::fs::read_to_string(&poses_path).map_err(|source| SimError::Io {
+        path: poses_path.clone(),
+        source,
+    })?;
+    let trajectory = Trajectory::parse_tum(&text)?;
+    let path = dir.join(format!("world_{cond}.png"));
+    world_top_view(&gt, &trajectory)
+        .save(&path)
+        .map_err(image_err(&path))?;
+    for (class, img) in class_views(params)? {
+        let path = dir.join(format!("view_{cond}_{}.png", class.name()));
+        img.save(&path).map_err(image_err(&path))?;
+    }
+    for class in TerrainClass::ALL {
+        let samples = class_sample(class, 0.6, 3.0, params.seed);
+        let path = dir.join(format!("spectrogram_{}.png", class.name()));
+        spectrogram(&samples)
+            .save(&path)
+            .map_err(image_err(&path))?;
+    }
+    Ok(())
+}
+
+/// One frame per class, from a spot of the run's world where at least 80% of the BEV grid
+/// the camera sees is that class.
+pub fn class_views(params: &SimParams) -> Result<Vec<(TerrainClass, RgbImage)>, SimError> {
+    let world = super::world::generate(params.seed);
+    let manifest = super::example_manifest(0.0);
+    let camera = manifest.camera_model();
+    let setup = super::render::RenderSetup::new(&camera);
+    let bev = manifest.bev.unwrap_or(super::gt::CONTRACT_BEV);
+    let visible = bev.pixel_lookup(&camera);
+    let seen = visible.iter().filter(|v| v.is_some()).count().max(1);
+    let mut rng = super::rng::stream(params.seed, "doc", 0);
+    let size = world.width as f64 * world.resolution;
+    let mut out = Vec::new();
+    for class in TerrainClass::ALL {
+        for attempt in 0..20_000u32 {
+            let state = PlanarState {
+                t: 0.0,
+                x: world.origin[0] + rng.random::<f64>() * size,
+                y: world.origin[1] + rng.random::<f64>() * size,
+                yaw: rng.random_range(-std::f64::consts::PI..std::f64::consts::PI),
+                speed: 0.6,
+                yaw_rate: 0.0,
+            };
+            if world.class_at(state.x, state.y) != class as u8 {
+                continue;
+            }
+            let mask = super::gt::dense_mask(&world, &bev, &visible, &state);
+            let share = mask.iter().filter(|&&c| c == class as u8).count() as f64 / seen as f64;
+            if share >= 0.8 || attempt == 19_999 {
+                let img = super::render::render_frame(
+                    &world,
+                    &setup,
+                    &state,
+                    params.condition,
+                    super::render::Shading::Textured,
+                    attempt,
+                );
+                out.push((class, img));
+                break;
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// The world raster, 4 cells to a pixel, with the true drive in white.
+pub fn world_top_view(gt: &GroundTruth, trajectory: &Trajectory) -> RgbImage {
+    const DOWN: usize = 4;
+    let world = &gt.world;
+    let (w, h) = (world.width / DOWN, world.height / DOWN);
+    let mut img = RgbImage::from_fn(w as u32, h as u32, |x, y| {
+        class_rgb(world.cells[(y as usize * DOWN) * world.width + x as usize * DOWN])
+    });
+    for p in trajectory.poses() {
+        let t = p.pose.translation.vector;
+        if let Some((row, col)) = world.cell_of(t.x, t.y) {
+            let (px, py) = ((col / DOWN) as u32, (row / DOWN) as u32);
+            if px < w as u32 && py < h as u32 {
+                img.put_pixel(px, py, Rgb([255, 255, 255]));
+            }
+        }
+    }
+    img
+}
+
+/// In-place iterative radix-2 FFT of (re, im) of a power-of-two length.
+fn fft(re: &mut [f32], im: &mut [f32]) {
+    let n = re.len();
+    let mut j = 0;
+    for i in 1..n {
+        let mut bit = n >> 1;
+        while j & bit != 0 {
+            j ^= bit;
+            bit >>= 1;
+        }
+        j |= bit;
+        if i < j {
+            re.swap(i, j);
+            im.swap(i, j);
+        }
+    }
+    let mut len = 2;
+    while len <= n {
+        let ang = -std::f32::consts::TAU / len as f32;
+        for start in (0..n).step_by(len) {
+            for k in 0..len / 2 {
+                let (s, c) = (ang * k as f32).sin_cos();
+                let (a, b) = (start + k, start + k + len / 2);
+                let (xr, xi) = (re[b] * c - im[b] * s, re[b] * s + im[b] * c);
+                re[b] = re[a] - xr;
+                im[b] = im[a] - xi;
+                re[a] += xr;
+                im[a] += xi;
+            }
+        }
+        len <<= 1;
+    }
+}
+
+/// A log-magnitude spectrogram (1024-sample Hann windows, hop 512), 0 Hz at the bottom,
+/// 80 dB of range, two pixels per frame; rows span 0 to 22.05 kHz.
+pub fn spectrogram(samples: &[f32]) -> RgbImage {
+    const N: usize = 1024;
+    const HOP: usize = 512;
+    let frames = samples.len().saturating_sub(N) / HOP + 1;
+    let bins = N / 2;
+    let window: Vec<f32> = (0..N)
+        .map(|i| 0.5 - 0.5 * (std::f32::consts::TAU * i as f32 / N as f32).cos())
+        .collect();
+    let mut db = vec![0.0f32; frames * bins];
+    for f in 0..frames {
+        let mut re: Vec<f32> = (0..N)
+            .map(|i| samples.get(f * HOP + i).copied().unwrap_or(0.0) * window[i])
+            .collect();
+        let mut im = vec![0.0f32; N];
+        fft(&mut re, &mut im);
+        for b in 0..bins {
+            db[f * bins + b] = 10.0 * (re[b] * re[b] + im[b] * im[b] + 1e-12).log10();
+        }
+    }
+    let max = db.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    RgbImage::from_fn((frames * 2) as u32, bins as u32, |x, y| {
+        let b = bins - 1 - y as usize;
+        let v = ((db[(x as usize / 2) * bins + b] - max + 80.0) / 80.0).clamp(0.0, 1.0);
+        // A dark-blue → yellow ramp.
+        Rgb([
+            (255.0 * v.powf(0.8)) as u8,
+            (255.0 * v.powf(1.6)) as u8,
+            (255.0 * (0.5 * (1.0 - v) + 0.3 * v)) as u8,
+        ])
+    })
+}
