@@ -6,7 +6,9 @@
 //! preprocessing artifacts → embeddings → clusters → labels → models → maps → routes.
 
 pub mod device;
+pub mod evaluate;
 pub mod geometry;
+pub mod planning;
 pub mod recording;
 pub mod simulate;
 pub mod store;

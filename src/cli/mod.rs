@@ -3,6 +3,8 @@
 
 use clap::{Parser, Subcommand};
 
+mod bench;
+mod evaluate;
 mod simulate;
 
 #[derive(Debug, Parser)]
@@ -20,8 +22,13 @@ pub struct Cli {
 pub enum Command {
     /// Prints which torch device `--device auto` picks on this machine.
     Device(DeviceArgs),
+    /// Scores the service's outputs against a simulator ground-truth folder.
+    Evaluate(Box<evaluate::EvaluateArgs>),
     /// Writes a simulated drive: a recording bundle and its ground truth.
     Simulate(simulate::SimulateArgs),
+    /// Timing entry points for the benchmark scripts.
+    #[command(hide = true)]
+    Bench(bench::BenchArgs),
 }
 
 #[derive(Debug, clap::Args)]
@@ -38,6 +45,8 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
             println!("{device:?} (cuda available: {})", tch::Cuda::is_available());
             Ok(())
         }
+        Command::Evaluate(args) => evaluate::run(*args),
         Command::Simulate(args) => simulate::run(args),
+        Command::Bench(args) => bench::run(args),
     }
 }

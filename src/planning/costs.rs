@@ -1,0 +1,177 @@
+//! Per-class traversal costs: how much a robot prefers one terrain over another.
+//!
+//! The contract's `POST /v1/routes` addresses classes by index (`"0"`, `"1"`, ...) and the
+//! unknown cells by `"unknown"`; a class left out costs 1.0, unknown cells 10.0 unless given,
+//! and `null` makes a class impassable. Classes may also be addressed by the names given to
+//! the clustering (or, for the ground truth, the class names).
+
+use super::raster::UNKNOWN_CLASS;
+
+/// The cost of a class left out of a request (contract).
+pub const DEFAULT_CLASS_COST: f64 = 1.0;
+/// The cost of unknown cells when left out of a request (contract).
+pub const DEFAULT_UNKNOWN_COST: f64 = 10.0;
+/// The key that addresses unknown cells.
+pub const UNKNOWN_KEY: &str = "unknown";
+
+/// Why a cost table is unusable; `key` is the request's key at fault.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum CostError {
+    #[error("costs.{key}: a cost must be a finite number >= 0, got {value}")]
+    BadValue { key: String, value: f64 },
+    #[error("costs.{key}: not a class index in [0, {num_classes}), a class name or \"unknown\"")]
+    UnknownKey { key: String, num_classes: usize },
+    #[error("costs.{key}: class {class} was already given a cost by another key")]
+    Duplicate { key: String, class: u8 },
+}
+
+/// A cost per class index; `None` is impassable. Index 255 holds the unknown cells' cost.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CostTable {
+    by_class: [Option<f64>; 256],
+}
+
+impl Default for CostTable {
+    fn default() -> Self {
+        let mut by_class = [Some(DEFAULT_CLASS_COST); 256];
+        by_class[UNKNOWN_CLASS as usize] = Some(DEFAULT_UNKNOWN_COST);
+        Self { by_class }
+    }
+}
+
+impl CostTable {
+    /// The cost of entering cells of a class (255 = unknown); `None` when impassable.
+    pub fn cost(&self, class: u8) -> Option<f64> {
+        self.by_class[class as usize]
+    }
+
+    /// Sets one class's cost (255 = unknown), checking that it is finite and not negative.
+    pub fn set(&mut self, class: u8, cost: Option<f64>) -> Result<(), CostError> {
+        if let Some(value) = cost {
+            if !(value.is_finite() && value >= 0.0) {
+                return Err(CostError::BadValue {
+                    key: class_key(class),
+                    value,
+                });
+            }
+        }
+        // `+ 0.0` turns a -0.0 into 0.0, which keeps the planner's bit-ordered keys monotone.
+        self.by_class[class as usize] = cost.map(|c| c + 0.0);
+        Ok(())
+    }
+
+    /// Builds a table from a request's `costs` object: keys are class indices below
+    /// `num_classes`, names from `class_names` (index = position) or `"unknown"`.
+    pub fn from_keys<'a>(
+        entries: impl IntoIterator<Item = (&'a str, Option<f64>)>,
+        num_classes: usize,
+        class_names: &[String],
+    ) -> Result<Self, CostError> {
+        let mut table = Self::default();
+        let mut given = [false; 256];
+        for (key, cost) in entries {
+            let class = resolve_key(key, num_classes, class_names)?;
+            if given[class as usize] {
+                return Err(CostError::Duplicate {
+                    key: key.to_string(),
+                    class,
+                });
+            }
+            given[class as usize] = true;
+            table.set(class, cost).map_err(|e| match e {
+                CostError::BadValue { value, .. } => CostError::BadValue {
+                    key: key.to_string(),
+                    value,
+                },
+                other => other,
+            })?;
+        }
+        Ok(table)
+    }
+
+    /// The smallest finite cost among the given classes (the planner's heuristic scale).
+    pub fn min_cost_of(&self, classes: impl IntoIterator<Item = u8>) -> Option<f64> {
+        classes
+            .into_iter()
+            .filter_map(|c| self.cost(c))
+            .min_by(|a, b| a.total_cmp(b))
+    }
+}
+
+fn class_key(class: u8) -> String {
+    if class == UNKNOWN_CLASS {
+        UNKNOWN_KEY.to_string()
+    } else {
+        class.to_string()
+    }
+}
+
+fn resolve_key(key: &str, num_classes: usize, class_names: &[String]) -> Result<u8, CostError> {
+    if key == UNKNOWN_KEY {
+        return Ok(UNKNOWN_CLASS);
+    }
+    let by_index = key
+        .parse::<usize>()
+        .ok()
+        // Only the canonical spelling ("3", not "03" or "+3") names an index.
+        .filter(|i| i.to_string() == key && *i < num_classes && *i < UNKNOWN_CLASS as usize);
+    let by_name = || {
+        class_names
+            .iter()
+            .position(|name| name == key)
+            .filter(|i| *i < num_classes && *i < UNKNOWN_CLASS as usize)
+    };
+    match by_index.or_else(by_name) {
+        Some(i) => Ok(i as u8),
+        None => Err(CostError::UnknownKey {
+            key: key.to_string(),
+            num_classes,
+        }),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn left_out_classes_take_the_contract_defaults() {
+        let t = CostTable::from_keys([("1", Some(5.0))], 3, &[]).unwrap();
+        assert_eq!(t.cost(0), Some(1.0));
+        assert_eq!(t.cost(1), Some(5.0));
+        assert_eq!(t.cost(UNKNOWN_CLASS), Some(10.0));
+    }
+
+    #[test]
+    fn null_is_impassable_and_names_resolve() {
+        let names = vec!["asphalt".to_string(), "grass".to_string()];
+        let t = CostTable::from_keys([("grass", None), ("unknown", Some(2.0))], 2, &names).unwrap();
+        assert_eq!(t.cost(1), None);
+        assert_eq!(t.cost(UNKNOWN_CLASS), Some(2.0));
+    }
+
+    #[test]
+    fn keys_outside_the_map_are_rejected() {
+        for key in ["3", "03", "-1", "gravel", ""] {
+            let err = CostTable::from_keys([(key, Some(1.0))], 3, &[]).unwrap_err();
+            assert!(matches!(err, CostError::UnknownKey { .. }), "{key}: {err}");
+        }
+    }
+
+    #[test]
+    fn bad_values_and_duplicates_are_rejected() {
+        let err = CostTable::from_keys([("0", Some(-1.0))], 3, &[]).unwrap_err();
+        assert_eq!(
+            err,
+            CostError::BadValue {
+                key: "0".into(),
+                value: -1.0
+            }
+        );
+        assert!(CostTable::from_keys([("0", Some(f64::INFINITY))], 3, &[]).is_err());
+        let names = vec!["asphalt".to_string()];
+        let err = CostTable::from_keys([("0", Some(1.0)), ("asphalt", Some(2.0))], 1, &names)
+            .unwrap_err();
+        assert!(matches!(err, CostError::Duplicate { class: 0, .. }));
+    }
+}
