@@ -6,6 +6,7 @@
 //! route by the contract's cost rule with A* or Dijkstra.
 
 pub mod costs;
+pub mod radix_heap;
 pub mod raster;
 pub mod route;
 

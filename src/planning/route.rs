@@ -7,9 +7,8 @@
 //! consistent, so the first time the goal leaves the queue its cost is optimal. Dijkstra is the
 //! same search with a zero heuristic.
 
-use std::collections::BinaryHeap;
-
 use super::costs::CostTable;
+use super::radix_heap::RadixHeap;
 use super::raster::{ClassGrid, GridCell};
 
 /// Which end of a route request is at fault.
@@ -200,8 +199,7 @@ impl Search {
         goal: GridCell,
         heuristic_scale: f64,
     ) -> Result<(f64, Vec<u8>, usize), PlanError> {
-        let pw = self.padded_width as isize;
-        let offsets: [isize; 8] = MOVES.map(|(dr, dc)| dr * pw + dc);
+        let offsets: [isize; 8] = MOVES.map(|(dr, dc)| dr * self.padded_width as isize + dc);
         // Half the move's length: a move costs len · (a + b) / 2.
         let half_lengths: [f64; 8] = MOVES.map(|(dr, dc)| {
             let len = if dr != 0 && dc != 0 {
@@ -212,34 +210,40 @@ impl Search {
             0.5 * len * self.resolution
         });
         let (start_i, goal_i) = (self.padded_index(start), self.padded_index(goal));
-        let (goal_row, goal_col) = (goal_i / self.padded_width, goal_i % self.padded_width);
-        let heuristic = |i: usize| -> f64 {
-            if heuristic_scale == 0.0 {
-                return 0.0;
-            }
-            let dr = (i / self.padded_width).abs_diff(goal_row) as f64;
-            let dc = (i % self.padded_width).abs_diff(goal_col) as f64;
+        let pw = self.padded_width;
+        let (goal_row, goal_col) = (goal_i / pw, goal_i % pw);
+        let octile = |row: usize, col: usize| -> f64 {
+            let dr = row.abs_diff(goal_row) as f64;
+            let dc = col.abs_diff(goal_col) as f64;
             let (lo, hi) = if dr < dc { (dr, dc) } else { (dc, dr) };
-            (hi - lo + std::f64::consts::SQRT_2 * lo) * heuristic_scale
+            hi - lo + std::f64::consts::SQRT_2 * lo
         };
+        let neighbour_rc: [(isize, isize); 8] = MOVES;
 
         let mut dist = vec![f64::INFINITY; self.cell_costs.len()];
         let mut parents = vec![NO_PARENT; self.cell_costs.len()];
-        let mut queue = BinaryHeap::new();
+        let mut closed = vec![false; self.cell_costs.len()];
+        let mut queue = RadixHeap::default();
         dist[start_i] = 0.0;
-        queue.push(QueueEntry::new(heuristic(start_i), 0.0, start_i));
+        queue.push(
+            octile(start_i / pw, start_i % pw) * heuristic_scale,
+            start_i as u32,
+        );
         let mut expanded = 0usize;
-        while let Some(entry) = queue.pop() {
-            let i = entry.index as usize;
-            let g = f64::from_bits(entry.g_bits);
-            if g > dist[i] {
-                continue; // a stale entry; the cell was reached more cheaply since
+        while let Some((_, index)) = queue.pop() {
+            let i = index as usize;
+            if closed[i] {
+                continue; // a stale entry; the cell was expanded from a cheaper one
             }
+            closed[i] = true;
             expanded += 1;
+            let g = dist[i];
             if i == goal_i {
                 return Ok((g, parents, expanded));
             }
             let here = self.cell_costs[i];
+            // One division per expansion; neighbours' rows and columns follow from it.
+            let (row, col) = (i / pw, i % pw);
             for k in 0..8 {
                 // The padding ring keeps `j` inside the array for every interior `i`.
                 let j = (i as isize + offsets[k]) as usize;
@@ -251,7 +255,14 @@ impl Search {
                 if candidate < dist[j] {
                     dist[j] = candidate;
                     parents[j] = k as u8;
-                    queue.push(QueueEntry::new(candidate + heuristic(j), candidate, j));
+                    let h = if heuristic_scale == 0.0 {
+                        0.0
+                    } else {
+                        let (dr, dc) = neighbour_rc[k];
+                        let (nr, nc) = (row as isize + dr, col as isize + dc);
+                        octile(nr as usize, nc as usize) * heuristic_scale
+                    };
+                    queue.push(candidate + h, j as u32);
                 }
             }
         }
@@ -271,41 +282,6 @@ impl Search {
         }
         cells.reverse();
         cells
-    }
-}
-
-/// A queue entry ordered by smallest f = g + h, ties by largest g (deeper first, which
-/// expands fewer cells on plateaus of equal f). Non-negative floats order like their bits.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-struct QueueEntry {
-    f_bits: u64,
-    g_bits: u64,
-    index: u32,
-}
-
-impl QueueEntry {
-    fn new(f: f64, g: f64, index: usize) -> Self {
-        Self {
-            f_bits: f.to_bits(),
-            g_bits: g.to_bits(),
-            // `Search::new` checked that every padded index fits in u32.
-            index: index as u32,
-        }
-    }
-}
-
-impl Ord for QueueEntry {
-    fn cmp(&self, other: &Self) -> std::cmp::Ordering {
-        other
-            .f_bits
-            .cmp(&self.f_bits)
-            .then(self.g_bits.cmp(&other.g_bits))
-    }
-}
-
-impl PartialOrd for QueueEntry {
-    fn partial_cmp(&self, other: &Self) -> Option<std::cmp::Ordering> {
-        Some(self.cmp(other))
     }
 }
 
