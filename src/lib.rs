@@ -7,8 +7,11 @@
 
 pub mod audio;
 pub mod device;
+pub mod evaluate;
 pub mod geometry;
+pub mod planning;
 pub mod preprocess;
 pub mod recording;
+pub mod simulate;
 pub mod store;
 pub mod vision;
