@@ -7,6 +7,7 @@
 //! [`artifacts`]); it knows nothing of the store or the queue.
 
 pub mod artifacts;
+pub mod views;
 
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -590,5 +591,29 @@ mod tests {
             [255, 0, 0]
         );
         assert_eq!(bev.get_pixel(far.col as u32, far.row as u32).0, [0, 0, 255]);
+    }
+
+    #[test]
+    fn views_draw_the_path_and_the_spectrogram() {
+        let dir = tempfile::tempdir().unwrap();
+        let input = fixture(dir.path());
+        let plain = views::frame_bev(&input, 0, 0.5, false).unwrap();
+        let overlay = views::frame_bev(&input, 0, 0.5, true).unwrap();
+        let grid = input.bev;
+        let on_path = grid.cell_at(2.0, 0.0).unwrap();
+        let off_path = grid.cell_at(2.0, 0.8).unwrap();
+        let px = |img: &RgbImage, c: crate::geometry::BevCell| img.get_pixel(c.col as u32, c.row as u32).0;
+        assert_ne!(px(&plain, on_path), px(&overlay, on_path));
+        assert_eq!(px(&plain, off_path), px(&overlay, off_path));
+        assert!(matches!(views::frame_bev(&input, 99, 0.5, false), Err(views::ViewError::NoSuchFrame { index: 99, count: 12 })));
+        let s = views::clip_spectrogram(&input, 3, 0.5, &StftParams::default()).unwrap();
+        assert_eq!((s.bands, s.frames), (513, 42));
+        // The same clip as the full stage computes it.
+        let out = dir.path().join("a");
+        preprocess(&input, &PreprocessParams::default(), &out, &Silent).unwrap();
+        let all = Artifacts::open(&out).unwrap().spectrograms().unwrap();
+        assert!(all[3].data.iter().zip(&s.data).all(|(a, b)| (a - b).abs() < 1e-4));
+        assert_eq!(views::spectrogram_image(&s).dimensions(), (42, 513));
+        assert!(matches!(views::clip_spectrogram(&input, 12, 0.5, &StftParams::default()), Err(views::ViewError::NoSuchClip { index: 12, count: 12 })));
     }
 }
