@@ -9,3 +9,5 @@ pub mod device;
 pub mod geometry;
 pub mod recording;
 pub mod store;
+pub mod api;
+pub mod service;

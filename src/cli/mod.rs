@@ -1,6 +1,9 @@
 //! Command-line definitions; each subcommand's module parses its options and calls into the
 //! library or the service.
 
+pub mod serve;
+pub mod token;
+
 use clap::{Parser, Subcommand};
 
 #[derive(Debug, Parser)]
@@ -18,6 +21,10 @@ pub struct Cli {
 pub enum Command {
     /// Prints which torch device `--device auto` picks on this machine.
     Device(DeviceArgs),
+    /// Runs the HTTP service (with in-process job workers).
+    Serve(serve::ServeArgs),
+    /// Manages API bearer tokens.
+    Token(token::TokenArgs),
 }
 
 #[derive(Debug, clap::Args)]
@@ -34,5 +41,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
             println!("{device:?} (cuda available: {})", tch::Cuda::is_available());
             Ok(())
         }
+        Command::Serve(args) => serve::run(args),
+        Command::Token(args) => token::run(args),
     }
 }

@@ -3,6 +3,45 @@
 
 pub mod blobs;
 pub mod db;
+pub mod tokens;
+
+use std::path::{Path, PathBuf};
 
 pub use blobs::BlobStore;
 pub use db::{Db, StoreError};
+
+/// The data directory's layout, in one place: `DIR/terrasense.db` and `DIR/blobs/`.
+#[derive(Debug, Clone)]
+pub struct DataDir {
+    root: PathBuf,
+}
+
+impl DataDir {
+    pub fn new(root: impl Into<PathBuf>) -> Self {
+        Self { root: root.into() }
+    }
+
+    pub fn root(&self) -> &Path {
+        &self.root
+    }
+
+    pub fn db_path(&self) -> PathBuf {
+        self.root.join("terrasense.db")
+    }
+
+    pub fn blobs_dir(&self) -> PathBuf {
+        self.root.join("blobs")
+    }
+
+    /// Creates the directory if needed, opens the database (applying migrations) and the
+    /// blob store.
+    pub async fn open(&self) -> Result<(Db, BlobStore), StoreError> {
+        std::fs::create_dir_all(&self.root).map_err(|source| StoreError::Io {
+            path: self.root.display().to_string(),
+            source,
+        })?;
+        let db = Db::open(&self.db_path()).await?;
+        let blobs = BlobStore::open(&self.blobs_dir())?;
+        Ok((db, blobs))
+    }
+}

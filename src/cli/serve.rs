@@ -1,0 +1,80 @@
+//! `terrasense serve`: the HTTP service with in-process workers.
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+
+use anyhow::Context;
+use terrasense::device::DeviceChoice;
+use terrasense::service::{shutdown_signal, AuthMode, BoundService, ServeConfig};
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum OnOff {
+    On,
+    Off,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum LogFormat {
+    Text,
+    Json,
+}
+
+#[derive(Debug, clap::Args)]
+pub struct ServeArgs {
+    /// Data directory: `terrasense.db` and `blobs/`.
+    #[arg(long, default_value = "./data", env = "TERRASENSE_DATA_DIR")]
+    pub data_dir: PathBuf,
+    /// Address to listen on.
+    #[arg(long, default_value = "127.0.0.1:8080", env = "TERRASENSE_BIND")]
+    pub bind: SocketAddr,
+    /// In-process job workers.
+    #[arg(long, default_value_t = 1, env = "TERRASENSE_WORKERS")]
+    pub workers: usize,
+    /// Largest accepted upload body, bytes.
+    #[arg(long, default_value_t = 4 << 30, env = "TERRASENSE_MAX_UPLOAD_BYTES")]
+    pub max_upload_bytes: u64,
+    /// Bearer-token auth; `off` only on a loopback bind address.
+    #[arg(long, value_enum, default_value = "on", env = "TERRASENSE_AUTH")]
+    pub auth: OnOff,
+    /// Log lines as text or as JSON objects.
+    #[arg(
+        long,
+        value_enum,
+        default_value = "text",
+        env = "TERRASENSE_LOG_FORMAT"
+    )]
+    pub log_format: LogFormat,
+    /// Torch device of the in-process workers: auto, cpu or cuda.
+    #[arg(long, default_value = "auto", env = "TERRASENSE_DEVICE")]
+    pub device: DeviceChoice,
+}
+
+/// Installs the tracing subscriber; `RUST_LOG` filters (default `info`).
+pub fn init_logging(format: LogFormat) {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info,tower_http=info"));
+    let builder = tracing_subscriber::fmt().with_env_filter(filter);
+    // A second init (tests, or another subcommand first) is harmless; keep the first.
+    let _ = match format {
+        LogFormat::Text => builder.try_init(),
+        LogFormat::Json => builder.json().try_init(),
+    };
+}
+
+pub fn run(args: ServeArgs) -> anyhow::Result<()> {
+    init_logging(args.log_format);
+    let mut config = ServeConfig::new(args.data_dir, args.bind);
+    config.workers = args.workers;
+    config.device = args.device;
+    config.ingest.max_upload_bytes = args.max_upload_bytes;
+    config.auth = match args.auth {
+        OnOff::On => AuthMode::On,
+        OnOff::Off => AuthMode::Off,
+    };
+    let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
+    runtime.block_on(async move {
+        let service = BoundService::bind(config).await?;
+        service.run(shutdown_signal()).await?;
+        anyhow::Ok(())
+    })
+}

@@ -1,0 +1,216 @@
+//! The service process: its configuration, the state every handler shares, and serving with
+//! graceful shutdown. The HTTP surface is in [`crate::api`]; this module wires it to a
+//! socket, the store and the in-process workers.
+
+use std::future::Future;
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Duration;
+
+use crate::api::metrics::Metrics;
+use crate::device::DeviceChoice;
+use crate::store::{BlobStore, DataDir, Db, StoreError};
+
+/// `--auth on|off`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum AuthMode {
+    On,
+    Off,
+}
+
+/// Caps on what one upload may unpack to, against archive bombs.
+#[derive(Debug, Clone, Copy)]
+pub struct IngestLimits {
+    /// Largest request body, bytes (`--max-upload-bytes`).
+    pub max_upload_bytes: u64,
+    /// Largest total of unpacked file sizes, bytes.
+    pub max_unpacked_bytes: u64,
+    /// Most entries (files and folders) in one archive.
+    pub max_entries: usize,
+    /// Largest image side, pixels, before decoding.
+    pub max_image_side: u32,
+}
+
+impl Default for IngestLimits {
+    fn default() -> Self {
+        Self {
+            max_upload_bytes: 4 << 30,
+            max_unpacked_bytes: 16 << 30,
+            max_entries: 200_000,
+            max_image_side: 8192,
+        }
+    }
+}
+
+/// Everything `serve` needs; built from the command line by the binary, or directly by tests.
+#[derive(Debug, Clone)]
+pub struct ServeConfig {
+    pub data_dir: PathBuf,
+    pub bind: SocketAddr,
+    /// In-process job workers.
+    pub workers: usize,
+    pub auth: AuthMode,
+    pub device: DeviceChoice,
+    pub ingest: IngestLimits,
+    /// Whole-request timeout for every route but uploads.
+    pub request_timeout: Duration,
+    /// Uploads: the longest pause between two chunks of the body.
+    pub upload_body_timeout: Duration,
+}
+
+impl ServeConfig {
+    pub fn new(data_dir: impl Into<PathBuf>, bind: SocketAddr) -> Self {
+        Self {
+            data_dir: data_dir.into(),
+            bind,
+            workers: 1,
+            auth: AuthMode::On,
+            device: DeviceChoice::Auto,
+            ingest: IngestLimits::default(),
+            request_timeout: Duration::from_secs(30),
+            upload_body_timeout: Duration::from_secs(60),
+        }
+    }
+
+    /// `--auth off` is only allowed on a loopback address: anyone who reaches the socket
+    /// could otherwise upload and delete.
+    pub fn check(&self) -> Result<(), ServiceError> {
+        if self.auth == AuthMode::Off && !self.bind.ip().is_loopback() {
+            return Err(ServiceError::AuthOffOnPublicAddress(self.bind));
+        }
+        if self.ingest.max_upload_bytes == 0 {
+            return Err(ServiceError::Config(
+                "--max-upload-bytes must be positive".into(),
+            ));
+        }
+        Ok(())
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ServiceError {
+    #[error(
+        "--auth off is refused on {0}: bind a loopback address (127.0.0.1, ::1) or keep auth on"
+    )]
+    AuthOffOnPublicAddress(SocketAddr),
+    #[error("{0}")]
+    Config(String),
+    #[error("cannot listen on {addr}: {source}")]
+    Bind {
+        addr: SocketAddr,
+        source: std::io::Error,
+    },
+    #[error("server error: {0}")]
+    Serve(std::io::Error),
+    #[error(transparent)]
+    Store(#[from] StoreError),
+}
+
+/// What every handler shares. Cheap to clone: handles and `Arc`s.
+#[derive(Debug, Clone)]
+pub struct AppState {
+    pub db: Db,
+    pub blobs: BlobStore,
+    pub auth: AuthMode,
+    pub ingest: IngestLimits,
+    pub metrics: Arc<Metrics>,
+    /// Held while an ingest places blobs and commits, and while a delete removes them, so
+    /// that a blob another recording is about to reference is never removed under it.
+    pub blob_lock: Arc<tokio::sync::Mutex<()>>,
+}
+
+impl AppState {
+    /// Opens the data directory (database with migrations, blob store).
+    pub async fn open(config: &ServeConfig) -> Result<Self, ServiceError> {
+        let (db, blobs) = DataDir::new(&config.data_dir).open().await?;
+        Ok(Self {
+            db,
+            blobs,
+            auth: config.auth,
+            ingest: config.ingest,
+            metrics: Arc::new(Metrics::default()),
+            blob_lock: Arc::new(tokio::sync::Mutex::new(())),
+        })
+    }
+}
+
+/// A service bound to its socket, not yet serving; tests read the ephemeral port from it.
+pub struct BoundService {
+    listener: tokio::net::TcpListener,
+    state: AppState,
+    config: ServeConfig,
+}
+
+impl BoundService {
+    /// Checks the configuration, opens the store and binds the socket.
+    pub async fn bind(config: ServeConfig) -> Result<Self, ServiceError> {
+        config.check()?;
+        let state = AppState::open(&config).await?;
+        let listener = tokio::net::TcpListener::bind(config.bind)
+            .await
+            .map_err(|source| ServiceError::Bind {
+                addr: config.bind,
+                source,
+            })?;
+        Ok(Self {
+            listener,
+            state,
+            config,
+        })
+    }
+
+    pub fn local_addr(&self) -> Result<SocketAddr, ServiceError> {
+        self.listener.local_addr().map_err(ServiceError::Serve)
+    }
+
+    pub fn state(&self) -> &AppState {
+        &self.state
+    }
+
+    /// Serves until `shutdown` resolves, then lets in-flight requests finish.
+    ///
+    /// The queue's in-process `WorkerPool` (`--workers`) starts here beside the server and is
+    /// shut down after it, handing running jobs back to the queue.
+    pub async fn run(
+        self,
+        shutdown: impl Future<Output = ()> + Send + 'static,
+    ) -> Result<(), ServiceError> {
+        let app = crate::api::router(self.state.clone(), &self.config);
+        tracing::info!(addr = %self.local_addr()?, workers = self.config.workers, "serving");
+        axum::serve(self.listener, app)
+            .with_graceful_shutdown(shutdown)
+            .await
+            .map_err(ServiceError::Serve)?;
+        tracing::info!("server stopped; in-flight requests finished");
+        Ok(())
+    }
+}
+
+/// Resolves on SIGINT (Ctrl-C) or SIGTERM.
+pub async fn shutdown_signal() {
+    let ctrl_c = async {
+        if let Err(e) = tokio::signal::ctrl_c().await {
+            tracing::error!(error = %e, "cannot listen for Ctrl-C");
+            std::future::pending::<()>().await;
+        }
+    };
+    #[cfg(unix)]
+    let terminate = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut signal) => {
+                signal.recv().await;
+            }
+            Err(e) => {
+                tracing::error!(error = %e, "cannot listen for SIGTERM");
+                std::future::pending::<()>().await;
+            }
+        }
+    };
+    #[cfg(not(unix))]
+    let terminate = std::future::pending::<()>();
+    tokio::select! {
+        () = ctrl_c => tracing::info!("SIGINT received; shutting down"),
+        () = terminate => tracing::info!("SIGTERM received; shutting down"),
+    }
+}
