@@ -7,6 +7,7 @@
 
 pub mod device;
 pub mod geometry;
+pub mod jobs;
 pub mod recording;
 pub mod store;
 pub mod api;

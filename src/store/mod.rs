@@ -3,6 +3,7 @@
 
 pub mod blobs;
 pub mod db;
+pub mod jobs;
 pub mod tokens;
 
 use std::path::{Path, PathBuf};

@@ -1,0 +1,243 @@
+//! Workers: claim loops that run jobs' handlers on blocking threads while they keep the
+//! lease alive, pass progress to the row and cancellation to the handler.
+//!
+//! A [`WorkerPool`] owns its workers' join handles and a shutdown token. On shutdown each
+//! worker cancels its running handler and, once the handler returns, hands the job back to
+//! the queue without counting the attempt; `join` returns when every worker has stopped. A
+//! worker that dies without that (its process killed) just stops heartbeating: its lease runs
+//! out and another worker reclaims the job.
+
+use std::time::Duration;
+
+use tokio::sync::watch;
+use tokio::task::JoinHandle;
+use tokio_util::sync::CancellationToken;
+
+use super::context::{JobContext, Progress};
+use super::registry::JobError;
+use super::Queue;
+use crate::store::jobs::{Finish, JobRecord, JobStoreError, Lease};
+
+/// `hostname-pid`: worker `n` of this process is `hostname-pid-n`.
+pub fn worker_id_prefix() -> String {
+    let host = std::fs::read_to_string("/proc/sys/kernel/hostname")
+        .ok()
+        .or_else(|| std::env::var("HOSTNAME").ok())
+        .map(|h| h.trim().to_string())
+        .filter(|h| !h.is_empty())
+        .unwrap_or_else(|| "localhost".to_string());
+    format!("{host}-{}", std::process::id())
+}
+
+pub struct WorkerPool {
+    handles: Vec<JoinHandle<()>>,
+    shutdown: CancellationToken,
+}
+
+impl WorkerPool {
+    /// Starts `workers` claim loops on the current runtime; they stop when `shutdown` is
+    /// cancelled.
+    pub fn start(queue: Queue, workers: usize, shutdown: CancellationToken) -> Self {
+        let prefix = worker_id_prefix();
+        let handles = (0..workers)
+            .map(|n| {
+                let queue = queue.clone();
+                let shutdown = shutdown.clone();
+                let owner = format!("{prefix}-{n}");
+                tokio::spawn(async move { claim_loop(queue, owner, shutdown).await })
+            })
+            .collect();
+        Self { handles, shutdown }
+    }
+
+    pub fn shutdown(&self) {
+        self.shutdown.cancel();
+    }
+
+    /// Waits for every worker to stop (after `shutdown`, or the token's cancellation).
+    pub async fn join(self) {
+        for handle in self.handles {
+            if let Err(e) = handle.await {
+                tracing::error!(error = %e, "a worker task panicked");
+            }
+        }
+    }
+}
+
+async fn claim_loop(queue: Queue, owner: String, shutdown: CancellationToken) {
+    tracing::info!(worker = %owner, "worker started");
+    let poll = queue.config().poll_interval;
+    let lease = queue.config().lease;
+    while !shutdown.is_cancelled() {
+        match queue.store().claim(&owner, lease).await {
+            Ok(Some(job)) => {
+                queue.publish(&job);
+                run_claimed(&queue, job, &owner, &shutdown, None, OnShutdown::Release).await;
+            }
+            Ok(None) => {
+                tokio::select! {
+                    _ = shutdown.cancelled() => {}
+                    _ = queue.wait_for_work() => {}
+                    _ = tokio::time::sleep(poll) => {}
+                }
+            }
+            Err(e) => {
+                tracing::warn!(worker = %owner, error = %e, "claiming a job failed");
+                tokio::select! {
+                    _ = shutdown.cancelled() => {}
+                    _ = tokio::time::sleep(poll) => {}
+                }
+            }
+        }
+    }
+    tracing::info!(worker = %owner, "worker stopped");
+}
+
+/// What a job interrupted by shutdown becomes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum OnShutdown {
+    /// Back to the queue, attempt not counted: top-level jobs.
+    Release,
+    /// Cancelled: inline children, which their parent creates afresh when it runs again.
+    Cancel,
+}
+
+/// Runs a claimed job's handler to the end, heartbeating meanwhile, and records the outcome.
+/// `parent_cancel` links an inline child's cancellation to its parent's.
+pub(crate) async fn run_claimed(
+    queue: &Queue,
+    job: JobRecord,
+    owner: &str,
+    shutdown: &CancellationToken,
+    parent_cancel: Option<&CancellationToken>,
+    on_shutdown: OnShutdown,
+) {
+    let Some(lease) = job.lease() else {
+        tracing::error!(job = %job.id, "run_claimed called with a job that is not running");
+        return;
+    };
+    let Some(kind) = queue.registry().get(&job.kind).cloned() else {
+        // Another process's build knows this kind and this one does not: leave the job to it.
+        tracing::warn!(job = %job.id, kind = %job.kind, "no handler here for this kind");
+        record(queue, &lease, Outcome::Release).await;
+        return;
+    };
+    let cancel = parent_cancel.map_or_else(CancellationToken::new, |p| p.child_token());
+    let (progress_tx, mut progress_rx) = watch::channel(None);
+    let ctx = JobContext {
+        job_id: job.id.clone(),
+        kind: job.kind.clone(),
+        attempt: job.attempt,
+        payload: job.payload.clone(),
+        dataset_id: job.dataset_id.clone(),
+        cancel: cancel.clone(),
+        progress: progress_tx,
+        queue: queue.clone(),
+        owner: owner.to_string(),
+        shutdown: shutdown.clone(),
+        runtime: tokio::runtime::Handle::current(),
+    };
+    let handler = kind.handler.clone();
+    let mut task = tokio::task::spawn_blocking(move || handler.run(&ctx));
+
+    let lease_time = queue.config().lease;
+    let mut heartbeat = tokio::time::interval(heartbeat_period(lease_time));
+    heartbeat.tick().await; // the first tick is immediate; the claim just set the lease
+    let mut lost = false;
+    let mut shutting_down = false;
+    let joined = loop {
+        tokio::select! {
+            joined = &mut task => break joined,
+            _ = heartbeat.tick(), if !lost => {
+                match queue.store().heartbeat(&lease, lease_time).await {
+                    Ok(true) => cancel.cancel(),
+                    Ok(false) => {}
+                    Err(JobStoreError::LeaseLost(_)) => {
+                        tracing::warn!(job = %lease.job_id, "lease lost; stopping the handler");
+                        lost = true;
+                        cancel.cancel();
+                    }
+                    Err(e) => tracing::warn!(job = %lease.job_id, error = %e, "heartbeat failed"),
+                }
+            }
+            Ok(()) = progress_rx.changed() => {
+                let latest = progress_rx.borrow_and_update().clone();
+                write_progress(queue, &lease, latest, &mut lost).await;
+            }
+            _ = shutdown.cancelled(), if !shutting_down => {
+                shutting_down = true;
+                cancel.cancel();
+            }
+        }
+    };
+    if lost {
+        return;
+    }
+    if progress_rx.has_changed().unwrap_or(false) {
+        let latest = progress_rx.borrow_and_update().clone();
+        write_progress(queue, &lease, latest, &mut lost).await;
+    }
+    let result = joined.unwrap_or_else(|e| Err(JobError::Retry(format!("handler panicked: {e}"))));
+    let outcome = decide(result, shutting_down, on_shutdown);
+    record(queue, &lease, outcome).await;
+}
+
+fn heartbeat_period(lease: Duration) -> Duration {
+    (lease / 3).max(Duration::from_millis(50))
+}
+
+#[derive(Debug)]
+enum Outcome {
+    Finish(Finish),
+    Release,
+}
+
+/// During shutdown any error may have been caused by the shutdown itself, so the job goes
+/// back to the queue (or, for an inline child, is cancelled) instead of failing.
+fn decide(
+    result: Result<serde_json::Value, JobError>,
+    shutting_down: bool,
+    on_shutdown: OnShutdown,
+) -> Outcome {
+    match (result, shutting_down, on_shutdown) {
+        (Ok(value), _, _) => Outcome::Finish(Finish::Succeeded(value)),
+        (Err(_), true, OnShutdown::Release) => Outcome::Release,
+        (Err(_), true, OnShutdown::Cancel) => Outcome::Finish(Finish::Cancelled),
+        (Err(JobError::Retry(msg)), false, _) => Outcome::Finish(Finish::Retry(msg)),
+        (Err(JobError::Abort(msg)), false, _) => Outcome::Finish(Finish::Failed(msg)),
+        (Err(JobError::Cancelled), false, _) => Outcome::Finish(Finish::Cancelled),
+    }
+}
+
+async fn record(queue: &Queue, lease: &Lease, outcome: Outcome) {
+    let done = match outcome {
+        Outcome::Finish(how) => queue.store().finish(lease, how).await.map(Some),
+        Outcome::Release => queue.store().release(lease).await.map(|()| None),
+    };
+    match done {
+        Ok(Some(job)) => queue.publish(&job),
+        Ok(None) => {
+            if let Ok(job) = queue.store().get(&lease.job_id).await {
+                queue.publish(&job);
+            }
+        }
+        Err(e) => tracing::warn!(job = %lease.job_id, error = %e, "recording the outcome failed"),
+    }
+}
+
+async fn write_progress(queue: &Queue, lease: &Lease, latest: Option<Progress>, lost: &mut bool) {
+    let Some(p) = latest else { return };
+    let written = queue
+        .store()
+        .set_progress(lease, p.fraction, p.stage.as_deref(), p.message.as_deref())
+        .await;
+    match written {
+        Ok(()) => {
+            if let Ok(job) = queue.store().get(&lease.job_id).await {
+                queue.publish(&job);
+            }
+        }
+        Err(JobStoreError::LeaseLost(_)) => *lost = true,
+        Err(e) => tracing::warn!(job = %lease.job_id, error = %e, "progress update failed"),
+    }
+}
