@@ -6,10 +6,12 @@
 //! [`route_table`]; its paths and methods must also appear in `openapi.yaml`.
 
 pub mod auth;
+pub mod datasets;
 pub mod error;
 pub mod json;
 pub mod meta;
 pub mod metrics;
+pub mod recordings;
 
 use std::convert::Infallible;
 use std::time::Duration;
@@ -57,7 +59,7 @@ pub struct RouteSpec {
 
 /// Every route of the service.
 pub fn route_table() -> Vec<RouteSpec> {
-    let tables: &[&[RouteSpec]] = &[meta::ROUTES];
+    let tables: &[&[RouteSpec]] = &[meta::ROUTES, recordings::ROUTES, datasets::ROUTES];
     tables.iter().flat_map(|t| t.iter().cloned()).collect()
 }
 

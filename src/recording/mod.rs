@@ -1,10 +1,14 @@
 //! The recording bundle of the public contract (`terrasense-recording/1`): its manifest,
 //! frame index and the rules that tie audio, frames and poses to one clock.
 //!
-//! This module only describes and validates; reading archives lives in [`bundle`].
+//! [`archive`] unpacks an uploaded bundle safely; [`bundle`] validates it.
 
+pub mod archive;
+pub mod bundle;
 pub mod clips;
+pub mod frames_index;
 pub mod manifest;
+pub mod wav_check;
 
 pub use clips::{clip_spans, ClipSpan};
 pub use manifest::{Manifest, ManifestError, FORMAT};

@@ -2,8 +2,10 @@
 //! metadata and the job queue, and a content-addressed blob store on disk for files.
 
 pub mod blobs;
+pub mod datasets;
 pub mod db;
 pub mod jobs;
+pub mod recordings;
 pub mod tokens;
 
 use std::path::{Path, PathBuf};

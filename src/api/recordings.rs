@@ -1,0 +1,475 @@
+//! `/v1/recordings`: upload (streamed to a temp file while hashing, then unpacked, validated
+//! and stored), listing, metadata and delete. The work is in [`crate::recording`] (unpacking
+//! and validation) and [`crate::store::recordings`] (storing); this module maps HTTP to them.
+
+use axum::body::Body;
+use axum::extract::{Path, State};
+use axum::http::{header, HeaderMap, Method, StatusCode};
+use axum::routing::on;
+use futures::StreamExt;
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+use tokio::io::AsyncWriteExt;
+
+use super::auth::{Admin, Authorized, Read, Upload};
+use super::{ApiError, AppJson, AppQuery, BodyKind, Location, RouteSpec};
+use crate::recording::archive::{self, ArchiveError, ArchiveFormat, ExtractLimits};
+use crate::recording::bundle::{self, BundleError, ValidateOptions, ValidatedBundle};
+use crate::service::AppState;
+use crate::store::recordings::{
+    self as store, DeleteOutcome, NewRecording, RecordingRow, StoreOutcome,
+};
+
+pub const ROUTES: &[RouteSpec] = &[
+    RouteSpec {
+        method: Method::POST,
+        path: "/v1/recordings",
+        body: BodyKind::Upload,
+        handler: |f| on(f, create),
+    },
+    RouteSpec {
+        method: Method::GET,
+        path: "/v1/recordings",
+        body: BodyKind::Small,
+        handler: |f| on(f, list),
+    },
+    RouteSpec {
+        method: Method::GET,
+        path: "/v1/recordings/{id}",
+        body: BodyKind::Small,
+        handler: |f| on(f, get),
+    },
+    RouteSpec {
+        method: Method::DELETE,
+        path: "/v1/recordings/{id}",
+        body: BodyKind::Small,
+        handler: |f| on(f, delete),
+    },
+];
+
+/// A recording as the API shows it; the first fields are the contract's.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct RecordingView {
+    pub id: String,
+    pub clips: i64,
+    pub frames: i64,
+    pub bev: serde_json::Value,
+    pub skipped: Skipped,
+    /// `manifest` or `derived`.
+    pub bev_source: String,
+    pub robot_id: String,
+    pub name: Option<String>,
+    pub sha256: String,
+    pub size_bytes: i64,
+    pub format: String,
+    /// Audio format and the time spans of audio, frames and poses.
+    pub summary: serde_json::Value,
+    pub created_at: String,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Skipped {
+    pub clips: i64,
+    pub frames: i64,
+}
+
+fn parse_stored_json(text: &str, column: &str) -> Result<serde_json::Value, ApiError> {
+    serde_json::from_str(text)
+        .map_err(|e| ApiError::internal("store-corrupt", format!("recordings.{column}: {e}")))
+}
+
+impl RecordingView {
+    fn from_row(row: RecordingRow) -> Result<Self, ApiError> {
+        Ok(Self {
+            bev: parse_stored_json(&row.bev_json, "bev_json")?,
+            summary: parse_stored_json(&row.summary_json, "summary_json")?,
+            id: row.id,
+            clips: row.clips,
+            frames: row.frames,
+            skipped: Skipped {
+                clips: row.skipped_clips,
+                frames: row.skipped_frames,
+            },
+            bev_source: row.bev_source,
+            robot_id: row.robot_id,
+            name: row.name,
+            sha256: row.archive_sha256,
+            size_bytes: row.archive_size,
+            format: row.archive_format,
+            created_at: row.created_at,
+        })
+    }
+}
+
+/// Maps a rejected bundle to its problem. Exhaustive: a new kind of rejection must choose.
+fn bundle_problem(error: BundleError) -> ApiError {
+    let at = error.location();
+    let location = Location {
+        file: at.file,
+        line: at.line,
+        field: at.field,
+    };
+    let detail = error.to_string();
+    let bad = |slug| ApiError::BadRequest {
+        slug,
+        detail: detail.clone(),
+        location: location.clone(),
+    };
+    let invalid = |slug| ApiError::Unprocessable {
+        slug,
+        detail: detail.clone(),
+        location: location.clone(),
+    };
+    match &error {
+        BundleError::Archive(e) => match e {
+            ArchiveError::Unreadable { .. } => bad("archive-unreadable"),
+            ArchiveError::UnsafePath { .. } | ArchiveError::NotARegularFile { .. } => {
+                bad("unsafe-archive-entry")
+            }
+            ArchiveError::Duplicate { .. } => bad("duplicate-archive-entry"),
+            ArchiveError::TooManyEntries { .. } | ArchiveError::TooLarge { .. } => {
+                ApiError::UnpackedTooLarge {
+                    detail: detail.clone(),
+                    location: location.clone(),
+                }
+            }
+            ArchiveError::Io { .. } => ApiError::internal("ingest-io", &detail),
+        },
+        BundleError::MissingFile { .. } => invalid("missing-file"),
+        BundleError::Manifest { .. } => invalid("invalid-manifest"),
+        BundleError::Audio { .. } => invalid("invalid-audio"),
+        BundleError::FramesIndex { .. } => invalid("invalid-frames-index"),
+        BundleError::Image { .. } => invalid("invalid-image"),
+        BundleError::Poses { .. } => invalid("invalid-poses"),
+        BundleError::NotText { .. } | BundleError::TextTooLarge { .. } => {
+            invalid("invalid-text-file")
+        }
+        BundleError::NoOverlap { .. } => invalid("time-spans-disjoint"),
+        BundleError::NoBev => invalid("no-bev"),
+        BundleError::Io { .. } => ApiError::internal("ingest-io", &detail),
+    }
+}
+
+/// Why reading the body stopped: the body limit, the body timeout, or the client.
+fn body_error(error: axum::Error, limit_bytes: u64) -> ApiError {
+    let inner = error.into_inner();
+    let mut source: Option<&(dyn std::error::Error + 'static)> = Some(inner.as_ref());
+    while let Some(e) = source {
+        if e.is::<http_body_util::LengthLimitError>() {
+            return ApiError::PayloadTooLarge { limit_bytes };
+        }
+        if e.is::<tower_http::timeout::TimeoutError>() {
+            return ApiError::bad_request(
+                "upload-stalled",
+                "the upload paused for longer than the body timeout",
+            );
+        }
+        source = e.source();
+    }
+    ApiError::bad_request(
+        "upload-interrupted",
+        format!("reading the body failed: {inner}"),
+    )
+}
+
+/// The upload on disk: a temp file in the blob store's tmp dir, removed when dropped.
+struct ReceivedUpload {
+    file: tempfile::NamedTempFile,
+    sha256: String,
+    size: u64,
+}
+
+/// Streams the body to a temp file while hashing it; memory use is one chunk plus a buffer.
+async fn receive(state: &AppState, body: Body) -> Result<ReceivedUpload, ApiError> {
+    let limit_bytes = state.ingest.max_upload_bytes;
+    let tmp_dir = state.blobs.tmp_dir();
+    let tmp = tempfile::NamedTempFile::new_in(&tmp_dir)
+        .map_err(|e| ApiError::internal("upload-tmp", format!("{}: {e}", tmp_dir.display())))?;
+    let write_err = |e: std::io::Error| ApiError::internal("upload-write", e);
+    let file = tmp.reopen().map_err(write_err)?;
+    let mut writer = tokio::io::BufWriter::with_capacity(1 << 20, tokio::fs::File::from_std(file));
+    let mut hasher = Sha256::new();
+    let mut size = 0u64;
+    let mut stream = body.into_data_stream();
+    while let Some(chunk) = stream.next().await {
+        let chunk = chunk.map_err(|e| body_error(e, limit_bytes))?;
+        size += chunk.len() as u64;
+        if size > limit_bytes {
+            return Err(ApiError::PayloadTooLarge { limit_bytes });
+        }
+        hasher.update(&chunk);
+        writer.write_all(&chunk).await.map_err(write_err)?;
+    }
+    writer.flush().await.map_err(write_err)?;
+    if size == 0 {
+        return Err(ApiError::bad_request(
+            "empty-body",
+            "the request body is empty",
+        ));
+    }
+    Ok(ReceivedUpload {
+        file: tmp,
+        sha256: hex::encode(hasher.finalize()),
+        size,
+    })
+}
+
+fn declared_format(headers: &HeaderMap) -> Result<ArchiveFormat, ApiError> {
+    let content_type = headers
+        .get(header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .ok_or_else(|| ApiError::UnsupportedMediaType {
+            detail: "a Content-Type of application/x-tar, application/gzip or application/zip is required".into(),
+        })?;
+    ArchiveFormat::from_media_type(content_type).ok_or_else(|| ApiError::UnsupportedMediaType {
+        detail: format!(
+            "Content-Type {content_type:?} is not accepted; use application/x-tar, application/gzip or application/zip"
+        ),
+    })
+}
+
+/// Compares the declared format with the body's magic bytes.
+fn check_magic(path: &std::path::Path, declared: ArchiveFormat) -> Result<(), ApiError> {
+    use std::io::Read;
+    let mut head = Vec::with_capacity(512);
+    std::fs::File::open(path)
+        .and_then(|f| f.take(512).read_to_end(&mut head))
+        .map_err(|e| ApiError::internal("upload-read", e))?;
+    match ArchiveFormat::sniff(&head) {
+        Some(found) if found == declared => Ok(()),
+        Some(found) => Err(ApiError::UnsupportedMediaType {
+            detail: format!(
+                "Content-Type says {} but the body is a {} archive",
+                declared.media_type(),
+                found.as_str()
+            ),
+        }),
+        None => Err(ApiError::bad_request(
+            "archive-unreadable",
+            format!(
+                "the body is not a {} archive (no {} signature at its start)",
+                declared.as_str(),
+                declared.as_str()
+            ),
+        )),
+    }
+}
+
+/// Unpacks and validates on a blocking thread; the temp dir goes with the result.
+fn unpack_and_validate(
+    archive_path: &std::path::Path,
+    format: ArchiveFormat,
+    state: &AppState,
+) -> Result<(tempfile::TempDir, ValidatedBundle), ApiError> {
+    let tmp_dir = state.blobs.tmp_dir();
+    let dest = tempfile::Builder::new()
+        .prefix("unpack-")
+        .tempdir_in(&tmp_dir)
+        .map_err(|e| ApiError::internal("upload-tmp", e))?;
+    let limits = ExtractLimits {
+        max_entries: state.ingest.max_entries,
+        max_unpacked_bytes: state.ingest.max_unpacked_bytes,
+    };
+    let files = archive::extract(archive_path, format, dest.path(), limits)
+        .map_err(|e| bundle_problem(e.into()))?;
+    let (root, files) = bundle::locate_root(dest.path(), &files).map_err(bundle_problem)?;
+    let options = ValidateOptions {
+        max_image_side: state.ingest.max_image_side,
+    };
+    let validated = bundle::validate_bundle(&root, files, options).map_err(bundle_problem)?;
+    Ok((dest, validated))
+}
+
+fn new_recording(
+    upload: &ReceivedUpload,
+    format: ArchiveFormat,
+    bundle: &ValidatedBundle,
+) -> Result<NewRecording, ApiError> {
+    let json = |v: serde_json::Result<String>| v.map_err(|e| ApiError::internal("encode", e));
+    let summary = serde_json::json!({
+        "audio": bundle.audio,
+        "spans": bundle.spans,
+        "frames_total": bundle.frames.len(),
+        "clip_seconds": bundle::SUMMARY_CLIP_SECONDS,
+    });
+    Ok(NewRecording {
+        archive_sha256: upload.sha256.clone(),
+        archive_size: upload.size,
+        archive_format: format.as_str().to_string(),
+        robot_id: bundle.manifest.robot_id.clone(),
+        name: bundle.manifest.name.clone(),
+        manifest_json: json(serde_json::to_string(&bundle.manifest))?,
+        bev_json: json(serde_json::to_string(&bundle.bev))?,
+        bev_source: bundle.bev_source.as_str().to_string(),
+        clips: bundle.clips_kept,
+        frames: bundle.frames_kept,
+        skipped_clips: bundle.clips_skipped,
+        skipped_frames: bundle.frames_skipped,
+        summary_json: serde_json::to_string(&summary)
+            .map_err(|e| ApiError::internal("encode", e))?,
+    })
+}
+
+async fn blocking<T: Send + 'static>(
+    f: impl FnOnce() -> Result<T, ApiError> + Send + 'static,
+) -> Result<T, ApiError> {
+    tokio::task::spawn_blocking(f)
+        .await
+        .map_err(|e| ApiError::internal("blocking-task", e))?
+}
+
+/// `POST /v1/recordings`: 201 with the new recording, 200 with the stored one for an archive
+/// uploaded before (same SHA-256).
+async fn create(
+    _: Authorized<Upload>,
+    State(state): State<AppState>,
+    headers: HeaderMap,
+    body: Body,
+) -> Result<(StatusCode, AppJson<RecordingView>), ApiError> {
+    let format = declared_format(&headers)?;
+    if let Some(length) = headers
+        .get(header::CONTENT_LENGTH)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.parse::<u64>().ok())
+    {
+        if length > state.ingest.max_upload_bytes {
+            return Err(ApiError::PayloadTooLarge {
+                limit_bytes: state.ingest.max_upload_bytes,
+            });
+        }
+    }
+    let upload = receive(&state, body).await?;
+    let archive_path = upload.file.path().to_path_buf();
+    blocking({
+        let archive_path = archive_path.clone();
+        move || check_magic(&archive_path, format)
+    })
+    .await?;
+    if let Some(existing) = store::find_by_archive(&state.db, &upload.sha256).await? {
+        return Ok((StatusCode::OK, AppJson(RecordingView::from_row(existing)?)));
+    }
+    let (unpacked, bundle) = blocking({
+        let state = state.clone();
+        move || unpack_and_validate(&archive_path, format, &state)
+    })
+    .await?;
+    let new = new_recording(&upload, format, &bundle)?;
+    let outcome = store::store(
+        &state.db,
+        &state.blobs,
+        &state.blob_lock,
+        upload.file,
+        &bundle.root,
+        bundle.files,
+        new,
+    )
+    .await?;
+    // The unpacked folder (files already moved into blobs are gone from it) is removed here.
+    drop(unpacked);
+    match outcome {
+        StoreOutcome::Created(row) => {
+            tracing::info!(id = %row.id, clips = row.clips, frames = row.frames, "recording stored");
+            Ok((StatusCode::CREATED, AppJson(RecordingView::from_row(row)?)))
+        }
+        StoreOutcome::Existing(row) => Ok((StatusCode::OK, AppJson(RecordingView::from_row(row)?))),
+    }
+}
+
+/// Page size of listings when `limit` is absent, and its maximum.
+pub const DEFAULT_PAGE: u32 = 50;
+pub const MAX_PAGE: u32 = 500;
+
+/// `?limit=&cursor=` of listings; `cursor` is the `next` of the previous page.
+#[derive(Debug, Deserialize)]
+pub struct PageQuery {
+    pub limit: Option<u32>,
+    pub cursor: Option<String>,
+}
+
+impl PageQuery {
+    /// The position after which the page starts, and its size.
+    pub fn bounds(&self) -> Result<(i64, u32), ApiError> {
+        let limit = self.limit.unwrap_or(DEFAULT_PAGE);
+        if !(1..=MAX_PAGE).contains(&limit) {
+            return Err(ApiError::BadRequest {
+                slug: "invalid-query",
+                detail: format!("limit must be in 1..={MAX_PAGE}"),
+                location: Location::field("limit"),
+            });
+        }
+        let after = match &self.cursor {
+            None => 0,
+            Some(cursor) => cursor
+                .parse::<i64>()
+                .ok()
+                .filter(|c| *c >= 0)
+                .ok_or_else(|| ApiError::BadRequest {
+                    slug: "invalid-query",
+                    detail: format!("cursor {cursor:?} is not one this service handed out"),
+                    location: Location::field("cursor"),
+                })?,
+        };
+        Ok((after, limit))
+    }
+}
+
+/// A page of a listing; `next` is the cursor of the following page, absent on the last.
+#[derive(Debug, Serialize, Deserialize)]
+pub struct Page<T> {
+    pub items: Vec<T>,
+    pub next: Option<String>,
+}
+
+async fn list(
+    _: Authorized<Read>,
+    State(state): State<AppState>,
+    AppQuery(query): AppQuery<PageQuery>,
+) -> Result<AppJson<Page<RecordingView>>, ApiError> {
+    let (after, limit) = query.bounds()?;
+    let (rows, more) = store::list(&state.db, after, limit).await?;
+    let next = if more {
+        rows.last().map(|r| r.seq.to_string())
+    } else {
+        None
+    };
+    let items = rows
+        .into_iter()
+        .map(RecordingView::from_row)
+        .collect::<Result<_, _>>()?;
+    Ok(AppJson(Page { items, next }))
+}
+
+async fn get(
+    _: Authorized<Read>,
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<AppJson<RecordingView>, ApiError> {
+    let row = store::get(&state.db, &id)
+        .await?
+        .ok_or(ApiError::NotFound {
+            kind: "recording",
+            id,
+        })?;
+    Ok(AppJson(RecordingView::from_row(row)?))
+}
+
+async fn delete(
+    _: Authorized<Admin>,
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<StatusCode, ApiError> {
+    match store::delete(&state.db, &state.blobs, &state.blob_lock, &id).await? {
+        DeleteOutcome::Deleted => Ok(StatusCode::NO_CONTENT),
+        DeleteOutcome::NotFound => Err(ApiError::NotFound {
+            kind: "recording",
+            id,
+        }),
+        DeleteOutcome::InUse(datasets) => Err(ApiError::Conflict {
+            slug: "recording-in-use",
+            detail: format!(
+                "recording {id} is used by dataset(s) {}; delete those first",
+                datasets.join(", ")
+            ),
+        }),
+    }
+}

@@ -1,0 +1,132 @@
+//! Datasets: a named list of recordings with the number of terrain classes (K of the
+//! clustering) and the audio clip length that the method's stages use.
+
+use super::db::{Db, StoreError};
+
+#[derive(Debug, Clone, PartialEq, sqlx::FromRow)]
+pub struct DatasetRow {
+    pub seq: i64,
+    pub id: String,
+    pub name: String,
+    pub num_classes: i64,
+    pub clip_seconds: f64,
+    pub created_at: String,
+}
+
+/// A dataset with its recordings in the order given at creation.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Dataset {
+    pub row: DatasetRow,
+    pub recording_ids: Vec<String>,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct NewDataset {
+    pub name: String,
+    pub recording_ids: Vec<String>,
+    pub num_classes: u32,
+    pub clip_seconds: f64,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub enum CreateOutcome {
+    Created(Dataset),
+    /// `recording_ids[index]` names no stored recording.
+    UnknownRecording {
+        index: usize,
+        id: String,
+    },
+}
+
+/// `SELECT <every column> FROM datasets <rest>`, as one literal (sqlx wants static SQL).
+macro_rules! select_dataset {
+    ($rest:literal) => {
+        concat!(
+            "SELECT seq, id, name, num_classes, clip_seconds, created_at FROM datasets ",
+            $rest
+        )
+    };
+}
+
+async fn recording_ids(db: &Db, dataset_id: &str) -> Result<Vec<String>, StoreError> {
+    let rows: Vec<(String,)> = sqlx::query_as(
+        "SELECT recording_id FROM dataset_recordings WHERE dataset_id = ? ORDER BY position",
+    )
+    .bind(dataset_id)
+    .fetch_all(&db.reader)
+    .await?;
+    Ok(rows.into_iter().map(|(r,)| r).collect())
+}
+
+/// Creates a dataset; the recordings must exist (checked inside the write transaction, so a
+/// concurrent delete cannot slip between the check and the insert).
+pub async fn create(db: &Db, new: &NewDataset) -> Result<CreateOutcome, StoreError> {
+    let id = uuid::Uuid::new_v4().to_string();
+    let mut tx = db.begin_write().await?;
+    for (index, recording_id) in new.recording_ids.iter().enumerate() {
+        let exists: Option<(i64,)> = sqlx::query_as("SELECT 1 FROM recordings WHERE id = ?")
+            .bind(recording_id)
+            .fetch_optional(&mut *tx)
+            .await?;
+        if exists.is_none() {
+            return Ok(CreateOutcome::UnknownRecording {
+                index,
+                id: recording_id.clone(),
+            });
+        }
+    }
+    sqlx::query("INSERT INTO datasets (id, name, num_classes, clip_seconds) VALUES (?, ?, ?, ?)")
+        .bind(&id)
+        .bind(&new.name)
+        .bind(i64::from(new.num_classes))
+        .bind(new.clip_seconds)
+        .execute(&mut *tx)
+        .await?;
+    for (position, recording_id) in new.recording_ids.iter().enumerate() {
+        sqlx::query(
+            "INSERT INTO dataset_recordings (dataset_id, recording_id, position) VALUES (?, ?, ?)",
+        )
+        .bind(&id)
+        .bind(recording_id)
+        .bind(position as i64)
+        .execute(&mut *tx)
+        .await?;
+    }
+    tx.commit().await?;
+    let dataset = get(db, &id)
+        .await?
+        .ok_or_else(|| StoreError::Corrupt(format!("dataset {id} vanished after insert")))?;
+    Ok(CreateOutcome::Created(dataset))
+}
+
+pub async fn get(db: &Db, id: &str) -> Result<Option<Dataset>, StoreError> {
+    let row = sqlx::query_as::<_, DatasetRow>(select_dataset!("WHERE id = ?"))
+        .bind(id)
+        .fetch_optional(&db.reader)
+        .await?;
+    match row {
+        None => Ok(None),
+        Some(row) => {
+            let recording_ids = recording_ids(db, &row.id).await?;
+            Ok(Some(Dataset { row, recording_ids }))
+        }
+    }
+}
+
+/// A page of datasets in creation order after `after_seq`, and whether more follow.
+pub async fn list(db: &Db, after_seq: i64, limit: u32) -> Result<(Vec<Dataset>, bool), StoreError> {
+    let mut rows =
+        sqlx::query_as::<_, DatasetRow>(select_dataset!("WHERE seq > ? ORDER BY seq LIMIT ?"))
+            .bind(after_seq)
+            .bind(i64::from(limit) + 1)
+            .fetch_all(&db.reader)
+            .await?;
+    let more = rows.len() > limit as usize;
+    rows.truncate(limit as usize);
+    let mut datasets = Vec::with_capacity(rows.len());
+    for row in rows {
+        let recording_ids = recording_ids(db, &row.id).await?;
+        datasets.push(Dataset { row, recording_ids });
+    }
+    Ok((datasets, more))
+}

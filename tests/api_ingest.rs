@@ -1,0 +1,531 @@
+//! Recording ingestion against a real server: the round trip, the repeated upload, and one
+//! test per bad input, each checking the problem document and that rows, blobs and temp
+//! files are unchanged.
+
+mod api_support;
+
+use api_support::*;
+use serde_json::Value;
+
+const TAR: &str = "application/x-tar";
+const GZIP: &str = "application/gzip";
+const ZIP: &str = "application/zip";
+
+/// Where a problem must point; `None` means the member must be absent.
+struct Expect {
+    status: u16,
+    slug: &'static str,
+    file: Option<&'static str>,
+    line: Option<u64>,
+    field: Option<&'static str>,
+    detail_contains: &'static str,
+}
+
+async fn assert_rejected(
+    server: &TestServer,
+    archive: Vec<u8>,
+    content_type: &str,
+    expect: Expect,
+) -> Value {
+    let before = server.snapshot().await;
+    let response = server.upload(archive, content_type).await;
+    assert_eq!(response.status().as_u16(), expect.status);
+    let body = problem(response).await;
+    assert_eq!(
+        body["type"],
+        format!("urn:terrasense:problem:{}", expect.slug),
+        "{body}"
+    );
+    assert_eq!(body["file"].as_str(), expect.file, "{body}");
+    assert_eq!(body["line"].as_u64(), expect.line, "{body}");
+    assert_eq!(body["field"].as_str(), expect.field, "{body}");
+    let detail = body["detail"].as_str().unwrap();
+    assert!(
+        detail.contains(expect.detail_contains),
+        "detail {detail:?} lacks {:?}",
+        expect.detail_contains
+    );
+    assert!(body["instance"].as_str().is_some(), "{body}");
+    assert_eq!(
+        server.snapshot().await,
+        before,
+        "a rejected upload left something behind"
+    );
+    body
+}
+
+#[tokio::test]
+async fn upload_round_trip_and_repeated_upload() {
+    let server = TestServer::start().await;
+    let bundle = Bundle::valid();
+    let archive = bundle.tar_gz();
+    let response = server.upload(archive.clone(), GZIP).await;
+    assert_eq!(response.status().as_u16(), 201);
+    let created: Value = response.json().await.unwrap();
+    let id = created["id"].as_str().unwrap().to_string();
+    assert_eq!(created["clips"], 4);
+    assert_eq!(created["frames"], 4);
+    assert_eq!(
+        created["skipped"],
+        serde_json::json!({"clips": 2, "frames": 2})
+    );
+    assert_eq!(created["bev"], manifest()["bev"]);
+    assert_eq!(created["bev_source"], "manifest");
+    assert_eq!(created["robot_id"], "test-robot");
+    assert_eq!(created["summary"]["audio"]["sample_rate_hz"], SAMPLE_RATE);
+
+    let fetched: Value = server
+        .get(&format!("/v1/recordings/{id}"))
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(fetched, created);
+
+    // Every bundle file and the archive are blobs; nothing stays in tmp.
+    let snapshot = server.snapshot().await;
+    assert_eq!(snapshot.rows["recordings"], 1);
+    assert_eq!(snapshot.rows["recording_files"], bundle.files.len() as i64);
+    assert_eq!(snapshot.blobs.len(), bundle.files.len() + 1);
+    assert!(snapshot.tmp.is_empty(), "{:?}", snapshot.tmp);
+
+    // Fleets retry: the same archive is the same recording.
+    let again = server.upload(archive, GZIP).await;
+    assert_eq!(again.status().as_u16(), 200);
+    let again: Value = again.json().await.unwrap();
+    assert_eq!(again["id"], id);
+    assert_eq!(server.snapshot().await, snapshot);
+
+    // The same bundle as a tar in a top-level folder and as a zip: new archives, shared blobs.
+    let folder = server.upload(bundle.tar_in_folder("drive-01"), TAR).await;
+    assert_eq!(folder.status().as_u16(), 201);
+    let zipped = server.upload(bundle.zip(), ZIP).await;
+    assert_eq!(zipped.status().as_u16(), 201);
+    let snapshot = server.snapshot().await;
+    assert_eq!(snapshot.blobs.len(), bundle.files.len() + 3);
+    assert!(snapshot.tmp.is_empty());
+
+    let list: Value = server
+        .get("/v1/recordings?limit=2")
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(list["items"].as_array().unwrap().len(), 2);
+    assert_eq!(list["items"][0]["id"], id);
+    let next = list["next"].as_str().unwrap();
+    let rest: Value = server
+        .get(&format!("/v1/recordings?limit=2&cursor={next}"))
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(rest["items"].as_array().unwrap().len(), 1);
+    assert!(rest["next"].is_null());
+}
+
+#[tokio::test]
+async fn a_bundle_without_bev_gets_a_derived_grid() {
+    let server = TestServer::start().await;
+    let bundle = Bundle::valid().with_manifest(|m| {
+        m.as_object_mut().unwrap().remove("bev");
+    });
+    let response = server.upload(bundle.tar(), TAR).await;
+    assert_eq!(response.status().as_u16(), 201);
+    let body: Value = response.json().await.unwrap();
+    assert_eq!(body["bev_source"], "derived");
+    let res = body["bev"]["resolution_m"].as_f64().unwrap();
+    assert!(res > 0.0 && body["bev"]["x_max_m"].as_f64() > body["bev"]["x_min_m"].as_f64());
+}
+
+#[tokio::test]
+async fn a_truncated_archive_is_rejected() {
+    let server = TestServer::start().await;
+    let archive = Bundle::valid().tar_gz();
+    let truncated = archive[..archive.len() / 2].to_vec();
+    assert_rejected(
+        &server,
+        truncated,
+        GZIP,
+        Expect {
+            status: 400,
+            slug: "archive-unreadable",
+            file: None,
+            line: None,
+            field: None,
+            detail_contains: "truncated or corrupt",
+        },
+    )
+    .await;
+}
+
+async fn hostile_tar(name: &str, kind: tar::EntryType, link: Option<&str>) -> Vec<u8> {
+    let mut builder = tar::Builder::new(Vec::new());
+    for (path, bytes) in &Bundle::valid().files {
+        raw_tar_entry(&mut builder, path, tar::EntryType::Regular, None, bytes);
+    }
+    raw_tar_entry(&mut builder, name, kind, link, b"owned");
+    builder.into_inner().unwrap()
+}
+
+#[tokio::test]
+async fn a_parent_dir_entry_is_rejected() {
+    let server = TestServer::start().await;
+    let archive = hostile_tar("frames/../../evil.sh", tar::EntryType::Regular, None).await;
+    assert_rejected(
+        &server,
+        archive,
+        TAR,
+        Expect {
+            status: 400,
+            slug: "unsafe-archive-entry",
+            file: Some("frames/../../evil.sh"),
+            line: None,
+            field: None,
+            detail_contains: "`..`",
+        },
+    )
+    .await;
+    assert!(!server.data_dir.path().join("evil.sh").exists());
+}
+
+#[tokio::test]
+async fn an_absolute_path_entry_is_rejected() {
+    let server = TestServer::start().await;
+    let archive = hostile_tar("/tmp/terrasense-evil", tar::EntryType::Regular, None).await;
+    assert_rejected(
+        &server,
+        archive,
+        TAR,
+        Expect {
+            status: 400,
+            slug: "unsafe-archive-entry",
+            file: Some("/tmp/terrasense-evil"),
+            line: None,
+            field: None,
+            detail_contains: "absolute",
+        },
+    )
+    .await;
+}
+
+#[tokio::test]
+async fn a_symlink_entry_is_rejected() {
+    let server = TestServer::start().await;
+    let archive = hostile_tar(
+        "frames/link.png",
+        tar::EntryType::Symlink,
+        Some("/etc/passwd"),
+    )
+    .await;
+    assert_rejected(
+        &server,
+        archive,
+        TAR,
+        Expect {
+            status: 400,
+            slug: "unsafe-archive-entry",
+            file: Some("frames/link.png"),
+            line: None,
+            field: None,
+            detail_contains: "symbolic link",
+        },
+    )
+    .await;
+    let archive = hostile_tar(
+        "frames/hard.png",
+        tar::EntryType::Link,
+        Some("recording.json"),
+    )
+    .await;
+    assert_rejected(
+        &server,
+        archive,
+        TAR,
+        Expect {
+            status: 400,
+            slug: "unsafe-archive-entry",
+            file: Some("frames/hard.png"),
+            line: None,
+            field: None,
+            detail_contains: "hard link",
+        },
+    )
+    .await;
+}
+
+#[tokio::test]
+async fn a_body_over_the_limit_is_413() {
+    let server = TestServer::start_with(|c| c.ingest.max_upload_bytes = 64 * 1024).await;
+    // The bundle padded past the limit, sent with a Content-Length ...
+    let big = Bundle::valid()
+        .with_file("padding.bin", vec![7u8; 200 * 1024])
+        .tar();
+    assert_rejected(
+        &server,
+        big.clone(),
+        TAR,
+        Expect {
+            status: 413,
+            slug: "payload-too-large",
+            file: None,
+            line: None,
+            field: None,
+            detail_contains: "",
+        },
+    )
+    .await;
+    // ... and streamed without one, so the limit trips while reading.
+    let before = server.snapshot().await;
+    let chunks: Vec<Result<Vec<u8>, std::io::Error>> =
+        big.chunks(16 * 1024).map(|c| Ok(c.to_vec())).collect();
+    let response = server
+        .client
+        .post(server.url("/v1/recordings"))
+        .bearer_auth(&server.upload_token)
+        .header("content-type", TAR)
+        .body(reqwest::Body::wrap_stream(futures::stream::iter(chunks)))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(response.status().as_u16(), 413);
+    let body = problem(response).await;
+    assert_eq!(body["type"], "urn:terrasense:problem:payload-too-large");
+    assert_eq!(server.snapshot().await, before);
+}
+
+#[tokio::test]
+async fn a_missing_manifest_is_rejected() {
+    let server = TestServer::start().await;
+    let archive = Bundle::valid().without("recording.json").tar();
+    assert_rejected(
+        &server,
+        archive,
+        TAR,
+        Expect {
+            status: 422,
+            slug: "missing-file",
+            file: Some("recording.json"),
+            line: None,
+            field: None,
+            detail_contains: "recording.json is missing",
+        },
+    )
+    .await;
+}
+
+#[tokio::test]
+async fn a_wrong_format_string_is_rejected() {
+    let server = TestServer::start().await;
+    let archive = Bundle::valid()
+        .with_manifest(|m| m["format"] = "terrasense-recording/2".into())
+        .tar();
+    assert_rejected(
+        &server,
+        archive,
+        TAR,
+        Expect {
+            status: 422,
+            slug: "invalid-manifest",
+            file: Some("recording.json"),
+            line: None,
+            field: Some("format"),
+            detail_contains: "terrasense-recording/1",
+        },
+    )
+    .await;
+}
+
+#[tokio::test]
+async fn non_wav_audio_is_rejected() {
+    let server = TestServer::start().await;
+    let archive = Bundle::valid()
+        .with_file("audio.wav", b"ID3\x03\x00 an mp3, not a wav".to_vec())
+        .tar();
+    assert_rejected(
+        &server,
+        archive,
+        TAR,
+        Expect {
+            status: 422,
+            slug: "invalid-audio",
+            file: Some("audio.wav"),
+            line: None,
+            field: None,
+            detail_contains: "not a RIFF WAV",
+        },
+    )
+    .await;
+}
+
+#[tokio::test]
+async fn an_8_bit_wav_is_rejected() {
+    let server = TestServer::start().await;
+    let archive = Bundle::valid().with_file("audio.wav", wav(8, 3.0)).tar();
+    assert_rejected(
+        &server,
+        archive,
+        TAR,
+        Expect {
+            status: 422,
+            slug: "invalid-audio",
+            file: Some("audio.wav"),
+            line: None,
+            field: None,
+            detail_contains: "8-bit integer PCM is not supported",
+        },
+    )
+    .await;
+}
+
+#[tokio::test]
+async fn an_image_of_the_wrong_size_is_rejected() {
+    let server = TestServer::start().await;
+    let archive = Bundle::valid()
+        .with_file("frames/000002.png", png(CAMERA_W / 2, CAMERA_H, 2))
+        .tar();
+    assert_rejected(
+        &server,
+        archive,
+        TAR,
+        Expect {
+            status: 422,
+            slug: "invalid-image",
+            file: Some("frames/000002.png"),
+            line: None,
+            field: None,
+            detail_contains: "is 32x48 pixels; the camera is 64x48",
+        },
+    )
+    .await;
+}
+
+#[tokio::test]
+async fn a_corrupt_jpeg_is_rejected() {
+    let server = TestServer::start().await;
+    let mut corrupt = jpeg(CAMERA_W, CAMERA_H, 1);
+    // Keep the SOI marker (so it is recognised as JPEG) and wreck everything after it.
+    for (i, byte) in corrupt.iter_mut().enumerate().skip(3) {
+        *byte = (i * 37 % 251) as u8;
+    }
+    let mut bundle = Bundle::valid().with_file("frames/000003.jpg", corrupt);
+    let csv = String::from_utf8(bundle.files["frames.csv"].clone())
+        .unwrap()
+        .replace("frames/000003.png", "frames/000003.jpg");
+    bundle = bundle.with_file("frames.csv", csv);
+    let archive = bundle.tar();
+    assert_rejected(
+        &server,
+        archive,
+        TAR,
+        Expect {
+            status: 422,
+            slug: "invalid-image",
+            file: Some("frames/000003.jpg"),
+            line: None,
+            field: None,
+            detail_contains: "cannot be decoded",
+        },
+    )
+    .await;
+}
+
+#[tokio::test]
+async fn unsorted_poses_are_rejected() {
+    let server = TestServer::start().await;
+    let poses =
+        "100.0 0 0 0 0 0 0 1\n100.5 0 0 0 0 0 0 1\n100.2 0 0 0 0 0 0 1\n101.0 0 0 0 0 0 0 1\n";
+    let archive = Bundle::valid().with_file("poses.tum", poses).tar();
+    assert_rejected(
+        &server,
+        archive,
+        TAR,
+        Expect {
+            status: 422,
+            slug: "invalid-poses",
+            file: Some("poses.tum"),
+            line: Some(3),
+            field: Some("timestamp"),
+            detail_contains: "does not increase",
+        },
+    )
+    .await;
+}
+
+#[tokio::test]
+async fn a_frames_row_naming_a_missing_file_is_rejected() {
+    let server = TestServer::start().await;
+    let archive = Bundle::valid().without("frames/000001.png").tar();
+    assert_rejected(
+        &server,
+        archive,
+        TAR,
+        Expect {
+            status: 422,
+            slug: "missing-file",
+            file: Some("frames.csv"),
+            line: Some(3),
+            field: Some("file"),
+            detail_contains: "frames/000001.png is missing",
+        },
+    )
+    .await;
+}
+
+#[tokio::test]
+async fn a_zip_bomb_is_stopped_at_the_unpacked_cap() {
+    let server = TestServer::start_with(|c| c.ingest.max_unpacked_bytes = 4 << 20).await;
+    // 32 MiB of zeros deflate to about 32 KiB.
+    let bomb = Bundle::valid()
+        .with_file("frames/zeros.bin", vec![0u8; 32 << 20])
+        .zip();
+    assert!(bomb.len() < 200 * 1024, "the bomb is {} bytes", bomb.len());
+    assert_rejected(
+        &server,
+        bomb,
+        ZIP,
+        Expect {
+            status: 413,
+            slug: "unpacked-too-large",
+            file: Some("frames/zeros.bin"),
+            line: None,
+            field: None,
+            detail_contains: "unpacks to more than 4194304 bytes",
+        },
+    )
+    .await;
+}
+
+#[tokio::test]
+async fn media_types_are_checked_against_the_body() {
+    let server = TestServer::start().await;
+    let archive = Bundle::valid().tar_gz();
+    assert_rejected(
+        &server,
+        archive.clone(),
+        ZIP,
+        Expect {
+            status: 415,
+            slug: "unsupported-media-type",
+            file: None,
+            line: None,
+            field: None,
+            detail_contains: "Content-Type says application/zip but the body is a tar.gz archive",
+        },
+    )
+    .await;
+    assert_rejected(
+        &server,
+        archive,
+        "application/octet-stream",
+        Expect {
+            status: 415,
+            slug: "unsupported-media-type",
+            file: None,
+            line: None,
+            field: None,
+            detail_contains: "is not accepted",
+        },
+    )
+    .await;
+}

@@ -1,0 +1,393 @@
+//! Shared fixtures of the API tests: a real server on an ephemeral port over a real SQLite
+//! file in a temp dir, tokens of each scope, a tiny synthetic recording bundle (64×48 camera,
+//! 3 s of 8 kHz audio, 6 frames, a straight trajectory) and archive writers.
+
+#![allow(dead_code)]
+
+use std::collections::BTreeMap;
+use std::io::{Cursor, Write};
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+
+use terrasense::service::{BoundService, ServeConfig};
+use terrasense::store::tokens::{create_token, Scope};
+
+pub struct TestServer {
+    pub addr: SocketAddr,
+    pub data_dir: tempfile::TempDir,
+    pub client: reqwest::Client,
+    pub upload_token: String,
+    pub read_token: String,
+    pub admin_token: String,
+    shutdown: Option<tokio::sync::oneshot::Sender<()>>,
+    task: Option<tokio::task::JoinHandle<()>>,
+}
+
+impl TestServer {
+    pub async fn start() -> Self {
+        Self::start_with(|_| {}).await
+    }
+
+    pub async fn start_with(configure: impl FnOnce(&mut ServeConfig)) -> Self {
+        let data_dir = tempfile::tempdir().unwrap();
+        let mut config = ServeConfig::new(data_dir.path(), "127.0.0.1:0".parse().unwrap());
+        config.workers = 0;
+        configure(&mut config);
+        let service = BoundService::bind(config).await.unwrap();
+        let addr = service.local_addr().unwrap();
+        let db = service.state().db.clone();
+        let token = |scope| {
+            let db = db.clone();
+            async move { create_token(&db, &[scope]).await.unwrap().secret }
+        };
+        let upload_token = token(Scope::Upload).await;
+        let read_token = token(Scope::Read).await;
+        let admin_token = token(Scope::Admin).await;
+        let (tx, rx) = tokio::sync::oneshot::channel::<()>();
+        let task = tokio::spawn(async move {
+            service
+                .run(async {
+                    let _ = rx.await;
+                })
+                .await
+                .unwrap();
+        });
+        Self {
+            addr,
+            data_dir,
+            client: reqwest::Client::new(),
+            upload_token,
+            read_token,
+            admin_token,
+            shutdown: Some(tx),
+            task: Some(task),
+        }
+    }
+
+    pub fn url(&self, path: &str) -> String {
+        format!("http://{}{}", self.addr, path)
+    }
+
+    pub async fn upload(&self, archive: Vec<u8>, content_type: &str) -> reqwest::Response {
+        self.client
+            .post(self.url("/v1/recordings"))
+            .bearer_auth(&self.upload_token)
+            .header("content-type", content_type)
+            .body(archive)
+            .send()
+            .await
+            .unwrap()
+    }
+
+    pub async fn get(&self, path: &str) -> reqwest::Response {
+        self.client
+            .get(self.url(path))
+            .bearer_auth(&self.read_token)
+            .send()
+            .await
+            .unwrap()
+    }
+
+    pub fn blobs_dir(&self) -> PathBuf {
+        self.data_dir.path().join("blobs")
+    }
+
+    /// Rows, blob files and temp files: what a rejected upload must leave unchanged.
+    pub async fn snapshot(&self) -> Snapshot {
+        let db_path = self.data_dir.path().join("terrasense.db");
+        let pool = sqlx::SqlitePool::connect(&format!("sqlite://{}?mode=ro", db_path.display()))
+            .await
+            .unwrap();
+        let mut rows = BTreeMap::new();
+        for table in [
+            "recordings",
+            "recording_files",
+            "datasets",
+            "dataset_recordings",
+        ] {
+            let sql = format!("SELECT COUNT(*) FROM {table}");
+            let (n,): (i64,) = sqlx::query_as(sqlx::AssertSqlSafe(sql))
+                .fetch_one(&pool)
+                .await
+                .unwrap();
+            rows.insert(table.to_string(), n);
+        }
+        pool.close().await;
+        let mut blobs = Vec::new();
+        let mut tmp = Vec::new();
+        walk(&self.blobs_dir(), &self.blobs_dir(), &mut blobs, &mut tmp);
+        blobs.sort();
+        tmp.sort();
+        Snapshot { rows, blobs, tmp }
+    }
+}
+
+fn walk(root: &Path, dir: &Path, blobs: &mut Vec<String>, tmp: &mut Vec<String>) {
+    for entry in std::fs::read_dir(dir).unwrap().flatten() {
+        let path = entry.path();
+        let rel = path.strip_prefix(root).unwrap().display().to_string();
+        if rel.starts_with("tmp") {
+            if rel != "tmp" {
+                tmp.push(rel);
+            } else {
+                walk(root, &path, blobs, tmp);
+            }
+        } else if path.is_dir() {
+            walk(root, &path, blobs, tmp);
+        } else {
+            blobs.push(rel);
+        }
+    }
+}
+
+impl Drop for TestServer {
+    fn drop(&mut self) {
+        if let Some(tx) = self.shutdown.take() {
+            let _ = tx.send(());
+        }
+        if let Some(task) = self.task.take() {
+            task.abort();
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Snapshot {
+    pub rows: BTreeMap<String, i64>,
+    pub blobs: Vec<String>,
+    pub tmp: Vec<String>,
+}
+
+/// Reads a problem document and checks its media type and required members.
+pub async fn problem(response: reqwest::Response) -> serde_json::Value {
+    let status = response.status().as_u16();
+    let content_type = response
+        .headers()
+        .get("content-type")
+        .map(|v| v.to_str().unwrap().to_string())
+        .unwrap_or_default();
+    assert_eq!(content_type, "application/problem+json", "status {status}");
+    let body: serde_json::Value = response.json().await.unwrap();
+    assert_eq!(body["status"], status, "{body}");
+    for member in ["type", "title", "detail"] {
+        assert!(
+            body[member].as_str().is_some_and(|s| !s.is_empty()),
+            "problem lacks {member}: {body}"
+        );
+    }
+    body
+}
+
+pub const CAMERA_W: u32 = 64;
+pub const CAMERA_H: u32 = 48;
+pub const AUDIO_START: f64 = 100.0;
+pub const SAMPLE_RATE: u32 = 8000;
+
+/// A bundle as a map of path → bytes, valid unless a test changes it.
+#[derive(Debug, Clone)]
+pub struct Bundle {
+    pub files: BTreeMap<String, Vec<u8>>,
+}
+
+pub fn manifest() -> serde_json::Value {
+    serde_json::json!({
+        "format": "terrasense-recording/1",
+        "robot_id": "test-robot",
+        "name": "tiny synthetic drive",
+        "audio": { "file": "audio.wav", "start_time": AUDIO_START },
+        "frames": { "index": "frames.csv" },
+        "poses": { "file": "poses.tum" },
+        "camera": {
+            "width": CAMERA_W, "height": CAMERA_H,
+            "fx": 50.0, "fy": 50.0, "cx": 31.5, "cy": 23.5,
+            "base_to_camera": { "translation": [0.3, 0.0, 0.8],
+                                "rotation_xyzw": [-0.612372, 0.612372, -0.353553, 0.353553] }
+        },
+        "bev": { "x_min_m": 1.0, "x_max_m": 3.0, "y_min_m": -1.0, "y_max_m": 1.0, "resolution_m": 0.05 }
+    })
+}
+
+pub fn wav(bits: u16, seconds: f64) -> Vec<u8> {
+    let spec = hound::WavSpec {
+        channels: 1,
+        sample_rate: SAMPLE_RATE,
+        bits_per_sample: bits,
+        sample_format: hound::SampleFormat::Int,
+    };
+    let mut cursor = Cursor::new(Vec::new());
+    {
+        let mut writer = hound::WavWriter::new(&mut cursor, spec).unwrap();
+        let n = (seconds * SAMPLE_RATE as f64) as usize;
+        for i in 0..n {
+            let s = ((i as f64 * 0.07).sin() * 100.0) as i32;
+            if bits == 8 {
+                writer.write_sample(s as i8).unwrap();
+            } else {
+                writer.write_sample(s).unwrap();
+            }
+        }
+        writer.finalize().unwrap();
+    }
+    cursor.into_inner()
+}
+
+pub fn png(width: u32, height: u32, seed: u8) -> Vec<u8> {
+    let image = image::RgbImage::from_fn(width, height, |x, y| {
+        image::Rgb([
+            (x as u8).wrapping_mul(3),
+            (y as u8).wrapping_add(seed),
+            seed,
+        ])
+    });
+    let mut out = Cursor::new(Vec::new());
+    image.write_to(&mut out, image::ImageFormat::Png).unwrap();
+    out.into_inner()
+}
+
+pub fn jpeg(width: u32, height: u32, seed: u8) -> Vec<u8> {
+    let image = image::RgbImage::from_fn(width, height, |x, y| {
+        image::Rgb([(x as u8).wrapping_mul(3), (y as u8).wrapping_add(seed), 128])
+    });
+    let mut out = Cursor::new(Vec::new());
+    image.write_to(&mut out, image::ImageFormat::Jpeg).unwrap();
+    out.into_inner()
+}
+
+/// Poses every 0.1 s from 100.0 to 102.2 s, driving forward at 0.5 m/s.
+pub fn poses() -> String {
+    let mut text = String::from("# timestamp tx ty tz qx qy qz qw\n");
+    for k in 0..=22 {
+        let t = AUDIO_START + k as f64 * 0.1;
+        text.push_str(&format!("{t:.3} {:.3} 0 0 0 0 0 1\n", k as f64 * 0.05));
+    }
+    text
+}
+
+pub const FRAME_COUNT: usize = 6;
+
+impl Bundle {
+    /// 3 s of audio (6 clips of 0.5 s), 6 frames at 100.25 + 0.5·k s, poses over
+    /// [100.0, 102.2] s: 4 clips and 4 frames kept, 2 and 2 skipped.
+    pub fn valid() -> Self {
+        let mut files = BTreeMap::new();
+        files.insert(
+            "recording.json".to_string(),
+            serde_json::to_vec_pretty(&manifest()).unwrap(),
+        );
+        files.insert("audio.wav".to_string(), wav(16, 3.0));
+        let mut csv = String::from("timestamp,file\n");
+        for k in 0..FRAME_COUNT {
+            let name = format!("frames/{k:06}.png");
+            csv.push_str(&format!(
+                "{:.3},{name}\n",
+                AUDIO_START + 0.25 + 0.5 * k as f64
+            ));
+            files.insert(name, png(CAMERA_W, CAMERA_H, k as u8));
+        }
+        files.insert("frames.csv".to_string(), csv.into_bytes());
+        files.insert("poses.tum".to_string(), poses().into_bytes());
+        Self { files }
+    }
+
+    pub fn with_manifest(mut self, edit: impl FnOnce(&mut serde_json::Value)) -> Self {
+        let mut m: serde_json::Value =
+            serde_json::from_slice(&self.files["recording.json"]).unwrap();
+        edit(&mut m);
+        self.files.insert(
+            "recording.json".into(),
+            serde_json::to_vec_pretty(&m).unwrap(),
+        );
+        self
+    }
+
+    pub fn with_file(mut self, path: &str, bytes: impl Into<Vec<u8>>) -> Self {
+        self.files.insert(path.to_string(), bytes.into());
+        self
+    }
+
+    pub fn without(mut self, path: &str) -> Self {
+        self.files.remove(path);
+        self
+    }
+
+    /// Entries as (path, bytes), optionally under one top-level folder.
+    fn entries(&self, folder: Option<&str>) -> Vec<(String, &[u8])> {
+        self.files
+            .iter()
+            .map(|(p, b)| {
+                let path = match folder {
+                    Some(f) => format!("{f}/{p}"),
+                    None => p.clone(),
+                };
+                (path, b.as_slice())
+            })
+            .collect()
+    }
+
+    pub fn tar(&self) -> Vec<u8> {
+        tar_of(&self.entries(None))
+    }
+
+    pub fn tar_in_folder(&self, folder: &str) -> Vec<u8> {
+        tar_of(&self.entries(Some(folder)))
+    }
+
+    pub fn tar_gz(&self) -> Vec<u8> {
+        gzip(&self.tar())
+    }
+
+    pub fn zip(&self) -> Vec<u8> {
+        let mut zip = zip::ZipWriter::new(Cursor::new(Vec::new()));
+        let options = zip::write::SimpleFileOptions::default()
+            .compression_method(zip::CompressionMethod::Deflated);
+        for (path, bytes) in self.entries(None) {
+            zip.start_file(path, options).unwrap();
+            zip.write_all(bytes).unwrap();
+        }
+        zip.finish().unwrap().into_inner()
+    }
+}
+
+pub fn tar_of(entries: &[(String, &[u8])]) -> Vec<u8> {
+    let mut builder = tar::Builder::new(Vec::new());
+    for (path, bytes) in entries {
+        let mut header = tar::Header::new_ustar();
+        header.set_size(bytes.len() as u64);
+        header.set_mode(0o644);
+        header.set_entry_type(tar::EntryType::Regular);
+        builder.append_data(&mut header, path, *bytes).unwrap();
+    }
+    builder.into_inner().unwrap()
+}
+
+/// A tar entry written with a raw name, bypassing the tar crate's path checks (which refuse
+/// `..` and absolute names, exactly what a hostile client would send).
+pub fn raw_tar_entry(
+    builder: &mut tar::Builder<Vec<u8>>,
+    name: &str,
+    kind: tar::EntryType,
+    link: Option<&str>,
+    bytes: &[u8],
+) {
+    let mut header = tar::Header::new_ustar();
+    {
+        let raw = header.as_old_mut();
+        raw.name = [0; 100];
+        raw.name[..name.len()].copy_from_slice(name.as_bytes());
+        if let Some(link) = link {
+            raw.linkname = [0; 100];
+            raw.linkname[..link.len()].copy_from_slice(link.as_bytes());
+        }
+    }
+    header.set_size(bytes.len() as u64);
+    header.set_mode(0o644);
+    header.set_entry_type(kind);
+    header.set_cksum();
+    builder.append(&header, bytes).unwrap();
+}
+
+pub fn gzip(bytes: &[u8]) -> Vec<u8> {
+    let mut encoder = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::fast());
+    encoder.write_all(bytes).unwrap();
+    encoder.finish().unwrap()
+}
