@@ -8,8 +8,13 @@ use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Duration;
 
+use tokio_util::sync::CancellationToken;
+
 use crate::api::metrics::Metrics;
-use crate::device::DeviceChoice;
+use crate::device::{DeviceChoice, DeviceError};
+use crate::jobs::kinds::standard_registry;
+use crate::jobs::worker::WorkerPool;
+use crate::jobs::{Queue, QueueConfig};
 use crate::store::{BlobStore, DataDir, Db, StoreError};
 
 /// `--auth on|off`.
@@ -52,6 +57,7 @@ pub struct ServeConfig {
     pub workers: usize,
     pub auth: AuthMode,
     pub device: DeviceChoice,
+    pub queue: QueueConfig,
     pub ingest: IngestLimits,
     /// Whole-request timeout for every route but uploads.
     pub request_timeout: Duration,
@@ -67,6 +73,7 @@ impl ServeConfig {
             workers: 1,
             auth: AuthMode::On,
             device: DeviceChoice::Auto,
+            queue: QueueConfig::default(),
             ingest: IngestLimits::default(),
             request_timeout: Duration::from_secs(30),
             upload_body_timeout: Duration::from_secs(60),
@@ -105,6 +112,8 @@ pub enum ServiceError {
     Serve(std::io::Error),
     #[error(transparent)]
     Store(#[from] StoreError),
+    #[error(transparent)]
+    Device(#[from] DeviceError),
 }
 
 /// What every handler shares. Cheap to clone: handles and `Arc`s.
@@ -115,21 +124,33 @@ pub struct AppState {
     pub auth: AuthMode,
     pub ingest: IngestLimits,
     pub metrics: Arc<Metrics>,
+    /// The job queue; its kinds run on the `--device` the configuration names.
+    pub queue: Queue,
     /// Held while an ingest places blobs and commits, and while a delete removes them, so
     /// that a blob another recording is about to reference is never removed under it.
     pub blob_lock: Arc<tokio::sync::Mutex<()>>,
 }
 
 impl AppState {
-    /// Opens the data directory (database with migrations, blob store).
+    /// Opens the data directory (database with migrations, blob store) and the job queue.
     pub async fn open(config: &ServeConfig) -> Result<Self, ServiceError> {
         let (db, blobs) = DataDir::new(&config.data_dir).open().await?;
+        let device = config.device.resolve()?;
+        let queue = Queue::new(db.clone(), standard_registry(device), config.queue);
+        let metrics = Arc::new(Metrics::default());
+        let observer = Arc::clone(&metrics);
+        queue.set_final_observer(move |job| {
+            if let (Some(started), Some(finished)) = (job.started_at_ms, job.finished_at_ms) {
+                observer.observe_job(&job.kind, (finished - started).max(0) as f64 / 1000.0);
+            }
+        });
         Ok(Self {
             db,
             blobs,
             auth: config.auth,
             ingest: config.ingest,
-            metrics: Arc::new(Metrics::default()),
+            metrics,
+            queue,
             blob_lock: Arc::new(tokio::sync::Mutex::new(())),
         })
     }
@@ -170,20 +191,27 @@ impl BoundService {
 
     /// Serves until `shutdown` resolves, then lets in-flight requests finish.
     ///
-    /// The queue's in-process `WorkerPool` (`--workers`) starts here beside the server and is
-    /// shut down after it, handing running jobs back to the queue.
+    /// The in-process workers (`--workers`) run beside the server and stop after it: their
+    /// shutdown hands running jobs back to the queue.
     pub async fn run(
         self,
         shutdown: impl Future<Output = ()> + Send + 'static,
     ) -> Result<(), ServiceError> {
         let app = crate::api::router(self.state.clone(), &self.config);
+        let workers = WorkerPool::start(
+            self.state.queue.clone(),
+            self.config.workers,
+            CancellationToken::new(),
+        );
         tracing::info!(addr = %self.local_addr()?, workers = self.config.workers, "serving");
-        axum::serve(self.listener, app)
+        let served = axum::serve(self.listener, app)
             .with_graceful_shutdown(shutdown)
             .await
-            .map_err(ServiceError::Serve)?;
-        tracing::info!("server stopped; in-flight requests finished");
-        Ok(())
+            .map_err(ServiceError::Serve);
+        tracing::info!("server stopped; in-flight requests finished; stopping workers");
+        workers.shutdown();
+        workers.join().await;
+        served
     }
 }
 
