@@ -3,6 +3,7 @@
 
 pub mod serve;
 pub mod token;
+pub mod worker;
 
 use clap::{Parser, Subcommand};
 
@@ -25,6 +26,8 @@ pub enum Command {
     Serve(serve::ServeArgs),
     /// Manages API bearer tokens.
     Token(token::TokenArgs),
+    /// Runs job workers in a separate process on the same data directory.
+    Worker(worker::WorkerArgs),
 }
 
 #[derive(Debug, clap::Args)]
@@ -43,5 +46,6 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         }
         Command::Serve(args) => serve::run(args),
         Command::Token(args) => token::run(args),
+        Command::Worker(args) => worker::run(args),
     }
 }

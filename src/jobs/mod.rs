@@ -8,10 +8,11 @@
 
 pub mod context;
 pub mod events;
+pub mod kinds;
 pub mod registry;
 pub mod worker;
 
-use std::sync::Arc;
+use std::sync::{Arc, OnceLock};
 use std::time::Duration;
 
 use tokio::sync::{broadcast, Notify};
@@ -21,6 +22,7 @@ use crate::store::Db;
 
 pub use context::{JobContext, Progress};
 pub use events::JobEvent;
+pub use kinds::standard_registry;
 pub use registry::{JobError, JobHandler, JobKind, JobRegistry};
 pub use worker::{worker_id_prefix, WorkerPool};
 
@@ -66,6 +68,18 @@ struct Inner {
     config: QueueConfig,
     events: broadcast::Sender<JobEvent>,
     wake: Notify,
+    on_final: OnceLock<FinalObserver>,
+}
+
+/// Told of every job this process's workers bring to a final state (metrics).
+pub type FinalObserverFn = dyn Fn(&JobRecord) + Send + Sync;
+
+struct FinalObserver(Arc<FinalObserverFn>);
+
+impl std::fmt::Debug for FinalObserver {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("FinalObserver")
+    }
 }
 
 impl Queue {
@@ -78,6 +92,7 @@ impl Queue {
                 config,
                 events,
                 wake: Notify::new(),
+                on_final: OnceLock::new(),
             }),
         }
     }
@@ -99,7 +114,18 @@ impl Queue {
         self.inner.events.subscribe()
     }
 
+    /// Sets the observer of final states (once; later calls are ignored), e.g. to record
+    /// job durations by kind: `finished_at_ms - started_at_ms` of the record.
+    pub fn set_final_observer(&self, observer: impl Fn(&JobRecord) + Send + Sync + 'static) {
+        let _ = self.inner.on_final.set(FinalObserver(Arc::new(observer)));
+    }
+
     pub(crate) fn publish(&self, job: &JobRecord) {
+        if job.status.is_final() {
+            if let Some(observer) = self.inner.on_final.get() {
+                (observer.0)(job);
+            }
+        }
         // No subscribers is the normal case; nothing to do then.
         let _ = self.inner.events.send(JobEvent::of(job));
     }

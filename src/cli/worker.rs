@@ -1,0 +1,67 @@
+//! `terrasense worker`: job workers in a process of their own, on the same data directory
+//! (and so the same SQLite queue) as `serve`.
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use anyhow::Context;
+use terrasense::device::DeviceChoice;
+use terrasense::jobs::{standard_registry, Queue, QueueConfig, WorkerPool};
+use terrasense::service::shutdown_signal;
+use terrasense::store::DataDir;
+use tokio_util::sync::CancellationToken;
+
+use super::serve::{init_logging, LogFormat};
+
+#[derive(Debug, clap::Args)]
+pub struct WorkerArgs {
+    /// Data directory: `terrasense.db` and `blobs/`, shared with `serve`.
+    #[arg(long, default_value = "./data", env = "TERRASENSE_DATA_DIR")]
+    pub data_dir: PathBuf,
+    /// Jobs run at the same time by this process.
+    #[arg(long, default_value_t = 1, env = "TERRASENSE_WORKERS")]
+    pub workers: usize,
+    /// Torch device of the handlers: auto, cpu or cuda.
+    #[arg(long, default_value = "auto", env = "TERRASENSE_DEVICE")]
+    pub device: DeviceChoice,
+    /// How long a claimed job stays this worker's without a heartbeat (heartbeats come every
+    /// third of it); after that another worker may take the job over.
+    #[arg(long, default_value_t = 30, env = "TERRASENSE_LEASE_SECONDS",
+          value_parser = clap::value_parser!(u64).range(1..))]
+    pub lease_seconds: u64,
+    /// Log lines as text or as JSON objects.
+    #[arg(
+        long,
+        value_enum,
+        default_value = "text",
+        env = "TERRASENSE_LOG_FORMAT"
+    )]
+    pub log_format: LogFormat,
+}
+
+pub fn run(args: WorkerArgs) -> anyhow::Result<()> {
+    init_logging(args.log_format);
+    anyhow::ensure!(args.workers >= 1, "--workers must be at least 1");
+    let device = args.device.resolve()?;
+    let config = QueueConfig {
+        lease: Duration::from_secs(args.lease_seconds),
+        ..QueueConfig::default()
+    };
+    let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
+    runtime.block_on(async move {
+        let (db, _blobs) = DataDir::new(&args.data_dir)
+            .open()
+            .await
+            .with_context(|| format!("opening the data directory {}", args.data_dir.display()))?;
+        let queue = Queue::new(db, standard_registry(device), config);
+        let shutdown = CancellationToken::new();
+        let pool = WorkerPool::start(queue, args.workers, shutdown.clone());
+        tracing::info!(workers = args.workers, ?device, "workers running");
+        shutdown_signal().await;
+        // Running jobs are handed back to the queue once their handlers stop.
+        shutdown.cancel();
+        pool.join().await;
+        tracing::info!("all workers stopped");
+        anyhow::Ok(())
+    })
+}
