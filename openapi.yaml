@@ -2,7 +2,492 @@ openapi: 3.1.0
 info:
   title: terrasense
   version: 0.1.0
+  summary: Self-supervised terrain classification from wheel sounds, as a service.
+  description: |
+    The core of this API is the public contract (shared/CONTRACT.md §3); the service offers more
+    (listings, deletes, job events, metrics). Every error is an RFC 9457 problem document
+    (`application/problem+json`) with `type` = `urn:terrasense:problem:<slug>`, `title`,
+    `status`, `detail`, `instance` (the request id, also in the `x-request-id` header) and,
+    where they apply, `file`, `line` (1-based) and `field` (a dotted JSON path or a CSV column);
+    a 500 carries only a stable `code`, the detail is in the server log.
+
+    Scopes (bearer tokens, `terrasense token create --scope ...`): `upload` for
+    `POST /v1/recordings`; `read` for every `GET` under `/v1`; `admin` for creating datasets,
+    creating and cancelling jobs, and deletes. Scopes are independent (`admin` does not imply
+    `read`). `/healthz`, `/readyz`, `/metrics` and `/openapi.yaml` need no token.
+
+    Body limits: uploads up to `--max-upload-bytes` (default 4 GiB) with a timeout between
+    body chunks; every other route 1 MiB and a 30 s request timeout.
+servers:
+  - url: http://127.0.0.1:8080
+security:
+  - bearer: []
 paths:
   /healthz:
     get:
-      summary: placeholder
+      summary: The process is up.
+      security: []
+      responses:
+        "200":
+          description: Up.
+          content:
+            application/json:
+              schema: { $ref: "#/components/schemas/Health" }
+  /readyz:
+    get:
+      summary: The database answers.
+      security: []
+      responses:
+        "200":
+          description: Ready.
+          content:
+            application/json:
+              schema: { $ref: "#/components/schemas/Health" }
+        "503": { $ref: "#/components/responses/Problem" }
+  /metrics:
+    get:
+      summary: Prometheus metrics (text format 0.0.4).
+      description: |
+        `terrasense_http_requests_total{method,route,status}`,
+        `terrasense_http_request_duration_seconds{route}` (histogram),
+        `terrasense_jobs{state}` (queue depth, read from the store at each scrape),
+        `terrasense_job_duration_seconds{kind}` (histogram, jobs finished by this process).
+        Routes are templates such as `/v1/recordings/{id}`.
+      security: []
+      responses:
+        "200":
+          description: The metrics.
+          content:
+            text/plain:
+              schema: { type: string }
+  /openapi.yaml:
+    get:
+      summary: This document.
+      security: []
+      responses:
+        "200":
+          description: The OpenAPI document.
+          content:
+            application/yaml:
+              schema: { type: string }
+  /v1/recordings:
+    post:
+      summary: Upload a recording bundle (scope upload).
+      description: |
+        The body is a bundle archive (contract §2) streamed to disk while hashed. It is
+        unpacked safely (absolute paths, `..`, links and special files are rejected; entry
+        count and unpacked size are capped), validated, and stored: every bundle file as a
+        blob, the metadata in one transaction. A rejected upload leaves nothing behind.
+        The same archive (same SHA-256) again returns the stored recording with 200.
+
+        `clips` and `frames` count those kept: a frame is kept when its timestamp lies in
+        [first pose, last pose]; a 0.5 s clip when its whole span [t_start, t_end) does
+        (t_start >= first pose and t_end <= last pose). The others are counted in `skipped`.
+      requestBody:
+        required: true
+        content:
+          application/x-tar:
+            schema: { type: string, format: binary }
+          application/gzip:
+            schema: { type: string, format: binary, description: a gzip-compressed tar }
+          application/zip:
+            schema: { type: string, format: binary }
+      responses:
+        "201":
+          description: Stored and validated.
+          content:
+            application/json:
+              schema: { $ref: "#/components/schemas/Recording" }
+        "200":
+          description: This archive was stored before; the stored recording.
+          content:
+            application/json:
+              schema: { $ref: "#/components/schemas/Recording" }
+        "400":
+          description: |
+            The archive is unreadable (`archive-unreadable`: truncated, corrupt, not the
+            declared format), holds an unsafe entry (`unsafe-archive-entry`, `file` names it),
+            a duplicate entry (`duplicate-archive-entry`), or the body is empty or stalled.
+          content:
+            application/problem+json:
+              schema: { $ref: "#/components/schemas/Problem" }
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "403": { $ref: "#/components/responses/Forbidden" }
+        "408": { $ref: "#/components/responses/Problem" }
+        "413":
+          description: |
+            The body exceeds `--max-upload-bytes` (`payload-too-large`), or the archive
+            unpacks to more entries or bytes than allowed (`unpacked-too-large`).
+          content:
+            application/problem+json:
+              schema: { $ref: "#/components/schemas/Problem" }
+        "415":
+          description: |
+            Content-Type is not one of the three archive types, or does not match the body's
+            magic bytes (`unsupported-media-type`).
+          content:
+            application/problem+json:
+              schema: { $ref: "#/components/schemas/Problem" }
+        "422":
+          description: |
+            The bundle breaks the contract: `missing-file`, `invalid-manifest` (`field` is the
+            manifest field, `line` for a JSON syntax error), `invalid-audio`,
+            `invalid-frames-index`, `invalid-image`, `invalid-poses` (`line` of poses.tum),
+            `invalid-text-file`, `time-spans-disjoint`, `no-bev`. `file` is the bundle file.
+          content:
+            application/problem+json:
+              schema: { $ref: "#/components/schemas/Problem" }
+        "500": { $ref: "#/components/responses/Problem" }
+    get:
+      summary: List recordings in upload order (scope read).
+      parameters:
+        - { $ref: "#/components/parameters/Limit" }
+        - { $ref: "#/components/parameters/Cursor" }
+      responses:
+        "200":
+          description: A page.
+          content:
+            application/json:
+              schema:
+                type: object
+                required: [items, next]
+                properties:
+                  items:
+                    type: array
+                    items: { $ref: "#/components/schemas/Recording" }
+                  next: { type: [string, "null"], description: cursor of the next page }
+        "400": { $ref: "#/components/responses/Problem" }
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "403": { $ref: "#/components/responses/Forbidden" }
+  /v1/recordings/{id}:
+    parameters:
+      - { name: id, in: path, required: true, schema: { type: string } }
+    get:
+      summary: A recording's metadata (scope read).
+      responses:
+        "200":
+          description: The recording.
+          content:
+            application/json:
+              schema: { $ref: "#/components/schemas/Recording" }
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "403": { $ref: "#/components/responses/Forbidden" }
+        "404": { $ref: "#/components/responses/Problem" }
+    delete:
+      summary: Delete a recording and its blobs not shared with another (scope admin).
+      responses:
+        "204": { description: Deleted. }
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "403": { $ref: "#/components/responses/Forbidden" }
+        "404": { $ref: "#/components/responses/Problem" }
+        "409":
+          description: A dataset uses the recording (`recording-in-use`).
+          content:
+            application/problem+json:
+              schema: { $ref: "#/components/schemas/Problem" }
+  /v1/datasets:
+    post:
+      summary: Create a dataset (scope admin).
+      requestBody:
+        required: true
+        content:
+          application/json:
+            schema: { $ref: "#/components/schemas/CreateDataset" }
+      responses:
+        "201":
+          description: Created.
+          content:
+            application/json:
+              schema: { $ref: "#/components/schemas/Created" }
+        "400": { $ref: "#/components/responses/Problem" }
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "403": { $ref: "#/components/responses/Forbidden" }
+        "415": { $ref: "#/components/responses/Problem" }
+        "422":
+          description: |
+            A field is invalid (`invalid-dataset`, `field` names it) or a recording does not
+            exist (`unknown-recording`, `field` is `recording_ids[i]`).
+          content:
+            application/problem+json:
+              schema: { $ref: "#/components/schemas/Problem" }
+    get:
+      summary: List datasets in creation order (scope read).
+      parameters:
+        - { $ref: "#/components/parameters/Limit" }
+        - { $ref: "#/components/parameters/Cursor" }
+      responses:
+        "200":
+          description: A page.
+          content:
+            application/json:
+              schema:
+                type: object
+                required: [items, next]
+                properties:
+                  items:
+                    type: array
+                    items: { $ref: "#/components/schemas/Dataset" }
+                  next: { type: [string, "null"] }
+        "400": { $ref: "#/components/responses/Problem" }
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "403": { $ref: "#/components/responses/Forbidden" }
+  /v1/datasets/{id}:
+    parameters:
+      - { name: id, in: path, required: true, schema: { type: string } }
+    get:
+      summary: A dataset (scope read).
+      responses:
+        "200":
+          description: The dataset.
+          content:
+            application/json:
+              schema: { $ref: "#/components/schemas/Dataset" }
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "403": { $ref: "#/components/responses/Forbidden" }
+        "404": { $ref: "#/components/responses/Problem" }
+  /v1/jobs:
+    post:
+      summary: Enqueue a job (scope admin).
+      requestBody:
+        required: true
+        content:
+          application/json:
+            schema: { $ref: "#/components/schemas/CreateJob" }
+      responses:
+        "202":
+          description: Queued.
+          content:
+            application/json:
+              schema: { $ref: "#/components/schemas/Created" }
+        "400": { $ref: "#/components/responses/Problem" }
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "403": { $ref: "#/components/responses/Forbidden" }
+        "422":
+          description: Unknown kind (`unknown-job-kind`), bad params, or an unknown dataset.
+          content:
+            application/problem+json:
+              schema: { $ref: "#/components/schemas/Problem" }
+    get:
+      summary: List jobs, newest first, filtered (scope read).
+      parameters:
+        - { name: status, in: query, schema: { $ref: "#/components/schemas/JobStatus" } }
+        - { name: kind, in: query, schema: { type: string } }
+        - { name: dataset_id, in: query, schema: { type: string } }
+        - { name: parent_id, in: query, schema: { type: string } }
+        - { $ref: "#/components/parameters/Limit" }
+        - { name: after, in: query, description: the `next` of the previous page, schema: { type: string } }
+      responses:
+        "200":
+          description: A page.
+          content:
+            application/json:
+              schema:
+                type: object
+                required: [jobs, next]
+                properties:
+                  jobs:
+                    type: array
+                    items: { $ref: "#/components/schemas/Job" }
+                  next: { type: [string, "null"] }
+        "400": { $ref: "#/components/responses/Problem" }
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "403": { $ref: "#/components/responses/Forbidden" }
+  /v1/jobs/{id}:
+    parameters:
+      - { name: id, in: path, required: true, schema: { type: string } }
+    get:
+      summary: A job (scope read).
+      responses:
+        "200":
+          description: The job.
+          content:
+            application/json:
+              schema: { $ref: "#/components/schemas/Job" }
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "403": { $ref: "#/components/responses/Forbidden" }
+        "404": { $ref: "#/components/responses/Problem" }
+  /v1/jobs/{id}/cancel:
+    parameters:
+      - { name: id, in: path, required: true, schema: { type: string } }
+    post:
+      summary: Cancel a queued (at once) or running (cooperatively) job (scope admin).
+      responses:
+        "200":
+          description: Cancelled (it was queued).
+          content:
+            application/json:
+              schema: { $ref: "#/components/schemas/Job" }
+        "202":
+          description: Cancellation requested (it is running).
+          content:
+            application/json:
+              schema: { $ref: "#/components/schemas/Job" }
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "403": { $ref: "#/components/responses/Forbidden" }
+        "404": { $ref: "#/components/responses/Problem" }
+        "409":
+          description: The job has already finished (`job-finished`).
+          content:
+            application/problem+json:
+              schema: { $ref: "#/components/schemas/Problem" }
+  /v1/jobs/{id}/events:
+    parameters:
+      - { name: id, in: path, required: true, schema: { type: string } }
+    get:
+      summary: Server-Sent Events of a job's state and progress (scope read).
+      description: "`event: job`, data a Job document, each time state or progress changes; the stream ends after the final state."
+      responses:
+        "200":
+          description: The event stream.
+          content:
+            text/event-stream:
+              schema: { type: string }
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "403": { $ref: "#/components/responses/Forbidden" }
+        "404": { $ref: "#/components/responses/Problem" }
+components:
+  securitySchemes:
+    bearer:
+      type: http
+      scheme: bearer
+  parameters:
+    Limit:
+      name: limit
+      in: query
+      schema: { type: integer, minimum: 1, maximum: 500, default: 50 }
+    Cursor:
+      name: cursor
+      in: query
+      description: the `next` of the previous page
+      schema: { type: string }
+  responses:
+    Problem:
+      description: A problem document.
+      content:
+        application/problem+json:
+          schema: { $ref: "#/components/schemas/Problem" }
+    Unauthorized:
+      description: No or an unknown bearer token (`unauthenticated`); sets `WWW-Authenticate`.
+      headers:
+        WWW-Authenticate: { schema: { type: string } }
+      content:
+        application/problem+json:
+          schema: { $ref: "#/components/schemas/Problem" }
+    Forbidden:
+      description: The token lacks the route's scope (`missing-scope`).
+      content:
+        application/problem+json:
+          schema: { $ref: "#/components/schemas/Problem" }
+  schemas:
+    Problem:
+      type: object
+      required: [type, title, status, detail]
+      properties:
+        type: { type: string, examples: ["urn:terrasense:problem:invalid-manifest"] }
+        title: { type: string }
+        status: { type: integer }
+        detail: { type: string }
+        instance: { type: string, description: "urn:terrasense:request:<x-request-id>" }
+        file: { type: string, description: a path inside the uploaded bundle }
+        line: { type: integer, minimum: 1 }
+        field: { type: string }
+        code: { type: string, description: stable code of an internal error }
+    Health:
+      type: object
+      required: [status]
+      properties:
+        status: { type: string }
+    Created:
+      type: object
+      required: [id]
+      properties:
+        id: { type: string }
+    BevGrid:
+      type: object
+      required: [x_min_m, x_max_m, y_min_m, y_max_m, resolution_m]
+      properties:
+        x_min_m: { type: number }
+        x_max_m: { type: number }
+        y_min_m: { type: number }
+        y_max_m: { type: number }
+        resolution_m: { type: number, exclusiveMinimum: 0 }
+    Recording:
+      type: object
+      required: [id, clips, frames, bev, skipped]
+      properties:
+        id: { type: string }
+        clips: { type: integer, description: 0.5 s clips kept }
+        frames: { type: integer, description: frames kept }
+        bev: { $ref: "#/components/schemas/BevGrid" }
+        skipped:
+          type: object
+          required: [clips, frames]
+          properties:
+            clips: { type: integer }
+            frames: { type: integer }
+        bev_source: { type: string, enum: [manifest, derived] }
+        robot_id: { type: string }
+        name: { type: [string, "null"] }
+        sha256: { type: string, description: SHA-256 of the uploaded archive }
+        size_bytes: { type: integer }
+        format: { type: string, enum: [tar, tar.gz, zip] }
+        summary:
+          type: object
+          description: the audio's format (`audio`), the time spans of audio, frames and poses (`spans`), `frames_total`, `clip_seconds`
+        created_at: { type: string, format: date-time }
+    CreateDataset:
+      type: object
+      required: [name, recording_ids]
+      additionalProperties: false
+      properties:
+        name: { type: string, minLength: 1, maxLength: 200 }
+        recording_ids: { type: array, items: { type: string }, minItems: 1, uniqueItems: true }
+        num_classes: { type: integer, minimum: 2, maximum: 64, default: 5 }
+        clip_seconds: { type: number, minimum: 0.05, maximum: 10.0, default: 0.5 }
+    Dataset:
+      type: object
+      required: [id, name, recording_ids, num_classes, clip_seconds, created_at]
+      properties:
+        id: { type: string }
+        name: { type: string }
+        recording_ids: { type: array, items: { type: string } }
+        num_classes: { type: integer }
+        clip_seconds: { type: number }
+        created_at: { type: string, format: date-time }
+    CreateJob:
+      type: object
+      required: [kind]
+      properties:
+        kind: { type: string, description: "`pipeline` or one stage's kind" }
+        dataset_id: { type: string }
+        params: { type: object }
+        priority: { type: integer, default: 0 }
+        max_attempts: { type: integer, minimum: 1, maximum: 100 }
+    JobStatus:
+      type: string
+      enum: [queued, running, succeeded, failed, cancelled]
+    Job:
+      type: object
+      required: [id, kind, status, progress, error, result]
+      properties:
+        id: { type: string }
+        kind: { type: string }
+        status: { $ref: "#/components/schemas/JobStatus" }
+        progress: { type: number, minimum: 0, maximum: 1 }
+        error: { type: [string, "null"] }
+        result: {}
+        stage: { type: [string, "null"] }
+        message: { type: [string, "null"] }
+        dataset_id: { type: [string, "null"] }
+        parent_id: { type: [string, "null"] }
+        params: { type: object }
+        priority: { type: integer }
+        attempt: { type: integer }
+        max_attempts: { type: integer }
+        cancel_requested: { type: boolean }
+        last_error: { type: [string, "null"] }
+        run_at: { type: number, description: Unix seconds }
+        created_at: { type: number }
+        started_at: { type: [number, "null"] }
+        finished_at: { type: [number, "null"] }
+        updated_at: { type: number }

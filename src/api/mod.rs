@@ -8,6 +8,7 @@
 pub mod auth;
 pub mod datasets;
 pub mod error;
+pub mod jobs;
 pub mod json;
 pub mod meta;
 pub mod metrics;
@@ -59,7 +60,12 @@ pub struct RouteSpec {
 
 /// Every route of the service.
 pub fn route_table() -> Vec<RouteSpec> {
-    let tables: &[&[RouteSpec]] = &[meta::ROUTES, recordings::ROUTES, datasets::ROUTES];
+    let tables: &[&[RouteSpec]] = &[
+        meta::ROUTES,
+        recordings::ROUTES,
+        datasets::ROUTES,
+        jobs::ROUTES,
+    ];
     tables.iter().flat_map(|t| t.iter().cloned()).collect()
 }
 

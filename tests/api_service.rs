@@ -1,0 +1,320 @@
+//! The service around ingestion: auth, problem documents for malformed JSON and unknown
+//! routes, datasets, deletes, health and metrics, against a real server.
+
+mod api_support;
+
+use api_support::*;
+use serde_json::{json, Value};
+
+async fn upload_valid(server: &TestServer) -> String {
+    let response = server
+        .upload(Bundle::valid().tar(), "application/x-tar")
+        .await;
+    assert_eq!(response.status().as_u16(), 201);
+    let body: Value = response.json().await.unwrap();
+    body["id"].as_str().unwrap().to_string()
+}
+
+#[tokio::test]
+async fn auth_needs_a_valid_token_with_the_scope() {
+    let server = TestServer::start().await;
+    let url = server.url("/v1/recordings");
+
+    let none = server.client.get(&url).send().await.unwrap();
+    assert_eq!(none.status().as_u16(), 401);
+    assert!(none.headers()["www-authenticate"]
+        .to_str()
+        .unwrap()
+        .starts_with("Bearer"));
+    let body = problem(none).await;
+    assert_eq!(body["type"], "urn:terrasense:problem:unauthenticated");
+
+    let unknown = server
+        .client
+        .get(&url)
+        .bearer_auth("ts_not-a-token")
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(unknown.status().as_u16(), 401);
+    problem(unknown).await;
+
+    // A read token may not upload, an upload token may not read, neither may create datasets.
+    let wrong = server
+        .client
+        .post(&url)
+        .bearer_auth(&server.read_token)
+        .header("content-type", "application/x-tar")
+        .body(Bundle::valid().tar())
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(wrong.status().as_u16(), 403);
+    let body = problem(wrong).await;
+    assert_eq!(body["type"], "urn:terrasense:problem:missing-scope");
+    assert!(body["detail"].as_str().unwrap().contains("upload"));
+    let wrong = server
+        .client
+        .get(&url)
+        .bearer_auth(&server.upload_token)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(wrong.status().as_u16(), 403);
+    let wrong = server
+        .client
+        .post(server.url("/v1/datasets"))
+        .bearer_auth(&server.read_token)
+        .json(&json!({"name": "d", "recording_ids": ["x"]}))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(wrong.status().as_u16(), 403);
+
+    let right = server
+        .client
+        .get(&url)
+        .bearer_auth(&server.read_token)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(right.status().as_u16(), 200);
+    let id = upload_valid(&server).await;
+    assert_eq!(
+        server
+            .get(&format!("/v1/recordings/{id}"))
+            .await
+            .status()
+            .as_u16(),
+        200
+    );
+}
+
+#[tokio::test]
+async fn auth_off_is_refused_on_a_public_address() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut config =
+        terrasense::service::ServeConfig::new(dir.path(), "0.0.0.0:0".parse().unwrap());
+    config.auth = terrasense::service::AuthMode::Off;
+    let err = terrasense::service::BoundService::bind(config)
+        .await
+        .err()
+        .unwrap();
+    assert!(err.to_string().contains("--auth off is refused"), "{err}");
+}
+
+#[tokio::test]
+async fn malformed_json_unknown_routes_and_methods_get_problem_documents() {
+    let server = TestServer::start().await;
+    let response = server
+        .client
+        .post(server.url("/v1/datasets"))
+        .bearer_auth(&server.admin_token)
+        .header("content-type", "application/json")
+        .body(r#"{"name": "d", "recording_ids": ["#)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(response.status().as_u16(), 400);
+    let body = problem(response).await;
+    assert_eq!(body["type"], "urn:terrasense:problem:malformed-json");
+
+    let response = server
+        .client
+        .post(server.url("/v1/datasets"))
+        .bearer_auth(&server.admin_token)
+        .json(&json!({"name": "d", "recording_ids": "not-a-list"}))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(response.status().as_u16(), 422);
+    let body = problem(response).await;
+    assert_eq!(body["field"], "recording_ids", "{body}");
+
+    let response = server.get("/v1/no-such-thing").await;
+    assert_eq!(response.status().as_u16(), 404);
+    let body = problem(response).await;
+    assert_eq!(body["type"], "urn:terrasense:problem:no-route");
+
+    let response = server
+        .client
+        .put(server.url("/v1/recordings"))
+        .bearer_auth(&server.admin_token)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(response.status().as_u16(), 405);
+    let body = problem(response).await;
+    assert_eq!(body["type"], "urn:terrasense:problem:method-not-allowed");
+
+    let response = server.get("/v1/recordings/no-such-id").await;
+    assert_eq!(response.status().as_u16(), 404);
+    let body = problem(response).await;
+    assert_eq!(body["type"], "urn:terrasense:problem:not-found");
+    // The request id is echoed and named in the problem.
+    let response = server
+        .client
+        .get(server.url("/v1/recordings?limit=0"))
+        .bearer_auth(&server.read_token)
+        .header("x-request-id", "req-42")
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(response.headers()["x-request-id"], "req-42");
+    let body = problem(response).await;
+    assert_eq!(body["instance"], "urn:terrasense:request:req-42");
+    assert_eq!(body["field"], "limit");
+}
+
+#[tokio::test]
+async fn datasets_are_validated_and_hold_their_recordings() {
+    let server = TestServer::start().await;
+    let id = upload_valid(&server).await;
+    let post = |body: Value| {
+        server
+            .client
+            .post(server.url("/v1/datasets"))
+            .bearer_auth(&server.admin_token)
+            .json(&body)
+            .send()
+    };
+
+    let response = post(json!({"name": "d", "recording_ids": [id, "missing"]}))
+        .await
+        .unwrap();
+    assert_eq!(response.status().as_u16(), 422);
+    let body = problem(response).await;
+    assert_eq!(body["type"], "urn:terrasense:problem:unknown-recording");
+    assert_eq!(body["field"], "recording_ids[1]");
+
+    let response = post(json!({"name": "d", "recording_ids": [id], "num_classes": 1}))
+        .await
+        .unwrap();
+    assert_eq!(response.status().as_u16(), 422);
+    assert_eq!(problem(response).await["field"], "num_classes");
+    let response = post(json!({"name": "d", "recording_ids": [id], "clip_seconds": 0.0}))
+        .await
+        .unwrap();
+    assert_eq!(response.status().as_u16(), 422);
+    assert_eq!(problem(response).await["field"], "clip_seconds");
+
+    let response = post(json!({"name": "field day", "recording_ids": [id]}))
+        .await
+        .unwrap();
+    assert_eq!(response.status().as_u16(), 201);
+    let dataset_id = response.json::<Value>().await.unwrap()["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let dataset: Value = server
+        .get(&format!("/v1/datasets/{dataset_id}"))
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(dataset["recording_ids"], json!([id]));
+    assert_eq!(dataset["num_classes"], 5);
+    assert_eq!(dataset["clip_seconds"], 0.5);
+    let list: Value = server.get("/v1/datasets").await.json().await.unwrap();
+    assert_eq!(list["items"][0]["id"], dataset_id);
+
+    // A recording in use cannot be deleted.
+    let delete = server
+        .client
+        .delete(server.url(&format!("/v1/recordings/{id}")))
+        .bearer_auth(&server.admin_token)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(delete.status().as_u16(), 409);
+    assert_eq!(
+        problem(delete).await["type"],
+        "urn:terrasense:problem:recording-in-use"
+    );
+}
+
+#[tokio::test]
+async fn deleting_a_recording_keeps_blobs_another_one_shares() {
+    let server = TestServer::start().await;
+    let empty = server.snapshot().await;
+    let bundle = Bundle::valid();
+    let a = server.upload(bundle.tar(), "application/x-tar").await;
+    let a: Value = a.json().await.unwrap();
+    // Same files, another archive: shares every file blob, not the archive blob.
+    let b = server.upload(bundle.zip(), "application/zip").await;
+    let b: Value = b.json().await.unwrap();
+    let both = server.snapshot().await;
+    assert_eq!(both.blobs.len(), bundle.files.len() + 2);
+
+    let delete = |id: String| {
+        server
+            .client
+            .delete(server.url(&format!("/v1/recordings/{id}")))
+            .bearer_auth(&server.admin_token)
+            .send()
+    };
+    assert_eq!(
+        delete(a["id"].as_str().unwrap().into())
+            .await
+            .unwrap()
+            .status()
+            .as_u16(),
+        204
+    );
+    let one = server.snapshot().await;
+    assert_eq!(one.blobs.len(), bundle.files.len() + 1);
+    let b_id = b["id"].as_str().unwrap().to_string();
+    assert_eq!(
+        server
+            .get(&format!("/v1/recordings/{b_id}"))
+            .await
+            .status()
+            .as_u16(),
+        200
+    );
+    assert_eq!(delete(b_id.clone()).await.unwrap().status().as_u16(), 204);
+    assert_eq!(server.snapshot().await, empty);
+    assert_eq!(delete(b_id).await.unwrap().status().as_u16(), 404);
+}
+
+#[tokio::test]
+async fn health_readiness_and_metrics() {
+    let server = TestServer::start().await;
+    let health = server
+        .client
+        .get(server.url("/healthz"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(health.status().as_u16(), 200);
+    let ready = server
+        .client
+        .get(server.url("/readyz"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(ready.status().as_u16(), 200);
+    let id = upload_valid(&server).await;
+    server.get(&format!("/v1/recordings/{id}")).await;
+    server.get("/v1/recordings/nope").await;
+    let metrics = server
+        .client
+        .get(server.url("/metrics"))
+        .send()
+        .await
+        .unwrap();
+    assert!(metrics.headers()["content-type"]
+        .to_str()
+        .unwrap()
+        .starts_with("text/plain"));
+    let text = metrics.text().await.unwrap();
+    for line in [
+        r#"terrasense_http_requests_total{method="POST",route="/v1/recordings",status="201"} 1"#,
+        r#"terrasense_http_requests_total{method="GET",route="/v1/recordings/{id}",status="200"} 1"#,
+        r#"terrasense_http_requests_total{method="GET",route="/v1/recordings/{id}",status="404"} 1"#,
+        r#"terrasense_http_request_duration_seconds_count{route="/v1/recordings/{id}"} 2"#,
+        "# TYPE terrasense_jobs gauge",
+    ] {
+        assert!(text.contains(line), "metrics lack {line:?}:\n{text}");
+    }
+}
