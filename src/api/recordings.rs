@@ -338,7 +338,9 @@ async fn create(
             });
         }
     }
+    let started = std::time::Instant::now();
     let upload = receive(&state, body).await?;
+    let received_s = started.elapsed().as_secs_f64();
     let archive_path = upload.file.path().to_path_buf();
     blocking({
         let archive_path = archive_path.clone();
@@ -353,6 +355,7 @@ async fn create(
         move || unpack_and_validate(&archive_path, format, &state)
     })
     .await?;
+    let validated_s = started.elapsed().as_secs_f64() - received_s;
     let new = new_recording(&upload, format, &bundle)?;
     let outcome = store::store(
         &state.db,
@@ -368,7 +371,16 @@ async fn create(
     drop(unpacked);
     match outcome {
         StoreOutcome::Created(row) => {
-            tracing::info!(id = %row.id, clips = row.clips, frames = row.frames, "recording stored");
+            tracing::info!(
+                id = %row.id,
+                clips = row.clips,
+                frames = row.frames,
+                bytes = row.archive_size,
+                received_s,
+                validated_s,
+                stored_s = started.elapsed().as_secs_f64() - received_s - validated_s,
+                "recording stored"
+            );
             Ok((StatusCode::CREATED, AppJson(RecordingView::from_row(row)?)))
         }
         StoreOutcome::Existing(row) => Ok((StatusCode::OK, AppJson(RecordingView::from_row(row)?))),

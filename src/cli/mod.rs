@@ -1,6 +1,7 @@
 //! Command-line definitions; each subcommand's module parses its options and calls into the
 //! library or the service.
 
+pub mod bench_ingest;
 pub mod serve;
 pub mod token;
 pub mod worker;
@@ -26,6 +27,9 @@ pub enum Command {
     Serve(serve::ServeArgs),
     /// Manages API bearer tokens.
     Token(token::TokenArgs),
+    /// Benchmarks recording ingestion (throughput, peak RSS) against a child server.
+    #[command(hide = true)]
+    BenchIngest(bench_ingest::BenchIngestArgs),
     /// Runs job workers in a separate process on the same data directory.
     Worker(worker::WorkerArgs),
 }
@@ -46,6 +50,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         }
         Command::Serve(args) => serve::run(args),
         Command::Token(args) => token::run(args),
+        Command::BenchIngest(args) => bench_ingest::run(args),
         Command::Worker(args) => worker::run(args),
     }
 }
