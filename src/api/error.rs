@@ -328,13 +328,13 @@ pub async fn problem_middleware(request: Request, next: Next) -> Response {
     };
     match &error {
         Some(e) if status.is_server_error() => {
-            tracing::error!(%method, %path, request_id = ?request_id, error = %e, "request failed")
+            tracing::error!(%method, %path, request_id = request_id.as_deref().unwrap_or("-"), error = %e, "request failed")
         }
         Some(e) => {
-            tracing::info!(%method, %path, request_id = ?request_id, status = status.as_u16(), error = %e, "request rejected")
+            tracing::info!(%method, %path, request_id = request_id.as_deref().unwrap_or("-"), status = status.as_u16(), error = %e, "request rejected")
         }
         None => {
-            tracing::info!(%method, %path, request_id = ?request_id, status = status.as_u16(), "request rejected by a layer")
+            tracing::info!(%method, %path, request_id = request_id.as_deref().unwrap_or("-"), status = status.as_u16(), "request rejected by a layer")
         }
     }
     problem.instance = request_id.map(|id| format!("urn:terrasense:request:{id}"));
@@ -367,4 +367,50 @@ pub fn panic_response(panic: Box<dyn std::any::Any + Send + 'static>) -> Respons
         .or_else(|| panic.downcast_ref::<&str>().copied())
         .unwrap_or("non-string panic payload");
     ApiError::internal("panic", message).into_response()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn internal_errors_show_a_code_and_hide_the_detail() {
+        let problem = ApiError::internal("store-db", "disk I/O error at /secret/path").problem();
+        assert_eq!(problem.status, 500);
+        assert_eq!(problem.problem_type, "urn:terrasense:problem:internal");
+        assert_eq!(problem.code.as_deref(), Some("store-db"));
+        assert!(
+            !problem.detail.contains("/secret/path"),
+            "{}",
+            problem.detail
+        );
+    }
+
+    #[test]
+    fn a_panic_becomes_a_500_problem_with_the_error_attached() {
+        let response = panic_response(Box::new("index out of bounds".to_string()));
+        assert_eq!(response.status(), StatusCode::INTERNAL_SERVER_ERROR);
+        assert_eq!(response.headers()[header::CONTENT_TYPE], PROBLEM_JSON);
+        let error = response.extensions().get::<Arc<ApiError>>().unwrap();
+        assert!(matches!(**error, ApiError::Internal { code: "panic", .. }));
+    }
+
+    #[test]
+    fn locations_reach_the_problem_document() {
+        let error = ApiError::unprocessable(
+            "invalid-poses",
+            "line 3: timestamp does not increase",
+            Location {
+                file: Some("poses.tum".into()),
+                line: Some(3),
+                field: Some("timestamp".into()),
+            },
+        );
+        let json = serde_json::to_value(error.problem()).unwrap();
+        assert_eq!(json["status"], 422);
+        assert_eq!(json["file"], "poses.tum");
+        assert_eq!(json["line"], 3);
+        assert_eq!(json["field"], "timestamp");
+        assert!(json.get("code").is_none());
+    }
 }
