@@ -610,3 +610,85 @@ async fn status_reads_stay_fast_while_cpu_bound_jobs_run() {
     shutdown.cancel();
     pool.join().await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_worker_whose_lease_expired_and_was_reclaimed_can_no_longer_touch_the_job() {
+    let f = fixture().await;
+    let store = f.queue.store();
+    let job = f
+        .queue
+        .enqueue(NewJob::new("record", json!({ "n": 0 })))
+        .await
+        .unwrap();
+    let short = Duration::from_millis(100);
+    let first = store.claim("worker-a", short).await.unwrap().unwrap();
+    let lease_a = first.lease().unwrap();
+    assert!(!store.heartbeat(&lease_a, short).await.unwrap());
+    assert!(
+        store.claim("worker-b", short).await.unwrap().is_none(),
+        "lease still held"
+    );
+    tokio::time::sleep(Duration::from_millis(150)).await;
+    let second = store.claim("worker-b", short).await.unwrap().unwrap();
+    assert_eq!((second.id.as_str(), second.attempt), (job.id.as_str(), 2));
+    let lease_b = second.lease().unwrap();
+
+    use terrasense::store::jobs::JobStoreError;
+    assert!(matches!(
+        store.heartbeat(&lease_a, short).await,
+        Err(JobStoreError::LeaseLost(_))
+    ));
+    assert!(matches!(
+        store.set_progress(&lease_a, 0.5, None, None).await,
+        Err(JobStoreError::LeaseLost(_))
+    ));
+    assert!(matches!(
+        store.finish(&lease_a, Finish::Succeeded(json!("a"))).await,
+        Err(JobStoreError::LeaseLost(_))
+    ));
+    assert!(matches!(
+        store.set_progress(&lease_b, 1.5, None, None).await,
+        Err(JobStoreError::BadProgress(_))
+    ));
+    store
+        .set_progress(&lease_b, 0.25, Some("stage"), Some("msg"))
+        .await
+        .unwrap();
+    let done = store
+        .finish(&lease_b, Finish::Succeeded(json!("b")))
+        .await
+        .unwrap();
+    assert_eq!(done.result, Some(json!("b")));
+    assert_eq!(done.status, JobStatus::Succeeded);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_expired_job_on_its_last_attempt_fails_and_an_expired_cancel_is_honoured() {
+    let f = fixture().await;
+    let store = f.queue.store();
+    let short = Duration::from_millis(50);
+    let mut last = NewJob::new("record", json!({}));
+    last.max_attempts = Some(1);
+    let last = f.queue.enqueue(last).await.unwrap();
+    store.claim("gone", short).await.unwrap().unwrap();
+    let cancel = f
+        .queue
+        .enqueue(NewJob::new("record", json!({})))
+        .await
+        .unwrap();
+    store.claim("gone", short).await.unwrap().unwrap();
+    assert_eq!(
+        f.queue.cancel(&cancel.id).await.unwrap(),
+        CancelOutcome::Requested
+    );
+    tokio::time::sleep(Duration::from_millis(100)).await;
+    // Both workers vanished; the next claim settles their jobs instead of running them.
+    assert!(store.claim("next", short).await.unwrap().is_none());
+    let failed = f.queue.get(&last.id).await.unwrap();
+    assert_eq!(failed.status, JobStatus::Failed);
+    assert!(failed.last_error.unwrap().contains("lease expired"));
+    assert_eq!(
+        f.queue.get(&cancel.id).await.unwrap().status,
+        JobStatus::Cancelled
+    );
+}

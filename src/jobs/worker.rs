@@ -117,9 +117,11 @@ pub(crate) async fn run_claimed(
         return;
     };
     let Some(kind) = queue.registry().get(&job.kind).cloned() else {
-        // Another process's build knows this kind and this one does not: leave the job to it.
+        // Enqueued by a process of another build. Releasing it would have this worker claim
+        // it again at once, in a loop; failing it says what is wrong.
         tracing::warn!(job = %job.id, kind = %job.kind, "no handler here for this kind");
-        record(queue, &lease, Outcome::Release).await;
+        let error = format!("worker {owner} has no handler for job kind {:?}", job.kind);
+        record(queue, &lease, Outcome::Finish(Finish::Failed(error))).await;
         return;
     };
     let cancel = parent_cancel.map_or_else(CancellationToken::new, |p| p.child_token());
