@@ -135,6 +135,7 @@ impl AppState {
     /// Opens the data directory (database with migrations, blob store) and the job queue.
     pub async fn open(config: &ServeConfig) -> Result<Self, ServiceError> {
         let (db, blobs) = DataDir::new(&config.data_dir).open().await?;
+        sweep_unpack_dirs(&blobs);
         let device = config.device.resolve()?;
         let queue = Queue::new(db.clone(), standard_registry(device), config.queue);
         let metrics = Arc::new(Metrics::default());
@@ -153,6 +154,22 @@ impl AppState {
             queue,
             blob_lock: Arc::new(tokio::sync::Mutex::new(())),
         })
+    }
+}
+
+/// Removes the folders that uploads unpack into, left in `blobs/tmp` by a crash (the blob
+/// store sweeps only temp files).
+fn sweep_unpack_dirs(blobs: &BlobStore) {
+    let Ok(entries) = std::fs::read_dir(blobs.tmp_dir()) else {
+        return;
+    };
+    for entry in entries.flatten() {
+        let path = entry.path();
+        if path.is_dir() {
+            if let Err(e) = std::fs::remove_dir_all(&path) {
+                tracing::warn!(path = %path.display(), error = %e, "cannot remove a stale unpack folder");
+            }
+        }
     }
 }
 
