@@ -5,13 +5,16 @@
 //! (`api`, `store`, `jobs`) is a thin layer over them. Data flows one way: recording →
 //! preprocessing artifacts → embeddings → clusters → labels → models → maps → routes.
 
+pub mod api;
 pub mod audio;
 pub mod device;
 pub mod evaluate;
 pub mod geometry;
+pub mod jobs;
 pub mod planning;
 pub mod preprocess;
 pub mod recording;
+pub mod service;
 pub mod simulate;
 pub mod store;
 pub mod vision;

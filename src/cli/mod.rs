@@ -1,6 +1,11 @@
 //! Command-line definitions; each subcommand's module parses its options and calls into the
 //! library or the service.
 
+pub mod bench_ingest;
+pub mod serve;
+pub mod token;
+pub mod worker;
+
 use clap::{Parser, Subcommand};
 
 mod bench;
@@ -29,6 +34,15 @@ pub enum Command {
     /// Timing entry points for the benchmark scripts.
     #[command(hide = true)]
     Bench(bench::BenchArgs),
+    /// Runs the HTTP service (with in-process job workers).
+    Serve(serve::ServeArgs),
+    /// Manages API bearer tokens.
+    Token(token::TokenArgs),
+    /// Benchmarks recording ingestion (throughput, peak RSS) against a child server.
+    #[command(hide = true)]
+    BenchIngest(bench_ingest::BenchIngestArgs),
+    /// Runs job workers in a separate process on the same data directory.
+    Worker(worker::WorkerArgs),
 }
 
 #[derive(Debug, clap::Args)]
@@ -48,5 +62,9 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Evaluate(args) => evaluate::run(*args),
         Command::Simulate(args) => simulate::run(args),
         Command::Bench(args) => bench::run(args),
+        Command::Serve(args) => serve::run(args),
+        Command::Token(args) => token::run(args),
+        Command::BenchIngest(args) => bench_ingest::run(args),
+        Command::Worker(args) => worker::run(args),
     }
 }
