@@ -11,7 +11,7 @@ use terrasense::recording::clips::clip_spans;
 use terrasense::recording::manifest::Manifest;
 use terrasense::simulate::drive::PlanarState;
 use terrasense::simulate::gt::{GroundTruth, UNSEEN};
-use terrasense::simulate::render::{render_frame, RenderSetup, Shading};
+use terrasense::simulate::render::{fields_for, render_frame, RenderSetup, Shading};
 use terrasense::simulate::texture::flat_colour;
 use terrasense::simulate::{
     example_manifest, simulate, world, Condition, SimParams, SimSummary, TerrainClass,
@@ -261,6 +261,7 @@ fn a_world_point_of_known_class_projects_onto_a_pixel_of_that_class() {
     let manifest = example_manifest(1.7e9);
     let camera = manifest.camera_model();
     let setup = RenderSetup::new(&camera);
+    let fields = fields_for(&world);
     // The contract's pinhole model and base_to_camera, written out here independently.
     let [qx, qy, qz, qw] = manifest.camera.base_to_camera.rotation_xyzw;
     let r = UnitQuaternion::from_quaternion(Quaternion::new(qw, qx, qy, qz));
@@ -281,6 +282,7 @@ fn a_world_point_of_known_class_projects_onto_a_pixel_of_that_class() {
         };
         let img = render_frame(
             &world,
+            &fields,
             &setup,
             &state,
             Condition::Day,

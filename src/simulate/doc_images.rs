@@ -79,10 +79,21 @@ pub fn write_all(params: &SimParams, out_dir: &Path, dir: &Path) -> Result<(), S
         let path = dir.join(format!("view_{cond}_{}.png", class.name()));
         img.save(&path).map_err(image_err(&path))?;
     }
-    for class in TerrainClass::ALL {
-        let samples = class_sample(class, 0.6, 3.0, params.seed);
+    // One dB scale for all classes, so that loudness compares across the figures.
+    let spectra: Vec<(TerrainClass, Vec<f32>, usize)> = TerrainClass::ALL
+        .iter()
+        .map(|&class| {
+            let (db, frames) = stft_db(&class_sample(class, 0.6, 3.0, params.seed));
+            (class, db, frames)
+        })
+        .collect();
+    let max_db = spectra
+        .iter()
+        .flat_map(|(_, db, _)| db.iter().copied())
+        .fold(f32::NEG_INFINITY, f32::max);
+    for (class, db, frames) in &spectra {
         let path = dir.join(format!("spectrogram_{}.png", class.name()));
-        spectrogram(&samples)
+        spectrogram_image(db, *frames, max_db)
             .save(&path)
             .map_err(image_err(&path))?;
     }
@@ -96,6 +107,7 @@ pub fn class_views(params: &SimParams) -> Result<Vec<(TerrainClass, RgbImage)>, 
     let manifest = super::example_manifest(0.0);
     let camera = manifest.camera_model();
     let setup = super::render::RenderSetup::new(&camera);
+    let fields = super::render::fields_for(&world);
     let bev = manifest.bev.unwrap_or(super::gt::CONTRACT_BEV);
     let visible = bev.pixel_lookup(&camera);
     let seen = visible.iter().filter(|v| v.is_some()).count().max(1);
@@ -120,6 +132,7 @@ pub fn class_views(params: &SimParams) -> Result<Vec<(TerrainClass, RgbImage)>, 
             if share >= 0.8 || attempt == 19_999 {
                 let img = super::render::render_frame(
                     &world,
+                    &fields,
                     &setup,
                     &state,
                     params.condition,
@@ -188,31 +201,39 @@ fn fft(re: &mut [f32], im: &mut [f32]) {
     }
 }
 
-/// A log-magnitude spectrogram (1024-sample Hann windows, hop 512), 0 Hz at the bottom,
-/// 80 dB of range, two pixels per frame; rows span 0 to 22.05 kHz.
-pub fn spectrogram(samples: &[f32]) -> RgbImage {
-    const N: usize = 1024;
-    const HOP: usize = 512;
-    let frames = samples.len().saturating_sub(N) / HOP + 1;
-    let bins = N / 2;
-    let window: Vec<f32> = (0..N)
-        .map(|i| 0.5 - 0.5 * (std::f32::consts::TAU * i as f32 / N as f32).cos())
+const STFT_N: usize = 1024;
+const STFT_HOP: usize = 512;
+
+/// Power spectra in dB of 1024-sample Hann windows at a hop of 512, frame-major; and the
+/// number of frames.
+pub fn stft_db(samples: &[f32]) -> (Vec<f32>, usize) {
+    let frames = samples.len().saturating_sub(STFT_N) / STFT_HOP + 1;
+    let bins = STFT_N / 2;
+    let window: Vec<f32> = (0..STFT_N)
+        .map(|i| 0.5 - 0.5 * (std::f32::consts::TAU * i as f32 / STFT_N as f32).cos())
         .collect();
     let mut db = vec![0.0f32; frames * bins];
     for f in 0..frames {
-        let mut re: Vec<f32> = (0..N)
-            .map(|i| samples.get(f * HOP + i).copied().unwrap_or(0.0) * window[i])
+        let mut re: Vec<f32> = (0..STFT_N)
+            .map(|i| samples.get(f * STFT_HOP + i).copied().unwrap_or(0.0) * window[i])
             .collect();
-        let mut im = vec![0.0f32; N];
+        let mut im = vec![0.0f32; STFT_N];
         fft(&mut re, &mut im);
         for b in 0..bins {
             db[f * bins + b] = 10.0 * (re[b] * re[b] + im[b] * im[b] + 1e-12).log10();
         }
     }
-    let max = db.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-    RgbImage::from_fn((frames * 2) as u32, bins as u32, |x, y| {
-        let b = bins - 1 - y as usize;
-        let v = ((db[(x as usize / 2) * bins + b] - max + 80.0) / 80.0).clamp(0.0, 1.0);
+    (db, frames)
+}
+
+/// A spectrogram image of [`stft_db`] output: 0 to 11 kHz bottom to top, 70 dB below
+/// `max_db` to `max_db`, two pixels per frame.
+pub fn spectrogram_image(db: &[f32], frames: usize, max_db: f32) -> RgbImage {
+    let bins = STFT_N / 2;
+    let shown = bins / 2;
+    RgbImage::from_fn((frames * 2) as u32, shown as u32, |x, y| {
+        let b = shown - 1 - y as usize;
+        let v = ((db[(x as usize / 2) * bins + b] - max_db + 70.0) / 70.0).clamp(0.0, 1.0);
         // A dark-blue → yellow ramp.
         Rgb([
             (255.0 * v.powf(0.8)) as u8,

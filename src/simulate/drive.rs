@@ -153,7 +153,7 @@ fn class_points(world: &WorldMap, rng: &mut impl Rng) -> Vec<Vec<(f64, f64)>> {
     points
 }
 
-/// Picks the next waypoint: among candidates 8–35 m ahead (70 m for a needed class) that keep inside the world and do
+/// Picks the next waypoint: among candidates 8–25 m ahead (50 m for a needed class) that keep inside the world and do
 /// not double back, mostly points of the least-driven class, the one whose leg covers the most
 /// under-represented classes.
 fn next_waypoint(
@@ -182,13 +182,13 @@ fn next_waypoint(
             pool[rng.random_range(0..pool.len())]
         } else {
             let dir = heading + rng.random_range(-max_turn..max_turn);
-            let dist = rng.random_range(8.0..35.0);
+            let dist = rng.random_range(8.0..25.0);
             (from.0 + dist * dir.cos(), from.1 + dist * dir.sin())
         };
         let (dx, dy) = (p.0 - from.0, p.1 - from.1);
         let dist = (dx * dx + dy * dy).sqrt();
         let turn = wrap_angle(dy.atan2(dx) - heading).abs();
-        let max_dist = if from_pool { 70.0 } else { 35.0 };
+        let max_dist = if from_pool { 50.0 } else { 25.0 };
         if !(8.0..=max_dist).contains(&dist)
             || turn > max_turn
             || !world.contains_with_margin(p.0, p.1, EDGE_MARGIN_M)
@@ -197,11 +197,17 @@ fn next_waypoint(
         }
         // Score the leg by the deficit of the classes along it, weighted to its far half
         // (where the robot will be once the pursuit has cut the corner).
+        // Boundaries crossed earn a little too: the method learns from transitions.
         let mut score = 0.0;
+        let mut previous = world.class_at(from.0, from.1);
         for k in 1..=20 {
             let s = k as f64 / 20.0;
             let c = world.class_at(from.0 + s * dx, from.1 + s * dy);
             score += deficit[c as usize] * (0.5 + s);
+            if c != previous {
+                score += 0.01;
+            }
+            previous = c;
         }
         score += 0.02 * rng.random::<f64>();
         if best.is_none_or(|(_, b)| score > b) {
@@ -293,7 +299,11 @@ pub fn simulate_drive(world: &WorldMap, seed: u64, t_start: f64, t_end: f64) -> 
             last_heading = (w.1 - last_waypoint.1).atan2(w.0 - last_waypoint.0);
             path.push_leg(w);
             last_waypoint = w;
-            if let Some(q) = linger_waypoint(world, &mut rng, &candidates, w, last_heading) {
+            let linger = rng.random::<f64>() < 0.4;
+            if let Some(q) = linger
+                .then(|| linger_waypoint(world, &mut rng, &candidates, w, last_heading))
+                .flatten()
+            {
                 last_heading = (q.1 - w.1).atan2(q.0 - w.0);
                 path.push_leg(q);
                 last_waypoint = q;
@@ -380,9 +390,9 @@ pub fn slam_trajectory(
         jitter,
         value: 0.0,
     };
-    let mut ex = err(0.025, 0.003);
-    let mut ey = err(0.025, 0.003);
-    let mut ez = err(0.01, 0.002);
+    let mut ex = err(0.025, 0.001);
+    let mut ey = err(0.025, 0.001);
+    let mut ez = err(0.01, 0.001);
     let mut eyaw = err(0.3 * deg, 0.05 * deg);
     let mut eroll = err(0.15 * deg, 0.05 * deg);
     let mut epitch = err(0.15 * deg, 0.05 * deg);

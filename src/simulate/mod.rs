@@ -299,6 +299,7 @@ pub fn simulate(params: &SimParams, out_dir: &Path) -> Result<SimSummary, SimErr
 
     // Frames and audio are independent: render on the pool while the audio is synthesised.
     let setup = render::RenderSetup::new(&camera);
+    let fields = render::fields_for(&world);
     let (frames_result, samples) = rayon::join(
         || {
             times.par_iter().enumerate().try_for_each(|(k, &t)| {
@@ -306,6 +307,7 @@ pub fn simulate(params: &SimParams, out_dir: &Path) -> Result<SimSummary, SimErr
                 let salt = rng::sub_seed(params.seed, "frame", k as u64) as u32;
                 let img = render::render_frame(
                     &world,
+                    &fields,
                     &setup,
                     &state,
                     params.condition,

@@ -9,7 +9,7 @@ use nalgebra::Point3;
 
 use super::drive::PlanarState;
 use super::rng::hash2;
-use super::texture::{albedo, flat_colour, sunlight};
+use super::texture::{albedo, flat_colour, GroundFields};
 use super::world::WorldMap;
 use super::{Condition, TerrainClass};
 use crate::geometry::camera::CameraModel;
@@ -19,6 +19,15 @@ use crate::geometry::camera::CameraModel;
 pub enum Shading {
     Textured,
     FlatClass,
+}
+
+/// The slow shading fields over the whole world, computed once per run.
+pub fn fields_for(world: &WorldMap) -> GroundFields {
+    GroundFields::new(
+        world.origin[0] as f32,
+        world.origin[1] as f32,
+        (world.width as f64 * world.resolution) as f32,
+    )
 }
 
 /// Per-pixel quantities that are the same for every frame.
@@ -179,6 +188,7 @@ fn pixel_noise(index: u32, channel: u32, salt: u32) -> f32 {
 /// Renders one frame seen from `state`. `noise_salt` seeds the sensor noise of this frame.
 pub fn render_frame(
     world: &WorldMap,
+    fields: &GroundFields,
     setup: &RenderSetup,
     state: &PlanarState,
     condition: Condition,
@@ -201,8 +211,9 @@ pub fn render_frame(
             Shading::FlatClass => flat_colour(class),
             Shading::Textured => {
                 let (xf, yf) = (wx as f32, wy as f32);
-                let a = albedo(class, xf, yf, setup.footprint_m[i]);
-                let light = 1.0 + look.shadow * (sunlight(xf, yf) - 1.0);
+                let slow = fields.sample(xf, yf);
+                let a = albedo(class, xf, yf, setup.footprint_m[i], &slow);
+                let light = 1.0 + look.shadow * (slow.light - 1.0);
                 let k = light * setup.vignette[i];
                 [
                     a[0] * k * look.gain[0],
@@ -224,7 +235,7 @@ pub fn render_frame(
             if shading == Shading::Textured {
                 v += 255.0 * look.noise_sigma * pixel_noise(i as u32, ch as u32, noise_salt);
             }
-            px.0[ch] = v.round().clamp(0.0, 255.0) as u8;
+            px.0[ch] = (v + 0.5).clamp(0.0, 255.0) as u8;
         }
     }
     img
@@ -250,8 +261,9 @@ fn motion_blur(
         let mut acc = [0.0f32; 3];
         for k in 0..TAPS {
             let s = k as f32 / (TAPS - 1) as f32 - 0.5;
-            let tu = ((u + s * du).round() as i32).clamp(0, w - 1);
-            let tv = ((v + s * dv).round() as i32).clamp(0, h - 1);
+            // Truncation after +0.5 rounds: the coordinates are clamped to the image anyway.
+            let tu = ((u + s * du + 0.5).max(0.0) as i32).min(w - 1);
+            let tv = ((v + s * dv + 0.5).max(0.0) as i32).min(h - 1);
             let p = linear[(tv * w + tu) as usize];
             acc[0] += p[0];
             acc[1] += p[1];

@@ -205,13 +205,13 @@ impl TerrainSynth {
                 if self.cobble_travel_m >= self.cobble_next_m {
                     self.cobble_travel_m = 0.0;
                     self.cobble_next_m = 0.10 * (0.8 + 0.4 * self.rng.random::<f32>());
-                    hit = 0.05 * v.powf(0.7) * (0.7 + 0.6 * self.rng.random::<f32>());
+                    hit = 0.12 * v.powf(0.7) * (0.7 + 0.6 * self.rng.random::<f32>());
                     let f0 = 550.0 + 300.0 * self.rng.random::<f32>();
                     self.cobble_modes[0].retune(f0, 0.008);
                     self.cobble_modes[1].retune(f0 * 3.1, 0.004);
                 }
                 let ring = self.cobble_modes[0].run(hit) + 0.6 * self.cobble_modes[1].run(hit);
-                y += w_cobble * (0.6 * level * self.cobble_roll.run(n) + ring);
+                y += w_cobble * (0.4 * level * self.cobble_roll.run(n) + ring);
             }
             if w_tile > 1e-3 {
                 self.tile_travel_m += dx;

@@ -6,10 +6,21 @@
 use super::rng::{hash2, hash2_unit};
 use super::TerrainClass;
 
+/// `floor` without the libm call (the hot path of every noise lookup); |x| < 2³¹.
+#[inline]
+pub fn fast_floor(x: f32) -> f32 {
+    let i = x as i32 as f32;
+    if i > x {
+        i - 1.0
+    } else {
+        i
+    }
+}
+
 /// Value noise in [0, 1] on the unit lattice, smoothstep-interpolated.
 #[inline]
 pub fn value_noise(x: f32, y: f32, salt: u32) -> f32 {
-    let (xf, yf) = (x.floor(), y.floor());
+    let (xf, yf) = (fast_floor(x), fast_floor(y));
     let (xi, yi) = (xf as i32, yf as i32);
     let (tx, ty) = (x - xf, y - yf);
     let (sx, sy) = (tx * tx * (3.0 - 2.0 * tx), ty * ty * (3.0 - 2.0 * ty));
@@ -79,31 +90,137 @@ pub fn flat_colour(class: TerrainClass) -> [f32; 3] {
     }
 }
 
-/// Linear-RGB albedo of the ground of `class` at world point (x, y), for a pixel whose ground
-/// footprint is `footprint_m`.
-pub fn albedo(class: TerrainClass, x: f32, y: f32, footprint_m: f32) -> [f32; 3] {
-    // Wear and dirt at the metre scale, shared in spirit by every class.
-    let wear = fbm(x * 0.25, y * 0.25, 3, 11) - 0.5;
-    match class {
-        TerrainClass::Asphalt => asphalt(x, y, footprint_m, wear),
-        TerrainClass::Gravel => gravel(x, y, footprint_m, wear),
-        TerrainClass::Grass => grass(x, y, footprint_m, wear),
-        TerrainClass::Cobblestone => cobblestone(x, y, footprint_m, wear),
-        TerrainClass::ParkingLot => parking_lot(x, y, footprint_m, wear),
+/// The slowly varying (metre-scale) parts of the shading at a point: they are sampled from a
+/// precomputed [`GroundFields`] raster while rendering, which is several times cheaper than
+/// evaluating their noise octaves per pixel.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Slow {
+    /// Wear and dirt, shared in spirit by every class, in [−0.5, 0.5].
+    pub wear: f32,
+    /// Light: 1 in the open, down to 0.45 in world-fixed shade.
+    pub light: f32,
+    /// Asphalt repair patches (noise, thresholded in the shader).
+    pub patch: f32,
+    /// Grass dryness and bare-soil noise, and the lay direction of the blades.
+    pub dryness: f32,
+    pub bare: f32,
+    pub lay: f32,
+}
+
+/// [`Slow`] evaluated directly at a point.
+pub fn slow_at(x: f32, y: f32) -> Slow {
+    Slow {
+        wear: fbm(x * 0.25, y * 0.25, 3, 11) - 0.5,
+        light: sunlight(x, y),
+        patch: value_noise(x * 0.4, y * 0.4, 21),
+        dryness: fbm(x * 0.35, y * 0.35, 3, 41),
+        bare: fbm(x * 0.5, y * 0.5, 2, 42),
+        lay: value_noise(x * 0.8, y * 0.8, 43),
     }
 }
 
-fn asphalt(x: f32, y: f32, f: f32, wear: f32) -> [f32; 3] {
+/// [`Slow`] on a 12.5 cm lattice over a square region, bilinearly interpolated.
+#[derive(Debug, Clone)]
+pub struct GroundFields {
+    origin: [f32; 2],
+    side: usize,
+    cells: Vec<[u16; 6]>,
+}
+
+const FIELD_STEP_M: f32 = 0.125;
+
+impl GroundFields {
+    /// Lattice over [x0, x0 + size] x [y0, y0 + size]; points outside clamp to the edge.
+    pub fn new(x0: f32, y0: f32, size_m: f32) -> Self {
+        use rayon::prelude::*;
+        let side = (size_m / FIELD_STEP_M).ceil() as usize + 1;
+        let q = |v: f32| (v.clamp(0.0, 1.0) * 65535.0 + 0.5) as u16;
+        let cells = (0..side * side)
+            .into_par_iter()
+            .map(|i| {
+                let (x, y) = (
+                    x0 + (i % side) as f32 * FIELD_STEP_M,
+                    y0 + (i / side) as f32 * FIELD_STEP_M,
+                );
+                let s = slow_at(x, y);
+                [
+                    q(s.wear + 0.5),
+                    q(s.light),
+                    q(s.patch),
+                    q(s.dryness),
+                    q(s.bare),
+                    q(s.lay),
+                ]
+            })
+            .collect();
+        Self {
+            origin: [x0, y0],
+            side,
+            cells,
+        }
+    }
+
+    #[inline]
+    pub fn sample(&self, x: f32, y: f32) -> Slow {
+        let max = (self.side - 1) as f32 - 1e-3;
+        let gx = ((x - self.origin[0]) / FIELD_STEP_M).clamp(0.0, max);
+        let gy = ((y - self.origin[1]) / FIELD_STEP_M).clamp(0.0, max);
+        let (ix, iy) = (gx as usize, gy as usize);
+        let (tx, ty) = (gx - ix as f32, gy - iy as f32);
+        let i = iy * self.side + ix;
+        let (a, b, c, d) = (
+            &self.cells[i],
+            &self.cells[i + 1],
+            &self.cells[i + self.side],
+            &self.cells[i + self.side + 1],
+        );
+        let mut v = [0.0f32; 6];
+        for k in 0..6 {
+            let top = a[k] as f32 + (b[k] as f32 - a[k] as f32) * tx;
+            let bottom = c[k] as f32 + (d[k] as f32 - c[k] as f32) * tx;
+            v[k] = (top + (bottom - top) * ty) * (1.0 / 65535.0);
+        }
+        Slow {
+            wear: v[0] - 0.5,
+            light: v[1],
+            patch: v[2],
+            dryness: v[3],
+            bare: v[4],
+            lay: v[5],
+        }
+    }
+}
+
+/// Linear-RGB albedo of the ground of `class` at world point (x, y), for a pixel whose ground
+/// footprint is `footprint_m`, with the point's slow fields.
+pub fn albedo(class: TerrainClass, x: f32, y: f32, footprint_m: f32, slow: &Slow) -> [f32; 3] {
+    match class {
+        TerrainClass::Asphalt => asphalt(x, y, footprint_m, slow),
+        TerrainClass::Gravel => gravel(x, y, footprint_m, slow.wear),
+        TerrainClass::Grass => grass(x, y, footprint_m, slow),
+        TerrainClass::Cobblestone => cobblestone(x, y, footprint_m, slow.wear),
+        TerrainClass::ParkingLot => parking_lot(x, y, footprint_m, slow),
+    }
+}
+
+fn asphalt(x: f32, y: f32, f: f32, slow: &Slow) -> [f32; 3] {
     let base = [0.070, 0.072, 0.078];
-    let mut k = 1.0 + 0.45 * wear;
+    let mut k = 1.0 + 0.45 * slow.wear;
     // Patched repairs: darker, smoother tar.
-    let patch = smoothstep(0.62, 0.66, value_noise(x * 0.4, y * 0.4, 21));
+    let patch = smoothstep(0.62, 0.66, slow.patch);
     k *= 1.0 - 0.35 * patch;
     let grain = 0.55 * band(x, y, 0.006, 22, f) + 0.35 * band(x, y, 0.018, 23, f);
     k *= 1.0 + grain * (1.0 - 0.7 * patch);
     // Light aggregate showing through the binder.
     let w = resolved(0.01, f);
-    if w > 0.0 && hash2((x * 160.0).floor() as i32, (y * 160.0).floor() as i32, 24) % 100 < 6 {
+    if w > 0.0
+        && hash2(
+            fast_floor(x * 160.0) as i32,
+            fast_floor(y * 160.0) as i32,
+            24,
+        ) % 100
+            < 6
+    {
         k *= 1.0 + 0.9 * w;
     }
     scale3(base, k.max(0.05))
@@ -119,10 +236,11 @@ fn gravel(x: f32, y: f32, f: f32, wear: f32) -> [f32; 3] {
     let warp_x = value_noise(x * 45.0, y * 45.0, 35) - 0.5;
     let warp_y = value_noise(x * 45.0, y * 45.0, 36) - 0.5;
     let (sx, sy) = (x / 0.016 + 1.2 * warp_x, y / 0.016 + 1.2 * warp_y);
-    let (ix, iy) = (sx.floor() as i32, sy.floor() as i32);
+    let (fx0, fy0) = (fast_floor(sx), fast_floor(sy));
+    let (ix, iy) = (fx0 as i32, fy0 as i32);
     let stone = hash2_unit(ix, iy, 32) - 0.5;
     let tint = hash2_unit(ix, iy, 33) - 0.5;
-    let (fx, fy) = (sx - sx.floor() - 0.5, sy - sy.floor() - 0.5);
+    let (fx, fy) = (sx - fx0 - 0.5, sy - fy0 - 0.5);
     let rim = smoothstep(0.12, 0.25, fx * fx + fy * fy);
     k *= 1.0 + w * (0.6 * stone - 0.3 * rim + 0.15);
     k *= 1.0 + 0.3 * band(x, y, 0.05, 34, f);
@@ -134,16 +252,16 @@ fn gravel(x: f32, y: f32, f: f32, wear: f32) -> [f32; 3] {
     scale3(c, k.max(0.05))
 }
 
-fn grass(x: f32, y: f32, f: f32, wear: f32) -> [f32; 3] {
+fn grass(x: f32, y: f32, f: f32, slow: &Slow) -> [f32; 3] {
     let lush = [0.040, 0.095, 0.020];
     let dry = [0.110, 0.100, 0.040];
     let soil = [0.070, 0.050, 0.030];
-    let dryness = smoothstep(0.45, 0.75, fbm(x * 0.35, y * 0.35, 3, 41) + 0.3 * wear);
+    let dryness = smoothstep(0.45, 0.75, slow.dryness + 0.3 * slow.wear);
     let mut c = lerp3(lush, dry, dryness * 0.8);
-    let bare = smoothstep(0.70, 0.78, fbm(x * 0.5, y * 0.5, 2, 42));
+    let bare = smoothstep(0.70, 0.78, slow.bare);
     c = lerp3(c, soil, bare * 0.7);
     // Blades: fine, high-contrast speckle stretched along a local lay direction.
-    let lay = value_noise(x * 0.8, y * 0.8, 43) * 3.0;
+    let lay = slow.lay * 3.0;
     let (s, co) = lay.sin_cos();
     let (u, v) = (co * x + s * y, -s * x + co * y);
     let blades = 0.9 * band(u, v * 0.35, 0.004, 44, f) + 0.5 * band(x, y, 0.012, 45, f);
@@ -153,9 +271,10 @@ fn grass(x: f32, y: f32, f: f32, wear: f32) -> [f32; 3] {
 
 /// Running-bond stone or tile layout: (cell index, position inside the cell in [0, 1)²).
 fn bond(x: f32, y: f32, w: f32, h: f32) -> ((i32, i32), (f32, f32)) {
-    let row = (y / h).floor();
-    let shifted = x / w + 0.5 * (row.rem_euclid(2.0));
-    let col = shifted.floor();
+    let row = fast_floor(y / h);
+    let odd = (row as i32 & 1) as f32;
+    let shifted = x / w + 0.5 * odd;
+    let col = fast_floor(shifted);
     ((col as i32, row as i32), (shifted - col, y / h - row))
 }
 
@@ -188,7 +307,8 @@ fn cobblestone(x: f32, y: f32, f: f32, wear: f32) -> [f32; 3] {
     scale3(c, (1.0 + 0.35 * wear + grain).max(0.05))
 }
 
-fn parking_lot(x: f32, y: f32, f: f32, wear: f32) -> [f32; 3] {
+fn parking_lot(x: f32, y: f32, f: f32, slow: &Slow) -> [f32; 3] {
+    let wear = slow.wear;
     // Grass pavers: 20 cm concrete tiles with grass in 3 cm joints.
     let ((ix, iy), (u, v)) = bond(x, y, 0.20, 0.20);
     let tile = hash2_unit(ix, iy, 61);
@@ -197,7 +317,7 @@ fn parking_lot(x: f32, y: f32, f: f32, wear: f32) -> [f32; 3] {
     let (du, dv) = ((u - 0.5).abs() * 2.0, (v - 0.5).abs() * 2.0);
     let joint = smoothstep(0.82, 0.88, du.max(dv));
     let w = resolved(0.04, f);
-    let turf = grass(x, y, f, wear);
+    let turf = grass(x, y, f, slow);
     c = scale3(
         c,
         1.0 + 0.5 * band(x, y, 0.005, 62, f) + 0.2 * band(x, y, 0.05, 63, f),
@@ -227,7 +347,8 @@ mod tests {
         let mut sum = 0.0;
         for i in 0..n {
             for j in 0..n {
-                let c = albedo(class, i as f32 * 0.013 + 3.1, j as f32 * 0.017 - 7.2, 0.003);
+                let (x, y) = (i as f32 * 0.013 + 3.1, j as f32 * 0.017 - 7.2);
+                let c = albedo(class, x, y, 0.003, &slow_at(x, y));
                 sum += 0.2126 * c[0] + 0.7152 * c[1] + 0.0722 * c[2];
             }
         }
@@ -242,6 +363,17 @@ mod tests {
         );
         assert!((a / g - 1.0).abs() < 0.2, "asphalt {a} gravel {g}");
         assert!(mean_luma(TerrainClass::ParkingLot) > 1.5 * a);
+    }
+
+    #[test]
+    fn the_field_raster_matches_direct_evaluation() {
+        let fields = GroundFields::new(-5.0, -5.0, 10.0);
+        for k in 0..200 {
+            let (x, y) = (-4.0 + k as f32 * 0.041, 3.0 - k as f32 * 0.033);
+            let (a, b) = (fields.sample(x, y), slow_at(x, y));
+            assert!((a.light - b.light).abs() < 0.03, "{a:?} {b:?}");
+            assert!((a.wear - b.wear).abs() < 0.02 && (a.dryness - b.dryness).abs() < 0.02);
+        }
     }
 
     #[test]

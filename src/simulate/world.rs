@@ -406,6 +406,46 @@ pub fn generate(seed: u64) -> WorldMap {
         }
     }
 
+    // Small features scattered over the campus: bike-stand pavers, cobbled entrances, gravel
+    // beds and lawn islands, so that boundaries come every few metres in places.
+    let small = [
+        TerrainClass::ParkingLot,
+        TerrainClass::Cobblestone,
+        TerrainClass::Gravel,
+        TerrainClass::Grass,
+    ];
+    for k in 0..90 {
+        let class = small[k % small.len()];
+        let centre = (
+            rng.random_range(-half + 8.0..half - 8.0),
+            rng.random_range(-half + 8.0..half - 8.0),
+        );
+        let shape = if k % 2 == 0 {
+            Shape::Rect {
+                centre,
+                half: (rng.random_range(1.5..4.0), rng.random_range(1.5..4.0)),
+                angle: rng.random_range(0.0..1.6),
+                corner_m: 0.3,
+            }
+        } else {
+            Shape::Blob {
+                centre,
+                radius: rng.random_range(1.5..4.0),
+                wobble: [
+                    (rng.random_range(0.0..0.15), rng.random_range(0.0..6.3)),
+                    (rng.random_range(0.0..0.1), rng.random_range(0.0..6.3)),
+                    (0.0, 0.0),
+                ],
+            }
+        };
+        let roughness = if class == TerrainClass::Gravel {
+            0.2
+        } else {
+            0.0
+        };
+        world.paint(&shape, class, roughness, next_salt());
+    }
+
     // Roads on top: asphalt with a cobblestone sidewalk on one side.
     for (k, &x) in road_x.iter().enumerate() {
         let width = rng.random_range(5.0..7.0);
