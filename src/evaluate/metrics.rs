@@ -166,7 +166,15 @@ pub fn score_clustering(
     if predicted.is_empty() && truth.is_empty() {
         return Err(MetricError::Empty);
     }
-    let counts = contingency(predicted, truth)?;
+    let mut counts = contingency(predicted, truth)?;
+    // Classes no clip has still take part in the matching, so that a cluster no clip has
+    // (but masks or the map may use) can stand for one of them; with no evidence either way
+    // the pairing among such clusters and classes is arbitrary.
+    for row in &mut counts {
+        if row.len() < num_classes {
+            row.resize(num_classes, 0);
+        }
+    }
     let assignment = hungarian_max(&counts);
     let matched: u64 = assignment
         .iter()
@@ -521,6 +529,17 @@ mod tests {
         assert_abs_diff_eq!(s.accuracy, 0.7, epsilon = 1e-12);
         assert_eq!(s.matching.cluster_to_class, vec![Some(0), Some(1), None]);
         assert_abs_diff_eq!(s.nmi, 0.535692, epsilon = 1e-6);
+    }
+
+    #[test]
+    fn classes_without_clips_still_take_part_in_the_matching() {
+        // Clusters 0, 1, 3 hold classes 1, 0, 2; cluster 2 and class 3 have no clip.
+        let s = score_clustering(&[0, 1, 3, 3], &[1, 0, 2, 2], 4).unwrap();
+        assert_eq!(s.accuracy, 1.0);
+        assert_eq!(
+            s.matching.cluster_to_class,
+            vec![Some(1), Some(0), Some(3), Some(2)]
+        );
     }
 
     #[test]
