@@ -303,3 +303,168 @@ fn masks_without_a_matching_are_refused() {
     assert!(!output.status.success());
     assert!(String::from_utf8_lossy(&output.stderr).contains("clip matching"));
 }
+
+/// A stand-in for the service: the contract's read endpoints over the files of a test, behind
+/// a bearer token, on a free local port.
+fn serve_contract_endpoints(dir: std::path::PathBuf, token: &'static str) -> String {
+    use axum::extract::{Path as UrlPath, Query, State};
+    use axum::http::{header, HeaderMap, StatusCode};
+    use axum::response::{IntoResponse, Response};
+    use axum::routing::get;
+
+    type Shared = std::sync::Arc<std::path::PathBuf>;
+    fn authorised(headers: &HeaderMap, token: &str) -> bool {
+        headers
+            .get(header::AUTHORIZATION)
+            .and_then(|v| v.to_str().ok())
+            == Some(&format!("Bearer {token}"))
+    }
+    fn file(path: std::path::PathBuf, mime: &'static str) -> Response {
+        match std::fs::read(path) {
+            Ok(bytes) => ([(header::CONTENT_TYPE, mime)], bytes).into_response(),
+            Err(_) => StatusCode::NOT_FOUND.into_response(),
+        }
+    }
+    let app = axum::Router::new()
+        .route(
+            "/v1/clusterings/{id}/assignments",
+            get(move |State(d): State<Shared>, UrlPath(id): UrlPath<String>, h: HeaderMap| async move {
+                if !authorised(&h, token) {
+                    return StatusCode::UNAUTHORIZED.into_response();
+                }
+                file(d.join(format!("{id}.json")), "application/json")
+            }),
+        )
+        .route(
+            "/v1/segmentation-models/{id}/masks",
+            get(
+                move |State(d): State<Shared>,
+                      UrlPath(id): UrlPath<String>,
+                      Query(q): Query<std::collections::HashMap<String, String>>,
+                      h: HeaderMap| async move {
+                    if !authorised(&h, token) || q.get("recording_id").map(String::as_str) != Some("rec-1") {
+                        return StatusCode::UNAUTHORIZED.into_response();
+                    }
+                    let frame: usize = q["frame_index"].parse().unwrap();
+                    file(d.join(&id).join(format!("{frame:06}.png")), "image/png")
+                },
+            ),
+        )
+        .route(
+            "/v1/maps/{id}",
+            get(move |State(d): State<Shared>, UrlPath(id): UrlPath<String>, h: HeaderMap| async move {
+                if !authorised(&h, token) {
+                    return StatusCode::UNAUTHORIZED.into_response();
+                }
+                file(d.join(format!("{id}.json")), "application/json")
+            }),
+        )
+        .route(
+            "/v1/maps/{id}/classes.png",
+            get(move |State(d): State<Shared>, UrlPath(id): UrlPath<String>, h: HeaderMap| async move {
+                if !authorised(&h, token) {
+                    return StatusCode::UNAUTHORIZED.into_response();
+                }
+                file(d.join(format!("{id}.png")), "image/png")
+            }),
+        )
+        .with_state(std::sync::Arc::new(dir));
+    let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let address = listener.local_addr().unwrap();
+    listener.set_nonblocking(true).unwrap();
+    std::thread::spawn(move || {
+        let runtime = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+            .unwrap();
+        runtime.block_on(async move {
+            let listener = tokio::net::TcpListener::from_std(listener).unwrap();
+            axum::serve(listener, app).await.unwrap();
+        });
+    });
+    format!("http://{address}")
+}
+
+#[test]
+fn results_fetched_from_a_service_score_like_files() {
+    let tmp = tempfile::tempdir().unwrap();
+    let gt = tmp.path().join("gt");
+    write_gt(&gt);
+    let served = tmp.path().join("served");
+    std::fs::create_dir_all(served.join("seg-1")).unwrap();
+    let clusters: Vec<usize> = [0, 0, 1, 2, 2, 4].iter().map(|c| permuted(*c)).collect();
+    write_assignments(&served.join("clu-1.json"), &clusters);
+    // Perfect masks for both frames (unseen where the truth is unseen).
+    let to_clusters = |classes: &[u8]| -> Vec<u8> {
+        classes
+            .iter()
+            .map(|c| {
+                if *c == 255 {
+                    255
+                } else {
+                    permuted(*c as usize) as u8
+                }
+            })
+            .collect()
+    };
+    write_png(
+        &served.join("seg-1/000000.png"),
+        3,
+        2,
+        to_clusters(&[0, 0, 1, 1, 1, 255]),
+    );
+    write_png(
+        &served.join("seg-1/000001.png"),
+        3,
+        2,
+        to_clusters(&[2, 2, 2, 0, 0, 0]),
+    );
+    // The world itself as the map: accuracy 1, coverage 1.
+    std::fs::write(
+        served.join("map-1.json"),
+        json!({"resolution": 1.0, "origin": [0.0, 0.0], "width": 4, "height": 2,
+               "num_classes": 5})
+        .to_string(),
+    )
+    .unwrap();
+    write_png(
+        &served.join("map-1.png"),
+        4,
+        2,
+        to_clusters(&[1, 1, 1, 1, 0, 0, 2, 0]),
+    );
+    let url = serve_contract_endpoints(served, "secret");
+
+    let common = [
+        "--gt",
+        gt.to_str().unwrap(),
+        "--url",
+        &url,
+        "--clustering-id",
+        "clu-1",
+        "--segmentation-model-id",
+        "seg-1",
+        "--map-id",
+        "map-1",
+    ];
+    let report = evaluate(
+        &[&common[..], &["--token", "secret"]].concat(),
+        &tmp.path().join("out.json"),
+    );
+    close(&report["clips"]["all"]["accuracy"], 1.0);
+    assert_eq!(report["masks"]["masks"], 2);
+    assert_eq!(report["masks"]["missing_masks"], 0);
+    close(&report["masks"]["miou"], 1.0);
+    close(&report["map"]["accuracy"], 1.0);
+    close(&report["map"]["coverage"], 1.0);
+
+    // A wrong token is an error that names the status, not a silent empty report.
+    let output = Command::new(env!("CARGO_BIN_EXE_terrasense"))
+        .arg("evaluate")
+        .args(common)
+        .args(["--token", "wrong"])
+        .output()
+        .unwrap();
+    assert!(!output.status.success());
+    assert!(String::from_utf8_lossy(&output.stderr).contains("401"));
+}
