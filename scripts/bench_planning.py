@@ -43,6 +43,16 @@ def make_world(size, seed):
     return classes
 
 
+def crop_world(path, size):
+    from PIL import Image
+
+    world = np.asarray(Image.open(path))
+    if world.ndim != 2 or min(world.shape) < size:
+        sys.exit(f"{path}: need an 8-bit grey raster of at least {size} x {size}")
+    top, left = (world.shape[0] - size) // 2, (world.shape[1] - size) // 2
+    return np.ascontiguousarray(world[top:top + size, left:left + size])
+
+
 def cost_array(classes):
     lookup = np.full(256, 1.0)
     for key, cost in COSTS.items():
@@ -100,10 +110,12 @@ def main():
     parser.add_argument("--resolution", type=float, default=0.05)
     parser.add_argument("--seed", type=int, default=3)
     parser.add_argument("--binary", default="target/release/terrasense")
+    parser.add_argument("--world", help="a simulated gt/world.png to crop (centre) instead of "
+                        "the synthetic raster")
     args = parser.parse_args()
 
     check_mcp_rule()
-    classes = make_world(args.size, args.seed)
+    classes = make_world(args.size, args.seed) if args.world is None else crop_world(args.world, args.size)
     costs = cost_array(classes)
     start, goal = end_cells(classes)
     times = {"astar": [], "dijkstra": [], "skimage": []}
@@ -126,7 +138,8 @@ def main():
         if rel > 1e-6:
             sys.exit(f"{name} cost {results[name]['cost']} differs from skimage {reference} ({rel:.2e})")
     medians = {name: statistics.median(t) for name, t in times.items()}
-    print(f"grid {args.size} x {args.size} at {args.resolution} m, start {start}, goal {goal}, "
+    source = args.world or f"synthetic seed {args.seed}"
+    print(f"{source}: grid {args.size} x {args.size} at {args.resolution} m, start {start}, goal {goal}, "
           f"{args.runs} alternating runs each, 1 thread")
     print(f"optimal cost: skimage {reference:.9f}, A* {results['astar']['cost']:.9f}, "
           f"Dijkstra {results['dijkstra']['cost']:.9f}")
