@@ -468,3 +468,116 @@ fn results_fetched_from_a_service_score_like_files() {
     assert!(!output.status.success());
     assert!(String::from_utf8_lossy(&output.stderr).contains("401"));
 }
+
+/// The simulator's own ground truth, read back through `evaluate`: its clips as a permuted
+/// clustering, its dense masks and its world raster as permuted predictions. A short drive
+/// hears only some classes; the matching pairs the other clusters and classes arbitrarily
+/// (nothing tells them apart), so only the classes heard are sure to score perfectly.
+#[test]
+fn a_simulated_ground_truth_scores_itself_perfectly() {
+    let tmp = tempfile::tempdir().unwrap();
+    let sim = tmp.path().join("sim");
+    let status = Command::new(env!("CARGO_BIN_EXE_terrasense"))
+        .args([
+            "simulate",
+            "--seed",
+            "4",
+            "--minutes",
+            "0.1",
+            "--dense-gt",
+            "--out",
+        ])
+        .arg(&sim)
+        .env("OMP_NUM_THREADS", "1")
+        .output()
+        .unwrap();
+    assert!(
+        status.status.success(),
+        "{}",
+        String::from_utf8_lossy(&status.stderr)
+    );
+    let gt = sim.join("gt");
+    let lut = |v: u8| {
+        if v == 255 {
+            255
+        } else {
+            permuted(v as usize) as u8
+        }
+    };
+
+    let mut clips = csv::Reader::from_path(gt.join("clips.csv")).unwrap();
+    let classes: Vec<usize> = clips
+        .records()
+        .map(|r| r.unwrap()[3].parse::<usize>().unwrap())
+        .collect();
+    assert!(!classes.is_empty());
+    let heard: std::collections::BTreeSet<usize> = classes.iter().copied().collect();
+    let clusters: Vec<usize> = classes.iter().map(|c| permuted(*c)).collect();
+    let assignments = tmp.path().join("assignments.json");
+    write_assignments(&assignments, &clusters);
+
+    let masks = tmp.path().join("masks");
+    std::fs::create_dir_all(&masks).unwrap();
+    let mut frames = csv::Reader::from_path(gt.join("frames.csv")).unwrap();
+    for row in frames.records() {
+        let row = row.unwrap();
+        let truth = image::open(gt.join(&row[2])).unwrap().into_luma8();
+        let (w, h) = truth.dimensions();
+        let predicted: Vec<u8> = truth.into_raw().into_iter().map(lut).collect();
+        let index: usize = row[0].parse().unwrap();
+        write_png(&masks.join(format!("{index:06}.png")), w, h, predicted);
+    }
+    let world = image::open(gt.join("world.png")).unwrap().into_luma8();
+    let (w, h) = world.dimensions();
+    let heard_cells = world
+        .pixels()
+        .filter(|p| heard.contains(&(p.0[0] as usize)))
+        .count();
+    let heard_share = heard_cells as f64 / (w as f64 * h as f64);
+    let map_png = tmp.path().join("classes.png");
+    write_png(
+        &map_png,
+        w,
+        h,
+        world.into_raw().into_iter().map(lut).collect(),
+    );
+    let mut map_json: Value =
+        serde_json::from_slice(&std::fs::read(gt.join("world.json")).unwrap()).unwrap();
+    map_json["num_classes"] = json!(5);
+    let map_json_path = tmp.path().join("map.json");
+    std::fs::write(&map_json_path, map_json.to_string()).unwrap();
+
+    let report = evaluate(
+        &[
+            "--gt",
+            gt.to_str().unwrap(),
+            "--assignments",
+            assignments.to_str().unwrap(),
+            "--masks-dir",
+            masks.to_str().unwrap(),
+            "--map-json",
+            map_json_path.to_str().unwrap(),
+            "--map-png",
+            map_png.to_str().unwrap(),
+        ],
+        &tmp.path().join("out.json"),
+    );
+    close(&report["clips"]["all"]["accuracy"], 1.0);
+    close(&report["clips"]["all"]["nmi"], 1.0);
+    assert_eq!(report["clips"]["missing_clips"], 0);
+    assert_eq!(report["masks"]["missing_masks"], 0);
+    assert!(report["masks"]["pixels"].as_u64().unwrap() > 0);
+    for class in &heard {
+        let iou = &report["masks"]["per_class_iou"][*class];
+        assert!(
+            iou.is_null() || iou.as_f64() == Some(1.0),
+            "class {class}: {iou}"
+        );
+    }
+    let map_accuracy = report["map"]["accuracy"].as_f64().unwrap();
+    assert!(
+        map_accuracy >= heard_share - 1e-12,
+        "{map_accuracy} < {heard_share}"
+    );
+    close(&report["map"]["coverage"], 1.0);
+}
