@@ -86,8 +86,7 @@ pub fn run(args: EvaluateArgs) -> anyhow::Result<()> {
 
     if let Some(matching) = &matching {
         if let Some(dir) = &args.masks_dir {
-            let scores = score_masks(&gt, matching, &mut DirMasks(dir.clone()))
-                .map_err(|e| anyhow::anyhow!("{e}"))?;
+            let scores = score_masks(&gt, matching, &mut DirMasks(dir.clone()))?;
             report.masks = Some(scores);
         } else if let (Some(service), Some(model)) = (&service, &args.segmentation_model_id) {
             let recording = args
@@ -103,13 +102,11 @@ pub fn run(args: EvaluateArgs) -> anyhow::Result<()> {
                 model,
                 recording,
             };
-            let scores =
-                score_masks(&gt, matching, &mut source).map_err(|e| anyhow::anyhow!("{e}"))?;
+            let scores = score_masks(&gt, matching, &mut source)?;
             report.masks = Some(scores);
         }
         if let Some(dir) = &args.weak_labels_dir {
-            let scores = score_weak_labels(&gt, matching, &mut DirMasks(dir.clone()))
-                .map_err(|e| anyhow::anyhow!("{e}"))?;
+            let scores = score_weak_labels(&gt, matching, &mut DirMasks(dir.clone()))?;
             report.weak_labels = Some(scores);
         }
         if let Some(map) = load_map(&args, service.as_ref())? {
@@ -157,10 +154,7 @@ struct MapJson {
 
 fn load_map(args: &EvaluateArgs, service: Option<&Service>) -> anyhow::Result<Option<ClassGrid>> {
     let (meta, png): (MapJson, GreyImage) = match (&args.map_json, &args.map_png) {
-        (Some(json), Some(png)) => (
-            read_json_file(json)?,
-            read_grey_png(png).map_err(|e| anyhow::anyhow!("{e}"))?,
-        ),
+        (Some(json), Some(png)) => (read_json_file(json)?, read_grey_png(png)?),
         _ => match (service, &args.map_id) {
             (Some(service), Some(id)) => {
                 let meta = service.get_json(&format!("/v1/maps/{id}"))?;

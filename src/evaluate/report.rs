@@ -9,7 +9,7 @@ use std::collections::{BTreeMap, BTreeSet};
 
 use serde::{Deserialize, Serialize};
 
-use super::ground_truth::{GreyImage, Truth};
+use super::ground_truth::{GreyImage, Truth, TruthError};
 use super::metrics::{
     score_clustering, score_map, score_route, ClusteringScores, MapScores, Matching, MetricError,
     RouteScores, SegmentationAccumulator, SegmentationScores, WeakLabelScores,
@@ -65,6 +65,13 @@ pub enum EvaluateError {
     },
     #[error("the ground truth has no dense masks (simulate with --dense-gt)")]
     NoDenseGt,
+    #[error(transparent)]
+    Truth(#[from] TruthError),
+    #[error("frame {frame_index}: fetching the prediction: {source}")]
+    Source {
+        frame_index: usize,
+        source: Box<dyn std::error::Error + Send + Sync>,
+    },
     #[error(transparent)]
     Metric(#[from] MetricError),
 }
@@ -171,7 +178,7 @@ pub fn score_masks<S: MaskSource>(
     gt: &Truth,
     matching: &Matching,
     source: &mut S,
-) -> Result<MaskReport, Box<dyn std::error::Error + Send + Sync>> {
+) -> Result<MaskReport, EvaluateError> {
     let mut acc = SegmentationAccumulator::new(matching.clone());
     let mut missing = 0;
     let mut any_truth = false;
@@ -180,7 +187,7 @@ pub fn score_masks<S: MaskSource>(
             continue;
         };
         any_truth = true;
-        let Some(predicted) = source.mask(frame.frame_index)? else {
+        let Some(predicted) = fetch(source, frame.frame_index)? else {
             missing += 1;
             continue;
         };
@@ -192,7 +199,7 @@ pub fn score_masks<S: MaskSource>(
             })?;
     }
     if !any_truth {
-        return Err(Box::new(EvaluateError::NoDenseGt));
+        return Err(EvaluateError::NoDenseGt);
     }
     Ok(MaskReport {
         scores: acc.finish(),
@@ -205,7 +212,7 @@ pub fn score_weak_labels<S: MaskSource>(
     gt: &Truth,
     matching: &Matching,
     source: &mut S,
-) -> Result<WeakLabelScores, Box<dyn std::error::Error + Send + Sync>> {
+) -> Result<WeakLabelScores, EvaluateError> {
     let mut scores = WeakLabelScores::default();
     let mut any_truth = false;
     for (position, frame) in gt.frames().iter().enumerate() {
@@ -213,7 +220,7 @@ pub fn score_weak_labels<S: MaskSource>(
             continue;
         };
         any_truth = true;
-        let Some(labels) = source.mask(frame.frame_index)? else {
+        let Some(labels) = fetch(source, frame.frame_index)? else {
             continue;
         };
         check_size(frame.frame_index, &labels, &truth)?;
@@ -225,9 +232,19 @@ pub fn score_weak_labels<S: MaskSource>(
             })?;
     }
     if !any_truth {
-        return Err(Box::new(EvaluateError::NoDenseGt));
+        return Err(EvaluateError::NoDenseGt);
     }
     Ok(scores)
+}
+
+fn fetch<S: MaskSource>(
+    source: &mut S,
+    frame_index: usize,
+) -> Result<Option<GreyImage>, EvaluateError> {
+    source.mask(frame_index).map_err(|e| EvaluateError::Source {
+        frame_index,
+        source: Box::new(e),
+    })
 }
 
 fn check_size(
