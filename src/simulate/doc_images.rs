@@ -45,18 +45,18 @@ pub fn write_all(params: &SimParams, out_dir: &Path, dir: &Path) -> Result<(), S
     let gt = GroundTruth::load(&out_dir.join("gt")).map_err(gt_err)?;
     let cond = params.condition.name();
     let n = gt.frames.len();
-    let picks = [n / 5, n / 2, (4 * n) / 5];
+    let picks = [n / 3, (2 * n) / 3];
     for &k in picks.iter().filter(|&&k| k < n) {
         let src = out_dir.join("bundle").join(super::frame_file(k));
-        let frame = image::open(&src).map_err(image_err(&src))?;
+        let frame = image::open(&src).map_err(image_err(&src))?.into_rgb8();
         let path = dir.join(format!("frame_{cond}_{k:06}.png"));
-        frame.save(&path).map_err(image_err(&path))?;
+        half_size(&frame).save(&path).map_err(image_err(&path))?;
         if let Some(mask) = gt.mask(k).map_err(gt_err)? {
             let (w, h) = (gt.meta.bev.width() as u32, gt.meta.bev.height() as u32);
             let img = RgbImage::from_fn(w, h, |x, y| {
                 let c = mask[(y * w + x) as usize];
                 if c == UNSEEN {
-                    Rgb([40, 40, 40])
+                    Rgb([230, 230, 230])
                 } else {
                     class_rgb(c)
                 }
@@ -77,7 +77,7 @@ pub fn write_all(params: &SimParams, out_dir: &Path, dir: &Path) -> Result<(), S
         .map_err(image_err(&path))?;
     for (class, img) in class_views(params)? {
         let path = dir.join(format!("view_{cond}_{}.png", class.name()));
-        img.save(&path).map_err(image_err(&path))?;
+        half_size(&img).save(&path).map_err(image_err(&path))?;
     }
     // One dB scale for all classes, so that loudness compares across the figures.
     let spectra: Vec<(TerrainClass, Vec<f32>, usize)> = TerrainClass::ALL
@@ -98,6 +98,16 @@ pub fn write_all(params: &SimParams, out_dir: &Path, dir: &Path) -> Result<(), S
             .map_err(image_err(&path))?;
     }
     Ok(())
+}
+
+/// Frames at half size keep the docs' images small (a full PNG frame is about 500 kB).
+fn half_size(img: &RgbImage) -> RgbImage {
+    image::imageops::resize(
+        img,
+        img.width() / 2,
+        img.height() / 2,
+        image::imageops::FilterType::Triangle,
+    )
 }
 
 /// One frame per class, from a spot of the run's world where at least 80% of the BEV grid

@@ -93,6 +93,20 @@ impl WorldMap {
     /// Paints `class` where the shape's signed distance, roughened by noise of `roughness_m`,
     /// is negative.
     fn paint(&mut self, shape: &Shape, class: TerrainClass, roughness_m: f64, salt: u32) {
+        // A band along a polyline is the union of its segments' bands: painting them one by
+        // one keeps each bounding box tight (a curved road's box would be the whole world).
+        if let Shape::Stroke { points, width } = shape {
+            if points.len() > 2 {
+                for pair in points.windows(2) {
+                    let segment = Shape::Stroke {
+                        points: pair.to_vec(),
+                        width: *width,
+                    };
+                    self.paint(&segment, class, roughness_m, salt);
+                }
+                return;
+            }
+        }
         let (x0, y0, x1, y1) = shape.bbox(roughness_m);
         let (Some((r_top, c_left)), Some((r_bottom, c_right))) = (
             self.cell_of(x0.max(self.origin[0]), y1.min(-self.origin[1] - 1e-9)),
