@@ -25,8 +25,6 @@ pub enum MetricError {
     MaskSizeMismatch { predicted: usize, truth: usize },
     #[error("route path is empty")]
     EmptyRoute,
-    #[error("the route leaves the ground-truth map or crosses an impassable cell")]
-    RouteNotTraversable,
     #[error("no optimal ground-truth route: {0}")]
     NoOptimalRoute(#[from] PlanError),
 }
@@ -438,10 +436,13 @@ pub fn score_map(predicted: &ClassGrid, truth: &ClassGrid, matching: &Matching) 
 /// A route's ground-truth cost against the optimum on the ground truth.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct RouteScores {
-    pub route_cost: f64,
+    /// `None` when the route crosses a cell impassable on the ground truth or leaves its map.
+    pub route_cost: Option<f64>,
     pub optimal_cost: f64,
-    /// route_cost / optimal_cost (1 when both are 0).
-    pub ratio: f64,
+    /// route_cost / optimal_cost (1 when both are 0); `None` when the route is not traversable
+    /// (or costs something where the optimum costs 0).
+    pub ratio: Option<f64>,
+    pub traversable: bool,
     pub route_length_m: f64,
     pub optimal_length_m: f64,
 }
@@ -457,18 +458,20 @@ pub fn score_route(
     let (Some(first), Some(last)) = (path.first(), path.last()) else {
         return Err(MetricError::EmptyRoute);
     };
-    let route_cost = path_cost(truth, class_costs, path).ok_or(MetricError::RouteNotTraversable)?;
+    let route_cost = path_cost(truth, class_costs, path);
     let optimal = plan_route(truth, class_costs, *first, *last, Algorithm::AStar)?;
+    let ratio = route_cost.and_then(|cost| {
+        if optimal.cost > 0.0 {
+            Some(cost / optimal.cost)
+        } else {
+            (cost == 0.0).then_some(1.0)
+        }
+    });
     Ok(RouteScores {
         route_cost,
         optimal_cost: optimal.cost,
-        ratio: if optimal.cost > 0.0 {
-            route_cost / optimal.cost
-        } else if route_cost == 0.0 {
-            1.0
-        } else {
-            f64::INFINITY
-        },
+        ratio,
+        traversable: route_cost.is_some(),
         route_length_m: crate::planning::polyline_length(path),
         optimal_length_m: optimal.length_m,
     })
@@ -657,10 +660,16 @@ mod tests {
         // Straight through the grass from the centre of (0,0) to (0,3): 3 moves at 10 = 30.
         let path = [[0.5, 1.5], [1.5, 1.5], [2.5, 1.5], [3.5, 1.5]];
         let s = score_route(&path, &truth, &costs).unwrap();
-        assert_abs_diff_eq!(s.route_cost, 30.0, epsilon = 1e-12);
+        assert_abs_diff_eq!(s.route_cost.unwrap(), 30.0, epsilon = 1e-12);
         // Optimum: down (5.5), 3 along the asphalt (3), up (5.5) = 14.
         assert_abs_diff_eq!(s.optimal_cost, 14.0, epsilon = 1e-12);
-        assert_abs_diff_eq!(s.ratio, 30.0 / 14.0, epsilon = 1e-12);
+        assert_abs_diff_eq!(s.ratio.unwrap(), 30.0 / 14.0, epsilon = 1e-12);
         assert_abs_diff_eq!(s.optimal_length_m, 5.0, epsilon = 1e-12);
+        // Through a grass cell made impassable: not traversable, no ratio.
+        costs.set(1, None).unwrap();
+        let detour = [[0.5, 0.5], [1.5, 1.5], [2.5, 0.5]];
+        let s = score_route(&detour, &truth, &costs).unwrap();
+        assert_eq!((s.route_cost, s.ratio, s.traversable), (None, None, false));
+        assert_abs_diff_eq!(s.optimal_cost, 2.0, epsilon = 1e-12);
     }
 }

@@ -348,9 +348,17 @@ impl Report {
             rows.push(("map coverage".into(), pct(m.coverage)));
         }
         if let Some(r) = &self.route {
-            rows.push(("route GT cost".into(), format!("{:.3}", r.route_cost)));
+            let not_traversable = || "not traversable".to_string();
+            rows.push((
+                "route GT cost".into(),
+                r.route_cost
+                    .map_or_else(not_traversable, |c| format!("{c:.3}")),
+            ));
             rows.push(("optimal GT cost".into(), format!("{:.3}", r.optimal_cost)));
-            rows.push(("route cost ratio".into(), format!("{:.4}", r.ratio)));
+            rows.push((
+                "route cost ratio".into(),
+                r.ratio.map_or_else(|| "-".into(), |v| format!("{v:.4}")),
+            ));
         }
         let width = rows
             .iter()
