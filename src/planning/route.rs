@@ -218,7 +218,6 @@ impl Search {
             let (lo, hi) = if dr < dc { (dr, dc) } else { (dc, dr) };
             hi - lo + std::f64::consts::SQRT_2 * lo
         };
-        let neighbour_rc: [(isize, isize); 8] = MOVES;
 
         let mut dist = vec![f64::INFINITY; self.cell_costs.len()];
         let mut parents = vec![NO_PARENT; self.cell_costs.len()];
@@ -258,7 +257,7 @@ impl Search {
                     let h = if heuristic_scale == 0.0 {
                         0.0
                     } else {
-                        let (dr, dc) = neighbour_rc[k];
+                        let (dr, dc) = MOVES[k];
                         let (nr, nc) = (row as isize + dr, col as isize + dc);
                         octile(nr as usize, nc as usize) * heuristic_scale
                     };
