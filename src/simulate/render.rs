@@ -8,7 +8,7 @@ use image::RgbImage;
 use nalgebra::Point3;
 
 use super::drive::PlanarState;
-use super::rng::hash2;
+use super::rng::mix64;
 use super::texture::{albedo, flat_colour, GroundFields};
 use super::world::WorldMap;
 use super::{Condition, TerrainClass};
@@ -176,13 +176,17 @@ impl Srgb {
     }
 }
 
-/// Triangular noise in about [−1, 1] with unit-ish spread, from a pixel's hash.
+/// Triangular noise in about [−1.7, 1.7] for the three channels of a pixel, from one 64-bit
+/// hash of the pixel index and the frame's salt (two 10-bit uniforms per channel).
 #[inline]
-fn pixel_noise(index: u32, channel: u32, salt: u32) -> f32 {
-    let h = hash2(index as i32, channel as i32, salt);
-    let a = (h & 0xFFFF) as f32 / 65535.0;
-    let b = (h >> 16) as f32 / 65535.0;
-    (a + b - 1.0) * 1.7
+fn pixel_noise(index: u32, salt: u32) -> [f32; 3] {
+    let h = mix64(((salt as u64) << 32) | index as u64);
+    let u = |k: u32| ((h >> (10 * k)) & 0x3FF) as f32 * (1.0 / 1023.0);
+    [
+        (u(0) + u(1) - 1.0) * 1.7,
+        (u(2) + u(3) - 1.0) * 1.7,
+        (u(4) + u(5) - 1.0) * 1.7,
+    ]
 }
 
 /// Renders one frame seen from `state`. `noise_salt` seeds the sensor noise of this frame.
@@ -229,12 +233,15 @@ pub fn render_frame(
     }
     let srgb = Srgb::new();
     let mut img = RgbImage::new(w as u32, h as u32);
+    let noise_scale = if shading == Shading::Textured {
+        255.0 * look.noise_sigma
+    } else {
+        0.0
+    };
     for (i, (px, lin)) in img.pixels_mut().zip(&linear).enumerate() {
+        let noise = pixel_noise(i as u32, noise_salt);
         for (ch, &l) in lin.iter().enumerate() {
-            let mut v = srgb.encode(l);
-            if shading == Shading::Textured {
-                v += 255.0 * look.noise_sigma * pixel_noise(i as u32, ch as u32, noise_salt);
-            }
+            let v = srgb.encode(l) + noise_scale * noise[ch];
             px.0[ch] = (v + 0.5).clamp(0.0, 255.0) as u8;
         }
     }

@@ -317,15 +317,18 @@ fn parking_lot(x: f32, y: f32, f: f32, slow: &Slow) -> [f32; 3] {
     let (du, dv) = ((u - 0.5).abs() * 2.0, (v - 0.5).abs() * 2.0);
     let joint = smoothstep(0.82, 0.88, du.max(dv));
     let w = resolved(0.04, f);
-    let turf = grass(x, y, f, slow);
     c = scale3(
         c,
         1.0 + 0.5 * band(x, y, 0.005, 62, f) + 0.2 * band(x, y, 0.05, 63, f),
     );
-    c = lerp3(c, turf, joint * w);
-    // Far away: the area-weighted mix of concrete and grass.
-    let mean = lerp3(scale3(concrete, 0.95), turf, 0.28);
-    c = lerp3(c, mean, 1.0 - w);
+    // The grass only where it shows: in the joints, and far away in the area-weighted mix of
+    // concrete and grass (most near pixels are plain tile).
+    if joint * w > 0.0 || w < 1.0 {
+        let turf = grass(x, y, f, slow);
+        c = lerp3(c, turf, joint * w);
+        let mean = lerp3(scale3(concrete, 0.95), turf, 0.28);
+        c = lerp3(c, mean, 1.0 - w);
+    }
     scale3(c, (1.0 + 0.5 * wear).max(0.05))
 }
 

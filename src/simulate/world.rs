@@ -50,8 +50,9 @@ impl WorldMap {
 
     /// The (row, col) holding a world point, if inside the raster.
     pub fn cell_of(&self, x: f64, y: f64) -> Option<(usize, usize)> {
-        let col = ((x - self.origin[0]) / self.resolution).floor();
-        let row_from_bottom = ((y - self.origin[1]) / self.resolution).floor();
+        // Truncation is floor here: negative values are rejected below.
+        let col = (x - self.origin[0]) / self.resolution;
+        let row_from_bottom = (y - self.origin[1]) / self.resolution;
         if col < 0.0
             || row_from_bottom < 0.0
             || col >= self.width as f64
