@@ -233,6 +233,10 @@ fn gravel(x: f32, y: f32, f: f32, wear: f32) -> [f32; 3] {
     // Pebbles: a lattice of about 1.6 cm warped by noise of the same scale, so the stones are
     // irregular; each has its own brightness and tint and a darker rim.
     let w = resolved(0.016, f);
+    if w <= 0.0 {
+        // Pebbles below the pixel size: what follows would reduce to this.
+        return scale3(base, (k * (1.0 + 0.3 * band(x, y, 0.05, 34, f))).max(0.05));
+    }
     let warp_x = value_noise(x * 45.0, y * 45.0, 35) - 0.5;
     let warp_y = value_noise(x * 45.0, y * 45.0, 36) - 0.5;
     let (sx, sy) = (x / 0.016 + 1.2 * warp_x, y / 0.016 + 1.2 * warp_y);
@@ -279,6 +283,18 @@ fn bond(x: f32, y: f32, w: f32, h: f32) -> ((i32, i32), (f32, f32)) {
 }
 
 fn cobblestone(x: f32, y: f32, f: f32, wear: f32) -> [f32; 3] {
+    let grey = [0.11, 0.105, 0.10];
+    let brown = [0.13, 0.10, 0.075];
+    let w = resolved(0.05, f);
+    if w <= 0.0 {
+        // Setts below the pixel size: only the far mean colour (below) would remain.
+        let far = lerp3(
+            scale3(lerp3(grey, brown, 0.5), 0.85),
+            [0.025, 0.023, 0.02],
+            0.15,
+        );
+        return scale3(far, (1.0 + 0.35 * wear).max(0.05));
+    }
     // Setts of about 11 x 10 cm in running bond, their outlines wobbling by a few millimetres.
     let (wx, wy) = (
         x + 0.008 * (value_noise(x * 25.0, y * 25.0, 55) - 0.5),
@@ -287,15 +303,12 @@ fn cobblestone(x: f32, y: f32, f: f32, wear: f32) -> [f32; 3] {
     let ((ix, iy), (u, v)) = bond(wx, wy, 0.11, 0.10);
     let stone = hash2_unit(ix, iy, 51);
     let tint = hash2_unit(ix, iy, 52);
-    let grey = [0.11, 0.105, 0.10];
-    let brown = [0.13, 0.10, 0.075];
     let mut c = scale3(lerp3(grey, brown, tint), 0.65 + 0.7 * stone);
     // Domed stones with rounded corners: darker towards the joints; joints dark, a little moss.
     let (du, dv) = ((u - 0.5).abs() * 2.0, (v - 0.5).abs() * 2.0);
     let edge = (du.powi(4) + dv.powi(4)).sqrt().sqrt();
     let joint = smoothstep(0.82, 0.92, edge);
     let dome = 1.0 - 0.4 * edge * edge;
-    let w = resolved(0.05, f);
     c = scale3(c, 1.0 + w * (dome - 1.0));
     let moss = 0.35 * value_noise(x * 3.0, y * 3.0, 53);
     let joint_colour = lerp3([0.025, 0.023, 0.02], [0.03, 0.05, 0.02], moss);
