@@ -29,20 +29,13 @@ fn image_err(path: &Path) -> impl FnOnce(image::ImageError) -> SimError + '_ {
     }
 }
 
-fn gt_err(e: super::gt::GtError) -> SimError {
-    SimError::Io {
-        path: "gt".into(),
-        source: std::io::Error::other(e.to_string()),
-    }
-}
-
 /// Writes every figure for the run in `out_dir` into `dir`; names carry the condition.
 pub fn write_all(params: &SimParams, out_dir: &Path, dir: &Path) -> Result<(), SimError> {
     std::fs::create_dir_all(dir).map_err(|source| SimError::Io {
         path: dir.to_path_buf(),
         source,
     })?;
-    let gt = GroundTruth::load(&out_dir.join("gt")).map_err(gt_err)?;
+    let gt = GroundTruth::load(&out_dir.join("gt"))?;
     let cond = params.condition.name();
     let n = gt.frames.len();
     let picks = [n / 3, (2 * n) / 3];
@@ -51,7 +44,7 @@ pub fn write_all(params: &SimParams, out_dir: &Path, dir: &Path) -> Result<(), S
         let frame = image::open(&src).map_err(image_err(&src))?.into_rgb8();
         let path = dir.join(format!("frame_{cond}_{k:06}.png"));
         half_size(&frame).save(&path).map_err(image_err(&path))?;
-        if let Some(mask) = gt.mask(k).map_err(gt_err)? {
+        if let Some(mask) = gt.mask(k)? {
             let (w, h) = (gt.meta.bev.width() as u32, gt.meta.bev.height() as u32);
             let img = RgbImage::from_fn(w, h, |x, y| {
                 let c = mask[(y * w + x) as usize];

@@ -162,6 +162,8 @@ pub enum SimError {
         path: PathBuf,
         source: serde_json::Error,
     },
+    #[error("ground truth: {0}")]
+    Gt(#[from] gt::GtError),
 }
 
 /// What a run wrote.
@@ -344,12 +346,7 @@ pub fn simulate(params: &SimParams, out_dir: &Path) -> Result<SimSummary, SimErr
     }
     write_file(&bundle_dir.join("frames.csv"), frames_csv.as_bytes())?;
     write_file(&bundle_dir.join("poses.tum"), poses.to_tum().as_bytes())?;
-    let manifest_path = bundle_dir.join("recording.json");
-    let manifest_json = serde_json::to_vec_pretty(&manifest).map_err(|source| SimError::Json {
-        path: manifest_path.clone(),
-        source,
-    })?;
-    write_file(&manifest_path, &manifest_json)?;
+    write_json(&bundle_dir.join("recording.json"), &manifest)?;
 
     let bundle_tar = out_dir.join("bundle.tar");
     let mut tar_files = vec![
@@ -450,6 +447,14 @@ fn write_tar(root: &Path, files: &[String], out: &Path) -> Result<(), SimError> 
     writer.flush().map_err(io(out))
 }
 
+fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<(), SimError> {
+    let bytes = serde_json::to_vec_pretty(value).map_err(|source| SimError::Json {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    write_file(path, &bytes)
+}
+
 fn write_ground_truth(
     params: &SimParams,
     manifest: &Manifest,
@@ -460,15 +465,8 @@ fn write_ground_truth(
     gt_dir: &Path,
 ) -> Result<(), SimError> {
     let bev = manifest.bev.unwrap_or(gt::CONTRACT_BEV);
-    let json = |path: PathBuf, value: &dyn erased::Json| -> Result<(), SimError> {
-        let bytes = value.to_json().map_err(|source| SimError::Json {
-            path: path.clone(),
-            source,
-        })?;
-        write_file(&path, &bytes)
-    };
-    json(
-        gt_dir.join("meta.json"),
+    write_json(
+        &gt_dir.join("meta.json"),
         &gt::GtMeta {
             format: gt::GT_FORMAT.to_string(),
             seed: params.seed,
@@ -484,8 +482,8 @@ fn write_ground_truth(
             dense_gt: params.dense_gt,
         },
     )?;
-    json(
-        gt_dir.join("world.json"),
+    write_json(
+        &gt_dir.join("world.json"),
         &gt::GtWorld {
             resolution: world.resolution,
             origin: world.origin,
@@ -550,16 +548,4 @@ fn write_ground_truth(
         &gt_dir.join("poses_true.tum"),
         true_path.to_tum().as_bytes(),
     )
-}
-
-/// Object-safe JSON serialisation for the few gt files.
-mod erased {
-    pub trait Json {
-        fn to_json(&self) -> Result<Vec<u8>, serde_json::Error>;
-    }
-    impl<T: serde::Serialize> Json for T {
-        fn to_json(&self) -> Result<Vec<u8>, serde_json::Error> {
-            serde_json::to_vec_pretty(self)
-        }
-    }
 }
