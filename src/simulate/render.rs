@@ -202,16 +202,16 @@ pub fn render_frame(
     let look = look(condition);
     let (w, h) = (setup.width, setup.height);
     let (s, c) = state.yaw.sin_cos();
-    let mut linear: Vec<[f32; 3]> = Vec::with_capacity(w * h);
-    for (i, g) in setup.ground.iter().enumerate() {
+    // Linear colour of pixel i.
+    let shade = |i: usize| -> [f32; 3] {
+        let g = setup.ground[i];
         if g[0].is_nan() {
-            linear.push([0.3, 0.35, 0.45]);
-            continue;
+            return [0.3, 0.35, 0.45];
         }
         let (bx, by) = (g[0] as f64, g[1] as f64);
         let (wx, wy) = (state.x + c * bx - s * by, state.y + s * bx + c * by);
         let class = TerrainClass::from_index(world.class_at(wx, wy)).unwrap_or(TerrainClass::Grass);
-        let colour = match shading {
+        match shading {
             Shading::FlatClass => flat_colour(class),
             Shading::Textured => {
                 let (xf, yf) = (wx as f32, wy as f32);
@@ -225,24 +225,32 @@ pub fn render_frame(
                     a[2] * k * look.gain[2],
                 ]
             }
-        };
-        linear.push(colour);
-    }
-    if shading == Shading::Textured && look.exposure_s > 0.01 {
-        linear = motion_blur(setup, &linear, state, look.exposure_s);
-    }
+        }
+    };
     let srgb = Srgb::new();
-    let mut img = RgbImage::new(w as u32, h as u32);
     let noise_scale = if shading == Shading::Textured {
         255.0 * look.noise_sigma
     } else {
         0.0
     };
-    for (i, (px, lin)) in img.pixels_mut().zip(&linear).enumerate() {
+    let encode = |px: &mut image::Rgb<u8>, lin: [f32; 3], i: usize| {
         let noise = pixel_noise(i as u32, noise_salt);
         for (ch, &l) in lin.iter().enumerate() {
             let v = srgb.encode(l) + noise_scale * noise[ch];
             px.0[ch] = (v + 0.5).clamp(0.0, 255.0) as u8;
+        }
+    };
+    let mut img = RgbImage::new(w as u32, h as u32);
+    if shading == Shading::Textured && look.exposure_s > 0.01 {
+        // Blur needs the whole linear frame first.
+        let linear: Vec<[f32; 3]> = (0..w * h).map(shade).collect();
+        let blurred = motion_blur(setup, &linear, state, look.exposure_s);
+        for (i, (px, lin)) in img.pixels_mut().zip(blurred).enumerate() {
+            encode(px, lin, i);
+        }
+    } else {
+        for (i, px) in img.pixels_mut().enumerate() {
+            encode(px, shade(i), i);
         }
     }
     img
