@@ -25,8 +25,6 @@ pub enum MetricError {
     MaskSizeMismatch { predicted: usize, truth: usize },
     #[error("route path is empty")]
     EmptyRoute,
-    #[error("the route leaves the ground-truth map or crosses an impassable cell")]
-    RouteNotTraversable,
     #[error("no optimal ground-truth route: {0}")]
     NoOptimalRoute(#[from] PlanError),
 }
@@ -166,7 +164,15 @@ pub fn score_clustering(
     if predicted.is_empty() && truth.is_empty() {
         return Err(MetricError::Empty);
     }
-    let counts = contingency(predicted, truth)?;
+    let mut counts = contingency(predicted, truth)?;
+    // Classes no clip has still take part in the matching, so that a cluster no clip has
+    // (but masks or the map may use) can stand for one of them; with no evidence either way
+    // the pairing among such clusters and classes is arbitrary.
+    for row in &mut counts {
+        if row.len() < num_classes {
+            row.resize(num_classes, 0);
+        }
+    }
     let assignment = hungarian_max(&counts);
     let matched: u64 = assignment
         .iter()
@@ -430,10 +436,13 @@ pub fn score_map(predicted: &ClassGrid, truth: &ClassGrid, matching: &Matching) 
 /// A route's ground-truth cost against the optimum on the ground truth.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct RouteScores {
-    pub route_cost: f64,
+    /// `None` when the route crosses a cell impassable on the ground truth or leaves its map.
+    pub route_cost: Option<f64>,
     pub optimal_cost: f64,
-    /// route_cost / optimal_cost (1 when both are 0).
-    pub ratio: f64,
+    /// route_cost / optimal_cost (1 when both are 0); `None` when the route is not traversable
+    /// (or costs something where the optimum costs 0).
+    pub ratio: Option<f64>,
+    pub traversable: bool,
     pub route_length_m: f64,
     pub optimal_length_m: f64,
 }
@@ -449,18 +458,20 @@ pub fn score_route(
     let (Some(first), Some(last)) = (path.first(), path.last()) else {
         return Err(MetricError::EmptyRoute);
     };
-    let route_cost = path_cost(truth, class_costs, path).ok_or(MetricError::RouteNotTraversable)?;
+    let route_cost = path_cost(truth, class_costs, path);
     let optimal = plan_route(truth, class_costs, *first, *last, Algorithm::AStar)?;
+    let ratio = route_cost.and_then(|cost| {
+        if optimal.cost > 0.0 {
+            Some(cost / optimal.cost)
+        } else {
+            (cost == 0.0).then_some(1.0)
+        }
+    });
     Ok(RouteScores {
         route_cost,
         optimal_cost: optimal.cost,
-        ratio: if optimal.cost > 0.0 {
-            route_cost / optimal.cost
-        } else if route_cost == 0.0 {
-            1.0
-        } else {
-            f64::INFINITY
-        },
+        ratio,
+        traversable: route_cost.is_some(),
         route_length_m: crate::planning::polyline_length(path),
         optimal_length_m: optimal.length_m,
     })
@@ -521,6 +532,17 @@ mod tests {
         assert_abs_diff_eq!(s.accuracy, 0.7, epsilon = 1e-12);
         assert_eq!(s.matching.cluster_to_class, vec![Some(0), Some(1), None]);
         assert_abs_diff_eq!(s.nmi, 0.535692, epsilon = 1e-6);
+    }
+
+    #[test]
+    fn classes_without_clips_still_take_part_in_the_matching() {
+        // Clusters 0, 1, 3 hold classes 1, 0, 2; cluster 2 and class 3 have no clip.
+        let s = score_clustering(&[0, 1, 3, 3], &[1, 0, 2, 2], 4).unwrap();
+        assert_eq!(s.accuracy, 1.0);
+        assert_eq!(
+            s.matching.cluster_to_class,
+            vec![Some(1), Some(0), Some(3), Some(2)]
+        );
     }
 
     #[test]
@@ -638,10 +660,16 @@ mod tests {
         // Straight through the grass from the centre of (0,0) to (0,3): 3 moves at 10 = 30.
         let path = [[0.5, 1.5], [1.5, 1.5], [2.5, 1.5], [3.5, 1.5]];
         let s = score_route(&path, &truth, &costs).unwrap();
-        assert_abs_diff_eq!(s.route_cost, 30.0, epsilon = 1e-12);
+        assert_abs_diff_eq!(s.route_cost.unwrap(), 30.0, epsilon = 1e-12);
         // Optimum: down (5.5), 3 along the asphalt (3), up (5.5) = 14.
         assert_abs_diff_eq!(s.optimal_cost, 14.0, epsilon = 1e-12);
-        assert_abs_diff_eq!(s.ratio, 30.0 / 14.0, epsilon = 1e-12);
+        assert_abs_diff_eq!(s.ratio.unwrap(), 30.0 / 14.0, epsilon = 1e-12);
         assert_abs_diff_eq!(s.optimal_length_m, 5.0, epsilon = 1e-12);
+        // Through a grass cell made impassable: not traversable, no ratio.
+        costs.set(1, None).unwrap();
+        let detour = [[0.5, 0.5], [1.5, 1.5], [2.5, 0.5]];
+        let s = score_route(&detour, &truth, &costs).unwrap();
+        assert_eq!((s.route_cost, s.ratio, s.traversable), (None, None, false));
+        assert_abs_diff_eq!(s.optimal_cost, 2.0, epsilon = 1e-12);
     }
 }

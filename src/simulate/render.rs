@@ -8,8 +8,8 @@ use image::RgbImage;
 use nalgebra::Point3;
 
 use super::drive::PlanarState;
-use super::rng::hash2;
-use super::texture::{albedo, flat_colour, sunlight};
+use super::rng::mix64;
+use super::texture::{albedo, flat_colour, GroundFields};
 use super::world::WorldMap;
 use super::{Condition, TerrainClass};
 use crate::geometry::camera::CameraModel;
@@ -19,6 +19,15 @@ use crate::geometry::camera::CameraModel;
 pub enum Shading {
     Textured,
     FlatClass,
+}
+
+/// The slow shading fields over the whole world, computed once per run.
+pub fn fields_for(world: &WorldMap) -> GroundFields {
+    GroundFields::new(
+        world.origin[0] as f32,
+        world.origin[1] as f32,
+        (world.width as f64 * world.resolution) as f32,
+    )
 }
 
 /// Per-pixel quantities that are the same for every frame.
@@ -167,18 +176,23 @@ impl Srgb {
     }
 }
 
-/// Triangular noise in about [−1, 1] with unit-ish spread, from a pixel's hash.
+/// Triangular noise in about [−1.7, 1.7] for the three channels of a pixel, from one 64-bit
+/// hash of the pixel index and the frame's salt (two 10-bit uniforms per channel).
 #[inline]
-fn pixel_noise(index: u32, channel: u32, salt: u32) -> f32 {
-    let h = hash2(index as i32, channel as i32, salt);
-    let a = (h & 0xFFFF) as f32 / 65535.0;
-    let b = (h >> 16) as f32 / 65535.0;
-    (a + b - 1.0) * 1.7
+fn pixel_noise(index: u32, salt: u32) -> [f32; 3] {
+    let h = mix64(((salt as u64) << 32) | index as u64);
+    let u = |k: u32| ((h >> (10 * k)) & 0x3FF) as f32 * (1.0 / 1023.0);
+    [
+        (u(0) + u(1) - 1.0) * 1.7,
+        (u(2) + u(3) - 1.0) * 1.7,
+        (u(4) + u(5) - 1.0) * 1.7,
+    ]
 }
 
 /// Renders one frame seen from `state`. `noise_salt` seeds the sensor noise of this frame.
 pub fn render_frame(
     world: &WorldMap,
+    fields: &GroundFields,
     setup: &RenderSetup,
     state: &PlanarState,
     condition: Condition,
@@ -188,21 +202,22 @@ pub fn render_frame(
     let look = look(condition);
     let (w, h) = (setup.width, setup.height);
     let (s, c) = state.yaw.sin_cos();
-    let mut linear: Vec<[f32; 3]> = Vec::with_capacity(w * h);
-    for (i, g) in setup.ground.iter().enumerate() {
+    // Linear colour of pixel i.
+    let shade = |i: usize| -> [f32; 3] {
+        let g = setup.ground[i];
         if g[0].is_nan() {
-            linear.push([0.3, 0.35, 0.45]);
-            continue;
+            return [0.3, 0.35, 0.45];
         }
         let (bx, by) = (g[0] as f64, g[1] as f64);
         let (wx, wy) = (state.x + c * bx - s * by, state.y + s * bx + c * by);
         let class = TerrainClass::from_index(world.class_at(wx, wy)).unwrap_or(TerrainClass::Grass);
-        let colour = match shading {
+        match shading {
             Shading::FlatClass => flat_colour(class),
             Shading::Textured => {
                 let (xf, yf) = (wx as f32, wy as f32);
-                let a = albedo(class, xf, yf, setup.footprint_m[i]);
-                let light = 1.0 + look.shadow * (sunlight(xf, yf) - 1.0);
+                let slow = fields.sample(xf, yf);
+                let a = albedo(class, xf, yf, setup.footprint_m[i], &slow);
+                let light = 1.0 + look.shadow * (slow.light - 1.0);
                 let k = light * setup.vignette[i];
                 [
                     a[0] * k * look.gain[0],
@@ -210,21 +225,32 @@ pub fn render_frame(
                     a[2] * k * look.gain[2],
                 ]
             }
-        };
-        linear.push(colour);
-    }
-    if shading == Shading::Textured && look.exposure_s > 0.01 {
-        linear = motion_blur(setup, &linear, state, look.exposure_s);
-    }
+        }
+    };
     let srgb = Srgb::new();
-    let mut img = RgbImage::new(w as u32, h as u32);
-    for (i, (px, lin)) in img.pixels_mut().zip(&linear).enumerate() {
+    let noise_scale = if shading == Shading::Textured {
+        255.0 * look.noise_sigma
+    } else {
+        0.0
+    };
+    let encode = |px: &mut image::Rgb<u8>, lin: [f32; 3], i: usize| {
+        let noise = pixel_noise(i as u32, noise_salt);
         for (ch, &l) in lin.iter().enumerate() {
-            let mut v = srgb.encode(l);
-            if shading == Shading::Textured {
-                v += 255.0 * look.noise_sigma * pixel_noise(i as u32, ch as u32, noise_salt);
-            }
-            px.0[ch] = v.round().clamp(0.0, 255.0) as u8;
+            let v = srgb.encode(l) + noise_scale * noise[ch];
+            px.0[ch] = (v + 0.5).clamp(0.0, 255.0) as u8;
+        }
+    };
+    let mut img = RgbImage::new(w as u32, h as u32);
+    if shading == Shading::Textured && look.exposure_s > 0.01 {
+        // Blur needs the whole linear frame first.
+        let linear: Vec<[f32; 3]> = (0..w * h).map(shade).collect();
+        let blurred = motion_blur(setup, &linear, state, look.exposure_s);
+        for (i, (px, lin)) in img.pixels_mut().zip(blurred).enumerate() {
+            encode(px, lin, i);
+        }
+    } else {
+        for (i, px) in img.pixels_mut().enumerate() {
+            encode(px, shade(i), i);
         }
     }
     img
@@ -250,8 +276,9 @@ fn motion_blur(
         let mut acc = [0.0f32; 3];
         for k in 0..TAPS {
             let s = k as f32 / (TAPS - 1) as f32 - 0.5;
-            let tu = ((u + s * du).round() as i32).clamp(0, w - 1);
-            let tv = ((v + s * dv).round() as i32).clamp(0, h - 1);
+            // Truncation after +0.5 rounds: the coordinates are clamped to the image anyway.
+            let tu = ((u + s * du + 0.5).max(0.0) as i32).min(w - 1);
+            let tv = ((v + s * dv + 0.5).max(0.0) as i32).min(h - 1);
             let p = linear[(tv * w + tu) as usize];
             acc[0] += p[0];
             acc[1] += p[1];

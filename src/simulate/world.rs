@@ -50,8 +50,9 @@ impl WorldMap {
 
     /// The (row, col) holding a world point, if inside the raster.
     pub fn cell_of(&self, x: f64, y: f64) -> Option<(usize, usize)> {
-        let col = ((x - self.origin[0]) / self.resolution).floor();
-        let row_from_bottom = ((y - self.origin[1]) / self.resolution).floor();
+        // Truncation is floor here: negative values are rejected below.
+        let col = (x - self.origin[0]) / self.resolution;
+        let row_from_bottom = (y - self.origin[1]) / self.resolution;
         if col < 0.0
             || row_from_bottom < 0.0
             || col >= self.width as f64
@@ -93,6 +94,20 @@ impl WorldMap {
     /// Paints `class` where the shape's signed distance, roughened by noise of `roughness_m`,
     /// is negative.
     fn paint(&mut self, shape: &Shape, class: TerrainClass, roughness_m: f64, salt: u32) {
+        // A band along a polyline is the union of its segments' bands: painting them one by
+        // one keeps each bounding box tight (a curved road's box would be the whole world).
+        if let Shape::Stroke { points, width } = shape {
+            if points.len() > 2 {
+                for pair in points.windows(2) {
+                    let segment = Shape::Stroke {
+                        points: pair.to_vec(),
+                        width: *width,
+                    };
+                    self.paint(&segment, class, roughness_m, salt);
+                }
+                return;
+            }
+        }
         let (x0, y0, x1, y1) = shape.bbox(roughness_m);
         let (Some((r_top, c_left)), Some((r_bottom, c_right))) = (
             self.cell_of(x0.max(self.origin[0]), y1.min(-self.origin[1] - 1e-9)),
@@ -404,6 +419,46 @@ pub fn generate(seed: u64) -> WorldMap {
                 world.paint(&square, TerrainClass::Cobblestone, 0.0, next_salt());
             }
         }
+    }
+
+    // Small features scattered over the campus: bike-stand pavers, cobbled entrances, gravel
+    // beds and lawn islands, so that boundaries come every few metres in places.
+    let small = [
+        TerrainClass::ParkingLot,
+        TerrainClass::Cobblestone,
+        TerrainClass::Gravel,
+        TerrainClass::Grass,
+    ];
+    for k in 0..90 {
+        let class = small[k % small.len()];
+        let centre = (
+            rng.random_range(-half + 8.0..half - 8.0),
+            rng.random_range(-half + 8.0..half - 8.0),
+        );
+        let shape = if k % 2 == 0 {
+            Shape::Rect {
+                centre,
+                half: (rng.random_range(1.5..4.0), rng.random_range(1.5..4.0)),
+                angle: rng.random_range(0.0..1.6),
+                corner_m: 0.3,
+            }
+        } else {
+            Shape::Blob {
+                centre,
+                radius: rng.random_range(1.5..4.0),
+                wobble: [
+                    (rng.random_range(0.0..0.15), rng.random_range(0.0..6.3)),
+                    (rng.random_range(0.0..0.1), rng.random_range(0.0..6.3)),
+                    (0.0, 0.0),
+                ],
+            }
+        };
+        let roughness = if class == TerrainClass::Gravel {
+            0.2
+        } else {
+            0.0
+        };
+        world.paint(&shape, class, roughness, next_salt());
     }
 
     // Roads on top: asphalt with a cobblestone sidewalk on one side.
