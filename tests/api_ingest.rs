@@ -529,3 +529,86 @@ async fn media_types_are_checked_against_the_body() {
     )
     .await;
 }
+
+#[tokio::test]
+async fn a_gzip_bomb_is_stopped_at_the_unpacked_cap() {
+    let server = TestServer::start_with(|c| c.ingest.max_unpacked_bytes = 4 << 20).await;
+    let bomb = Bundle::valid()
+        .with_file("frames/zeros.bin", vec![0u8; 32 << 20])
+        .tar_gz();
+    assert!(bomb.len() < 1 << 20, "the bomb is {} bytes", bomb.len());
+    assert_rejected(
+        &server,
+        bomb,
+        GZIP,
+        Expect {
+            status: 413,
+            slug: "unpacked-too-large",
+            file: Some("frames/zeros.bin"),
+            line: None,
+            field: None,
+            detail_contains: "unpacks to more than",
+        },
+    )
+    .await;
+}
+
+#[tokio::test]
+async fn concurrent_uploads_of_one_archive_store_one_recording() {
+    let server = TestServer::start().await;
+    let archive = Bundle::valid().tar();
+    let (a, b) = tokio::join!(
+        server.upload(archive.clone(), TAR),
+        server.upload(archive.clone(), TAR)
+    );
+    let mut statuses = [a.status().as_u16(), b.status().as_u16()];
+    statuses.sort();
+    assert_eq!(statuses, [200, 201]);
+    let a: Value = a.json().await.unwrap();
+    let b: Value = b.json().await.unwrap();
+    assert_eq!(a["id"], b["id"]);
+    let snapshot = server.snapshot().await;
+    assert_eq!(snapshot.rows["recordings"], 1);
+    assert_eq!(snapshot.blobs.len(), Bundle::valid().files.len() + 1);
+    assert!(snapshot.tmp.is_empty());
+}
+
+#[tokio::test]
+async fn an_upload_in_flight_finishes_during_graceful_shutdown() {
+    let mut server = TestServer::start().await;
+    let archive = Bundle::valid().tar();
+    let (sent_half_tx, sent_half_rx) = tokio::sync::oneshot::channel::<()>();
+    let half = archive.len() / 2;
+    let first = archive[..half].to_vec();
+    let second = archive[half..].to_vec();
+    // The body's second half comes only after the shutdown has begun.
+    let body = futures::stream::unfold((0, Some(sent_half_tx)), move |(step, tx)| {
+        let (first, second) = (first.clone(), second.clone());
+        async move {
+            match step {
+                0 => Some((Ok::<_, std::io::Error>(first), (1, tx))),
+                1 => {
+                    if let Some(tx) = tx {
+                        let _ = tx.send(());
+                    }
+                    tokio::time::sleep(std::time::Duration::from_millis(300)).await;
+                    Some((Ok(second), (2, None)))
+                }
+                _ => None,
+            }
+        }
+    });
+    let request = server
+        .client
+        .post(server.url("/v1/recordings"))
+        .bearer_auth(&server.upload_token)
+        .header("content-type", TAR)
+        .body(reqwest::Body::wrap_stream(body))
+        .send();
+    let upload = tokio::spawn(request);
+    sent_half_rx.await.unwrap();
+    tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+    server.shutdown().await;
+    let response = upload.await.unwrap().unwrap();
+    assert_eq!(response.status().as_u16(), 201);
+}
