@@ -277,7 +277,7 @@ async fn jobs_are_listed_with_filters_and_a_next_cursor_and_queued_ones_cancel_a
 
     let (_, queued) = server.get("/v1/jobs?status=queued&kind=noop").await;
     assert_eq!(queued["jobs"].as_array().unwrap().len(), 4);
-    let (_, cancelled) = server.get("/v1/jobs?status=cancelled").await;
+    let (_, cancelled) = server.get("/v1/jobs?state=cancelled").await;
     assert_eq!(cancelled["jobs"][0]["id"], ids[0].as_str());
     server.stop().await;
 }

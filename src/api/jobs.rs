@@ -151,6 +151,8 @@ impl From<JobRecord> for JobView {
 
 #[derive(Debug, Deserialize)]
 pub struct ListQuery {
+    /// Also accepted as `state`.
+    #[serde(alias = "state")]
     pub status: Option<JobStatus>,
     pub kind: Option<String>,
     pub dataset_id: Option<String>,

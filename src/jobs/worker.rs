@@ -145,6 +145,8 @@ pub(crate) async fn run_claimed(
     let lease_time = queue.config().lease;
     let mut heartbeat = tokio::time::interval(heartbeat_period(lease_time));
     heartbeat.tick().await; // the first tick is immediate; the claim just set the lease
+    let mut progress_tick = tokio::time::interval(PROGRESS_WRITE_PERIOD);
+    progress_tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     let mut lost = false;
     let mut shutting_down = false;
     let joined = loop {
@@ -162,9 +164,13 @@ pub(crate) async fn run_claimed(
                     Err(e) => tracing::warn!(job = %lease.job_id, error = %e, "heartbeat failed"),
                 }
             }
-            Ok(()) = progress_rx.changed() => {
-                let latest = progress_rx.borrow_and_update().clone();
-                write_progress(queue, &lease, latest, &mut lost).await;
+            // At most one progress write per tick, however often the handler reports: the
+            // writer connection is shared with uploads.
+            _ = progress_tick.tick(), if !lost => {
+                if progress_rx.has_changed().unwrap_or(false) {
+                    let latest = progress_rx.borrow_and_update().clone();
+                    write_progress(queue, &lease, latest, &mut lost).await;
+                }
             }
             _ = shutdown.cancelled(), if !shutting_down => {
                 shutting_down = true;
@@ -183,6 +189,9 @@ pub(crate) async fn run_claimed(
     let outcome = decide(result, shutting_down, on_shutdown);
     record(queue, &lease, outcome).await;
 }
+
+/// How often a running job's latest progress report is written to its row.
+const PROGRESS_WRITE_PERIOD: Duration = Duration::from_millis(200);
 
 fn heartbeat_period(lease: Duration) -> Duration {
     (lease / 3).max(Duration::from_millis(50))
