@@ -107,7 +107,7 @@ paths:
           description: |
             The archive is unreadable (`archive-unreadable`: truncated, corrupt, not the
             declared format), holds an unsafe entry (`unsafe-archive-entry`, `file` names it),
-            a duplicate entry (`duplicate-archive-entry`), or the body is empty or stalled.
+            a duplicate entry (`duplicate-archive-entry`), or the body is empty or broken off.
           content:
             application/problem+json:
               schema: { $ref: "#/components/schemas/Problem" }

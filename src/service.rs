@@ -35,6 +35,8 @@ pub struct IngestLimits {
     pub max_entries: usize,
     /// Largest image side, pixels, before decoding.
     pub max_image_side: u32,
+    /// The longest pause between two chunks of an upload's body (408 after it).
+    pub upload_body_timeout: Duration,
 }
 
 impl Default for IngestLimits {
@@ -44,6 +46,7 @@ impl Default for IngestLimits {
             max_unpacked_bytes: 16 << 30,
             max_entries: 200_000,
             max_image_side: 8192,
+            upload_body_timeout: Duration::from_secs(60),
         }
     }
 }
@@ -59,10 +62,9 @@ pub struct ServeConfig {
     pub device: DeviceChoice,
     pub queue: QueueConfig,
     pub ingest: IngestLimits,
-    /// Whole-request timeout for every route but uploads.
+    /// Whole-request timeout for every route but uploads (those have
+    /// [`IngestLimits::upload_body_timeout`] between body chunks instead).
     pub request_timeout: Duration,
-    /// Uploads: the longest pause between two chunks of the body.
-    pub upload_body_timeout: Duration,
 }
 
 impl ServeConfig {
@@ -76,7 +78,6 @@ impl ServeConfig {
             queue: QueueConfig::default(),
             ingest: IngestLimits::default(),
             request_timeout: Duration::from_secs(30),
-            upload_body_timeout: Duration::from_secs(60),
         }
     }
 

@@ -612,3 +612,42 @@ async fn an_upload_in_flight_finishes_during_graceful_shutdown() {
     let response = upload.await.unwrap().unwrap();
     assert_eq!(response.status().as_u16(), 201);
 }
+
+#[tokio::test]
+async fn a_stalled_upload_times_out_with_408() {
+    let server = TestServer::start_with(|c| {
+        c.ingest.upload_body_timeout = std::time::Duration::from_millis(200)
+    })
+    .await;
+    let before = server.snapshot().await;
+    let archive = Bundle::valid().tar();
+    let first = archive[..archive.len() / 2].to_vec();
+    let body = futures::stream::unfold(0, move |step| {
+        let first = first.clone();
+        async move {
+            match step {
+                0 => Some((Ok::<_, std::io::Error>(first), 1)),
+                1 => {
+                    tokio::time::sleep(std::time::Duration::from_secs(2)).await;
+                    None
+                }
+                _ => None,
+            }
+        }
+    });
+    let response = server
+        .client
+        .post(server.url("/v1/recordings"))
+        .bearer_auth(&server.upload_token)
+        .header("content-type", TAR)
+        .body(reqwest::Body::wrap_stream(body))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(response.status().as_u16(), 408);
+    assert_eq!(
+        problem(response).await["type"],
+        "urn:terrasense:problem:timeout"
+    );
+    assert_eq!(server.snapshot().await, before);
+}

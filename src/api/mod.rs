@@ -101,7 +101,9 @@ pub fn router(state: AppState, config: &ServeConfig) -> Router {
                 .layer::<_, Infallible>(RequestBodyLimitLayer::new(
                     usize::try_from(config.ingest.max_upload_bytes).unwrap_or(usize::MAX),
                 ))
-                .layer::<_, Infallible>(RequestBodyTimeoutLayer::new(config.upload_body_timeout)),
+                .layer::<_, Infallible>(RequestBodyTimeoutLayer::new(
+                    config.ingest.upload_body_timeout,
+                )),
         };
         router = router.route(spec.path, method_router);
     }

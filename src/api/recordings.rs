@@ -151,7 +151,7 @@ fn bundle_problem(error: BundleError) -> ApiError {
 }
 
 /// Why reading the body stopped: the body limit, the body timeout, or the client.
-fn body_error(error: axum::Error, limit_bytes: u64) -> ApiError {
+fn body_error(error: axum::Error, limit_bytes: u64, timeout: std::time::Duration) -> ApiError {
     let inner = error.into_inner();
     let mut source: Option<&(dyn std::error::Error + 'static)> = Some(inner.as_ref());
     while let Some(e) = source {
@@ -159,10 +159,7 @@ fn body_error(error: axum::Error, limit_bytes: u64) -> ApiError {
             return ApiError::PayloadTooLarge { limit_bytes };
         }
         if e.is::<tower_http::timeout::TimeoutError>() {
-            return ApiError::bad_request(
-                "upload-stalled",
-                "the upload paused for longer than the body timeout",
-            );
+            return ApiError::Timeout(timeout);
         }
         source = e.source();
     }
@@ -192,7 +189,8 @@ async fn receive(state: &AppState, body: Body) -> Result<ReceivedUpload, ApiErro
     let mut size = 0u64;
     let mut stream = body.into_data_stream();
     while let Some(chunk) = stream.next().await {
-        let chunk = chunk.map_err(|e| body_error(e, limit_bytes))?;
+        let chunk =
+            chunk.map_err(|e| body_error(e, limit_bytes, state.ingest.upload_body_timeout))?;
         size += chunk.len() as u64;
         if size > limit_bytes {
             return Err(ApiError::PayloadTooLarge { limit_bytes });
