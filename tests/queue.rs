@@ -119,6 +119,16 @@ fn registry(dir: &Path) -> JobRegistry {
         }
         Ok(json!(x % 7))
     });
+    r.register("fanout", |ctx: &JobContext| {
+        let ids = (0..3)
+            .map(|n| ctx.spawn_child("record", json!({ "n": n })))
+            .collect::<Result<Vec<_>, _>>()?;
+        Ok(json!(ctx.wait_for(&ids)?))
+    });
+    r.register("stuck_pipeline", |ctx: &JobContext| {
+        ctx.run_child("until_cancelled", json!({}))?;
+        Ok(json!("the child never ends by itself"))
+    });
     r.register("pipeline", |ctx: &JobContext| {
         let a = ctx.run_child("record", json!({ "n": 1 }))?;
         ctx.progress(0.5, "second", "half way");
@@ -691,4 +701,67 @@ async fn an_expired_job_on_its_last_attempt_fails_and_an_expired_cancel_is_honou
         f.queue.get(&cancel.id).await.unwrap().status,
         JobStatus::Cancelled
     );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn spawned_children_run_on_other_workers_and_cancelling_a_parent_cancels_its_child() {
+    let f = fixture().await;
+    let shutdown = CancellationToken::new();
+    let pool = WorkerPool::start(f.queue.clone(), 2, shutdown.clone());
+    let fanout = f
+        .queue
+        .enqueue(NewJob::new("fanout", json!({})))
+        .await
+        .unwrap();
+    wait_status(
+        &f.queue,
+        &fanout.id,
+        JobStatus::Succeeded,
+        Duration::from_secs(10),
+    )
+    .await;
+    assert_eq!(
+        f.queue.get(&fanout.id).await.unwrap().result,
+        Some(json!([{ "n": 0 }, { "n": 1 }, { "n": 2 }]))
+    );
+
+    let parent = f
+        .queue
+        .enqueue(NewJob::new("stuck_pipeline", json!({})))
+        .await
+        .unwrap();
+    let filter = terrasense::store::jobs::JobFilter {
+        parent_id: Some(parent.id.clone()),
+        ..Default::default()
+    };
+    let start = Instant::now();
+    let child = loop {
+        let page = f.queue.store().list(&filter, None, 10).await.unwrap();
+        if let Some(child) = page.jobs.into_iter().next() {
+            break child;
+        }
+        assert!(
+            start.elapsed() < Duration::from_secs(5),
+            "no child appeared"
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    };
+    assert_eq!(child.status, JobStatus::Running);
+    assert_eq!(
+        f.queue.cancel(&parent.id).await.unwrap(),
+        CancelOutcome::Requested
+    );
+    wait_status(
+        &f.queue,
+        &parent.id,
+        JobStatus::Cancelled,
+        Duration::from_secs(5),
+    )
+    .await;
+    assert_eq!(
+        f.queue.get(&child.id).await.unwrap().status,
+        JobStatus::Cancelled
+    );
+    shutdown.cancel();
+    pool.join().await;
 }
