@@ -305,16 +305,15 @@ impl IntoResponse for ApiError {
 /// The request id header, set by `SetRequestIdLayer` and echoed on the response.
 pub const REQUEST_ID: &str = "x-request-id";
 
-/// Adds `instance` (the request id) to problem documents, logs errors, and turns bare error
-/// responses from layers into problem documents.
+/// Adds `instance` (the request id) to problem documents, logs errors (inside the request's
+/// span, which carries method, path and request id), and turns bare error responses from
+/// layers into problem documents.
 pub async fn problem_middleware(request: Request, next: Next) -> Response {
     let request_id = request
         .headers()
         .get(REQUEST_ID)
         .and_then(|v| v.to_str().ok())
         .map(str::to_owned);
-    let method = request.method().clone();
-    let path = request.uri().path().to_owned();
     let response = next.run(request).await;
     let status = response.status();
     if !(status.is_client_error() || status.is_server_error()) {
@@ -328,13 +327,13 @@ pub async fn problem_middleware(request: Request, next: Next) -> Response {
     };
     match &error {
         Some(e) if status.is_server_error() => {
-            tracing::error!(%method, %path, request_id = request_id.as_deref().unwrap_or("-"), error = %e, "request failed")
+            tracing::error!(error = %e, "request failed")
         }
         Some(e) => {
-            tracing::info!(%method, %path, request_id = request_id.as_deref().unwrap_or("-"), status = status.as_u16(), error = %e, "request rejected")
+            tracing::info!(status = status.as_u16(), error = %e, "request rejected")
         }
         None => {
-            tracing::info!(%method, %path, request_id = request_id.as_deref().unwrap_or("-"), status = status.as_u16(), "request rejected by a layer")
+            tracing::info!(status = status.as_u16(), "request rejected by a layer")
         }
     }
     problem.instance = request_id.map(|id| format!("urn:terrasense:request:{id}"));

@@ -29,7 +29,7 @@ use tower_http::limit::RequestBodyLimitLayer;
 use tower_http::request_id::{MakeRequestUuid, PropagateRequestIdLayer, SetRequestIdLayer};
 use tower_http::sensitive_headers::SetSensitiveRequestHeadersLayer;
 use tower_http::timeout::RequestBodyTimeoutLayer;
-use tower_http::trace::TraceLayer;
+use tower_http::trace::{DefaultOnResponse, TraceLayer};
 
 pub use error::{ApiError, Location, Problem};
 pub use json::{AppJson, AppQuery};
@@ -119,7 +119,11 @@ pub fn router(state: AppState, config: &ServeConfig) -> Router {
         // tower-http's default predicate already skips images (PNG masks and maps), SSE and
         // bodies under 32 bytes.
         .layer(CompressionLayer::new())
-        .layer(TraceLayer::new_for_http())
+        .layer(
+            TraceLayer::new_for_http()
+                .make_span_with(request_span)
+                .on_response(DefaultOnResponse::new().level(tracing::Level::INFO)),
+        )
         .layer(PropagateRequestIdLayer::x_request_id())
         .layer(SetRequestIdLayer::x_request_id(MakeRequestUuid))
         // Tokens never reach the logs, whatever the trace level.
@@ -127,6 +131,21 @@ pub fn router(state: AppState, config: &ServeConfig) -> Router {
             header::AUTHORIZATION,
         ]))
         .with_state(state)
+}
+
+/// One span per request, named by its id, so that every log line of a request carries it.
+fn request_span(request: &Request) -> tracing::Span {
+    let request_id = request
+        .headers()
+        .get(error::REQUEST_ID)
+        .and_then(|v| v.to_str().ok())
+        .unwrap_or("-");
+    tracing::info_span!(
+        "request",
+        method = %request.method(),
+        path = %request.uri().path(),
+        request_id,
+    )
 }
 
 async fn request_timeout(State(limit): State<Duration>, request: Request, next: Next) -> Response {
