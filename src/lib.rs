@@ -5,10 +5,10 @@
 //! (`api`, `store`, `jobs`) is a thin layer over them. Data flows one way: recording →
 //! preprocessing artifacts → embeddings → clusters → labels → models → maps → routes.
 
+pub mod api;
 pub mod device;
 pub mod geometry;
 pub mod jobs;
 pub mod recording;
-pub mod store;
-pub mod api;
 pub mod service;
+pub mod store;
