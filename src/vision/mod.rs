@@ -3,6 +3,7 @@
 //! §III-C), and later the CNN features of those patches.
 
 pub mod bev_warp;
+pub mod efficientnet;
 pub mod patches;
 
 pub use bev_warp::{BevImage, BevWarp, WarpError};

@@ -1,0 +1,181 @@
+//! Proves the EfficientNet-Lite0 port against the plain PyTorch reference
+//! (`scripts/efficientnet_reference.py`, whose output is the committed fixture) and on a
+//! photo of a cat. Regenerate the fixture with
+//! `.venv/bin/python scripts/efficientnet_reference.py`.
+
+use std::path::Path;
+
+use tch::{Device, Kind, Tensor};
+use terrasense::vision::efficientnet::{
+    preprocess_patch, weights_path, EfficientNetLite0, VisionError, FEATURE_CHANNELS, FEATURE_DIM,
+};
+
+const FIXTURE: &str = "tests/fixtures/efficientnet_reference.safetensors";
+const CHELSEA: &str = "tests/fixtures/chelsea.png";
+/// ImageNet's domestic cats: tabby, tiger cat, Persian, Siamese, Egyptian cat.
+const CAT_CLASSES: std::ops::RangeInclusive<i64> = 281..=285;
+
+/// The model, or `None` (with a message) when the weights file is absent.
+fn model() -> Option<EfficientNetLite0> {
+    match EfficientNetLite0::load(weights_path(), Device::Cpu) {
+        Ok(model) => Some(model),
+        Err(e @ VisionError::WeightsMissing { .. }) => {
+            eprintln!("skipping: {e}");
+            None
+        }
+        Err(e) => panic!("{e}"),
+    }
+}
+
+fn fixture(name: &str) -> Tensor {
+    let tensors = Tensor::read_safetensors(FIXTURE).expect("reading the reference fixture");
+    tensors
+        .into_iter()
+        .find(|(n, _)| n == name)
+        .map(|(_, t)| t)
+        .unwrap_or_else(|| panic!("{name} not in {FIXTURE}"))
+}
+
+/// The reference script's 2×3×224×224 input: a 64-bit integer hash of the flat index, its
+/// top 24 bits scaled to [-2, 2), so both sides produce the same floats exactly.
+fn hash_input() -> Tensor {
+    let values: Vec<f32> = (0..2u64 * 3 * 224 * 224)
+        .map(|i| {
+            let mut x = i.wrapping_mul(0x9E37_79B9_7F4A_7C15);
+            x ^= x >> 33;
+            x = x.wrapping_mul(0xFF51_AFD7_ED55_8CCD);
+            x ^= x >> 33;
+            ((x >> 40) as f32) / (1u32 << 24) as f32 * 4.0 - 2.0
+        })
+        .collect();
+    Tensor::from_slice(&values).view([2, 3, 224, 224])
+}
+
+fn max_abs_diff(a: &Tensor, b: &Tensor) -> f64 {
+    (a - b).abs().max().double_value(&[])
+}
+
+fn chelsea() -> image::RgbImage {
+    image::open(Path::new(CHELSEA))
+        .expect("reading chelsea.png")
+        .to_rgb8()
+}
+
+#[test]
+fn logits_match_pytorch_reference() {
+    let Some(model) = model() else { return };
+    let input = hash_input();
+    let head = fixture("hash_input_head");
+    assert_eq!(
+        max_abs_diff(&input.view([-1]).narrow(0, 0, 16), &head),
+        0.0,
+        "inputs differ"
+    );
+    let expected = fixture("hash_logits");
+    let logits = tch::no_grad(|| model.forward_logits(&input));
+    assert_eq!(logits.size(), [2, 1000]);
+    let diff = max_abs_diff(&logits, &expected);
+    eprintln!("max |logits - PyTorch| on the hash input: {diff:.2e}");
+    assert!(diff < 1e-3, "max abs difference {diff}");
+}
+
+#[test]
+fn chelsea_is_a_cat_like_in_pytorch() {
+    let Some(model) = model() else { return };
+    let photo = chelsea();
+    assert_eq!(photo.dimensions(), (224, 224));
+    let xs = preprocess_patch(&photo).unsqueeze(0);
+    let logits = tch::no_grad(|| model.forward_logits(&xs));
+    let top1 = logits.argmax(1, false).int64_value(&[0]);
+    assert!(
+        CAT_CLASSES.contains(&top1),
+        "top-1 class {top1} is not a cat"
+    );
+    let expected = fixture("chelsea_logits");
+    assert_eq!(
+        expected.argmax(1, false).int64_value(&[0]),
+        top1,
+        "PyTorch's top-1 differs"
+    );
+    let diff = max_abs_diff(&logits, &expected);
+    assert!(diff < 1e-3, "max abs difference to PyTorch {diff}");
+}
+
+#[test]
+fn features_are_what_the_classifier_sees() {
+    let Some(model) = model() else { return };
+    let xs = preprocess_patch(&chelsea()).unsqueeze(0);
+    let (features, logits) = tch::no_grad(|| (model.features(&xs), model.forward_logits(&xs)));
+    assert_eq!(features.size(), [1, FEATURE_DIM as i64]);
+    let refit = tch::no_grad(|| model.net().classify(&features));
+    assert!(max_abs_diff(&refit, &logits) < 1e-5);
+    // Pooled after ReLU6: every component lies in [0, 6].
+    assert!(features.min().double_value(&[]) >= 0.0 && features.max().double_value(&[]) <= 6.0);
+}
+
+#[test]
+fn embed_patches_matches_features_and_batches_agree() {
+    let Some(model) = model() else { return };
+    let photo = chelsea();
+    // A smaller patch exercises the resize path; the photo itself needs none.
+    let small = image::imageops::resize(&photo, 96, 96, image::imageops::FilterType::Triangle);
+    let patches = vec![photo.clone(), small, photo.clone()];
+    let one_by_one = model.embed_patches(&patches, 1).expect("embedding");
+    let batched = model.embed_patches(&patches, 2).expect("embedding");
+    assert_eq!(one_by_one.len(), 3);
+    let direct = tch::no_grad(|| model.features(&preprocess_patch(&photo).unsqueeze(0)));
+    let direct = Vec::<f32>::try_from(direct.view([-1])).expect("features to vec");
+    for (a, b) in one_by_one.iter().zip(&batched) {
+        let d = a
+            .iter()
+            .zip(b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0f32, f32::max);
+        assert!(d < 1e-4, "batch of 1 vs 2 differ by {d}");
+    }
+    let d = one_by_one[0]
+        .iter()
+        .zip(&direct)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0f32, f32::max);
+    assert!(d < 1e-5, "embed_patches vs features differ by {d}");
+    // The resized cat stays near the cat, far from noise: cosine similarity.
+    let cos = |a: &[f32], b: &[f32]| {
+        let dot: f32 = a.iter().zip(b).map(|(x, y)| x * y).sum();
+        let n = |v: &[f32]| v.iter().map(|x| x * x).sum::<f32>().sqrt();
+        dot / (n(a) * n(b))
+    };
+    assert!(cos(&one_by_one[0], &one_by_one[1]) > 0.8);
+    assert!(matches!(
+        model.embed_patches(&patches, 0),
+        Err(VisionError::ZeroBatch)
+    ));
+    let empty = vec![image::RgbImage::new(0, 5)];
+    assert!(matches!(
+        model.embed_patches(&empty, 4),
+        Err(VisionError::EmptyPatch {
+            index: 0,
+            width: 0,
+            height: 5
+        })
+    ));
+}
+
+#[test]
+fn feature_maps_have_strides_4_8_16_32() {
+    let Some(model) = model() else { return };
+    // 200 is not a multiple of 32: "SAME" padding rounds each stride-2 stage up.
+    let xs = Tensor::zeros([1, 3, 200, 200], (Kind::Float, Device::Cpu));
+    let maps = tch::no_grad(|| model.forward_features(&xs));
+    let sides: Vec<i64> = maps.iter().map(|m| m.size()[3]).collect();
+    let channels: Vec<i64> = maps.iter().map(|m| m.size()[1]).collect();
+    assert_eq!(sides, [50, 25, 13, 7]);
+    assert_eq!(channels, FEATURE_CHANNELS);
+}
+
+#[test]
+fn missing_weights_name_the_path_and_the_fix() {
+    let err = EfficientNetLite0::load("/nonexistent/lite0.safetensors", Device::Cpu).unwrap_err();
+    let message = err.to_string();
+    assert!(message.contains("/nonexistent/lite0.safetensors") && message.contains("make setup"));
+}
