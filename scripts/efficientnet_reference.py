@@ -12,6 +12,9 @@ centre square crop, bilinear resize to 224x224.
 
 Regenerate (from the repository root, with the project's venv):
     .venv/bin/python scripts/efficientnet_reference.py
+The PyTorch-eager peer of the Rust `bench_embed_patches` (64 images, batches of 32, forward
+only, 1 and 2 threads alternated, 5 runs each, medians):
+    .venv/bin/python scripts/efficientnet_reference.py --bench
 """
 import os
 import sys
@@ -135,10 +138,32 @@ def normalise(path):
     return x.unsqueeze(0)
 
 
+def bench(model):
+    import time
+
+    xs = torch.randn(64, 3, 224, 224, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        model(xs[:32])  # warm-up
+        rates = {1: [], 2: []}
+        for _ in range(5):
+            for threads in rates:
+                torch.set_num_threads(threads)
+                start = time.perf_counter()
+                for chunk in xs.split(32):
+                    model(chunk)
+                rates[threads].append(len(xs) / (time.perf_counter() - start))
+    for threads, r in rates.items():
+        r.sort()
+        runs = ", ".join(f"{v:.1f}" for v in r)
+        print(f"PyTorch eager, {threads} thread(s), batch 32: median {r[2]:.1f} images/s ({runs})")
+
+
 def main():
     torch.set_num_threads(1)
     sd = load_file(WEIGHTS)
     model = EfficientNetLite0(sd).eval()
+    if sys.argv[1:] == ["--bench"]:
+        return bench(model)
     chelsea = os.path.join(FIXTURES, "chelsea.png")
     write_chelsea(chelsea)
     x = hash_input()

@@ -179,3 +179,69 @@ fn missing_weights_name_the_path_and_the_fix() {
     let message = err.to_string();
     assert!(message.contains("/nonexistent/lite0.safetensors") && message.contains("make setup"));
 }
+
+/// The device that `TERRASENSE_DEVICE` (`auto|cpu|cuda`, default cpu) names.
+fn chosen_device() -> Device {
+    let choice = std::env::var("TERRASENSE_DEVICE").unwrap_or_else(|_| "cpu".into());
+    let choice: terrasense::device::DeviceChoice = choice.parse().expect("TERRASENSE_DEVICE");
+    choice.resolve().expect("resolving the device")
+}
+
+/// The port on the chosen device (run on a GPU machine with
+/// `TERRASENSE_DEVICE=cuda cargo test --test efficientnet on_device -- --ignored --nocapture`).
+#[test]
+#[ignore = "device check; run by hand"]
+fn on_device_logits_and_cat() {
+    let device = chosen_device();
+    let model = EfficientNetLite0::load(weights_path(), device).expect("weights");
+    let logits = tch::no_grad(|| model.forward_logits(&hash_input().to_device(device)));
+    let diff = max_abs_diff(&logits.to_device(Device::Cpu), &fixture("hash_logits"));
+    let photo = preprocess_patch(&chelsea()).unsqueeze(0).to_device(device);
+    let top1 = tch::no_grad(|| model.forward_logits(&photo))
+        .argmax(1, false)
+        .int64_value(&[0]);
+    eprintln!("{device:?}: max |logits - PyTorch CPU| {diff:.2e}, chelsea top-1 {top1}");
+    assert!(CAT_CLASSES.contains(&top1));
+}
+
+/// Patches per second of `embed_patches` (64×64 patches, so the resize is timed too), 1 and 2
+/// torch threads alternated, 5 runs each, medians:
+/// `cargo test --test efficientnet bench -- --ignored --nocapture`.
+#[test]
+#[ignore = "benchmark; run by hand"]
+fn bench_embed_patches() {
+    let device = chosen_device();
+    let model = EfficientNetLite0::load(weights_path(), device).expect("weights");
+    let photo = chelsea();
+    let patches: Vec<image::RgbImage> = (0..64u32)
+        .map(|i| image::imageops::crop_imm(&photo, (i % 8) * 20, (i / 8) * 20, 64, 64).to_image())
+        .collect();
+    let batch = 32;
+    model
+        .embed_patches(&patches[..batch], batch)
+        .expect("warm-up");
+    let thread_counts: &[i32] = if device == Device::Cpu { &[1, 2] } else { &[1] };
+    let mut rates: Vec<Vec<f64>> = vec![Vec::new(); thread_counts.len()];
+    for _ in 0..5 {
+        for (k, &threads) in thread_counts.iter().enumerate() {
+            tch::set_num_threads(threads);
+            let start = std::time::Instant::now();
+            let out = model.embed_patches(&patches, batch).expect("embedding");
+            if device != Device::Cpu {
+                tch::Cuda::synchronize(0);
+            }
+            rates[k].push(out.len() as f64 / start.elapsed().as_secs_f64());
+        }
+    }
+    for (k, &threads) in thread_counts.iter().enumerate() {
+        rates[k].sort_by(f64::total_cmp);
+        eprintln!(
+            "{device:?}, {threads} thread(s), batch {batch}: median {:.1} patches/s (runs {:?})",
+            rates[k][2],
+            rates[k]
+                .iter()
+                .map(|r| format!("{r:.1}"))
+                .collect::<Vec<_>>()
+        );
+    }
+}
