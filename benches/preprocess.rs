@@ -12,19 +12,30 @@ use terrasense::recording::Manifest;
 use terrasense::vision::BevWarp;
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
-    let dir = std::env::args().skip(1).find(|a| !a.starts_with("--")).ok_or("usage: preprocess <bundle dir>")?;
+    let dir = std::env::args()
+        .skip(1)
+        .find(|a| !a.starts_with("--"))
+        .ok_or("usage: preprocess <bundle dir>")?;
     let dir = Path::new(&dir);
     let manifest = Manifest::parse(&std::fs::read(dir.join("recording.json"))?)?;
     let mut reader = csv::Reader::from_path(dir.join(&manifest.frames.index))?;
     let mut frames = Vec::new();
     for (index, row) in reader.records().enumerate() {
         let row = row?;
-        frames.push(FrameFile { index, timestamp: row[0].parse()?, path: dir.join(&row[1]) });
+        frames.push(FrameFile {
+            index,
+            timestamp: row[0].parse()?,
+            path: dir.join(&row[1]),
+        });
     }
     let bev = manifest.bev.ok_or("bundle without a bev block")?;
     let camera = manifest.camera_model();
 
-    let sample: Vec<_> = frames.iter().take(100).map(|f| image::open(&f.path).map(|i| i.into_rgb8())).collect::<Result<_, _>>()?;
+    let sample: Vec<_> = frames
+        .iter()
+        .take(100)
+        .map(|f| image::open(&f.path).map(|i| i.into_rgb8()))
+        .collect::<Result<_, _>>()?;
     let warp = BevWarp::new(&bev, &camera);
     let start = Instant::now();
     for image in &sample {
@@ -32,7 +43,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     }
     let warp_fps = sample.len() as f64 / start.elapsed().as_secs_f64();
 
-    let duration_s = frames.last().map(|f| f.timestamp - frames[0].timestamp).unwrap_or(0.0);
+    let duration_s = frames
+        .last()
+        .map(|f| f.timestamp - frames[0].timestamp)
+        .unwrap_or(0.0);
     let input = RecordingInput {
         bev,
         audio_path: dir.join(&manifest.audio.file),

@@ -602,18 +602,36 @@ mod tests {
         let grid = input.bev;
         let on_path = grid.cell_at(2.0, 0.0).unwrap();
         let off_path = grid.cell_at(2.0, 0.8).unwrap();
-        let px = |img: &RgbImage, c: crate::geometry::BevCell| img.get_pixel(c.col as u32, c.row as u32).0;
+        let px = |img: &RgbImage, c: crate::geometry::BevCell| {
+            img.get_pixel(c.col as u32, c.row as u32).0
+        };
         assert_ne!(px(&plain, on_path), px(&overlay, on_path));
         assert_eq!(px(&plain, off_path), px(&overlay, off_path));
-        assert!(matches!(views::frame_bev(&input, 99, 0.5, false), Err(views::ViewError::NoSuchFrame { index: 99, count: 12 })));
+        assert!(matches!(
+            views::frame_bev(&input, 99, 0.5, false),
+            Err(views::ViewError::NoSuchFrame {
+                index: 99,
+                count: 12
+            })
+        ));
         let s = views::clip_spectrogram(&input, 3, 0.5, &StftParams::default()).unwrap();
         assert_eq!((s.bands, s.frames), (513, 42));
         // The same clip as the full stage computes it.
         let out = dir.path().join("a");
         preprocess(&input, &PreprocessParams::default(), &out, &Silent).unwrap();
         let all = Artifacts::open(&out).unwrap().spectrograms().unwrap();
-        assert!(all[3].data.iter().zip(&s.data).all(|(a, b)| (a - b).abs() < 1e-4));
+        assert!(all[3]
+            .data
+            .iter()
+            .zip(&s.data)
+            .all(|(a, b)| (a - b).abs() < 1e-4));
         assert_eq!(views::spectrogram_image(&s).dimensions(), (42, 513));
-        assert!(matches!(views::clip_spectrogram(&input, 12, 0.5, &StftParams::default()), Err(views::ViewError::NoSuchClip { index: 12, count: 12 })));
+        assert!(matches!(
+            views::clip_spectrogram(&input, 12, 0.5, &StftParams::default()),
+            Err(views::ViewError::NoSuchClip {
+                index: 12,
+                count: 12
+            })
+        ));
     }
 }

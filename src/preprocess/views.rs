@@ -4,7 +4,9 @@
 
 use image::{Rgb, RgbImage};
 
-use super::{contact_samples, decode_frame, io_error, ParamsError, PreprocessError, RecordingInput};
+use super::{
+    contact_samples, decode_frame, io_error, ParamsError, PreprocessError, RecordingInput,
+};
 use crate::audio::{wav::check_spec, Spectrogram, Stft, StftParams};
 use crate::geometry::path::{rasterise_path, ClipTimeline, NO_CLIP};
 use crate::geometry::Trajectory;
@@ -25,46 +27,94 @@ pub enum ViewError {
 
 fn load_trajectory(input: &RecordingInput) -> Result<Trajectory, PreprocessError> {
     let text = std::fs::read_to_string(&input.poses_path).map_err(io_error(&input.poses_path))?;
-    Trajectory::parse_tum(&text).map_err(|source| PreprocessError::Poses { path: input.poses_path.display().to_string(), source })
+    Trajectory::parse_tum(&text).map_err(|source| PreprocessError::Poses {
+        path: input.poses_path.display().to_string(),
+        source,
+    })
 }
 
-fn wav_reader(input: &RecordingInput) -> Result<hound::WavReader<std::io::BufReader<std::fs::File>>, PreprocessError> {
+fn wav_reader(
+    input: &RecordingInput,
+) -> Result<hound::WavReader<std::io::BufReader<std::fs::File>>, PreprocessError> {
     let path = &input.audio_path;
-    let wav_error = |source| PreprocessError::Wav { path: path.display().to_string(), source };
-    let reader = hound::WavReader::open(path).map_err(|e| wav_error(crate::audio::WavError::Header(e.to_string())))?;
+    let wav_error = |source| PreprocessError::Wav {
+        path: path.display().to_string(),
+        source,
+    };
+    let reader = hound::WavReader::open(path)
+        .map_err(|e| wav_error(crate::audio::WavError::Header(e.to_string())))?;
     check_spec(reader.spec()).map_err(wav_error)?;
     Ok(reader)
 }
 
 /// The frame warped into its BEV grid; with `overlay_path`, path cells are tinted by the
 /// colour of their clip (consecutive clips get well-separated hues).
-pub fn frame_bev(input: &RecordingInput, frame_index: usize, clip_seconds: f64, overlay_path: bool) -> Result<RgbImage, ViewError> {
-    let frame = input.frames.get(frame_index).ok_or(ViewError::NoSuchFrame { index: frame_index, count: input.frames.len() })?;
+pub fn frame_bev(
+    input: &RecordingInput,
+    frame_index: usize,
+    clip_seconds: f64,
+    overlay_path: bool,
+) -> Result<RgbImage, ViewError> {
+    let frame = input
+        .frames
+        .get(frame_index)
+        .ok_or(ViewError::NoSuchFrame {
+            index: frame_index,
+            count: input.frames.len(),
+        })?;
     let trajectory = load_trajectory(input)?;
-    let pose = trajectory.pose_at(frame.timestamp).ok_or(ViewError::FrameSkipped(frame_index))?;
+    let pose = trajectory
+        .pose_at(frame.timestamp)
+        .ok_or(ViewError::FrameSkipped(frame_index))?;
     let camera = input.manifest.camera_model();
     let image = decode_frame(&frame.path, camera.width, camera.height)?;
     let warp = BevWarp::new(&input.bev, &camera);
-    let mut bev = warp.warp(&image).map_err(|e| PreprocessError::Frame { index: frame_index, message: e.to_string() })?;
+    let mut bev = warp.warp(&image).map_err(|e| PreprocessError::Frame {
+        index: frame_index,
+        message: e.to_string(),
+    })?;
     if overlay_path {
         let reader = wav_reader(input)?;
         let spec = reader.spec();
         let total = reader.duration() as usize;
-        let spans = clip_spans(input.manifest.audio.start_time, spec.sample_rate, total, clip_seconds);
+        let spans = clip_spans(
+            input.manifest.audio.start_time,
+            spec.sample_rate,
+            total,
+            clip_seconds,
+        );
         let (t0, t1) = (trajectory.start_time(), trajectory.end_time());
         let timeline = ClipTimeline {
             start_time: input.manifest.audio.start_time,
             clip_seconds,
             kept: spans.iter().map(|s| s.within(t0, t1)).collect(),
         };
-        let samples = contact_samples(&trajectory, input.manifest.robot.audio_contact_point(), 20.0);
-        let labels = rasterise_path(&input.bev, frame.timestamp, &pose, &samples, &timeline, input.manifest.robot.footprint_radius_m(), &bev.visible);
+        let samples = contact_samples(
+            &trajectory,
+            input.manifest.robot.audio_contact_point(),
+            20.0,
+        );
+        let labels = rasterise_path(
+            &input.bev,
+            frame.timestamp,
+            &pose,
+            &samples,
+            &timeline,
+            input.manifest.robot.footprint_radius_m(),
+            &bev.visible,
+        );
         for (index, &clip) in labels.clip.iter().enumerate() {
             if clip != NO_CLIP {
                 let (x, y) = ((index % labels.width) as u32, (index / labels.width) as u32);
                 let base = bev.rgb.get_pixel(x, y).0;
                 let tint = clip_colour(clip);
-                bev.rgb.put_pixel(x, y, Rgb(std::array::from_fn(|k| ((base[k] as u16 + tint[k] as u16) / 2) as u8)));
+                bev.rgb.put_pixel(
+                    x,
+                    y,
+                    Rgb(std::array::from_fn(|k| {
+                        ((base[k] as u16 + tint[k] as u16) / 2) as u8
+                    })),
+                );
             }
         }
     }
@@ -72,35 +122,71 @@ pub fn frame_bev(input: &RecordingInput, frame_index: usize, clip_seconds: f64, 
 }
 
 /// The log-power spectrogram of one clip, read from the WAV without decoding the rest.
-pub fn clip_spectrogram(input: &RecordingInput, clip_index: usize, clip_seconds: f64, stft: &StftParams) -> Result<Spectrogram, ViewError> {
+pub fn clip_spectrogram(
+    input: &RecordingInput,
+    clip_index: usize,
+    clip_seconds: f64,
+    stft: &StftParams,
+) -> Result<Spectrogram, ViewError> {
     let mut reader = wav_reader(input)?;
     let spec = reader.spec();
-    let spans = clip_spans(input.manifest.audio.start_time, spec.sample_rate, reader.duration() as usize, clip_seconds);
-    let span = spans.get(clip_index).ok_or(ViewError::NoSuchClip { index: clip_index, count: spans.len() })?;
+    let spans = clip_spans(
+        input.manifest.audio.start_time,
+        spec.sample_rate,
+        reader.duration() as usize,
+        clip_seconds,
+    );
+    let span = spans.get(clip_index).ok_or(ViewError::NoSuchClip {
+        index: clip_index,
+        count: spans.len(),
+    })?;
     let path = input.audio_path.display().to_string();
     let data_error = |e: hound::Error| PreprocessError::Wav {
         path: path.clone(),
-        source: crate::audio::WavError::Data { samples_read: 0, message: e.to_string() },
+        source: crate::audio::WavError::Data {
+            samples_read: 0,
+            message: e.to_string(),
+        },
     };
-    reader.seek(span.first_sample as u32).map_err(|e| data_error(hound::Error::IoError(e)))?;
+    reader
+        .seek(span.first_sample as u32)
+        .map_err(|e| data_error(hound::Error::IoError(e)))?;
     let channels = spec.channels as usize;
     let n = span.num_samples * channels;
     let interleaved: Vec<f32> = match spec.sample_format {
-        hound::SampleFormat::Float => reader.samples::<f32>().take(n).collect::<Result<_, _>>().map_err(data_error)?,
+        hound::SampleFormat::Float => reader
+            .samples::<f32>()
+            .take(n)
+            .collect::<Result<_, _>>()
+            .map_err(data_error)?,
         hound::SampleFormat::Int => {
             let scale = 1.0 / (1u64 << (spec.bits_per_sample - 1)) as f32;
-            reader.samples::<i32>().take(n).map(|s| s.map(|v| v as f32 * scale)).collect::<Result<_, _>>().map_err(data_error)?
+            reader
+                .samples::<i32>()
+                .take(n)
+                .map(|s| s.map(|v| v as f32 * scale))
+                .collect::<Result<_, _>>()
+                .map_err(data_error)?
         }
     };
-    let mono: Vec<f32> = interleaved.chunks_exact(channels).map(|f| f.iter().sum::<f32>() / channels as f32).collect();
-    let stft = Stft::new(stft, spec.sample_rate).map_err(|e| PreprocessError::Params(ParamsError::Stft(e)))?;
+    let mono: Vec<f32> = interleaved
+        .chunks_exact(channels)
+        .map(|f| f.iter().sum::<f32>() / channels as f32)
+        .collect();
+    let stft = Stft::new(stft, spec.sample_rate)
+        .map_err(|e| PreprocessError::Params(ParamsError::Stft(e)))?;
     Ok(stft.log_power(&mono))
 }
 
 /// A spectrogram as a picture: time to the right, low frequencies at the bottom, a
 /// perceptually ordered dark-blue → yellow colour map over the clip's own range.
 pub fn spectrogram_image(s: &Spectrogram) -> RgbImage {
-    let (lo, hi) = s.data.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &v| (lo.min(v), hi.max(v)));
+    let (lo, hi) = s
+        .data
+        .iter()
+        .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &v| {
+            (lo.min(v), hi.max(v))
+        });
     let span = (hi - lo).max(1e-6);
     RgbImage::from_fn(s.frames as u32, s.bands as u32, |x, y| {
         let band = s.bands - 1 - y as usize;
@@ -109,11 +195,19 @@ pub fn spectrogram_image(s: &Spectrogram) -> RgbImage {
 }
 
 fn colour_map(t: f32) -> Rgb<u8> {
-    const STOPS: [[f32; 3]; 5] = [[68.0, 1.0, 84.0], [59.0, 82.0, 139.0], [33.0, 145.0, 140.0], [94.0, 201.0, 98.0], [253.0, 231.0, 37.0]];
+    const STOPS: [[f32; 3]; 5] = [
+        [68.0, 1.0, 84.0],
+        [59.0, 82.0, 139.0],
+        [33.0, 145.0, 140.0],
+        [94.0, 201.0, 98.0],
+        [253.0, 231.0, 37.0],
+    ];
     let x = t.clamp(0.0, 1.0) * (STOPS.len() - 1) as f32;
     let k = (x.floor() as usize).min(STOPS.len() - 2);
     let f = x - k as f32;
-    Rgb(std::array::from_fn(|c| (STOPS[k][c] * (1.0 - f) + STOPS[k + 1][c] * f).round() as u8))
+    Rgb(std::array::from_fn(|c| {
+        (STOPS[k][c] * (1.0 - f) + STOPS[k + 1][c] * f).round() as u8
+    }))
 }
 
 /// A saturated colour per clip; the golden-angle hue step keeps neighbours apart.
