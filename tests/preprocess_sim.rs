@@ -9,7 +9,7 @@ use terrasense::preprocess::{
 };
 use terrasense::recording::Manifest;
 use terrasense::simulate::gt::{dense_mask, GroundTruth, CONTRACT_BEV, UNSEEN};
-use terrasense::simulate::render::{render_frame, RenderSetup, Shading};
+use terrasense::simulate::render::{fields_for, render_frame, RenderSetup, Shading};
 use terrasense::simulate::{self, drive, world, Condition, SimParams};
 use terrasense::vision::BevWarp;
 
@@ -46,6 +46,7 @@ fn bev_warping_matches_the_dense_masks() {
     let drive = drive::simulate_drive(&world, seed, t0, t0 + 120.0);
     let camera = simulate::example_manifest(t0).camera_model();
     let setup = RenderSetup::new(&camera);
+    let fields = fields_for(&world);
     let warp = BevWarp::new(&CONTRACT_BEV, &camera);
     let lookup = CONTRACT_BEV.pixel_lookup(&camera);
     let (mut agree, mut seen) = (0usize, 0usize);
@@ -53,6 +54,7 @@ fn bev_warping_matches_the_dense_masks() {
         let state = drive.state_at(t0 + 15.0 * k as f64);
         let frame = render_frame(
             &world,
+            &fields,
             &setup,
             &state,
             Condition::Day,
