@@ -185,6 +185,48 @@ paths:
           content:
             application/problem+json:
               schema: { $ref: "#/components/schemas/Problem" }
+  /v1/recordings/{id}/frames/{index}/bev.png:
+    parameters:
+      - { name: id, in: path, required: true, schema: { type: string } }
+      - { name: index, in: path, required: true, description: The frame's 0-based row in frames.csv., schema: { type: integer, minimum: 0 } }
+    get:
+      summary: A frame warped into the recording's BEV grid, as an RGB PNG (scope read).
+      description: >
+        Row 0 is the far edge, column 0 the robot's left (the contract's BEV grid); cells the
+        frame does not see are black. With `overlay=path`, the robot path's cells are tinted by
+        the clip heard there (clips of `clip_seconds`).
+      parameters:
+        - { name: overlay, in: query, required: false, schema: { type: string, enum: [path] } }
+        - { name: clip_seconds, in: query, required: false, schema: { type: number, default: 0.5, minimum: 0.05, maximum: 10 } }
+      responses:
+        "200":
+          description: The BEV image.
+          content:
+            image/png: {}
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "403": { $ref: "#/components/responses/Forbidden" }
+        "404": { $ref: "#/components/responses/Problem" }
+        "422": { $ref: "#/components/responses/Problem" }
+  /v1/recordings/{id}/clips/{index}/spectrogram.png:
+    parameters:
+      - { name: id, in: path, required: true, schema: { type: string } }
+      - { name: index, in: path, required: true, description: The clip's 0-based index by the contract's clip rule., schema: { type: integer, minimum: 0 } }
+    get:
+      summary: A clip's log-power spectrogram as a PNG (scope read).
+      description: >
+        Time to the right, low frequencies at the bottom, colour-mapped over the clip's own range;
+        the default STFT (Hann, n_fft 1024, hop 512 at 44.1 kHz: 513 x 42 for a 0.5 s clip).
+      parameters:
+        - { name: clip_seconds, in: query, required: false, schema: { type: number, default: 0.5, minimum: 0.05, maximum: 10 } }
+      responses:
+        "200":
+          description: The spectrogram image.
+          content:
+            image/png: {}
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "403": { $ref: "#/components/responses/Forbidden" }
+        "404": { $ref: "#/components/responses/Problem" }
+        "422": { $ref: "#/components/responses/Problem" }
   /v1/datasets:
     post:
       summary: Create a dataset (scope admin).
@@ -458,9 +500,20 @@ components:
       type: object
       required: [kind]
       properties:
-        kind: { type: string, description: "`pipeline` or one stage's kind" }
+        kind:
+          type: string
+          description: >
+            One stage's kind (this build: `preprocess`; `noop` checks that workers run), and
+            later `pipeline`. An unknown kind is a 422.
         dataset_id: { type: string }
-        params: { type: object }
+        params:
+          type: object
+          description: >
+            The kind's parameters. `preprocess`: `recording_id` (else every recording of
+            `dataset_id`, with the dataset's `clip_seconds`), `clip_seconds` (0.5), `stft`
+            (`window` hann|hamming|rectangular, `n_fft` 1024, `hop` 512, `mel_bands` null,
+            `log_floor` 1e-10), `patch_side_m` (1.0), `path_sample_hz` (20). The same
+            parameters on the same recording reuse the stored artifacts (`reused: true`).
         priority: { type: integer, default: 0 }
         max_attempts: { type: integer, minimum: 1, maximum: 100 }
     JobStatus:

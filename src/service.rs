@@ -13,6 +13,7 @@ use tokio_util::sync::CancellationToken;
 use crate::api::metrics::Metrics;
 use crate::device::{DeviceChoice, DeviceError};
 use crate::jobs::kinds::standard_registry;
+use crate::jobs::stages::StageEnv;
 use crate::jobs::worker::WorkerPool;
 use crate::jobs::{Queue, QueueConfig};
 use crate::store::{BlobStore, DataDir, Db, StoreError};
@@ -135,10 +136,17 @@ pub struct AppState {
 impl AppState {
     /// Opens the data directory (database with migrations, blob store) and the job queue.
     pub async fn open(config: &ServeConfig) -> Result<Self, ServiceError> {
-        let (db, blobs) = DataDir::new(&config.data_dir).open().await?;
+        let data_dir = DataDir::new(&config.data_dir);
+        let (db, blobs) = data_dir.open().await?;
         sweep_unpack_dirs(&blobs);
         let device = config.device.resolve()?;
-        let queue = Queue::new(db.clone(), standard_registry(device), config.queue);
+        let env = StageEnv {
+            device,
+            data_dir,
+            db: db.clone(),
+            blobs: blobs.clone(),
+        };
+        let queue = Queue::new(db.clone(), standard_registry(env), config.queue);
         let metrics = Arc::new(Metrics::default());
         let observer = Arc::clone(&metrics);
         queue.set_final_observer(move |job| {

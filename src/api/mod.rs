@@ -13,6 +13,7 @@ pub mod json;
 pub mod meta;
 pub mod metrics;
 pub mod recordings;
+pub mod views;
 
 use std::convert::Infallible;
 use std::time::Duration;
@@ -66,6 +67,7 @@ pub fn route_table() -> Vec<RouteSpec> {
         recordings::ROUTES,
         datasets::ROUTES,
         jobs::ROUTES,
+        views::ROUTES,
     ];
     tables.iter().flat_map(|t| t.iter().cloned()).collect()
 }

@@ -6,6 +6,7 @@ use std::time::Duration;
 
 use anyhow::Context;
 use terrasense::device::DeviceChoice;
+use terrasense::jobs::stages::StageEnv;
 use terrasense::jobs::{standard_registry, Queue, QueueConfig, WorkerPool};
 use terrasense::service::shutdown_signal;
 use terrasense::store::DataDir;
@@ -49,11 +50,18 @@ pub fn run(args: WorkerArgs) -> anyhow::Result<()> {
     };
     let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
     runtime.block_on(async move {
-        let (db, _blobs) = DataDir::new(&args.data_dir)
+        let data_dir = DataDir::new(&args.data_dir);
+        let (db, blobs) = data_dir
             .open()
             .await
             .with_context(|| format!("opening the data directory {}", args.data_dir.display()))?;
-        let queue = Queue::new(db, standard_registry(device), config);
+        let env = StageEnv {
+            device,
+            data_dir,
+            db: db.clone(),
+            blobs,
+        };
+        let queue = Queue::new(db, standard_registry(env), config);
         let shutdown = CancellationToken::new();
         let pool = WorkerPool::start(queue, args.workers, shutdown.clone());
         tracing::info!(workers = args.workers, ?device, "workers running");

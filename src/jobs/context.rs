@@ -56,6 +56,11 @@ impl JobContext {
         &self.cancel
     }
 
+    /// Runs a future (a store call) to completion from the handler's blocking thread.
+    pub fn block_on<F: std::future::Future>(&self, future: F) -> F::Output {
+        self.runtime.block_on(future)
+    }
+
     /// `Err(Cancelled)` once cancelled: `ctx.checkpoint()?` between steps.
     pub fn checkpoint(&self) -> Result<(), JobError> {
         if self.is_cancelled() {

@@ -7,13 +7,15 @@ use serde_json::json;
 
 use super::context::JobContext;
 use super::registry::{JobError, JobRegistry};
+use super::stages::{self, StageEnv};
 
-/// Every kind of this build; handlers that train or infer run on `device`.
-pub fn standard_registry(device: tch::Device) -> JobRegistry {
+/// Every kind of this build; handlers that train or infer run on `env.device`.
+pub fn standard_registry(env: StageEnv) -> JobRegistry {
     let mut registry = JobRegistry::new();
     registry.register_with("noop", 1, noop);
-    // The device is captured by the stages' kinds as they are added.
-    let _ = device;
+    registry.register(stages::PREPROCESS, move |ctx: &JobContext| {
+        stages::preprocess_job(&env, ctx)
+    });
     registry
 }
 

@@ -10,6 +10,7 @@ pub mod context;
 pub mod events;
 pub mod kinds;
 pub mod registry;
+pub mod stages;
 pub mod worker;
 
 use std::sync::{Arc, OnceLock};

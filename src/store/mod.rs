@@ -1,6 +1,7 @@
 //! Persistence for the service: SQLite (one writer connection, a pool of readers, WAL) for
 //! metadata and the job queue, and a content-addressed blob store on disk for files.
 
+pub mod artifacts;
 pub mod blobs;
 pub mod datasets;
 pub mod db;
@@ -34,6 +35,12 @@ impl DataDir {
 
     pub fn blobs_dir(&self) -> PathBuf {
         self.root.join("blobs")
+    }
+
+    /// Stage outputs: `artifacts/<stage>/<recording>/<params key>/`, and `artifacts/tmp/` for
+    /// folders being written (renamed into place when complete).
+    pub fn artifacts_dir(&self) -> PathBuf {
+        self.root.join("artifacts")
     }
 
     /// Creates the directory if needed, opens the database (applying migrations) and the

@@ -397,3 +397,56 @@ pub async fn delete(
     }
     Ok(DeleteOutcome::Deleted)
 }
+
+/// A stored recording's files as the method's stages read them: the parsed manifest, the
+/// grid in force, and the blob paths of the audio, the poses and every frame (in row order).
+/// `None` when there is no such recording.
+pub async fn recording_input(
+    db: &Db,
+    blobs: &BlobStore,
+    id: &str,
+) -> Result<Option<crate::preprocess::RecordingInput>, StoreError> {
+    use crate::preprocess::{FrameFile, RecordingInput};
+    let Some(row) = get(db, id).await? else {
+        return Ok(None);
+    };
+    let corrupt = |what: &str, e: &dyn std::fmt::Display| {
+        StoreError::Corrupt(format!("recording {id}: {what}: {e}"))
+    };
+    let manifest: crate::recording::Manifest =
+        serde_json::from_str(&row.manifest_json).map_err(|e| corrupt("manifest", &e))?;
+    let bev: crate::geometry::BevGrid =
+        serde_json::from_str(&row.bev_json).map_err(|e| corrupt("bev", &e))?;
+    let files: std::collections::HashMap<String, String> = files(db, id)
+        .await?
+        .into_iter()
+        .map(|f| (f.path, f.blob_sha256))
+        .collect();
+    let blob_of = |path: &str| {
+        files
+            .get(path)
+            .map(|hash| blobs.path_of(hash))
+            .ok_or_else(|| StoreError::Corrupt(format!("recording {id}: no stored file {path}")))
+    };
+    let frames_csv = std::fs::read(blob_of(&manifest.frames.index)?)
+        .map_err(io_err(Path::new(&manifest.frames.index)))?;
+    let rows = crate::recording::frames_index::parse_frames_csv(&frames_csv)
+        .map_err(|e| corrupt("frames.csv", &e))?;
+    let frames = rows
+        .iter()
+        .map(|r| {
+            Ok(FrameFile {
+                index: r.index,
+                timestamp: r.timestamp,
+                path: blob_of(&r.file)?,
+            })
+        })
+        .collect::<Result<Vec<_>, StoreError>>()?;
+    Ok(Some(RecordingInput {
+        audio_path: blob_of(&manifest.audio.file)?,
+        poses_path: blob_of(&manifest.poses.file)?,
+        bev,
+        manifest,
+        frames,
+    }))
+}
