@@ -34,5 +34,6 @@ test: setup lint
 demo: release
 	bash scripts/demo.sh
 
+# BENCH="stft preprocess" selects some; see scripts/bench.sh.
 bench: release
 	bash scripts/bench.sh

@@ -5,5 +5,5 @@
 pub mod spectrogram;
 pub mod wav;
 
-pub use spectrogram::{NormStats, Spectrogram, Stft, StftParams, StftParamsError};
+pub use spectrogram::{BandMoments, NormStats, Spectrogram, Stft, StftParams, StftParamsError};
 pub use wav::{decode_wav, WavAudio, WavError};

@@ -299,8 +299,85 @@ fn apply_filters(linear: &Spectrogram, filters: &[Vec<(usize, f32)>]) -> Spectro
     }
 }
 
-/// Per-band mean and standard deviation over a dataset's spectrograms, stored with the
-/// artifacts so that inference normalises exactly as training did.
+/// Per-band sums over spectrogram frames: the sufficient statistics of [`NormStats`]. The
+/// preprocessing stage stores them per recording, so a dataset's statistics are the exact
+/// merge of its recordings'.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct BandMoments {
+    /// Frames counted (per band: every band sees every frame).
+    pub count: u64,
+    pub sum: Vec<f64>,
+    pub sum_sq: Vec<f64>,
+}
+
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("spectrograms with {found} bands cannot join statistics over {expected} bands")]
+pub struct BandMismatch {
+    pub expected: usize,
+    pub found: usize,
+}
+
+impl BandMoments {
+    pub fn add(&mut self, s: &Spectrogram) -> Result<(), BandMismatch> {
+        self.ensure_bands(s.bands)?;
+        for band in 0..s.bands {
+            for &v in &s.data[band * s.frames..(band + 1) * s.frames] {
+                self.sum[band] += v as f64;
+                self.sum_sq[band] += (v as f64) * (v as f64);
+            }
+        }
+        self.count += s.frames as u64;
+        Ok(())
+    }
+
+    pub fn merge(&mut self, other: &BandMoments) -> Result<(), BandMismatch> {
+        if other.count == 0 {
+            return Ok(());
+        }
+        self.ensure_bands(other.sum.len())?;
+        for (a, b) in self.sum.iter_mut().zip(&other.sum) {
+            *a += b;
+        }
+        for (a, b) in self.sum_sq.iter_mut().zip(&other.sum_sq) {
+            *a += b;
+        }
+        self.count += other.count;
+        Ok(())
+    }
+
+    fn ensure_bands(&mut self, bands: usize) -> Result<(), BandMismatch> {
+        if self.count == 0 && self.sum.is_empty() {
+            self.sum = vec![0.0; bands];
+            self.sum_sq = vec![0.0; bands];
+        }
+        if self.sum.len() != bands {
+            return Err(BandMismatch {
+                expected: self.sum.len(),
+                found: bands,
+            });
+        }
+        Ok(())
+    }
+
+    /// Mean and standard deviation per band; `None` before any frame was counted.
+    pub fn stats(&self) -> Option<NormStats> {
+        if self.count == 0 {
+            return None;
+        }
+        let n = self.count as f64;
+        let mean = self.sum.iter().map(|s| (s / n) as f32).collect();
+        let std = self
+            .sum
+            .iter()
+            .zip(&self.sum_sq)
+            .map(|(s, q)| ((q / n - (s / n).powi(2)).max(0.0).sqrt().max(1e-6)) as f32)
+            .collect();
+        Some(NormStats { mean, std })
+    }
+}
+
+/// Per-band mean and standard deviation over a dataset's spectrograms, stored with the model
+/// that was trained on them, so that inference normalises exactly as training did.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct NormStats {
     pub mean: Vec<f32>,
@@ -308,38 +385,13 @@ pub struct NormStats {
 }
 
 impl NormStats {
-    /// Fits the statistics; all spectrograms must have the same number of bands.
+    /// Fits the statistics; `None` when there is no frame or the band counts differ.
     pub fn fit<'a>(spectrograms: impl IntoIterator<Item = &'a Spectrogram>) -> Option<Self> {
-        let mut sum: Vec<f64> = Vec::new();
-        let mut sum_sq: Vec<f64> = Vec::new();
-        let mut count = 0usize;
+        let mut moments = BandMoments::default();
         for s in spectrograms {
-            if sum.is_empty() {
-                sum = vec![0.0; s.bands];
-                sum_sq = vec![0.0; s.bands];
-            }
-            if s.bands != sum.len() {
-                return None;
-            }
-            for band in 0..s.bands {
-                for &v in &s.data[band * s.frames..(band + 1) * s.frames] {
-                    sum[band] += v as f64;
-                    sum_sq[band] += (v as f64) * (v as f64);
-                }
-            }
-            count += s.frames;
+            moments.add(s).ok()?;
         }
-        if count == 0 {
-            return None;
-        }
-        let n = count as f64;
-        let mean: Vec<f32> = sum.iter().map(|s| (s / n) as f32).collect();
-        let std = sum
-            .iter()
-            .zip(&sum_sq)
-            .map(|(s, q)| ((q / n - (s / n).powi(2)).max(0.0).sqrt().max(1e-6)) as f32)
-            .collect();
-        Some(Self { mean, std })
+        moments.stats()
     }
 
     /// Normalises in place: (x − mean) / std per band.

@@ -6,6 +6,8 @@
 //! frames.json            per frame: timestamp, kept, labelled cells, clips whose patch it gave
 //! spectrograms.f32       kept clips' log-power spectrograms, little-endian f32, slot-major,
 //!                        each bands × frames (frequency-major)
+//! band_moments.json      per-band frame count, sum and sum of squares of those spectrograms,
+//!                        merged over a dataset's recordings into its normalisation statistics
 //! visibility.png         8-bit: 255 where the camera sees the BEV cell, 0 elsewhere
 //! bev/NNNNNN.png         each kept frame in its BEV grid (RGB, black where unseen)
 //! labels/NNNNNN.u32      each kept frame's weak labels: per cell, little-endian u32 clip index,
@@ -20,7 +22,7 @@ use image::{GrayImage, RgbImage};
 use serde::{Deserialize, Serialize};
 
 use super::{io_error, PreprocessError, PreprocessParams};
-use crate::audio::Spectrogram;
+use crate::audio::{BandMoments, Spectrogram};
 use crate::geometry::path::PathLabels;
 use crate::geometry::BevGrid;
 use crate::vision::PatchWindow;
@@ -155,6 +157,12 @@ impl ArtifactWriter {
         &self,
         spectrograms: &[Spectrogram],
     ) -> Result<(), PreprocessError> {
+        let mut moments = BandMoments::default();
+        for s in spectrograms {
+            // One STFT made them all: the band counts agree.
+            let _ = moments.add(s);
+        }
+        self.write_json("band_moments.json", &moments)?;
         let path = self.root.join("spectrograms.f32");
         let file = std::fs::File::create(&path).map_err(io_error(&path))?;
         let mut out = BufWriter::new(file);
@@ -292,6 +300,16 @@ impl Artifacts {
                 data: c.to_vec(),
             })
             .collect())
+    }
+
+    /// The per-band moments of this recording's spectrograms (see [`BandMoments::merge`]).
+    pub fn band_moments(&self) -> Result<BandMoments, PreprocessError> {
+        let path = self.root.join("band_moments.json");
+        let bytes = std::fs::read(&path).map_err(io_error(&path))?;
+        serde_json::from_slice(&bytes).map_err(|e| PreprocessError::Io {
+            path: path.display().to_string(),
+            source: e.into(),
+        })
     }
 
     pub fn bev_path(&self, frame: usize) -> PathBuf {

@@ -560,7 +560,10 @@ mod tests {
             (513, 42)
         );
         let artifacts = Artifacts::open(&out).unwrap();
-        assert_eq!(artifacts.spectrograms().unwrap().len(), 12);
+        let spectrograms = artifacts.spectrograms().unwrap();
+        assert_eq!(spectrograms.len(), 12);
+        let stored = artifacts.band_moments().unwrap().stats().unwrap();
+        assert_eq!(stored, crate::audio::NormStats::fit(&spectrograms).unwrap());
         // Clip 9's ground is x = 4.75; a patch 1 m wide must lie in x ∈ [1, 4] of an earlier frame.
         let clip = &artifacts.clips[9];
         assert!((clip.ground.unwrap()[0] - 4.75).abs() < 1e-9);
