@@ -314,6 +314,9 @@ async fn health_readiness_and_metrics() {
         r#"terrasense_http_requests_total{method="GET",route="/v1/recordings/{id}",status="404"} 1"#,
         r#"terrasense_http_request_duration_seconds_count{route="/v1/recordings/{id}"} 2"#,
         "# TYPE terrasense_jobs gauge",
+        // Every state is reported, zeros included.
+        r#"terrasense_jobs{state="queued"} 0"#,
+        r#"terrasense_jobs{state="cancelled"} 0"#,
     ] {
         assert!(text.contains(line), "metrics lack {line:?}:\n{text}");
     }

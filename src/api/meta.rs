@@ -38,10 +38,6 @@ pub const ROUTES: &[RouteSpec] = &[
 /// The checked-in OpenAPI document, served as is.
 pub const OPENAPI_YAML: &str = include_str!("../../openapi.yaml");
 
-/// The queue's table, grouped by state, for `terrasense_jobs`. Before the queue's migration
-/// exists the query fails and the gauge is simply absent.
-const QUEUE_DEPTH_SQL: &str = "SELECT status, COUNT(*) FROM jobs GROUP BY status ORDER BY status";
-
 #[derive(serde::Serialize)]
 struct Health {
     status: &'static str,
@@ -62,13 +58,17 @@ async fn readyz(State(state): State<AppState>) -> Result<AppJson<Health>, ApiErr
 }
 
 async fn metrics(State(state): State<AppState>) -> impl IntoResponse {
-    let depth: Vec<(String, i64)> = sqlx::query_as(QUEUE_DEPTH_SQL)
-        .fetch_all(&state.db.reader)
-        .await
-        .unwrap_or_else(|e| {
-            tracing::debug!(error = %e, "queue depth unavailable");
+    // Every state, zeros included, so dashboards see a queue drain to 0.
+    let depth: Vec<(String, i64)> = match state.queue.store().counts_by_status().await {
+        Ok(counts) => counts
+            .into_iter()
+            .map(|(s, n)| (s.as_str().to_string(), n))
+            .collect(),
+        Err(e) => {
+            tracing::warn!(error = %e, "queue depth unavailable");
             Vec::new()
-        });
+        }
+    };
     (
         [(
             header::CONTENT_TYPE,
