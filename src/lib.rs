@@ -7,7 +7,9 @@
 
 pub mod api;
 pub mod audio;
+pub mod clustering;
 pub mod device;
+pub mod embedding;
 pub mod evaluate;
 pub mod geometry;
 pub mod jobs;

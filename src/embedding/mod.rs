@@ -1,0 +1,3 @@
+//! Unsupervised acoustic feature learning: the visual triplets that supervise the audio embedding.
+
+pub mod triplets;
