@@ -378,3 +378,56 @@ fn mechanisms_serialise_by_their_paper_names() {
         TripletMechanism::NearestDifferentCluster
     );
 }
+
+/// Timing on the sizes the method meets (a 15-minute drive: a few thousand clips with 1280-d
+/// patch embeddings). Run with `cargo test --test triplets -- --ignored --nocapture timing`.
+#[test]
+#[ignore]
+fn timing_on_drive_sized_embeddings() {
+    use std::time::Instant;
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    let noise = Normal::new(0.0f32, 1.0).unwrap();
+    let centres: Vec<Vec<f32>> = (0..6)
+        .map(|_| (0..1280).map(|_| 2.0 * noise.sample(&mut rng)).collect())
+        .collect();
+    let embeddings: Vec<Option<Vec<f32>>> = (0..3000)
+        .map(|i| {
+            Some(
+                centres[i % 6]
+                    .iter()
+                    .map(|c| c + noise.sample(&mut rng))
+                    .collect(),
+            )
+        })
+        .collect();
+    let points: Vec<Vec<f32>> = embeddings.iter().flatten().cloned().collect();
+    let start = Instant::now();
+    let fit = terrasense::clustering::fit_kmeans(&points, &KMeansParams::with_k(6)).unwrap();
+    println!(
+        "k-means k=6, 10 runs, 3000 x 1280: {:.2?} (inertia {:.0})",
+        start.elapsed(),
+        fit.inertia
+    );
+    let index = terrasense::clustering::NeighbourIndex::new(&points).unwrap();
+    let queries: Vec<usize> = (0..points.len()).collect();
+    let start = Instant::now();
+    let nearest = index.nearest_of(&queries);
+    println!(
+        "nearest neighbour of all 3000: {:.2?} ({} found)",
+        start.elapsed(),
+        nearest.len()
+    );
+    for m in TripletMechanism::ALL {
+        let labels: Vec<usize> = (0..3000).map(|i| i % 6).collect();
+        let start = Instant::now();
+        let f =
+            TripletFormer::new(&embeddings, Some(&labels), m, &KMeansParams::with_k(6)).unwrap();
+        let triplets = f.form(10_000, 1).unwrap();
+        let share = correct_share(&triplets, &labels).unwrap();
+        println!(
+            "{}: 10000 triplets in {:.2?}, correct share {share:.3}",
+            m.name(),
+            start.elapsed()
+        );
+    }
+}

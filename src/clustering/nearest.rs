@@ -3,8 +3,10 @@
 //! Triplet forming asks, for each anchor clip, for its nearest (or farthest) clips among a few
 //! thousand 1280-d patch embeddings: a scan is exact and fast enough. Squared distances come
 //! from precomputed squared norms, `|q − x|² = |q|² + |x|² − 2 q·x`, so each comparison is one
-//! dot product; queries run in parallel with rayon.
+//! dot product, and blocks of queries become one matrix product (ndarray's cache-blocked
+//! kernel) run in parallel with rayon.
 
+use ndarray::{Array2, Axis};
 use rayon::prelude::*;
 
 use super::ClusteringError;
@@ -16,13 +18,16 @@ pub struct Neighbour {
     pub sq_dist: f32,
 }
 
-/// Embeddings stored row-major with their squared norms.
+/// Embeddings as an `n × d` array with their squared norms.
 #[derive(Debug, Clone)]
 pub struct NeighbourIndex {
-    dim: usize,
-    data: Vec<f32>,
+    data: Array2<f32>,
     sq_norms: Vec<f32>,
 }
+
+/// Queries per distance block: one `QUERY_BLOCK × n` matrix product (a few MB for thousands of
+/// points), enough to keep the product in the fast, cache-blocked kernel.
+const QUERY_BLOCK: usize = 128;
 
 impl NeighbourIndex {
     /// Builds the index; all embeddings must have the same, non-zero dimension and be finite.
@@ -31,7 +36,7 @@ impl NeighbourIndex {
         if dim == 0 {
             return Err(ClusteringError::ZeroDimensions);
         }
-        let mut data = Vec::with_capacity(embeddings.len() * dim);
+        let mut flat = Vec::with_capacity(embeddings.len() * dim);
         for (row, e) in embeddings.iter().enumerate() {
             if e.len() != dim {
                 return Err(ClusteringError::RaggedEmbedding {
@@ -43,14 +48,12 @@ impl NeighbourIndex {
             if let Some(d) = e.iter().position(|v| !v.is_finite()) {
                 return Err(ClusteringError::NonFinite { row, dim: d });
             }
-            data.extend_from_slice(e);
+            flat.extend_from_slice(e);
         }
-        let sq_norms = data.chunks_exact(dim).map(|r| dot(r, r)).collect();
-        Ok(Self {
-            dim,
-            data,
-            sq_norms,
-        })
+        let data = Array2::from_shape_vec((embeddings.len(), dim), flat)
+            .map_err(|e| ClusteringError::Fit(e.to_string()))?;
+        let sq_norms = data.rows().into_iter().map(|r| r.dot(&r)).collect();
+        Ok(Self { data, sq_norms })
     }
 
     pub fn len(&self) -> usize {
@@ -62,73 +65,87 @@ impl NeighbourIndex {
     }
 
     pub fn dim(&self) -> usize {
-        self.dim
-    }
-
-    fn row(&self, i: usize) -> &[f32] {
-        &self.data[i * self.dim..(i + 1) * self.dim]
+        self.data.ncols()
     }
 
     /// Squared distance between points `i` and `j` of the index (clamped at 0 against
     /// rounding).
     pub fn sq_dist(&self, i: usize, j: usize) -> f32 {
-        (self.sq_norms[i] + self.sq_norms[j] - 2.0 * dot(self.row(i), self.row(j))).max(0.0)
+        let dot = self.data.row(i).dot(&self.data.row(j));
+        (self.sq_norms[i] + self.sq_norms[j] - 2.0 * dot).max(0.0)
     }
 
     /// Squared distances from point `i` to every point of the index (itself included, ≈ 0).
     pub fn sq_dists_from(&self, i: usize) -> Vec<f32> {
-        let q = self.row(i);
-        let qn = self.sq_norms[i];
-        self.data
-            .chunks_exact(self.dim)
-            .zip(&self.sq_norms)
-            .map(|(x, &xn)| (qn + xn - 2.0 * dot(q, x)).max(0.0))
+        self.sq_dists_block(&[i]).into_raw_vec_and_offset().0
+    }
+
+    /// Squared distances from each of `queries` (rows) to every point (columns), by one
+    /// matrix product.
+    fn sq_dists_block(&self, queries: &[usize]) -> Array2<f32> {
+        let q = self.data.select(Axis(0), queries);
+        let mut dists = q.dot(&self.data.t());
+        for (mut row, &i) in dists.rows_mut().into_iter().zip(queries) {
+            let qn = self.sq_norms[i];
+            for (d, &xn) in row.iter_mut().zip(&self.sq_norms) {
+                *d = (qn + xn - 2.0 * *d).max(0.0);
+            }
+        }
+        dists
+    }
+
+    /// `f(query, distances from it to every point)` for each of `queries`, in order; blocks of
+    /// queries run in parallel.
+    pub fn map_queries<T, F>(&self, queries: &[usize], f: F) -> Vec<T>
+    where
+        T: Send,
+        F: Fn(usize, &[f32]) -> T + Sync,
+    {
+        queries
+            .par_chunks(QUERY_BLOCK)
+            .flat_map_iter(|block| {
+                let dists = self.sq_dists_block(block);
+                block
+                    .iter()
+                    .zip(dists.rows())
+                    .map(|(&i, row)| match row.as_slice() {
+                        Some(dists) => f(i, dists),
+                        // A fresh product is row-major, so this copy is only a fallback.
+                        None => f(i, &row.to_vec()),
+                    })
+                    .collect::<Vec<T>>()
+            })
             .collect()
     }
 
     /// The nearest point to point `i` among those `keep` accepts (`i` itself is never
     /// returned); ties go to the lower index. `None` if `keep` accepts no other point.
     pub fn nearest_where(&self, i: usize, keep: impl Fn(usize) -> bool) -> Option<Neighbour> {
-        let mut best: Option<Neighbour> = None;
-        for (j, d) in self.sq_dists_from(i).into_iter().enumerate() {
-            if j == i || !keep(j) {
-                continue;
-            }
-            if best.is_none_or(|b| d < b.sq_dist) {
-                best = Some(Neighbour {
-                    index: j,
-                    sq_dist: d,
-                });
-            }
-        }
-        best
+        nearest_in_row(i, &self.sq_dists_from(i), keep)
     }
 
-    /// The nearest other point of each of `queries`, in parallel.
+    /// The nearest other point of each of `queries`.
     pub fn nearest_of(&self, queries: &[usize]) -> Vec<Option<Neighbour>> {
-        queries
-            .par_iter()
-            .map(|&i| self.nearest_where(i, |_| true))
-            .collect()
+        self.map_queries(queries, |i, dists| nearest_in_row(i, dists, |_| true))
     }
 }
 
-fn dot(a: &[f32], b: &[f32]) -> f32 {
-    // Eight independent accumulators let the compiler vectorise the sum.
-    let mut acc = [0.0f32; 8];
-    let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
-    let tail: f32 = ca
-        .remainder()
-        .iter()
-        .zip(cb.remainder())
-        .map(|(x, y)| x * y)
-        .sum();
-    for (x, y) in ca.zip(cb) {
-        for k in 0..8 {
-            acc[k] += x[k] * y[k];
+/// The nearest point other than `i` in a row of distances from `i`, among those `keep`
+/// accepts; ties go to the lower index.
+pub fn nearest_in_row(i: usize, dists: &[f32], keep: impl Fn(usize) -> bool) -> Option<Neighbour> {
+    let mut best: Option<Neighbour> = None;
+    for (j, &d) in dists.iter().enumerate() {
+        if j == i || !keep(j) {
+            continue;
+        }
+        if best.is_none_or(|b| d < b.sq_dist) {
+            best = Some(Neighbour {
+                index: j,
+                sq_dist: d,
+            });
         }
     }
-    acc.iter().sum::<f32>() + tail
+    best
 }
 
 #[cfg(test)]

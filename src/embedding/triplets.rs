@@ -28,9 +28,9 @@
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
+use crate::clustering::nearest::nearest_in_row;
 use crate::clustering::{fit_kmeans, ClusteringError, KMeansParams, NeighbourIndex};
 
 /// How positives and negatives are chosen (see the module documentation).
@@ -296,28 +296,27 @@ impl TripletFormer {
         let mut distinct = anchors.to_vec();
         distinct.sort_unstable();
         distinct.dedup();
-        let computed: Vec<(usize, AnchorNeighbours)> = distinct
-            .par_iter()
-            .map(|&a| (a, self.neighbours_of(a)))
-            .collect();
+        let computed = self
+            .index
+            .map_queries(&distinct, |a, dists| self.neighbours_of(a, dists));
         let mut out = vec![AnchorNeighbours::default(); self.index.len()];
-        for (a, n) in computed {
+        for (&a, n) in distinct.iter().zip(computed) {
             out[a] = n;
         }
         out
     }
 
-    fn neighbours_of(&self, a: usize) -> AnchorNeighbours {
+    /// `dists` are the squared distances from `a` to every point.
+    fn neighbours_of(&self, a: usize, dists: &[f32]) -> AnchorNeighbours {
         use TripletMechanism as M;
         let mut out = AnchorNeighbours::default();
         if matches!(
             self.mechanism,
             M::NearestDifferentCluster | M::DistanceDistance
         ) {
-            out.nearest = self.index.nearest_where(a, |_| true).map(|n| n.index);
+            out.nearest = nearest_in_row(a, dists, |_| true).map(|n| n.index);
         }
         if self.mechanism == M::DistanceDistance {
-            let dists = self.index.sq_dists_from(a);
             let mut others: Vec<usize> = (0..dists.len())
                 .filter(|&j| j != a && Some(j) != out.nearest)
                 .collect();
@@ -329,10 +328,8 @@ impl TripletFormer {
         }
         if self.mechanism == M::ClusterDistance {
             let g = self.group_of(a);
-            out.nearest_outside_group = self
-                .index
-                .nearest_where(a, |j| self.group_of(j) != g)
-                .map(|n| n.index);
+            out.nearest_outside_group =
+                nearest_in_row(a, dists, |j| self.group_of(j) != g).map(|n| n.index);
         }
         out
     }
