@@ -77,6 +77,14 @@ impl TripletMechanism {
         )
     }
 
+    /// Whether the mechanism picks a positive or negative by visual distance.
+    pub fn uses_distances(self) -> bool {
+        matches!(
+            self,
+            Self::NearestDifferentCluster | Self::DistanceDistance | Self::ClusterDistance
+        )
+    }
+
     fn positive_in_group(self) -> bool {
         matches!(
             self,
@@ -293,13 +301,16 @@ impl TripletFormer {
 
     /// Neighbour data for each distinct anchor (indexed by point; empty for non-anchors).
     fn anchor_neighbours(&self, anchors: &[usize]) -> Vec<AnchorNeighbours> {
+        let mut out = vec![AnchorNeighbours::default(); self.index.len()];
+        if !self.mechanism.uses_distances() {
+            return out;
+        }
         let mut distinct = anchors.to_vec();
         distinct.sort_unstable();
         distinct.dedup();
         let computed = self
             .index
             .map_queries(&distinct, |a, dists| self.neighbours_of(a, dists));
-        let mut out = vec![AnchorNeighbours::default(); self.index.len()];
         for (&a, n) in distinct.iter().zip(computed) {
             out[a] = n;
         }
