@@ -503,8 +503,8 @@ components:
         kind:
           type: string
           description: >
-            One stage's kind (this build: `preprocess`; `noop` checks that workers run), and
-            later `pipeline`. An unknown kind is a 422.
+            One stage's kind (this build: `preprocess`, `embed_patches`; `noop` checks that
+            workers run); `pipeline` is not available yet. An unknown kind is a 422.
         dataset_id: { type: string }
         params:
           type: object
@@ -514,6 +514,9 @@ components:
             (`window` hann|hamming|rectangular, `n_fft` 1024, `hop` 512, `mel_bands` null,
             `log_floor` 1e-10), `patch_side_m` (1.0), `path_sample_hz` (20). The same
             parameters on the same recording reuse the stored artifacts (`reused: true`).
+            `embed_patches`: `recording_id` or the dataset as for `preprocess`, `preprocess`
+            (its parameters; missing artifacts are made first), `batch_size` (32): stores the
+            1280-d EfficientNet-Lite0 (ImageNet) features of every clip's terrain patch.
         priority: { type: integer, default: 0 }
         max_attempts: { type: integer, minimum: 1, maximum: 100 }
     JobStatus:

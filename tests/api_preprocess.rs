@@ -36,11 +36,10 @@ async fn post_job(server: &TestServer, body: Value) -> String {
         .send()
         .await
         .unwrap();
-    assert_eq!(response.status().as_u16(), 202);
-    response.json::<Value>().await.unwrap()["id"]
-        .as_str()
-        .unwrap()
-        .to_string()
+    let status = response.status().as_u16();
+    let body: Value = response.json().await.unwrap();
+    assert_eq!(status, 202, "{body}");
+    body["id"].as_str().unwrap().to_string()
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -127,6 +126,52 @@ async fn a_simulated_drive_uploads_preprocesses_and_renders() {
         bad["error"].as_str().unwrap().contains("patch_side_m"),
         "{bad}"
     );
+
+    // EfficientNet-Lite0 features of every clip's patch, from the stored preprocessing.
+    let embed = wait_for_job(
+        &server,
+        &post_job(
+            &server,
+            json!({"kind": "embed_patches", "params": {"recording_id": id}}),
+        )
+        .await,
+    )
+    .await;
+    assert_eq!(embed["status"], "succeeded", "{embed}");
+    let features = &embed["result"]["recordings"][0];
+    let with_patch = first["summary"]["clips_kept"].as_u64().unwrap()
+        - first["summary"]["clips_without_patch"].as_u64().unwrap();
+    assert_eq!(features["summary"]["patches"], with_patch);
+    assert_eq!(
+        features["summary"]["preprocess_path"], first["path"],
+        "reuses the stored preprocessing"
+    );
+    let dir = server
+        .data_dir
+        .path()
+        .join(features["path"].as_str().unwrap());
+    let bytes = std::fs::read(dir.join("features.f32")).unwrap();
+    assert_eq!(bytes.len() as u64, with_patch * 1280 * 4);
+    let values: Vec<f32> = bytes
+        .chunks_exact(4)
+        .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+        .collect();
+    assert!(
+        values
+            .iter()
+            .all(|v| v.is_finite() && (0.0..=6.0).contains(v)),
+        "ReLU6 features"
+    );
+    let embed_again = wait_for_job(
+        &server,
+        &post_job(
+            &server,
+            json!({"kind": "embed_patches", "params": {"recording_id": id}}),
+        )
+        .await,
+    )
+    .await;
+    assert_eq!(embed_again["result"]["recordings"][0]["reused"], true);
 
     // Pictures for people.
     for path in [

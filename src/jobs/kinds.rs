@@ -13,8 +13,12 @@ use super::stages::{self, StageEnv};
 pub fn standard_registry(env: StageEnv) -> JobRegistry {
     let mut registry = JobRegistry::new();
     registry.register_with("noop", 1, noop);
+    let preprocess_env = env.clone();
     registry.register(stages::PREPROCESS, move |ctx: &JobContext| {
-        stages::preprocess_job(&env, ctx)
+        stages::preprocess_job(&preprocess_env, ctx)
+    });
+    registry.register(stages::EMBED_PATCHES, move |ctx: &JobContext| {
+        stages::embed_patches_job(&env, ctx)
     });
     registry
 }

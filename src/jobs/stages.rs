@@ -44,9 +44,30 @@ pub fn params_key(format: &str, params: &impl serde::Serialize) -> String {
 
 pub fn preprocess_job(env: &StageEnv, ctx: &JobContext) -> Result<serde_json::Value, JobError> {
     let request: PreprocessRequest = ctx.params()?;
-    let mut params = request.params;
-    let recording_ids = match (&request.recording_id, &ctx.dataset_id) {
-        (Some(id), _) => vec![id.clone()],
+    let (recording_ids, params) =
+        resolve_recordings(env, ctx, request.recording_id, request.params)?;
+    let mut results = Vec::new();
+    for (k, recording_id) in recording_ids.iter().enumerate() {
+        let share = (
+            k as f64 / recording_ids.len() as f64,
+            1.0 / recording_ids.len() as f64,
+        );
+        results.push(preprocess_recording(env, ctx, recording_id, &params, share)?.to_json());
+    }
+    ctx.progress(1.0, PREPROCESS, "done");
+    Ok(json!({ "params_key": params_key(ARTIFACT_FORMAT, &params), "recordings": results }))
+}
+
+/// The recordings a stage job works on: the one named, or every recording of the job's
+/// dataset (whose `clip_seconds` then wins), with validated preprocessing parameters.
+fn resolve_recordings(
+    env: &StageEnv,
+    ctx: &JobContext,
+    recording_id: Option<String>,
+    mut params: PreprocessParams,
+) -> Result<(Vec<String>, PreprocessParams), JobError> {
+    let recording_ids = match (recording_id, &ctx.dataset_id) {
+        (Some(id), _) => vec![id],
         (None, Some(dataset_id)) => {
             let dataset = ctx
                 .block_on(datasets::get(&env.db, dataset_id))
@@ -56,30 +77,103 @@ pub fn preprocess_job(env: &StageEnv, ctx: &JobContext) -> Result<serde_json::Va
             dataset.recording_ids
         }
         (None, None) => {
-            return Err(JobError::Abort(
-                "preprocess needs a recording_id or a dataset_id".into(),
-            ))
+            return Err(JobError::Abort(format!(
+                "{} needs a recording_id or a dataset_id",
+                ctx.kind
+            )))
         }
     };
     params
         .validate()
         .map_err(|e| JobError::Abort(format!("invalid params: {e}")))?;
-    let mut results = Vec::new();
-    for (k, recording_id) in recording_ids.iter().enumerate() {
-        let share = (
-            k as f64 / recording_ids.len() as f64,
-            1.0 / recording_ids.len() as f64,
-        );
-        results.push(preprocess_recording(
-            env,
-            ctx,
-            recording_id,
-            &params,
-            share,
-        )?);
+    Ok((recording_ids, params))
+}
+
+/// A stage's stored output for one recording.
+struct StageOutput {
+    recording_id: String,
+    reused: bool,
+    /// Relative to the data directory.
+    path: PathBuf,
+    summary: serde_json::Value,
+}
+
+impl StageOutput {
+    fn to_json(&self) -> serde_json::Value {
+        json!({ "recording_id": self.recording_id, "reused": self.reused, "path": self.path, "summary": self.summary })
     }
-    ctx.progress(1.0, PREPROCESS, "done");
-    Ok(json!({ "params_key": params_key(ARTIFACT_FORMAT, &params), "recordings": results }))
+}
+
+/// The folder of a stage's output, absolute and relative to the data directory.
+fn stage_dir(env: &StageEnv, stage: &str, recording_id: &str, key: &str) -> (PathBuf, PathBuf) {
+    let relative = PathBuf::from("artifacts")
+        .join(stage)
+        .join(recording_id)
+        .join(key);
+    (env.data_dir.root().join(&relative), relative)
+}
+
+/// The stored output of `stage` for these parameters, if its folder is complete.
+fn stored_output(
+    env: &StageEnv,
+    ctx: &JobContext,
+    stage: &str,
+    recording_id: &str,
+    key: &str,
+    complete_file: &str,
+) -> Result<Option<StageOutput>, JobError> {
+    let (dir, relative) = stage_dir(env, stage, recording_id, key);
+    let row = ctx
+        .block_on(artifacts::get(&env.db, recording_id, stage, key))
+        .map_err(retry)?;
+    Ok(row
+        .filter(|_| dir.join(complete_file).is_file())
+        .map(|row| StageOutput {
+            recording_id: recording_id.to_string(),
+            reused: true,
+            path: relative,
+            summary: serde_json::from_str(&row.summary_json).unwrap_or_default(),
+        }))
+}
+
+/// Records a finished folder (already placed) and returns its output.
+fn record_output(
+    env: &StageEnv,
+    ctx: &JobContext,
+    stage: &str,
+    recording_id: &str,
+    key: &str,
+    params: &impl serde::Serialize,
+    summary: serde_json::Value,
+) -> Result<StageOutput, JobError> {
+    let (_, relative) = stage_dir(env, stage, recording_id, key);
+    let row = ArtifactRow {
+        recording_id: recording_id.to_string(),
+        stage: stage.to_string(),
+        params_key: key.to_string(),
+        params_json: serde_json::to_string(params).unwrap_or_default(),
+        path: relative.display().to_string(),
+        summary_json: summary.to_string(),
+        created_at: String::new(),
+    };
+    ctx.block_on(artifacts::insert(&env.db, &row))
+        .map_err(retry)?;
+    Ok(StageOutput {
+        recording_id: recording_id.to_string(),
+        reused: false,
+        path: relative,
+        summary,
+    })
+}
+
+fn tmp_dir(env: &StageEnv, ctx: &JobContext, stage: &str, recording_id: &str) -> PathBuf {
+    let tmp = env
+        .data_dir
+        .artifacts_dir()
+        .join("tmp")
+        .join(format!("{}-{stage}-{recording_id}", ctx.job_id));
+    let _ = std::fs::remove_dir_all(&tmp);
+    tmp
 }
 
 /// Preprocesses one recording, or reuses its stored artifacts for the same parameters.
@@ -89,24 +183,11 @@ fn preprocess_recording(
     recording_id: &str,
     params: &PreprocessParams,
     (offset, scale): (f64, f64),
-) -> Result<serde_json::Value, JobError> {
+) -> Result<StageOutput, JobError> {
     let key = params_key(ARTIFACT_FORMAT, params);
-    let relative = PathBuf::from("artifacts")
-        .join(PREPROCESS)
-        .join(recording_id)
-        .join(&key);
-    let dir = env.data_dir.root().join(&relative);
-    if let Some(row) = ctx
-        .block_on(artifacts::get(&env.db, recording_id, PREPROCESS, &key))
-        .map_err(retry)?
+    if let Some(output) = stored_output(env, ctx, PREPROCESS, recording_id, &key, "manifest.json")?
     {
-        if dir.join("manifest.json").is_file() {
-            let summary: serde_json::Value =
-                serde_json::from_str(&row.summary_json).unwrap_or_default();
-            return Ok(
-                json!({ "recording_id": recording_id, "reused": true, "path": row.path, "summary": summary }),
-            );
-        }
+        return Ok(output);
     }
     let input = ctx
         .block_on(recordings::recording_input(
@@ -116,12 +197,7 @@ fn preprocess_recording(
         ))
         .map_err(retry)?
         .ok_or_else(|| JobError::Abort(format!("no recording {recording_id}")))?;
-    let tmp = env
-        .data_dir
-        .artifacts_dir()
-        .join("tmp")
-        .join(format!("{}-{recording_id}", ctx.job_id));
-    let _ = std::fs::remove_dir_all(&tmp);
+    let tmp = tmp_dir(env, ctx, PREPROCESS, recording_id);
     let progress = JobProgress {
         ctx,
         offset,
@@ -132,20 +208,15 @@ fn preprocess_recording(
         let _ = std::fs::remove_dir_all(&tmp);
         stage_error(e)
     })?;
-    place(&tmp, &dir)?;
-    let row = ArtifactRow {
-        recording_id: recording_id.to_string(),
-        stage: PREPROCESS.to_string(),
-        params_key: key,
-        params_json: serde_json::to_string(params).unwrap_or_default(),
-        path: relative.display().to_string(),
-        summary_json: serde_json::to_string(&summary).unwrap_or_default(),
-        created_at: String::new(),
-    };
-    ctx.block_on(artifacts::insert(&env.db, &row))
-        .map_err(retry)?;
-    Ok(
-        json!({ "recording_id": recording_id, "reused": false, "path": row.path, "summary": summary }),
+    place(&tmp, &stage_dir(env, PREPROCESS, recording_id, &key).0)?;
+    record_output(
+        env,
+        ctx,
+        PREPROCESS,
+        recording_id,
+        &key,
+        params,
+        serde_json::to_value(&summary).unwrap_or_default(),
     )
 }
 
@@ -199,4 +270,157 @@ impl preprocess::Progress for JobProgress<'_> {
     fn cancelled(&self) -> bool {
         self.ctx.is_cancelled()
     }
+}
+
+pub const EMBED_PATCHES: &str = "embed_patches";
+/// Bumped when the feature files change meaning.
+const FEATURES_FORMAT: &str = "terrasense-patch-features/1";
+
+/// Payload of `embed_patches`: the recordings as for `preprocess` (whose artifacts it makes
+/// first when missing), and the inference batch size.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct EmbedPatchesRequest {
+    recording_id: Option<String>,
+    #[serde(default)]
+    preprocess: PreprocessParams,
+    #[serde(default = "default_batch")]
+    batch_size: usize,
+}
+
+fn default_batch() -> usize {
+    32
+}
+
+/// EfficientNet-Lite0 features (ImageNet weights, 1280-d pooled) of every clip's terrain
+/// patch: `features.f32` (little-endian, one row per clip in `clips.json` order) beside
+/// `clips.json` (`{"dim": 1280, "clips": [clip index, ...]}`).
+pub fn embed_patches_job(env: &StageEnv, ctx: &JobContext) -> Result<serde_json::Value, JobError> {
+    let request: EmbedPatchesRequest = ctx.params()?;
+    if !(1..=512).contains(&request.batch_size) {
+        return Err(JobError::Abort(format!(
+            "invalid params: batch_size must be between 1 and 512, found {}",
+            request.batch_size
+        )));
+    }
+    let (recording_ids, params) =
+        resolve_recordings(env, ctx, request.recording_id, request.preprocess)?;
+    let mut model = None;
+    let mut results = Vec::new();
+    for (k, recording_id) in recording_ids.iter().enumerate() {
+        let (offset, scale) = (
+            k as f64 / recording_ids.len() as f64,
+            1.0 / recording_ids.len() as f64,
+        );
+        let pre = preprocess_recording(env, ctx, recording_id, &params, (offset, 0.5 * scale))?;
+        let key = params_key(
+            FEATURES_FORMAT,
+            &(params_key(ARTIFACT_FORMAT, &params), "efficientnet-lite0"),
+        );
+        if let Some(output) =
+            stored_output(env, ctx, EMBED_PATCHES, recording_id, &key, "clips.json")?
+        {
+            results.push(output.to_json());
+            continue;
+        }
+        if model.is_none() {
+            let path = crate::vision::efficientnet::weights_path();
+            model = Some(
+                crate::vision::efficientnet::EfficientNetLite0::load(&path, env.device)
+                    .map_err(|e| JobError::Abort(e.to_string()))?,
+            );
+        }
+        let net = model
+            .as_ref()
+            .ok_or_else(|| JobError::Abort("model not loaded".into()))?;
+        let tmp = tmp_dir(env, ctx, EMBED_PATCHES, recording_id);
+        let written = write_patch_features(
+            env,
+            ctx,
+            net,
+            &pre,
+            &tmp,
+            request.batch_size,
+            (offset + 0.5 * scale, 0.5 * scale),
+        )
+        .inspect_err(|_| {
+            let _ = std::fs::remove_dir_all(&tmp);
+        })?;
+        place(&tmp, &stage_dir(env, EMBED_PATCHES, recording_id, &key).0)?;
+        let summary = json!({ "patches": written, "dim": crate::vision::efficientnet::FEATURE_DIM, "preprocess_path": pre.path });
+        results.push(
+            record_output(
+                env,
+                ctx,
+                EMBED_PATCHES,
+                recording_id,
+                &key,
+                &params,
+                summary,
+            )?
+            .to_json(),
+        );
+    }
+    ctx.progress(1.0, EMBED_PATCHES, "done");
+    Ok(json!({ "recordings": results }))
+}
+
+/// Embeds the patches of one preprocessed recording into `out`; returns how many.
+fn write_patch_features(
+    env: &StageEnv,
+    ctx: &JobContext,
+    net: &crate::vision::efficientnet::EfficientNetLite0,
+    pre: &StageOutput,
+    out: &Path,
+    batch_size: usize,
+    (offset, scale): (f64, f64),
+) -> Result<usize, JobError> {
+    let artifacts =
+        preprocess::Artifacts::open(&env.data_dir.root().join(&pre.path)).map_err(stage_error)?;
+    let clips: Vec<usize> = artifacts
+        .clips
+        .iter()
+        .filter(|c| c.patch.is_some())
+        .map(|c| c.index)
+        .collect();
+    std::fs::create_dir_all(out).map_err(|e| retry(format!("{}: {e}", out.display())))?;
+    let mut features: Vec<u8> =
+        Vec::with_capacity(clips.len() * crate::vision::efficientnet::FEATURE_DIM * 4);
+    let chunk = (batch_size * 4).max(1);
+    for (n, group) in clips.chunks(chunk).enumerate() {
+        ctx.checkpoint()?;
+        let patches = group
+            .iter()
+            .map(|&clip| {
+                let path = artifacts.patch_path(clip);
+                image::open(&path)
+                    .map(|i| i.into_rgb8())
+                    .map_err(|e| JobError::Abort(format!("{}: {e}", path.display())))
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        for row in net
+            .embed_patches(&patches, batch_size)
+            .map_err(|e| JobError::Abort(e.to_string()))?
+        {
+            features.extend(row.iter().flat_map(|v| v.to_le_bytes()));
+        }
+        let done = ((n + 1) * chunk).min(clips.len());
+        ctx.progress(
+            offset + scale * done as f64 / clips.len().max(1) as f64,
+            EMBED_PATCHES,
+            &format!("{}: {done} of {} patches", pre.recording_id, clips.len()),
+        );
+    }
+    let write = |name: &str, bytes: &[u8]| {
+        std::fs::write(out.join(name), bytes)
+            .map_err(|e| retry(format!("{}: {e}", out.join(name).display())))
+    };
+    write("features.f32", &features)?;
+    write(
+        "clips.json",
+        json!({ "dim": crate::vision::efficientnet::FEATURE_DIM, "clips": clips })
+            .to_string()
+            .as_bytes(),
+    )?;
+    Ok(clips.len())
 }
