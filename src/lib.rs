@@ -8,6 +8,7 @@
 pub mod api;
 pub mod audio;
 pub mod device;
+pub mod embedding;
 pub mod evaluate;
 pub mod geometry;
 pub mod jobs;

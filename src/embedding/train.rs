@@ -1,0 +1,385 @@
+//! Training SE / SE-R on a recording's clips and triplets, saving and loading the result as a
+//! model version folder, and embedding spectrograms with it.
+//!
+//! Inputs are normalised per band with [`NormStats`] fitted on the training spectrograms; the
+//! statistics are part of the model (saved in `config.json`) so inference normalises as
+//! training did. Each batch runs its anchors, positives and negatives through the encoder as
+//! one batch of 3 × B spectrograms (so batch norm sees all three), and for SE-R decodes all of
+//! them. On the CPU, with a fixed seed, training is deterministic: the weights come from
+//! `tch::manual_seed`, the batch order from a seeded ChaCha RNG.
+
+use std::path::{Path, PathBuf};
+
+use rand::seq::SliceRandom;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use tch::{nn, Device, Kind, Tensor};
+
+use super::adadelta::AdaDelta;
+use super::loss::{combined_loss, reconstruction_loss, triplet_loss};
+use super::model::{EmbeddingConfig, SeModel};
+use super::EmbeddingError;
+use crate::audio::{NormStats, Spectrogram};
+
+/// Indices into the spectrogram list: (anchor, positive, negative).
+pub type Triplet = (usize, usize, usize);
+
+/// Spectrograms per inference batch.
+const EMBED_BATCH: usize = 256;
+
+pub const WEIGHTS_FILE: &str = "weights.safetensors";
+pub const CONFIG_FILE: &str = "config.json";
+pub const CURVE_FILE: &str = "curve.json";
+
+/// Mean losses of one epoch (weighted by batch size): the total and its two parts before
+/// weighting (the reconstruction part is 0 for SE).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EpochLoss {
+    pub epoch: usize,
+    pub total: f64,
+    pub triplet: f64,
+    pub reconstruction: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct TrainingCurve {
+    pub epochs: Vec<EpochLoss>,
+}
+
+/// Told after every epoch; asked before every epoch whether to stop.
+pub trait TrainProgress {
+    fn epoch_done(&self, done: usize, epochs: usize, loss: &EpochLoss);
+    fn cancelled(&self) -> bool;
+}
+
+/// Reports nothing and never cancels.
+pub struct NoProgress;
+
+impl TrainProgress for NoProgress {
+    fn epoch_done(&self, _: usize, _: usize, _: &EpochLoss) {}
+    fn cancelled(&self) -> bool {
+        false
+    }
+}
+
+/// What `config.json` holds.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+struct SavedConfig {
+    config: EmbeddingConfig,
+    norm: NormStats,
+}
+
+/// A trained model: its weights, how it was made, its input normalisation and its curve.
+#[derive(Debug)]
+pub struct TrainedEmbedding {
+    vs: nn::VarStore,
+    model: SeModel,
+    pub config: EmbeddingConfig,
+    pub norm: NormStats,
+    pub curve: TrainingCurve,
+}
+
+fn check_shapes(
+    spectrograms: &[Spectrogram],
+    config: &EmbeddingConfig,
+) -> Result<(), EmbeddingError> {
+    let (bands, frames) = (config.net.bands, config.net.frames);
+    for (index, s) in spectrograms.iter().enumerate() {
+        if s.bands != bands || s.frames != frames {
+            return Err(EmbeddingError::Shape {
+                index,
+                bands: s.bands,
+                frames: s.frames,
+                expected_bands: bands,
+                expected_frames: frames,
+            });
+        }
+        if s.data.len() != bands * frames {
+            return Err(EmbeddingError::DataLength {
+                index,
+                found: s.data.len(),
+                expected: bands * frames,
+            });
+        }
+    }
+    Ok(())
+}
+
+fn check_triplets(triplets: &[Triplet], clips: usize) -> Result<(), EmbeddingError> {
+    for (triplet, &(a, p, n)) in triplets.iter().enumerate() {
+        if let Some(clip) = [a, p, n].into_iter().find(|&c| c >= clips) {
+            return Err(EmbeddingError::TripletIndex {
+                triplet,
+                clip,
+                clips,
+            });
+        }
+    }
+    Ok(())
+}
+
+/// The normalised spectrograms as one N × 1 × bands × frames tensor.
+fn input_tensor(
+    spectrograms: &[Spectrogram],
+    norm: &NormStats,
+    device: Device,
+) -> Result<Tensor, EmbeddingError> {
+    let (bands, frames) = match spectrograms.first() {
+        Some(s) => (s.bands as i64, s.frames as i64),
+        None => return Ok(Tensor::zeros([0], (Kind::Float, device))),
+    };
+    let mut flat = Vec::with_capacity(spectrograms.len() * (bands * frames) as usize);
+    for s in spectrograms {
+        let mut s = s.clone();
+        norm.apply(&mut s);
+        flat.extend_from_slice(&s.data);
+    }
+    Ok(Tensor::f_from_slice(&flat)?
+        .f_view([spectrograms.len() as i64, 1, bands, frames])?
+        .f_to_device(device)?)
+}
+
+/// Batches of one epoch: triplets when the triplet loss is on, else single clips (a plain
+/// autoencoder, β = 0), each as (anchor, positive, negative) index lists (positives and
+/// negatives empty for clips).
+fn epoch_batches(
+    triplets: &[Triplet],
+    clips: usize,
+    beta: f64,
+    batch_size: usize,
+    rng: &mut ChaCha8Rng,
+) -> Vec<[Vec<i64>; 3]> {
+    if beta > 0.0 {
+        let mut order: Vec<usize> = (0..triplets.len()).collect();
+        order.shuffle(rng);
+        order
+            .chunks(batch_size)
+            .map(|chunk| {
+                let pick = |f: fn(&Triplet) -> usize| -> Vec<i64> {
+                    chunk.iter().map(|&i| f(&triplets[i]) as i64).collect()
+                };
+                [pick(|t| t.0), pick(|t| t.1), pick(|t| t.2)]
+            })
+            .collect()
+    } else {
+        let mut order: Vec<i64> = (0..clips as i64).collect();
+        order.shuffle(rng);
+        order
+            .chunks(batch_size)
+            .map(|chunk| [chunk.to_vec(), Vec::new(), Vec::new()])
+            .collect()
+    }
+}
+
+/// Losses of one batch: (total, triplet, reconstruction), the last two detached.
+fn batch_loss(
+    model: &SeModel,
+    inputs: &Tensor,
+    batch: &[Vec<i64>; 3],
+    config: &EmbeddingConfig,
+) -> Result<(Tensor, f64, f64), EmbeddingError> {
+    let index: Vec<i64> = batch.iter().flatten().copied().collect();
+    let device = inputs.device();
+    let xs = inputs.f_index_select(0, &Tensor::f_from_slice(&index)?.f_to_device(device)?)?;
+    let zs = model.encoder.forward_t(&xs, true);
+    let beta = config.train.beta;
+    let lt = if beta > 0.0 {
+        let b = batch[0].len() as i64;
+        triplet_loss(
+            &zs.narrow(0, 0, b),
+            &zs.narrow(0, b, b),
+            &zs.narrow(0, 2 * b, b),
+            config.train.margin,
+        )
+    } else {
+        Tensor::zeros([], (Kind::Float, device))
+    };
+    let lr = model
+        .decoder
+        .as_ref()
+        .map(|decoder| reconstruction_loss(&decoder.forward_t(&zs, true), &xs));
+    let total = combined_loss(&lt, lr.as_ref(), beta);
+    let lr_value = match &lr {
+        Some(t) => t.f_double_value(&[])?,
+        None => 0.0,
+    };
+    Ok((total, lt.f_double_value(&[])?, lr_value))
+}
+
+/// Trains SE (β = 1), SE-R (0 < β < 1) or a plain autoencoder (β = 0) on `spectrograms`, with
+/// `triplets` indexing into them, on `device`.
+pub fn train(
+    spectrograms: &[Spectrogram],
+    triplets: &[Triplet],
+    config: &EmbeddingConfig,
+    device: Device,
+    progress: &dyn TrainProgress,
+) -> Result<TrainedEmbedding, EmbeddingError> {
+    config.validate()?;
+    if spectrograms.is_empty() {
+        return Err(EmbeddingError::NoSpectrograms);
+    }
+    check_shapes(spectrograms, config)?;
+    let beta = config.train.beta;
+    if beta > 0.0 && triplets.is_empty() {
+        return Err(EmbeddingError::NoTriplets);
+    }
+    check_triplets(triplets, spectrograms.len())?;
+    let norm = NormStats::fit(spectrograms).ok_or(EmbeddingError::NoSpectrograms)?;
+    let inputs = input_tensor(spectrograms, &norm, device)?;
+
+    tch::manual_seed(config.train.seed as i64);
+    let vs = nn::VarStore::new(device);
+    let model = SeModel::new(&vs.root(), config);
+    let mut optimiser = AdaDelta::new(&vs, config.train.optimiser.clone());
+    let mut rng = ChaCha8Rng::seed_from_u64(config.train.seed);
+    let mut curve = TrainingCurve::default();
+    let epochs = config.train.epochs;
+    for epoch in 0..epochs {
+        if progress.cancelled() {
+            return Err(EmbeddingError::Cancelled { epoch });
+        }
+        let batches = epoch_batches(
+            triplets,
+            spectrograms.len(),
+            beta,
+            config.train.batch_size,
+            &mut rng,
+        );
+        let (mut sums, mut count) = ([0.0f64; 3], 0usize);
+        for batch in &batches {
+            let (total, lt, lr) = batch_loss(&model, &inputs, batch, config)?;
+            optimiser.zero_grad();
+            total.f_backward()?;
+            optimiser.step();
+            let n = batch[0].len();
+            let parts = [total.f_double_value(&[])?, lt, lr];
+            for (s, v) in sums.iter_mut().zip(parts) {
+                *s += v * n as f64;
+            }
+            count += n;
+        }
+        let [total, triplet, reconstruction] = sums.map(|s| s / count as f64);
+        if !total.is_finite() {
+            return Err(EmbeddingError::NotFinite { epoch });
+        }
+        let loss = EpochLoss {
+            epoch,
+            total,
+            triplet,
+            reconstruction,
+        };
+        progress.epoch_done(epoch + 1, epochs, &loss);
+        curve.epochs.push(loss);
+    }
+    Ok(TrainedEmbedding {
+        vs,
+        model,
+        config: config.clone(),
+        norm,
+        curve,
+    })
+}
+
+fn write_json<T: Serialize>(path: PathBuf, value: &T) -> Result<(), EmbeddingError> {
+    let text = serde_json::to_string_pretty(value).map_err(|source| EmbeddingError::Json {
+        path: path.clone(),
+        source,
+    })?;
+    std::fs::write(&path, text).map_err(|source| EmbeddingError::Io { path, source })
+}
+
+fn read_json<T: for<'de> Deserialize<'de>>(path: PathBuf) -> Result<T, EmbeddingError> {
+    let text = std::fs::read_to_string(&path).map_err(|source| EmbeddingError::Io {
+        path: path.clone(),
+        source,
+    })?;
+    serde_json::from_str(&text).map_err(|source| EmbeddingError::Json { path, source })
+}
+
+impl TrainedEmbedding {
+    pub fn device(&self) -> Device {
+        self.vs.device()
+    }
+
+    pub fn var_store(&self) -> &nn::VarStore {
+        &self.vs
+    }
+
+    /// Writes the version folder: `weights.safetensors`, `config.json` (hyper-parameters and
+    /// NormStats), `curve.json`. The folder is created if missing.
+    pub fn save(&self, dir: &Path) -> Result<(), EmbeddingError> {
+        std::fs::create_dir_all(dir).map_err(|source| EmbeddingError::Io {
+            path: dir.to_path_buf(),
+            source,
+        })?;
+        let weights = dir.join(WEIGHTS_FILE);
+        self.vs
+            .save(&weights)
+            .map_err(|source| EmbeddingError::Weights {
+                path: weights,
+                source,
+            })?;
+        let saved = SavedConfig {
+            config: self.config.clone(),
+            norm: self.norm.clone(),
+        };
+        write_json(dir.join(CONFIG_FILE), &saved)?;
+        write_json(dir.join(CURVE_FILE), &self.curve)
+    }
+
+    /// Reads a version folder written by [`TrainedEmbedding::save`] onto `device`.
+    pub fn load(dir: &Path, device: Device) -> Result<Self, EmbeddingError> {
+        let saved: SavedConfig = read_json(dir.join(CONFIG_FILE))?;
+        saved.config.validate()?;
+        let curve: TrainingCurve = read_json(dir.join(CURVE_FILE))?;
+        let mut vs = nn::VarStore::new(device);
+        let model = SeModel::new(&vs.root(), &saved.config);
+        let weights = dir.join(WEIGHTS_FILE);
+        vs.load(&weights)
+            .map_err(|source| EmbeddingError::Weights {
+                path: weights,
+                source,
+            })?;
+        Ok(Self {
+            vs,
+            model,
+            config: saved.config,
+            norm: saved.norm,
+            curve,
+        })
+    }
+
+    /// Embeddings of `spectrograms` (normalised with the model's statistics), in eval mode.
+    pub fn embed(&self, spectrograms: &[Spectrogram]) -> Result<Vec<Vec<f32>>, EmbeddingError> {
+        check_shapes(spectrograms, &self.config)?;
+        let dim = self.config.net.embedding_dim as usize;
+        let mut out = Vec::with_capacity(spectrograms.len());
+        let _guard = tch::no_grad_guard();
+        for chunk in spectrograms.chunks(EMBED_BATCH) {
+            let xs = input_tensor(chunk, &self.norm, self.device())?;
+            let zs = self.model.encoder.forward_t(&xs, false);
+            let flat: Vec<f32> = Vec::try_from(zs.f_to_device(Device::Cpu)?.f_flatten(0, -1)?)?;
+            out.extend(flat.chunks(dim).map(<[f32]>::to_vec));
+        }
+        Ok(out)
+    }
+
+    /// Decoder outputs (normalised units) for SE-R; `None` for SE.
+    pub fn reconstruct(
+        &self,
+        spectrograms: &[Spectrogram],
+    ) -> Result<Option<Tensor>, EmbeddingError> {
+        check_shapes(spectrograms, &self.config)?;
+        let Some(decoder) = &self.model.decoder else {
+            return Ok(None);
+        };
+        let _guard = tch::no_grad_guard();
+        let xs = input_tensor(spectrograms, &self.norm, self.device())?;
+        Ok(Some(decoder.forward_t(
+            &self.model.encoder.forward_t(&xs, false),
+            false,
+        )))
+    }
+}
