@@ -1,0 +1,323 @@
+//! SE / SE-R end to end on tiny synthetic spectrograms: training separates two "terrains",
+//! is deterministic for a seed, and a saved model version embeds exactly as before.
+
+use std::cell::{Cell, RefCell};
+
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, Normal};
+use tch::Device;
+use terrasense::audio::Spectrogram;
+use terrasense::embedding::{
+    train, EmbeddingConfig, EmbeddingError, EpochLoss, NetConfig, NoProgress, TrainConfig,
+    TrainProgress, TrainedEmbedding, Triplet,
+};
+
+const BANDS: usize = 24;
+const FRAMES: usize = 8;
+
+/// Log-power spectrograms of two noise colours: white (flat) and a steeper, pink-like roll-off,
+/// each with a random loudness per clip and unit noise per cell.
+fn two_terrains(per_class: usize, seed: u64) -> (Vec<Spectrogram>, Vec<usize>) {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let cell = Normal::new(0.0f32, 1.0).unwrap();
+    let gain = Normal::new(0.0f32, 1.0).unwrap();
+    let mut clips = Vec::new();
+    let mut labels = Vec::new();
+    for i in 0..2 * per_class {
+        let class = i % 2;
+        let slope = if class == 0 { 0.0 } else { -0.12 };
+        let g = gain.sample(&mut rng);
+        let data = (0..BANDS * FRAMES)
+            .map(|k| g + slope * (k / FRAMES) as f32 + cell.sample(&mut rng))
+            .collect();
+        clips.push(Spectrogram {
+            bands: BANDS,
+            frames: FRAMES,
+            data,
+        });
+        labels.push(class);
+    }
+    (clips, labels)
+}
+
+/// Ground-truth triplets: a random anchor, a random other clip of its class, one of the other.
+fn label_triplets(labels: &[usize], count: usize, seed: u64) -> Vec<Triplet> {
+    use rand::Rng;
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut out = Vec::new();
+    while out.len() < count {
+        let (a, p, n) = (
+            rng.random_range(0..labels.len()),
+            rng.random_range(0..labels.len()),
+            rng.random_range(0..labels.len()),
+        );
+        if a != p && labels[a] == labels[p] && labels[a] != labels[n] {
+            out.push((a, p, n));
+        }
+    }
+    out
+}
+
+fn tiny_config(beta: f64, epochs: usize, seed: u64) -> EmbeddingConfig {
+    EmbeddingConfig {
+        net: NetConfig {
+            bands: BANDS,
+            frames: FRAMES,
+            channels: vec![4, 8],
+            embedding_dim: 8,
+            leaky_slope: 0.1,
+        },
+        train: TrainConfig {
+            epochs,
+            batch_size: 16,
+            beta,
+            seed,
+            ..TrainConfig::default()
+        },
+    }
+}
+
+fn distance2(a: &[f32], b: &[f32]) -> f32 {
+    a.iter().zip(b).map(|(x, y)| (x - y).powi(2)).sum()
+}
+
+/// Accuracy of the nearest class centroid (centroids from `fit`, scored on `test`).
+fn nearest_centroid_accuracy(
+    fit: &[Vec<f32>],
+    fit_labels: &[usize],
+    test: &[Vec<f32>],
+    test_labels: &[usize],
+) -> f64 {
+    let dim = fit[0].len();
+    let mut centroids = vec![vec![0.0f32; dim]; 2];
+    let mut counts = [0usize; 2];
+    for (e, &l) in fit.iter().zip(fit_labels) {
+        for (c, v) in centroids[l].iter_mut().zip(e) {
+            *c += v;
+        }
+        counts[l] += 1;
+    }
+    for (c, n) in centroids.iter_mut().zip(counts) {
+        c.iter_mut().for_each(|v| *v /= n as f32);
+    }
+    let correct = test
+        .iter()
+        .zip(test_labels)
+        .filter(|(e, &l)| {
+            let guess = usize::from(distance2(e, &centroids[1]) < distance2(e, &centroids[0]));
+            guess == l
+        })
+        .count();
+    correct as f64 / test.len() as f64
+}
+
+#[test]
+fn se_r_separates_two_noise_colours() {
+    tch::set_num_threads(1);
+    let (clips, labels) = two_terrains(40, 1);
+    let triplets = label_triplets(&labels, 320, 2);
+    let model = train(
+        &clips,
+        &triplets,
+        &tiny_config(0.5, 15, 3),
+        Device::Cpu,
+        &NoProgress,
+    )
+    .unwrap();
+    let curve = &model.curve.epochs;
+    assert_eq!(curve.len(), 15);
+    assert!(curve.iter().all(|e| e.reconstruction > 0.0));
+    assert!(
+        curve[14].triplet < 0.5 * curve[0].triplet,
+        "triplet loss did not fall: {curve:?}"
+    );
+    // Scored on clips the model never saw.
+    let (held_out, held_labels) = two_terrains(40, 99);
+    let accuracy = nearest_centroid_accuracy(
+        &model.embed(&clips).unwrap(),
+        &labels,
+        &model.embed(&held_out).unwrap(),
+        &held_labels,
+    );
+    eprintln!("held-out nearest-centroid accuracy {accuracy}");
+    assert!(accuracy > 0.9, "held-out accuracy {accuracy}");
+}
+
+#[test]
+fn the_same_seed_gives_the_same_weights() {
+    tch::set_num_threads(1);
+    let (clips, labels) = two_terrains(12, 5);
+    let triplets = label_triplets(&labels, 48, 6);
+    let config = tiny_config(0.5, 2, 7);
+    let a = train(&clips, &triplets, &config, Device::Cpu, &NoProgress).unwrap();
+    let b = train(&clips, &triplets, &config, Device::Cpu, &NoProgress).unwrap();
+    let (va, vb) = (a.var_store().variables(), b.var_store().variables());
+    assert_eq!(va.len(), vb.len());
+    for (name, t) in &va {
+        assert!(t.equal(&vb[name]), "{name} differs");
+    }
+    assert_eq!(a.curve, b.curve);
+    // Another seed gives other weights (so the comparison above can fail).
+    let c = train(
+        &clips,
+        &triplets,
+        &tiny_config(0.5, 2, 8),
+        Device::Cpu,
+        &NoProgress,
+    )
+    .unwrap();
+    let vc = c.var_store().variables();
+    assert!(va.iter().any(|(name, t)| !t.equal(&vc[name])));
+}
+
+#[test]
+fn a_saved_version_embeds_identically() {
+    tch::set_num_threads(1);
+    let (clips, labels) = two_terrains(10, 11);
+    let triplets = label_triplets(&labels, 30, 12);
+    let model = train(
+        &clips,
+        &triplets,
+        &tiny_config(0.5, 2, 13),
+        Device::Cpu,
+        &NoProgress,
+    )
+    .unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let version = dir.path().join("v1");
+    model.save(&version).unwrap();
+    for file in ["weights.safetensors", "config.json", "curve.json"] {
+        assert!(version.join(file).is_file(), "{file} missing");
+    }
+    let loaded = TrainedEmbedding::load(&version, Device::Cpu).unwrap();
+    assert_eq!(loaded.config, model.config);
+    assert_eq!(loaded.norm, model.norm);
+    // JSON keeps the curve to within a unit in the last place.
+    assert_eq!(loaded.curve.epochs.len(), model.curve.epochs.len());
+    for (l, m) in loaded.curve.epochs.iter().zip(&model.curve.epochs) {
+        assert_eq!(l.epoch, m.epoch);
+        approx::assert_relative_eq!(l.total, m.total, max_relative = 1e-12);
+        approx::assert_relative_eq!(l.triplet, m.triplet, max_relative = 1e-12);
+        approx::assert_relative_eq!(l.reconstruction, m.reconstruction, max_relative = 1e-12);
+    }
+    let (before, after) = (model.embed(&clips).unwrap(), loaded.embed(&clips).unwrap());
+    assert_eq!(before.len(), clips.len());
+    assert_eq!(before[0].len(), 8);
+    assert_eq!(before, after);
+    // Eval mode: an embedding does not depend on the batch it is in (up to the summation
+    // order of a different batch size).
+    for (x, y) in model.embed(&clips[3..4]).unwrap()[0].iter().zip(&before[3]) {
+        approx::assert_abs_diff_eq!(x, y, epsilon = 1e-5);
+    }
+}
+
+#[test]
+fn se_trains_without_a_decoder_and_the_autoencoder_without_triplets() {
+    tch::set_num_threads(1);
+    let (clips, labels) = two_terrains(8, 21);
+    let triplets = label_triplets(&labels, 16, 22);
+    let se = train(
+        &clips,
+        &triplets,
+        &tiny_config(1.0, 2, 23),
+        Device::Cpu,
+        &NoProgress,
+    )
+    .unwrap();
+    assert!(se.curve.epochs.iter().all(|e| e.reconstruction == 0.0));
+    assert!(se.reconstruct(&clips).unwrap().is_none());
+    let ae = train(
+        &clips,
+        &[],
+        &tiny_config(0.0, 6, 24),
+        Device::Cpu,
+        &NoProgress,
+    )
+    .unwrap();
+    let curve = &ae.curve.epochs;
+    assert!(curve.iter().all(|e| e.triplet == 0.0));
+    assert!(
+        curve[5].reconstruction < curve[0].reconstruction,
+        "{curve:?}"
+    );
+}
+
+struct StopAfter {
+    epochs: usize,
+    seen: RefCell<Vec<EpochLoss>>,
+    asked: Cell<usize>,
+}
+
+impl TrainProgress for StopAfter {
+    fn epoch_done(&self, done: usize, epochs: usize, loss: &EpochLoss) {
+        assert_eq!(epochs, 5);
+        assert_eq!(done, loss.epoch + 1);
+        self.seen.borrow_mut().push(loss.clone());
+    }
+    fn cancelled(&self) -> bool {
+        self.asked.set(self.asked.get() + 1);
+        self.seen.borrow().len() >= self.epochs
+    }
+}
+
+#[test]
+fn progress_is_told_per_epoch_and_can_cancel() {
+    tch::set_num_threads(1);
+    let (clips, labels) = two_terrains(6, 31);
+    let triplets = label_triplets(&labels, 12, 32);
+    let progress = StopAfter {
+        epochs: 2,
+        seen: RefCell::new(Vec::new()),
+        asked: Cell::new(0),
+    };
+    let err = train(
+        &clips,
+        &triplets,
+        &tiny_config(0.5, 5, 33),
+        Device::Cpu,
+        &progress,
+    )
+    .unwrap_err();
+    assert!(
+        matches!(err, EmbeddingError::Cancelled { epoch: 2 }),
+        "{err}"
+    );
+    assert_eq!(progress.seen.borrow().len(), 2);
+    assert_eq!(progress.asked.get(), 3);
+}
+
+#[test]
+fn bad_inputs_are_named() {
+    let (clips, labels) = two_terrains(4, 41);
+    let config = tiny_config(0.5, 1, 0);
+    let err = train(&clips, &[(0, 1, 8)], &config, Device::Cpu, &NoProgress).unwrap_err();
+    assert!(
+        matches!(
+            err,
+            EmbeddingError::TripletIndex {
+                triplet: 0,
+                clip: 8,
+                clips: 8
+            }
+        ),
+        "{err}"
+    );
+    let err = train(&clips, &[], &config, Device::Cpu, &NoProgress).unwrap_err();
+    assert!(matches!(err, EmbeddingError::NoTriplets), "{err}");
+    let mut wrong = clips.clone();
+    wrong[2].frames = 7;
+    let triplets = label_triplets(&labels, 4, 42);
+    let err = train(&wrong, &triplets, &config, Device::Cpu, &NoProgress).unwrap_err();
+    assert!(
+        matches!(
+            err,
+            EmbeddingError::Shape {
+                index: 2,
+                frames: 7,
+                ..
+            }
+        ),
+        "{err}"
+    );
+}
