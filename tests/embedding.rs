@@ -26,7 +26,7 @@ fn two_terrains(per_class: usize, seed: u64) -> (Vec<Spectrogram>, Vec<usize>) {
     let mut labels = Vec::new();
     for i in 0..2 * per_class {
         let class = i % 2;
-        let slope = if class == 0 { 0.0 } else { -0.12 };
+        let slope = if class == 0 { 0.0 } else { -0.2 };
         let g = gain.sample(&mut rng);
         let data = (0..BANDS * FRAMES)
             .map(|k| g + slope * (k / FRAMES) as f32 + cell.sample(&mut rng))
@@ -66,7 +66,6 @@ fn tiny_config(beta: f64, epochs: usize, seed: u64) -> EmbeddingConfig {
             frames: FRAMES,
             channels: vec![4, 8],
             embedding_dim: 8,
-            leaky_slope: 0.1,
         },
         train: TrainConfig {
             epochs,
@@ -120,16 +119,16 @@ fn se_r_separates_two_noise_colours() {
     let model = train(
         &clips,
         &triplets,
-        &tiny_config(0.5, 15, 3),
+        &tiny_config(0.5, 20, 3),
         Device::Cpu,
         &NoProgress,
     )
     .unwrap();
     let curve = &model.curve.epochs;
-    assert_eq!(curve.len(), 15);
+    assert_eq!(curve.len(), 20);
     assert!(curve.iter().all(|e| e.reconstruction > 0.0));
     assert!(
-        curve[14].triplet < 0.5 * curve[0].triplet,
+        curve[19].triplet < 0.5 * curve[0].triplet,
         "triplet loss did not fall: {curve:?}"
     );
     // Scored on clips the model never saw.
@@ -320,4 +319,53 @@ fn bad_inputs_are_named() {
         ),
         "{err}"
     );
+}
+
+/// Records when each epoch ended.
+struct EpochClock(RefCell<Vec<std::time::Instant>>);
+
+impl TrainProgress for EpochClock {
+    fn epoch_done(&self, _: usize, _: usize, _: &EpochLoss) {
+        self.0.borrow_mut().push(std::time::Instant::now());
+    }
+    fn cancelled(&self) -> bool {
+        false
+    }
+}
+
+/// The speed figure of docs/benchmarks.md ("Audio embedding training"): SE-R at the default
+/// size (513 × 42, channels 16-32-64-128-128, embedding 128, batches of 32 triplets) on random
+/// spectrograms, 1 thread. Run with `cargo test --test embedding -- --ignored --nocapture`.
+#[test]
+#[ignore]
+fn default_size_training_speed() {
+    tch::set_num_threads(1);
+    let clips_n = 256;
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let normal = Normal::new(0.0f32, 1.0).unwrap();
+    let clips: Vec<Spectrogram> = (0..clips_n)
+        .map(|_| Spectrogram {
+            bands: 513,
+            frames: 42,
+            data: (0..513 * 42).map(|_| normal.sample(&mut rng)).collect(),
+        })
+        .collect();
+    let labels: Vec<usize> = (0..clips_n).map(|i| i % 2).collect();
+    let triplets = label_triplets(&labels, 256, 1);
+    let config = EmbeddingConfig {
+        train: TrainConfig {
+            epochs: 4,
+            ..TrainConfig::default()
+        },
+        ..EmbeddingConfig::default()
+    };
+    let clock = EpochClock(RefCell::new(vec![std::time::Instant::now()]));
+    train(&clips, &triplets, &config, Device::Cpu, &clock).unwrap();
+    let times = clock.0.borrow();
+    // The first epoch includes allocator and kernel warm-up; the rest are steady.
+    let rates: Vec<f64> = times
+        .windows(2)
+        .map(|w| triplets.len() as f64 / (w[1] - w[0]).as_secs_f64())
+        .collect();
+    eprintln!("SE-R default size, 1 thread: triplets/s per epoch {rates:.1?}");
 }

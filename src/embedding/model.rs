@@ -15,14 +15,16 @@
 //! | enc.4 | 3 / 2 / 1 | 128 | 17 × 2 |
 //! | enc.fc linear | | 4352 → 128 | embedding |
 //! | dec.fc linear + leaky ReLU | | 128 → 4352 | 128 × 17 × 2 |
-//! | dec.0 transposed conv + BN + leaky ReLU | 4 / 2 / 1 | 128 | 34 × 4 |
-//! | dec.1 | 4 / 2 / 1 | 64 | 68 × 8 |
-//! | dec.2 | 4 / 2 / 1 | 32 | 136 × 16 |
-//! | dec.3 | 4 / 2 / 1 | 16 | 272 × 32 |
-//! | dec.4 transposed conv (linear output) | 4 / 2 / 1 | 1 | 544 × 64 → cropped 513 × 42 |
+//! | dec.0 transposed conv + BN + leaky ReLU | 3 / 2 / 1, out-pad 1 | 128 | 34 × 4 |
+//! | dec.1 | 3 / 2 / 1, out-pad 1 | 64 | 68 × 8 |
+//! | dec.2 | 3 / 2 / 1, out-pad 1 | 32 | 136 × 16 |
+//! | dec.3 | 3 / 2 / 1, out-pad 1 | 16 | 272 × 32 |
+//! | dec.4 transposed conv (linear output) | 3 / 2 / 1, out-pad 1 | 1 | 544 × 64 → cropped 513 × 42 |
 //!
-//! Each stride-2 conv maps n to ⌈n / 2⌉ and each transposed conv doubles, so the decoder's
-//! output always covers the input and the crop keeps its top-left corner.
+//! Each stride-2 conv maps n to ⌈n / 2⌉ and each transposed conv doubles exactly
+//! ((n − 1)·2 − 2 + 3 + 1 = 2n), so the decoder's output always covers the input and the crop
+//! keeps its top-left corner. Leaky ReLUs have slope 0.01. Parameters at the defaults:
+//! encoder 802,288, decoder 806,497 (about 70% of each in its linear layer).
 
 use serde::{Deserialize, Serialize};
 use tch::{nn, Tensor};
@@ -41,8 +43,6 @@ pub struct NetConfig {
     /// Output channels of each stride-2 conv of the encoder; the decoder mirrors them.
     pub channels: Vec<i64>,
     pub embedding_dim: i64,
-    /// Slope of the leaky ReLU for negative inputs.
-    pub leaky_slope: f64,
 }
 
 impl Default for NetConfig {
@@ -52,7 +52,6 @@ impl Default for NetConfig {
             frames: 42,
             channels: vec![16, 32, 64, 128, 128],
             embedding_dim: 128,
-            leaky_slope: 0.1,
         }
     }
 }
@@ -125,9 +124,6 @@ impl EmbeddingConfig {
         if net.embedding_dim < 1 {
             return Err(config_error("net.embedding_dim", "must be at least 1"));
         }
-        if !(0.0..1.0).contains(&net.leaky_slope) {
-            return Err(config_error("net.leaky_slope", "must be in [0, 1)"));
-        }
         if train.epochs == 0 {
             return Err(config_error("train.epochs", "must be at least 1"));
         }
@@ -161,9 +157,10 @@ fn bottleneck_shape(net: &NetConfig) -> (i64, i64) {
         })
 }
 
-fn leaky(xs: &Tensor, slope: f64) -> Tensor {
-    // max(x, s·x) is the leaky ReLU for 0 ≤ s < 1; tch's `leaky_relu` fixes s at 0.01.
-    xs.maximum(&(xs * slope))
+/// Leaky ReLU of slope 0.01 (libtorch's default). tch exposes no other slope, and building
+/// one as max(x, s·x) made SE-R training about 25% slower here.
+fn leaky(xs: &Tensor) -> Tensor {
+    xs.leaky_relu()
 }
 
 #[derive(Debug)]
@@ -177,7 +174,6 @@ struct ConvBlock {
 pub struct SpectrogramEncoder {
     blocks: Vec<ConvBlock>,
     fc: nn::Linear,
-    slope: f64,
 }
 
 impl SpectrogramEncoder {
@@ -210,17 +206,13 @@ impl SpectrogramEncoder {
             net.embedding_dim,
             Default::default(),
         );
-        Self {
-            blocks,
-            fc,
-            slope: net.leaky_slope,
-        }
+        Self { blocks, fc }
     }
 
     pub fn forward_t(&self, xs: &Tensor, train: bool) -> Tensor {
         let mut ys = xs.shallow_clone();
         for block in &self.blocks {
-            ys = leaky(&ys.apply(&block.conv).apply_t(&block.bn, train), self.slope);
+            ys = leaky(&ys.apply(&block.conv).apply_t(&block.bn, train));
         }
         ys.flatten(1, -1).apply(&self.fc)
     }
@@ -241,7 +233,6 @@ pub struct SpectrogramDecoder {
     /// The bottleneck map: channels, bands, frames.
     map: (i64, i64, i64),
     out: (i64, i64),
-    slope: f64,
 }
 
 impl SpectrogramDecoder {
@@ -257,6 +248,7 @@ impl SpectrogramDecoder {
         let cfg = nn::ConvTransposeConfig {
             stride: 2,
             padding: 1,
+            output_padding: 1,
             ..Default::default()
         };
         // Mirror of the encoder: c_L → c_{L−1} → … → c_1 → 1.
@@ -270,7 +262,7 @@ impl SpectrogramDecoder {
             .map(|(i, &c_out)| {
                 let q = p / i;
                 let block = DeconvBlock {
-                    deconv: nn::conv_transpose2d(&q / "deconv", c_in, c_out, 4, cfg),
+                    deconv: nn::conv_transpose2d(&q / "deconv", c_in, c_out, 3, cfg),
                     bn: (i < last).then(|| nn::batch_norm2d(&q / "bn", c_out, Default::default())),
                 };
                 c_in = c_out;
@@ -282,17 +274,16 @@ impl SpectrogramDecoder {
             blocks,
             map: (c_last, h, w),
             out: (net.bands as i64, net.frames as i64),
-            slope: net.leaky_slope,
         }
     }
 
     pub fn forward_t(&self, zs: &Tensor, train: bool) -> Tensor {
         let (c, h, w) = self.map;
-        let mut ys = leaky(&zs.apply(&self.fc), self.slope).view([-1, c, h, w]);
+        let mut ys = leaky(&zs.apply(&self.fc)).view([-1, c, h, w]);
         for block in &self.blocks {
             ys = ys.apply(&block.deconv);
             if let Some(bn) = &block.bn {
-                ys = leaky(&ys.apply_t(bn, train), self.slope);
+                ys = leaky(&ys.apply_t(bn, train));
             }
         }
         ys.narrow(2, 0, self.out.0).narrow(3, 0, self.out.1)
@@ -335,6 +326,16 @@ mod tests {
         assert_eq!(zs.size(), [2, 128]);
         let decoder = model.decoder.as_ref().unwrap();
         assert_eq!(decoder.forward_t(&zs, false).size(), [2, 1, 513, 42]);
+        let count = |prefix: &str| -> i64 {
+            // Running means and variances are not trainable and not counted.
+            vs.variables()
+                .iter()
+                .filter(|(name, t)| name.starts_with(prefix) && t.requires_grad())
+                .map(|(_, t)| t.numel() as i64)
+                .sum()
+        };
+        assert_eq!(count("encoder."), 802_288);
+        assert_eq!(count("decoder."), 806_497);
     }
 
     #[test]
@@ -345,7 +346,6 @@ mod tests {
                 frames: 5,
                 channels: vec![2, 3],
                 embedding_dim: 4,
-                leaky_slope: 0.1,
             },
             train: TrainConfig::default(),
         };
