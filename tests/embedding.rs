@@ -335,11 +335,16 @@ impl TrainProgress for EpochClock {
 
 /// The speed figure of docs/benchmarks.md ("Audio embedding training"): SE-R at the default
 /// size (513 × 42, channels 16-32-64-128-128, embedding 128, batches of 32 triplets) on random
-/// spectrograms, 1 thread. Run with `cargo test --test embedding -- --ignored --nocapture`.
+/// spectrograms, torch threads from `EMBED_BENCH_THREADS` (default 1). Run with
+/// `cargo test --test embedding -- --ignored --nocapture`.
 #[test]
 #[ignore]
 fn default_size_training_speed() {
-    tch::set_num_threads(1);
+    let threads = std::env::var("EMBED_BENCH_THREADS")
+        .ok()
+        .and_then(|t| t.parse().ok())
+        .unwrap_or(1);
+    tch::set_num_threads(threads);
     let clips_n = 256;
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     let normal = Normal::new(0.0f32, 1.0).unwrap();
@@ -367,5 +372,5 @@ fn default_size_training_speed() {
         .windows(2)
         .map(|w| triplets.len() as f64 / (w[1] - w[0]).as_secs_f64())
         .collect();
-    eprintln!("SE-R default size, 1 thread: triplets/s per epoch {rates:.1?}");
+    eprintln!("SE-R default size, {threads} thread(s): triplets/s per epoch {rates:.1?}");
 }

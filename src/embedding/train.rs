@@ -9,6 +9,7 @@
 //! `tch::manual_seed`, the batch order from a seeded ChaCha RNG.
 
 use std::path::{Path, PathBuf};
+use std::sync::Mutex;
 
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
@@ -207,6 +208,20 @@ fn batch_loss(
     Ok((total, lt.f_double_value(&[])?, lr_value))
 }
 
+/// libtorch's generator is global: seeding and drawing the initial weights under one lock keeps
+/// trainings on other threads from interleaving their draws (nothing later in training draws).
+static INIT_LOCK: Mutex<()> = Mutex::new(());
+
+fn seeded_model(config: &EmbeddingConfig, device: Device) -> (nn::VarStore, SeModel) {
+    let _guard = INIT_LOCK
+        .lock()
+        .unwrap_or_else(|poisoned| poisoned.into_inner());
+    tch::manual_seed(config.train.seed as i64);
+    let vs = nn::VarStore::new(device);
+    let model = SeModel::new(&vs.root(), config);
+    (vs, model)
+}
+
 /// Trains SE (β = 1), SE-R (0 < β < 1) or a plain autoencoder (β = 0) on `spectrograms`, with
 /// `triplets` indexing into them, on `device`.
 pub fn train(
@@ -229,9 +244,7 @@ pub fn train(
     let norm = NormStats::fit(spectrograms).ok_or(EmbeddingError::NoSpectrograms)?;
     let inputs = input_tensor(spectrograms, &norm, device)?;
 
-    tch::manual_seed(config.train.seed as i64);
-    let vs = nn::VarStore::new(device);
-    let model = SeModel::new(&vs.root(), config);
+    let (vs, model) = seeded_model(config, device);
     let mut optimiser = AdaDelta::new(&vs, config.train.optimiser.clone());
     let mut rng = ChaCha8Rng::seed_from_u64(config.train.seed);
     let mut curve = TrainingCurve::default();
