@@ -208,7 +208,11 @@ fn preprocess_recording(
         let _ = std::fs::remove_dir_all(&tmp);
         stage_error(e)
     })?;
-    place(&tmp, &stage_dir(env, PREPROCESS, recording_id, &key).0)?;
+    place(
+        &tmp,
+        &stage_dir(env, PREPROCESS, recording_id, &key).0,
+        "manifest.json",
+    )?;
     record_output(
         env,
         ctx,
@@ -220,12 +224,13 @@ fn preprocess_recording(
     )
 }
 
-/// Renames a finished folder into place; if another run placed it first, keeps that one.
-fn place(tmp: &Path, dir: &Path) -> Result<(), JobError> {
+/// Renames a finished folder into place; if another run placed a complete one first (it has
+/// `complete_file`, written last), keeps that one.
+fn place(tmp: &Path, dir: &Path, complete_file: &str) -> Result<(), JobError> {
     if let Some(parent) = dir.parent() {
         std::fs::create_dir_all(parent).map_err(|e| retry(format!("{}: {e}", parent.display())))?;
     }
-    if dir.join("manifest.json").is_file() {
+    if dir.join(complete_file).is_file() {
         let _ = std::fs::remove_dir_all(tmp);
         return Ok(());
     }
@@ -346,7 +351,11 @@ pub fn embed_patches_job(env: &StageEnv, ctx: &JobContext) -> Result<serde_json:
         .inspect_err(|_| {
             let _ = std::fs::remove_dir_all(&tmp);
         })?;
-        place(&tmp, &stage_dir(env, EMBED_PATCHES, recording_id, &key).0)?;
+        place(
+            &tmp,
+            &stage_dir(env, EMBED_PATCHES, recording_id, &key).0,
+            "clips.json",
+        )?;
         let summary = json!({ "patches": written, "dim": crate::vision::efficientnet::FEATURE_DIM, "preprocess_path": pre.path });
         results.push(
             record_output(
