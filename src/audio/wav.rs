@@ -70,28 +70,42 @@ pub fn check_spec(spec: hound::WavSpec) -> Result<hound::WavSpec, WavError> {
 pub fn decode_wav<R: Read>(reader: R) -> Result<WavAudio, WavError> {
     let mut wav = WavReader::new(reader).map_err(|e| WavError::Header(e.to_string()))?;
     let spec = check_spec(wav.spec())?;
-    let interleaved: Vec<f32> = match spec.sample_format {
-        SampleFormat::Float => collect(wav.samples::<f32>())?,
-        SampleFormat::Int => {
-            let scale = 1.0 / (1u64 << (spec.bits_per_sample - 1)) as f32;
-            collect(wav.samples::<i32>().map(|s| s.map(|v| v as f32 * scale)))?
-        }
-    };
-    let channels = spec.channels as usize;
-    let samples = if channels == 1 {
-        interleaved
-    } else {
-        let inv = 1.0 / channels as f32;
-        interleaved
-            .chunks_exact(channels)
-            .map(|frame| frame.iter().sum::<f32>() * inv)
-            .collect()
-    };
+    let samples = read_mono(&mut wav, None)?;
     Ok(WavAudio {
         sample_rate: spec.sample_rate,
         channels: spec.channels,
         samples,
     })
+}
+
+/// Reads up to `max_frames` sample frames (all when `None`) from the reader's position as a
+/// mono mix in [-1, 1]. The spec must have passed [`check_spec`].
+pub fn read_mono<R: Read>(
+    wav: &mut WavReader<R>,
+    max_frames: Option<usize>,
+) -> Result<Vec<f32>, WavError> {
+    let spec = wav.spec();
+    let channels = spec.channels as usize;
+    let limit = max_frames.map_or(usize::MAX, |n| n.saturating_mul(channels));
+    let interleaved: Vec<f32> = match spec.sample_format {
+        SampleFormat::Float => collect(wav.samples::<f32>().take(limit))?,
+        SampleFormat::Int => {
+            let scale = 1.0 / (1u64 << (spec.bits_per_sample - 1)) as f32;
+            collect(
+                wav.samples::<i32>()
+                    .take(limit)
+                    .map(|s| s.map(|v| v as f32 * scale)),
+            )?
+        }
+    };
+    if channels == 1 {
+        return Ok(interleaved);
+    }
+    let inv = 1.0 / channels as f32;
+    Ok(interleaved
+        .chunks_exact(channels)
+        .map(|frame| frame.iter().sum::<f32>() * inv)
+        .collect())
 }
 
 fn collect(samples: impl Iterator<Item = hound::Result<f32>>) -> Result<Vec<f32>, WavError> {

@@ -7,7 +7,10 @@ use image::{Rgb, RgbImage};
 use super::{
     contact_samples, decode_frame, io_error, ParamsError, PreprocessError, RecordingInput,
 };
-use crate::audio::{wav::check_spec, Spectrogram, Stft, StftParams};
+use crate::audio::{
+    wav::{check_spec, read_mono},
+    Spectrogram, Stft, StftParams,
+};
 use crate::geometry::path::{rasterise_path, ClipTimeline, NO_CLIP};
 use crate::geometry::Trajectory;
 use crate::recording::clip_spans;
@@ -92,7 +95,7 @@ pub fn frame_bev(
         let samples = contact_samples(
             &trajectory,
             input.manifest.robot.audio_contact_point(),
-            20.0,
+            super::PreprocessParams::default().path_sample_hz,
         );
         let labels = rasterise_path(
             &input.bev,
@@ -141,38 +144,17 @@ pub fn clip_spectrogram(
         count: spans.len(),
     })?;
     let path = input.audio_path.display().to_string();
-    let data_error = |e: hound::Error| PreprocessError::Wav {
+    let wav_error = |source| PreprocessError::Wav {
         path: path.clone(),
-        source: crate::audio::WavError::Data {
+        source,
+    };
+    reader.seek(span.first_sample as u32).map_err(|e| {
+        wav_error(crate::audio::WavError::Data {
             samples_read: 0,
             message: e.to_string(),
-        },
-    };
-    reader
-        .seek(span.first_sample as u32)
-        .map_err(|e| data_error(hound::Error::IoError(e)))?;
-    let channels = spec.channels as usize;
-    let n = span.num_samples * channels;
-    let interleaved: Vec<f32> = match spec.sample_format {
-        hound::SampleFormat::Float => reader
-            .samples::<f32>()
-            .take(n)
-            .collect::<Result<_, _>>()
-            .map_err(data_error)?,
-        hound::SampleFormat::Int => {
-            let scale = 1.0 / (1u64 << (spec.bits_per_sample - 1)) as f32;
-            reader
-                .samples::<i32>()
-                .take(n)
-                .map(|s| s.map(|v| v as f32 * scale))
-                .collect::<Result<_, _>>()
-                .map_err(data_error)?
-        }
-    };
-    let mono: Vec<f32> = interleaved
-        .chunks_exact(channels)
-        .map(|f| f.iter().sum::<f32>() / channels as f32)
-        .collect();
+        })
+    })?;
+    let mono = read_mono(&mut reader, Some(span.num_samples)).map_err(wav_error)?;
     let stft = Stft::new(stft, spec.sample_rate)
         .map_err(|e| PreprocessError::Params(ParamsError::Stft(e)))?;
     Ok(stft.log_power(&mono))
