@@ -11,6 +11,7 @@ pub mod clustering;
 pub mod device;
 pub mod embedding;
 pub mod evaluate;
+pub mod experiment;
 pub mod geometry;
 pub mod jobs;
 pub mod planning;

@@ -10,6 +10,9 @@ use clap::{Parser, Subcommand};
 
 mod bench;
 mod evaluate;
+mod experiment;
+mod experiment_clustering;
+mod experiment_segmentation;
 mod simulate;
 
 #[derive(Debug, Parser)]
@@ -29,6 +32,8 @@ pub enum Command {
     Device(DeviceArgs),
     /// Scores the service's outputs against a simulator ground-truth folder.
     Evaluate(Box<evaluate::EvaluateArgs>),
+    /// Reproduces the paper's experiments on simulated drives (writes docs/results/).
+    Experiment(experiment::ExperimentArgs),
     /// Writes a simulated drive: a recording bundle and its ground truth.
     Simulate(simulate::SimulateArgs),
     /// Timing entry points for the benchmark scripts.
@@ -66,5 +71,6 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Token(args) => token::run(args),
         Command::BenchIngest(args) => bench_ingest::run(args),
         Command::Worker(args) => worker::run(args),
+        Command::Experiment(args) => experiment::run(args),
     }
 }

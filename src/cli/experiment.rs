@@ -1,0 +1,24 @@
+//! `terrasense experiment …`: the paper's tables reproduced on simulated drives.
+
+use super::{experiment_clustering, experiment_segmentation};
+
+#[derive(Debug, clap::Args)]
+pub struct ExperimentArgs {
+    #[command(subcommand)]
+    pub which: Which,
+}
+
+#[derive(Debug, clap::Subcommand)]
+pub enum Which {
+    /// Table I: clustering accuracy and NMI of SE, SE-R and the baselines; ablations.
+    Clustering(experiment_clustering::ClusteringArgs),
+    /// Table II: segmentation from audio-cluster labels against dense supervision; dusk.
+    Segmentation(experiment_segmentation::SegmentationArgs),
+}
+
+pub fn run(args: ExperimentArgs) -> anyhow::Result<()> {
+    match args.which {
+        Which::Clustering(args) => experiment_clustering::run(args),
+        Which::Segmentation(args) => experiment_segmentation::run(args),
+    }
+}

@@ -1,0 +1,11 @@
+//! Offline experiments on simulated drives: the paper's tables reproduced on the simulator's
+//! ground truth. They call the library directly (no service), cache every drive's
+//! simulation, preprocessing and patch features under a work folder, and write Markdown
+//! results under `docs/results/`.
+
+pub mod drives;
+
+pub use drives::{
+    prepare_drive, read_assignments, write_assignments, ClipAssignment, DriveSpec, ExperimentError,
+    PatchFeatures, PreparedDrive,
+};
