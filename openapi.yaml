@@ -387,6 +387,139 @@ paths:
         "401": { $ref: "#/components/responses/Unauthorized" }
         "403": { $ref: "#/components/responses/Forbidden" }
         "404": { $ref: "#/components/responses/Problem" }
+  /v1/audio-models:
+    get:
+      summary: Audio model versions, oldest first (scope read).
+      parameters:
+        - $ref: "#/components/parameters/Limit"
+        - $ref: "#/components/parameters/Cursor"
+        - { name: dataset_id, in: query, schema: { type: string } }
+      responses:
+        "200":
+          description: A page of versions (without curves).
+          content:
+            application/json:
+              schema:
+                type: object
+                properties:
+                  items: { type: array, items: { $ref: "#/components/schemas/ModelVersion" } }
+                  next: { type: [string, "null"] }
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "403": { $ref: "#/components/responses/Forbidden" }
+  /v1/audio-models/{id}:
+    parameters:
+      - { name: id, in: path, required: true, schema: { type: string } }
+    get:
+      summary: An audio model version with its training curve (scope read).
+      responses:
+        "200":
+          description: The version.
+          content:
+            application/json:
+              schema: { $ref: "#/components/schemas/ModelVersion" }
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "403": { $ref: "#/components/responses/Forbidden" }
+        "404": { $ref: "#/components/responses/Problem" }
+  /v1/clusterings:
+    get:
+      summary: Clusterings, oldest first (scope read).
+      parameters:
+        - $ref: "#/components/parameters/Limit"
+        - $ref: "#/components/parameters/Cursor"
+        - { name: dataset_id, in: query, schema: { type: string } }
+      responses:
+        "200":
+          description: A page of clusterings.
+          content:
+            application/json:
+              schema:
+                type: object
+                properties:
+                  items: { type: array, items: { $ref: "#/components/schemas/Clustering" } }
+                  next: { type: [string, "null"] }
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "403": { $ref: "#/components/responses/Forbidden" }
+  /v1/clusterings/{id}:
+    parameters:
+      - { name: id, in: path, required: true, schema: { type: string } }
+    get:
+      summary: A clustering with its names and cluster sizes (scope read).
+      responses:
+        "200":
+          description: The clustering.
+          content:
+            application/json:
+              schema: { $ref: "#/components/schemas/Clustering" }
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "403": { $ref: "#/components/responses/Forbidden" }
+        "404": { $ref: "#/components/responses/Problem" }
+  /v1/clusterings/{id}/assignments:
+    parameters:
+      - { name: id, in: path, required: true, schema: { type: string } }
+    get:
+      summary: The cluster of every kept clip of the clustering's dataset (contract; scope read).
+      parameters:
+        - { name: recording_id, in: query, description: Only this recording's clips., schema: { type: string } }
+      responses:
+        "200":
+          description: Clips in dataset order of recordings, then clip order.
+          content:
+            application/json:
+              schema:
+                type: array
+                items:
+                  type: object
+                  required: [recording_id, clip_index, t_start, t_end, cluster]
+                  properties:
+                    recording_id: { type: string }
+                    clip_index: { type: integer }
+                    t_start: { type: number }
+                    t_end: { type: number }
+                    cluster: { type: integer, minimum: 0 }
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "403": { $ref: "#/components/responses/Forbidden" }
+        "404": { $ref: "#/components/responses/Problem" }
+  /v1/clusterings/{id}/names:
+    parameters:
+      - { name: id, in: path, required: true, schema: { type: string } }
+    put:
+      summary: Names the clusters (scope admin); names then address classes wherever an index does.
+      requestBody:
+        required: true
+        content:
+          application/json:
+            schema:
+              type: object
+              required: [names]
+              properties:
+                names:
+                  type: array
+                  description: Exactly K entries; `null` leaves a cluster unnamed. Names are distinct, not numbers, not `unknown`.
+                  items: { type: [string, "null"] }
+      responses:
+        "200":
+          description: The clustering with its new names.
+          content:
+            application/json:
+              schema: { $ref: "#/components/schemas/Clustering" }
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "403": { $ref: "#/components/responses/Forbidden" }
+        "404": { $ref: "#/components/responses/Problem" }
+        "422": { $ref: "#/components/responses/Problem" }
+  /v1/clusterings/{id}/scatter.png:
+    parameters:
+      - { name: id, in: path, required: true, schema: { type: string } }
+    get:
+      summary: A 2-D PCA scatter of the clip embeddings coloured by cluster (scope read).
+      responses:
+        "200":
+          description: PNG, 640 x 640.
+          content:
+            image/png:
+              schema: { type: string, format: binary }
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "403": { $ref: "#/components/responses/Forbidden" }
+        "404": { $ref: "#/components/responses/Problem" }
 components:
   securitySchemes:
     bearer:
@@ -496,6 +629,33 @@ components:
         num_classes: { type: integer }
         clip_seconds: { type: number }
         created_at: { type: string, format: date-time }
+    ModelVersion:
+      type: object
+      required: [id, kind, config, metrics]
+      properties:
+        id: { type: string }
+        kind: { type: string, enum: [audio, segmentation] }
+        dataset_id: { type: [string, "null"] }
+        job_id: { type: [string, "null"] }
+        parent_id: { type: [string, "null"], description: The version this one was fine-tuned from. }
+        clustering_id: { type: [string, "null"], description: "Segmentation: the clustering whose assignments labelled it." }
+        config: { type: object, description: Hyper-parameters and the preprocessing it was trained on. }
+        metrics: { type: object }
+        curve: { description: "The training curve (`epochs`: loss per epoch); null in listings." }
+        created_at: { type: string, format: date-time }
+    Clustering:
+      type: object
+      required: [id, num_classes, names, cluster_sizes]
+      properties:
+        id: { type: string }
+        dataset_id: { type: [string, "null"] }
+        audio_model_id: { type: [string, "null"] }
+        job_id: { type: [string, "null"] }
+        num_classes: { type: integer }
+        names: { type: array, items: { type: [string, "null"] } }
+        cluster_sizes: { type: array, items: { type: integer } }
+        metrics: { type: object }
+        created_at: { type: string, format: date-time }
     CreateJob:
       type: object
       required: [kind]
@@ -503,8 +663,9 @@ components:
         kind:
           type: string
           description: >
-            One stage's kind (this build: `preprocess`, `embed_patches`; `noop` checks that
-            workers run); `pipeline` is not available yet. An unknown kind is a 422.
+            One stage's kind (this build: `preprocess`, `embed_patches`, `train_audio`,
+            `cluster`; `noop` checks that workers run); `pipeline` is not available yet. An
+            unknown kind is a 422.
         dataset_id: { type: string }
         params:
           type: object
@@ -517,6 +678,13 @@ components:
             `embed_patches`: `recording_id` or the dataset as for `preprocess`, `preprocess`
             (its parameters; missing artifacts are made first), `batch_size` (32): stores the
             1280-d EfficientNet-Lite0 (ImageNet) features of every clip's terrain patch.
+            `train_audio` (needs `dataset_id`): `preprocess`, `triplets` (`mechanism`
+            nearest_different_cluster|random|cluster_cluster|distance_distance|cluster_distance,
+            `count` (one per clip with a patch), `seed`), `embedding` (`net`, `train`: epochs
+            100, batch_size, beta 0.5 (1 = SE), margin 1, seed, optimiser), `patch_batch_size`;
+            result `audio_model_id`. `cluster`: `audio_model_id` (the dataset's newest when
+            absent), `num_classes` (the dataset's K), `kmeans` (`n_runs` 10, `max_iter`, `seed`);
+            result `clustering_id`.
         priority: { type: integer, default: 0 }
         max_attempts: { type: integer, minimum: 1, maximum: 100 }
     JobStatus:

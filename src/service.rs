@@ -131,6 +131,10 @@ pub struct AppState {
     /// Held while an ingest places blobs and commits, and while a delete removes them, so
     /// that a blob another recording is about to reference is never removed under it.
     pub blob_lock: Arc<tokio::sync::Mutex<()>>,
+    /// Where stage outputs, model versions and clusterings live.
+    pub data_dir: DataDir,
+    /// The torch device of the jobs and of inference.
+    pub device: tch::Device,
 }
 
 impl AppState {
@@ -142,7 +146,7 @@ impl AppState {
         let device = config.device.resolve()?;
         let env = StageEnv {
             device,
-            data_dir,
+            data_dir: data_dir.clone(),
             db: db.clone(),
             blobs: blobs.clone(),
         };
@@ -162,6 +166,8 @@ impl AppState {
             metrics,
             queue,
             blob_lock: Arc::new(tokio::sync::Mutex::new(())),
+            data_dir,
+            device,
         })
     }
 }

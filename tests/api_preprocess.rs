@@ -4,43 +4,10 @@
 
 mod api_support;
 
-use std::time::Duration;
-
-use api_support::{problem, TestServer};
+use api_support::{post_job, problem, wait_for_job, TestServer};
 use serde_json::{json, Value};
 use terrasense::simulate::gt::GroundTruth;
 use terrasense::simulate::{simulate, Condition, SimParams};
-
-async fn wait_for_job(server: &TestServer, id: &str) -> Value {
-    for _ in 0..600 {
-        let job: Value = server
-            .get(&format!("/v1/jobs/{id}"))
-            .await
-            .json()
-            .await
-            .unwrap();
-        if ["succeeded", "failed", "cancelled"].contains(&job["status"].as_str().unwrap_or("")) {
-            return job;
-        }
-        tokio::time::sleep(Duration::from_millis(100)).await;
-    }
-    panic!("job {id} did not finish");
-}
-
-async fn post_job(server: &TestServer, body: Value) -> String {
-    let response = server
-        .client
-        .post(server.url("/v1/jobs"))
-        .bearer_auth(&server.admin_token)
-        .json(&body)
-        .send()
-        .await
-        .unwrap();
-    let status = response.status().as_u16();
-    let body: Value = response.json().await.unwrap();
-    assert_eq!(status, 202, "{body}");
-    body["id"].as_str().unwrap().to_string()
-}
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_simulated_drive_uploads_preprocesses_and_renders() {

@@ -12,6 +12,7 @@ pub mod jobs;
 pub mod json;
 pub mod meta;
 pub mod metrics;
+pub mod models;
 pub mod recordings;
 pub mod views;
 
@@ -68,6 +69,7 @@ pub fn route_table() -> Vec<RouteSpec> {
         datasets::ROUTES,
         jobs::ROUTES,
         views::ROUTES,
+        models::ROUTES,
     ];
     tables.iter().flat_map(|t| t.iter().cloned()).collect()
 }

@@ -7,6 +7,7 @@
 
 pub mod kmeans;
 pub mod nearest;
+pub mod scatter;
 
 pub use kmeans::{fit_kmeans, fit_kmeans_array, ClusteringError, KMeansFit, KMeansParams};
 pub use nearest::{Neighbour, NeighbourIndex};

@@ -6,6 +6,7 @@
 use serde_json::json;
 
 use super::context::JobContext;
+use super::learning;
 use super::registry::{JobError, JobRegistry};
 use super::stages::{self, StageEnv};
 
@@ -17,8 +18,16 @@ pub fn standard_registry(env: StageEnv) -> JobRegistry {
     registry.register(stages::PREPROCESS, move |ctx: &JobContext| {
         stages::preprocess_job(&preprocess_env, ctx)
     });
+    let embed_env = env.clone();
     registry.register(stages::EMBED_PATCHES, move |ctx: &JobContext| {
-        stages::embed_patches_job(&env, ctx)
+        stages::embed_patches_job(&embed_env, ctx)
+    });
+    let train_env = env.clone();
+    registry.register(learning::TRAIN_AUDIO, move |ctx: &JobContext| {
+        learning::train_audio_job(&train_env, ctx)
+    });
+    registry.register(learning::CLUSTER, move |ctx: &JobContext| {
+        learning::cluster_job(&env, ctx)
     });
     registry
 }

@@ -9,6 +9,7 @@
 pub mod context;
 pub mod events;
 pub mod kinds;
+pub mod learning;
 pub mod registry;
 pub mod stages;
 pub mod worker;

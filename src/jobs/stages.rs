@@ -60,7 +60,7 @@ pub fn preprocess_job(env: &StageEnv, ctx: &JobContext) -> Result<serde_json::Va
 
 /// The recordings a stage job works on: the one named, or every recording of the job's
 /// dataset (whose `clip_seconds` then wins), with validated preprocessing parameters.
-fn resolve_recordings(
+pub(super) fn resolve_recordings(
     env: &StageEnv,
     ctx: &JobContext,
     recording_id: Option<String>,
@@ -90,22 +90,27 @@ fn resolve_recordings(
 }
 
 /// A stage's stored output for one recording.
-struct StageOutput {
-    recording_id: String,
-    reused: bool,
+pub(super) struct StageOutput {
+    pub recording_id: String,
+    pub reused: bool,
     /// Relative to the data directory.
-    path: PathBuf,
-    summary: serde_json::Value,
+    pub path: PathBuf,
+    pub summary: serde_json::Value,
 }
 
 impl StageOutput {
-    fn to_json(&self) -> serde_json::Value {
+    pub fn to_json(&self) -> serde_json::Value {
         json!({ "recording_id": self.recording_id, "reused": self.reused, "path": self.path, "summary": self.summary })
     }
 }
 
 /// The folder of a stage's output, absolute and relative to the data directory.
-fn stage_dir(env: &StageEnv, stage: &str, recording_id: &str, key: &str) -> (PathBuf, PathBuf) {
+pub(super) fn stage_dir(
+    env: &StageEnv,
+    stage: &str,
+    recording_id: &str,
+    key: &str,
+) -> (PathBuf, PathBuf) {
     let relative = PathBuf::from("artifacts")
         .join(stage)
         .join(recording_id)
@@ -114,7 +119,7 @@ fn stage_dir(env: &StageEnv, stage: &str, recording_id: &str, key: &str) -> (Pat
 }
 
 /// The stored output of `stage` for these parameters, if its folder is complete.
-fn stored_output(
+pub(super) fn stored_output(
     env: &StageEnv,
     ctx: &JobContext,
     stage: &str,
@@ -137,7 +142,7 @@ fn stored_output(
 }
 
 /// Records a finished folder (already placed) and returns its output.
-fn record_output(
+pub(super) fn record_output(
     env: &StageEnv,
     ctx: &JobContext,
     stage: &str,
@@ -166,7 +171,12 @@ fn record_output(
     })
 }
 
-fn tmp_dir(env: &StageEnv, ctx: &JobContext, stage: &str, recording_id: &str) -> PathBuf {
+pub(super) fn tmp_dir(
+    env: &StageEnv,
+    ctx: &JobContext,
+    stage: &str,
+    recording_id: &str,
+) -> PathBuf {
     let tmp = env
         .data_dir
         .artifacts_dir()
@@ -177,7 +187,7 @@ fn tmp_dir(env: &StageEnv, ctx: &JobContext, stage: &str, recording_id: &str) ->
 }
 
 /// Preprocesses one recording, or reuses its stored artifacts for the same parameters.
-fn preprocess_recording(
+pub(super) fn preprocess_recording(
     env: &StageEnv,
     ctx: &JobContext,
     recording_id: &str,
@@ -226,7 +236,7 @@ fn preprocess_recording(
 
 /// Renames a finished folder into place; if another run placed a complete one first (it has
 /// `complete_file`, written last), keeps that one.
-fn place(tmp: &Path, dir: &Path, complete_file: &str) -> Result<(), JobError> {
+pub(super) fn place(tmp: &Path, dir: &Path, complete_file: &str) -> Result<(), JobError> {
     if let Some(parent) = dir.parent() {
         std::fs::create_dir_all(parent).map_err(|e| retry(format!("{}: {e}", parent.display())))?;
     }
@@ -238,12 +248,12 @@ fn place(tmp: &Path, dir: &Path, complete_file: &str) -> Result<(), JobError> {
     std::fs::rename(tmp, dir).map_err(|e| retry(format!("{}: {e}", dir.display())))
 }
 
-fn retry(e: impl std::fmt::Display) -> JobError {
+pub(super) fn retry(e: impl std::fmt::Display) -> JobError {
     JobError::Retry(e.to_string())
 }
 
 /// Bad stored data or parameters will not heal on a retry; I/O might.
-fn stage_error(e: PreprocessError) -> JobError {
+pub(super) fn stage_error(e: PreprocessError) -> JobError {
     match e {
         PreprocessError::Cancelled => JobError::Cancelled,
         PreprocessError::Io { .. } => JobError::Retry(e.to_string()),
@@ -313,65 +323,76 @@ pub fn embed_patches_job(env: &StageEnv, ctx: &JobContext) -> Result<serde_json:
     let mut model = None;
     let mut results = Vec::new();
     for (k, recording_id) in recording_ids.iter().enumerate() {
-        let (offset, scale) = (
+        let share = (
             k as f64 / recording_ids.len() as f64,
             1.0 / recording_ids.len() as f64,
         );
-        let pre = preprocess_recording(env, ctx, recording_id, &params, (offset, 0.5 * scale))?;
-        let key = params_key(
-            FEATURES_FORMAT,
-            &(params_key(ARTIFACT_FORMAT, &params), "efficientnet-lite0"),
-        );
-        if let Some(output) =
-            stored_output(env, ctx, EMBED_PATCHES, recording_id, &key, "clips.json")?
-        {
-            results.push(output.to_json());
-            continue;
-        }
-        if model.is_none() {
-            let path = crate::vision::efficientnet::weights_path();
-            model = Some(
-                crate::vision::efficientnet::EfficientNetLite0::load(&path, env.device)
-                    .map_err(|e| JobError::Abort(e.to_string()))?,
-            );
-        }
-        let net = model
-            .as_ref()
-            .ok_or_else(|| JobError::Abort("model not loaded".into()))?;
-        let tmp = tmp_dir(env, ctx, EMBED_PATCHES, recording_id);
-        let written = write_patch_features(
+        let (_, features) = ensure_patch_features(
             env,
             ctx,
-            net,
-            &pre,
-            &tmp,
+            recording_id,
+            &params,
             request.batch_size,
-            (offset + 0.5 * scale, 0.5 * scale),
-        )
-        .inspect_err(|_| {
-            let _ = std::fs::remove_dir_all(&tmp);
-        })?;
-        place(
-            &tmp,
-            &stage_dir(env, EMBED_PATCHES, recording_id, &key).0,
-            "clips.json",
+            &mut model,
+            share,
         )?;
-        let summary = json!({ "patches": written, "dim": crate::vision::efficientnet::FEATURE_DIM, "preprocess_path": pre.path });
-        results.push(
-            record_output(
-                env,
-                ctx,
-                EMBED_PATCHES,
-                recording_id,
-                &key,
-                &params,
-                summary,
-            )?
-            .to_json(),
-        );
+        results.push(features.to_json());
     }
     ctx.progress(1.0, EMBED_PATCHES, "done");
     Ok(json!({ "recordings": results }))
+}
+
+/// The preprocessing artifacts and patch features of one recording, made when missing (the
+/// EfficientNet is loaded into `model` on first need).
+pub(super) fn ensure_patch_features(
+    env: &StageEnv,
+    ctx: &JobContext,
+    recording_id: &str,
+    params: &PreprocessParams,
+    batch_size: usize,
+    model: &mut Option<crate::vision::efficientnet::EfficientNetLite0>,
+    (offset, scale): (f64, f64),
+) -> Result<(StageOutput, StageOutput), JobError> {
+    let pre = preprocess_recording(env, ctx, recording_id, params, (offset, 0.5 * scale))?;
+    let key = params_key(
+        FEATURES_FORMAT,
+        &(params_key(ARTIFACT_FORMAT, params), "efficientnet-lite0"),
+    );
+    if let Some(output) = stored_output(env, ctx, EMBED_PATCHES, recording_id, &key, "clips.json")?
+    {
+        return Ok((pre, output));
+    }
+    if model.is_none() {
+        let path = crate::vision::efficientnet::weights_path();
+        *model = Some(
+            crate::vision::efficientnet::EfficientNetLite0::load(&path, env.device)
+                .map_err(|e| JobError::Abort(e.to_string()))?,
+        );
+    }
+    let net = model
+        .as_ref()
+        .ok_or_else(|| JobError::Abort("model not loaded".into()))?;
+    let tmp = tmp_dir(env, ctx, EMBED_PATCHES, recording_id);
+    let written = write_patch_features(
+        env,
+        ctx,
+        net,
+        &pre,
+        &tmp,
+        batch_size,
+        (offset + 0.5 * scale, 0.5 * scale),
+    )
+    .inspect_err(|_| {
+        let _ = std::fs::remove_dir_all(&tmp);
+    })?;
+    place(
+        &tmp,
+        &stage_dir(env, EMBED_PATCHES, recording_id, &key).0,
+        "clips.json",
+    )?;
+    let summary = json!({ "patches": written, "dim": crate::vision::efficientnet::FEATURE_DIM, "preprocess_path": pre.path });
+    let features = record_output(env, ctx, EMBED_PATCHES, recording_id, &key, params, summary)?;
+    Ok((pre, features))
 }
 
 /// Embeds the patches of one preprocessed recording into `out`; returns how many.

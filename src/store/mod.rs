@@ -6,6 +6,7 @@ pub mod blobs;
 pub mod datasets;
 pub mod db;
 pub mod jobs;
+pub mod models;
 pub mod recordings;
 pub mod tokens;
 
@@ -41,6 +42,15 @@ impl DataDir {
     /// folders being written (renamed into place when complete).
     pub fn artifacts_dir(&self) -> PathBuf {
         self.root.join("artifacts")
+    }
+
+    /// Model versions and clusterings: `models/<id>/`, `clusterings/<id>/`.
+    pub fn models_dir(&self) -> PathBuf {
+        self.root.join("models")
+    }
+
+    pub fn clusterings_dir(&self) -> PathBuf {
+        self.root.join("clusterings")
     }
 
     /// Creates the directory if needed, opens the database (applying migrations) and the

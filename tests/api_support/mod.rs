@@ -401,3 +401,37 @@ pub fn gzip(bytes: &[u8]) -> Vec<u8> {
     encoder.write_all(bytes).unwrap();
     encoder.finish().unwrap()
 }
+
+/// Polls a job until it ends (at most five minutes: the machine may be busy) and returns its final view.
+pub async fn wait_for_job(server: &TestServer, id: &str) -> serde_json::Value {
+    let mut job = serde_json::Value::Null;
+    for _ in 0..3000 {
+        job = server
+            .get(&format!("/v1/jobs/{id}"))
+            .await
+            .json()
+            .await
+            .unwrap();
+        if ["succeeded", "failed", "cancelled"].contains(&job["status"].as_str().unwrap_or("")) {
+            return job;
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(100)).await;
+    }
+    panic!("job {id} did not finish: {job}");
+}
+
+/// Enqueues a job as admin; asserts the 202 and returns its id.
+pub async fn post_job(server: &TestServer, body: serde_json::Value) -> String {
+    let response = server
+        .client
+        .post(server.url("/v1/jobs"))
+        .bearer_auth(&server.admin_token)
+        .json(&body)
+        .send()
+        .await
+        .unwrap();
+    let status = response.status().as_u16();
+    let body: serde_json::Value = response.json().await.unwrap();
+    assert_eq!(status, 202, "{body}");
+    body["id"].as_str().unwrap().to_string()
+}

@@ -1,0 +1,179 @@
+//! Pictures and lookups over a clustering's embeddings: nearest-centroid assignment of new
+//! clips (recordings outside the clustered dataset), and a 2-D PCA scatter of the embeddings
+//! coloured by cluster, so people can see how well the terrain classes separate.
+
+use image::{Rgb, RgbImage};
+
+/// Index of the centroid nearest to `x` (squared Euclidean); `None` without centroids.
+pub fn nearest_centroid(centroids: &[Vec<f32>], x: &[f32]) -> Option<usize> {
+    centroids
+        .iter()
+        .map(|c| c.iter().zip(x).map(|(a, b)| (a - b) * (a - b)).sum::<f32>())
+        .enumerate()
+        .min_by(|a, b| a.1.total_cmp(&b.1))
+        .map(|(i, _)| i)
+}
+
+/// Projects the rows onto their first two principal components (power iteration with
+/// deflation on the covariance; deterministic). Rows must share one dimension.
+pub fn pca_2d(rows: &[Vec<f32>]) -> Vec<[f64; 2]> {
+    let Some(dim) = rows.first().map(Vec::len) else {
+        return Vec::new();
+    };
+    let n = rows.len() as f64;
+    let mut mean = vec![0.0f64; dim];
+    for r in rows {
+        for (m, &v) in mean.iter_mut().zip(r) {
+            *m += v as f64 / n;
+        }
+    }
+    let centred: Vec<Vec<f64>> = rows
+        .iter()
+        .map(|r| r.iter().zip(&mean).map(|(&v, m)| v as f64 - m).collect())
+        .collect();
+    let mut cov = vec![0.0f64; dim * dim];
+    for r in &centred {
+        for i in 0..dim {
+            for j in i..dim {
+                cov[i * dim + j] += r[i] * r[j];
+            }
+        }
+    }
+    for i in 0..dim {
+        for j in 0..i {
+            cov[i * dim + j] = cov[j * dim + i];
+        }
+    }
+    let first = principal_axis(&cov, dim);
+    // Deflate: remove the first component's variance before finding the second.
+    let lambda = rayleigh(&cov, &first, dim);
+    for i in 0..dim {
+        for j in 0..dim {
+            cov[i * dim + j] -= lambda * first[i] * first[j];
+        }
+    }
+    let second = principal_axis(&cov, dim);
+    centred
+        .iter()
+        .map(|r| [dot(r, &first), dot(r, &second)])
+        .collect()
+}
+
+fn dot(a: &[f64], b: &[f64]) -> f64 {
+    a.iter().zip(b).map(|(x, y)| x * y).sum()
+}
+
+fn mat_vec(m: &[f64], v: &[f64], dim: usize) -> Vec<f64> {
+    (0..dim)
+        .map(|i| dot(&m[i * dim..(i + 1) * dim], v))
+        .collect()
+}
+
+fn rayleigh(m: &[f64], v: &[f64], dim: usize) -> f64 {
+    dot(v, &mat_vec(m, v, dim))
+}
+
+fn principal_axis(m: &[f64], dim: usize) -> Vec<f64> {
+    // A fixed, non-symmetric start so that no axis is orthogonal to it by construction.
+    let mut v: Vec<f64> = (0..dim).map(|i| 1.0 + (i as f64) * 0.01).collect();
+    for _ in 0..200 {
+        let w = mat_vec(m, &v, dim);
+        let norm = dot(&w, &w).sqrt();
+        if norm < 1e-12 {
+            break;
+        }
+        v = w.into_iter().map(|x| x / norm).collect();
+    }
+    v
+}
+
+/// A fixed palette for cluster indices (repeats after its length), shared by pictures.
+pub const PALETTE: [[u8; 3]; 10] = [
+    [31, 119, 180],
+    [255, 127, 14],
+    [44, 160, 44],
+    [214, 39, 40],
+    [148, 103, 189],
+    [140, 86, 75],
+    [227, 119, 194],
+    [127, 127, 127],
+    [188, 189, 34],
+    [23, 190, 207],
+];
+
+pub fn cluster_colour(cluster: usize) -> [u8; 3] {
+    PALETTE[cluster % PALETTE.len()]
+}
+
+/// A `side × side` scatter of 2-D points coloured by cluster on white, with a margin.
+pub fn scatter_image(points: &[[f64; 2]], clusters: &[usize], side: u32) -> RgbImage {
+    let mut img = RgbImage::from_pixel(side, side, Rgb([255, 255, 255]));
+    if points.is_empty() || side < 8 {
+        return img;
+    }
+    let (mut lo, mut hi) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
+    for p in points {
+        for a in 0..2 {
+            lo[a] = lo[a].min(p[a]);
+            hi[a] = hi[a].max(p[a]);
+        }
+    }
+    let margin = side as f64 * 0.05;
+    let span = (side as f64 - 2.0 * margin).max(1.0);
+    let scale = |v: f64, a: usize| {
+        let range = (hi[a] - lo[a]).max(1e-12);
+        margin + (v - lo[a]) / range * span
+    };
+    for (p, &c) in points.iter().zip(clusters) {
+        let (x, y) = (scale(p[0], 0), side as f64 - scale(p[1], 1));
+        let colour = Rgb(cluster_colour(c));
+        for dy in -2i64..=2 {
+            for dx in -2i64..=2 {
+                let (px, py) = (x as i64 + dx, y as i64 + dy);
+                if dx * dx + dy * dy <= 4
+                    && (0..side as i64).contains(&px)
+                    && (0..side as i64).contains(&py)
+                {
+                    img.put_pixel(px as u32, py as u32, colour);
+                }
+            }
+        }
+    }
+    img
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn nearest_centroid_picks_the_closest() {
+        let c = vec![vec![0.0, 0.0], vec![10.0, 0.0], vec![0.0, 10.0]];
+        assert_eq!(nearest_centroid(&c, &[9.0, 1.0]), Some(1));
+        assert_eq!(nearest_centroid(&c, &[1.0, 8.0]), Some(2));
+        assert_eq!(nearest_centroid(&[], &[1.0]), None);
+    }
+
+    #[test]
+    fn pca_finds_the_axis_of_largest_variance() {
+        // Points along (1, 1, 0) with small noise along z: PC1 carries the spread.
+        let rows: Vec<Vec<f32>> = (0..50)
+            .map(|i| {
+                let t = i as f32 - 25.0;
+                vec![t, t, if i % 2 == 0 { 0.1 } else { -0.1 }]
+            })
+            .collect();
+        let p = pca_2d(&rows);
+        let var = |a: usize| p.iter().map(|q| q[a] * q[a]).sum::<f64>() / p.len() as f64;
+        assert!(var(0) > 100.0 * var(1), "{} vs {}", var(0), var(1));
+        // The first coordinate is ± t·√2.
+        assert!((p[0][0].abs() - 25.0 * 2f64.sqrt()).abs() < 1e-6);
+    }
+
+    #[test]
+    fn scatter_draws_each_cluster_in_its_colour() {
+        let img = scatter_image(&[[0.0, 0.0], [1.0, 1.0]], &[0, 1], 100);
+        let has = |c: [u8; 3]| img.pixels().any(|p| p.0 == c);
+        assert!(has(cluster_colour(0)) && has(cluster_colour(1)));
+    }
+}

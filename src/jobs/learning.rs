@@ -1,0 +1,622 @@
+//! The job kinds of the acoustic learning stages: `train_audio` (visual triplets and the SE /
+//! SE-R embedding, saved as an audio model version) and `cluster` (k-means of the embeddings
+//! into the dataset's K terrain classes, with every clip's assignment). Glue only: the method
+//! is in `embedding` and `clustering`.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+use serde_json::json;
+
+use super::context::JobContext;
+use super::registry::JobError;
+use super::stages::{
+    ensure_patch_features, place, preprocess_recording, resolve_recordings, retry, stage_error,
+    StageEnv, StageOutput,
+};
+use crate::audio::Spectrogram;
+use crate::clustering::scatter::{nearest_centroid, pca_2d, scatter_image};
+use crate::clustering::{fit_kmeans, KMeansParams};
+use crate::embedding::triplets::{form_triplets, TripletMechanism, TripletParams};
+use crate::embedding::{self, EmbeddingConfig, EmbeddingError, EpochLoss, TrainedEmbedding};
+use crate::preprocess::{Artifacts, PreprocessParams};
+use crate::store::models::{self, AssignmentRow, ModelKind, NewClustering, NewModel};
+
+pub const TRAIN_AUDIO: &str = "train_audio";
+pub const CLUSTER: &str = "cluster";
+
+/// Payload of `train_audio`.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct TrainAudioRequest {
+    #[serde(default)]
+    preprocess: PreprocessParams,
+    #[serde(default)]
+    triplets: TripletRequest,
+    #[serde(default)]
+    embedding: EmbeddingConfig,
+    /// EfficientNet inference batch when patch features are missing.
+    #[serde(default = "default_patch_batch")]
+    patch_batch_size: usize,
+}
+
+fn default_patch_batch() -> usize {
+    32
+}
+
+/// How triplets are formed; the visual k-means uses the dataset's K.
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+struct TripletRequest {
+    mechanism: TripletMechanism,
+    /// Triplets per epoch; one per clip with a terrain patch when absent.
+    count: Option<usize>,
+    seed: u64,
+}
+
+/// What a model version's `config_json` records: enough to embed new recordings alike.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct AudioModelConfig {
+    pub preprocess: PreprocessParams,
+    pub triplets: TripletParams,
+    pub embedding: EmbeddingConfig,
+}
+
+/// Every kept clip of the recordings, in dataset order, with its spectrogram and (when it has
+/// a terrain patch) its visual embedding.
+struct DatasetClips {
+    clips: Vec<ClipRef>,
+    spectrograms: Vec<Spectrogram>,
+    visual: Vec<Option<Vec<f32>>>,
+}
+
+#[derive(Debug, Clone)]
+struct ClipRef {
+    recording_id: String,
+    clip_index: usize,
+    t_start: f64,
+    t_end: f64,
+}
+
+fn abort(e: impl std::fmt::Display) -> JobError {
+    JobError::Abort(e.to_string())
+}
+
+fn embedding_error(e: EmbeddingError) -> JobError {
+    match e {
+        EmbeddingError::Cancelled { .. } => JobError::Cancelled,
+        EmbeddingError::Io { .. } => JobError::Retry(e.to_string()),
+        _ => JobError::Abort(e.to_string()),
+    }
+}
+
+/// Reads one recording's kept clips and spectrograms (and features) into `out`.
+fn add_recording(
+    env: &StageEnv,
+    pre: &StageOutput,
+    features: Option<&StageOutput>,
+    out: &mut DatasetClips,
+) -> Result<(), JobError> {
+    let artifacts = Artifacts::open(&env.data_dir.root().join(&pre.path)).map_err(stage_error)?;
+    let spectrograms = artifacts.spectrograms().map_err(stage_error)?;
+    let visual = match features {
+        Some(f) => read_features(&env.data_dir.root().join(&f.path))?,
+        None => HashMap::new(),
+    };
+    for clip in artifacts.clips.iter().filter(|c| c.kept) {
+        let Some(slot) = clip.spectrogram else {
+            continue;
+        };
+        let spectrogram = spectrograms.get(slot).cloned().ok_or_else(|| {
+            abort(format!(
+                "{}: clip {} names spectrogram slot {slot} of {}",
+                pre.path.display(),
+                clip.index,
+                spectrograms.len()
+            ))
+        })?;
+        out.clips.push(ClipRef {
+            recording_id: pre.recording_id.clone(),
+            clip_index: clip.index,
+            t_start: clip.t_start,
+            t_end: clip.t_end,
+        });
+        out.spectrograms.push(spectrogram);
+        out.visual.push(visual.get(&clip.index).cloned());
+    }
+    Ok(())
+}
+
+/// The `embed_patches` output: clip index → 1280-d feature row.
+fn read_features(dir: &Path) -> Result<HashMap<usize, Vec<f32>>, JobError> {
+    #[derive(Deserialize)]
+    struct ClipsFile {
+        dim: usize,
+        clips: Vec<usize>,
+    }
+    let clips_path = dir.join("clips.json");
+    let file: ClipsFile = serde_json::from_slice(
+        &std::fs::read(&clips_path).map_err(|e| retry(format!("{}: {e}", clips_path.display())))?,
+    )
+    .map_err(|e| abort(format!("{}: {e}", clips_path.display())))?;
+    let path = dir.join("features.f32");
+    let bytes = std::fs::read(&path).map_err(|e| retry(format!("{}: {e}", path.display())))?;
+    if file.dim == 0 || bytes.len() != file.clips.len() * file.dim * 4 {
+        return Err(abort(format!(
+            "{}: {} bytes for {} clips of {} values",
+            path.display(),
+            bytes.len(),
+            file.clips.len(),
+            file.dim
+        )));
+    }
+    let values: Vec<f32> = bytes
+        .chunks_exact(4)
+        .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+        .collect();
+    Ok(file
+        .clips
+        .into_iter()
+        .zip(values.chunks(file.dim).map(<[f32]>::to_vec))
+        .collect())
+}
+
+/// The dataset's K, for a job on a dataset.
+fn dataset_classes(env: &StageEnv, ctx: &JobContext) -> Result<Option<usize>, JobError> {
+    let Some(id) = &ctx.dataset_id else {
+        return Ok(None);
+    };
+    let dataset = ctx
+        .block_on(crate::store::datasets::get(&env.db, id))
+        .map_err(retry)?
+        .ok_or_else(|| abort(format!("no dataset {id}")))?;
+    Ok(Some(dataset.row.num_classes as usize))
+}
+
+/// Per-epoch progress of training, mapped into the job's progress after the data stage.
+struct EpochProgress<'a> {
+    ctx: &'a JobContext,
+    offset: f64,
+}
+
+impl embedding::TrainProgress for EpochProgress<'_> {
+    fn epoch_done(&self, done: usize, total: usize, loss: &EpochLoss) {
+        self.ctx.progress(
+            self.offset + (1.0 - self.offset) * done as f64 / total.max(1) as f64,
+            TRAIN_AUDIO,
+            &format!(
+                "epoch {done} of {total}: loss {:.4} (triplet {:.4}, reconstruction {:.4})",
+                loss.total, loss.triplet, loss.reconstruction
+            ),
+        );
+    }
+
+    fn cancelled(&self) -> bool {
+        self.ctx.is_cancelled()
+    }
+}
+
+/// A new version folder `<root>/<id>` written through `write` into a temporary folder first.
+fn write_version(
+    root: &Path,
+    id: &str,
+    write: impl FnOnce(&Path) -> Result<(), JobError>,
+) -> Result<PathBuf, JobError> {
+    let tmp = root.join(format!(".tmp-{id}"));
+    let _ = std::fs::remove_dir_all(&tmp);
+    std::fs::create_dir_all(&tmp).map_err(|e| retry(format!("{}: {e}", tmp.display())))?;
+    write(&tmp).inspect_err(|_| {
+        let _ = std::fs::remove_dir_all(&tmp);
+    })?;
+    let dir = root.join(id);
+    place(&tmp, &dir, "done")?;
+    Ok(dir)
+}
+
+fn relative_to(env: &StageEnv, dir: &Path) -> String {
+    dir.strip_prefix(env.data_dir.root())
+        .unwrap_or(dir)
+        .display()
+        .to_string()
+}
+
+pub fn train_audio_job(env: &StageEnv, ctx: &JobContext) -> Result<serde_json::Value, JobError> {
+    let started = std::time::Instant::now();
+    let request: TrainAudioRequest = ctx.params()?;
+    request
+        .embedding
+        .validate()
+        .map_err(|e| abort(format!("invalid params: embedding: {e}")))?;
+    if !(1..=512).contains(&request.patch_batch_size) {
+        return Err(abort(
+            "invalid params: patch_batch_size must be between 1 and 512",
+        ));
+    }
+    let k = dataset_classes(env, ctx)?
+        .ok_or_else(|| abort("train_audio runs on a dataset: give dataset_id"))?;
+    let (recording_ids, preprocess) = resolve_recordings(env, ctx, None, request.preprocess)?;
+
+    // Data: 30% of the progress, training the rest.
+    let mut data = DatasetClips {
+        clips: Vec::new(),
+        spectrograms: Vec::new(),
+        visual: Vec::new(),
+    };
+    let mut efficientnet = None;
+    for (i, recording_id) in recording_ids.iter().enumerate() {
+        let n = recording_ids.len() as f64;
+        let (pre, features) = ensure_patch_features(
+            env,
+            ctx,
+            recording_id,
+            &preprocess,
+            request.patch_batch_size,
+            &mut efficientnet,
+            (0.3 * i as f64 / n, 0.3 / n),
+        )?;
+        add_recording(env, &pre, Some(&features), &mut data)?;
+    }
+    drop(efficientnet);
+    if data.spectrograms.is_empty() {
+        return Err(abort("the dataset has no kept audio clip"));
+    }
+    let with_patch = data.visual.iter().filter(|v| v.is_some()).count();
+    let triplet_params = TripletParams {
+        mechanism: request.triplets.mechanism,
+        count: request.triplets.count.unwrap_or(with_patch).max(1),
+        seed: request.triplets.seed,
+        kmeans: KMeansParams {
+            seed: request.triplets.seed,
+            ..KMeansParams::with_k(k)
+        },
+    };
+    let triplets = if request.embedding.train.beta > 0.0 {
+        form_triplets(&data.visual, None, &triplet_params).map_err(abort)?
+    } else {
+        Vec::new()
+    };
+    ctx.progress(
+        0.3,
+        TRAIN_AUDIO,
+        &format!(
+            "{} clips, {with_patch} with a terrain patch, {} triplets",
+            data.spectrograms.len(),
+            triplets.len()
+        ),
+    );
+    let trained = embedding::train(
+        &data.spectrograms,
+        &triplets,
+        &request.embedding,
+        env.device,
+        &EpochProgress { ctx, offset: 0.3 },
+    )
+    .map_err(embedding_error)?;
+
+    let id = uuid::Uuid::new_v4().to_string();
+    let config = AudioModelConfig {
+        preprocess,
+        triplets: triplet_params,
+        embedding: request.embedding,
+    };
+    let final_loss = trained.curve.epochs.last().map(|e| e.total);
+    let metrics = json!({
+        "clips": data.spectrograms.len(),
+        "clips_with_patch": with_patch,
+        "triplets": triplets.len(),
+        "epochs": trained.curve.epochs.len(),
+        "final_loss": final_loss,
+        "train_seconds": started.elapsed().as_secs_f64(),
+    });
+    let dir = write_version(&env.data_dir.models_dir(), &id, |tmp| {
+        trained.save(tmp).map_err(embedding_error)?;
+        std::fs::write(tmp.join("done"), b"").map_err(|e| retry(format!("{}: {e}", tmp.display())))
+    })?;
+    let row = ctx
+        .block_on(models::insert_model(
+            &env.db,
+            &NewModel {
+                id: id.clone(),
+                kind: ModelKind::Audio,
+                dataset_id: ctx.dataset_id.clone(),
+                job_id: Some(ctx.job_id.clone()),
+                parent_id: None,
+                clustering_id: None,
+                path: relative_to(env, &dir),
+                config_json: serde_json::to_string(&config).map_err(abort)?,
+                metrics_json: metrics.to_string(),
+            },
+        ))
+        .map_err(retry)?;
+    ctx.progress(1.0, TRAIN_AUDIO, "done");
+    Ok(json!({ "audio_model_id": row.id, "metrics": metrics }))
+}
+
+/// Payload of `cluster`.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ClusterRequest {
+    /// The newest audio model of the job's dataset when absent.
+    audio_model_id: Option<String>,
+    /// The dataset's K when absent.
+    num_classes: Option<usize>,
+    #[serde(default)]
+    kmeans: KMeansSettings,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+struct KMeansSettings {
+    n_runs: usize,
+    max_iter: u64,
+    seed: u64,
+}
+
+impl Default for KMeansSettings {
+    fn default() -> Self {
+        let d = KMeansParams::default();
+        Self {
+            n_runs: d.n_runs,
+            max_iter: d.max_iter,
+            seed: d.seed,
+        }
+    }
+}
+
+/// A stored audio model, loaded with the preprocessing it was trained on.
+pub struct AudioModel {
+    pub id: String,
+    pub config: AudioModelConfig,
+    pub trained: TrainedEmbedding,
+}
+
+pub fn load_audio_model(
+    env: &StageEnv,
+    ctx: &JobContext,
+    id: &str,
+) -> Result<AudioModel, JobError> {
+    let row = ctx
+        .block_on(models::get_model(&env.db, ModelKind::Audio, id))
+        .map_err(retry)?
+        .ok_or_else(|| abort(format!("no audio model {id}")))?;
+    let config: AudioModelConfig = serde_json::from_str(&row.config_json)
+        .map_err(|e| abort(format!("audio model {id}: config: {e}")))?;
+    let trained = TrainedEmbedding::load(&env.data_dir.root().join(&row.path), env.device)
+        .map_err(embedding_error)?;
+    Ok(AudioModel {
+        id: row.id,
+        config,
+        trained,
+    })
+}
+
+fn newest_audio_model(env: &StageEnv, ctx: &JobContext) -> Result<String, JobError> {
+    let dataset = ctx
+        .dataset_id
+        .as_deref()
+        .ok_or_else(|| abort("cluster needs an audio_model_id or a dataset_id"))?;
+    let (rows, _) = ctx
+        .block_on(models::list_models(
+            &env.db,
+            ModelKind::Audio,
+            Some(dataset),
+            0,
+            u32::MAX / 2,
+        ))
+        .map_err(retry)?;
+    rows.last().map(|r| r.id.clone()).ok_or_else(|| {
+        abort(format!(
+            "dataset {dataset} has no audio model: run train_audio first"
+        ))
+    })
+}
+
+/// The kept clips of `recording_ids` with their spectrograms, preprocessed as `params` (made
+/// when missing).
+fn recordings_clips(
+    env: &StageEnv,
+    ctx: &JobContext,
+    recording_ids: &[String],
+    params: &PreprocessParams,
+    (offset, scale): (f64, f64),
+) -> Result<DatasetClips, JobError> {
+    let mut data = DatasetClips {
+        clips: Vec::new(),
+        spectrograms: Vec::new(),
+        visual: Vec::new(),
+    };
+    for (i, recording_id) in recording_ids.iter().enumerate() {
+        let n = recording_ids.len() as f64;
+        let pre = preprocess_recording(
+            env,
+            ctx,
+            recording_id,
+            params,
+            (offset + scale * i as f64 / n, scale / n),
+        )?;
+        add_recording(env, &pre, None, &mut data)?;
+    }
+    Ok(data)
+}
+
+#[derive(Serialize, Deserialize)]
+struct CentroidsFile {
+    audio_model_id: String,
+    centroids: Vec<Vec<f32>>,
+}
+
+pub fn cluster_job(env: &StageEnv, ctx: &JobContext) -> Result<serde_json::Value, JobError> {
+    let request: ClusterRequest = ctx.params()?;
+    let k = match request.num_classes {
+        Some(k) => k,
+        None => dataset_classes(env, ctx)?
+            .ok_or_else(|| abort("cluster needs num_classes or a dataset_id"))?,
+    };
+    let model_id = match request.audio_model_id {
+        Some(id) => id,
+        None => newest_audio_model(env, ctx)?,
+    };
+    let model = load_audio_model(env, ctx, &model_id)?;
+    let (recording_ids, _) = resolve_recordings(env, ctx, None, model.config.preprocess.clone())?;
+    let data = recordings_clips(
+        env,
+        ctx,
+        &recording_ids,
+        &model.config.preprocess,
+        (0.0, 0.4),
+    )?;
+    if data.spectrograms.len() < k {
+        return Err(abort(format!(
+            "{} clips cannot form {k} clusters",
+            data.spectrograms.len()
+        )));
+    }
+    ctx.checkpoint()?;
+    ctx.progress(
+        0.4,
+        CLUSTER,
+        &format!("embedding {} clips", data.spectrograms.len()),
+    );
+    let embeddings = model
+        .trained
+        .embed(&data.spectrograms)
+        .map_err(embedding_error)?;
+    ctx.checkpoint()?;
+    ctx.progress(0.6, CLUSTER, &format!("k-means, k = {k}"));
+    let params = KMeansParams {
+        k,
+        n_runs: request.kmeans.n_runs,
+        max_iter: request.kmeans.max_iter,
+        seed: request.kmeans.seed,
+        ..KMeansParams::default()
+    };
+    let fit = fit_kmeans(&embeddings, &params).map_err(abort)?;
+    ctx.checkpoint()?;
+
+    let id = uuid::Uuid::new_v4().to_string();
+    let assignments: Vec<AssignmentRow> = data
+        .clips
+        .iter()
+        .zip(&fit.assignments)
+        .map(|(c, &cluster)| AssignmentRow {
+            recording_id: c.recording_id.clone(),
+            clip_index: c.clip_index as i64,
+            t_start: c.t_start,
+            t_end: c.t_end,
+            cluster: cluster as i64,
+        })
+        .collect();
+    let dir = write_version(&env.data_dir.clusterings_dir(), &id, |tmp| {
+        write_clustering_files(
+            tmp,
+            &model.id,
+            &fit.centroids,
+            &embeddings,
+            &fit.assignments,
+        )
+    })?;
+    let metrics = json!({
+        "clips": assignments.len(),
+        "cluster_sizes": fit.cluster_sizes(),
+        "inertia": fit.inertia,
+        "kmeans": params,
+    });
+    let row = ctx
+        .block_on(models::insert_clustering(
+            &env.db,
+            &NewClustering {
+                id,
+                dataset_id: ctx.dataset_id.clone(),
+                audio_model_id: Some(model.id.clone()),
+                job_id: Some(ctx.job_id.clone()),
+                num_classes: k as u32,
+                path: relative_to(env, &dir),
+                metrics_json: metrics.to_string(),
+                assignments,
+            },
+        ))
+        .map_err(retry)?;
+    ctx.progress(1.0, CLUSTER, "done");
+    Ok(json!({ "clustering_id": row.id, "audio_model_id": model.id, "metrics": metrics }))
+}
+
+/// `centroids.json`, `embeddings.f32` (rows in assignment order) and `scatter.png`.
+fn write_clustering_files(
+    dir: &Path,
+    audio_model_id: &str,
+    centroids: &[Vec<f32>],
+    embeddings: &[Vec<f32>],
+    assignments: &[usize],
+) -> Result<(), JobError> {
+    let io = |path: PathBuf| move |e: std::io::Error| retry(format!("{}: {e}", path.display()));
+    let file = CentroidsFile {
+        audio_model_id: audio_model_id.to_string(),
+        centroids: centroids.to_vec(),
+    };
+    let path = dir.join("centroids.json");
+    std::fs::write(&path, serde_json::to_vec(&file).map_err(abort)?).map_err(io(path))?;
+    let bytes: Vec<u8> = embeddings
+        .iter()
+        .flatten()
+        .flat_map(|v| v.to_le_bytes())
+        .collect();
+    let path = dir.join("embeddings.f32");
+    std::fs::write(&path, bytes).map_err(io(path))?;
+    let scatter = scatter_image(&pca_2d(embeddings), assignments, 640);
+    let path = dir.join("scatter.png");
+    scatter
+        .save(&path)
+        .map_err(|e| retry(format!("{}: {e}", path.display())))?;
+    let path = dir.join("done");
+    std::fs::write(&path, b"").map_err(io(path))
+}
+
+/// A stored clustering's centroids and the audio model they live in, to assign the clips of
+/// recordings outside its dataset (fine-tuning on new recordings).
+pub struct ClusterAssigner {
+    pub clustering_id: String,
+    pub model: AudioModel,
+    centroids: Vec<Vec<f32>>,
+}
+
+impl ClusterAssigner {
+    pub fn load(env: &StageEnv, ctx: &JobContext, clustering_id: &str) -> Result<Self, JobError> {
+        let row = ctx
+            .block_on(models::get_clustering(&env.db, clustering_id))
+            .map_err(retry)?
+            .ok_or_else(|| abort(format!("no clustering {clustering_id}")))?;
+        let path = env.data_dir.root().join(&row.path).join("centroids.json");
+        let file: CentroidsFile = serde_json::from_slice(
+            &std::fs::read(&path).map_err(|e| retry(format!("{}: {e}", path.display())))?,
+        )
+        .map_err(|e| abort(format!("{}: {e}", path.display())))?;
+        let model = load_audio_model(env, ctx, &file.audio_model_id)?;
+        Ok(Self {
+            clustering_id: row.id,
+            model,
+            centroids: file.centroids,
+        })
+    }
+
+    /// Clip index → cluster for every kept clip of a preprocessed recording.
+    pub fn assign(&self, artifacts: &Artifacts) -> Result<HashMap<usize, u8>, JobError> {
+        let spectrograms = artifacts.spectrograms().map_err(stage_error)?;
+        let kept: Vec<(usize, usize)> = artifacts
+            .clips
+            .iter()
+            .filter(|c| c.kept)
+            .filter_map(|c| c.spectrogram.map(|slot| (c.index, slot)))
+            .filter(|&(_, slot)| slot < spectrograms.len())
+            .collect();
+        let inputs: Vec<Spectrogram> = kept.iter().map(|&(_, s)| spectrograms[s].clone()).collect();
+        let embeddings = self.model.trained.embed(&inputs).map_err(embedding_error)?;
+        Ok(kept
+            .iter()
+            .zip(&embeddings)
+            .filter_map(|(&(clip, _), e)| {
+                nearest_centroid(&self.centroids, e).map(|c| (clip, c as u8))
+            })
+            .collect())
+    }
+}

@@ -1,0 +1,277 @@
+//! Model versions, clusterings and cluster assignments. A version's files (weights, config,
+//! curve) sit in a folder under the data directory; its row records where, how it was made
+//! (config, metrics) and where it came from (dataset, job, parent, clustering).
+
+use serde::Serialize;
+
+use super::db::{Db, StoreError};
+
+/// What a model version is a version of.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ModelKind {
+    Audio,
+    Segmentation,
+}
+
+impl ModelKind {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            ModelKind::Audio => "audio",
+            ModelKind::Segmentation => "segmentation",
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, sqlx::FromRow)]
+pub struct ModelRow {
+    pub seq: i64,
+    pub id: String,
+    pub kind: String,
+    pub dataset_id: Option<String>,
+    pub job_id: Option<String>,
+    pub parent_id: Option<String>,
+    pub clustering_id: Option<String>,
+    pub path: String,
+    pub config_json: String,
+    pub metrics_json: String,
+    pub created_at: String,
+}
+
+/// A version to record; its folder is already in place.
+#[derive(Debug, Clone, PartialEq)]
+pub struct NewModel {
+    pub id: String,
+    pub kind: ModelKind,
+    pub dataset_id: Option<String>,
+    pub job_id: Option<String>,
+    pub parent_id: Option<String>,
+    pub clustering_id: Option<String>,
+    pub path: String,
+    pub config_json: String,
+    pub metrics_json: String,
+}
+
+pub async fn insert_model(db: &Db, new: &NewModel) -> Result<ModelRow, StoreError> {
+    let mut tx = db.begin_write().await?;
+    sqlx::query(
+        "INSERT INTO models (id, kind, dataset_id, job_id, parent_id, clustering_id, path, config_json, metrics_json) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+    )
+    .bind(&new.id)
+    .bind(new.kind.as_str())
+    .bind(&new.dataset_id)
+    .bind(&new.job_id)
+    .bind(&new.parent_id)
+    .bind(&new.clustering_id)
+    .bind(&new.path)
+    .bind(&new.config_json)
+    .bind(&new.metrics_json)
+    .execute(&mut *tx)
+    .await?;
+    tx.commit().await?;
+    get_model(db, new.kind, &new.id)
+        .await?
+        .ok_or_else(|| StoreError::Corrupt(format!("model {} vanished after insert", new.id)))
+}
+
+/// The version `id` of this kind (a segmentation id asked as audio is not found).
+pub async fn get_model(db: &Db, kind: ModelKind, id: &str) -> Result<Option<ModelRow>, StoreError> {
+    Ok(
+        sqlx::query_as::<_, ModelRow>("SELECT * FROM models WHERE id = ? AND kind = ?")
+            .bind(id)
+            .bind(kind.as_str())
+            .fetch_optional(&db.reader)
+            .await?,
+    )
+}
+
+/// A page of versions of a kind, oldest first, optionally of one dataset.
+pub async fn list_models(
+    db: &Db,
+    kind: ModelKind,
+    dataset_id: Option<&str>,
+    after_seq: i64,
+    limit: u32,
+) -> Result<(Vec<ModelRow>, bool), StoreError> {
+    let mut rows = sqlx::query_as::<_, ModelRow>(
+        "SELECT * FROM models WHERE kind = ? AND (? IS NULL OR dataset_id = ?) AND seq > ? ORDER BY seq LIMIT ?",
+    )
+    .bind(kind.as_str())
+    .bind(dataset_id)
+    .bind(dataset_id)
+    .bind(after_seq)
+    .bind(i64::from(limit) + 1)
+    .fetch_all(&db.reader)
+    .await?;
+    let more = rows.len() > limit as usize;
+    rows.truncate(limit as usize);
+    Ok((rows, more))
+}
+
+#[derive(Debug, Clone, PartialEq, sqlx::FromRow)]
+pub struct ClusteringRow {
+    pub seq: i64,
+    pub id: String,
+    pub dataset_id: Option<String>,
+    pub audio_model_id: Option<String>,
+    pub job_id: Option<String>,
+    pub num_classes: i64,
+    pub names_json: String,
+    pub path: String,
+    pub metrics_json: String,
+    pub created_at: String,
+}
+
+impl ClusteringRow {
+    /// The cluster names (`None` where unnamed), one per cluster.
+    pub fn names(&self) -> Vec<Option<String>> {
+        serde_json::from_str(&self.names_json)
+            .unwrap_or_else(|_| vec![None; self.num_classes.max(0) as usize])
+    }
+}
+
+/// One clip's cluster (the contract's assignment row).
+#[derive(Debug, Clone, PartialEq, Serialize, sqlx::FromRow)]
+pub struct AssignmentRow {
+    pub recording_id: String,
+    pub clip_index: i64,
+    pub t_start: f64,
+    pub t_end: f64,
+    pub cluster: i64,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct NewClustering {
+    pub id: String,
+    pub dataset_id: Option<String>,
+    pub audio_model_id: Option<String>,
+    pub job_id: Option<String>,
+    pub num_classes: u32,
+    pub path: String,
+    pub metrics_json: String,
+    pub assignments: Vec<AssignmentRow>,
+}
+
+/// Records a clustering with all its assignments in one transaction.
+pub async fn insert_clustering(db: &Db, new: &NewClustering) -> Result<ClusteringRow, StoreError> {
+    let names = serde_json::to_string(&vec![None::<String>; new.num_classes as usize])
+        .map_err(|e| StoreError::Corrupt(e.to_string()))?;
+    let mut tx = db.begin_write().await?;
+    sqlx::query(
+        "INSERT INTO clusterings (id, dataset_id, audio_model_id, job_id, num_classes, names_json, path, metrics_json) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+    )
+    .bind(&new.id)
+    .bind(&new.dataset_id)
+    .bind(&new.audio_model_id)
+    .bind(&new.job_id)
+    .bind(i64::from(new.num_classes))
+    .bind(&names)
+    .bind(&new.path)
+    .bind(&new.metrics_json)
+    .execute(&mut *tx)
+    .await?;
+    for a in &new.assignments {
+        sqlx::query(
+            "INSERT INTO cluster_assignments (clustering_id, recording_id, clip_index, t_start, t_end, cluster) VALUES (?, ?, ?, ?, ?, ?)",
+        )
+        .bind(&new.id)
+        .bind(&a.recording_id)
+        .bind(a.clip_index)
+        .bind(a.t_start)
+        .bind(a.t_end)
+        .bind(a.cluster)
+        .execute(&mut *tx)
+        .await?;
+    }
+    tx.commit().await?;
+    get_clustering(db, &new.id)
+        .await?
+        .ok_or_else(|| StoreError::Corrupt(format!("clustering {} vanished after insert", new.id)))
+}
+
+pub async fn get_clustering(db: &Db, id: &str) -> Result<Option<ClusteringRow>, StoreError> {
+    Ok(
+        sqlx::query_as::<_, ClusteringRow>("SELECT * FROM clusterings WHERE id = ?")
+            .bind(id)
+            .fetch_optional(&db.reader)
+            .await?,
+    )
+}
+
+pub async fn list_clusterings(
+    db: &Db,
+    dataset_id: Option<&str>,
+    after_seq: i64,
+    limit: u32,
+) -> Result<(Vec<ClusteringRow>, bool), StoreError> {
+    let mut rows = sqlx::query_as::<_, ClusteringRow>(
+        "SELECT * FROM clusterings WHERE (? IS NULL OR dataset_id = ?) AND seq > ? ORDER BY seq LIMIT ?",
+    )
+    .bind(dataset_id)
+    .bind(dataset_id)
+    .bind(after_seq)
+    .bind(i64::from(limit) + 1)
+    .fetch_all(&db.reader)
+    .await?;
+    let more = rows.len() > limit as usize;
+    rows.truncate(limit as usize);
+    Ok((rows, more))
+}
+
+/// Replaces the cluster names; `None` if there is no such clustering.
+pub async fn set_names(
+    db: &Db,
+    id: &str,
+    names: &[Option<String>],
+) -> Result<Option<ClusteringRow>, StoreError> {
+    let text = serde_json::to_string(names).map_err(|e| StoreError::Corrupt(e.to_string()))?;
+    let mut tx = db.begin_write().await?;
+    let done = sqlx::query("UPDATE clusterings SET names_json = ? WHERE id = ?")
+        .bind(&text)
+        .bind(id)
+        .execute(&mut *tx)
+        .await?;
+    tx.commit().await?;
+    if done.rows_affected() == 0 {
+        return Ok(None);
+    }
+    get_clustering(db, id).await
+}
+
+/// Every assignment of a clustering in dataset order of recordings, then clip order; or of
+/// one recording.
+pub async fn assignments(
+    db: &Db,
+    clustering_id: &str,
+    recording_id: Option<&str>,
+) -> Result<Vec<AssignmentRow>, StoreError> {
+    Ok(sqlx::query_as::<_, AssignmentRow>(
+        "SELECT a.recording_id, a.clip_index, a.t_start, a.t_end, a.cluster FROM cluster_assignments a \
+         JOIN clusterings c ON c.id = a.clustering_id \
+         LEFT JOIN dataset_recordings d ON d.dataset_id = c.dataset_id AND d.recording_id = a.recording_id \
+         WHERE a.clustering_id = ? AND (? IS NULL OR a.recording_id = ?) \
+         ORDER BY d.position, a.recording_id, a.clip_index",
+    )
+    .bind(clustering_id)
+    .bind(recording_id)
+    .bind(recording_id)
+    .fetch_all(&db.reader)
+    .await?)
+}
+
+/// Cluster sizes of a clustering, by cluster index.
+pub async fn cluster_sizes(db: &Db, clustering: &ClusteringRow) -> Result<Vec<u64>, StoreError> {
+    let rows: Vec<(i64, i64)> = sqlx::query_as(
+        "SELECT cluster, COUNT(*) FROM cluster_assignments WHERE clustering_id = ? GROUP BY cluster",
+    )
+    .bind(&clustering.id)
+    .fetch_all(&db.reader)
+    .await?;
+    let mut sizes = vec![0u64; clustering.num_classes.max(0) as usize];
+    for (cluster, count) in rows {
+        if let Some(s) = sizes.get_mut(cluster as usize) {
+            *s = count as u64;
+        }
+    }
+    Ok(sizes)
+}

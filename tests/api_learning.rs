@@ -1,0 +1,206 @@
+//! The acoustic learning stages as jobs (issue 5): a simulated drive uploaded like a robot's,
+//! `train_audio` with a tiny network, `cluster` into the dataset's K, and the endpoints for
+//! audio models and clusterings — the contract's assignments beat chance clearly against the
+//! simulator's ground truth.
+
+mod api_support;
+
+use api_support::{post_job, problem, wait_for_job, TestServer};
+use serde_json::{json, Value};
+use terrasense::evaluate::metrics::score_clustering;
+use terrasense::simulate::gt::GroundTruth;
+use terrasense::simulate::{simulate, Condition, SimParams};
+
+/// A network small enough to train in seconds in a debug build.
+fn tiny_training() -> Value {
+    json!({
+        "embedding": {
+            "net": {"channels": [4, 8, 8], "embedding_dim": 8},
+            "train": {"epochs": 8, "batch_size": 16, "seed": 1}
+        },
+        "triplets": {"seed": 2}
+    })
+}
+
+async fn post(server: &TestServer, path: &str, body: Value) -> reqwest::Response {
+    server
+        .client
+        .post(server.url(path))
+        .bearer_auth(&server.admin_token)
+        .json(&body)
+        .send()
+        .await
+        .unwrap()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn training_and_clustering_as_jobs_beat_chance() {
+    let sim_dir = tempfile::tempdir().unwrap();
+    let params = SimParams {
+        seed: 5,
+        minutes: 1.0,
+        condition: Condition::Day,
+        dense_gt: false,
+        snr_db: 20.0,
+    };
+    let summary = simulate(&params, sim_dir.path()).unwrap();
+    let gt = GroundTruth::load(&summary.gt_dir).unwrap();
+    let server = TestServer::start_with(|c| c.workers = 1).await;
+    let response = server
+        .upload(
+            std::fs::read(&summary.bundle_tar).unwrap(),
+            "application/x-tar",
+        )
+        .await;
+    assert_eq!(response.status().as_u16(), 201);
+    let recording: Value = response.json().await.unwrap();
+    let recording_id = recording["id"].as_str().unwrap().to_string();
+    // K = the classes this short drive crosses, so that accuracy is not capped by empty classes.
+    let mut present: Vec<u8> = gt.clips.iter().map(|c| c.class).collect();
+    present.sort_unstable();
+    present.dedup();
+    let k = present.len().max(2);
+    let dataset: Value = post(
+        &server,
+        "/v1/datasets",
+        json!({"name": "day", "recording_ids": [recording_id], "num_classes": k}),
+    )
+    .await
+    .json()
+    .await
+    .unwrap();
+    let dataset_id = dataset["id"].as_str().unwrap().to_string();
+
+    // train_audio runs preprocessing and patch embedding itself, then reports every epoch.
+    let job = post_job(
+        &server,
+        json!({"kind": "train_audio", "dataset_id": dataset_id, "params": tiny_training()}),
+    )
+    .await;
+    let trained = wait_for_job(&server, &job).await;
+    assert_eq!(trained["status"], "succeeded", "{trained}");
+    let model_id = trained["result"]["audio_model_id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let model: Value = server
+        .get(&format!("/v1/audio-models/{model_id}"))
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(model["dataset_id"], dataset_id.as_str());
+    assert_eq!(model["curve"]["epochs"].as_array().unwrap().len(), 8);
+    assert_eq!(model["config"]["embedding"]["net"]["embedding_dim"], 8);
+    let listed: Value = server
+        .get(&format!("/v1/audio-models?dataset_id={dataset_id}"))
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(listed["items"][0]["id"], model_id.as_str());
+
+    // cluster: the newest audio model of the dataset, K from the dataset.
+    let job = post_job(
+        &server,
+        json!({"kind": "cluster", "dataset_id": dataset_id, "params": {}}),
+    )
+    .await;
+    let clustered = wait_for_job(&server, &job).await;
+    assert_eq!(clustered["status"], "succeeded", "{clustered}");
+    assert_eq!(clustered["result"]["audio_model_id"], model_id.as_str());
+    let clustering_id = clustered["result"]["clustering_id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+
+    let rows: Vec<Value> = server
+        .get(&format!("/v1/clusterings/{clustering_id}/assignments"))
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(rows.len(), gt.clips.len(), "every kept clip is assigned");
+    let mut predicted = Vec::new();
+    let mut truth = Vec::new();
+    for (row, clip) in rows.iter().zip(&gt.clips) {
+        assert_eq!(row["recording_id"], recording_id.as_str());
+        assert_eq!(row["clip_index"], clip.clip_index);
+        assert!((row["t_start"].as_f64().unwrap() - clip.t_start).abs() < 1e-6);
+        assert!((row["t_end"].as_f64().unwrap() - clip.t_end).abs() < 1e-6);
+        let cluster = row["cluster"].as_u64().unwrap() as usize;
+        assert!(cluster < k);
+        predicted.push(cluster);
+        truth.push(clip.class as usize);
+    }
+    let scores = score_clustering(&predicted, &truth, gt.meta.classes.len()).unwrap();
+    let mut class_counts = vec![0usize; gt.meta.classes.len()];
+    for &t in &truth {
+        class_counts[t] += 1;
+    }
+    let majority = *class_counts.iter().max().unwrap() as f64 / truth.len() as f64;
+    assert!(
+        scores.accuracy > majority + 0.1 && scores.nmi > 0.3,
+        "accuracy {} (NMI {}) vs majority share {majority}",
+        scores.accuracy,
+        scores.nmi
+    );
+
+    // Names, then the clustering's view; bad names are a 422 naming the entry.
+    let mut names: Vec<Value> = vec![Value::Null; k];
+    names[0] = json!("asphalt");
+    let response = server
+        .client
+        .put(server.url(&format!("/v1/clusterings/{clustering_id}/names")))
+        .bearer_auth(&server.admin_token)
+        .json(&json!({ "names": names }))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(response.status().as_u16(), 200);
+    let view: Value = response.json().await.unwrap();
+    assert_eq!(view["names"][0], "asphalt");
+    assert_eq!(
+        view["cluster_sizes"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_u64().unwrap())
+            .sum::<u64>(),
+        gt.clips.len() as u64
+    );
+    let response = server
+        .client
+        .put(server.url(&format!("/v1/clusterings/{clustering_id}/names")))
+        .bearer_auth(&server.admin_token)
+        .json(&json!({ "names": ["a"] }))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(response.status().as_u16(), 422);
+
+    let scatter = server
+        .get(&format!("/v1/clusterings/{clustering_id}/scatter.png"))
+        .await;
+    assert_eq!(scatter.status().as_u16(), 200);
+    image::load_from_memory(&scatter.bytes().await.unwrap()).unwrap();
+
+    let missing = server.get("/v1/clusterings/nope/assignments").await;
+    assert_eq!(missing.status().as_u16(), 404);
+    assert_eq!(problem(missing).await["status"], 404);
+    let missing = server.get("/v1/audio-models/nope").await;
+    assert_eq!(missing.status().as_u16(), 404);
+
+    // A job that cannot run fails with the reason and no retry.
+    let job = post_job(
+        &server,
+        json!({"kind": "cluster", "params": {"audio_model_id": "nope", "num_classes": 3}}),
+    )
+    .await;
+    let failed = wait_for_job(&server, &job).await;
+    assert_eq!(failed["status"], "failed");
+    assert!(
+        failed["error"].as_str().unwrap().contains("nope"),
+        "{failed}"
+    );
+}
