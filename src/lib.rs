@@ -17,6 +17,7 @@ pub mod jobs;
 pub mod planning;
 pub mod preprocess;
 pub mod recording;
+pub mod segmentation;
 pub mod service;
 pub mod simulate;
 pub mod store;

@@ -4,6 +4,7 @@
 //! results under `docs/results/`.
 
 pub mod drives;
+pub mod segmentation;
 
 pub use drives::{
     prepare_drive, read_assignments, write_assignments, ClipAssignment, DriveSpec, ExperimentError,

@@ -1,0 +1,96 @@
+//! Segmentation inference speed: one 200 × 200 BEV frame at a time (normalise, network,
+//! softmax, argmax), the median of `--runs` timed frames after a warm-up, on `--threads`
+//! libtorch threads. `--out DIR` also writes the model's weights, the input frame and its
+//! prediction so `scripts/segmentation_reference.py` checks it runs the same network and times
+//! it in PyTorch eager (`scripts/bench_segmentation.sh` alternates the two).
+//!
+//!     cargo bench --profile dev --bench segmentation -- --threads 1 --runs 20 --out target/seg-bench
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use image::{Rgb, RgbImage};
+use tch::Device;
+use terrasense::segmentation::{SegNetConfig, SegmentationModel};
+use terrasense::vision::efficientnet::weights_path;
+
+struct Args {
+    threads: i32,
+    runs: usize,
+    side: u32,
+    out: Option<PathBuf>,
+}
+
+fn parse_args() -> Args {
+    let mut args = Args {
+        threads: 1,
+        runs: 20,
+        side: 200,
+        out: None,
+    };
+    let mut it = std::env::args().skip(1);
+    while let Some(flag) = it.next() {
+        let mut value = || it.next().unwrap_or_default();
+        match flag.as_str() {
+            "--threads" => args.threads = value().parse().unwrap_or(1),
+            "--runs" => args.runs = value().parse().unwrap_or(20),
+            "--side" => args.side = value().parse().unwrap_or(200),
+            "--out" => args.out = Some(PathBuf::from(value())),
+            _ => {} // cargo bench passes --bench
+        }
+    }
+    args
+}
+
+/// A deterministic frame: smooth colour fields plus a hashed texture.
+fn frame(side: u32) -> RgbImage {
+    RgbImage::from_fn(side, side, |x, y| {
+        let h = (x.wrapping_mul(2_654_435_761) ^ y.wrapping_mul(40_503)) >> 7;
+        Rgb([
+            ((x * 255 / side) as u8).wrapping_add((h & 31) as u8),
+            ((y * 255 / side) as u8).wrapping_add(((h >> 5) & 31) as u8),
+            (((x + y) * 127 / side) as u8).wrapping_add(((h >> 10) & 31) as u8),
+        ])
+    })
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+fn main() -> Result<(), Box<dyn std::error::Error>> {
+    let args = parse_args();
+    tch::set_num_threads(args.threads);
+    let weights = weights_path();
+    let model =
+        SegmentationModel::untrained(&SegNetConfig::default(), Some(&weights), 7, Device::Cpu)?;
+    let image = frame(args.side);
+    let visible = vec![true; (args.side * args.side) as usize];
+    for _ in 0..3 {
+        model.predict(&image, &visible)?;
+    }
+    let mut times = Vec::with_capacity(args.runs);
+    for _ in 0..args.runs {
+        let start = Instant::now();
+        let p = model.predict(&image, &visible)?;
+        times.push(start.elapsed().as_secs_f64() * 1e3);
+        std::hint::black_box(p);
+    }
+    println!(
+        "tch segmentation inference {0}x{0}, {1} thread(s): median {2:.1} ms over {3} frames",
+        args.side,
+        args.threads,
+        median(times),
+        args.runs
+    );
+    if let Some(out) = args.out {
+        model.save(&out)?;
+        image.save(out.join("input.png"))?;
+        let p = model.predict(&image, &visible)?;
+        std::fs::write(out.join("classes.u8"), &p.classes)?;
+        let conf: Vec<u8> = p.confidence.iter().flat_map(|c| c.to_le_bytes()).collect();
+        std::fs::write(out.join("confidence.f32"), conf)?;
+    }
+    Ok(())
+}

@@ -1,0 +1,129 @@
+"""The segmentation network of `src/segmentation/model.rs` in plain PyTorch eager, written from
+the architecture, for a side-by-side speed check (docs/benchmarks.md, "Segmentation").
+
+It loads the weights the Rust bench saved (`cargo bench --profile dev --bench segmentation --
+--out DIR`), runs the bench's input frame, checks the classes and confidences agree with the
+Rust prediction, then times one 200x200 frame at a time (normalise, network, softmax, max),
+median of --runs after a warm-up, on --threads threads:
+    .venv/bin/python scripts/segmentation_reference.py --dir target/seg-bench --threads 1
+"""
+import argparse
+import os
+import sys
+import time
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from PIL import Image
+from safetensors.torch import load_file
+
+sys.path.insert(0, os.path.dirname(__file__))
+from efficientnet_reference import MEAN, STD, STAGES, Block, ConvBn  # noqa: E402
+
+TAPS = (2, 4, 10)
+DECODER_BN_EPS = 1e-5  # tch's BatchNorm default
+
+
+class Encoder(torch.nn.Module):
+    def __init__(self, sd):
+        super().__init__()
+        self.stem = ConvBn(sd, "_conv_stem", "_bn0", stride=2)
+        blocks, i = [], 0
+        for _k, stride, expand, _out, repeats in STAGES:
+            for r in range(repeats):
+                blocks.append(Block(sd, i, stride if r == 0 else 1, expand != 1))
+                i += 1
+        self.blocks = torch.nn.ModuleList(blocks)
+        self.head = ConvBn(sd, "_conv_head", "_bn1")
+
+    def forward(self, x):
+        maps = []
+        x = self.stem(x)
+        for i, b in enumerate(self.blocks):
+            x = b(x)
+            if i in TAPS:
+                maps.append(x)
+        maps.append(self.head(x))
+        return maps
+
+
+def bn(x, sd, p):
+    return F.batch_norm(
+        x, sd[p + ".running_mean"], sd[p + ".running_var"], sd[p + ".weight"], sd[p + ".bias"],
+        False, 0.0, DECODER_BN_EPS,
+    )
+
+
+def project(x, sd, p):
+    return F.relu(bn(F.conv2d(x, sd[p + ".conv.weight"]), sd, p + ".bn"))
+
+
+def separable(x, sd, p):
+    c = x.shape[1]
+    y = F.relu(bn(F.conv2d(x, sd[p + ".depthwise.weight"], padding=1, groups=c), sd, p + ".bn_dw"))
+    return project(y, sd, p + ".pointwise")
+
+
+def up(x, like):
+    return F.interpolate(x, size=like.shape[-2:], mode="bilinear", align_corners=False)
+
+
+class SegNet(torch.nn.Module):
+    def __init__(self, sd):
+        super().__init__()
+        enc = {k[len("encoder."):]: v for k, v in sd.items() if k.startswith("encoder.")}
+        self.encoder = Encoder(enc)
+        self.sd = {k[len("decoder."):]: v for k, v in sd.items() if k.startswith("decoder.")}
+
+    def forward(self, x):
+        f4, f8, f16, f32 = self.encoder(x)
+        d = self.sd
+        x16 = project(f16, d, "head16") + up(project(f32, d, "head32"), f16)
+        x8 = separable(torch.cat([up(x16, f8), project(f8, d, "skip8")], 1), d, "fuse8")
+        x4 = separable(torch.cat([up(x8, f4), project(f4, d, "skip4")], 1), d, "fuse4")
+        x4 = separable(x4, d, "refine4")
+        logits = F.conv2d(x4, d["classifier.weight"], d["classifier.bias"])
+        return up(logits, x)
+
+
+def predict(model, rgb_u8):
+    x = torch.from_numpy(rgb_u8).permute(2, 0, 1).float() / 255.0
+    x = (x - torch.tensor(MEAN).view(3, 1, 1)) / torch.tensor(STD).view(3, 1, 1)
+    probs = model(x.unsqueeze(0)).softmax(1)
+    conf, classes = probs.max(1)
+    return classes[0].to(torch.uint8), conf[0]
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--dir", default="target/seg-bench")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--runs", type=int, default=20)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    model = SegNet(load_file(os.path.join(args.dir, "weights.safetensors"))).eval()
+    rgb = np.asarray(Image.open(os.path.join(args.dir, "input.png")).convert("RGB")).copy()
+    side = rgb.shape[0]
+    with torch.no_grad():
+        classes, conf = predict(model, rgb)
+        want_classes = np.fromfile(os.path.join(args.dir, "classes.u8"), dtype=np.uint8)
+        want_conf = np.fromfile(os.path.join(args.dir, "confidence.f32"), dtype="<f4")
+        agree = float((classes.numpy().ravel() == want_classes).mean())
+        diff = float(np.abs(conf.numpy().ravel() - want_conf).max())
+        for _ in range(3):
+            predict(model, rgb)
+        times = []
+        for _ in range(args.runs):
+            start = time.perf_counter()
+            predict(model, rgb)
+            times.append((time.perf_counter() - start) * 1e3)
+    print(
+        f"torch segmentation inference {side}x{side}, {args.threads} thread(s): "
+        f"median {float(np.median(times)):.1f} ms over {args.runs} frames "
+        f"(classes agree with tch on {agree:.4%} of pixels, max confidence diff {diff:.2e})"
+    )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,503 @@
+//! Training the segmentation network on weak (or dense) label images, fine-tuning an existing
+//! model on new ones, and model version folders.
+//!
+//! Adam (lr 1e-3 by default) with polynomial decay lr_i = lr₀ · (1 − i / I)^0.9 over the I
+//! batches of the run; the class-weighted cross-entropy of [`super::loss`] with ENet weights
+//! from the training labels' histogram; augmentation per sample per epoch. The decoder's
+//! initial weights come from `tch::manual_seed`, the encoder's from the ImageNet weights (or
+//! the `init` model when fine-tuning), the batch order and augmentations from a seeded ChaCha
+//! RNG, so a CPU run is reproducible. Samples stay u8 until their batch is built.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
+use std::time::Instant;
+
+use image::RgbImage;
+use rand::seq::SliceRandom;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use tch::{nn, nn::OptimizerConfig, Device, Kind, Tensor};
+
+use super::augment::{AugmentConfig, Augmenter};
+use super::labels::{class_histogram, class_weights, WEIGHT_C};
+use super::loss::weighted_cross_entropy;
+use super::model::{SegNet, SegNetConfig, ENCODER};
+use super::SegmentationError;
+use crate::vision::efficientnet::weights_path;
+
+pub const WEIGHTS_FILE: &str = "weights.safetensors";
+pub const CONFIG_FILE: &str = "config.json";
+pub const CURVE_FILE: &str = "curve.json";
+pub const METRICS_FILE: &str = "metrics.json";
+
+/// One training image: the BEV RGB, its label image (class per pixel, [`super::IGNORE`]
+/// elsewhere) and which pixels the camera sees (shared by a recording's frames).
+#[derive(Debug, Clone)]
+pub struct SegSample {
+    pub image: RgbImage,
+    pub labels: Vec<u8>,
+    pub visible: Arc<[bool]>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrainConfig {
+    pub epochs: usize,
+    pub batch_size: usize,
+    /// Adam's initial learning rate.
+    pub lr: f64,
+    /// Power of the polynomial decay.
+    pub poly_power: f64,
+    pub seed: u64,
+    pub augment: AugmentConfig,
+    /// ENet's c in w = 1 / ln(c + p).
+    pub class_weight_c: f64,
+    /// Encoder blocks (after the stem, which is frozen with them) kept at their initial
+    /// weights; 0 trains the whole encoder.
+    pub frozen_blocks: usize,
+    /// Start the encoder from the ImageNet weights (else from random weights; tests only).
+    pub pretrained: bool,
+    /// The ImageNet safetensors (`None`: `$TERRASENSE_WEIGHTS` or the default path).
+    pub imagenet_weights: Option<PathBuf>,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            epochs: 10,
+            batch_size: 8,
+            lr: 1e-3,
+            poly_power: 0.9,
+            seed: 0,
+            augment: AugmentConfig::default(),
+            class_weight_c: WEIGHT_C,
+            frozen_blocks: 0,
+            pretrained: true,
+            imagenet_weights: None,
+        }
+    }
+}
+
+impl TrainConfig {
+    pub fn validate(&self) -> Result<(), SegmentationError> {
+        let bad = |field, message: String| Err(SegmentationError::Config { field, message });
+        if self.epochs == 0 {
+            return bad("train.epochs", "must be at least 1".into());
+        }
+        if self.batch_size == 0 {
+            return bad("train.batch_size", "must be at least 1".into());
+        }
+        if !(self.lr > 0.0 && self.lr.is_finite()) {
+            return bad("train.lr", format!("must be positive, got {}", self.lr));
+        }
+        if !(self.poly_power >= 0.0 && self.poly_power.is_finite()) {
+            return bad(
+                "train.poly_power",
+                format!("must be ≥ 0, got {}", self.poly_power),
+            );
+        }
+        if !(self.class_weight_c > 1.0 && self.class_weight_c.is_finite()) {
+            return bad(
+                "train.class_weight_c",
+                format!("must be > 1, got {}", self.class_weight_c),
+            );
+        }
+        if self.frozen_blocks > 16 {
+            return bad(
+                "train.frozen_blocks",
+                format!(
+                    "EfficientNet-Lite0 has 16 blocks, got {}",
+                    self.frozen_blocks
+                ),
+            );
+        }
+        self.augment.validate()
+    }
+}
+
+/// Where a model came from: which labels trained it and which model it was fine-tuned from.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct Lineage {
+    /// E.g. a clustering id, `ground-truth`, `se-r`.
+    pub labels: String,
+    pub parent: Option<String>,
+}
+
+/// What `config.json` holds.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SegmentationConfig {
+    pub net: SegNetConfig,
+    pub train: TrainConfig,
+    /// The class weights the loss used (from the training labels).
+    pub class_weights: Vec<f32>,
+    pub lineage: Lineage,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EpochStats {
+    pub epoch: usize,
+    /// Mean loss over the epoch's batches.
+    pub loss: f64,
+    pub labelled_pixels: u64,
+    pub seconds: f64,
+}
+
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct TrainingCurve {
+    pub epochs: Vec<EpochStats>,
+}
+
+/// Told after every epoch; asked before every batch whether to stop.
+pub trait SegProgress {
+    fn epoch_done(&self, done: usize, epochs: usize, stats: &EpochStats);
+    fn cancelled(&self) -> bool;
+}
+
+/// Reports nothing and never cancels.
+pub struct NoProgress;
+
+impl SegProgress for NoProgress {
+    fn epoch_done(&self, _: usize, _: usize, _: &EpochStats) {}
+    fn cancelled(&self) -> bool {
+        false
+    }
+}
+
+/// A trained segmentation model version.
+pub struct SegmentationModel {
+    pub(super) vs: nn::VarStore,
+    pub(super) net: SegNet,
+    pub config: SegmentationConfig,
+    pub curve: TrainingCurve,
+    /// Evaluation results the caller attaches (saved as `metrics.json`).
+    pub metrics: Option<serde_json::Value>,
+}
+
+impl std::fmt::Debug for SegmentationModel {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("SegmentationModel")
+            .field("device", &self.vs.device())
+            .field("config", &self.config)
+            .finish()
+    }
+}
+
+/// libtorch's generator is global: seeding and drawing the initial weights under one lock keeps
+/// trainings on other threads from interleaving their draws.
+static INIT_LOCK: Mutex<()> = Mutex::new(());
+
+fn seeded_net(config: &SegNetConfig, seed: u64, device: Device) -> (nn::VarStore, SegNet) {
+    let _guard = INIT_LOCK
+        .lock()
+        .unwrap_or_else(|poisoned| poisoned.into_inner());
+    tch::manual_seed(seed as i64);
+    let vs = nn::VarStore::new(device);
+    let net = SegNet::new(&vs.root(), config);
+    (vs, net)
+}
+
+/// Copies the ImageNet state dict into the `encoder.*` variables.
+fn load_imagenet(vs: &nn::VarStore, path: &Path) -> Result<(), SegmentationError> {
+    if !path.is_file() {
+        return Err(SegmentationError::WeightsMissing {
+            path: path.to_path_buf(),
+        });
+    }
+    let weights_err = |source| SegmentationError::Weights {
+        path: path.to_path_buf(),
+        source,
+    };
+    let tensors: HashMap<String, Tensor> = Tensor::read_safetensors(path)
+        .map_err(weights_err)?
+        .into_iter()
+        .collect();
+    let prefix = format!("{ENCODER}.");
+    tch::no_grad(|| {
+        for (name, mut var) in vs.variables() {
+            let Some(key) = name.strip_prefix(&prefix) else {
+                continue;
+            };
+            let src = tensors
+                .get(key)
+                .ok_or_else(|| SegmentationError::WeightsKey {
+                    path: path.to_path_buf(),
+                    name: key.to_string(),
+                })?;
+            var.f_copy_(&src.to_device(var.device()))
+                .map_err(weights_err)?;
+        }
+        Ok(())
+    })
+}
+
+/// Stops gradients into the ImageNet classifier (unused) and the frozen stem and blocks.
+fn freeze_encoder_layers(vs: &nn::VarStore, frozen_blocks: usize) {
+    let mut frozen = vec![format!("{ENCODER}._fc.")];
+    if frozen_blocks > 0 {
+        frozen.push(format!("{ENCODER}._conv_stem."));
+        frozen.push(format!("{ENCODER}._bn0."));
+        frozen.extend((0..frozen_blocks).map(|b| format!("{ENCODER}._blocks.{b}.")));
+    }
+    for (name, var) in vs.variables() {
+        if frozen.iter().any(|p| name.starts_with(p.as_str())) {
+            let _ = var.set_requires_grad(false);
+        }
+    }
+}
+
+fn check_samples(samples: &[SegSample]) -> Result<(u32, u32), SegmentationError> {
+    let first = samples.first().ok_or(SegmentationError::NoSamples)?;
+    let (w, h) = first.image.dimensions();
+    if w == 0 || h == 0 {
+        return Err(SegmentationError::EmptyImage {
+            width: w,
+            height: h,
+        });
+    }
+    for (index, s) in samples.iter().enumerate() {
+        let n = (w * h) as usize;
+        if s.image.dimensions() != (w, h) || s.labels.len() != n || s.visible.len() != n {
+            return Err(SegmentationError::SampleSize {
+                index,
+                width: s.image.width(),
+                height: s.image.height(),
+                labels: s.labels.len(),
+                expected_width: w,
+                expected_height: h,
+            });
+        }
+    }
+    Ok((w, h))
+}
+
+/// One batch as tensors on `device`: inputs N×3×H×W and labels N×H×W.
+fn batch_tensors(
+    samples: &[SegSample],
+    order: &[usize],
+    augmenter: &Augmenter,
+    rng: &mut ChaCha8Rng,
+    device: Device,
+) -> Result<(Tensor, Tensor, u64), SegmentationError> {
+    let mut chw = Vec::new();
+    let mut labels = Vec::new();
+    let (mut w, mut h) = (0, 0);
+    for &i in order {
+        let s = &samples[i];
+        let a = augmenter.apply(&s.image, &s.labels, &s.visible, rng);
+        (w, h) = (a.width as i64, a.height as i64);
+        chw.extend_from_slice(&a.chw);
+        labels.extend_from_slice(&a.labels);
+    }
+    let labelled = labels.iter().filter(|&&l| l != super::IGNORE).count() as u64;
+    let n = order.len() as i64;
+    let xs = Tensor::f_from_slice(&chw)?
+        .f_view([n, 3, h, w])?
+        .f_to_device(device)?;
+    let ys = Tensor::f_from_slice(&labels)?
+        .f_view([n, h, w])?
+        .f_to_kind(Kind::Int64)?
+        .f_to_device(device)?;
+    Ok((xs, ys, labelled))
+}
+
+/// Trains a model on `samples`: from the ImageNet encoder and a fresh decoder, or, with
+/// `init`, from that model's weights (fine-tuning; its class count must match).
+pub fn train(
+    samples: &[SegSample],
+    config: &SegmentationConfig,
+    init: Option<&SegmentationModel>,
+    device: Device,
+    progress: &dyn SegProgress,
+) -> Result<SegmentationModel, SegmentationError> {
+    config.net.validate()?;
+    config.train.validate()?;
+    check_samples(samples)?;
+    let k = config.net.num_classes as usize;
+    let histogram = class_histogram(samples.iter().map(|s| s.labels.as_slice()), k);
+    if histogram.iter().all(|&n| n == 0) {
+        return Err(SegmentationError::NoLabels);
+    }
+    let weights = class_weights(&histogram, config.train.class_weight_c);
+    let tc = &config.train;
+
+    let (mut vs, net) = seeded_net(&config.net, tc.seed, device);
+    match init {
+        Some(model) => {
+            if model.config.net.num_classes != config.net.num_classes {
+                return Err(SegmentationError::InitClasses {
+                    found: model.config.net.num_classes,
+                    expected: config.net.num_classes,
+                });
+            }
+            tch::no_grad(|| vs.copy(&model.vs))?;
+        }
+        None if tc.pretrained => {
+            let path = tc.imagenet_weights.clone().unwrap_or_else(weights_path);
+            load_imagenet(&vs, &path)?;
+        }
+        None => {}
+    }
+    freeze_encoder_layers(&vs, tc.frozen_blocks);
+    let mut optimiser = nn::Adam::default().build(&vs, tc.lr)?;
+    let class_w = Tensor::f_from_slice(&weights)?.f_to_device(device)?;
+    let augmenter = Augmenter::new(tc.augment.clone());
+    let mut rng = ChaCha8Rng::seed_from_u64(tc.seed);
+    let batches_per_epoch = samples.len().div_ceil(tc.batch_size);
+    let total_steps = (tc.epochs * batches_per_epoch) as f64;
+    let mut step = 0usize;
+    let mut curve = TrainingCurve::default();
+    for epoch in 0..tc.epochs {
+        let started = Instant::now();
+        let mut order: Vec<usize> = (0..samples.len()).collect();
+        order.shuffle(&mut rng);
+        let (mut loss_sum, mut labelled_sum) = (0f64, 0u64);
+        for batch in order.chunks(tc.batch_size) {
+            if progress.cancelled() {
+                return Err(SegmentationError::Cancelled { epoch });
+            }
+            let lr = tc.lr * (1.0 - step as f64 / total_steps).powf(tc.poly_power);
+            optimiser.set_lr(lr);
+            let (xs, ys, labelled) = batch_tensors(samples, batch, &augmenter, &mut rng, device)?;
+            let logits = net.forward_t(&xs, true);
+            let loss = weighted_cross_entropy(&logits, &ys, &class_w);
+            optimiser.zero_grad();
+            loss.f_backward()?;
+            optimiser.step();
+            loss_sum += loss.f_double_value(&[])?;
+            labelled_sum += labelled;
+            step += 1;
+        }
+        let stats = EpochStats {
+            epoch,
+            loss: loss_sum / batches_per_epoch as f64,
+            labelled_pixels: labelled_sum,
+            seconds: started.elapsed().as_secs_f64(),
+        };
+        if !stats.loss.is_finite() {
+            return Err(SegmentationError::NotFinite { epoch });
+        }
+        progress.epoch_done(epoch + 1, tc.epochs, &stats);
+        curve.epochs.push(stats);
+    }
+    let mut config = config.clone();
+    config.class_weights = weights;
+    Ok(SegmentationModel {
+        vs,
+        net,
+        config,
+        curve,
+        metrics: None,
+    })
+}
+
+fn write_json<T: Serialize>(path: PathBuf, value: &T) -> Result<(), SegmentationError> {
+    let text = serde_json::to_string_pretty(value).map_err(|source| SegmentationError::Json {
+        path: path.clone(),
+        source,
+    })?;
+    std::fs::write(&path, text).map_err(|source| SegmentationError::Io { path, source })
+}
+
+fn read_json<T: for<'de> Deserialize<'de>>(path: PathBuf) -> Result<T, SegmentationError> {
+    let text = std::fs::read_to_string(&path).map_err(|source| SegmentationError::Io {
+        path: path.clone(),
+        source,
+    })?;
+    serde_json::from_str(&text).map_err(|source| SegmentationError::Json { path, source })
+}
+
+impl SegmentationModel {
+    /// A model before training: the ImageNet encoder (`imagenet`: the weights file, `None` for
+    /// random weights) and a decoder drawn from `seed`; for benchmarks and as a baseline.
+    pub fn untrained(
+        net: &SegNetConfig,
+        imagenet: Option<&Path>,
+        seed: u64,
+        device: Device,
+    ) -> Result<Self, SegmentationError> {
+        net.validate()?;
+        let (mut vs, model) = seeded_net(net, seed, device);
+        if let Some(path) = imagenet {
+            load_imagenet(&vs, path)?;
+        }
+        vs.freeze();
+        let train = TrainConfig {
+            pretrained: imagenet.is_some(),
+            imagenet_weights: imagenet.map(Path::to_path_buf),
+            seed,
+            ..TrainConfig::default()
+        };
+        Ok(Self {
+            vs,
+            net: model,
+            config: SegmentationConfig {
+                net: net.clone(),
+                train,
+                class_weights: vec![1.0; net.num_classes as usize],
+                lineage: Lineage::default(),
+            },
+            curve: TrainingCurve::default(),
+            metrics: None,
+        })
+    }
+
+    pub fn device(&self) -> Device {
+        self.vs.device()
+    }
+
+    pub fn num_classes(&self) -> usize {
+        self.config.net.num_classes as usize
+    }
+
+    /// Writes the version folder: `weights.safetensors`, `config.json`, `curve.json` and, when
+    /// set, `metrics.json`. The folder is created if missing.
+    pub fn save(&self, dir: &Path) -> Result<(), SegmentationError> {
+        std::fs::create_dir_all(dir).map_err(|source| SegmentationError::Io {
+            path: dir.to_path_buf(),
+            source,
+        })?;
+        let weights = dir.join(WEIGHTS_FILE);
+        self.vs
+            .save(&weights)
+            .map_err(|source| SegmentationError::Weights {
+                path: weights,
+                source,
+            })?;
+        write_json(dir.join(CONFIG_FILE), &self.config)?;
+        write_json(dir.join(CURVE_FILE), &self.curve)?;
+        if let Some(metrics) = &self.metrics {
+            write_json(dir.join(METRICS_FILE), metrics)?;
+        }
+        Ok(())
+    }
+
+    /// Reads a version folder written by [`SegmentationModel::save`] onto `device`.
+    pub fn load(dir: &Path, device: Device) -> Result<Self, SegmentationError> {
+        let config: SegmentationConfig = read_json(dir.join(CONFIG_FILE))?;
+        config.net.validate()?;
+        let curve: TrainingCurve = read_json(dir.join(CURVE_FILE))?;
+        let metrics_path = dir.join(METRICS_FILE);
+        let metrics = if metrics_path.is_file() {
+            Some(read_json(metrics_path)?)
+        } else {
+            None
+        };
+        let mut vs = nn::VarStore::new(device);
+        let net = SegNet::new(&vs.root(), &config.net);
+        let weights = dir.join(WEIGHTS_FILE);
+        vs.load(&weights)
+            .map_err(|source| SegmentationError::Weights {
+                path: weights,
+                source,
+            })?;
+        vs.freeze();
+        Ok(Self {
+            vs,
+            net,
+            config,
+            curve,
+            metrics,
+        })
+    }
+}

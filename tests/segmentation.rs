@@ -1,0 +1,209 @@
+//! The segmentation stage end to end on tiny simulated drives: weak labels from the clips'
+//! true classes, a short training run whose held-out masks beat chance clearly, and a saved
+//! and reloaded model giving identical masks. Needs the ImageNet weights (`make setup`);
+//! skipped with a message without them.
+
+use std::sync::Arc;
+
+use tch::Device;
+use terrasense::experiment::{prepare_drive, DriveSpec, PreparedDrive};
+use terrasense::preprocess::PreprocessParams;
+use terrasense::segmentation::{
+    mask_png, train, weak_label_image, AugmentConfig, ClipClusters, Lineage, NoProgress,
+    SegNetConfig, SegSample, SegmentationConfig, SegmentationModel, TrainConfig, IGNORE,
+};
+use terrasense::simulate::gt::GroundTruth;
+use terrasense::vision::efficientnet::{weights_path, EfficientNetLite0};
+
+fn drive(seed: u64) -> PreparedDrive {
+    let work = std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join("segmentation");
+    let mut net = || Ok(EfficientNetLite0::load(weights_path(), Device::Cpu)?);
+    prepare_drive(
+        &work,
+        &DriveSpec::day(seed, 0.5),
+        &PreprocessParams::default(),
+        &mut net,
+    )
+    .expect("drive")
+}
+
+/// (sample, dense truth) per kept frame, labelled with the clips' true classes.
+fn samples(drive: &PreparedDrive) -> Vec<(SegSample, Vec<u8>)> {
+    let artifacts = drive.artifacts().unwrap();
+    let gt = GroundTruth::load(&drive.gt_dir()).unwrap();
+    let clusters = ClipClusters::from_pairs(
+        gt.clips
+            .iter()
+            .map(|c| (c.clip_index, Some(c.class as usize))),
+    );
+    let visible: Arc<[bool]> = image::open(artifacts.root.join("visibility.png"))
+        .unwrap()
+        .into_luma8()
+        .pixels()
+        .map(|p| p.0[0] > 0)
+        .collect();
+    artifacts
+        .frames
+        .iter()
+        .filter(|f| f.kept)
+        .map(|f| {
+            let image = image::open(artifacts.bev_path(f.index))
+                .unwrap()
+                .into_rgb8();
+            let labels = weak_label_image(&artifacts.labels(f.index).unwrap(), &clusters);
+            let truth = gt.mask(f.index).unwrap().unwrap();
+            (
+                SegSample {
+                    image,
+                    labels,
+                    visible: visible.clone(),
+                },
+                truth,
+            )
+        })
+        .collect()
+}
+
+fn have_weights() -> bool {
+    let ok = weights_path().is_file();
+    if !ok {
+        eprintln!(
+            "skipping: no ImageNet weights at {}",
+            weights_path().display()
+        );
+    }
+    ok
+}
+
+fn accuracy(model: &SegmentationModel, data: &[(SegSample, Vec<u8>)]) -> (f64, f64) {
+    let (mut correct, mut total) = (0u64, 0u64);
+    let mut counts = [0u64; 256];
+    for (s, truth) in data {
+        let p = model.predict(&s.image, &s.visible).unwrap();
+        for (&c, &t) in p.classes.iter().zip(truth) {
+            if t == IGNORE || c == IGNORE {
+                continue;
+            }
+            total += 1;
+            correct += (c == t) as u64;
+            counts[t as usize] += 1;
+        }
+    }
+    let majority = *counts.iter().max().unwrap() as f64 / total as f64;
+    (correct as f64 / total as f64, majority)
+}
+
+#[test]
+fn a_short_training_on_weak_labels_beats_chance_and_reloads_identically() {
+    if !have_weights() {
+        return;
+    }
+    tch::set_num_threads(2);
+    let train_data = samples(&drive(11));
+    let test_data = samples(&drive(12));
+    let labelled: usize = train_data
+        .iter()
+        .map(|(s, _)| s.labels.iter().filter(|&&l| l != IGNORE).count())
+        .sum();
+    assert!(labelled > 10_000, "{labelled} labelled pixels");
+    let config = SegmentationConfig {
+        net: SegNetConfig {
+            num_classes: 5,
+            decoder_channels: 32,
+            skip_channels: 16,
+        },
+        train: TrainConfig {
+            epochs: 3,
+            batch_size: 8,
+            seed: 5,
+            augment: AugmentConfig {
+                crop_side: Some(112),
+                ..AugmentConfig::default()
+            },
+            ..TrainConfig::default()
+        },
+        class_weights: Vec::new(),
+        lineage: Lineage {
+            labels: "ground-truth".into(),
+            parent: None,
+        },
+    };
+    let train_samples: Vec<SegSample> = train_data.iter().map(|(s, _)| s.clone()).collect();
+    let started = std::time::Instant::now();
+    let model = train(&train_samples, &config, None, Device::Cpu, &NoProgress).unwrap();
+    eprintln!(
+        "trained {} frames x {} epochs in {:.1} s; losses {:?}",
+        train_samples.len(),
+        config.train.epochs,
+        started.elapsed().as_secs_f64(),
+        model
+            .curve
+            .epochs
+            .iter()
+            .map(|e| e.loss)
+            .collect::<Vec<_>>()
+    );
+    assert_eq!(model.config.class_weights.len(), 5);
+    let (acc, majority) = accuracy(&model, &test_data);
+    eprintln!("held-out pixel accuracy {acc:.3}, majority class share {majority:.3}");
+    assert!(
+        acc > majority + 0.1,
+        "accuracy {acc:.3}, chance {majority:.3}"
+    );
+
+    // Saved and reloaded: identical masks.
+    let dir = tempfile::tempdir().unwrap();
+    model.save(dir.path()).unwrap();
+    let reloaded = SegmentationModel::load(dir.path(), Device::Cpu).unwrap();
+    assert_eq!(reloaded.config, model.config);
+    for (s, _) in test_data.iter().take(3) {
+        let a = model.predict(&s.image, &s.visible).unwrap();
+        let b = reloaded.predict(&s.image, &s.visible).unwrap();
+        assert_eq!(a.classes, b.classes);
+        assert_eq!(mask_png(&a).unwrap(), mask_png(&b).unwrap());
+        // 255 exactly where the camera does not see the ground.
+        for (c, v) in a.classes.iter().zip(s.visible.iter()) {
+            assert_eq!(*c == IGNORE, !*v);
+        }
+    }
+
+    // Fine-tuning starts from the given model: one epoch at a tiny learning rate stays close.
+    let tuned_config = SegmentationConfig {
+        train: TrainConfig {
+            epochs: 1,
+            lr: 1e-7,
+            ..config.train.clone()
+        },
+        ..config.clone()
+    };
+    let tuned = train(
+        &train_samples[..8],
+        &tuned_config,
+        Some(&model),
+        Device::Cpu,
+        &NoProgress,
+    )
+    .unwrap();
+    let (tuned_acc, _) = accuracy(&tuned, &test_data[..4]);
+    let (base_acc, _) = accuracy(&model, &test_data[..4]);
+    assert!(
+        (tuned_acc - base_acc).abs() < 0.1,
+        "{tuned_acc} vs {base_acc}"
+    );
+}
+
+#[test]
+fn an_untrained_model_masks_any_size_and_marks_unseen_pixels() {
+    let model =
+        SegmentationModel::untrained(&SegNetConfig::default(), None, 1, Device::Cpu).unwrap();
+    let image = image::RgbImage::from_pixel(37, 23, image::Rgb([90, 120, 60]));
+    let mut visible = vec![true; 37 * 23];
+    visible[..37].iter_mut().for_each(|v| *v = false);
+    let p = model.predict(&image, &visible).unwrap();
+    assert_eq!((p.width, p.height), (37, 23));
+    assert!(p.classes[..37].iter().all(|&c| c == IGNORE));
+    assert!(p.classes[37..].iter().all(|&c| c < 5));
+    assert!(p.confidence[37..].iter().all(|&c| (0.2..=1.0).contains(&c)));
+    let err = model.predict(&image, &visible[1..]).unwrap_err();
+    assert!(err.to_string().contains("visibility"), "{err}");
+}
