@@ -13,6 +13,7 @@ pub mod embedding;
 pub mod evaluate;
 pub mod geometry;
 pub mod jobs;
+pub mod mapping;
 pub mod planning;
 pub mod preprocess;
 pub mod recording;

@@ -1,0 +1,14 @@
+//! The semantic terrain map: the step after segmentation that fuses every frame's predicted
+//! BEV class mask into one raster of the world by the frame's pose (issue 7), which routes
+//! are then planned on ([`crate::planning`]).
+//!
+//! [`MapBuilder`] takes frames one at a time and votes their seen pixels into world cells
+//! (majority, or Bayesian fusion of the softmax); [`MapBuilder::finish`] gives a
+//! [`FusedMap`]. [`export`] writes it for clients: the contract's grey class raster, a colour
+//! picture, a nav2 `map_server` pair and GeoJSON routes. See docs/mapping.md.
+
+pub mod export;
+pub mod fusion;
+
+pub use export::Nav2Mode;
+pub use fusion::{FrameLabels, FusedMap, Fusion, MapBuilder, MapError, MapParams, VoteStats};
