@@ -16,6 +16,7 @@ use crate::jobs::kinds::standard_registry;
 use crate::jobs::stages::StageEnv;
 use crate::jobs::worker::WorkerPool;
 use crate::jobs::{Queue, QueueConfig};
+use crate::store::maps::MapCache;
 use crate::store::{BlobStore, DataDir, Db, StoreError};
 
 /// `--auth on|off`.
@@ -131,6 +132,10 @@ pub struct AppState {
     /// Held while an ingest places blobs and commits, and while a delete removes them, so
     /// that a blob another recording is about to reference is never removed under it.
     pub blob_lock: Arc<tokio::sync::Mutex<()>>,
+    /// The data directory, for stage and map folders.
+    pub data_dir: DataDir,
+    /// Decoded map rasters that route requests plan on.
+    pub map_cache: Arc<MapCache>,
 }
 
 impl AppState {
@@ -142,7 +147,7 @@ impl AppState {
         let device = config.device.resolve()?;
         let env = StageEnv {
             device,
-            data_dir,
+            data_dir: data_dir.clone(),
             db: db.clone(),
             blobs: blobs.clone(),
         };
@@ -162,6 +167,8 @@ impl AppState {
             metrics,
             queue,
             blob_lock: Arc::new(tokio::sync::Mutex::new(())),
+            data_dir,
+            map_cache: Arc::new(MapCache::default()),
         })
     }
 }

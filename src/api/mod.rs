@@ -10,9 +10,11 @@ pub mod datasets;
 pub mod error;
 pub mod jobs;
 pub mod json;
+pub mod maps;
 pub mod meta;
 pub mod metrics;
 pub mod recordings;
+pub mod routes;
 pub mod views;
 
 use std::convert::Infallible;
@@ -68,6 +70,8 @@ pub fn route_table() -> Vec<RouteSpec> {
         datasets::ROUTES,
         jobs::ROUTES,
         views::ROUTES,
+        maps::ROUTES,
+        routes::ROUTES,
     ];
     tables.iter().flat_map(|t| t.iter().cloned()).collect()
 }

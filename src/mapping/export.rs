@@ -9,7 +9,7 @@ use std::fmt::Write as _;
 use image::{GrayImage, Rgb, RgbImage};
 use serde_json::{json, Value};
 
-use crate::planning::{ClassGrid, CostTable, GridCell, Route, UNKNOWN_CLASS};
+use crate::planning::{ClassGrid, CostTable, GridCell, GridGeoref, Route, UNKNOWN_CLASS};
 
 /// Colour of cells with no class.
 pub const UNKNOWN_COLOUR: [u8; 3] = [128, 128, 128];
@@ -170,8 +170,7 @@ pub fn nav2_pgm(
 }
 
 /// The map_server YAML that goes with a PGM named `image`.
-pub fn nav2_yaml(grid: &ClassGrid, image: &str, mode: Nav2Mode) -> String {
-    let g = grid.georef();
+pub fn nav2_yaml(g: &GridGeoref, image: &str, mode: Nav2Mode) -> String {
     let mut yaml = String::new();
     // Writing to a String cannot fail.
     let _ = writeln!(yaml, "image: {image}");
@@ -205,7 +204,7 @@ pub fn route_feature(route: &Route, extra_properties: &[(&str, Value)]) -> Value
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::planning::{plan_route, Algorithm, GridGeoref};
+    use crate::planning::{plan_route, Algorithm};
 
     /// 4 × 3: classes 0, 1, 2 and one unknown cell.
     fn grid() -> ClassGrid {
@@ -276,7 +275,7 @@ mod tests {
 
     #[test]
     fn yaml_names_the_image_and_the_georef() {
-        let yaml = nav2_yaml(&grid(), "map.pgm", Nav2Mode::Scale);
+        let yaml = nav2_yaml(grid().georef(), "map.pgm", Nav2Mode::Scale);
         assert_eq!(
             yaml,
             "image: map.pgm\nmode: scale\nresolution: 0.5\norigin: [-1.0, 2.0, 0.0]\nnegate: 0\n\

@@ -6,6 +6,7 @@ pub mod blobs;
 pub mod datasets;
 pub mod db;
 pub mod jobs;
+pub mod maps;
 pub mod recordings;
 pub mod tokens;
 

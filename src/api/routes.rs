@@ -1,0 +1,206 @@
+//! `POST /v1/routes` (contract): an optimal terrain-aware route on a stored map by per-class
+//! costs. The search runs on a blocking thread, so several route requests run at once without
+//! holding up the rest of the API; the map's raster comes from [`AppState::map_cache`].
+//!
+//! Answers: the contract's JSON `{"path", "length_m", "cost"}`; a GeoJSON Feature with
+//! `Accept: application/geo+json`; the colour map with the route drawn on it with
+//! `?render=png`.
+
+use std::collections::BTreeMap;
+use std::sync::Arc;
+
+use axum::extract::State;
+use axum::http::{header, HeaderMap, Method};
+use axum::response::{IntoResponse, Response};
+use axum::routing::on;
+use serde::{Deserialize, Serialize};
+use serde_json::json;
+
+use super::auth::{Authorized, Read};
+use super::maps::{load_grid, load_row, png_response};
+use super::{ApiError, AppJson, AppQuery, BodyKind, Location, RouteSpec};
+use crate::mapping::export::{colour_image, draw_route, route_feature};
+use crate::planning::{
+    plan_route, Algorithm, ClassGrid, CostError, CostTable, PlanError, Route, RouteEnd,
+};
+use crate::service::AppState;
+use crate::store::maps::MapRow;
+
+pub const ROUTES: &[RouteSpec] = &[RouteSpec {
+    method: Method::POST,
+    path: "/v1/routes",
+    body: BodyKind::Small,
+    handler: |f| on(f, create),
+}];
+
+/// The media type of GeoJSON (RFC 7946).
+pub const GEO_JSON: &str = "application/geo+json";
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RouteRequest {
+    pub map_id: String,
+    pub start: [f64; 2],
+    pub goal: [f64; 2],
+    /// Cost per class index, class name or `"unknown"`; `null` is impassable.
+    #[serde(default)]
+    pub costs: BTreeMap<String, Option<f64>>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RouteQuery {
+    /// `png`: answer with the colour map and the route drawn on it.
+    render: Option<String>,
+}
+
+/// The contract's answer.
+#[derive(Debug, Serialize, Deserialize)]
+pub struct RouteView {
+    pub path: Vec<[f64; 2]>,
+    pub length_m: f64,
+    pub cost: f64,
+}
+
+/// The names given to a map's classes (index = class), `None` where a class has none. Names
+/// come from the map's clustering; until clusterings carry names this is empty, so classes
+/// are addressed by index only.
+pub async fn class_names(
+    _state: &AppState,
+    _map: &MapRow,
+) -> Result<Vec<Option<String>>, ApiError> {
+    Ok(Vec::new())
+}
+
+/// Builds the cost table of a request: `entries` are (key, cost) pairs, a key being a class
+/// index below `num_classes`, one of `names` or `"unknown"`. Errors name `costs.<key>`.
+pub fn cost_table<'a>(
+    entries: impl IntoIterator<Item = (&'a str, Option<f64>)>,
+    num_classes: usize,
+    names: &[Option<String>],
+) -> Result<CostTable, ApiError> {
+    let entries: Vec<(&str, Option<f64>)> = entries.into_iter().collect();
+    // A class without a name stands as "" in the names list; "" is then no key at all.
+    if entries.iter().any(|(key, _)| key.is_empty()) {
+        return Err(cost_error(CostError::UnknownKey {
+            key: String::new(),
+            num_classes,
+        }));
+    }
+    let names: Vec<String> = names
+        .iter()
+        .map(|n| n.clone().unwrap_or_default())
+        .collect();
+    CostTable::from_keys(entries, num_classes, &names).map_err(cost_error)
+}
+
+fn cost_error(e: CostError) -> ApiError {
+    let key = match &e {
+        CostError::BadValue { key, .. }
+        | CostError::UnknownKey { key, .. }
+        | CostError::Duplicate { key, .. } => key.clone(),
+    };
+    ApiError::unprocessable(
+        "invalid-cost",
+        e.to_string(),
+        Location::field(format!("costs.{key}")),
+    )
+}
+
+fn plan_error(e: PlanError) -> ApiError {
+    let field = |end: &RouteEnd| Location::field(end.to_string());
+    match &e {
+        PlanError::OffMap { end, .. } => {
+            ApiError::unprocessable("off-map", e.to_string(), field(end))
+        }
+        PlanError::ImpassableEnd { end, .. } => {
+            ApiError::unprocessable("no-path", e.to_string(), field(end))
+        }
+        PlanError::NoPath => ApiError::unprocessable("no-path", e.to_string(), Location::default()),
+        // Stored maps are far below the planner's limit; a map above it is ours to fix.
+        PlanError::TooLarge { .. } => ApiError::internal("map-too-large", e),
+    }
+}
+
+/// What to answer with.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Answer {
+    Json,
+    GeoJson,
+    Png,
+}
+
+fn answer(query: &RouteQuery, headers: &HeaderMap) -> Result<Answer, ApiError> {
+    match query.render.as_deref() {
+        Some("png") => return Ok(Answer::Png),
+        Some(other) => {
+            return Err(ApiError::unprocessable(
+                "invalid-parameter",
+                format!("unknown render {other:?}; the only one is \"png\""),
+                Location::field("render"),
+            ))
+        }
+        None => {}
+    }
+    let wants_geojson = headers
+        .get_all(header::ACCEPT)
+        .iter()
+        .filter_map(|v| v.to_str().ok())
+        .any(|v| v.split(',').any(|t| t.trim().starts_with(GEO_JSON)));
+    Ok(if wants_geojson {
+        Answer::GeoJson
+    } else {
+        Answer::Json
+    })
+}
+
+async fn create(
+    _: Authorized<Read>,
+    State(state): State<AppState>,
+    AppQuery(query): AppQuery<RouteQuery>,
+    headers: HeaderMap,
+    AppJson(request): AppJson<RouteRequest>,
+) -> Result<Response, ApiError> {
+    let answer = answer(&query, &headers)?;
+    let row = load_row(&state, &request.map_id).await?;
+    let names = class_names(&state, &row).await?;
+    let num_classes = usize::try_from(row.num_classes).unwrap_or(0);
+    let costs = cost_table(
+        request.costs.iter().map(|(k, v)| (k.as_str(), *v)),
+        num_classes,
+        &names,
+    )?;
+    let grid = load_grid(&state, &row).await?;
+    let (start, goal) = (request.start, request.goal);
+    let planned = tokio::task::spawn_blocking(move || {
+        let route = plan_route(&grid, &costs, start, goal, Algorithm::AStar)?;
+        Ok::<_, PlanError>((grid, route))
+    })
+    .await
+    .map_err(|e| ApiError::internal("route-join", e))?;
+    let (grid, route) = planned.map_err(plan_error)?;
+    match answer {
+        Answer::Json => Ok(AppJson(RouteView {
+            path: route.path,
+            length_m: route.length_m,
+            cost: route.cost,
+        })
+        .into_response()),
+        Answer::GeoJson => {
+            let feature = route_feature(&route, &[("map_id", json!(row.id))]);
+            Ok(([(header::CONTENT_TYPE, GEO_JSON)], feature.to_string()).into_response())
+        }
+        Answer::Png => render(grid, route).await,
+    }
+}
+
+async fn render(grid: Arc<ClassGrid>, route: Route) -> Result<Response, ApiError> {
+    let image = tokio::task::spawn_blocking(move || {
+        let mut image = colour_image(&grid);
+        draw_route(&mut image, &route);
+        image
+    })
+    .await
+    .map_err(|e| ApiError::internal("render-join", e))?;
+    png_response(image).await
+}

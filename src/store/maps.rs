@@ -1,0 +1,422 @@
+//! Fused maps: a folder under the data directory (`maps/<id>/classes.png` + `map.json`) and a
+//! row that makes it findable with its lineage (dataset, segmentation model, job).
+//!
+//! [`save_map`] is what the `build_map` job calls; the API reads rows with [`get`] / [`list`]
+//! and the raster with [`load_grid`], through a small [`MapCache`] so that route requests
+//! do not decode the PNG each time.
+
+use std::collections::VecDeque;
+use std::io::Cursor;
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
+
+use serde::{Deserialize, Serialize};
+use serde_json::{json, Value};
+
+use super::db::{Db, StoreError};
+use super::DataDir;
+use crate::mapping::export::classes_image;
+use crate::mapping::{FusedMap, MapParams, VoteStats};
+use crate::planning::{ClassGrid, GridGeoref};
+
+/// Format tag of `map.json`.
+pub const MAP_FORMAT: &str = "terrasense-map/1";
+pub const CLASSES_PNG: &str = "classes.png";
+pub const MAP_JSON: &str = "map.json";
+/// Maps the [`MapCache`] of the service keeps decoded.
+pub const DEFAULT_CACHE_MAPS: usize = 4;
+
+#[derive(Debug, Clone, PartialEq, sqlx::FromRow)]
+pub struct MapRow {
+    pub seq: i64,
+    pub id: String,
+    pub dataset_id: Option<String>,
+    pub segmentation_model_id: Option<String>,
+    pub job_id: Option<String>,
+    pub resolution: f64,
+    pub origin_x: f64,
+    pub origin_y: f64,
+    pub width: i64,
+    pub height: i64,
+    pub num_classes: i64,
+    pub fusion: String,
+    pub path: String,
+    pub metrics_json: String,
+    pub created_at: String,
+}
+
+impl MapRow {
+    /// The raster's georeference as stored.
+    pub fn georef(&self) -> GridGeoref {
+        GridGeoref {
+            resolution: self.resolution,
+            origin: [self.origin_x, self.origin_y],
+            width: usize::try_from(self.width).unwrap_or(0),
+            height: usize::try_from(self.height).unwrap_or(0),
+        }
+    }
+
+    /// `metrics_json` parsed; `{}` when it is not JSON (it is ours, so it always is).
+    pub fn metrics(&self) -> Value {
+        serde_json::from_str(&self.metrics_json).unwrap_or_else(|_| json!({}))
+    }
+}
+
+/// Where a map came from; every field may be absent (a map built outside a pipeline).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct MapLineage {
+    pub dataset_id: Option<String>,
+    pub segmentation_model_id: Option<String>,
+    pub job_id: Option<String>,
+    /// Extra figures to keep with the map (e.g. its accuracy against a ground truth), a JSON
+    /// object merged into `metrics_json` beside the vote statistics.
+    pub metrics: Value,
+}
+
+/// `map.json`: what the folder holds, readable without the database.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct MapFile {
+    pub format: String,
+    pub id: String,
+    pub georef: GridGeoref,
+    pub num_classes: usize,
+    pub params: MapParams,
+    pub vote_stats: VoteStats,
+}
+
+/// `SELECT <every column> FROM maps <rest>`, as one literal (sqlx wants static SQL).
+macro_rules! select_map {
+    ($rest:literal) => {
+        concat!(
+            "SELECT seq, id, dataset_id, segmentation_model_id, job_id, resolution, origin_x, ",
+            "origin_y, width, height, num_classes, fusion, path, metrics_json, created_at ",
+            "FROM maps ",
+            $rest
+        )
+    };
+}
+
+fn io_error(path: &Path) -> impl FnOnce(std::io::Error) -> StoreError + '_ {
+    move |source| StoreError::Io {
+        path: path.display().to_string(),
+        source,
+    }
+}
+
+/// `maps/` under the data directory, and `maps/tmp/` for folders being written.
+pub fn maps_dir(data_dir: &DataDir) -> PathBuf {
+    data_dir.root().join("maps")
+}
+
+/// Writes the map's folder (into `maps/tmp/`, renamed into place when complete) and its row.
+/// A failed insert removes the folder again.
+pub async fn save_map(
+    data_dir: &DataDir,
+    db: &Db,
+    map: &FusedMap,
+    lineage: MapLineage,
+) -> Result<MapRow, StoreError> {
+    let id = uuid::Uuid::new_v4().to_string();
+    let relative = format!("maps/{id}");
+    let folder = data_dir.root().join(&relative);
+    let file = MapFile {
+        format: MAP_FORMAT.to_string(),
+        id: id.clone(),
+        georef: *map.grid.georef(),
+        num_classes: map.num_classes,
+        params: map.params,
+        vote_stats: map.stats,
+    };
+    let (grid, tmp_root, target) = (
+        map.grid.clone(),
+        maps_dir(data_dir).join("tmp"),
+        folder.clone(),
+    );
+    tokio::task::spawn_blocking(move || write_folder(&grid, &file, &tmp_root, &target))
+        .await
+        .map_err(|e| StoreError::Corrupt(format!("map writer panicked: {e}")))??;
+    let metrics = metrics_json(map, &lineage.metrics);
+    let inserted = insert(db, &id, &relative, map, &lineage, &metrics).await;
+    if let Err(e) = inserted {
+        let _ = std::fs::remove_dir_all(&folder);
+        return Err(e);
+    }
+    get(db, &id)
+        .await?
+        .ok_or_else(|| StoreError::Corrupt(format!("map {id} vanished after insert")))
+}
+
+fn metrics_json(map: &FusedMap, extra: &Value) -> String {
+    let mut metrics = match extra {
+        Value::Object(m) => m.clone(),
+        _ => serde_json::Map::new(),
+    };
+    metrics.insert("vote_stats".into(), json!(map.stats));
+    metrics.insert("margin_m".into(), json!(map.params.margin_m));
+    Value::Object(metrics).to_string()
+}
+
+async fn insert(
+    db: &Db,
+    id: &str,
+    relative: &str,
+    map: &FusedMap,
+    lineage: &MapLineage,
+    metrics: &str,
+) -> Result<(), StoreError> {
+    let g = map.grid.georef();
+    let mut tx = db.begin_write().await?;
+    sqlx::query(
+        "INSERT INTO maps (id, dataset_id, segmentation_model_id, job_id, resolution, origin_x, \
+         origin_y, width, height, num_classes, fusion, path, metrics_json) \
+         VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+    )
+    .bind(id)
+    .bind(&lineage.dataset_id)
+    .bind(&lineage.segmentation_model_id)
+    .bind(&lineage.job_id)
+    .bind(g.resolution)
+    .bind(g.origin[0])
+    .bind(g.origin[1])
+    .bind(g.width as i64)
+    .bind(g.height as i64)
+    .bind(map.num_classes as i64)
+    .bind(map.params.fusion.as_str())
+    .bind(relative)
+    .bind(metrics)
+    .execute(&mut *tx)
+    .await?;
+    tx.commit().await?;
+    Ok(())
+}
+
+/// Writes `classes.png` and `map.json` into a temp folder, then renames it to `target`.
+fn write_folder(
+    grid: &ClassGrid,
+    file: &MapFile,
+    tmp_root: &Path,
+    target: &Path,
+) -> Result<(), StoreError> {
+    let tmp = tmp_root.join(&file.id);
+    std::fs::create_dir_all(&tmp).map_err(io_error(&tmp))?;
+    let written = (|| {
+        let mut png = Vec::new();
+        classes_image(grid)
+            .write_to(&mut Cursor::new(&mut png), image::ImageFormat::Png)
+            .map_err(|e| StoreError::Corrupt(format!("cannot encode the map PNG: {e}")))?;
+        let png_path = tmp.join(CLASSES_PNG);
+        std::fs::write(&png_path, png).map_err(io_error(&png_path))?;
+        let json_path = tmp.join(MAP_JSON);
+        let text = serde_json::to_vec_pretty(file)
+            .map_err(|e| StoreError::Corrupt(format!("cannot encode map.json: {e}")))?;
+        std::fs::write(&json_path, text).map_err(io_error(&json_path))?;
+        if let Some(parent) = target.parent() {
+            std::fs::create_dir_all(parent).map_err(io_error(parent))?;
+        }
+        std::fs::rename(&tmp, target).map_err(io_error(target))
+    })();
+    if written.is_err() {
+        let _ = std::fs::remove_dir_all(&tmp);
+    }
+    written
+}
+
+pub async fn get(db: &Db, id: &str) -> Result<Option<MapRow>, StoreError> {
+    Ok(sqlx::query_as::<_, MapRow>(select_map!("WHERE id = ?"))
+        .bind(id)
+        .fetch_optional(&db.reader)
+        .await?)
+}
+
+/// A page of maps in creation order after `after_seq`, and whether more follow.
+pub async fn list(db: &Db, after_seq: i64, limit: u32) -> Result<(Vec<MapRow>, bool), StoreError> {
+    let mut rows = sqlx::query_as::<_, MapRow>(select_map!("WHERE seq > ? ORDER BY seq LIMIT ?"))
+        .bind(after_seq)
+        .bind(i64::from(limit) + 1)
+        .fetch_all(&db.reader)
+        .await?;
+    let more = rows.len() > limit as usize;
+    rows.truncate(limit as usize);
+    Ok((rows, more))
+}
+
+/// Reads a stored map's raster and checks it against its row (blocking: file I/O and PNG
+/// decoding; call it off the async runtime).
+pub fn load_grid(data_root: &Path, row: &MapRow) -> Result<ClassGrid, StoreError> {
+    let georef = row.georef();
+    let path = data_root.join(&row.path).join(CLASSES_PNG);
+    let corrupt = |what: String| StoreError::Corrupt(format!("{}: {what}", path.display()));
+    let mut reader = image::ImageReader::open(&path)
+        .map_err(io_error(&path))?
+        .with_guessed_format()
+        .map_err(io_error(&path))?;
+    let mut limits = image::Limits::default();
+    limits.max_image_width = u32::try_from(georef.width).ok();
+    limits.max_image_height = u32::try_from(georef.height).ok();
+    reader.limits(limits);
+    let image = reader
+        .decode()
+        .map_err(|e| corrupt(e.to_string()))?
+        .into_luma8();
+    if (image.width() as usize, image.height() as usize) != (georef.width, georef.height) {
+        return Err(corrupt(format!(
+            "is {}x{}, the row says {}x{}",
+            image.width(),
+            image.height(),
+            georef.width,
+            georef.height
+        )));
+    }
+    ClassGrid::new(georef, image.into_raw()).map_err(|e| corrupt(e.to_string()))
+}
+
+/// The few most recently used decoded maps, by id. Maps never change once stored, so an
+/// entry never goes stale.
+#[derive(Debug)]
+pub struct MapCache {
+    capacity: usize,
+    entries: Mutex<VecDeque<(String, Arc<ClassGrid>)>>,
+}
+
+impl Default for MapCache {
+    fn default() -> Self {
+        Self::new(DEFAULT_CACHE_MAPS)
+    }
+}
+
+impl MapCache {
+    pub fn new(capacity: usize) -> Self {
+        Self {
+            capacity: capacity.max(1),
+            entries: Mutex::new(VecDeque::new()),
+        }
+    }
+
+    /// The map's grid, decoded from its folder if it is not cached (blocking on a miss).
+    pub fn get_or_load(
+        &self,
+        data_root: &Path,
+        row: &MapRow,
+    ) -> Result<Arc<ClassGrid>, StoreError> {
+        if let Some(grid) = self.lookup(&row.id) {
+            return Ok(grid);
+        }
+        // Decoded outside the lock: two misses of one map may both decode it, which is cheaper
+        // than making every other map's request wait.
+        let grid = Arc::new(load_grid(data_root, row)?);
+        let mut entries = self.lock();
+        if !entries.iter().any(|(id, _)| id == &row.id) {
+            entries.push_front((row.id.clone(), Arc::clone(&grid)));
+            entries.truncate(self.capacity);
+        }
+        Ok(grid)
+    }
+
+    fn lookup(&self, id: &str) -> Option<Arc<ClassGrid>> {
+        let mut entries = self.lock();
+        let at = entries.iter().position(|(key, _)| key == id)?;
+        let entry = entries.remove(at)?;
+        let grid = Arc::clone(&entry.1);
+        entries.push_front(entry);
+        Some(grid)
+    }
+
+    fn lock(&self) -> std::sync::MutexGuard<'_, VecDeque<(String, Arc<ClassGrid>)>> {
+        // A panic while holding the lock leaves a list that is still consistent.
+        self.entries.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    /// Cached map ids, most recent first.
+    pub fn cached_ids(&self) -> Vec<String> {
+        self.lock().iter().map(|(id, _)| id.clone()).collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::mapping::Fusion;
+
+    fn fused() -> FusedMap {
+        let georef = GridGeoref {
+            resolution: 0.1,
+            origin: [-1.0, 3.0],
+            width: 3,
+            height: 2,
+        };
+        FusedMap {
+            grid: ClassGrid::new(georef, vec![0, 1, 255, 2, 2, 0]).unwrap(),
+            num_classes: 3,
+            params: MapParams {
+                fusion: Fusion::Bayes,
+                ..MapParams::default()
+            },
+            stats: VoteStats::default(),
+        }
+    }
+
+    #[tokio::test]
+    async fn saved_maps_read_back_with_their_lineage_and_raster() {
+        let dir = tempfile::tempdir().unwrap();
+        let data_dir = DataDir::new(dir.path());
+        let (db, _) = data_dir.open().await.unwrap();
+        let lineage = MapLineage {
+            job_id: Some("job-1".into()),
+            metrics: json!({"accuracy": 0.9}),
+            ..MapLineage::default()
+        };
+        let row = save_map(&data_dir, &db, &fused(), lineage).await.unwrap();
+        assert_eq!(row.fusion, "bayes");
+        assert_eq!(row.job_id.as_deref(), Some("job-1"));
+        assert_eq!(row.georef(), *fused().grid.georef());
+        assert_eq!(row.metrics()["accuracy"], 0.9);
+        assert_eq!(row.metrics()["vote_stats"]["frames"], 0);
+        assert_eq!(load_grid(dir.path(), &row).unwrap(), fused().grid);
+        let file: MapFile = serde_json::from_slice(
+            &std::fs::read(dir.path().join(&row.path).join(MAP_JSON)).unwrap(),
+        )
+        .unwrap();
+        assert_eq!(file.num_classes, 3);
+        // Nothing is left in the temp folder.
+        let tmp = maps_dir(&data_dir).join("tmp");
+        assert_eq!(std::fs::read_dir(tmp).unwrap().count(), 0);
+
+        let second = save_map(&data_dir, &db, &fused(), MapLineage::default())
+            .await
+            .unwrap();
+        let (page, more) = list(&db, 0, 1).await.unwrap();
+        assert_eq!((page[0].id.clone(), more), (row.id.clone(), true));
+        let (page, more) = list(&db, page[0].seq, 10).await.unwrap();
+        assert_eq!((page[0].id.clone(), more), (second.id.clone(), false));
+        assert!(get(&db, "nope").await.unwrap().is_none());
+    }
+
+    #[tokio::test]
+    async fn the_cache_keeps_the_most_recent_maps() {
+        let dir = tempfile::tempdir().unwrap();
+        let data_dir = DataDir::new(dir.path());
+        let (db, _) = data_dir.open().await.unwrap();
+        let mut rows = Vec::new();
+        for _ in 0..3 {
+            rows.push(
+                save_map(&data_dir, &db, &fused(), MapLineage::default())
+                    .await
+                    .unwrap(),
+            );
+        }
+        let cache = MapCache::new(2);
+        for row in &rows {
+            cache.get_or_load(dir.path(), row).unwrap();
+        }
+        assert_eq!(
+            cache.cached_ids(),
+            vec![rows[2].id.clone(), rows[1].id.clone()]
+        );
+        cache.get_or_load(dir.path(), &rows[1]).unwrap();
+        assert_eq!(cache.cached_ids()[0], rows[1].id);
+        // A cached map is served without its files.
+        std::fs::remove_dir_all(dir.path().join(&rows[1].path)).unwrap();
+        assert!(cache.get_or_load(dir.path(), &rows[1]).is_ok());
+        assert!(load_grid(dir.path(), &rows[1]).is_err());
+    }
+}
