@@ -387,6 +387,168 @@ paths:
         "401": { $ref: "#/components/responses/Unauthorized" }
         "403": { $ref: "#/components/responses/Forbidden" }
         "404": { $ref: "#/components/responses/Problem" }
+  /v1/maps:
+    get:
+      summary: List maps in creation order (scope read).
+      parameters:
+        - { $ref: "#/components/parameters/Limit" }
+        - { $ref: "#/components/parameters/Cursor" }
+      responses:
+        "200":
+          description: A page.
+          content:
+            application/json:
+              schema:
+                type: object
+                required: [items, next]
+                properties:
+                  items:
+                    type: array
+                    items: { $ref: "#/components/schemas/Map" }
+                  next: { type: [string, "null"] }
+        "400": { $ref: "#/components/responses/Problem" }
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "403": { $ref: "#/components/responses/Forbidden" }
+  /v1/maps/{id}:
+    parameters:
+      - { name: id, in: path, required: true, schema: { type: string } }
+    get:
+      summary: A fused terrain map's georeference and lineage (scope read).
+      description: >
+        nav2 style: `origin` is the world position of the lower-left corner of the lower-left
+        cell; `resolution` is the cell side in metres.
+      responses:
+        "200":
+          description: The map.
+          content:
+            application/json:
+              schema: { $ref: "#/components/schemas/Map" }
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "403": { $ref: "#/components/responses/Forbidden" }
+        "404": { $ref: "#/components/responses/Problem" }
+  /v1/maps/{id}/classes.png:
+    parameters:
+      - { name: id, in: path, required: true, schema: { type: string } }
+    get:
+      summary: The map raster, 8-bit grey, each cell its cluster index, 255 unknown (scope read).
+      description: >
+        Row 0 at the top (largest y). The centre of cell (row i, column j) lies at
+        x = origin_x + (j + 0.5)·r, y = origin_y + (H − i − 0.5)·r.
+      responses:
+        "200":
+          description: The class raster.
+          content:
+            image/png: {}
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "403": { $ref: "#/components/responses/Forbidden" }
+        "404": { $ref: "#/components/responses/Problem" }
+  /v1/maps/{id}/color.png:
+    parameters:
+      - { name: id, in: path, required: true, schema: { type: string } }
+    get:
+      summary: The map in colour for people, one pixel per cell (scope read).
+      description: A fixed colour per class index (docs/mapping.md), unknown cells grey (128).
+      responses:
+        "200":
+          description: The colour map.
+          content:
+            image/png: {}
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "403": { $ref: "#/components/responses/Forbidden" }
+        "404": { $ref: "#/components/responses/Problem" }
+  /v1/maps/{id}/nav2.yaml:
+    parameters:
+      - { name: id, in: path, required: true, schema: { type: string } }
+    get:
+      summary: The nav2 map_server YAML of the map's cost raster (scope read).
+      description: >
+        `image`, `mode`, `resolution`, `origin: [x, y, 0.0]`, `negate: 0`,
+        `occupied_thresh: 0.65`, `free_thresh: 0.196`; goes with `nav2.pgm` fetched with the
+        same `mode`.
+      parameters:
+        - { name: mode, in: query, required: false, schema: { type: string, enum: [scale, trinary], default: scale } }
+        - { name: image, in: query, required: false, description: The PGM's file name written into the YAML., schema: { type: string, default: nav2.pgm, pattern: "^[A-Za-z0-9_-][A-Za-z0-9._-]*$" } }
+      responses:
+        "200":
+          description: The YAML.
+          content:
+            application/yaml: {}
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "403": { $ref: "#/components/responses/Forbidden" }
+        "404": { $ref: "#/components/responses/Problem" }
+        "422": { $ref: "#/components/responses/Problem" }
+  /v1/maps/{id}/nav2.pgm:
+    parameters:
+      - { name: id, in: path, required: true, schema: { type: string } }
+    get:
+      summary: The map's cost raster as a binary PGM (P5) for nav2 map_server (scope read).
+      description: >
+        `costs` as in `POST /v1/routes`, written `KEY:COST,...` with `null` for impassable,
+        e.g. `costs=0:1,1:5,2:null,unknown:10`. `mode=scale`: the cheapest class 254 (free),
+        the others linearly from 204 to 90 (nav2 1 to 99) by relative cost, impassable 0
+        (lethal), unknown 205. `mode=trinary`: every passable class 254, impassable 0,
+        unknown 205 (nav2's unknown). See docs/mapping.md.
+      parameters:
+        - { name: costs, in: query, required: false, schema: { type: string } }
+        - { name: mode, in: query, required: false, schema: { type: string, enum: [scale, trinary], default: scale } }
+      responses:
+        "200":
+          description: The PGM, row 0 at the top.
+          content:
+            image/x-portable-graymap: {}
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "403": { $ref: "#/components/responses/Forbidden" }
+        "404": { $ref: "#/components/responses/Problem" }
+        "422":
+          description: A bad cost key or value (`invalid-cost`, `field` is `costs.<key>`) or a bad `mode`.
+          content:
+            application/problem+json:
+              schema: { $ref: "#/components/schemas/Problem" }
+  /v1/routes:
+    post:
+      summary: An optimal terrain-aware route on a map (scope read).
+      description: >
+        Optimal over 8-connected moves between cell centres, a move costing its length in
+        metres times the mean of the two cells' costs (A* with an admissible heuristic). The
+        path runs from the centre of the cell holding `start` to the centre of the cell holding
+        `goal`, in world metres. `Accept: application/geo+json` answers a GeoJSON Feature
+        (LineString in the local `world` frame, not WGS84; properties `length_m`, `cost`,
+        `frame`, `map_id`); `?render=png` answers the colour map with the route drawn
+        (magenta, white square at the start, black at the goal).
+      parameters:
+        - { name: render, in: query, required: false, schema: { type: string, enum: [png] } }
+      requestBody:
+        required: true
+        content:
+          application/json:
+            schema: { $ref: "#/components/schemas/RouteRequest" }
+      responses:
+        "200":
+          description: The route.
+          content:
+            application/json:
+              schema: { $ref: "#/components/schemas/Route" }
+            application/geo+json:
+              schema: { type: object }
+            image/png: {}
+        "400": { $ref: "#/components/responses/Problem" }
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "403": { $ref: "#/components/responses/Forbidden" }
+        "404":
+          description: No map with `map_id` (`not-found`).
+          content:
+            application/problem+json:
+              schema: { $ref: "#/components/schemas/Problem" }
+        "415": { $ref: "#/components/responses/Problem" }
+        "422":
+          description: >
+            No path exists, or an end lies on an impassable cell (`no-path`); an end lies off
+            the map (`off-map`, `field` is `start` or `goal`); a cost key is not a class index
+            of the map, a class name or `unknown`, or a cost is negative (`invalid-cost`,
+            `field` is `costs.<key>`).
+          content:
+            application/problem+json:
+              schema: { $ref: "#/components/schemas/Problem" }
 components:
   securitySchemes:
     bearer:
@@ -547,3 +709,46 @@ components:
         started_at: { type: [number, "null"] }
         finished_at: { type: [number, "null"] }
         updated_at: { type: number }
+    Map:
+      type: object
+      required: [id, resolution, origin, width, height, num_classes]
+      properties:
+        id: { type: string }
+        resolution: { type: number, description: cell side, metres }
+        origin:
+          type: array
+          description: world position of the lower-left corner of the lower-left cell
+          items: { type: number }
+          minItems: 2
+          maxItems: 2
+        width: { type: integer }
+        height: { type: integer }
+        num_classes: { type: integer }
+        fusion: { type: string, enum: [majority, bayes] }
+        dataset_id: { type: [string, "null"] }
+        segmentation_model_id: { type: [string, "null"] }
+        job_id: { type: [string, "null"] }
+        metrics: { type: object, description: "`vote_stats` (frames, votes, known_cells, min/mean/max votes per cell), `margin_m`, and what the building job adds" }
+        created_at: { type: string, format: date-time }
+    RouteRequest:
+      type: object
+      required: [map_id, start, goal]
+      additionalProperties: false
+      properties:
+        map_id: { type: string }
+        start: { type: array, items: { type: number }, minItems: 2, maxItems: 2 }
+        goal: { type: array, items: { type: number }, minItems: 2, maxItems: 2 }
+        costs:
+          type: object
+          description: >
+            A cost per cluster index (`"0"`, `"1"`, ...; a class left out costs 1.0) or class
+            name, and `"unknown"` for cells with no class (10.0 when left out); `null` is
+            impassable.
+          additionalProperties: { type: [number, "null"], minimum: 0 }
+    Route:
+      type: object
+      required: [path, length_m, cost]
+      properties:
+        path: { type: array, items: { type: array, items: { type: number }, minItems: 2, maxItems: 2 } }
+        length_m: { type: number }
+        cost: { type: number }

@@ -1,0 +1,315 @@
+//! The map and route endpoints over a hand-made map stored through `store::maps::save_map`:
+//! metadata and rasters read back, routes are optimal and respect impassable classes, the
+//! contract's 422s and 404s, GeoJSON and PNG answers, and concurrent route requests.
+
+mod api_support;
+
+use api_support::{problem, TestServer};
+use serde_json::{json, Value};
+use terrasense::mapping::{FusedMap, MapParams, VoteStats};
+use terrasense::planning::{
+    path_cost, plan_route, Algorithm, ClassGrid, CostTable, GridGeoref, UNKNOWN_CLASS,
+};
+use terrasense::store::maps::{save_map, MapLineage, MapRow};
+use terrasense::store::DataDir;
+
+const W: usize = 20;
+const H: usize = 10;
+const RES: f64 = 0.5;
+const ORIGIN: [f64; 2] = [-2.0, 1.0];
+/// Start in the left half, goal in the right half, both on class 0.
+const START: [f64; 2] = [-1.1, 4.4];
+const GOAL: [f64; 2] = [7.6, 4.6];
+
+/// Class 0 everywhere; a wall of class 1 down column 10 but for its bottom cell, which is
+/// class 2; three unknown cells in the top-left corner.
+fn grid() -> ClassGrid {
+    let mut cells = vec![0u8; W * H];
+    for row in 0..H {
+        cells[row * W + 10] = if row == H - 1 { 2 } else { 1 };
+    }
+    cells[0] = UNKNOWN_CLASS;
+    cells[1] = UNKNOWN_CLASS;
+    cells[W] = UNKNOWN_CLASS;
+    let georef = GridGeoref {
+        resolution: RES,
+        origin: ORIGIN,
+        width: W,
+        height: H,
+    };
+    ClassGrid::new(georef, cells).unwrap()
+}
+
+async fn server_with_map() -> (TestServer, MapRow) {
+    let server = TestServer::start().await;
+    let data_dir = DataDir::new(server.data_dir.path());
+    // A second handle on the server's database, as a separate worker process would have.
+    let (db, _) = data_dir.open().await.unwrap();
+    let map = FusedMap {
+        grid: grid(),
+        num_classes: 3,
+        params: MapParams::default(),
+        stats: VoteStats::default(),
+    };
+    let lineage = MapLineage {
+        dataset_id: None,
+        segmentation_model_id: Some("model-1".into()),
+        job_id: Some("job-1".into()),
+        metrics: json!({"accuracy": 0.93}),
+    };
+    let row = save_map(&data_dir, &db, &map, lineage).await.unwrap();
+    (server, row)
+}
+
+async fn route(server: &TestServer, body: Value) -> reqwest::Response {
+    route_with(server, "", None, body).await
+}
+
+async fn route_with(
+    server: &TestServer,
+    query: &str,
+    accept: Option<&str>,
+    body: Value,
+) -> reqwest::Response {
+    let mut request = server
+        .client
+        .post(server.url(&format!("/v1/routes{query}")))
+        .bearer_auth(&server.read_token)
+        .json(&body);
+    if let Some(accept) = accept {
+        request = request.header("accept", accept);
+    }
+    request.send().await.unwrap()
+}
+
+fn walled_costs(map_id: &str) -> Value {
+    json!({"map_id": map_id, "start": START, "goal": GOAL, "costs": {"1": null, "unknown": 10.0}})
+}
+
+#[tokio::test]
+async fn map_metadata_and_rasters_read_back() {
+    let (server, row) = server_with_map().await;
+    let response = server.get(&format!("/v1/maps/{}", row.id)).await;
+    assert_eq!(response.status(), 200);
+    let map: Value = response.json().await.unwrap();
+    assert_eq!(map["resolution"], RES);
+    assert_eq!(map["origin"], json!(ORIGIN));
+    assert_eq!(
+        (map["width"].clone(), map["height"].clone()),
+        (json!(W), json!(H))
+    );
+    assert_eq!(map["num_classes"], 3);
+    assert_eq!(map["job_id"], "job-1");
+    assert_eq!(map["metrics"]["accuracy"], 0.93);
+
+    let response = server
+        .get(&format!("/v1/maps/{}/classes.png", row.id))
+        .await;
+    assert_eq!(response.status(), 200);
+    assert_eq!(response.headers()["content-type"], "image/png");
+    let bytes = response.bytes().await.unwrap();
+    let image = image::load_from_memory(&bytes).unwrap();
+    assert!(matches!(image, image::DynamicImage::ImageLuma8(_)));
+    assert_eq!(image.into_luma8().into_raw(), grid().cells());
+
+    let response = server.get(&format!("/v1/maps/{}/color.png", row.id)).await;
+    assert_eq!(response.status(), 200);
+    let image = image::load_from_memory(&response.bytes().await.unwrap()).unwrap();
+    assert_eq!((image.width(), image.height()), (W as u32, H as u32));
+
+    let list: Value = server.get("/v1/maps").await.json().await.unwrap();
+    assert_eq!(list["items"][0]["id"], json!(row.id));
+}
+
+#[tokio::test]
+async fn the_route_around_an_impassable_class_is_optimal() {
+    let (server, row) = server_with_map().await;
+    let response = route(&server, walled_costs(&row.id)).await;
+    assert_eq!(response.status(), 200);
+    let body: Value = response.json().await.unwrap();
+    let path: Vec<[f64; 2]> = serde_json::from_value(body["path"].clone()).unwrap();
+    let grid = grid();
+    let costs = CostTable::from_keys([("1", None)], 3, &[]).unwrap();
+    let best = plan_route(&grid, &costs, START, GOAL, Algorithm::Dijkstra).unwrap();
+    let cost = body["cost"].as_f64().unwrap();
+    assert!(
+        (cost - best.cost).abs() <= 1e-9 * best.cost,
+        "{cost} vs {}",
+        best.cost
+    );
+    // The answer's cost is its path's cost by the contract's rule, and it never enters class 1.
+    assert!((path_cost(&grid, &costs, &path).unwrap() - cost).abs() < 1e-9);
+    assert!(path.iter().all(|p| grid.class_at(p[0], p[1]) != Some(1)));
+    // It squeezes through the class-2 gap at the bottom of the wall.
+    assert!(path.iter().any(|p| grid.class_at(p[0], p[1]) == Some(2)));
+    // From the centre of the start's cell to the centre of the goal's.
+    let g = grid.georef();
+    assert_eq!(
+        path[0],
+        g.cell_centre(g.cell_at(START[0], START[1]).unwrap())
+    );
+    assert_eq!(
+        path[path.len() - 1],
+        g.cell_centre(g.cell_at(GOAL[0], GOAL[1]).unwrap())
+    );
+    let length: f64 = path
+        .windows(2)
+        .map(|w| (w[0][0] - w[1][0]).hypot(w[0][1] - w[1][1]))
+        .sum();
+    assert!((body["length_m"].as_f64().unwrap() - length).abs() < 1e-9);
+
+    // Through the wall when it is merely expensive: a straight line is cheaper than the detour.
+    let body: Value = route(
+        &server,
+        json!({"map_id": row.id, "start": START, "goal": GOAL, "costs": {"1": 2.0}}),
+    )
+    .await
+    .json()
+    .await
+    .unwrap();
+    assert!(body["cost"].as_f64().unwrap() < cost);
+}
+
+#[tokio::test]
+async fn no_path_an_end_off_the_map_and_bad_keys_are_422() {
+    let (server, row) = server_with_map().await;
+    let closed =
+        json!({"map_id": row.id, "start": START, "goal": GOAL, "costs": {"1": null, "2": null}});
+    let response = route(&server, closed).await;
+    assert_eq!(response.status(), 422);
+    assert_eq!(
+        problem(response).await["type"],
+        "urn:terrasense:problem:no-path"
+    );
+
+    let off = json!({"map_id": row.id, "start": START, "goal": [100.0, 4.6]});
+    let response = route(&server, off).await;
+    assert_eq!(response.status(), 422);
+    let body = problem(response).await;
+    assert_eq!(body["type"], "urn:terrasense:problem:off-map");
+    assert_eq!(body["field"], "goal");
+
+    for key in ["3", "gravel", "01", ""] {
+        let bad = json!({"map_id": row.id, "start": START, "goal": GOAL, "costs": {key: 1.0}});
+        let response = route(&server, bad).await;
+        assert_eq!(response.status(), 422, "key {key:?}");
+        let body = problem(response).await;
+        assert_eq!(body["type"], "urn:terrasense:problem:invalid-cost");
+        assert_eq!(body["field"], format!("costs.{key}"));
+    }
+    let negative = json!({"map_id": row.id, "start": START, "goal": GOAL, "costs": {"0": -1.0}});
+    assert_eq!(route(&server, negative).await.status(), 422);
+    let missing_goal = json!({"map_id": row.id, "start": START});
+    assert_eq!(route(&server, missing_goal).await.status(), 422);
+}
+
+#[tokio::test]
+async fn unknown_maps_are_404() {
+    let (server, _) = server_with_map().await;
+    for path in [
+        "/v1/maps/nope",
+        "/v1/maps/nope/classes.png",
+        "/v1/maps/nope/nav2.pgm",
+    ] {
+        let response = server.get(path).await;
+        assert_eq!(response.status(), 404, "{path}");
+        problem(response).await;
+    }
+    let response = route(
+        &server,
+        json!({"map_id": "nope", "start": START, "goal": GOAL}),
+    )
+    .await;
+    assert_eq!(response.status(), 404);
+    problem(response).await;
+}
+
+#[tokio::test]
+async fn geojson_and_png_answers() {
+    let (server, row) = server_with_map().await;
+    let response = route_with(
+        &server,
+        "",
+        Some("application/geo+json"),
+        walled_costs(&row.id),
+    )
+    .await;
+    assert_eq!(response.status(), 200);
+    assert_eq!(response.headers()["content-type"], "application/geo+json");
+    let feature: Value = response.json().await.unwrap();
+    assert_eq!(feature["type"], "Feature");
+    assert_eq!(feature["geometry"]["type"], "LineString");
+    assert_eq!(feature["properties"]["map_id"], json!(row.id));
+    let plain: Value = route(&server, walled_costs(&row.id))
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(feature["geometry"]["coordinates"], plain["path"]);
+    assert_eq!(feature["properties"]["cost"], plain["cost"]);
+    assert_eq!(feature["properties"]["length_m"], plain["length_m"]);
+
+    let response = route_with(&server, "?render=png", None, walled_costs(&row.id)).await;
+    assert_eq!(response.status(), 200);
+    assert_eq!(response.headers()["content-type"], "image/png");
+    let image = image::load_from_memory(&response.bytes().await.unwrap())
+        .unwrap()
+        .into_rgb8();
+    assert_eq!(image.dimensions(), (W as u32, H as u32));
+    // The route's colour is on the picture.
+    assert!(image.pixels().any(|p| p.0 == [255, 0, 255]));
+    let response = route_with(&server, "?render=svg", None, walled_costs(&row.id)).await;
+    assert_eq!(response.status(), 422);
+}
+
+#[tokio::test]
+async fn nav2_pair_describes_the_cost_raster() {
+    let (server, row) = server_with_map().await;
+    let response = server
+        .get(&format!("/v1/maps/{}/nav2.yaml?image=site.pgm", row.id))
+        .await;
+    assert_eq!(response.status(), 200);
+    let yaml = response.text().await.unwrap();
+    assert!(yaml.contains("image: site.pgm\n"), "{yaml}");
+    assert!(yaml.contains("origin: [-2.0, 1.0, 0.0]\n"), "{yaml}");
+    assert!(yaml.contains("resolution: 0.5\n"), "{yaml}");
+
+    let response = server
+        .get(&format!("/v1/maps/{}/nav2.pgm?costs=1:null,2:4", row.id))
+        .await;
+    assert_eq!(response.status(), 200);
+    let pgm = response.bytes().await.unwrap();
+    let header = b"P5\n# terrasense cost map, mode scale\n20 10\n255\n";
+    assert_eq!(&pgm[..header.len()], header);
+    let greys = &pgm[header.len()..];
+    assert_eq!(greys.len(), W * H);
+    assert_eq!(greys[0], 205); // unknown
+    assert_eq!(greys[W + 1], 254); // class 0, the cheapest
+    assert_eq!(greys[10], 0); // class 1, impassable
+    assert_eq!(greys[(H - 1) * W + 10], 90); // class 2, the costliest passable
+
+    let response = server
+        .get(&format!("/v1/maps/{}/nav2.pgm?costs=5:1", row.id))
+        .await;
+    assert_eq!(response.status(), 422);
+    assert_eq!(problem(response).await["field"], "costs.5");
+}
+
+#[tokio::test]
+async fn two_route_requests_at_once_both_succeed() {
+    let (server, row) = server_with_map().await;
+    let (a, b) = tokio::join!(
+        route(&server, walled_costs(&row.id)),
+        route_with(&server, "?render=png", None, walled_costs(&row.id))
+    );
+    assert_eq!(a.status(), 200);
+    assert_eq!(b.status(), 200);
+    let unauthenticated = server
+        .client
+        .post(server.url("/v1/routes"))
+        .json(&walled_costs(&row.id))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(unauthenticated.status(), 401);
+}
