@@ -612,6 +612,52 @@ mod tests {
         ));
     }
 
+    /// The contract's example BEV (4 m × 4 m at 0.02 m: 200 × 200 pixels, 5 classes), 600
+    /// frames driving 0.05 m per frame. `cargo test --lib fusion_speed -- --ignored --nocapture`.
+    #[test]
+    #[ignore]
+    fn fusion_speed_on_a_drive_sized_input() {
+        let g = BevGrid {
+            x_min_m: 1.0,
+            x_max_m: 5.0,
+            y_min_m: -2.0,
+            y_max_m: 2.0,
+            resolution_m: 0.02,
+        };
+        let n = g.width() * g.height();
+        let mask: Vec<u8> = (0..n).map(|i| ((i / 37) % 5) as u8).collect();
+        let probs: Vec<f32> = vec![0.2; 5 * n];
+        for fusion in [Fusion::Majority, Fusion::Bayes] {
+            let p = MapParams {
+                fusion,
+                ..MapParams::default()
+            };
+            let mut b = MapBuilder::new(p, &g, 5).unwrap();
+            let started = std::time::Instant::now();
+            for f in 0..600 {
+                let pose = yaw_pose(
+                    f as f64 * 0.05,
+                    0.1 * (f as f64 * 0.01).sin(),
+                    0.002 * f as f64,
+                );
+                let labels = FrameLabels {
+                    mask: &mask,
+                    probabilities: Some(&probs),
+                };
+                b.add_frame(&pose, labels).unwrap();
+            }
+            let map = b.finish().unwrap();
+            let secs = started.elapsed().as_secs_f64();
+            println!(
+                "{fusion:?}: 600 frames of {n} pixels in {secs:.2} s ({:.1} ms/frame), map {} x {}, {} known cells",
+                secs * 1000.0 / 600.0,
+                map.grid.georef().width,
+                map.grid.georef().height,
+                map.stats.known_cells
+            );
+        }
+    }
+
     #[test]
     fn params_deserialize_with_defaults() {
         let p: MapParams = serde_json::from_str(r#"{"fusion": "bayes"}"#).unwrap();
