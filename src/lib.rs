@@ -14,6 +14,7 @@ pub mod evaluate;
 pub mod experiment;
 pub mod geometry;
 pub mod jobs;
+pub mod mapping;
 pub mod planning;
 pub mod preprocess;
 pub mod recording;

@@ -16,6 +16,7 @@ use crate::jobs::kinds::standard_registry;
 use crate::jobs::stages::StageEnv;
 use crate::jobs::worker::WorkerPool;
 use crate::jobs::{Queue, QueueConfig};
+use crate::store::maps::MapCache;
 use crate::store::{BlobStore, DataDir, Db, StoreError};
 
 /// `--auth on|off`.
@@ -135,6 +136,8 @@ pub struct AppState {
     pub data_dir: DataDir,
     /// The torch device of the jobs and of inference.
     pub device: tch::Device,
+    /// Decoded map rasters that route requests plan on.
+    pub map_cache: Arc<MapCache>,
 }
 
 impl AppState {
@@ -168,6 +171,7 @@ impl AppState {
             blob_lock: Arc::new(tokio::sync::Mutex::new(())),
             data_dir,
             device,
+            map_cache: Arc::new(MapCache::default()),
         })
     }
 }

@@ -10,10 +10,12 @@ pub mod datasets;
 pub mod error;
 pub mod jobs;
 pub mod json;
+pub mod maps;
 pub mod meta;
 pub mod metrics;
 pub mod models;
 pub mod recordings;
+pub mod routes;
 pub mod views;
 
 use std::convert::Infallible;
@@ -70,6 +72,8 @@ pub fn route_table() -> Vec<RouteSpec> {
         jobs::ROUTES,
         views::ROUTES,
         models::ROUTES,
+        maps::ROUTES,
+        routes::ROUTES,
     ];
     tables.iter().flat_map(|t| t.iter().cloned()).collect()
 }

@@ -7,6 +7,7 @@ pub mod datasets;
 pub mod db;
 pub mod jobs;
 pub mod models;
+pub mod maps;
 pub mod recordings;
 pub mod tokens;
 
