@@ -17,7 +17,7 @@ use std::collections::HashMap;
 use nalgebra::Point3;
 use serde::{Deserialize, Serialize};
 
-use crate::geometry::{BevCell, BevGrid, Pose};
+use crate::geometry::{BevCell, BevGrid, Pose, Trajectory};
 use crate::planning::{ClassGrid, GridGeoref, RasterError, UNKNOWN_CLASS};
 
 /// Default map cell side, metres (issue 7).
@@ -142,6 +142,8 @@ pub struct FrameLabels<'a> {
 pub struct VoteStats {
     /// Frames fused.
     pub frames: usize,
+    /// Frames passed to [`MapBuilder::add_frame_at`] outside the trajectory's time span.
+    pub frames_skipped: usize,
     /// BEV pixels that voted, over all frames.
     pub votes: u64,
     /// Map cells with at least one vote.
@@ -177,6 +179,7 @@ pub struct MapBuilder {
     pixel_ground: Vec<(f64, f64)>,
     tiles: HashMap<(i64, i64), Tile>,
     frames: usize,
+    frames_skipped: usize,
     votes: u64,
 }
 
@@ -200,6 +203,7 @@ impl MapBuilder {
             pixel_ground,
             tiles: HashMap::new(),
             frames: 0,
+            frames_skipped: 0,
             votes: 0,
         })
     }
@@ -246,6 +250,23 @@ impl MapBuilder {
         }
         self.frames += 1;
         Ok(())
+    }
+
+    /// Votes a frame taken at time `t` by the trajectory's pose then; a frame outside the
+    /// trajectory's span is skipped and counted (contract §2), and `false` returned.
+    pub fn add_frame_at(
+        &mut self,
+        trajectory: &Trajectory,
+        t: f64,
+        labels: FrameLabels<'_>,
+    ) -> Result<bool, MapError> {
+        match trajectory.pose_at(t) {
+            Some(pose) => self.add_frame(&pose, labels).map(|()| true),
+            None => {
+                self.frames_skipped += 1;
+                Ok(false)
+            }
+        }
     }
 
     fn check_frame(&self, frame: usize, pose: &Pose, labels: &FrameLabels) -> Result<(), MapError> {
@@ -315,7 +336,8 @@ impl MapBuilder {
                 known.push(count);
             }
         }
-        let stats = vote_stats(self.frames, self.votes, &known);
+        let mut stats = vote_stats(self.frames, self.votes, &known);
+        stats.frames_skipped = self.frames_skipped;
         Ok(FusedMap {
             grid: ClassGrid::new(georef, cells)?,
             num_classes: k,
@@ -378,6 +400,7 @@ fn vote_stats(frames: usize, votes: u64, known: &[u32]) -> VoteStats {
     let total: u64 = known.iter().map(|&n| u64::from(n)).sum();
     VoteStats {
         frames,
+        frames_skipped: 0,
         votes,
         known_cells: known.len(),
         min_votes_per_cell: known.iter().copied().min().unwrap_or(0),
@@ -610,6 +633,80 @@ mod tests {
             b.add_frame(&pose, majority(&[0; 100])),
             Err(MapError::ProbabilitiesSize { got: 0, .. })
         ));
+    }
+
+    /// A terrain of 1 m squares in three classes, on cell boundaries of every map resolution
+    /// used here.
+    fn checkerboard(x: f64, y: f64) -> u8 {
+        ((x.floor() as i64 + 2 * y.floor() as i64).rem_euclid(3)) as u8
+    }
+
+    #[test]
+    fn a_curved_drive_over_known_terrain_maps_it_back() {
+        use crate::geometry::pose::StampedPose;
+        // 20 s along a quarter circle of radius 10 m, heading along the arc, a pose every 0.5 s.
+        let poses = (0..=40)
+            .map(|k| {
+                let t = k as f64 * 0.5;
+                let a = t / 20.0 * std::f64::consts::FRAC_PI_2;
+                let pose = yaw_pose(10.0 * a.sin(), 10.0 - 10.0 * a.cos(), a);
+                StampedPose { t, pose }
+            })
+            .collect();
+        let trajectory = Trajectory::new(poses).unwrap();
+        let g = BevGrid {
+            x_min_m: 1.0,
+            x_max_m: 3.0,
+            y_min_m: -1.0,
+            y_max_m: 1.0,
+            resolution_m: 0.02,
+        };
+        let p = MapParams {
+            resolution_m: 0.05,
+            ..MapParams::default()
+        };
+        let mut b = MapBuilder::new(p, &g, 3).unwrap();
+        // Frames at 5 Hz, two of them outside the trajectory.
+        for k in -1..=101 {
+            let t = k as f64 * 0.2;
+            let Some(pose) = trajectory.pose_at(t) else {
+                let labels = majority(&[]);
+                assert!(!b.add_frame_at(&trajectory, t, labels).unwrap());
+                continue;
+            };
+            // The true class under every pixel centre; the near corners unseen, as in a camera.
+            let mask: Vec<u8> = (0..g.height())
+                .flat_map(|row| (0..g.width()).map(move |col| BevCell { row, col }))
+                .map(|cell| {
+                    let (bx, by) = g.cell_centre(cell);
+                    if bx < 1.5 && by.abs() > 0.5 {
+                        return UNKNOWN_CLASS;
+                    }
+                    let w = pose * Point3::new(bx, by, 0.0);
+                    checkerboard(w.x, w.y)
+                })
+                .collect();
+            assert!(b.add_frame_at(&trajectory, t, majority(&mask)).unwrap());
+        }
+        let map = b.finish().unwrap();
+        assert_eq!((map.stats.frames, map.stats.frames_skipped), (101, 2));
+        let geo = *map.grid.georef();
+        let (mut known, mut wrong) = (0, 0);
+        for row in 0..geo.height {
+            for col in 0..geo.width {
+                let class = map.grid.class(GridCell { row, col });
+                if class == UNKNOWN_CLASS {
+                    continue;
+                }
+                known += 1;
+                let [x, y] = geo.cell_centre(GridCell { row, col });
+                wrong += usize::from(class != checkerboard(x, y));
+            }
+        }
+        // Every pixel centre in a map cell sees that cell's true class; only points within
+        // rounding of a square's edge can disagree.
+        assert!(known > 10_000, "{known} known cells");
+        assert!(wrong * 1000 <= known, "{wrong} of {known} cells wrong");
     }
 
     /// The contract's example BEV (4 m × 4 m at 0.02 m: 200 × 200 pixels, 5 classes), 600
