@@ -313,3 +313,59 @@ async fn two_route_requests_at_once_both_succeed() {
         .unwrap();
     assert_eq!(unauthenticated.status(), 401);
 }
+
+/// Route latency over HTTP on a 2000 × 2000 map (a 100 m square at 0.05 m) of three classes in
+/// 1 m blocks, corner to corner: the first request decodes the PNG, later ones hit the cache.
+/// `cargo test --test api_maps route_latency -- --ignored --nocapture`.
+#[tokio::test]
+#[ignore]
+async fn route_latency_on_a_large_map() {
+    use rand::{Rng, SeedableRng};
+    let server = TestServer::start().await;
+    let data_dir = DataDir::new(server.data_dir.path());
+    let (db, _) = data_dir.open().await.unwrap();
+    let n = 2000;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+    let mut blocks: Vec<u8> = (0..100 * 100)
+        .map(|_| match rng.random_range(0..10) {
+            0 => 2,
+            1..=3 => 1,
+            _ => 0,
+        })
+        .collect();
+    // The start's block (bottom left) and the goal's (top right) passable whatever the draw.
+    blocks[99 * 100] = 0;
+    blocks[99] = 0;
+    let cells: Vec<u8> = (0..n * n)
+        .map(|i| blocks[(i / n / 20) * 100 + (i % n) / 20])
+        .collect();
+    let georef = GridGeoref {
+        resolution: 0.05,
+        origin: [0.0, 0.0],
+        width: n,
+        height: n,
+    };
+    let map = FusedMap {
+        grid: ClassGrid::new(georef, cells).unwrap(),
+        num_classes: 3,
+        params: MapParams::default(),
+        stats: VoteStats::default(),
+    };
+    let row = save_map(&data_dir, &db, &map, MapLineage::default())
+        .await
+        .unwrap();
+    let body = json!({"map_id": row.id, "start": [0.5, 0.5], "goal": [99.5, 99.5],
+        "costs": {"0": 1.0, "1": 5.0, "2": null}});
+    for attempt in 0..4 {
+        let started = std::time::Instant::now();
+        let response = route(&server, body.clone()).await;
+        let status = response.status();
+        let answer: Value = response.json().await.unwrap();
+        println!(
+            "request {attempt}: {status} in {:.3} s, cost {}, {} points",
+            started.elapsed().as_secs_f64(),
+            answer["cost"],
+            answer["path"].as_array().map_or(0, Vec::len)
+        );
+    }
+}
