@@ -682,6 +682,93 @@ paths:
         "401": { $ref: "#/components/responses/Unauthorized" }
         "403": { $ref: "#/components/responses/Forbidden" }
         "404": { $ref: "#/components/responses/Problem" }
+  /v1/segmentation-models:
+    get:
+      summary: Segmentation model versions, oldest first (scope read).
+      parameters:
+        - $ref: "#/components/parameters/Limit"
+        - $ref: "#/components/parameters/Cursor"
+        - { name: dataset_id, in: query, schema: { type: string } }
+      responses:
+        "200":
+          description: A page of versions (without curves).
+          content:
+            application/json:
+              schema:
+                type: object
+                properties:
+                  items: { type: array, items: { $ref: "#/components/schemas/ModelVersion" } }
+                  next: { type: [string, "null"] }
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "403": { $ref: "#/components/responses/Forbidden" }
+  /v1/segmentation-models/{id}:
+    parameters:
+      - { name: id, in: path, required: true, schema: { type: string } }
+    get:
+      summary: A segmentation model version with its lineage and training curve (scope read).
+      responses:
+        "200":
+          description: The version.
+          content:
+            application/json:
+              schema: { $ref: "#/components/schemas/ModelVersion" }
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "403": { $ref: "#/components/responses/Forbidden" }
+        "404": { $ref: "#/components/responses/Problem" }
+  /v1/segmentation-models/{id}/masks:
+    parameters:
+      - { name: id, in: path, required: true, schema: { type: string } }
+    get:
+      summary: The predicted mask of a stored recording's frame (contract; scope read).
+      description: >
+        Any stored recording, also one outside the model's dataset, and any frame (no pose is
+        needed). `format=classes` (default): 8-bit grey, W x H of the recording's BEV grid,
+        each pixel the cluster index, 255 where the frame does not see the ground.
+        `format=color`: the classes' colours blended over the BEV image. `format=confidence`:
+        8-bit grey max softmax (255 = 1.0), 0 where unseen.
+      parameters:
+        - { name: recording_id, in: query, required: true, schema: { type: string } }
+        - { name: frame_index, in: query, required: true, schema: { type: integer, minimum: 0 } }
+        - { name: format, in: query, schema: { type: string, enum: [classes, color, confidence], default: classes } }
+      responses:
+        "200":
+          description: PNG.
+          content:
+            image/png:
+              schema: { type: string, format: binary }
+        "400": { $ref: "#/components/responses/Problem" }
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "403": { $ref: "#/components/responses/Forbidden" }
+        "404": { $ref: "#/components/responses/Problem" }
+        "422": { $ref: "#/components/responses/Problem" }
+  /v1/segment:
+    post:
+      summary: Segments an image sent with its camera calibration (scope read).
+      requestBody:
+        required: true
+        content:
+          multipart/form-data:
+            schema:
+              type: object
+              required: [model_id, image, camera]
+              properties:
+                model_id: { type: string, description: A segmentation model version. }
+                image: { type: string, format: binary, description: "PNG or JPEG of the camera's width x height (16 MiB at most)." }
+                camera: { type: string, description: "JSON: the manifest's camera block (contract §2)." }
+                bev: { type: string, description: "JSON: the manifest's bev block; derived from the camera when absent." }
+                format: { type: string, enum: [classes, color, confidence], default: classes }
+      responses:
+        "200":
+          description: PNG as for the masks call, in the BEV grid given or derived.
+          content:
+            image/png:
+              schema: { type: string, format: binary }
+        "400": { $ref: "#/components/responses/Problem" }
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "403": { $ref: "#/components/responses/Forbidden" }
+        "404": { $ref: "#/components/responses/Problem" }
+        "413": { $ref: "#/components/responses/Problem" }
+        "422": { $ref: "#/components/responses/Problem" }
 components:
   securitySchemes:
     bearer:
@@ -825,9 +912,12 @@ components:
         kind:
           type: string
           description: >
-            One stage's kind (this build: `preprocess`, `embed_patches`, `train_audio`,
-            `cluster`; `noop` checks that workers run); `pipeline` is not available yet. An
-            unknown kind is a 422.
+            `pipeline` runs every stage on `dataset_id` as child jobs (params: `preprocess`,
+            `triplets`, `embedding`, `cluster`, `segmentation` (`train`, `net`), `map`, `force`);
+            its result holds `audio_model_id`, `clustering_id`, `segmentation_model_id`,
+            `map_id` and `stages` (name, kind, job_id, seconds, reused). One stage's kind:
+            `preprocess`, `embed_patches`, `train_audio`, `cluster`, `train_segmentation`,
+            `finetune`, `build_map` (`noop` checks that workers run). An unknown kind is a 422.
         dataset_id: { type: string }
         params:
           type: object
@@ -846,7 +936,14 @@ components:
             100, batch_size, beta 0.5 (1 = SE), margin 1, seed, optimiser), `patch_batch_size`;
             result `audio_model_id`. `cluster`: `audio_model_id` (the dataset's newest when
             absent), `num_classes` (the dataset's K), `kmeans` (`n_runs` 10, `max_iter`, `seed`);
-            result `clustering_id`.
+            result `clustering_id`. `train_segmentation`: `clustering_id` (the dataset's newest),
+            `train` (epochs 10, batch_size 8, lr 1e-3, poly_power 0.9, seed, augment,
+            class_weight_c 1.02, frozen_blocks), `net` (`decoder_channels`, `skip_channels`);
+            result `segmentation_model_id`. `finetune` (the dataset holds the new recordings):
+            `segmentation_model_id`, `clustering_id` (the model's), `epochs` (10), `train`;
+            clips are labelled by the clustering's audio model and centroids, the audio side
+            is not retrained. `build_map`: `segmentation_model_id` (the dataset's newest), `map`
+            (`resolution_m` 0.05, `fusion` majority|bayes, `margin_m`); result `map_id`.
         priority: { type: integer, default: 0 }
         max_attempts: { type: integer, minimum: 1, maximum: 100 }
     JobStatus:

@@ -138,6 +138,8 @@ pub struct AppState {
     pub device: tch::Device,
     /// Decoded map rasters that route requests plan on.
     pub map_cache: Arc<MapCache>,
+    /// Segmentation networks loaded for masks, shared across requests.
+    pub seg_models: Arc<crate::api::segmentation::SegModelCache>,
 }
 
 impl AppState {
@@ -172,6 +174,7 @@ impl AppState {
             data_dir,
             device,
             map_cache: Arc::new(MapCache::default()),
+            seg_models: Arc::default(),
         })
     }
 }

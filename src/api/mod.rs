@@ -16,6 +16,7 @@ pub mod metrics;
 pub mod models;
 pub mod recordings;
 pub mod routes;
+pub mod segmentation;
 pub mod views;
 
 use std::convert::Infallible;
@@ -42,12 +43,16 @@ use crate::service::{AppState, ServeConfig};
 
 /// Body limit of every route but uploads.
 pub const SMALL_BODY_LIMIT_BYTES: usize = 1 << 20;
+/// Bodies of calls that take one camera image (`POST /v1/segment`).
+pub const IMAGE_BODY_LIMIT_BYTES: usize = 16 << 20;
 
 /// How a route's request body is limited.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum BodyKind {
     /// JSON or nothing: [`SMALL_BODY_LIMIT_BYTES`] and a whole-request timeout.
     Small,
+    /// One image in a multipart form: [`IMAGE_BODY_LIMIT_BYTES`] and a whole-request timeout.
+    Image,
     /// A streamed upload: `--max-upload-bytes` and a timeout between body chunks instead of
     /// one for the whole request (a 4 GiB upload over a slow link takes long, legitimately).
     Upload,
@@ -72,6 +77,7 @@ pub fn route_table() -> Vec<RouteSpec> {
         jobs::ROUTES,
         views::ROUTES,
         models::ROUTES,
+        segmentation::ROUTES,
         maps::ROUTES,
         routes::ROUTES,
     ];
@@ -104,6 +110,12 @@ pub fn router(state: AppState, config: &ServeConfig) -> Router {
                     request_timeout,
                 ))
                 .layer::<_, Infallible>(DefaultBodyLimit::max(SMALL_BODY_LIMIT_BYTES)),
+            BodyKind::Image => method_router
+                .layer::<_, Infallible>(middleware::from_fn_with_state(
+                    config.request_timeout,
+                    request_timeout,
+                ))
+                .layer::<_, Infallible>(DefaultBodyLimit::max(IMAGE_BODY_LIMIT_BYTES)),
             BodyKind::Upload => method_router
                 .layer::<_, Infallible>(DefaultBodyLimit::disable())
                 .layer::<_, Infallible>(RequestBodyLimitLayer::new(

@@ -62,14 +62,23 @@ pub struct RouteView {
     pub cost: f64,
 }
 
-/// The names given to a map's classes (index = class), `None` where a class has none. Names
-/// come from the map's clustering; until clusterings carry names this is empty, so classes
-/// are addressed by index only.
-pub async fn class_names(
-    _state: &AppState,
-    _map: &MapRow,
-) -> Result<Vec<Option<String>>, ApiError> {
-    Ok(Vec::new())
+/// The names given to a map's classes (index = class), `None` where a class has none: the
+/// names of the clustering that labelled the map's segmentation model.
+pub async fn class_names(state: &AppState, map: &MapRow) -> Result<Vec<Option<String>>, ApiError> {
+    use crate::store::models::{get_clustering, get_model, ModelKind};
+    let Some(model_id) = &map.segmentation_model_id else {
+        return Ok(Vec::new());
+    };
+    let Some(model) = get_model(&state.db, ModelKind::Segmentation, model_id).await? else {
+        return Ok(Vec::new());
+    };
+    let Some(clustering_id) = &model.clustering_id else {
+        return Ok(Vec::new());
+    };
+    Ok(get_clustering(&state.db, clustering_id)
+        .await?
+        .map(|c| c.names())
+        .unwrap_or_default())
 }
 
 /// Builds the cost table of a request: `entries` are (key, cost) pairs, a key being a class

@@ -7,7 +7,10 @@ use serde_json::json;
 
 use super::context::JobContext;
 use super::learning;
+use super::mapping;
+use super::pipeline;
 use super::registry::{JobError, JobRegistry};
+use super::segmentation;
 use super::stages::{self, StageEnv};
 
 /// Every kind of this build; handlers that train or infer run on `env.device`.
@@ -26,8 +29,24 @@ pub fn standard_registry(env: StageEnv) -> JobRegistry {
     registry.register(learning::TRAIN_AUDIO, move |ctx: &JobContext| {
         learning::train_audio_job(&train_env, ctx)
     });
+    let cluster_env = env.clone();
     registry.register(learning::CLUSTER, move |ctx: &JobContext| {
-        learning::cluster_job(&env, ctx)
+        learning::cluster_job(&cluster_env, ctx)
+    });
+    let segmentation_env = env.clone();
+    registry.register(segmentation::TRAIN_SEGMENTATION, move |ctx: &JobContext| {
+        segmentation::train_segmentation_job(&segmentation_env, ctx)
+    });
+    let finetune_env = env.clone();
+    registry.register(segmentation::FINETUNE, move |ctx: &JobContext| {
+        segmentation::finetune_job(&finetune_env, ctx)
+    });
+    let map_env = env.clone();
+    registry.register(mapping::BUILD_MAP, move |ctx: &JobContext| {
+        mapping::build_map_job(&map_env, ctx)
+    });
+    registry.register(pipeline::PIPELINE, move |ctx: &JobContext| {
+        pipeline::pipeline_job(&env, ctx)
     });
     registry
 }

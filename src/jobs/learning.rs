@@ -198,7 +198,7 @@ impl embedding::TrainProgress for EpochProgress<'_> {
 }
 
 /// A new version folder `<root>/<id>` written through `write` into a temporary folder first.
-fn write_version(
+pub(super) fn write_version(
     root: &Path,
     id: &str,
     write: impl FnOnce(&Path) -> Result<(), JobError>,
@@ -214,7 +214,7 @@ fn write_version(
     Ok(dir)
 }
 
-fn relative_to(env: &StageEnv, dir: &Path) -> String {
+pub(super) fn relative_to(env: &StageEnv, dir: &Path) -> String {
     dir.strip_prefix(env.data_dir.root())
         .unwrap_or(dir)
         .display()
@@ -597,6 +597,10 @@ impl ClusterAssigner {
             model,
             centroids: file.centroids,
         })
+    }
+
+    pub fn num_classes(&self) -> usize {
+        self.centroids.len()
     }
 
     /// Clip index → cluster for every kept clip of a preprocessed recording.

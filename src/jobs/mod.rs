@@ -10,7 +10,10 @@ pub mod context;
 pub mod events;
 pub mod kinds;
 pub mod learning;
+pub mod mapping;
+pub mod pipeline;
 pub mod registry;
+pub mod segmentation;
 pub mod stages;
 pub mod worker;
 

@@ -445,7 +445,9 @@ fn contact_samples(trajectory: &Trajectory, contact: [f64; 2], rate_hz: f64) -> 
 }
 
 /// Decodes a frame with explicit size limits and checks it against the camera.
-fn decode_frame(path: &Path, width: u32, height: u32) -> Result<RgbImage, PreprocessError> {
+/// Decodes a camera image, refusing one larger than the camera's `width` × `height` before
+/// allocating it.
+pub fn decode_frame(path: &Path, width: u32, height: u32) -> Result<RgbImage, PreprocessError> {
     let image_error = |message: String| PreprocessError::Image {
         path: path.display().to_string(),
         message,

@@ -14,7 +14,7 @@ use crate::audio::{
 use crate::geometry::path::{rasterise_path, ClipTimeline, NO_CLIP};
 use crate::geometry::Trajectory;
 use crate::recording::clip_spans;
-use crate::vision::BevWarp;
+use crate::vision::{BevImage, BevWarp};
 
 #[derive(Debug, thiserror::Error)]
 pub enum ViewError {
@@ -48,6 +48,26 @@ fn wav_reader(
         .map_err(|e| wav_error(crate::audio::WavError::Header(e.to_string())))?;
     check_spec(reader.spec()).map_err(wav_error)?;
     Ok(reader)
+}
+
+/// A frame warped into its recording's BEV grid, with the cells it sees; needs no pose, so
+/// it works for frames outside the trajectory's span too.
+pub fn warp_frame(input: &RecordingInput, frame_index: usize) -> Result<BevImage, ViewError> {
+    let frame = input
+        .frames
+        .get(frame_index)
+        .ok_or(ViewError::NoSuchFrame {
+            index: frame_index,
+            count: input.frames.len(),
+        })?;
+    let camera = input.manifest.camera_model();
+    let image = decode_frame(&frame.path, camera.width, camera.height)?;
+    BevWarp::new(&input.bev, &camera).warp(&image).map_err(|e| {
+        ViewError::Preprocess(PreprocessError::Frame {
+            index: frame_index,
+            message: e.to_string(),
+        })
+    })
 }
 
 /// The frame warped into its BEV grid; with `overlay_path`, path cells are tinted by the

@@ -185,7 +185,8 @@ fn bev_field(e: &BevError) -> String {
 }
 
 impl CameraSpec {
-    fn validate(&self) -> Result<(), ManifestError> {
+    /// Errors name the field (`camera.fx`, …).
+    pub fn validate(&self) -> Result<(), ManifestError> {
         if self.width == 0 || self.height == 0 || self.width > 16_384 || self.height > 16_384 {
             return Err(ManifestError::field(
                 "camera.width",

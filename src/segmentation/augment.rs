@@ -16,6 +16,7 @@ use super::SegmentationError;
 use crate::vision::efficientnet::{IMAGENET_MEAN, IMAGENET_STD};
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct AugmentConfig {
     /// Rotations by multiples of 90° (square grids) or 180° (others).
     pub rotate: bool,

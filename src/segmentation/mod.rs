@@ -14,6 +14,7 @@ pub mod labels;
 pub mod loss;
 pub mod model;
 pub mod predict;
+pub mod probabilities;
 pub mod train;
 
 use std::path::PathBuf;

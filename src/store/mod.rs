@@ -6,8 +6,8 @@ pub mod blobs;
 pub mod datasets;
 pub mod db;
 pub mod jobs;
-pub mod models;
 pub mod maps;
+pub mod models;
 pub mod recordings;
 pub mod tokens;
 

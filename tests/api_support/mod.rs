@@ -404,8 +404,13 @@ pub fn gzip(bytes: &[u8]) -> Vec<u8> {
 
 /// Polls a job until it ends (at most five minutes: the machine may be busy) and returns its final view.
 pub async fn wait_for_job(server: &TestServer, id: &str) -> serde_json::Value {
+    wait_for_job_within(server, id, 300).await
+}
+
+/// Polls a job until it ends, at most `seconds`.
+pub async fn wait_for_job_within(server: &TestServer, id: &str, seconds: u64) -> serde_json::Value {
     let mut job = serde_json::Value::Null;
-    for _ in 0..3000 {
+    for _ in 0..seconds * 10 {
         job = server
             .get(&format!("/v1/jobs/{id}"))
             .await

@@ -1,0 +1,335 @@
+//! `/v1/segmentation-models` and `/v1/segment`: the self-supervised segmentation network's
+//! versions, the contract's masks of any stored recording's frames, and masks of an image a
+//! client sends with its camera calibration. A model is loaded once and shared; inference
+//! runs on the blocking pool, off the async runtime.
+
+use std::sync::{Arc, Mutex};
+
+use axum::extract::{Multipart, Path, State};
+use axum::http::{header, Method};
+use axum::response::{IntoResponse, Response};
+use axum::routing::on;
+use serde::Deserialize;
+
+use super::auth::{Authorized, Read};
+use super::models::{list_models, model_row, ListQuery, ModelView};
+use super::recordings::Page;
+use super::{ApiError, AppJson, AppQuery, BodyKind, Location, RouteSpec};
+use crate::geometry::BevGrid;
+use crate::preprocess::views::{warp_frame, ViewError};
+use crate::recording::manifest::CameraSpec;
+use crate::segmentation::{color_png, confidence_png, mask_png, Prediction, SegmentationModel};
+use crate::service::AppState;
+use crate::store::models::{ModelKind, ModelRow};
+use crate::store::recordings;
+use crate::vision::{BevImage, BevWarp};
+
+pub const ROUTES: &[RouteSpec] = &[
+    RouteSpec {
+        method: Method::GET,
+        path: "/v1/segmentation-models",
+        body: BodyKind::Small,
+        handler: |f| on(f, list),
+    },
+    RouteSpec {
+        method: Method::GET,
+        path: "/v1/segmentation-models/{id}",
+        body: BodyKind::Small,
+        handler: |f| on(f, get),
+    },
+    RouteSpec {
+        method: Method::GET,
+        path: "/v1/segmentation-models/{id}/masks",
+        body: BodyKind::Small,
+        handler: |f| on(f, masks),
+    },
+    RouteSpec {
+        method: Method::POST,
+        path: "/v1/segment",
+        body: BodyKind::Image,
+        handler: |f| on(f, segment),
+    },
+];
+
+/// Loaded models, most recently used last; a few stay in memory.
+#[derive(Default)]
+pub struct SegModelCache {
+    models: Mutex<Vec<(String, Arc<Mutex<SegmentationModel>>)>>,
+}
+
+impl std::fmt::Debug for SegModelCache {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("SegModelCache")
+    }
+}
+
+const CACHED_MODELS: usize = 3;
+
+impl SegModelCache {
+    fn get(&self, id: &str) -> Option<Arc<Mutex<SegmentationModel>>> {
+        let mut models = self.models.lock().unwrap_or_else(|p| p.into_inner());
+        let at = models.iter().position(|(m, _)| m == id)?;
+        let entry = models.remove(at);
+        let model = Arc::clone(&entry.1);
+        models.push(entry);
+        Some(model)
+    }
+
+    fn put(&self, id: &str, model: Arc<Mutex<SegmentationModel>>) {
+        let mut models = self.models.lock().unwrap_or_else(|p| p.into_inner());
+        models.retain(|(m, _)| m != id);
+        models.push((id.to_string(), model));
+        while models.len() > CACHED_MODELS {
+            models.remove(0);
+        }
+    }
+}
+
+/// The version's network, from the cache or loaded from its folder on the blocking pool.
+async fn loaded_model(
+    state: &AppState,
+    row: &ModelRow,
+) -> Result<Arc<Mutex<SegmentationModel>>, ApiError> {
+    if let Some(model) = state.seg_models.get(&row.id) {
+        return Ok(model);
+    }
+    let dir = state.data_dir.root().join(&row.path);
+    let device = state.device;
+    let model = tokio::task::spawn_blocking(move || SegmentationModel::load(&dir, device))
+        .await
+        .map_err(|e| ApiError::internal("model-join", e))?
+        .map_err(|e| ApiError::internal("model-load", e))?;
+    let model = Arc::new(Mutex::new(model));
+    state.seg_models.put(&row.id, Arc::clone(&model));
+    Ok(model)
+}
+
+async fn list(
+    _: Authorized<Read>,
+    State(state): State<AppState>,
+    AppQuery(query): AppQuery<ListQuery>,
+) -> Result<AppJson<Page<ModelView>>, ApiError> {
+    Ok(AppJson(
+        list_models(&state, ModelKind::Segmentation, &query).await?,
+    ))
+}
+
+async fn get(
+    _: Authorized<Read>,
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<AppJson<ModelView>, ApiError> {
+    let row = model_row(&state, ModelKind::Segmentation, &id).await?;
+    Ok(AppJson(ModelView::new(&state, row, true)))
+}
+
+/// What a mask call answers with.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum MaskFormat {
+    /// The contract's 8-bit grey class mask.
+    Classes,
+    /// The classes' colours over the BEV image, for people.
+    Color,
+    /// Max softmax per pixel, 0–255.
+    Confidence,
+}
+
+fn mask_format(value: Option<&str>) -> Result<MaskFormat, ApiError> {
+    match value {
+        None | Some("classes") => Ok(MaskFormat::Classes),
+        Some("color") => Ok(MaskFormat::Color),
+        Some("confidence") => Ok(MaskFormat::Confidence),
+        Some(other) => Err(ApiError::unprocessable(
+            "invalid-parameter",
+            format!("format must be classes, color or confidence, found {other:?}"),
+            Location::field("format"),
+        )),
+    }
+}
+
+/// Runs the model on a warped frame and encodes the answer, on the blocking pool.
+async fn predict_png(
+    model: Arc<Mutex<SegmentationModel>>,
+    bev: BevImage,
+    format: MaskFormat,
+) -> Result<Response, ApiError> {
+    let bytes = tokio::task::spawn_blocking(move || {
+        let model = model.lock().unwrap_or_else(|p| p.into_inner());
+        let prediction: Prediction = model.predict_bev(&bev)?;
+        match format {
+            MaskFormat::Classes => mask_png(&prediction),
+            MaskFormat::Color => color_png(&prediction, Some(&bev.rgb)),
+            MaskFormat::Confidence => confidence_png(&prediction),
+        }
+    })
+    .await
+    .map_err(|e| ApiError::internal("segment-join", e))?
+    .map_err(|e| ApiError::internal("segment", e))?;
+    Ok(([(header::CONTENT_TYPE, "image/png")], bytes).into_response())
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct MasksQuery {
+    recording_id: String,
+    frame_index: usize,
+    format: Option<String>,
+}
+
+async fn masks(
+    _: Authorized<Read>,
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+    AppQuery(query): AppQuery<MasksQuery>,
+) -> Result<Response, ApiError> {
+    let format = mask_format(query.format.as_deref())?;
+    let row = model_row(&state, ModelKind::Segmentation, &id).await?;
+    let input = recordings::recording_input(&state.db, &state.blobs, &query.recording_id)
+        .await?
+        .ok_or_else(|| ApiError::NotFound {
+            kind: "recording",
+            id: query.recording_id.clone(),
+        })?;
+    let frame_index = query.frame_index;
+    let bev = tokio::task::spawn_blocking(move || warp_frame(&input, frame_index))
+        .await
+        .map_err(|e| ApiError::internal("warp-join", e))?
+        .map_err(|e| match e {
+            ViewError::NoSuchFrame { index, .. } => ApiError::NotFound {
+                kind: "frame",
+                id: index.to_string(),
+            },
+            other => ApiError::internal("frame-read", other),
+        })?;
+    let model = loaded_model(&state, &row).await?;
+    predict_png(model, bev, format).await
+}
+
+fn invalid_part(part: &str, detail: impl Into<String>) -> ApiError {
+    ApiError::unprocessable("invalid-segment-request", detail, Location::field(part))
+}
+
+/// The parts of a `POST /v1/segment` form.
+#[derive(Default)]
+struct SegmentForm {
+    model_id: Option<String>,
+    image: Option<Vec<u8>>,
+    camera: Option<Vec<u8>>,
+    bev: Option<Vec<u8>>,
+    format: Option<String>,
+}
+
+async fn read_form(mut multipart: Multipart) -> Result<SegmentForm, ApiError> {
+    let bad = |e: axum::extract::multipart::MultipartError| ApiError::BadRequest {
+        slug: "invalid-multipart",
+        detail: e.body_text(),
+        location: Location::default(),
+    };
+    let mut form = SegmentForm::default();
+    while let Some(field) = multipart.next_field().await.map_err(bad)? {
+        let name = field.name().unwrap_or_default().to_string();
+        let bytes = field.bytes().await.map_err(bad)?.to_vec();
+        let text = || String::from_utf8_lossy(&bytes).trim().to_string();
+        match name.as_str() {
+            "model_id" => form.model_id = Some(text()),
+            "format" => form.format = Some(text()),
+            "image" => form.image = Some(bytes),
+            "camera" => form.camera = Some(bytes),
+            "bev" => form.bev = Some(bytes),
+            other => return Err(invalid_part(other, format!("unknown form part {other:?}"))),
+        }
+    }
+    Ok(form)
+}
+
+/// The camera block (the manifest's `camera`), validated; errors name the field.
+fn parse_camera(bytes: &[u8]) -> Result<CameraSpec, ApiError> {
+    let camera: CameraSpec = serde_json::from_slice(bytes)
+        .map_err(|e| invalid_part("camera", format!("camera: {e}")))?;
+    camera
+        .validate()
+        .map_err(|e| invalid_part("camera", e.to_string()))?;
+    Ok(camera)
+}
+
+fn parse_bev(
+    bytes: Option<&[u8]>,
+    camera: &crate::geometry::CameraModel,
+) -> Result<BevGrid, ApiError> {
+    match bytes {
+        Some(bytes) => {
+            let grid: BevGrid = serde_json::from_slice(bytes)
+                .map_err(|e| invalid_part("bev", format!("bev: {e}")))?;
+            grid.validate()
+                .map_err(|e| invalid_part("bev", format!("bev: {e}")))?;
+            Ok(grid)
+        }
+        None => BevGrid::derive_from_camera(camera).ok_or_else(|| {
+            invalid_part(
+                "camera",
+                "the camera does not see the ground: give a bev block",
+            )
+        }),
+    }
+}
+
+/// Decodes the image under the camera's size limits; a wrong size or corrupt data is a 422.
+fn decode_image(bytes: &[u8], camera: &CameraSpec) -> Result<image::RgbImage, ApiError> {
+    let mut reader = image::ImageReader::new(std::io::Cursor::new(bytes))
+        .with_guessed_format()
+        .map_err(|e| invalid_part("image", format!("image: {e}")))?;
+    let mut limits = image::Limits::default();
+    limits.max_image_width = Some(camera.width);
+    limits.max_image_height = Some(camera.height);
+    reader.limits(limits);
+    let image = reader
+        .decode()
+        .map_err(|e| invalid_part("image", format!("image: cannot decode: {e}")))?
+        .into_rgb8();
+    if image.dimensions() != (camera.width, camera.height) {
+        return Err(invalid_part(
+            "image",
+            format!(
+                "image is {}×{}, the camera's is {}×{}",
+                image.width(),
+                image.height(),
+                camera.width,
+                camera.height
+            ),
+        ));
+    }
+    Ok(image)
+}
+
+async fn segment(
+    _: Authorized<Read>,
+    State(state): State<AppState>,
+    multipart: Multipart,
+) -> Result<Response, ApiError> {
+    let form = read_form(multipart).await?;
+    let format = mask_format(form.format.as_deref())?;
+    let model_id = form
+        .model_id
+        .ok_or_else(|| invalid_part("model_id", "the form needs a model_id part"))?;
+    let image = form
+        .image
+        .ok_or_else(|| invalid_part("image", "the form needs an image part (PNG or JPEG)"))?;
+    let camera = parse_camera(
+        form.camera
+            .as_deref()
+            .ok_or_else(|| invalid_part("camera", "the form needs a camera part (JSON)"))?,
+    )?;
+    let camera_model = camera.model();
+    let grid = parse_bev(form.bev.as_deref(), &camera_model)?;
+    let row = model_row(&state, ModelKind::Segmentation, &model_id).await?;
+    let bev = tokio::task::spawn_blocking(move || {
+        let image = decode_image(&image, &camera)?;
+        BevWarp::new(&grid, &camera_model)
+            .warp(&image)
+            .map_err(|e| invalid_part("image", e.to_string()))
+    })
+    .await
+    .map_err(|e| ApiError::internal("warp-join", e))??;
+    let model = loaded_model(&state, &row).await?;
+    predict_png(model, bev, format).await
+}

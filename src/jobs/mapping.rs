@@ -1,0 +1,158 @@
+//! The `build_map` job kind: every frame of the dataset's recordings segmented by a model
+//! version, projected into the world by its pose and fused per cell into a map version.
+
+use serde::Deserialize;
+use serde_json::json;
+
+use super::context::JobContext;
+use super::registry::JobError;
+use super::stages::{resolve_recordings, retry, StageEnv};
+use crate::geometry::Trajectory;
+use crate::mapping::{FrameLabels, Fusion, MapBuilder, MapParams};
+use crate::preprocess::views::warp_frame;
+use crate::preprocess::PreprocessParams;
+use crate::segmentation::SegmentationModel;
+use crate::store::maps::{save_map, MapLineage};
+use crate::store::models::{self, ModelKind};
+use crate::store::recordings;
+
+pub const BUILD_MAP: &str = "build_map";
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct BuildMapRequest {
+    /// The newest segmentation model of the job's dataset when absent.
+    segmentation_model_id: Option<String>,
+    #[serde(default)]
+    map: MapParams,
+}
+
+fn abort(e: impl std::fmt::Display) -> JobError {
+    JobError::Abort(e.to_string())
+}
+
+fn newest_segmentation_model(env: &StageEnv, ctx: &JobContext) -> Result<String, JobError> {
+    let dataset = ctx
+        .dataset_id
+        .as_deref()
+        .ok_or_else(|| abort("build_map needs a segmentation_model_id or a dataset_id"))?;
+    let (rows, _) = ctx
+        .block_on(models::list_models(
+            &env.db,
+            ModelKind::Segmentation,
+            Some(dataset),
+            0,
+            u32::MAX / 2,
+        ))
+        .map_err(retry)?;
+    rows.last().map(|r| r.id.clone()).ok_or_else(|| {
+        abort(format!(
+            "dataset {dataset} has no segmentation model: run train_segmentation first"
+        ))
+    })
+}
+
+pub fn build_map_job(env: &StageEnv, ctx: &JobContext) -> Result<serde_json::Value, JobError> {
+    let started = std::time::Instant::now();
+    let request: BuildMapRequest = ctx.params()?;
+    request
+        .map
+        .validate()
+        .map_err(|e| abort(format!("invalid params: map: {e}")))?;
+    let model_id = match request.segmentation_model_id {
+        Some(id) => id,
+        None => newest_segmentation_model(env, ctx)?,
+    };
+    let row = ctx
+        .block_on(models::get_model(
+            &env.db,
+            ModelKind::Segmentation,
+            &model_id,
+        ))
+        .map_err(retry)?
+        .ok_or_else(|| abort(format!("no segmentation model {model_id}")))?;
+    let model = SegmentationModel::load(&env.data_dir.root().join(&row.path), env.device)
+        .map_err(|e| abort(e.to_string()))?;
+    // The recordings only: preprocessing parameters do not matter to a map.
+    let (recording_ids, _) = resolve_recordings(env, ctx, None, PreprocessParams::default())?;
+    let mut builder: Option<MapBuilder> = None;
+    let (mut fused, mut skipped) = (0usize, 0usize);
+    for (r, recording_id) in recording_ids.iter().enumerate() {
+        let input = ctx
+            .block_on(recordings::recording_input(
+                &env.db,
+                &env.blobs,
+                recording_id,
+            ))
+            .map_err(retry)?
+            .ok_or_else(|| abort(format!("no recording {recording_id}")))?;
+        let text = std::fs::read_to_string(&input.poses_path)
+            .map_err(|e| retry(format!("{}: {e}", input.poses_path.display())))?;
+        let trajectory = Trajectory::parse_tum(&text)
+            .map_err(|e| abort(format!("recording {recording_id}: poses: {e}")))?;
+        if builder.is_none() {
+            builder =
+                Some(MapBuilder::new(request.map, &input.bev, model.num_classes()).map_err(abort)?);
+        }
+        let map = builder.as_mut().ok_or_else(|| abort("no map builder"))?;
+        for frame in &input.frames {
+            ctx.checkpoint()?;
+            if trajectory.pose_at(frame.timestamp).is_none() {
+                skipped += 1;
+                continue;
+            }
+            let bev = warp_frame(&input, frame.index).map_err(abort)?;
+            let prediction = model.predict_bev(&bev).map_err(abort)?;
+            let probabilities = match request.map.fusion {
+                Fusion::Majority => None,
+                Fusion::Bayes => Some(
+                    model
+                        .class_probabilities(&bev.rgb, &bev.visible)
+                        .map_err(abort)?,
+                ),
+            };
+            map.add_frame_at(
+                &trajectory,
+                frame.timestamp,
+                FrameLabels {
+                    mask: &prediction.classes,
+                    probabilities: probabilities.as_deref(),
+                },
+            )
+            .map_err(|e| abort(format!("recording {recording_id}: {e}")))?;
+            fused += 1;
+            if fused % 20 == 0 {
+                let n = recording_ids.len() as f64;
+                ctx.progress(
+                    (r as f64 + frame.index as f64 / input.frames.len().max(1) as f64) / n * 0.95,
+                    BUILD_MAP,
+                    &format!("{fused} frames fused"),
+                );
+            }
+        }
+    }
+    let map = builder
+        .ok_or_else(|| abort("the dataset has no recording"))?
+        .finish()
+        .map_err(abort)?;
+    let metrics = json!({
+        "frames_fused": fused,
+        "frames_skipped": skipped,
+        "build_seconds": started.elapsed().as_secs_f64(),
+    });
+    let saved = ctx
+        .block_on(save_map(
+            &env.data_dir,
+            &env.db,
+            &map,
+            MapLineage {
+                dataset_id: ctx.dataset_id.clone(),
+                segmentation_model_id: Some(model_id.clone()),
+                job_id: Some(ctx.job_id.clone()),
+                metrics: metrics.clone(),
+            },
+        ))
+        .map_err(retry)?;
+    ctx.progress(1.0, BUILD_MAP, "done");
+    Ok(json!({ "map_id": saved.id, "segmentation_model_id": model_id, "metrics": metrics }))
+}

@@ -1,0 +1,426 @@
+//! The job kinds of the visual stages: `train_segmentation` (weak labels from a clustering's
+//! clip assignments, the segmentation network trained on them, saved as a model version with
+//! its lineage) and `finetune` (new recordings labelled by an existing audio model and
+//! clustering, an existing version trained further on them: the lifelong-learning step).
+
+use std::collections::HashMap;
+use std::sync::Arc;
+
+use serde::Deserialize;
+use serde_json::json;
+
+use super::context::JobContext;
+use super::learning::{relative_to, write_version, ClusterAssigner};
+use super::registry::JobError;
+use super::stages::{preprocess_recording, resolve_recordings, retry, stage_error, StageEnv};
+use crate::preprocess::{Artifacts, PreprocessParams};
+use crate::segmentation::{
+    self, weak_label_image, ClipClusters, EpochStats, Lineage, SegNetConfig, SegSample,
+    SegmentationConfig, SegmentationError, SegmentationModel, TrainConfig,
+};
+use crate::store::models::{self, ModelKind, NewModel};
+
+pub const TRAIN_SEGMENTATION: &str = "train_segmentation";
+pub const FINETUNE: &str = "finetune";
+
+fn abort(e: impl std::fmt::Display) -> JobError {
+    JobError::Abort(e.to_string())
+}
+
+fn segmentation_error(e: SegmentationError) -> JobError {
+    match e {
+        SegmentationError::Cancelled { .. } => JobError::Cancelled,
+        SegmentationError::Io { .. } => JobError::Retry(e.to_string()),
+        _ => JobError::Abort(e.to_string()),
+    }
+}
+
+/// Which BEV cells the camera sees, from the artifact folder's `visibility.png`.
+fn visibility(artifacts: &Artifacts) -> Result<Arc<[bool]>, JobError> {
+    let path = artifacts.root.join("visibility.png");
+    let image = image::open(&path)
+        .map_err(|e| abort(format!("{}: {e}", path.display())))?
+        .into_luma8();
+    Ok(image.pixels().map(|p| p.0[0] > 127).collect())
+}
+
+/// The weakly labelled BEV images of one preprocessed recording: frames with at least one
+/// labelled path pixel.
+fn weak_samples(
+    artifacts: &Artifacts,
+    clusters: &ClipClusters,
+    out: &mut Vec<SegSample>,
+) -> Result<(), JobError> {
+    let visible = visibility(artifacts)?;
+    for frame in artifacts
+        .frames
+        .iter()
+        .filter(|f| f.kept && f.labelled_cells > 0)
+    {
+        let labels = weak_label_image(
+            &artifacts.labels(frame.index).map_err(stage_error)?,
+            clusters,
+        );
+        if labels.iter().all(|&l| l == segmentation::IGNORE) {
+            continue;
+        }
+        let path = artifacts.bev_path(frame.index);
+        let image = image::open(&path)
+            .map_err(|e| abort(format!("{}: {e}", path.display())))?
+            .into_rgb8();
+        out.push(SegSample {
+            image,
+            labels,
+            visible: Arc::clone(&visible),
+        });
+    }
+    Ok(())
+}
+
+/// Per-epoch progress, mapped into the job's progress after the data stage.
+struct EpochProgress<'a> {
+    ctx: &'a JobContext,
+    stage: &'static str,
+    offset: f64,
+}
+
+impl segmentation::SegProgress for EpochProgress<'_> {
+    fn epoch_done(&self, done: usize, epochs: usize, stats: &EpochStats) {
+        self.ctx.progress(
+            self.offset + (1.0 - self.offset) * done as f64 / epochs.max(1) as f64,
+            self.stage,
+            &format!(
+                "epoch {done} of {epochs}: loss {:.4} ({:.1} s)",
+                stats.loss, stats.seconds
+            ),
+        );
+    }
+
+    fn cancelled(&self) -> bool {
+        self.ctx.is_cancelled()
+    }
+}
+
+/// The preprocessing an audio model was trained on (clip length, STFT), so the clips a
+/// clustering assigned are the clips of the artifacts read here.
+fn clustering_preprocess(
+    env: &StageEnv,
+    ctx: &JobContext,
+    clustering_id: &str,
+) -> Result<PreprocessParams, JobError> {
+    let row = ctx
+        .block_on(models::get_clustering(&env.db, clustering_id))
+        .map_err(retry)?
+        .ok_or_else(|| abort(format!("no clustering {clustering_id}")))?;
+    let model_id = row
+        .audio_model_id
+        .ok_or_else(|| abort(format!("clustering {clustering_id} has no audio model")))?;
+    let model = ctx
+        .block_on(models::get_model(&env.db, ModelKind::Audio, &model_id))
+        .map_err(retry)?
+        .ok_or_else(|| abort(format!("no audio model {model_id}")))?;
+    let config: super::learning::AudioModelConfig = serde_json::from_str(&model.config_json)
+        .map_err(|e| abort(format!("audio model {model_id}: config: {e}")))?;
+    Ok(config.preprocess)
+}
+
+fn newest_clustering(env: &StageEnv, ctx: &JobContext) -> Result<String, JobError> {
+    let dataset = ctx.dataset_id.as_deref().ok_or_else(|| {
+        abort(format!(
+            "{} needs a clustering_id or a dataset_id",
+            ctx.kind
+        ))
+    })?;
+    let (rows, _) = ctx
+        .block_on(models::list_clusterings(
+            &env.db,
+            Some(dataset),
+            0,
+            u32::MAX / 2,
+        ))
+        .map_err(retry)?;
+    rows.last().map(|r| r.id.clone()).ok_or_else(|| {
+        abort(format!(
+            "dataset {dataset} has no clustering: run cluster first"
+        ))
+    })
+}
+
+/// Saves a trained version and records its row.
+fn save_version(
+    env: &StageEnv,
+    ctx: &JobContext,
+    model: &SegmentationModel,
+    clustering_id: &str,
+    parent_id: Option<String>,
+    metrics: serde_json::Value,
+) -> Result<String, JobError> {
+    let id = uuid::Uuid::new_v4().to_string();
+    let dir = write_version(&env.data_dir.models_dir(), &id, |tmp| {
+        model.save(tmp).map_err(segmentation_error)?;
+        std::fs::write(tmp.join("done"), b"").map_err(|e| retry(format!("{}: {e}", tmp.display())))
+    })?;
+    let row = ctx
+        .block_on(models::insert_model(
+            &env.db,
+            &NewModel {
+                id,
+                kind: ModelKind::Segmentation,
+                dataset_id: ctx.dataset_id.clone(),
+                job_id: Some(ctx.job_id.clone()),
+                parent_id,
+                clustering_id: Some(clustering_id.to_string()),
+                path: relative_to(env, &dir),
+                config_json: serde_json::to_string(&model.config).map_err(abort)?,
+                metrics_json: metrics.to_string(),
+            },
+        ))
+        .map_err(retry)?;
+    Ok(row.id)
+}
+
+/// Payload of `train_segmentation`.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct TrainSegmentationRequest {
+    /// The newest clustering of the job's dataset when absent.
+    clustering_id: Option<String>,
+    #[serde(default)]
+    train: TrainConfig,
+    /// Decoder widths; the number of classes is the clustering's.
+    #[serde(default)]
+    net: NetWidths,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+struct NetWidths {
+    decoder_channels: i64,
+    skip_channels: i64,
+}
+
+impl Default for NetWidths {
+    fn default() -> Self {
+        let d = SegNetConfig::default();
+        Self {
+            decoder_channels: d.decoder_channels,
+            skip_channels: d.skip_channels,
+        }
+    }
+}
+
+/// The clustering's assignments of one recording as a clip → cluster lookup.
+fn stored_clusters(
+    env: &StageEnv,
+    ctx: &JobContext,
+    clustering_id: &str,
+    recording_id: &str,
+) -> Result<ClipClusters, JobError> {
+    let rows = ctx
+        .block_on(models::assignments(
+            &env.db,
+            clustering_id,
+            Some(recording_id),
+        ))
+        .map_err(retry)?;
+    Ok(ClipClusters::from_pairs(rows.iter().map(|r| {
+        (r.clip_index as usize, usize::try_from(r.cluster).ok())
+    })))
+}
+
+pub fn train_segmentation_job(
+    env: &StageEnv,
+    ctx: &JobContext,
+) -> Result<serde_json::Value, JobError> {
+    let started = std::time::Instant::now();
+    let request: TrainSegmentationRequest = ctx.params()?;
+    let clustering_id = match request.clustering_id {
+        Some(id) => id,
+        None => newest_clustering(env, ctx)?,
+    };
+    let clustering = ctx
+        .block_on(models::get_clustering(&env.db, &clustering_id))
+        .map_err(retry)?
+        .ok_or_else(|| abort(format!("no clustering {clustering_id}")))?;
+    let preprocess = clustering_preprocess(env, ctx, &clustering_id)?;
+    let (recording_ids, preprocess) = resolve_recordings(env, ctx, None, preprocess)?;
+    let mut samples = Vec::new();
+    for (i, recording_id) in recording_ids.iter().enumerate() {
+        let n = recording_ids.len() as f64;
+        let pre = preprocess_recording(
+            env,
+            ctx,
+            recording_id,
+            &preprocess,
+            (0.1 * i as f64 / n, 0.1 / n),
+        )?;
+        let artifacts =
+            Artifacts::open(&env.data_dir.root().join(&pre.path)).map_err(stage_error)?;
+        let clusters = stored_clusters(env, ctx, &clustering_id, recording_id)?;
+        weak_samples(&artifacts, &clusters, &mut samples)?;
+        ctx.checkpoint()?;
+    }
+    if samples.is_empty() {
+        return Err(abort("no frame of the dataset has a labelled path pixel"));
+    }
+    ctx.progress(
+        0.1,
+        TRAIN_SEGMENTATION,
+        &format!("{} weakly labelled frames", samples.len()),
+    );
+    let config = SegmentationConfig {
+        net: SegNetConfig {
+            num_classes: clustering.num_classes,
+            decoder_channels: request.net.decoder_channels,
+            skip_channels: request.net.skip_channels,
+        },
+        train: request.train,
+        class_weights: Vec::new(),
+        lineage: Lineage {
+            labels: clustering_id.clone(),
+            parent: None,
+        },
+    };
+    let model = segmentation::train(
+        &samples,
+        &config,
+        None,
+        env.device,
+        &EpochProgress {
+            ctx,
+            stage: TRAIN_SEGMENTATION,
+            offset: 0.1,
+        },
+    )
+    .map_err(segmentation_error)?;
+    let metrics = json!({
+        "frames": samples.len(),
+        "epochs": model.curve.epochs.len(),
+        "final_loss": model.curve.epochs.last().map(|e| e.loss),
+        "train_seconds": started.elapsed().as_secs_f64(),
+    });
+    let id = save_version(env, ctx, &model, &clustering_id, None, metrics.clone())?;
+    ctx.progress(1.0, TRAIN_SEGMENTATION, "done");
+    Ok(json!({ "segmentation_model_id": id, "clustering_id": clustering_id, "metrics": metrics }))
+}
+
+/// Payload of `finetune`: the job's dataset holds the new recordings.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct FinetuneRequest {
+    /// The version to start from.
+    segmentation_model_id: String,
+    /// Labels the new clips; the clustering that labelled the version when absent.
+    clustering_id: Option<String>,
+    #[serde(default = "default_finetune_epochs")]
+    epochs: usize,
+    /// Training settings other than the epochs; the version's own when absent.
+    train: Option<TrainConfig>,
+}
+
+fn default_finetune_epochs() -> usize {
+    10
+}
+
+pub fn finetune_job(env: &StageEnv, ctx: &JobContext) -> Result<serde_json::Value, JobError> {
+    let started = std::time::Instant::now();
+    let request: FinetuneRequest = ctx.params()?;
+    let parent_row = ctx
+        .block_on(models::get_model(
+            &env.db,
+            ModelKind::Segmentation,
+            &request.segmentation_model_id,
+        ))
+        .map_err(retry)?
+        .ok_or_else(|| {
+            abort(format!(
+                "no segmentation model {}",
+                request.segmentation_model_id
+            ))
+        })?;
+    let clustering_id = request
+        .clustering_id
+        .or(parent_row.clustering_id.clone())
+        .ok_or_else(|| abort("the model records no clustering: give clustering_id"))?;
+    let parent = SegmentationModel::load(&env.data_dir.root().join(&parent_row.path), env.device)
+        .map_err(segmentation_error)?;
+    let assigner = ClusterAssigner::load(env, ctx, &clustering_id)?;
+    if assigner.num_classes() != parent.num_classes() {
+        return Err(abort(format!(
+            "clustering {clustering_id} has {} clusters, the model {} classes",
+            assigner.num_classes(),
+            parent.num_classes()
+        )));
+    }
+    let preprocess = assigner.model.config.preprocess.clone();
+    let (recording_ids, preprocess) = resolve_recordings(env, ctx, None, preprocess)?;
+    let mut samples = Vec::new();
+    let mut labelled_clips = 0usize;
+    for (i, recording_id) in recording_ids.iter().enumerate() {
+        let n = recording_ids.len() as f64;
+        let pre = preprocess_recording(
+            env,
+            ctx,
+            recording_id,
+            &preprocess,
+            (0.2 * i as f64 / n, 0.2 / n),
+        )?;
+        let artifacts =
+            Artifacts::open(&env.data_dir.root().join(&pre.path)).map_err(stage_error)?;
+        // The audio side is not retrained: the new clips go to the nearest existing centroid.
+        let assigned: HashMap<usize, u8> = assigner.assign(&artifacts)?;
+        labelled_clips += assigned.len();
+        let clusters =
+            ClipClusters::from_pairs(assigned.into_iter().map(|(c, k)| (c, Some(k as usize))));
+        weak_samples(&artifacts, &clusters, &mut samples)?;
+        ctx.checkpoint()?;
+    }
+    if samples.is_empty() {
+        return Err(abort(
+            "no frame of the new recordings has a labelled path pixel",
+        ));
+    }
+    let mut config = parent.config.clone();
+    if let Some(train) = request.train {
+        config.train = train;
+    }
+    config.train.epochs = request.epochs;
+    config.lineage = Lineage {
+        labels: clustering_id.clone(),
+        parent: Some(parent_row.id.clone()),
+    };
+    ctx.progress(
+        0.2,
+        FINETUNE,
+        &format!("{} weakly labelled frames", samples.len()),
+    );
+    let model = segmentation::train(
+        &samples,
+        &config,
+        Some(&parent),
+        env.device,
+        &EpochProgress {
+            ctx,
+            stage: FINETUNE,
+            offset: 0.2,
+        },
+    )
+    .map_err(segmentation_error)?;
+    let metrics = json!({
+        "frames": samples.len(),
+        "clips_labelled": labelled_clips,
+        "epochs": model.curve.epochs.len(),
+        "final_loss": model.curve.epochs.last().map(|e| e.loss),
+        "train_seconds": started.elapsed().as_secs_f64(),
+    });
+    let id = save_version(
+        env,
+        ctx,
+        &model,
+        &clustering_id,
+        Some(parent_row.id),
+        metrics.clone(),
+    )?;
+    ctx.progress(1.0, FINETUNE, "done");
+    Ok(json!({ "segmentation_model_id": id, "clustering_id": clustering_id, "metrics": metrics }))
+}

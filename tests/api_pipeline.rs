@@ -1,0 +1,328 @@
+//! The whole method as the contract's `pipeline` job (issues 6 and 7): a tiny simulated drive
+//! uploaded like a robot's runs through every stage to `succeeded` with the contract's result
+//! ids; the masks, segment, map and route endpoints answer for them; a re-run reuses every
+//! stage; cancelling a running pipeline leaves no stage running.
+
+mod api_support;
+
+use std::time::Duration;
+
+use api_support::{post_job, problem, wait_for_job_within, TestServer};
+use serde_json::{json, Value};
+use terrasense::simulate::gt::{GroundTruth, UNSEEN};
+use terrasense::simulate::{simulate, Condition, SimParams};
+
+/// Stage parameters small enough for a debug build on two cores.
+fn tiny_pipeline(epochs: usize) -> Value {
+    json!({
+        "embedding": {
+            "net": {"channels": [4, 8, 8], "embedding_dim": 8},
+            "train": {"epochs": epochs, "batch_size": 16, "seed": 1}
+        },
+        "triplets": {"seed": 2},
+        "segmentation": {
+            "train": {"epochs": 1, "batch_size": 4, "frozen_blocks": 12, "seed": 3},
+            "net": {"decoder_channels": 16, "skip_channels": 8}
+        },
+        "map": {"resolution_m": 0.1}
+    })
+}
+
+async fn post_json(server: &TestServer, path: &str, body: Value) -> reqwest::Response {
+    post_as(server, &server.admin_token, path, body).await
+}
+
+async fn post_as(server: &TestServer, token: &str, path: &str, body: Value) -> reqwest::Response {
+    server
+        .client
+        .post(server.url(path))
+        .bearer_auth(token)
+        .json(&body)
+        .send()
+        .await
+        .unwrap()
+}
+
+async fn get_json(server: &TestServer, path: &str) -> Value {
+    let response = server.get(path).await;
+    assert_eq!(response.status().as_u16(), 200, "{path}");
+    response.json().await.unwrap()
+}
+
+async fn png(server: &TestServer, path: &str) -> image::DynamicImage {
+    let response = server.get(path).await;
+    assert_eq!(response.status().as_u16(), 200, "{path}");
+    assert_eq!(response.headers()["content-type"], "image/png");
+    image::load_from_memory(&response.bytes().await.unwrap()).unwrap()
+}
+
+async fn segment_form(
+    server: &TestServer,
+    model_id: &str,
+    image: Vec<u8>,
+    camera: &Value,
+    bev: &Value,
+) -> reqwest::Response {
+    let form = reqwest::multipart::Form::new()
+        .text("model_id", model_id.to_string())
+        .part(
+            "image",
+            reqwest::multipart::Part::bytes(image).file_name("frame.jpg"),
+        )
+        .text("camera", camera.to_string())
+        .text("bev", bev.to_string());
+    server
+        .client
+        .post(server.url("/v1/segment"))
+        .bearer_auth(&server.read_token)
+        .multipart(form)
+        .send()
+        .await
+        .unwrap()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_pipeline_runs_every_stage_and_its_results_are_served() {
+    let sim_dir = tempfile::tempdir().unwrap();
+    let params = SimParams {
+        seed: 5,
+        minutes: 0.5,
+        condition: Condition::Day,
+        dense_gt: true,
+        snr_db: 20.0,
+    };
+    let summary = simulate(&params, sim_dir.path()).unwrap();
+    let gt = GroundTruth::load(&summary.gt_dir).unwrap();
+    let server = TestServer::start_with(|c| c.workers = 1).await;
+    let response = server
+        .upload(
+            std::fs::read(&summary.bundle_tar).unwrap(),
+            "application/x-tar",
+        )
+        .await;
+    assert_eq!(response.status().as_u16(), 201);
+    let recording: Value = response.json().await.unwrap();
+    let recording_id = recording["id"].as_str().unwrap().to_string();
+    let dataset: Value = post_json(
+        &server,
+        "/v1/datasets",
+        json!({"name": "day", "recording_ids": [recording_id], "num_classes": 3}),
+    )
+    .await
+    .json()
+    .await
+    .unwrap();
+    let dataset_id = dataset["id"].as_str().unwrap().to_string();
+
+    let job = post_job(
+        &server,
+        json!({"kind": "pipeline", "dataset_id": dataset_id, "params": tiny_pipeline(4)}),
+    )
+    .await;
+    let done = wait_for_job_within(&server, &job, 900).await;
+    assert_eq!(done["status"], "succeeded", "{done}");
+    assert_eq!(done["progress"], 1.0);
+    let result = &done["result"];
+    let stages = result["stages"].as_array().unwrap();
+    assert_eq!(stages.len(), 6, "{result}");
+    assert!(stages
+        .iter()
+        .all(|s| s["reused"] == false && s["seconds"].as_f64().unwrap() >= 0.0));
+    let id_of = |field: &str| {
+        result[field]
+            .as_str()
+            .unwrap_or_else(|| panic!("{field}: {result}"))
+            .to_string()
+    };
+    let (clustering_id, model_id, map_id) = (
+        id_of("clustering_id"),
+        id_of("segmentation_model_id"),
+        id_of("map_id"),
+    );
+    // Each stage ran as a child job of the pipeline.
+    let children = get_json(&server, &format!("/v1/jobs?parent_id={job}")).await;
+    assert_eq!(children["jobs"].as_array().unwrap().len(), 6, "{children}");
+
+    // Contract: assignments of every kept clip.
+    let rows = get_json(
+        &server,
+        &format!("/v1/clusterings/{clustering_id}/assignments"),
+    )
+    .await;
+    assert_eq!(rows.as_array().unwrap().len(), gt.clips.len());
+
+    // Contract: masks of the recording's BEV grid, 255 exactly where the frame sees no ground.
+    let mask = png(
+        &server,
+        &format!(
+            "/v1/segmentation-models/{model_id}/masks?recording_id={recording_id}&frame_index=3"
+        ),
+    )
+    .await;
+    let mask = mask.as_luma8().expect("8-bit grey").clone();
+    assert_eq!((mask.width(), mask.height()), (200, 200));
+    let truth = gt.mask(3).unwrap().unwrap();
+    for (predicted, truth) in mask.pixels().zip(&truth) {
+        assert_eq!(predicted.0[0] == 255, *truth == UNSEEN);
+        assert!(predicted.0[0] == 255 || predicted.0[0] < 3);
+    }
+    let model = get_json(&server, &format!("/v1/segmentation-models/{model_id}")).await;
+    assert_eq!(model["clustering_id"], clustering_id.as_str());
+    for format in ["color", "confidence"] {
+        png(
+            &server,
+            &format!("/v1/segmentation-models/{model_id}/masks?recording_id={recording_id}&frame_index=3&format={format}"),
+        )
+        .await;
+    }
+    for (path, status) in [
+        (format!("/v1/segmentation-models/nope/masks?recording_id={recording_id}&frame_index=3"), 404),
+        (format!("/v1/segmentation-models/{model_id}/masks?recording_id={recording_id}&frame_index=100000"), 404),
+        (format!("/v1/segmentation-models/{model_id}/masks?recording_id=nope&frame_index=0"), 404),
+        (format!("/v1/segmentation-models/{model_id}/masks?recording_id={recording_id}&frame_index=0&format=jpeg"), 422),
+        (format!("/v1/segmentation-models/{model_id}/masks?recording_id={recording_id}"), 400),
+    ] {
+        let response = server.get(&path).await;
+        assert_eq!(response.status().as_u16(), status, "{path}");
+        assert_eq!(problem(response).await["status"], status);
+    }
+
+    // POST /v1/segment: the same frame and calibration give the same mask.
+    let manifest: Value =
+        serde_json::from_slice(&std::fs::read(summary.bundle_dir.join("recording.json")).unwrap())
+            .unwrap();
+    let camera = &manifest["camera"];
+    let frame =
+        std::fs::read(summary.bundle_dir.join(terrasense::simulate::frame_file(3))).unwrap();
+    let bev = &manifest["bev"];
+    let response = segment_form(&server, &model_id, frame.clone(), camera, bev).await;
+    assert_eq!(response.status().as_u16(), 200);
+    let posted = image::load_from_memory(&response.bytes().await.unwrap()).unwrap();
+    let posted = posted.as_luma8().unwrap();
+    assert!(posted.dimensions() == mask.dimensions() && posted.as_raw() == mask.as_raw());
+    let small = {
+        let mut bytes = Vec::new();
+        image::RgbImage::new(8, 8)
+            .write_to(
+                &mut std::io::Cursor::new(&mut bytes),
+                image::ImageFormat::Png,
+            )
+            .unwrap();
+        bytes
+    };
+    for (model, image, camera, status) in [
+        (model_id.as_str(), small, camera.clone(), 422),
+        (
+            model_id.as_str(),
+            b"not an image".to_vec(),
+            camera.clone(),
+            422,
+        ),
+        ("nope", frame.clone(), camera.clone(), 404),
+        (model_id.as_str(), frame.clone(), json!({"width": 640}), 422),
+    ] {
+        let response = segment_form(&server, model, image, &camera, bev).await;
+        assert_eq!(response.status().as_u16(), status);
+        assert_eq!(problem(response).await["status"], status);
+    }
+
+    // Contract: the map and a route on it, with a cluster addressed by its name.
+    let map = get_json(&server, &format!("/v1/maps/{map_id}")).await;
+    assert_eq!(map["num_classes"], 3);
+    assert_eq!(map["resolution"], 0.1);
+    let classes = png(&server, &format!("/v1/maps/{map_id}/classes.png")).await;
+    assert_eq!(
+        (classes.width() as u64, classes.height() as u64),
+        (
+            map["width"].as_u64().unwrap(),
+            map["height"].as_u64().unwrap()
+        )
+    );
+    let response = server
+        .client
+        .put(server.url(&format!("/v1/clusterings/{clustering_id}/names")))
+        .bearer_auth(&server.admin_token)
+        .json(&json!({"names": ["smooth", null, null]}))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(response.status().as_u16(), 200);
+    let known: Vec<(u32, u32)> = classes
+        .as_luma8()
+        .unwrap()
+        .enumerate_pixels()
+        .filter(|(_, _, p)| p.0[0] != 255)
+        .map(|(x, y, _)| (x, y))
+        .collect();
+    let centre = |(x, y): (u32, u32)| {
+        let r = 0.1;
+        let (ox, oy) = (
+            map["origin"][0].as_f64().unwrap(),
+            map["origin"][1].as_f64().unwrap(),
+        );
+        let h = map["height"].as_f64().unwrap();
+        json!([ox + (x as f64 + 0.5) * r, oy + (h - y as f64 - 0.5) * r])
+    };
+    let response = post_as(
+        &server,
+        &server.read_token,
+        "/v1/routes",
+        json!({"map_id": map_id, "start": centre(known[0]), "goal": centre(known[known.len() - 1]),
+               "costs": {"smooth": 1.0, "1": 3.0, "unknown": 20.0}}),
+    )
+    .await;
+    let status = response.status().as_u16();
+    let route: Value = response.json().await.unwrap();
+    assert_eq!(status, 200, "{route}");
+    assert!(route["cost"].as_f64().unwrap() >= route["length_m"].as_f64().unwrap());
+
+    // Again: every stage is reused, with the same results.
+    let job = post_job(
+        &server,
+        json!({"kind": "pipeline", "dataset_id": dataset_id, "params": tiny_pipeline(4)}),
+    )
+    .await;
+    let again = wait_for_job_within(&server, &job, 120).await;
+    assert_eq!(again["status"], "succeeded", "{again}");
+    assert!(again["result"]["stages"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .all(|s| s["reused"] == true));
+    assert_eq!(again["result"]["map_id"], map_id.as_str());
+
+    // Other training parameters: the audio stage and everything after it run again; cancel
+    // the pipeline while it trains and no stage stays running.
+    let job = post_job(
+        &server,
+        json!({"kind": "pipeline", "dataset_id": dataset_id, "params": tiny_pipeline(400)}),
+    )
+    .await;
+    let mut training = false;
+    for _ in 0..600 {
+        let children = get_json(&server, &format!("/v1/jobs?parent_id={job}&status=running")).await;
+        if children["jobs"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|c| c["kind"] == "train_audio")
+        {
+            training = true;
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    assert!(training, "the audio stage started");
+    let response = post_json(&server, &format!("/v1/jobs/{job}/cancel"), json!({})).await;
+    assert!(response.status().is_success());
+    let cancelled = wait_for_job_within(&server, &job, 120).await;
+    assert_eq!(cancelled["status"], "cancelled", "{cancelled}");
+    for _ in 0..100 {
+        let running = get_json(&server, "/v1/jobs?status=running").await;
+        if running["jobs"].as_array().unwrap().is_empty() {
+            return;
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    panic!("a stage is still running after the pipeline was cancelled");
+}
