@@ -9,7 +9,7 @@ use rand_distr::{Distribution, Normal};
 use tch::Device;
 use terrasense::audio::Spectrogram;
 use terrasense::embedding::{
-    train, EmbeddingConfig, EmbeddingError, EpochLoss, NetConfig, NoProgress, TrainConfig,
+    train, EmbeddingConfig, EmbeddingError, EpochLoss, InputFeatures, NetConfig, NoProgress, TrainConfig,
     TrainProgress, TrainedEmbedding, Triplet,
 };
 
@@ -68,6 +68,7 @@ fn tiny_config(beta: f64, epochs: usize, seed: u64) -> EmbeddingConfig {
         net: NetConfig {
             bands: BANDS,
             frames: FRAMES,
+            input: InputFeatures::Linear,
             channels: vec![4, 8],
             embedding_dim: 8,
         },
@@ -348,9 +349,10 @@ impl TrainProgress for EpochClock {
     }
 }
 
-/// The speed figure of docs/benchmarks.md ("Audio embedding training"): SE-R at the default
-/// size (513 × 42, channels 16-32-64-128-128, embedding 128, batches of 32 triplets) on random
-/// spectrograms, torch threads from `EMBED_BENCH_THREADS` (default 1). Run with
+/// The speed figure of docs/embedding.md: SE-R at the default size (stored 513 × 42, channels
+/// 16-32-64-128-128, embedding 128, batches of 32 triplets) on random spectrograms, torch
+/// threads from `EMBED_BENCH_THREADS` (default 1), input from `EMBED_BENCH_INPUT` (`mel`, the
+/// default 64 mel bands, or `linear`, all 513 bins). Run with
 /// `cargo test --test embedding -- --ignored --nocapture`.
 #[test]
 #[ignore]
@@ -372,13 +374,24 @@ fn default_size_training_speed() {
         .collect();
     let labels: Vec<usize> = (0..clips_n).map(|i| i % 2).collect();
     let triplets = label_triplets(&labels, 256, 1);
-    let config = EmbeddingConfig {
+    let linear = std::env::var("EMBED_BENCH_INPUT").is_ok_and(|v| v == "linear");
+    let mut config = EmbeddingConfig {
         train: TrainConfig {
-            epochs: 4,
+            epochs: if linear { 4 } else { 8 },
             ..TrainConfig::default()
         },
         ..EmbeddingConfig::default()
     };
+    if linear {
+        config.net.input = InputFeatures::Linear;
+    }
+    if let Some(b) = std::env::var("EMBED_BENCH_BATCH").ok().and_then(|v| v.parse().ok()) {
+        config.train.batch_size = b;
+    }
+    if let Some(m) = std::env::var("EMBED_BENCH_MEL").ok().and_then(|v| v.parse().ok()) {
+        config.net.input = InputFeatures::Mel { bands: m };
+    }
+    let input = format!("{:?} batch {}", config.net.input, config.train.batch_size);
     let clock = EpochClock(RefCell::new(vec![std::time::Instant::now()]));
     train(&clips, &triplets, &config, Device::Cpu, &clock).unwrap();
     let times = clock.0.borrow();
@@ -387,5 +400,5 @@ fn default_size_training_speed() {
         .windows(2)
         .map(|w| triplets.len() as f64 / (w[1] - w[0]).as_secs_f64())
         .collect();
-    eprintln!("SE-R default size, {threads} thread(s): triplets/s per epoch {rates:.1?}");
+    eprintln!("SE-R {input}, {threads} thread(s): triplets/s per epoch {rates:.1?}");
 }

@@ -1,12 +1,123 @@
-//! `terrasense experiment clustering` (being built).
+//! `terrasense experiment clustering`: Table I (SE-R, SE and the baselines), the triplet
+//! ablation and the triplet-count and noise sweeps on simulated drives, written as Markdown.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use terrasense::device::DeviceChoice;
+use terrasense::experiment::clustering::{self, ClusteringExperiment};
+use terrasense::experiment::DriveSpec;
+use terrasense::simulate::Condition;
 
 #[derive(Debug, clap::Args)]
 pub struct ClusteringArgs {
     /// Work folder for the simulated drives and intermediate files.
     #[arg(long, default_value = "target/experiments")]
-    pub work_dir: std::path::PathBuf,
+    pub work_dir: PathBuf,
+    /// Where the results go.
+    #[arg(long, default_value = "docs/results/clustering.md")]
+    pub out: PathBuf,
+    /// A small configuration for a smoke test (1-minute drive, tiny net, few epochs); the
+    /// options below override it.
+    #[arg(long)]
+    pub quick: bool,
+    /// Length of each training drive, minutes (default 15).
+    #[arg(long)]
+    pub minutes: Option<f64>,
+    /// Seeds of the training drives and trainings, comma separated (default 101,102,103).
+    #[arg(long, value_delimiter = ',')]
+    pub seeds: Option<Vec<u64>>,
+    /// Training epochs (default 100).
+    #[arg(long)]
+    pub epochs: Option<usize>,
+    /// Fine-tuning iterations at most for DEC, IDEC and DCEC (default 2000).
+    #[arg(long)]
+    pub dec_iterations: Option<usize>,
+    /// Triplet counts of the sweep as fractions of the default count, comma separated.
+    #[arg(long, value_delimiter = ',')]
+    pub triplet_fractions: Option<Vec<f64>>,
+    /// Added white-noise SNRs of the noise sweep, dB, comma separated.
+    #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
+    pub snr_db: Option<Vec<f64>>,
+    /// Skip the triplet-mechanism ablation.
+    #[arg(long)]
+    pub no_ablation: bool,
+    /// Held-out drives labelled by the first seed's SE-R and DEC, as condition:seed:minutes
+    /// (e.g. dusk:7:5,day:8:5).
+    #[arg(long, value_delimiter = ',', value_parser = parse_drive)]
+    pub label_drives: Vec<DriveSpec>,
+    /// Torch device: auto, cpu or cuda.
+    #[arg(long, default_value = "cpu")]
+    pub device: DeviceChoice,
 }
 
-pub fn run(_args: ClusteringArgs) -> anyhow::Result<()> {
-    anyhow::bail!("experiment clustering is not built yet")
+fn parse_drive(text: &str) -> Result<DriveSpec, String> {
+    let parts: Vec<&str> = text.split(':').collect();
+    let [condition, seed, minutes] = parts[..] else {
+        return Err(format!("{text:?}: expected condition:seed:minutes"));
+    };
+    let condition = match condition {
+        "day" => Condition::Day,
+        "dusk" => Condition::Dusk,
+        other => return Err(format!("{other:?}: condition must be day or dusk")),
+    };
+    let seed = seed
+        .parse()
+        .map_err(|e| format!("{seed:?}: seed must be an integer ({e})"))?;
+    let minutes = minutes
+        .parse()
+        .map_err(|e| format!("{minutes:?}: minutes must be a number ({e})"))?;
+    Ok(DriveSpec {
+        condition,
+        ..DriveSpec::day(seed, minutes)
+    })
+}
+
+fn experiment(args: &ClusteringArgs) -> anyhow::Result<ClusteringExperiment> {
+    let work = args.work_dir.clone();
+    let mut exp = if args.quick {
+        ClusteringExperiment::quick(work)
+    } else {
+        ClusteringExperiment::full(work)
+    };
+    if let Some(m) = args.minutes {
+        exp.minutes = m;
+    }
+    if let Some(s) = &args.seeds {
+        exp.seeds = s.clone();
+    }
+    if let Some(e) = args.epochs {
+        exp.epochs = e;
+    }
+    if let Some(i) = args.dec_iterations {
+        exp.dec_iterations = i;
+    }
+    if let Some(f) = &args.triplet_fractions {
+        exp.triplet_fractions = f.clone();
+    }
+    if let Some(s) = &args.snr_db {
+        exp.snr_db = s.clone();
+    }
+    exp.ablation = !args.no_ablation;
+    exp.label_drives = args.label_drives.clone();
+    exp.device = args.device.resolve()?;
+    Ok(exp)
+}
+
+pub fn run(args: ClusteringArgs) -> anyhow::Result<()> {
+    let exp = experiment(&args)?;
+    let command = format!(
+        "terrasense {}",
+        std::env::args().skip(1).collect::<Vec<_>>().join(" ")
+    );
+    let start = std::time::Instant::now();
+    let report = clustering::run(&exp)?;
+    let md = report.to_markdown(&exp, &command, start.elapsed().as_secs_f64());
+    if let Some(parent) = args.out.parent() {
+        std::fs::create_dir_all(parent)
+            .with_context(|| format!("creating {}", parent.display()))?;
+    }
+    std::fs::write(&args.out, md).with_context(|| format!("writing {}", args.out.display()))?;
+    println!("wrote {}", args.out.display());
+    Ok(())
 }

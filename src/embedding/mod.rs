@@ -5,9 +5,12 @@
 //!
 //! [`model`] holds the networks and their configuration, [`loss`] the losses, [`adadelta`] the
 //! optimiser of the paper, [`train`] the training loop, save/load of model versions and
-//! inference; [`triplets`] forms the triplets from the clips' visual embeddings (paper §III-C).
+//! inference; [`input`] turns stored spectrograms into the encoder's view (linear or mel);
+//! [`baselines`] fine-tunes autoencoders into DEC, IDEC and DCEC; [`triplets`] forms the triplets from the clips' visual embeddings (paper §III-C).
 
 pub mod adadelta;
+pub mod baselines;
+pub mod input;
 pub mod loss;
 pub mod model;
 pub mod train;
@@ -16,9 +19,12 @@ pub mod triplets;
 use std::path::PathBuf;
 
 pub use adadelta::{AdaDelta, AdaDeltaConfig};
+pub use baselines::{
+    fine_tune, DeepClustering, DeepClusteringConfig, DeepClusteringMethod, FineTuneOptimiser,
+};
 pub use loss::{combined_loss, reconstruction_loss, triplet_loss};
 pub use model::{
-    EmbeddingConfig, NetConfig, SeModel, SpectrogramDecoder, SpectrogramEncoder, TrainConfig,
+    EmbeddingConfig, InputFeatures, NetConfig, SeModel, SpectrogramDecoder, SpectrogramEncoder, TrainConfig,
 };
 pub use train::{
     train, EpochLoss, NoProgress, TrainProgress, TrainedEmbedding, TrainingCurve, Triplet,

@@ -32,14 +32,28 @@ use tch::{nn, Tensor};
 use super::adadelta::AdaDeltaConfig;
 use super::EmbeddingError;
 
+/// What the networks see of a stored spectrogram.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case", tag = "kind", deny_unknown_fields)]
+pub enum InputFeatures {
+    /// The stored log-power spectrogram as it is (`bands` rows).
+    Linear,
+    /// Log-mel power in `bands` mel bands, pooled from the stored linear bins inside the
+    /// embedding stage (see [`super::input`]); callers still pass the stored spectrograms.
+    Mel { bands: usize },
+}
+
 /// The networks' shape.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct NetConfig {
-    /// Input spectrogram bands (frequency bins).
+    /// Bands (frequency bins) of the stored spectrograms the caller passes.
     pub bands: usize,
-    /// Input spectrogram frames.
+    /// Frames of the stored spectrograms.
     pub frames: usize,
+    /// What the encoder sees: the default pools the 513 linear bins into 64 mel bands, which
+    /// makes training about N× faster (docs/embedding.md).
+    pub input: InputFeatures,
     /// Output channels of each stride-2 conv of the encoder; the decoder mirrors them.
     pub channels: Vec<i64>,
     pub embedding_dim: i64,
@@ -50,6 +64,7 @@ impl Default for NetConfig {
         Self {
             bands: 513,
             frames: 42,
+            input: InputFeatures::Mel { bands: 64 },
             channels: vec![16, 32, 64, 128, 128],
             embedding_dim: 128,
         }
@@ -115,6 +130,20 @@ impl EmbeddingConfig {
                 "and net.frames must be at least 1",
             ));
         }
+        if let InputFeatures::Mel { bands } = net.input {
+            if bands == 0 || bands > net.bands {
+                return Err(config_error(
+                    "net.input.bands",
+                    format!("must be in [1, net.bands = {}]", net.bands),
+                ));
+            }
+            if net.bands < 2 {
+                return Err(config_error(
+                    "net.bands",
+                    "must be at least 2 for mel input (bins 0 to Nyquist)",
+                ));
+            }
+        }
         if net.channels.is_empty() || net.channels.iter().any(|&c| c < 1) {
             return Err(config_error(
                 "net.channels",
@@ -143,6 +172,16 @@ impl EmbeddingConfig {
     }
 }
 
+impl NetConfig {
+    /// The encoder's input (and the decoder's output): (bands, frames).
+    pub fn input_shape(&self) -> (usize, usize) {
+        match self.input {
+            InputFeatures::Linear => (self.bands, self.frames),
+            InputFeatures::Mel { bands } => (bands, self.frames),
+        }
+    }
+}
+
 /// ⌈n / 2⌉: a 3-wide conv of stride 2 and padding 1.
 fn halve(n: i64) -> i64 {
     (n + 1) / 2
@@ -150,9 +189,10 @@ fn halve(n: i64) -> i64 {
 
 /// The encoder's last feature map, (bands, frames).
 fn bottleneck_shape(net: &NetConfig) -> (i64, i64) {
+    let (bands, frames) = net.input_shape();
     net.channels
         .iter()
-        .fold((net.bands as i64, net.frames as i64), |(h, w), _| {
+        .fold((bands as i64, frames as i64), |(h, w), _| {
             (halve(h), halve(w))
         })
 }
@@ -273,7 +313,10 @@ impl SpectrogramDecoder {
             fc,
             blocks,
             map: (c_last, h, w),
-            out: (net.bands as i64, net.frames as i64),
+            out: {
+                let (bands, frames) = net.input_shape();
+                (bands as i64, frames as i64)
+            },
         }
     }
 
@@ -314,28 +357,45 @@ mod tests {
     use super::*;
     use tch::{Device, Kind};
 
-    #[test]
-    fn default_shapes_follow_the_layer_table() {
-        let net = NetConfig::default();
-        assert_eq!(bottleneck_shape(&net), (17, 2));
+    fn trainable_count(vs: &nn::VarStore, prefix: &str) -> i64 {
+        // Running means and variances are not trainable and not counted.
+        vs.variables()
+            .iter()
+            .filter(|(name, t)| name.starts_with(prefix) && t.requires_grad())
+            .map(|(_, t)| t.numel() as i64)
+            .sum()
+    }
+
+    fn check_round_trip(config: &EmbeddingConfig, encoder: i64, decoder: i64) {
         let vs = nn::VarStore::new(Device::Cpu);
-        let config = EmbeddingConfig::default();
-        let model = SeModel::new(&vs.root(), &config);
-        let xs = Tensor::randn([2, 1, 513, 42], (Kind::Float, Device::Cpu));
+        let model = SeModel::new(&vs.root(), config);
+        let (bands, frames) = config.net.input_shape();
+        let xs = Tensor::randn([2, 1, bands as i64, frames as i64], (Kind::Float, Device::Cpu));
         let zs = model.encoder.forward_t(&xs, false);
         assert_eq!(zs.size(), [2, 128]);
-        let decoder = model.decoder.as_ref().unwrap();
-        assert_eq!(decoder.forward_t(&zs, false).size(), [2, 1, 513, 42]);
-        let count = |prefix: &str| -> i64 {
-            // Running means and variances are not trainable and not counted.
-            vs.variables()
-                .iter()
-                .filter(|(name, t)| name.starts_with(prefix) && t.requires_grad())
-                .map(|(_, t)| t.numel() as i64)
-                .sum()
-        };
-        assert_eq!(count("encoder."), 802_288);
-        assert_eq!(count("decoder."), 806_497);
+        let decoder_net = model.decoder.as_ref().unwrap();
+        assert_eq!(
+            decoder_net.forward_t(&zs, false).size(),
+            [2, 1, bands as i64, frames as i64]
+        );
+        assert_eq!(trainable_count(&vs, "encoder."), encoder);
+        assert_eq!(trainable_count(&vs, "decoder."), decoder);
+    }
+
+    #[test]
+    fn linear_shapes_follow_the_layer_table() {
+        let mut config = EmbeddingConfig::default();
+        config.net.input = InputFeatures::Linear;
+        assert_eq!(bottleneck_shape(&config.net), (17, 2));
+        check_round_trip(&config, 802_288, 806_497);
+    }
+
+    #[test]
+    fn default_mel_shapes_follow_the_mel_table() {
+        let config = EmbeddingConfig::default();
+        assert_eq!(config.net.input_shape(), (64, 42));
+        assert_eq!(bottleneck_shape(&config.net), (2, 2));
+        check_round_trip(&config, 310_768, 311_137);
     }
 
     #[test]
@@ -344,6 +404,7 @@ mod tests {
             net: NetConfig {
                 bands: 13,
                 frames: 5,
+                input: InputFeatures::Linear,
                 channels: vec![2, 3],
                 embedding_dim: 4,
             },

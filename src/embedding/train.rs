@@ -18,6 +18,7 @@ use serde::{Deserialize, Serialize};
 use tch::{nn, Device, Kind, Tensor};
 
 use super::adadelta::AdaDelta;
+use super::input::InputView;
 use super::loss::{combined_loss, reconstruction_loss, triplet_loss};
 use super::model::{EmbeddingConfig, SeModel};
 use super::EmbeddingError;
@@ -76,6 +77,7 @@ struct SavedConfig {
 pub struct TrainedEmbedding {
     vs: nn::VarStore,
     model: SeModel,
+    view: InputView,
     pub config: EmbeddingConfig,
     pub norm: NormStats,
     pub curve: TrainingCurve,
@@ -126,6 +128,17 @@ fn check_triplets(triplets: &[Triplet], clips: usize) -> Result<(), EmbeddingErr
         }
     }
     Ok(())
+}
+
+/// The encoder's inputs for stored spectrograms: viewed (linear or mel), normalised, as one
+/// N × 1 × bands × frames tensor.
+pub(crate) fn model_inputs(
+    stored: &[Spectrogram],
+    view: &InputView,
+    norm: &NormStats,
+    device: Device,
+) -> Result<Tensor, EmbeddingError> {
+    input_tensor(&view.view_all(stored), norm, device)
 }
 
 /// The normalised spectrograms as one N × 1 × bands × frames tensor.
@@ -253,8 +266,11 @@ pub fn train(
         return Err(EmbeddingError::NoTriplets);
     }
     check_triplets(triplets, spectrograms.len())?;
-    let norm = NormStats::fit(spectrograms).ok_or(EmbeddingError::NoSpectrograms)?;
-    let inputs = input_tensor(spectrograms, &norm, device)?;
+    let view = InputView::new(&config.net);
+    let viewed = view.view_all(spectrograms);
+    let norm = NormStats::fit(&viewed).ok_or(EmbeddingError::NoSpectrograms)?;
+    let inputs = input_tensor(&viewed, &norm, device)?;
+    drop(viewed);
 
     let (vs, model) = seeded_model(config, device);
     let mut optimiser = AdaDelta::new(&vs, config.train.optimiser.clone());
@@ -301,6 +317,7 @@ pub fn train(
     Ok(TrainedEmbedding {
         vs,
         model,
+        view,
         config: config.clone(),
         norm,
         curve,
@@ -370,6 +387,7 @@ impl TrainedEmbedding {
         Ok(Self {
             vs,
             model,
+            view: InputView::new(&saved.config.net),
             config: saved.config,
             norm: saved.norm,
             curve,
@@ -383,7 +401,7 @@ impl TrainedEmbedding {
         let mut out = Vec::with_capacity(spectrograms.len());
         let _guard = tch::no_grad_guard();
         for chunk in spectrograms.chunks(EMBED_BATCH) {
-            let xs = input_tensor(chunk, &self.norm, self.device())?;
+            let xs = model_inputs(chunk, &self.view, &self.norm, self.device())?;
             let zs = self.model.encoder.forward_t(&xs, false);
             let flat: Vec<f32> = Vec::try_from(zs.f_to_device(Device::Cpu)?.f_flatten(0, -1)?)?;
             out.extend(flat.chunks(dim).map(<[f32]>::to_vec));
@@ -391,7 +409,18 @@ impl TrainedEmbedding {
         Ok(out)
     }
 
-    /// Decoder outputs (normalised units) for SE-R; `None` for SE.
+    /// The networks, for fine-tuning (the clustering baselines).
+    pub(crate) fn model(&self) -> &SeModel {
+        &self.model
+    }
+
+    /// The encoder's inputs for `spectrograms`, as training and [`Self::embed`] see them.
+    pub(crate) fn inputs(&self, spectrograms: &[Spectrogram]) -> Result<Tensor, EmbeddingError> {
+        check_shapes(spectrograms, &self.config)?;
+        model_inputs(spectrograms, &self.view, &self.norm, self.device())
+    }
+
+    /// Decoder outputs (normalised units of the encoder's input view) for SE-R; `None` for SE.
     pub fn reconstruct(
         &self,
         spectrograms: &[Spectrogram],
@@ -401,7 +430,7 @@ impl TrainedEmbedding {
             return Ok(None);
         };
         let _guard = tch::no_grad_guard();
-        let xs = input_tensor(spectrograms, &self.norm, self.device())?;
+        let xs = model_inputs(spectrograms, &self.view, &self.norm, self.device())?;
         Ok(Some(decoder.forward_t(
             &self.model.encoder.forward_t(&xs, false),
             false,

@@ -3,6 +3,7 @@
 //! simulation, preprocessing and patch features under a work folder, and write Markdown
 //! results under `docs/results/`.
 
+pub mod clustering;
 pub mod drives;
 
 pub use drives::{

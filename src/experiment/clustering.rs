@@ -1,0 +1,889 @@
+//! The clustering experiment (paper Table I and its ablations) on simulated drives: SE-R, SE
+//! and the unsupervised baselines — k-means on the patch image features, a plain CNN
+//! autoencoder, DEC, IDEC and DCEC on the same encoder — each clustered by the same k-means
+//! into the drive's K classes and scored against the simulator's clip classes (Hungarian
+//! accuracy and NMI). Then, on the first seed's drive: the triplet-mechanism ablation, accuracy
+//! against the number of triplets and against added white noise, for SE and SE-R.
+//!
+//! Scoring covers the clips the ground truth gives a class that also have a spectrogram and a
+//! terrain patch (so every method is scored on the same clips). Each drive's SE-R and DEC
+//! clusters are written as `assignments/se-r.json` and `assignments/dec.json`; held-out
+//! drives get the clusters of the first seed's models (embedding, then nearest k-means
+//! centroid).
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, Exp1};
+use tch::Device;
+
+use super::drives::{
+    prepare_drive, write_assignments, ClipAssignment, DriveSpec, ExperimentError, PreparedDrive,
+};
+use crate::audio::Spectrogram;
+use crate::clustering::{fit_kmeans, ClusteringError, KMeansFit, KMeansParams};
+use crate::embedding::triplets::{correct_share, TripletError, TripletFormer, TripletMechanism};
+use crate::embedding::{
+    fine_tune, train, DeepClusteringConfig, DeepClusteringMethod, EmbeddingConfig,
+    EmbeddingError, NetConfig, NoProgress, TrainConfig, TrainedEmbedding, Triplet,
+};
+use crate::evaluate::metrics::{score_clustering, MetricError};
+use crate::preprocess::{PreprocessError, PreprocessParams};
+use crate::simulate::gt::{GroundTruth, GtError};
+use crate::vision::efficientnet::{weights_path, EfficientNetLite0};
+
+#[derive(Debug, thiserror::Error)]
+pub enum ClusteringExperimentError {
+    #[error(transparent)]
+    Drive(#[from] ExperimentError),
+    #[error("embedding: {0}")]
+    Embedding(#[from] EmbeddingError),
+    #[error("k-means: {0}")]
+    Clustering(#[from] ClusteringError),
+    #[error("triplets: {0}")]
+    Triplets(#[from] TripletError),
+    #[error("scoring: {0}")]
+    Metric(#[from] MetricError),
+    #[error("ground truth: {0}")]
+    Gt(#[from] GtError),
+    #[error("preprocessing artifacts: {0}")]
+    Preprocess(#[from] PreprocessError),
+    #[error("{}: no clip has a spectrogram, a patch and a ground-truth class", path.display())]
+    NothingToScore { path: PathBuf },
+    #[error("parameter {field}: {message}")]
+    Param {
+        field: &'static str,
+        message: String,
+    },
+}
+
+type Result<T> = std::result::Result<T, ClusteringExperimentError>;
+
+/// What to run. [`ClusteringExperiment::full`] is the issue's configuration,
+/// [`ClusteringExperiment::quick`] a smoke test.
+#[derive(Debug, Clone)]
+pub struct ClusteringExperiment {
+    pub work_dir: PathBuf,
+    pub minutes: f64,
+    /// Seeds of the world, the drive and the training (one drive per seed).
+    pub seeds: Vec<u64>,
+    pub epochs: usize,
+    pub net: NetConfig,
+    /// Triplets per epoch, per scored clip.
+    pub triplets_per_clip: f64,
+    /// The number of terrain classes.
+    pub k: usize,
+    /// Fine-tuning iterations at most for DEC, IDEC and DCEC.
+    pub dec_iterations: usize,
+    /// Run the triplet-mechanism ablation.
+    pub ablation: bool,
+    /// Triplet counts of the sweep, as fractions of the default count.
+    pub triplet_fractions: Vec<f64>,
+    /// Added white-noise SNRs of the noise sweep, dB.
+    pub snr_db: Vec<f64>,
+    /// Held-out drives labelled by the first seed's SE-R and DEC.
+    pub label_drives: Vec<DriveSpec>,
+    pub preprocess: PreprocessParams,
+    pub device: Device,
+}
+
+impl ClusteringExperiment {
+    pub fn full(work_dir: PathBuf) -> Self {
+        Self {
+            work_dir,
+            minutes: 15.0,
+            seeds: vec![101, 102, 103],
+            epochs: 100,
+            net: NetConfig::default(),
+            triplets_per_clip: 1.0,
+            k: 5,
+            dec_iterations: 2000,
+            ablation: true,
+            triplet_fractions: vec![0.1, 0.25, 0.5, 1.0],
+            snr_db: vec![10.0, 0.0, -10.0],
+            label_drives: Vec::new(),
+            preprocess: PreprocessParams::default(),
+            device: Device::Cpu,
+        }
+    }
+
+    /// Tiny drives and nets for a smoke test (a minute or two on this machine).
+    pub fn quick(work_dir: PathBuf) -> Self {
+        Self {
+            minutes: 1.0,
+            seeds: vec![101],
+            epochs: 4,
+            net: NetConfig {
+                input: crate::embedding::InputFeatures::Mel { bands: 16 },
+                channels: vec![4, 8, 16],
+                embedding_dim: 16,
+                ..NetConfig::default()
+            },
+            dec_iterations: 20,
+            triplet_fractions: vec![0.5, 1.0],
+            snr_db: vec![0.0],
+            ..Self::full(work_dir)
+        }
+    }
+
+    fn validate(&self) -> Result<()> {
+        let bad = |field, message: &str| {
+            Err(ClusteringExperimentError::Param {
+                field,
+                message: message.into(),
+            })
+        };
+        if self.seeds.is_empty() {
+            return bad("seeds", "list at least one seed");
+        }
+        if !(self.triplets_per_clip > 0.0) {
+            return bad("triplets_per_clip", "must be positive");
+        }
+        if self.triplet_fractions.iter().any(|f| !(*f > 0.0)) {
+            return bad("triplet_fractions", "must be positive");
+        }
+        if self.k < 2 {
+            return bad("k", "must be at least 2");
+        }
+        Ok(())
+    }
+
+    fn train_config(&self, beta: f64, seed: u64) -> EmbeddingConfig {
+        EmbeddingConfig {
+            net: self.net.clone(),
+            train: TrainConfig {
+                epochs: self.epochs,
+                beta,
+                seed,
+                ..TrainConfig::default()
+            },
+        }
+    }
+
+    fn kmeans(&self, seed: u64) -> KMeansParams {
+        KMeansParams {
+            k: self.k,
+            seed,
+            ..KMeansParams::default()
+        }
+    }
+}
+
+/// One drive's clips as the methods see them, indexed by spectrogram slot.
+pub struct DriveData {
+    pub drive: PreparedDrive,
+    pub spectrograms: Vec<Spectrogram>,
+    /// Clip index of each slot.
+    pub clip_index: Vec<usize>,
+    /// Patch features of each slot that has one.
+    pub visual: Vec<Option<Vec<f32>>>,
+    /// Ground-truth class of each slot.
+    pub truth: Vec<Option<usize>>,
+    /// Every clip of the drive (kept or not), for the assignments files.
+    pub all_clips: Vec<usize>,
+}
+
+impl DriveData {
+    pub fn load(drive: PreparedDrive) -> Result<Self> {
+        let artifacts = drive.artifacts()?;
+        let spectrograms = artifacts.spectrograms()?;
+        let mut clip_index = vec![usize::MAX; spectrograms.len()];
+        for clip in &artifacts.clips {
+            if let Some(slot) = clip.spectrogram.filter(|&s| s < spectrograms.len()) {
+                clip_index[slot] = clip.index;
+            }
+        }
+        let features = drive.patch_features()?;
+        let mut by_clip = std::collections::HashMap::new();
+        for (clip, row) in features.clips.iter().zip(features.rows) {
+            by_clip.insert(*clip, row);
+        }
+        let gt = GroundTruth::load(&drive.gt_dir())?;
+        let classes: std::collections::HashMap<usize, usize> = gt
+            .clips
+            .iter()
+            .map(|c| (c.clip_index, c.class as usize))
+            .collect();
+        let visual = clip_index.iter().map(|c| by_clip.remove(c)).collect();
+        let truth = clip_index.iter().map(|c| classes.get(c).copied()).collect();
+        Ok(Self {
+            all_clips: artifacts.clips.iter().map(|c| c.index).collect(),
+            drive,
+            spectrograms,
+            clip_index,
+            visual,
+            truth,
+        })
+    }
+
+    /// Slots every method is scored on: with a class and a patch.
+    pub fn scored(&self) -> Vec<usize> {
+        (0..self.spectrograms.len())
+            .filter(|&s| self.truth[s].is_some() && self.visual[s].is_some())
+            .collect()
+    }
+
+    /// Visual features of the scored slots only, so triplets are drawn among them.
+    fn triplet_points(&self) -> Vec<Option<Vec<f32>>> {
+        (0..self.spectrograms.len())
+            .map(|s| self.truth[s].and(self.visual[s].clone()))
+            .collect()
+    }
+
+    /// Class of each slot (0 where unknown: such slots are never drawn into triplets).
+    fn labels(&self) -> Vec<usize> {
+        self.truth.iter().map(|t| t.unwrap_or(0)).collect()
+    }
+
+    fn score(&self, assignments: &[usize], k: usize) -> Result<Score> {
+        let scored = self.scored();
+        if scored.is_empty() {
+            return Err(ClusteringExperimentError::NothingToScore {
+                path: self.drive.dir.clone(),
+            });
+        }
+        let predicted: Vec<usize> = scored.iter().map(|&s| assignments[s]).collect();
+        let truth: Vec<usize> = scored.iter().filter_map(|&s| self.truth[s]).collect();
+        let scores = score_clustering(&predicted, &truth, k)?;
+        Ok(Score {
+            accuracy: scores.accuracy,
+            nmi: scores.nmi,
+        })
+    }
+
+    /// The spectrograms with white noise added at `snr_db` (see [`add_white_noise`]).
+    fn noisy(&self, snr_db: f64, seed: u64) -> Vec<Spectrogram> {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        self.spectrograms
+            .iter()
+            .map(|s| add_white_noise(s, snr_db, &mut rng))
+            .collect()
+    }
+
+    fn write(&self, method: &str, clusters: &[usize]) -> Result<PathBuf> {
+        let mut per_clip = std::collections::HashMap::new();
+        for (slot, &cluster) in clusters.iter().enumerate() {
+            per_clip.insert(self.clip_index[slot], cluster);
+        }
+        let assignments: Vec<ClipAssignment> = self
+            .all_clips
+            .iter()
+            .map(|&clip_index| ClipAssignment {
+                clip_index,
+                cluster: per_clip.get(&clip_index).copied(),
+            })
+            .collect();
+        Ok(write_assignments(&self.drive, method, &assignments)?)
+    }
+}
+
+/// Adds white noise to a stored log-power spectrogram at `snr_db` below the clip's mean
+/// power: each bin gains noise power drawn from an exponential distribution (the periodogram
+/// of white Gaussian noise) with the mean that gives the SNR. Signal and noise add in power,
+/// which is their expectation (the cross term averages out).
+pub fn add_white_noise(stored: &Spectrogram, snr_db: f64, rng: &mut ChaCha8Rng) -> Spectrogram {
+    let power: Vec<f64> = stored.data.iter().map(|&x| (x as f64).exp()).collect();
+    let mean = power.iter().sum::<f64>() / power.len().max(1) as f64;
+    let noise = mean * 10f64.powf(-snr_db / 10.0);
+    let data = power
+        .iter()
+        .map(|&p| {
+            let n: f64 = Exp1.sample(rng);
+            ((p + noise * n).max(1e-30)).ln() as f32
+        })
+        .collect();
+    Spectrogram {
+        data,
+        ..stored.clone()
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Score {
+    pub accuracy: f64,
+    pub nmi: f64,
+}
+
+/// One method on one drive.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MethodRun {
+    pub method: &'static str,
+    pub seed: u64,
+    /// k-means on the method's embedding.
+    pub score: Score,
+    /// DEC, IDEC, DCEC: their own hard assignment (argmax of Q).
+    pub own_head: Option<Score>,
+    /// Training (pretraining + fine-tuning) wall time, seconds.
+    pub train_s: f64,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct AblationRow {
+    pub mechanism: TripletMechanism,
+    pub correct_share: f64,
+    pub score: Score,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct SweepRow {
+    /// Number of triplets, or the added SNR in dB.
+    pub x: f64,
+    pub se: Score,
+    pub se_r: Score,
+}
+
+/// Everything the experiment measured.
+#[derive(Debug, Clone, Default)]
+pub struct ClusteringReport {
+    pub runs: Vec<MethodRun>,
+    pub ablation: Vec<AblationRow>,
+    pub triplet_sweep: Vec<SweepRow>,
+    pub noise_sweep: Vec<SweepRow>,
+    /// Scored clips per seed's drive, and the majority class's share (the accuracy of
+    /// putting every clip in one cluster).
+    pub drives: Vec<(u64, usize, f64)>,
+    pub assignments_written: Vec<PathBuf>,
+    pub triplets_per_epoch: Vec<usize>,
+}
+
+const IMAGE_KMEANS: &str = "image k-means";
+pub const METHODS: [&str; 7] = [IMAGE_KMEANS, "AE", "DEC", "IDEC", "DCEC", "SE", "SE-R"];
+
+fn log(message: &str) {
+    tracing::info!("{message}");
+    eprintln!("[experiment clustering] {message}");
+}
+
+fn kmeans_on(embeddings: &[Vec<f32>], params: &KMeansParams) -> Result<KMeansFit> {
+    Ok(fit_kmeans(embeddings, params)?)
+}
+
+fn nearest_centroid(embedding: &[f32], centroids: &[Vec<f32>]) -> usize {
+    let d2 = |c: &Vec<f32>| -> f64 {
+        c.iter()
+            .zip(embedding)
+            .map(|(a, b)| ((a - b) as f64).powi(2))
+            .sum()
+    };
+    centroids
+        .iter()
+        .enumerate()
+        .min_by(|a, b| d2(a.1).total_cmp(&d2(b.1)))
+        .map_or(0, |(i, _)| i)
+}
+
+/// A method's model kept to label the held-out drives: embedding and k-means centroids.
+struct Labeller {
+    method: &'static str,
+    file: &'static str,
+    model: TrainedEmbedding,
+    centroids: Vec<Vec<f32>>,
+}
+
+/// Trains, embeds and clusters: the k-means fit on all slots and the training time.
+fn train_and_cluster(
+    exp: &ClusteringExperiment,
+    spectrograms: &[Spectrogram],
+    triplets: &[Triplet],
+    beta: f64,
+    seed: u64,
+) -> Result<(TrainedEmbedding, KMeansFit, f64)> {
+    let start = Instant::now();
+    let model = train(
+        spectrograms,
+        triplets,
+        &exp.train_config(beta, seed),
+        exp.device,
+        &NoProgress,
+    )?;
+    let train_s = start.elapsed().as_secs_f64();
+    let fit = kmeans_on(&model.embed(spectrograms)?, &exp.kmeans(seed))?;
+    Ok((model, fit, train_s))
+}
+
+fn default_triplet_count(exp: &ClusteringExperiment, data: &DriveData) -> usize {
+    ((data.scored().len() as f64 * exp.triplets_per_clip).round() as usize).max(1)
+}
+
+fn load_efficientnet(device: Device) -> std::result::Result<EfficientNetLite0, ExperimentError> {
+    Ok(EfficientNetLite0::load(weights_path(), device)?)
+}
+
+fn prepare(exp: &ClusteringExperiment, spec: &DriveSpec) -> Result<DriveData> {
+    let started = Instant::now();
+    let device = exp.device;
+    let drive = prepare_drive(&exp.work_dir, spec, &exp.preprocess, &mut || {
+        load_efficientnet(device)
+    })?;
+    let data = DriveData::load(drive)?;
+    log(&format!(
+        "drive {} ready: {} clips with spectrograms, {} scored ({:.0} s)",
+        spec.name(),
+        data.spectrograms.len(),
+        data.scored().len(),
+        started.elapsed().as_secs_f64()
+    ));
+    Ok(data)
+}
+
+/// The deep-clustering baselines from pretrained autoencoders.
+fn deep_clustering_runs(
+    exp: &ClusteringExperiment,
+    data: &DriveData,
+    seed: u64,
+    ae_dir: &Path,
+    ae_train_s: f64,
+    labellers: &mut Vec<Labeller>,
+) -> Result<Vec<MethodRun>> {
+    let mut runs = Vec::new();
+    for method in [
+        DeepClusteringMethod::Dec,
+        DeepClusteringMethod::Idec,
+        DeepClusteringMethod::Dcec,
+    ] {
+        let start = Instant::now();
+        let (pretrained, pretrain_s) = if method == DeepClusteringMethod::Dcec {
+            // DCEC's own autoencoder: a 10-d embedded layer.
+            let mut config = exp.train_config(0.0, seed);
+            config.net.embedding_dim = method.embedding_dim(config.net.embedding_dim);
+            let t = Instant::now();
+            let model = train(&data.spectrograms, &[], &config, exp.device, &NoProgress)?;
+            (model, t.elapsed().as_secs_f64())
+        } else {
+            (TrainedEmbedding::load(ae_dir, exp.device)?, ae_train_s)
+        };
+        let tune_start = Instant::now();
+        let mut config = DeepClusteringConfig::for_method(method, exp.k, seed);
+        config.max_iterations = exp.dec_iterations;
+        let tuned = fine_tune(pretrained, &data.spectrograms, &config)?;
+        let tune_s = tune_start.elapsed().as_secs_f64();
+        let own_head = data.score(&tuned.assignments, exp.k)?;
+        let fit = kmeans_on(
+            &tuned.embedding.embed(&data.spectrograms)?,
+            &exp.kmeans(seed),
+        )?;
+        let score = data.score(&fit.assignments, exp.k)?;
+        let name = match method {
+            DeepClusteringMethod::Dec => "DEC",
+            DeepClusteringMethod::Idec => "IDEC",
+            DeepClusteringMethod::Dcec => "DCEC",
+        };
+        log(&format!(
+            "seed {seed} {name}: accuracy {:.3} NMI {:.3} (argmax q {:.3}), {} iterations, {:.0} s",
+            score.accuracy,
+            score.nmi,
+            own_head.accuracy,
+            tuned.iterations,
+            start.elapsed().as_secs_f64()
+        ));
+        if method == DeepClusteringMethod::Dec {
+            labellers.push(Labeller {
+                method: "DEC",
+                file: "dec",
+                model: tuned.embedding,
+                centroids: fit.centroids.clone(),
+            });
+            data.write("dec", &fit.assignments)?;
+        }
+        runs.push(MethodRun {
+            method: name,
+            seed,
+            score,
+            own_head: Some(own_head),
+            train_s: pretrain_s + tune_s,
+        });
+    }
+    Ok(runs)
+}
+
+/// Table I on one seed's drive; returns the runs and (for the first seed) the models that
+/// label the held-out drives.
+fn table_one(
+    exp: &ClusteringExperiment,
+    data: &DriveData,
+    seed: u64,
+    report: &mut ClusteringReport,
+) -> Result<(Vec<MethodRun>, Vec<Labeller>, Vec<Triplet>)> {
+    let mut runs = Vec::new();
+    let mut labellers = Vec::new();
+    let kmeans = exp.kmeans(seed);
+
+    // Image k-means on the patch features (slots without a patch get cluster 0; they are not
+    // scored).
+    let with_patch: Vec<usize> = (0..data.spectrograms.len())
+        .filter(|&s| data.visual[s].is_some())
+        .collect();
+    let rows: Vec<Vec<f32>> = with_patch
+        .iter()
+        .filter_map(|&s| data.visual[s].clone())
+        .collect();
+    let start = Instant::now();
+    let fit = kmeans_on(&rows, &kmeans)?;
+    let mut image = vec![0; data.spectrograms.len()];
+    for (&slot, &a) in with_patch.iter().zip(&fit.assignments) {
+        image[slot] = a;
+    }
+    runs.push(MethodRun {
+        method: IMAGE_KMEANS,
+        seed,
+        score: data.score(&image, exp.k)?,
+        own_head: None,
+        train_s: start.elapsed().as_secs_f64(),
+    });
+
+    // Plain autoencoder (β = 0), saved for DEC and IDEC to start from.
+    let (ae, ae_fit, ae_s) = train_and_cluster(exp, &data.spectrograms, &[], 0.0, seed)?;
+    let ae_dir = exp
+        .work_dir
+        .join("models")
+        .join(format!("{}-ae", data.drive.spec.name()));
+    ae.save(&ae_dir)?;
+    runs.push(MethodRun {
+        method: "AE",
+        seed,
+        score: data.score(&ae_fit.assignments, exp.k)?,
+        own_head: None,
+        train_s: ae_s,
+    });
+    log(&format!("seed {seed} AE: {:?} ({ae_s:.0} s)", runs[1].score));
+    drop(ae);
+    runs.extend(deep_clustering_runs(
+        exp,
+        data,
+        seed,
+        &ae_dir,
+        ae_s,
+        &mut labellers,
+    )?);
+
+    // SE and SE-R on the paper's triplets.
+    let former = TripletFormer::new(
+        &data.triplet_points(),
+        None,
+        TripletMechanism::NearestDifferentCluster,
+        &kmeans,
+    )?;
+    let count = default_triplet_count(exp, data);
+    report.triplets_per_epoch.push(count);
+    let triplets = former.form(count, seed)?;
+    for (name, beta) in [("SE", 1.0), ("SE-R", 0.5)] {
+        let (model, fit, train_s) =
+            train_and_cluster(exp, &data.spectrograms, &triplets, beta, seed)?;
+        let score = data.score(&fit.assignments, exp.k)?;
+        log(&format!(
+            "seed {seed} {name}: accuracy {:.3} NMI {:.3} ({train_s:.0} s for {} epochs of {count} triplets)",
+            score.accuracy, score.nmi, exp.epochs
+        ));
+        if name == "SE-R" {
+            report
+                .assignments_written
+                .push(data.write("se-r", &fit.assignments)?);
+            labellers.push(Labeller {
+                method: "SE-R",
+                file: "se-r",
+                model,
+                centroids: fit.centroids,
+            });
+        }
+        runs.push(MethodRun {
+            method: name,
+            seed,
+            score,
+            own_head: None,
+            train_s,
+        });
+    }
+    report
+        .assignments_written
+        .push(data.drive.assignments_path("dec"));
+    Ok((runs, labellers, triplets))
+}
+
+fn ablation(
+    exp: &ClusteringExperiment,
+    data: &DriveData,
+    seed: u64,
+    paper_score: Score,
+    paper_triplets: &[Triplet],
+) -> Result<Vec<AblationRow>> {
+    let labels = data.labels();
+    let count = paper_triplets.len();
+    let mut rows = Vec::new();
+    for mechanism in TripletMechanism::ALL {
+        let (triplets, score) = if mechanism == TripletMechanism::NearestDifferentCluster {
+            (paper_triplets.to_vec(), paper_score)
+        } else {
+            let former = TripletFormer::new(
+                &data.triplet_points(),
+                Some(&labels),
+                mechanism,
+                &exp.kmeans(seed),
+            )?;
+            let triplets = former.form(count, seed)?;
+            let (_, fit, _) = train_and_cluster(exp, &data.spectrograms, &triplets, 0.5, seed)?;
+            (triplets, data.score(&fit.assignments, exp.k)?)
+        };
+        let share = correct_share(&triplets, &labels)?;
+        log(&format!(
+            "ablation {}: correct triplets {share:.3}, accuracy {:.3} NMI {:.3}",
+            mechanism.name(),
+            score.accuracy,
+            score.nmi
+        ));
+        rows.push(AblationRow {
+            mechanism,
+            correct_share: share,
+            score,
+        });
+    }
+    Ok(rows)
+}
+
+fn se_pair(
+    exp: &ClusteringExperiment,
+    data: &DriveData,
+    spectrograms: &[Spectrogram],
+    triplets: &[Triplet],
+    seed: u64,
+) -> Result<(Score, Score)> {
+    let (_, se, _) = train_and_cluster(exp, spectrograms, triplets, 1.0, seed)?;
+    let (_, se_r, _) = train_and_cluster(exp, spectrograms, triplets, 0.5, seed)?;
+    Ok((
+        data.score(&se.assignments, exp.k)?,
+        data.score(&se_r.assignments, exp.k)?,
+    ))
+}
+
+fn find(runs: &[MethodRun], method: &str) -> Score {
+    runs.iter()
+        .find(|r| r.method == method)
+        .map_or(Score::default(), |r| r.score)
+}
+
+/// Runs the whole experiment.
+pub fn run(exp: &ClusteringExperiment) -> Result<ClusteringReport> {
+    exp.validate()?;
+    let mut report = ClusteringReport::default();
+    let mut first: Option<(DriveData, Vec<Labeller>, Vec<Triplet>, Vec<MethodRun>)> = None;
+    for &seed in &exp.seeds {
+        let data = prepare(exp, &DriveSpec::day(seed, exp.minutes))?;
+        let scored = data.scored();
+        let mut counts = vec![0usize; exp.k.max(1)];
+        for &s in &scored {
+            if let Some(c) = data.truth[s] {
+                if c >= counts.len() {
+                    counts.resize(c + 1, 0);
+                }
+                counts[c] += 1;
+            }
+        }
+        let majority = counts.iter().copied().max().unwrap_or(0) as f64 / scored.len().max(1) as f64;
+        report.drives.push((seed, scored.len(), majority));
+        let (runs, labellers, triplets) = table_one(exp, &data, seed, &mut report)?;
+        report.runs.extend(runs.iter().cloned());
+        if first.is_none() {
+            first = Some((data, labellers, triplets, runs));
+        }
+    }
+    let Some((data, labellers, triplets, runs)) = first else {
+        return Ok(report);
+    };
+    let seed = exp.seeds[0];
+
+    for spec in &exp.label_drives {
+        let held_out = prepare(exp, spec)?;
+        for labeller in &labellers {
+            let clusters: Vec<usize> = labeller
+                .model
+                .embed(&held_out.spectrograms)?
+                .iter()
+                .map(|z| nearest_centroid(z, &labeller.centroids))
+                .collect();
+            let path = held_out.write(labeller.file, &clusters)?;
+            let score = held_out.score(&clusters, exp.k)?;
+            log(&format!(
+                "held-out {} by {}: accuracy {:.3} NMI {:.3}",
+                spec.name(),
+                labeller.method,
+                score.accuracy,
+                score.nmi
+            ));
+            report.assignments_written.push(path);
+        }
+    }
+    drop(labellers);
+
+    if exp.ablation {
+        report.ablation = ablation(exp, &data, seed, find(&runs, "SE-R"), &triplets)?;
+    }
+
+    let former = TripletFormer::new(
+        &data.triplet_points(),
+        None,
+        TripletMechanism::NearestDifferentCluster,
+        &exp.kmeans(seed),
+    )?;
+    for &fraction in &exp.triplet_fractions {
+        let count = ((triplets.len() as f64 * fraction).round() as usize).max(1);
+        let (se, se_r) = if count == triplets.len() {
+            (find(&runs, "SE"), find(&runs, "SE-R"))
+        } else {
+            se_pair(
+                exp,
+                &data,
+                &data.spectrograms,
+                &former.form(count, seed)?,
+                seed,
+            )?
+        };
+        log(&format!(
+            "{count} triplets: SE {:.3} SE-R {:.3}",
+            se.accuracy, se_r.accuracy
+        ));
+        report.triplet_sweep.push(SweepRow {
+            x: count as f64,
+            se,
+            se_r,
+        });
+    }
+
+    for &snr in &exp.snr_db {
+        let noisy = data.noisy(snr, seed);
+        let (se, se_r) = se_pair(exp, &data, &noisy, &triplets, seed)?;
+        log(&format!(
+            "added noise at {snr} dB: SE {:.3} SE-R {:.3}",
+            se.accuracy, se_r.accuracy
+        ));
+        report.noise_sweep.push(SweepRow { x: snr, se, se_r });
+    }
+    Ok(report)
+}
+
+fn mean_std(values: &[f64]) -> (f64, f64) {
+    let n = values.len().max(1) as f64;
+    let mean = values.iter().sum::<f64>() / n;
+    let var = values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (n - 1.0).max(1.0);
+    (mean, var.sqrt())
+}
+
+fn pm(values: &[f64], scale: f64) -> String {
+    let (m, s) = mean_std(values);
+    if values.len() > 1 {
+        format!("{:.1} ± {:.1}", m * scale, s * scale)
+    } else {
+        format!("{:.1}", m * scale)
+    }
+}
+
+fn pm3(values: &[f64]) -> String {
+    let (m, s) = mean_std(values);
+    if values.len() > 1 {
+        format!("{m:.3} ± {s:.3}")
+    } else {
+        format!("{m:.3}")
+    }
+}
+
+impl ClusteringReport {
+    /// The Markdown of docs/results/clustering.md; `setup` describes the configuration and
+    /// the command that ran.
+    pub fn to_markdown(&self, exp: &ClusteringExperiment, command: &str, total_s: f64) -> String {
+        let mut md = String::new();
+        let push = |md: &mut String, line: &str| {
+            md.push_str(line);
+            md.push('\n');
+        };
+        push(&mut md, "# Clustering: SE-R, SE and the unsupervised baselines (Table I analogue)\n");
+        push(&mut md, &format!("Written by `{command}` in {:.0} min on this 2-core machine (CPU, 1 torch thread).\n", total_s / 60.0));
+        push(&mut md, &format!(
+            "Configuration: day drives of {} min, seeds {:?} (world, drive and training; one drive per seed; none of them used while tuning), {} epochs, {} triplets per epoch (one per scored clip × {}), K = {}, net input {:?}, channels {:?}, embedding {}; DEC/IDEC/DCEC fine-tuning at most {} iterations.\n",
+            exp.minutes, exp.seeds, exp.epochs,
+            self.triplets_per_epoch.iter().map(|c| c.to_string()).collect::<Vec<_>>().join("/"),
+            exp.triplets_per_clip, exp.k, exp.net.input, exp.net.channels, exp.net.embedding_dim, exp.dec_iterations));
+        push(&mut md, "Scoring: Hungarian accuracy and NMI over the clips the ground truth gives a class that also have a spectrogram and a terrain patch (the same clips for every method). Every method's embedding is clustered by the same k-means (k-means++, 10 restarts); for DEC, IDEC and DCEC their own argmax-q assignment is shown too.\n");
+        push(&mut md, "| drive seed | scored clips | majority class share (one-cluster accuracy) |");
+        push(&mut md, "| --- | --- | --- |");
+        for (seed, clips, majority) in &self.drives {
+            push(&mut md, &format!("| {seed} | {clips} | {:.1}% |", majority * 100.0));
+        }
+        push(&mut md, "\n## Table I: accuracy and NMI per method (mean ± std over seeds)\n");
+        push(&mut md, "| method | accuracy (%) | NMI | own head accuracy (%) | own head NMI | training time (s, mean) |");
+        push(&mut md, "| --- | --- | --- | --- | --- | --- |");
+        for method in METHODS {
+            let runs: Vec<&MethodRun> = self.runs.iter().filter(|r| r.method == method).collect();
+            if runs.is_empty() {
+                continue;
+            }
+            let acc: Vec<f64> = runs.iter().map(|r| r.score.accuracy).collect();
+            let nmi: Vec<f64> = runs.iter().map(|r| r.score.nmi).collect();
+            let heads: Vec<Score> = runs.iter().filter_map(|r| r.own_head).collect();
+            let (ha, hn) = if heads.is_empty() {
+                ("–".to_string(), "–".to_string())
+            } else {
+                (
+                    pm(&heads.iter().map(|s| s.accuracy).collect::<Vec<_>>(), 100.0),
+                    pm3(&heads.iter().map(|s| s.nmi).collect::<Vec<_>>()),
+                )
+            };
+            let time = mean_std(&runs.iter().map(|r| r.train_s).collect::<Vec<_>>()).0;
+            push(&mut md, &format!("| {method} | {} | {} | {ha} | {hn} | {time:.0} |", pm(&acc, 100.0), pm3(&nmi)));
+        }
+        push(&mut md, "\nPer seed (accuracy % / NMI):\n");
+        let mut header = "| method |".to_string();
+        let mut rule = "| --- |".to_string();
+        for seed in &exp.seeds {
+            header.push_str(&format!(" seed {seed} |"));
+            rule.push_str(" --- |");
+        }
+        push(&mut md, &header);
+        push(&mut md, &rule);
+        for method in METHODS {
+            let mut line = format!("| {method} |");
+            for seed in &exp.seeds {
+                match self.runs.iter().find(|r| r.method == method && r.seed == *seed) {
+                    Some(r) => line.push_str(&format!(" {:.1} / {:.3} |", r.score.accuracy * 100.0, r.score.nmi)),
+                    None => line.push_str(" – |"),
+                }
+            }
+            push(&mut md, &line);
+        }
+        if !self.ablation.is_empty() {
+            push(&mut md, &format!("\n## Triplet-forming mechanisms (SE-R, seed {})\n", exp.seeds[0]));
+            push(&mut md, "| mechanism | correct triplets (%) | accuracy (%) | NMI |");
+            push(&mut md, "| --- | --- | --- | --- |");
+            for row in &self.ablation {
+                push(&mut md, &format!("| {} | {:.1} | {:.1} | {:.3} |", row.mechanism.name(), row.correct_share * 100.0, row.score.accuracy * 100.0, row.score.nmi));
+            }
+        }
+        if !self.triplet_sweep.is_empty() {
+            push(&mut md, &format!("\n## Accuracy against the number of triplets (seed {}, nearest / different cluster)\n", exp.seeds[0]));
+            push(&mut md, "Fewer triplets also means fewer optimiser steps per epoch (the epochs stay the same).\n");
+            push(&mut md, "| triplets | SE accuracy (%) | SE NMI | SE-R accuracy (%) | SE-R NMI |");
+            push(&mut md, "| --- | --- | --- | --- | --- |");
+            for row in &self.triplet_sweep {
+                push(&mut md, &format!("| {:.0} | {:.1} | {:.3} | {:.1} | {:.3} |", row.x, row.se.accuracy * 100.0, row.se.nmi, row.se_r.accuracy * 100.0, row.se_r.nmi));
+            }
+        }
+        if !self.noise_sweep.is_empty() {
+            push(&mut md, &format!("\n## Accuracy against added white noise (seed {})\n", exp.seeds[0]));
+            push(&mut md, "White noise added to every clip in the power-spectrogram domain, at the given SNR below the clip's mean power (exponentially distributed power per bin, the periodogram of white Gaussian noise), on top of the simulator's own 20 dB background; trained and scored on the noisy clips, triplets unchanged (vision is unaffected). \"clean\" is Table I's seed.\n");
+            push(&mut md, "| added SNR (dB) | SE accuracy (%) | SE NMI | SE-R accuracy (%) | SE-R NMI |");
+            push(&mut md, "| --- | --- | --- | --- | --- |");
+            let se = self.runs.iter().find(|r| r.method == "SE" && r.seed == exp.seeds[0]);
+            let se_r = self.runs.iter().find(|r| r.method == "SE-R" && r.seed == exp.seeds[0]);
+            if let (Some(se), Some(se_r)) = (se, se_r) {
+                push(&mut md, &format!("| clean | {:.1} | {:.3} | {:.1} | {:.3} |", se.score.accuracy * 100.0, se.score.nmi, se_r.score.accuracy * 100.0, se_r.score.nmi));
+            }
+            for row in &self.noise_sweep {
+                push(&mut md, &format!("| {:.0} | {:.1} | {:.3} | {:.1} | {:.3} |", row.x, row.se.accuracy * 100.0, row.se.nmi, row.se_r.accuracy * 100.0, row.se_r.nmi));
+            }
+        }
+        push(&mut md, "\n## Assignments written\n");
+        for path in &self.assignments_written {
+            push(&mut md, &format!("- `{}`", path.display()));
+        }
+        md
+    }
+}
