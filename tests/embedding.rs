@@ -9,8 +9,8 @@ use rand_distr::{Distribution, Normal};
 use tch::Device;
 use terrasense::audio::Spectrogram;
 use terrasense::embedding::{
-    train, EmbeddingConfig, EmbeddingError, EpochLoss, InputFeatures, NetConfig, NoProgress, TrainConfig,
-    TrainProgress, TrainedEmbedding, Triplet,
+    train, EmbeddingConfig, EmbeddingError, EpochLoss, InputFeatures, NetConfig, NoProgress,
+    TrainConfig, TrainProgress, TrainedEmbedding, Triplet,
 };
 
 const BANDS: usize = 24;
@@ -385,10 +385,16 @@ fn default_size_training_speed() {
     if linear {
         config.net.input = InputFeatures::Linear;
     }
-    if let Some(b) = std::env::var("EMBED_BENCH_BATCH").ok().and_then(|v| v.parse().ok()) {
+    if let Some(b) = std::env::var("EMBED_BENCH_BATCH")
+        .ok()
+        .and_then(|v| v.parse().ok())
+    {
         config.train.batch_size = b;
     }
-    if let Some(m) = std::env::var("EMBED_BENCH_MEL").ok().and_then(|v| v.parse().ok()) {
+    if let Some(m) = std::env::var("EMBED_BENCH_MEL")
+        .ok()
+        .and_then(|v| v.parse().ok())
+    {
         config.net.input = InputFeatures::Mel { bands: m };
     }
     let input = format!("{:?} batch {}", config.net.input, config.train.batch_size);

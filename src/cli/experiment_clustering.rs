@@ -110,14 +110,24 @@ pub fn run(args: ClusteringArgs) -> anyhow::Result<()> {
         "terrasense {}",
         std::env::args().skip(1).collect::<Vec<_>>().join(" ")
     );
-    let start = std::time::Instant::now();
-    let report = clustering::run(&exp)?;
-    let md = report.to_markdown(&exp, &command, start.elapsed().as_secs_f64());
     if let Some(parent) = args.out.parent() {
         std::fs::create_dir_all(parent)
             .with_context(|| format!("creating {}", parent.display()))?;
     }
-    std::fs::write(&args.out, md).with_context(|| format!("writing {}", args.out.display()))?;
+    let start = std::time::Instant::now();
+    let write = |report: &clustering::ClusteringReport, done: bool| -> anyhow::Result<()> {
+        let mut md = report.to_markdown(&exp, &command, start.elapsed().as_secs_f64());
+        if !done {
+            md.push_str("\n(Partial: the run was still going when this was written.)\n");
+        }
+        std::fs::write(&args.out, md).with_context(|| format!("writing {}", args.out.display()))
+    };
+    let report = clustering::run(&exp, &mut |partial| {
+        if let Err(e) = write(partial, false) {
+            tracing::warn!("{e:#}");
+        }
+    })?;
+    write(&report, true)?;
     println!("wrote {}", args.out.display());
     Ok(())
 }

@@ -254,7 +254,11 @@ pub fn fine_tune(
     if spectrograms.len() < config.k {
         return Err(EmbeddingError::Config {
             field: "k",
-            message: format!("{} clips cannot form {} clusters", spectrograms.len(), config.k),
+            message: format!(
+                "{} clips cannot form {} clusters",
+                spectrograms.len(),
+                config.k
+            ),
         });
     }
     let decoder_needed = config.method.keeps_decoder();
@@ -401,7 +405,10 @@ mod tests {
                 epsilon = 1e-6
             );
             // The dominant side grows: P is further from uniform than Q.
-            assert!((p0 - 0.5).abs() > (q0 - 0.5).abs(), "row {i}: q {q0} p {p0}");
+            assert!(
+                (p0 - 0.5).abs() > (q0 - 0.5).abs(),
+                "row {i}: q {q0} p {p0}"
+            );
         }
     }
 
@@ -414,7 +421,11 @@ mod tests {
         let expected = ((0.9f64 * (9.0f64 / 7.0).ln() + 0.1 * (1.0f64 / 3.0).ln())
             + (0.2 * 0.5f64.ln() + 0.8 * (4.0f64 / 3.0).ln()))
             / 2.0;
-        approx::assert_abs_diff_eq!(kl_divergence(&p, &q).double_value(&[]), expected, epsilon = 1e-6);
+        approx::assert_abs_diff_eq!(
+            kl_divergence(&p, &q).double_value(&[]),
+            expected,
+            epsilon = 1e-6
+        );
     }
 
     #[test]

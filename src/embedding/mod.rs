@@ -24,7 +24,8 @@ pub use baselines::{
 };
 pub use loss::{combined_loss, reconstruction_loss, triplet_loss};
 pub use model::{
-    EmbeddingConfig, InputFeatures, NetConfig, SeModel, SpectrogramDecoder, SpectrogramEncoder, TrainConfig,
+    EmbeddingConfig, InputFeatures, NetConfig, SeModel, SpectrogramDecoder, SpectrogramEncoder,
+    TrainConfig,
 };
 pub use train::{
     train, EpochLoss, NoProgress, TrainProgress, TrainedEmbedding, TrainingCurve, Triplet,

@@ -370,7 +370,10 @@ mod tests {
         let vs = nn::VarStore::new(Device::Cpu);
         let model = SeModel::new(&vs.root(), config);
         let (bands, frames) = config.net.input_shape();
-        let xs = Tensor::randn([2, 1, bands as i64, frames as i64], (Kind::Float, Device::Cpu));
+        let xs = Tensor::randn(
+            [2, 1, bands as i64, frames as i64],
+            (Kind::Float, Device::Cpu),
+        );
         let zs = model.encoder.forward_t(&xs, false);
         assert_eq!(zs.size(), [2, 128]);
         let decoder_net = model.decoder.as_ref().unwrap();

@@ -26,8 +26,8 @@ use crate::audio::Spectrogram;
 use crate::clustering::{fit_kmeans, ClusteringError, KMeansFit, KMeansParams};
 use crate::embedding::triplets::{correct_share, TripletError, TripletFormer, TripletMechanism};
 use crate::embedding::{
-    fine_tune, train, DeepClusteringConfig, DeepClusteringMethod, EmbeddingConfig,
-    EmbeddingError, NetConfig, NoProgress, TrainConfig, TrainedEmbedding, Triplet,
+    fine_tune, train, DeepClusteringConfig, DeepClusteringMethod, EmbeddingConfig, EmbeddingError,
+    NetConfig, NoProgress, TrainConfig, TrainedEmbedding, Triplet,
 };
 use crate::evaluate::metrics::{score_clustering, MetricError};
 use crate::preprocess::{PreprocessError, PreprocessParams};
@@ -138,10 +138,14 @@ impl ClusteringExperiment {
         if self.seeds.is_empty() {
             return bad("seeds", "list at least one seed");
         }
-        if !(self.triplets_per_clip > 0.0) {
+        if self.triplets_per_clip.is_nan() || self.triplets_per_clip <= 0.0 {
             return bad("triplets_per_clip", "must be positive");
         }
-        if self.triplet_fractions.iter().any(|f| !(*f > 0.0)) {
+        if self
+            .triplet_fractions
+            .iter()
+            .any(|f| f.is_nan() || *f <= 0.0)
+        {
             return bad("triplet_fractions", "must be positive");
         }
         if self.k < 2 {
@@ -547,7 +551,10 @@ fn table_one(
         own_head: None,
         train_s: ae_s,
     });
-    log(&format!("seed {seed} AE: {:?} ({ae_s:.0} s)", runs[1].score));
+    log(&format!(
+        "seed {seed} AE: {:?} ({ae_s:.0} s)",
+        runs[1].score
+    ));
     drop(ae);
     runs.extend(deep_clustering_runs(
         exp,
@@ -662,11 +669,19 @@ fn find(runs: &[MethodRun], method: &str) -> Score {
         .map_or(Score::default(), |r| r.score)
 }
 
-/// Runs the whole experiment.
-pub fn run(exp: &ClusteringExperiment) -> Result<ClusteringReport> {
+/// The first seed's drive, labelling models, paper triplets and Table I runs, which the
+/// held-out drives, the ablation and the sweeps reuse.
+type FirstSeed = (DriveData, Vec<Labeller>, Vec<Triplet>, Vec<MethodRun>);
+
+/// Runs the whole experiment; `checkpoint` sees the report after every stage (so a long run
+/// leaves its results so far behind).
+pub fn run(
+    exp: &ClusteringExperiment,
+    checkpoint: &mut dyn FnMut(&ClusteringReport),
+) -> Result<ClusteringReport> {
     exp.validate()?;
     let mut report = ClusteringReport::default();
-    let mut first: Option<(DriveData, Vec<Labeller>, Vec<Triplet>, Vec<MethodRun>)> = None;
+    let mut first: Option<FirstSeed> = None;
     for &seed in &exp.seeds {
         let data = prepare(exp, &DriveSpec::day(seed, exp.minutes))?;
         let scored = data.scored();
@@ -679,10 +694,12 @@ pub fn run(exp: &ClusteringExperiment) -> Result<ClusteringReport> {
                 counts[c] += 1;
             }
         }
-        let majority = counts.iter().copied().max().unwrap_or(0) as f64 / scored.len().max(1) as f64;
+        let majority =
+            counts.iter().copied().max().unwrap_or(0) as f64 / scored.len().max(1) as f64;
         report.drives.push((seed, scored.len(), majority));
         let (runs, labellers, triplets) = table_one(exp, &data, seed, &mut report)?;
         report.runs.extend(runs.iter().cloned());
+        checkpoint(&report);
         if first.is_none() {
             first = Some((data, labellers, triplets, runs));
         }
@@ -714,9 +731,11 @@ pub fn run(exp: &ClusteringExperiment) -> Result<ClusteringReport> {
         }
     }
     drop(labellers);
+    checkpoint(&report);
 
     if exp.ablation {
         report.ablation = ablation(exp, &data, seed, find(&runs, "SE-R"), &triplets)?;
+        checkpoint(&report);
     }
 
     let former = TripletFormer::new(
@@ -748,6 +767,7 @@ pub fn run(exp: &ClusteringExperiment) -> Result<ClusteringReport> {
             se_r,
         });
     }
+    checkpoint(&report);
 
     for &snr in &exp.snr_db {
         let noisy = data.noisy(snr, seed);
@@ -795,7 +815,10 @@ impl ClusteringReport {
             md.push_str(line);
             md.push('\n');
         };
-        push(&mut md, "# Clustering: SE-R, SE and the unsupervised baselines (Table I analogue)\n");
+        push(
+            &mut md,
+            "# Clustering: SE-R, SE and the unsupervised baselines (Table I analogue)\n",
+        );
         push(&mut md, &format!("Written by `{command}` in {:.0} min on this 2-core machine (CPU, 1 torch thread).\n", total_s / 60.0));
         push(&mut md, &format!(
             "Configuration: day drives of {} min, seeds {:?} (world, drive and training; one drive per seed; none of them used while tuning), {} epochs, {} triplets per epoch (one per scored clip × {}), K = {}, net input {:?}, channels {:?}, embedding {}; DEC/IDEC/DCEC fine-tuning at most {} iterations.\n",
@@ -803,12 +826,21 @@ impl ClusteringReport {
             self.triplets_per_epoch.iter().map(|c| c.to_string()).collect::<Vec<_>>().join("/"),
             exp.triplets_per_clip, exp.k, exp.net.input, exp.net.channels, exp.net.embedding_dim, exp.dec_iterations));
         push(&mut md, "Scoring: Hungarian accuracy and NMI over the clips the ground truth gives a class that also have a spectrogram and a terrain patch (the same clips for every method). Every method's embedding is clustered by the same k-means (k-means++, 10 restarts); for DEC, IDEC and DCEC their own argmax-q assignment is shown too.\n");
-        push(&mut md, "| drive seed | scored clips | majority class share (one-cluster accuracy) |");
+        push(
+            &mut md,
+            "| drive seed | scored clips | majority class share (one-cluster accuracy) |",
+        );
         push(&mut md, "| --- | --- | --- |");
         for (seed, clips, majority) in &self.drives {
-            push(&mut md, &format!("| {seed} | {clips} | {:.1}% |", majority * 100.0));
+            push(
+                &mut md,
+                &format!("| {seed} | {clips} | {:.1}% |", majority * 100.0),
+            );
         }
-        push(&mut md, "\n## Table I: accuracy and NMI per method (mean ± std over seeds)\n");
+        push(
+            &mut md,
+            "\n## Table I: accuracy and NMI per method (mean ± std over seeds)\n",
+        );
         push(&mut md, "| method | accuracy (%) | NMI | own head accuracy (%) | own head NMI | training time (s, mean) |");
         push(&mut md, "| --- | --- | --- | --- | --- | --- |");
         for method in METHODS {
@@ -828,7 +860,14 @@ impl ClusteringReport {
                 )
             };
             let time = mean_std(&runs.iter().map(|r| r.train_s).collect::<Vec<_>>()).0;
-            push(&mut md, &format!("| {method} | {} | {} | {ha} | {hn} | {time:.0} |", pm(&acc, 100.0), pm3(&nmi)));
+            push(
+                &mut md,
+                &format!(
+                    "| {method} | {} | {} | {ha} | {hn} | {time:.0} |",
+                    pm(&acc, 100.0),
+                    pm3(&nmi)
+                ),
+            );
         }
         push(&mut md, "\nPer seed (accuracy % / NMI):\n");
         let mut header = "| method |".to_string();
@@ -842,42 +881,115 @@ impl ClusteringReport {
         for method in METHODS {
             let mut line = format!("| {method} |");
             for seed in &exp.seeds {
-                match self.runs.iter().find(|r| r.method == method && r.seed == *seed) {
-                    Some(r) => line.push_str(&format!(" {:.1} / {:.3} |", r.score.accuracy * 100.0, r.score.nmi)),
+                match self
+                    .runs
+                    .iter()
+                    .find(|r| r.method == method && r.seed == *seed)
+                {
+                    Some(r) => line.push_str(&format!(
+                        " {:.1} / {:.3} |",
+                        r.score.accuracy * 100.0,
+                        r.score.nmi
+                    )),
                     None => line.push_str(" – |"),
                 }
             }
             push(&mut md, &line);
         }
         if !self.ablation.is_empty() {
-            push(&mut md, &format!("\n## Triplet-forming mechanisms (SE-R, seed {})\n", exp.seeds[0]));
-            push(&mut md, "| mechanism | correct triplets (%) | accuracy (%) | NMI |");
+            push(
+                &mut md,
+                &format!(
+                    "\n## Triplet-forming mechanisms (SE-R, seed {})\n",
+                    exp.seeds[0]
+                ),
+            );
+            push(
+                &mut md,
+                "| mechanism | correct triplets (%) | accuracy (%) | NMI |",
+            );
             push(&mut md, "| --- | --- | --- | --- |");
             for row in &self.ablation {
-                push(&mut md, &format!("| {} | {:.1} | {:.1} | {:.3} |", row.mechanism.name(), row.correct_share * 100.0, row.score.accuracy * 100.0, row.score.nmi));
+                push(
+                    &mut md,
+                    &format!(
+                        "| {} | {:.1} | {:.1} | {:.3} |",
+                        row.mechanism.name(),
+                        row.correct_share * 100.0,
+                        row.score.accuracy * 100.0,
+                        row.score.nmi
+                    ),
+                );
             }
         }
         if !self.triplet_sweep.is_empty() {
             push(&mut md, &format!("\n## Accuracy against the number of triplets (seed {}, nearest / different cluster)\n", exp.seeds[0]));
             push(&mut md, "Fewer triplets also means fewer optimiser steps per epoch (the epochs stay the same).\n");
-            push(&mut md, "| triplets | SE accuracy (%) | SE NMI | SE-R accuracy (%) | SE-R NMI |");
+            push(
+                &mut md,
+                "| triplets | SE accuracy (%) | SE NMI | SE-R accuracy (%) | SE-R NMI |",
+            );
             push(&mut md, "| --- | --- | --- | --- | --- |");
             for row in &self.triplet_sweep {
-                push(&mut md, &format!("| {:.0} | {:.1} | {:.3} | {:.1} | {:.3} |", row.x, row.se.accuracy * 100.0, row.se.nmi, row.se_r.accuracy * 100.0, row.se_r.nmi));
+                push(
+                    &mut md,
+                    &format!(
+                        "| {:.0} | {:.1} | {:.3} | {:.1} | {:.3} |",
+                        row.x,
+                        row.se.accuracy * 100.0,
+                        row.se.nmi,
+                        row.se_r.accuracy * 100.0,
+                        row.se_r.nmi
+                    ),
+                );
             }
         }
         if !self.noise_sweep.is_empty() {
-            push(&mut md, &format!("\n## Accuracy against added white noise (seed {})\n", exp.seeds[0]));
+            push(
+                &mut md,
+                &format!(
+                    "\n## Accuracy against added white noise (seed {})\n",
+                    exp.seeds[0]
+                ),
+            );
             push(&mut md, "White noise added to every clip in the power-spectrogram domain, at the given SNR below the clip's mean power (exponentially distributed power per bin, the periodogram of white Gaussian noise), on top of the simulator's own 20 dB background; trained and scored on the noisy clips, triplets unchanged (vision is unaffected). \"clean\" is Table I's seed.\n");
-            push(&mut md, "| added SNR (dB) | SE accuracy (%) | SE NMI | SE-R accuracy (%) | SE-R NMI |");
+            push(
+                &mut md,
+                "| added SNR (dB) | SE accuracy (%) | SE NMI | SE-R accuracy (%) | SE-R NMI |",
+            );
             push(&mut md, "| --- | --- | --- | --- | --- |");
-            let se = self.runs.iter().find(|r| r.method == "SE" && r.seed == exp.seeds[0]);
-            let se_r = self.runs.iter().find(|r| r.method == "SE-R" && r.seed == exp.seeds[0]);
+            let se = self
+                .runs
+                .iter()
+                .find(|r| r.method == "SE" && r.seed == exp.seeds[0]);
+            let se_r = self
+                .runs
+                .iter()
+                .find(|r| r.method == "SE-R" && r.seed == exp.seeds[0]);
             if let (Some(se), Some(se_r)) = (se, se_r) {
-                push(&mut md, &format!("| clean | {:.1} | {:.3} | {:.1} | {:.3} |", se.score.accuracy * 100.0, se.score.nmi, se_r.score.accuracy * 100.0, se_r.score.nmi));
+                push(
+                    &mut md,
+                    &format!(
+                        "| clean | {:.1} | {:.3} | {:.1} | {:.3} |",
+                        se.score.accuracy * 100.0,
+                        se.score.nmi,
+                        se_r.score.accuracy * 100.0,
+                        se_r.score.nmi
+                    ),
+                );
             }
             for row in &self.noise_sweep {
-                push(&mut md, &format!("| {:.0} | {:.1} | {:.3} | {:.1} | {:.3} |", row.x, row.se.accuracy * 100.0, row.se.nmi, row.se_r.accuracy * 100.0, row.se_r.nmi));
+                push(
+                    &mut md,
+                    &format!(
+                        "| {:.0} | {:.1} | {:.3} | {:.1} | {:.3} |",
+                        row.x,
+                        row.se.accuracy * 100.0,
+                        row.se.nmi,
+                        row.se_r.accuracy * 100.0,
+                        row.se_r.nmi
+                    ),
+                );
             }
         }
         push(&mut md, "\n## Assignments written\n");
