@@ -2,10 +2,13 @@
 comparison in docs/benchmarks.md ("Audio embedding training").
 
 Same layers (stride-2 3x3 convs + batch norm + leaky ReLU 0.01, linear to 128; mirrored
-transposed 3x3 convs (stride 2, padding 1, output padding 1), output cropped to 513 x 42), same loss (beta 0.5, margin 1), AdaDelta
-(lr 1, rho 0.9, eps 1e-6), batches of 32 triplets run as one batch of 96 spectrograms.
+transposed 3x3 convs (stride 2, padding 1, output padding 1), output cropped to the input's
+bands x 42), same loss (beta 0.5, margin 1), AdaDelta (lr 1, rho 0.9, eps 1e-6), batches of 32
+triplets run as one batch of 96 spectrograms. `--bands 64` is the default mel input of
+src/embedding (the Rust side pools 513 bins into 64 mel bands once before training, so the
+training steps timed here see 64 x 42 on both sides); `--bands 513` the linear input.
 
-    python scripts/embedding_reference.py --threads 1
+    python scripts/embedding_reference.py --threads 1 --bands 64
 """
 
 import argparse
@@ -16,7 +19,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 CHANNELS = [16, 32, 64, 128, 128]
-BANDS, FRAMES, DIM = 513, 42, 128
+BANDS, FRAMES, DIM = 64, 42, 128
 
 
 def halve(n):
@@ -61,8 +64,11 @@ class Net(nn.Module):
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--epochs", type=int, default=4)
+    ap.add_argument("--epochs", type=int, default=8)
+    ap.add_argument("--bands", type=int, default=64)
     args = ap.parse_args()
+    global BANDS
+    BANDS = args.bands
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     clips = torch.randn(256, 1, BANDS, FRAMES)
@@ -94,7 +100,7 @@ def main():
             loss.backward()
             opt.step()
         rates.append(len(triplets) / (time.perf_counter() - start))
-    print(f"PyTorch eager SE-R, {args.threads} thread(s): triplets/s per epoch "
+    print(f"PyTorch eager SE-R {BANDS} bands, {args.threads} thread(s): triplets/s per epoch "
           + ", ".join(f"{r:.1f}" for r in rates))
 
 

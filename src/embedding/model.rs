@@ -3,28 +3,35 @@
 //! fully connected layer down to the embedding; the decoder mirrors it with transposed
 //! convolutions and crops its output to the input's shape.
 //!
-//! At the defaults (513 × 42 input, channels 16-32-64-128-128, embedding 128):
+//! The encoder sees either the stored 513-bin log-power spectrogram ([`InputFeatures::Linear`])
+//! or, by default, 64 log-mel bands pooled from it inside the embedding stage
+//! ([`InputFeatures::Mel`], see [`super::input`]); the decoder is sized to whichever it is.
+//! At the defaults (64 mel bands × 42 frames, channels 16-32-64-128-128, embedding 128):
 //!
 //! | layer | kernel / stride / pad | channels | output (bands × frames) |
 //! | --- | --- | --- | --- |
-//! | input | | 1 | 513 × 42 |
-//! | enc.0 conv + BN + leaky ReLU | 3 / 2 / 1 | 16 | 257 × 21 |
-//! | enc.1 | 3 / 2 / 1 | 32 | 129 × 11 |
-//! | enc.2 | 3 / 2 / 1 | 64 | 65 × 6 |
-//! | enc.3 | 3 / 2 / 1 | 128 | 33 × 3 |
-//! | enc.4 | 3 / 2 / 1 | 128 | 17 × 2 |
-//! | enc.fc linear | | 4352 → 128 | embedding |
-//! | dec.fc linear + leaky ReLU | | 128 → 4352 | 128 × 17 × 2 |
-//! | dec.0 transposed conv + BN + leaky ReLU | 3 / 2 / 1, out-pad 1 | 128 | 34 × 4 |
-//! | dec.1 | 3 / 2 / 1, out-pad 1 | 64 | 68 × 8 |
-//! | dec.2 | 3 / 2 / 1, out-pad 1 | 32 | 136 × 16 |
-//! | dec.3 | 3 / 2 / 1, out-pad 1 | 16 | 272 × 32 |
-//! | dec.4 transposed conv (linear output) | 3 / 2 / 1, out-pad 1 | 1 | 544 × 64 → cropped 513 × 42 |
+//! | input (mel view of the stored 513 × 42) | | 1 | 64 × 42 |
+//! | enc.0 conv + BN + leaky ReLU | 3 / 2 / 1 | 16 | 32 × 21 |
+//! | enc.1 | 3 / 2 / 1 | 32 | 16 × 11 |
+//! | enc.2 | 3 / 2 / 1 | 64 | 8 × 6 |
+//! | enc.3 | 3 / 2 / 1 | 128 | 4 × 3 |
+//! | enc.4 | 3 / 2 / 1 | 128 | 2 × 2 |
+//! | enc.fc linear | | 512 → 128 | embedding |
+//! | dec.fc linear + leaky ReLU | | 128 → 512 | 128 × 2 × 2 |
+//! | dec.0 transposed conv + BN + leaky ReLU | 3 / 2 / 1, out-pad 1 | 128 | 4 × 4 |
+//! | dec.1 | 3 / 2 / 1, out-pad 1 | 64 | 8 × 8 |
+//! | dec.2 | 3 / 2 / 1, out-pad 1 | 32 | 16 × 16 |
+//! | dec.3 | 3 / 2 / 1, out-pad 1 | 16 | 32 × 32 |
+//! | dec.4 transposed conv (linear output) | 3 / 2 / 1, out-pad 1 | 1 | 64 × 64 → cropped 64 × 42 |
+//!
+//! With the linear input the same layers give 257 × 21, …, 17 × 2 and an fc of 4352 → 128,
+//! and the decoder ends at 544 × 64, cropped to 513 × 42.
 //!
 //! Each stride-2 conv maps n to ⌈n / 2⌉ and each transposed conv doubles exactly
 //! ((n − 1)·2 − 2 + 3 + 1 = 2n), so the decoder's output always covers the input and the crop
-//! keeps its top-left corner. Leaky ReLUs have slope 0.01. Parameters at the defaults:
-//! encoder 802,288, decoder 806,497 (about 70% of each in its linear layer).
+//! keeps its top-left corner. Leaky ReLUs have slope 0.01. Parameters: encoder 310,768 and
+//! decoder 311,137 with the mel input; 802,288 and 806,497 with the linear one (about 70% of
+//! each in its linear layer).
 
 use serde::{Deserialize, Serialize};
 use tch::{nn, Tensor};
@@ -52,7 +59,7 @@ pub struct NetConfig {
     /// Frames of the stored spectrograms.
     pub frames: usize,
     /// What the encoder sees: the default pools the 513 linear bins into 64 mel bands, which
-    /// makes training about N× faster (docs/embedding.md).
+    /// makes SE-R training several times faster (figures in docs/embedding.md).
     pub input: InputFeatures,
     /// Output channels of each stride-2 conv of the encoder; the decoder mirrors them.
     pub channels: Vec<i64>,
