@@ -3,28 +3,35 @@
 //! fully connected layer down to the embedding; the decoder mirrors it with transposed
 //! convolutions and crops its output to the input's shape.
 //!
-//! At the defaults (513 × 42 input, channels 16-32-64-128-128, embedding 128):
+//! The encoder sees either the stored 513-bin log-power spectrogram ([`InputFeatures::Linear`])
+//! or, by default, 64 log-mel bands pooled from it inside the embedding stage
+//! ([`InputFeatures::Mel`], see [`super::input`]); the decoder is sized to whichever it is.
+//! At the defaults (64 mel bands × 42 frames, channels 16-32-64-128-128, embedding 128):
 //!
 //! | layer | kernel / stride / pad | channels | output (bands × frames) |
 //! | --- | --- | --- | --- |
-//! | input | | 1 | 513 × 42 |
-//! | enc.0 conv + BN + leaky ReLU | 3 / 2 / 1 | 16 | 257 × 21 |
-//! | enc.1 | 3 / 2 / 1 | 32 | 129 × 11 |
-//! | enc.2 | 3 / 2 / 1 | 64 | 65 × 6 |
-//! | enc.3 | 3 / 2 / 1 | 128 | 33 × 3 |
-//! | enc.4 | 3 / 2 / 1 | 128 | 17 × 2 |
-//! | enc.fc linear | | 4352 → 128 | embedding |
-//! | dec.fc linear + leaky ReLU | | 128 → 4352 | 128 × 17 × 2 |
-//! | dec.0 transposed conv + BN + leaky ReLU | 3 / 2 / 1, out-pad 1 | 128 | 34 × 4 |
-//! | dec.1 | 3 / 2 / 1, out-pad 1 | 64 | 68 × 8 |
-//! | dec.2 | 3 / 2 / 1, out-pad 1 | 32 | 136 × 16 |
-//! | dec.3 | 3 / 2 / 1, out-pad 1 | 16 | 272 × 32 |
-//! | dec.4 transposed conv (linear output) | 3 / 2 / 1, out-pad 1 | 1 | 544 × 64 → cropped 513 × 42 |
+//! | input (mel view of the stored 513 × 42) | | 1 | 64 × 42 |
+//! | enc.0 conv + BN + leaky ReLU | 3 / 2 / 1 | 16 | 32 × 21 |
+//! | enc.1 | 3 / 2 / 1 | 32 | 16 × 11 |
+//! | enc.2 | 3 / 2 / 1 | 64 | 8 × 6 |
+//! | enc.3 | 3 / 2 / 1 | 128 | 4 × 3 |
+//! | enc.4 | 3 / 2 / 1 | 128 | 2 × 2 |
+//! | enc.fc linear | | 512 → 128 | embedding |
+//! | dec.fc linear + leaky ReLU | | 128 → 512 | 128 × 2 × 2 |
+//! | dec.0 transposed conv + BN + leaky ReLU | 3 / 2 / 1, out-pad 1 | 128 | 4 × 4 |
+//! | dec.1 | 3 / 2 / 1, out-pad 1 | 64 | 8 × 8 |
+//! | dec.2 | 3 / 2 / 1, out-pad 1 | 32 | 16 × 16 |
+//! | dec.3 | 3 / 2 / 1, out-pad 1 | 16 | 32 × 32 |
+//! | dec.4 transposed conv (linear output) | 3 / 2 / 1, out-pad 1 | 1 | 64 × 64 → cropped 64 × 42 |
+//!
+//! With the linear input the same layers give 257 × 21, …, 17 × 2 and an fc of 4352 → 128,
+//! and the decoder ends at 544 × 64, cropped to 513 × 42.
 //!
 //! Each stride-2 conv maps n to ⌈n / 2⌉ and each transposed conv doubles exactly
 //! ((n − 1)·2 − 2 + 3 + 1 = 2n), so the decoder's output always covers the input and the crop
-//! keeps its top-left corner. Leaky ReLUs have slope 0.01. Parameters at the defaults:
-//! encoder 802,288, decoder 806,497 (about 70% of each in its linear layer).
+//! keeps its top-left corner. Leaky ReLUs have slope 0.01. Parameters: encoder 310,768 and
+//! decoder 311,137 with the mel input; 802,288 and 806,497 with the linear one (about 70% of
+//! each in its linear layer).
 
 use serde::{Deserialize, Serialize};
 use tch::{nn, Tensor};
@@ -32,14 +39,28 @@ use tch::{nn, Tensor};
 use super::adadelta::AdaDeltaConfig;
 use super::EmbeddingError;
 
+/// What the networks see of a stored spectrogram.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case", tag = "kind", deny_unknown_fields)]
+pub enum InputFeatures {
+    /// The stored log-power spectrogram as it is (`bands` rows).
+    Linear,
+    /// Log-mel power in `bands` mel bands, pooled from the stored linear bins inside the
+    /// embedding stage (see [`super::input`]); callers still pass the stored spectrograms.
+    Mel { bands: usize },
+}
+
 /// The networks' shape.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct NetConfig {
-    /// Input spectrogram bands (frequency bins).
+    /// Bands (frequency bins) of the stored spectrograms the caller passes.
     pub bands: usize,
-    /// Input spectrogram frames.
+    /// Frames of the stored spectrograms.
     pub frames: usize,
+    /// What the encoder sees: the default pools the 513 linear bins into 64 mel bands, which
+    /// makes SE-R training several times faster (figures in docs/embedding.md).
+    pub input: InputFeatures,
     /// Output channels of each stride-2 conv of the encoder; the decoder mirrors them.
     pub channels: Vec<i64>,
     pub embedding_dim: i64,
@@ -50,6 +71,7 @@ impl Default for NetConfig {
         Self {
             bands: 513,
             frames: 42,
+            input: InputFeatures::Mel { bands: 64 },
             channels: vec![16, 32, 64, 128, 128],
             embedding_dim: 128,
         }
@@ -115,6 +137,20 @@ impl EmbeddingConfig {
                 "and net.frames must be at least 1",
             ));
         }
+        if let InputFeatures::Mel { bands } = net.input {
+            if bands == 0 || bands > net.bands {
+                return Err(config_error(
+                    "net.input.bands",
+                    format!("must be in [1, net.bands = {}]", net.bands),
+                ));
+            }
+            if net.bands < 2 {
+                return Err(config_error(
+                    "net.bands",
+                    "must be at least 2 for mel input (bins 0 to Nyquist)",
+                ));
+            }
+        }
         if net.channels.is_empty() || net.channels.iter().any(|&c| c < 1) {
             return Err(config_error(
                 "net.channels",
@@ -143,6 +179,16 @@ impl EmbeddingConfig {
     }
 }
 
+impl NetConfig {
+    /// The encoder's input (and the decoder's output): (bands, frames).
+    pub fn input_shape(&self) -> (usize, usize) {
+        match self.input {
+            InputFeatures::Linear => (self.bands, self.frames),
+            InputFeatures::Mel { bands } => (bands, self.frames),
+        }
+    }
+}
+
 /// ⌈n / 2⌉: a 3-wide conv of stride 2 and padding 1.
 fn halve(n: i64) -> i64 {
     (n + 1) / 2
@@ -150,9 +196,10 @@ fn halve(n: i64) -> i64 {
 
 /// The encoder's last feature map, (bands, frames).
 fn bottleneck_shape(net: &NetConfig) -> (i64, i64) {
+    let (bands, frames) = net.input_shape();
     net.channels
         .iter()
-        .fold((net.bands as i64, net.frames as i64), |(h, w), _| {
+        .fold((bands as i64, frames as i64), |(h, w), _| {
             (halve(h), halve(w))
         })
 }
@@ -273,7 +320,10 @@ impl SpectrogramDecoder {
             fc,
             blocks,
             map: (c_last, h, w),
-            out: (net.bands as i64, net.frames as i64),
+            out: {
+                let (bands, frames) = net.input_shape();
+                (bands as i64, frames as i64)
+            },
         }
     }
 
@@ -314,28 +364,48 @@ mod tests {
     use super::*;
     use tch::{Device, Kind};
 
-    #[test]
-    fn default_shapes_follow_the_layer_table() {
-        let net = NetConfig::default();
-        assert_eq!(bottleneck_shape(&net), (17, 2));
+    fn trainable_count(vs: &nn::VarStore, prefix: &str) -> i64 {
+        // Running means and variances are not trainable and not counted.
+        vs.variables()
+            .iter()
+            .filter(|(name, t)| name.starts_with(prefix) && t.requires_grad())
+            .map(|(_, t)| t.numel() as i64)
+            .sum()
+    }
+
+    fn check_round_trip(config: &EmbeddingConfig, encoder: i64, decoder: i64) {
         let vs = nn::VarStore::new(Device::Cpu);
-        let config = EmbeddingConfig::default();
-        let model = SeModel::new(&vs.root(), &config);
-        let xs = Tensor::randn([2, 1, 513, 42], (Kind::Float, Device::Cpu));
+        let model = SeModel::new(&vs.root(), config);
+        let (bands, frames) = config.net.input_shape();
+        let xs = Tensor::randn(
+            [2, 1, bands as i64, frames as i64],
+            (Kind::Float, Device::Cpu),
+        );
         let zs = model.encoder.forward_t(&xs, false);
         assert_eq!(zs.size(), [2, 128]);
-        let decoder = model.decoder.as_ref().unwrap();
-        assert_eq!(decoder.forward_t(&zs, false).size(), [2, 1, 513, 42]);
-        let count = |prefix: &str| -> i64 {
-            // Running means and variances are not trainable and not counted.
-            vs.variables()
-                .iter()
-                .filter(|(name, t)| name.starts_with(prefix) && t.requires_grad())
-                .map(|(_, t)| t.numel() as i64)
-                .sum()
-        };
-        assert_eq!(count("encoder."), 802_288);
-        assert_eq!(count("decoder."), 806_497);
+        let decoder_net = model.decoder.as_ref().unwrap();
+        assert_eq!(
+            decoder_net.forward_t(&zs, false).size(),
+            [2, 1, bands as i64, frames as i64]
+        );
+        assert_eq!(trainable_count(&vs, "encoder."), encoder);
+        assert_eq!(trainable_count(&vs, "decoder."), decoder);
+    }
+
+    #[test]
+    fn linear_shapes_follow_the_layer_table() {
+        let mut config = EmbeddingConfig::default();
+        config.net.input = InputFeatures::Linear;
+        assert_eq!(bottleneck_shape(&config.net), (17, 2));
+        check_round_trip(&config, 802_288, 806_497);
+    }
+
+    #[test]
+    fn default_mel_shapes_follow_the_mel_table() {
+        let config = EmbeddingConfig::default();
+        assert_eq!(config.net.input_shape(), (64, 42));
+        assert_eq!(bottleneck_shape(&config.net), (2, 2));
+        check_round_trip(&config, 310_768, 311_137);
     }
 
     #[test]
@@ -344,6 +414,7 @@ mod tests {
             net: NetConfig {
                 bands: 13,
                 frames: 5,
+                input: InputFeatures::Linear,
                 channels: vec![2, 3],
                 embedding_dim: 4,
             },
