@@ -9,9 +9,14 @@
 use std::path::PathBuf;
 use std::time::Instant;
 
+use std::sync::Arc;
+
 use image::{Rgb, RgbImage};
 use tch::Device;
-use terrasense::segmentation::{SegNetConfig, SegmentationModel};
+use terrasense::segmentation::{
+    train, Lineage, NoProgress, SegNetConfig, SegSample, SegmentationConfig, SegmentationModel,
+    TrainConfig,
+};
 use terrasense::vision::efficientnet::weights_path;
 
 struct Args {
@@ -19,6 +24,8 @@ struct Args {
     runs: usize,
     side: u32,
     out: Option<PathBuf>,
+    /// Time training steps (batch 8, this many frozen encoder blocks) instead of inference.
+    train_frozen: Option<usize>,
 }
 
 fn parse_args() -> Args {
@@ -27,6 +34,7 @@ fn parse_args() -> Args {
         runs: 20,
         side: 200,
         out: None,
+        train_frozen: None,
     };
     let mut it = std::env::args().skip(1);
     while let Some(flag) = it.next() {
@@ -36,6 +44,7 @@ fn parse_args() -> Args {
             "--runs" => args.runs = value().parse().unwrap_or(20),
             "--side" => args.side = value().parse().unwrap_or(200),
             "--out" => args.out = Some(PathBuf::from(value())),
+            "--train-frozen" => args.train_frozen = value().parse().ok(),
             _ => {} // cargo bench passes --bench
         }
     }
@@ -54,6 +63,51 @@ fn frame(side: u32) -> RgbImage {
     })
 }
 
+/// Seconds per training frame: `runs` epochs of 16 frames in batches of 8, median epoch.
+fn bench_training(
+    image: &RgbImage,
+    frozen_blocks: usize,
+    runs: usize,
+) -> Result<(), Box<dyn std::error::Error>> {
+    let n = (image.width() * image.height()) as usize;
+    let visible: Arc<[bool]> = vec![true; n].into();
+    let samples: Vec<SegSample> = (0..16u8)
+        .map(|i| SegSample {
+            image: image.clone(),
+            labels: (0..n).map(|p| ((p / 997 + i as usize) % 5) as u8).collect(),
+            visible: visible.clone(),
+        })
+        .collect();
+    let config = SegmentationConfig {
+        net: SegNetConfig::default(),
+        train: TrainConfig {
+            epochs: runs,
+            batch_size: 8,
+            frozen_blocks,
+            ..TrainConfig::default()
+        },
+        class_weights: Vec::new(),
+        lineage: Lineage::default(),
+    };
+    let model = train(&samples, &config, None, Device::Cpu, &NoProgress)?;
+    let per_frame: Vec<f64> = model
+        .curve
+        .epochs
+        .iter()
+        .map(|e| e.seconds / samples.len() as f64)
+        .collect();
+    println!(
+        "tch segmentation training {}x{}, {} frozen blocks, {} thread(s): median {:.3} s per frame ({:?})",
+        image.width(),
+        image.height(),
+        frozen_blocks,
+        tch::get_num_threads(),
+        median(per_frame.clone()),
+        per_frame
+    );
+    Ok(())
+}
+
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(f64::total_cmp);
     v[v.len() / 2]
@@ -66,6 +120,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let model =
         SegmentationModel::untrained(&SegNetConfig::default(), Some(&weights), 7, Device::Cpu)?;
     let image = frame(args.side);
+    if let Some(frozen_blocks) = args.train_frozen {
+        return bench_training(&image, frozen_blocks, args.runs);
+    }
     let visible = vec![true; (args.side * args.side) as usize];
     for _ in 0..3 {
         model.predict(&image, &visible)?;

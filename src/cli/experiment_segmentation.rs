@@ -18,7 +18,7 @@ pub struct SegmentationArgs {
     #[arg(long, default_value_t = 15.0)]
     pub minutes: f64,
     /// Training epochs on the day drives.
-    #[arg(long, default_value_t = 4)]
+    #[arg(long, default_value_t = 8)]
     pub epochs: usize,
     /// Fine-tuning epochs on the dusk drives.
     #[arg(long, default_value_t = 10)]
@@ -26,10 +26,10 @@ pub struct SegmentationArgs {
     #[arg(long, default_value_t = 8)]
     pub batch_size: usize,
     /// Encoder blocks (with the stem) left at their ImageNet weights.
-    #[arg(long, default_value_t = 0)]
+    #[arg(long, default_value_t = 3)]
     pub frozen_blocks: usize,
     /// Train on random square crops of this side (pixels) instead of whole BEV images.
-    #[arg(long)]
+    #[arg(long, default_value = "128")]
     pub crop_side: Option<u32>,
     /// Score every n-th held-out frame.
     #[arg(long, default_value_t = 2)]

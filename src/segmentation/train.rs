@@ -54,7 +54,9 @@ pub struct TrainConfig {
     /// ENet's c in w = 1 / ln(c + p).
     pub class_weight_c: f64,
     /// Encoder blocks (after the stem, which is frozen with them) kept at their initial
-    /// weights; 0 trains the whole encoder.
+    /// weights; 0 trains the whole encoder. The default 3 (the stride-2 and stride-4 blocks)
+    /// saves the costliest part of the backward pass on a CPU; their BatchNorm statistics
+    /// still follow the training data.
     pub frozen_blocks: usize,
     /// Start the encoder from the ImageNet weights (else from random weights; tests only).
     pub pretrained: bool,
@@ -72,7 +74,7 @@ impl Default for TrainConfig {
             seed: 0,
             augment: AugmentConfig::default(),
             class_weight_c: WEIGHT_C,
-            frozen_blocks: 0,
+            frozen_blocks: 3,
             pretrained: true,
             imagenet_weights: None,
         }
