@@ -34,14 +34,21 @@ pub struct SegmentationArgs {
     /// Score every n-th held-out frame.
     #[arg(long, default_value_t = 2)]
     pub eval_stride: usize,
-    #[arg(long, value_delimiter = ',', default_value = "201")]
+    /// Day drives to train on (the clustering experiment trains its SE-R and DEC on the
+    /// first of its seeds, 101, and labels its `--label-drives` day:8 and dusk:7 with them).
+    #[arg(long, value_delimiter = ',', default_value = "101")]
     pub train_seeds: Vec<u64>,
-    #[arg(long, value_delimiter = ',', default_value = "202")]
+    #[arg(long, value_delimiter = ',', default_value = "8")]
     pub heldout_seeds: Vec<u64>,
-    #[arg(long, value_delimiter = ',', default_value = "203")]
+    /// Dusk drives to fine-tune on (they need the audio labels).
+    #[arg(long, value_delimiter = ',', default_value = "7")]
     pub dusk_finetune_seeds: Vec<u64>,
-    #[arg(long, value_delimiter = ',', default_value = "204")]
+    /// Dusk drives to score on (dense ground truth only).
+    #[arg(long, value_delimiter = ',', default_value = "9")]
     pub dusk_heldout_seeds: Vec<u64>,
+    /// Another work folder to copy SE-R / DEC assignments of the same drives from.
+    #[arg(long)]
+    pub assignments_from: Option<PathBuf>,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// A small, fast configuration: 1-minute drives, 2 epochs, 2 fine-tuning epochs.
@@ -87,6 +94,7 @@ pub fn run(args: SegmentationArgs) -> anyhow::Result<()> {
         device: args.device.resolve()?,
         command: command.trim_end().to_string(),
         notes: Vec::new(),
+        assignments_from: args.assignments_from,
     };
     let started = std::time::Instant::now();
     let report = segmentation::run(&config, &|line| eprintln!("{line}"))?;

@@ -58,6 +58,9 @@ pub struct SegExperimentConfig {
     pub command: String,
     /// Notes on the configuration, for the results file.
     pub notes: Vec<String>,
+    /// Another work folder whose drives' SE-R / DEC assignments are copied in (same drive
+    /// names, so the same simulated data) when this one lacks them.
+    pub assignments_from: Option<PathBuf>,
 }
 
 /// One trained model's scores on held-out drives.
@@ -155,9 +158,32 @@ fn prepare(
             };
             let drive = prepare_drive(&config.work_dir, &spec, &params, &mut net)?;
             write_ground_truth_assignments(&drive)?;
+            if let Some(other) = &config.assignments_from {
+                copy_assignments(other, &drive)?;
+            }
             Ok(drive)
         })
         .collect()
+}
+
+/// Copies `assignments/<method>.json` of the audio methods from the same drive in `other`.
+fn copy_assignments(other: &Path, drive: &PreparedDrive) -> Result<(), ExperimentError> {
+    for method in AUDIO_METHODS {
+        let to = drive.assignments_path(method);
+        let from = other
+            .join("drives")
+            .join(drive.spec.name())
+            .join("assignments")
+            .join(format!("{method}.json"));
+        if to.is_file() || !from.is_file() {
+            continue;
+        }
+        if let Some(parent) = to.parent() {
+            std::fs::create_dir_all(parent).map_err(|e| image_err(parent, e))?;
+        }
+        std::fs::copy(&from, &to).map_err(|e| image_err(&from, e))?;
+    }
+    Ok(())
 }
 
 /// `assignments/ground-truth.json` from `gt/clips.csv`.
@@ -427,6 +453,28 @@ fn train_model(
     Ok((model, started.elapsed().as_secs_f64()))
 }
 
+/// A model saved by an earlier run with the same configuration, so reruns only train what
+/// is new (e.g. once the clustering experiment's labels appear).
+fn cached_model(
+    config: &SegExperimentConfig,
+    dir: &Path,
+    epochs: usize,
+) -> Option<(SegmentationModel, f64)> {
+    let model = SegmentationModel::load(dir, config.device).ok()?;
+    let same = model.config.net == config.net
+        && model.config.train
+            == TrainConfig {
+                epochs,
+                ..config.train.clone()
+            };
+    let seconds = model
+        .metrics
+        .as_ref()
+        .and_then(|m| m.get("train_seconds"))
+        .and_then(|v| v.as_f64())?;
+    same.then_some((model, seconds))
+}
+
 /// Runs the experiment and writes `segmentation.md` and its images.
 pub fn run(
     config: &SegExperimentConfig,
@@ -462,10 +510,21 @@ pub fn run(
     let mut models = Vec::new();
     let models_dir = config.work_dir.join("segmentation-models");
     for source in &sources {
-        log(&format!("training on {} labels", source.name()));
-        let s = samples(&train_drives, source, k)?;
-        let (mut model, seconds) = train_model(config, &s, source, config.train.epochs, None, log)?;
-        drop(s);
+        let dir = models_dir.join(short_name(source));
+        let (mut model, seconds) = match cached_model(config, &dir, config.train.epochs) {
+            Some(cached) => {
+                log(&format!(
+                    "reusing the model trained on {} labels",
+                    source.name()
+                ));
+                cached
+            }
+            None => {
+                log(&format!("training on {} labels", source.name()));
+                let s = samples(&train_drives, source, k)?;
+                train_model(config, &s, source, config.train.epochs, None, log)?
+            }
+        };
         let weak = match source {
             LabelSource::Clips(m) => Some(m.as_str()),
             LabelSource::Dense => None,
@@ -492,9 +551,7 @@ pub fn run(
             epochs: model.curve.epochs.clone(),
         };
         model.metrics = serde_json::to_value(&row).ok();
-        model
-            .save(&models_dir.join(short_name(source)))
-            .map_err(seg_err)?;
+        model.save(&dir).map_err(seg_err)?;
         rows.push(row);
         models.push((source.clone(), model));
     }
@@ -541,7 +598,7 @@ fn dusk_experiment(
         return Ok(None);
     };
     let classes = day_row.segmentation.per_class_iou.len();
-    let eval_before = predict_drives(day_model, dusk_heldout, Some(method), config.eval_stride)?;
+    let eval_before = predict_drives(day_model, dusk_heldout, None, config.eval_stride)?;
     let before_matching = pixel_matching(&eval_before, k, classes, false);
     let (before, _) = score(&eval_before, &before_matching)?;
     log(&format!("dusk before fine-tuning: mIoU {:.3}", before.miou));
@@ -559,7 +616,7 @@ fn dusk_experiment(
         log,
     )?;
     drop(s);
-    let eval_after = predict_drives(&tuned, dusk_heldout, Some(method), config.eval_stride)?;
+    let eval_after = predict_drives(&tuned, dusk_heldout, None, config.eval_stride)?;
     let after_matching = pixel_matching(&eval_after, k, classes, false);
     let (after, _) = score(&eval_after, &after_matching)?;
     log(&format!("dusk after fine-tuning: mIoU {:.3}", after.miou));
