@@ -90,6 +90,8 @@ pub struct SegExperimentReport {
     pub rows: Vec<RowScores>,
     /// Audio label methods whose assignments were absent.
     pub missing: Vec<String>,
+    /// Audio label methods whose weak-label recall is on the training drives.
+    pub recall_on_training: Vec<String>,
     pub dusk: Option<DuskScores>,
     pub images: Vec<String>,
 }
@@ -495,9 +497,13 @@ pub fn run(
         |drives: &[PreparedDrive], m: &str| drives.iter().all(|d| d.assignments_path(m).is_file());
     let mut sources = Vec::new();
     let mut missing = Vec::new();
+    let mut recall_on_training = Vec::new();
     for m in AUDIO_METHODS {
-        if has(&train_drives, m) && has(&heldout, m) {
+        if has(&train_drives, m) {
             sources.push(LabelSource::Clips(m.into()));
+            if !has(&heldout, m) {
+                recall_on_training.push(m.to_string());
+            }
         } else {
             missing.push(m.to_string());
         }
@@ -525,13 +531,20 @@ pub fn run(
                 train_model(config, &s, source, config.train.epochs, None, log)?
             }
         };
-        let weak = match source {
-            LabelSource::Clips(m) => Some(m.as_str()),
-            LabelSource::Dense => None,
+        let (weak, weak_on_training) = match source {
+            LabelSource::Clips(m) if recall_on_training.contains(m) => (None, Some(m.as_str())),
+            LabelSource::Clips(m) => (Some(m.as_str()), None),
+            LabelSource::Dense => (None, None),
         };
         let eval = predict_drives(&model, &heldout, weak, config.eval_stride)?;
         let matching = pixel_matching(&eval, k, classes.len(), *source == LabelSource::Dense);
-        let (scores, recall) = score(&eval, &matching)?;
+        let (scores, mut recall) = score(&eval, &matching)?;
+        if let Some(m) = weak_on_training {
+            // The held-out drives have no labels from this method: the weak labels' recall
+            // is taken on the training drives (masks there are not scored).
+            let on_train = predict_drives(&model, &train_drives, Some(m), config.eval_stride)?;
+            recall = score(&on_train, &matching)?.1;
+        }
         log(&format!("  held-out day mIoU {:.3}", scores.miou));
         let n = eval.frames.len();
         write_examples(
@@ -561,6 +574,7 @@ pub fn run(
         classes,
         rows,
         missing,
+        recall_on_training,
         dusk,
         images,
     };
@@ -745,6 +759,13 @@ fn write_markdown(
              clustering` for these drives in the work folder. `ground-truth` is each clip's \
              true majority class: the upper bound of audio labelling.\n\n",
             report.missing.join(", ")
+        ));
+    }
+    if !report.recall_on_training.is_empty() {
+        md.push_str(&format!(
+            "Weak-label recall of {} is on the training drives: the clustering experiment \
+             wrote no labels for the held-out drives.\n\n",
+            report.recall_on_training.join(", ")
         ));
     }
     md.push_str("## Dusk\n\n");
