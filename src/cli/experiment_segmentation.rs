@@ -34,18 +34,18 @@ pub struct SegmentationArgs {
     /// Score every n-th held-out frame.
     #[arg(long, default_value_t = 2)]
     pub eval_stride: usize,
-    /// Day drives to train on (the clustering experiment trains its SE-R and DEC on the
+    /// Day drive to train on (the clustering experiment trains its SE-R and DEC on the
     /// first of its seeds, 101, and labels its `--label-drives` day:8 and dusk:7 with them).
-    #[arg(long, value_delimiter = ',', default_value = "101")]
-    pub train_seeds: Vec<u64>,
-    #[arg(long, value_delimiter = ',', default_value = "8")]
-    pub heldout_seeds: Vec<u64>,
-    /// Dusk drives to fine-tune on (they need the audio labels).
-    #[arg(long, value_delimiter = ',', default_value = "7")]
-    pub dusk_finetune_seeds: Vec<u64>,
-    /// Dusk drives to score on (dense ground truth only).
-    #[arg(long, value_delimiter = ',', default_value = "9")]
-    pub dusk_heldout_seeds: Vec<u64>,
+    #[arg(long, default_value_t = 101)]
+    pub train_seed: u64,
+    #[arg(long, default_value_t = 8)]
+    pub heldout_seed: u64,
+    /// Dusk drive to fine-tune on (it needs the audio labels).
+    #[arg(long, default_value_t = 7)]
+    pub dusk_finetune_seed: u64,
+    /// Dusk drive to score on (dense ground truth only).
+    #[arg(long, default_value_t = 9)]
+    pub dusk_heldout_seed: u64,
     /// Another work folder to copy SE-R / DEC assignments of the same drives from.
     #[arg(long)]
     pub assignments_from: Option<PathBuf>,
@@ -73,10 +73,10 @@ pub fn run(args: SegmentationArgs) -> anyhow::Result<()> {
         work_dir: args.work_dir,
         results_dir: args.results_dir,
         minutes,
-        train_seeds: args.train_seeds,
-        heldout_seeds: args.heldout_seeds,
-        dusk_finetune_seeds: args.dusk_finetune_seeds,
-        dusk_heldout_seeds: args.dusk_heldout_seeds,
+        train_seeds: vec![args.train_seed],
+        heldout_seeds: vec![args.heldout_seed],
+        dusk_finetune_seeds: vec![args.dusk_finetune_seed],
+        dusk_heldout_seeds: vec![args.dusk_heldout_seed],
         net: SegNetConfig::default(),
         train: TrainConfig {
             epochs,
