@@ -18,7 +18,7 @@ pub struct SegmentationArgs {
     #[arg(long, default_value_t = 15.0)]
     pub minutes: f64,
     /// Training epochs on the day drives.
-    #[arg(long, default_value_t = 4)]
+    #[arg(long, default_value_t = 8)]
     pub epochs: usize,
     /// Fine-tuning epochs on the dusk drives.
     #[arg(long, default_value_t = 10)]
@@ -26,22 +26,29 @@ pub struct SegmentationArgs {
     #[arg(long, default_value_t = 8)]
     pub batch_size: usize,
     /// Encoder blocks (with the stem) left at their ImageNet weights.
-    #[arg(long, default_value_t = 0)]
+    #[arg(long, default_value_t = 3)]
     pub frozen_blocks: usize,
     /// Train on random square crops of this side (pixels) instead of whole BEV images.
-    #[arg(long)]
+    #[arg(long, default_value = "128")]
     pub crop_side: Option<u32>,
     /// Score every n-th held-out frame.
     #[arg(long, default_value_t = 2)]
     pub eval_stride: usize,
-    #[arg(long, value_delimiter = ',', default_value = "201")]
-    pub train_seeds: Vec<u64>,
-    #[arg(long, value_delimiter = ',', default_value = "202")]
-    pub heldout_seeds: Vec<u64>,
-    #[arg(long, value_delimiter = ',', default_value = "203")]
-    pub dusk_finetune_seeds: Vec<u64>,
-    #[arg(long, value_delimiter = ',', default_value = "204")]
-    pub dusk_heldout_seeds: Vec<u64>,
+    /// Day drive to train on (the clustering experiment trains its SE-R and DEC on the
+    /// first of its seeds, 101, and labels its `--label-drives` day:8 and dusk:7 with them).
+    #[arg(long, default_value_t = 101)]
+    pub train_seed: u64,
+    #[arg(long, default_value_t = 8)]
+    pub heldout_seed: u64,
+    /// Dusk drive to fine-tune on (it needs the audio labels).
+    #[arg(long, default_value_t = 7)]
+    pub dusk_finetune_seed: u64,
+    /// Dusk drive to score on (dense ground truth only).
+    #[arg(long, default_value_t = 9)]
+    pub dusk_heldout_seed: u64,
+    /// Another work folder to copy SE-R / DEC assignments of the same drives from.
+    #[arg(long)]
+    pub assignments_from: Option<PathBuf>,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// A small, fast configuration: 1-minute drives, 2 epochs, 2 fine-tuning epochs.
@@ -66,10 +73,10 @@ pub fn run(args: SegmentationArgs) -> anyhow::Result<()> {
         work_dir: args.work_dir,
         results_dir: args.results_dir,
         minutes,
-        train_seeds: args.train_seeds,
-        heldout_seeds: args.heldout_seeds,
-        dusk_finetune_seeds: args.dusk_finetune_seeds,
-        dusk_heldout_seeds: args.dusk_heldout_seeds,
+        train_seeds: vec![args.train_seed],
+        heldout_seeds: vec![args.heldout_seed],
+        dusk_finetune_seeds: vec![args.dusk_finetune_seed],
+        dusk_heldout_seeds: vec![args.dusk_heldout_seed],
         net: SegNetConfig::default(),
         train: TrainConfig {
             epochs,
@@ -87,6 +94,7 @@ pub fn run(args: SegmentationArgs) -> anyhow::Result<()> {
         device: args.device.resolve()?,
         command: command.trim_end().to_string(),
         notes: Vec::new(),
+        assignments_from: args.assignments_from,
     };
     let started = std::time::Instant::now();
     let report = segmentation::run(&config, &|line| eprintln!("{line}"))?;

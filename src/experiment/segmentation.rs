@@ -58,6 +58,9 @@ pub struct SegExperimentConfig {
     pub command: String,
     /// Notes on the configuration, for the results file.
     pub notes: Vec<String>,
+    /// Another work folder whose drives' SE-R / DEC assignments are copied in (same drive
+    /// names, so the same simulated data) when this one lacks them.
+    pub assignments_from: Option<PathBuf>,
 }
 
 /// One trained model's scores on held-out drives.
@@ -87,6 +90,8 @@ pub struct SegExperimentReport {
     pub rows: Vec<RowScores>,
     /// Audio label methods whose assignments were absent.
     pub missing: Vec<String>,
+    /// Audio label methods whose weak-label recall is on the training drives.
+    pub recall_on_training: Vec<String>,
     pub dusk: Option<DuskScores>,
     pub images: Vec<String>,
 }
@@ -155,9 +160,32 @@ fn prepare(
             };
             let drive = prepare_drive(&config.work_dir, &spec, &params, &mut net)?;
             write_ground_truth_assignments(&drive)?;
+            if let Some(other) = &config.assignments_from {
+                copy_assignments(other, &drive)?;
+            }
             Ok(drive)
         })
         .collect()
+}
+
+/// Copies `assignments/<method>.json` of the audio methods from the same drive in `other`.
+fn copy_assignments(other: &Path, drive: &PreparedDrive) -> Result<(), ExperimentError> {
+    for method in AUDIO_METHODS {
+        let to = drive.assignments_path(method);
+        let from = other
+            .join("drives")
+            .join(drive.spec.name())
+            .join("assignments")
+            .join(format!("{method}.json"));
+        if to.is_file() || !from.is_file() {
+            continue;
+        }
+        if let Some(parent) = to.parent() {
+            std::fs::create_dir_all(parent).map_err(|e| image_err(parent, e))?;
+        }
+        std::fs::copy(&from, &to).map_err(|e| image_err(&from, e))?;
+    }
+    Ok(())
 }
 
 /// `assignments/ground-truth.json` from `gt/clips.csv`.
@@ -427,6 +455,28 @@ fn train_model(
     Ok((model, started.elapsed().as_secs_f64()))
 }
 
+/// A model saved by an earlier run with the same configuration, so reruns only train what
+/// is new (e.g. once the clustering experiment's labels appear).
+fn cached_model(
+    config: &SegExperimentConfig,
+    dir: &Path,
+    epochs: usize,
+) -> Option<(SegmentationModel, f64)> {
+    let model = SegmentationModel::load(dir, config.device).ok()?;
+    let same = model.config.net == config.net
+        && model.config.train
+            == TrainConfig {
+                epochs,
+                ..config.train.clone()
+            };
+    let seconds = model
+        .metrics
+        .as_ref()
+        .and_then(|m| m.get("train_seconds"))
+        .and_then(|v| v.as_f64())?;
+    same.then_some((model, seconds))
+}
+
 /// Runs the experiment and writes `segmentation.md` and its images.
 pub fn run(
     config: &SegExperimentConfig,
@@ -447,9 +497,13 @@ pub fn run(
         |drives: &[PreparedDrive], m: &str| drives.iter().all(|d| d.assignments_path(m).is_file());
     let mut sources = Vec::new();
     let mut missing = Vec::new();
+    let mut recall_on_training = Vec::new();
     for m in AUDIO_METHODS {
-        if has(&train_drives, m) && has(&heldout, m) {
+        if has(&train_drives, m) {
             sources.push(LabelSource::Clips(m.into()));
+            if !has(&heldout, m) {
+                recall_on_training.push(m.to_string());
+            }
         } else {
             missing.push(m.to_string());
         }
@@ -462,17 +516,35 @@ pub fn run(
     let mut models = Vec::new();
     let models_dir = config.work_dir.join("segmentation-models");
     for source in &sources {
-        log(&format!("training on {} labels", source.name()));
-        let s = samples(&train_drives, source, k)?;
-        let (mut model, seconds) = train_model(config, &s, source, config.train.epochs, None, log)?;
-        drop(s);
-        let weak = match source {
-            LabelSource::Clips(m) => Some(m.as_str()),
-            LabelSource::Dense => None,
+        let dir = models_dir.join(short_name(source));
+        let (mut model, seconds) = match cached_model(config, &dir, config.train.epochs) {
+            Some(cached) => {
+                log(&format!(
+                    "reusing the model trained on {} labels",
+                    source.name()
+                ));
+                cached
+            }
+            None => {
+                log(&format!("training on {} labels", source.name()));
+                let s = samples(&train_drives, source, k)?;
+                train_model(config, &s, source, config.train.epochs, None, log)?
+            }
+        };
+        let (weak, weak_on_training) = match source {
+            LabelSource::Clips(m) if recall_on_training.contains(m) => (None, Some(m.as_str())),
+            LabelSource::Clips(m) => (Some(m.as_str()), None),
+            LabelSource::Dense => (None, None),
         };
         let eval = predict_drives(&model, &heldout, weak, config.eval_stride)?;
         let matching = pixel_matching(&eval, k, classes.len(), *source == LabelSource::Dense);
-        let (scores, recall) = score(&eval, &matching)?;
+        let (scores, mut recall) = score(&eval, &matching)?;
+        if let Some(m) = weak_on_training {
+            // The held-out drives have no labels from this method: the weak labels' recall
+            // is taken on the training drives (masks there are not scored).
+            let on_train = predict_drives(&model, &train_drives, Some(m), config.eval_stride)?;
+            recall = score(&on_train, &matching)?.1;
+        }
         log(&format!("  held-out day mIoU {:.3}", scores.miou));
         let n = eval.frames.len();
         write_examples(
@@ -492,9 +564,7 @@ pub fn run(
             epochs: model.curve.epochs.clone(),
         };
         model.metrics = serde_json::to_value(&row).ok();
-        model
-            .save(&models_dir.join(short_name(source)))
-            .map_err(seg_err)?;
+        model.save(&dir).map_err(seg_err)?;
         rows.push(row);
         models.push((source.clone(), model));
     }
@@ -504,6 +574,7 @@ pub fn run(
         classes,
         rows,
         missing,
+        recall_on_training,
         dusk,
         images,
     };
@@ -541,7 +612,7 @@ fn dusk_experiment(
         return Ok(None);
     };
     let classes = day_row.segmentation.per_class_iou.len();
-    let eval_before = predict_drives(day_model, dusk_heldout, Some(method), config.eval_stride)?;
+    let eval_before = predict_drives(day_model, dusk_heldout, None, config.eval_stride)?;
     let before_matching = pixel_matching(&eval_before, k, classes, false);
     let (before, _) = score(&eval_before, &before_matching)?;
     log(&format!("dusk before fine-tuning: mIoU {:.3}", before.miou));
@@ -559,7 +630,7 @@ fn dusk_experiment(
         log,
     )?;
     drop(s);
-    let eval_after = predict_drives(&tuned, dusk_heldout, Some(method), config.eval_stride)?;
+    let eval_after = predict_drives(&tuned, dusk_heldout, None, config.eval_stride)?;
     let after_matching = pixel_matching(&eval_after, k, classes, false);
     let (after, _) = score(&eval_after, &after_matching)?;
     log(&format!("dusk after fine-tuning: mIoU {:.3}", after.miou));
@@ -688,6 +759,13 @@ fn write_markdown(
              clustering` for these drives in the work folder. `ground-truth` is each clip's \
              true majority class: the upper bound of audio labelling.\n\n",
             report.missing.join(", ")
+        ));
+    }
+    if !report.recall_on_training.is_empty() {
+        md.push_str(&format!(
+            "Weak-label recall of {} is on the training drives: the clustering experiment \
+             wrote no labels for the held-out drives.\n\n",
+            report.recall_on_training.join(", ")
         ));
     }
     md.push_str("## Dusk\n\n");
