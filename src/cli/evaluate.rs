@@ -31,6 +31,13 @@ pub struct EvaluateArgs {
     /// when the assignments hold several recordings).
     #[arg(long)]
     pub recording_id: Option<String>,
+    /// Match clusters to classes on another drive's ground truth (the training drive), e.g.
+    /// to score masks of a held-out drive whose clips were never clustered.
+    #[arg(long, requires = "matching_recording_id")]
+    pub matching_gt: Option<PathBuf>,
+    /// The recording of `--matching-gt` among the assignments.
+    #[arg(long, requires = "matching_gt")]
+    pub matching_recording_id: Option<String>,
     /// The contract's assignments array as a file.
     #[arg(long)]
     pub assignments: Option<PathBuf>,
@@ -71,7 +78,13 @@ pub fn run(args: EvaluateArgs) -> anyhow::Result<()> {
 
     let assignments = load_assignments(&args, service.as_ref())?;
     if let Some(assignments) = &assignments {
-        let clips = score_clips(&gt, assignments, args.recording_id.as_deref())?;
+        let clips = match (&args.matching_gt, &args.matching_recording_id) {
+            (Some(dir), Some(recording)) => {
+                let matching_gt = Truth::load(dir).context("reading the matching ground truth")?;
+                score_clips(&matching_gt, assignments, Some(recording))?
+            }
+            _ => score_clips(&gt, assignments, args.recording_id.as_deref())?,
+        };
         report.clips = Some(clips);
     }
     let matching = report.clips.as_ref().map(|c| c.all.matching.clone());

@@ -101,6 +101,27 @@ impl JobContext {
         kind: &str,
         payload: serde_json::Value,
     ) -> Result<serde_json::Value, JobError> {
+        self.run_child_with_progress(kind, payload, None)
+    }
+
+    /// [`Self::run_child`], mirroring the child's progress into this job's as
+    /// `offset + scale · child progress` under `stage` (a pipeline's overall progress).
+    pub fn run_child_scaled(
+        &self,
+        kind: &str,
+        payload: serde_json::Value,
+        (offset, scale): (f64, f64),
+        stage: &str,
+    ) -> Result<serde_json::Value, JobError> {
+        self.run_child_with_progress(kind, payload, Some((offset, scale, stage)))
+    }
+
+    fn run_child_with_progress(
+        &self,
+        kind: &str,
+        payload: serde_json::Value,
+        mirror: Option<(f64, f64, &str)>,
+    ) -> Result<serde_json::Value, JobError> {
         let job = self.child_job(kind, payload);
         let queue = self.queue.clone();
         let owner = self.owner.clone();
@@ -111,19 +132,44 @@ impl JobContext {
                 .enqueue_claimed(job, &owner)
                 .await
                 .map_err(|e| JobError::Retry(format!("could not enqueue child: {e}")))?;
-            worker::run_claimed(
+            let run = worker::run_claimed(
                 &queue,
                 child.clone(),
                 &owner,
                 &shutdown,
                 Some(&parent_cancel),
                 worker::OnShutdown::Cancel,
-            )
-            .await;
+            );
+            match mirror {
+                None => run.await,
+                Some(mirror) => {
+                    tokio::pin!(run);
+                    loop {
+                        tokio::select! {
+                            () = &mut run => break,
+                            () = tokio::time::sleep(Duration::from_millis(500)) => {
+                                self.mirror_progress(&queue, &child.id, mirror).await;
+                            }
+                        }
+                    }
+                }
+            }
             Ok::<_, JobError>(child)
         })?;
         let mut results = self.wait_for(&[child.id])?;
         Ok(results.pop().unwrap_or(serde_json::Value::Null))
+    }
+
+    async fn mirror_progress(
+        &self,
+        queue: &Queue,
+        child: &str,
+        (offset, scale, stage): (f64, f64, &str),
+    ) {
+        if let Ok(job) = queue.get(child).await {
+            let message = format!("{stage}: {}", job.message.as_deref().unwrap_or(""));
+            self.progress(offset + scale * job.progress, stage, &message);
+        }
     }
 
     /// Enqueues a child for any worker to run; wait for it with [`Self::wait_for`]. Children

@@ -193,12 +193,14 @@ pub fn pipeline_job(env: &StageEnv, ctx: &JobContext) -> Result<Value, JobError>
         let (job_id, result, reused) = match reusable {
             Some((job, result)) => (job, result, true),
             None => {
-                let result = ctx.run_child(stage.kind, payload).map_err(|e| match e {
-                    JobError::Abort(message) => {
-                        JobError::Abort(format!("stage {} failed: {message}", stage.name))
-                    }
-                    other => other,
-                })?;
+                let result = ctx
+                    .run_child_scaled(stage.kind, payload, (done_share, stage.weight), stage.name)
+                    .map_err(|e| match e {
+                        JobError::Abort(message) => {
+                            JobError::Abort(format!("stage {} failed: {message}", stage.name))
+                        }
+                        other => other,
+                    })?;
                 let job_id = result_job_id(env, ctx, stage.kind)?;
                 ctx.block_on(record_stage(&env.db, &key, stage.kind, &job_id, &result))
                     .map_err(retry)?;
