@@ -16,7 +16,7 @@ fn tiny_training() -> Value {
     json!({
         "embedding": {
             "net": {"channels": [4, 8, 8], "embedding_dim": 8},
-            "train": {"epochs": 8, "batch_size": 16, "seed": 1}
+            "train": {"epochs": 20, "batch_size": 16, "seed": 1}
         },
         "triplets": {"seed": 2}
     })
@@ -90,7 +90,7 @@ async fn training_and_clustering_as_jobs_beat_chance() {
         .await
         .unwrap();
     assert_eq!(model["dataset_id"], dataset_id.as_str());
-    assert_eq!(model["curve"]["epochs"].as_array().unwrap().len(), 8);
+    assert_eq!(model["curve"]["epochs"].as_array().unwrap().len(), 20);
     assert_eq!(model["config"]["embedding"]["net"]["embedding_dim"], 8);
     let listed: Value = server
         .get(&format!("/v1/audio-models?dataset_id={dataset_id}"))
@@ -134,16 +134,23 @@ async fn training_and_clustering_as_jobs_beat_chance() {
         truth.push(clip.class as usize);
     }
     let scores = score_clustering(&predicted, &truth, gt.meta.classes.len()).unwrap();
-    let mut class_counts = vec![0usize; gt.meta.classes.len()];
-    for &t in &truth {
-        class_counts[t] += 1;
+    // Chance: the same cluster sizes dealt to clips at random (a fixed shuffle).
+    let mut shuffled = predicted.clone();
+    let mut state = 12345u64;
+    for i in (1..shuffled.len()).rev() {
+        state = state
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        shuffled.swap(i, (state >> 33) as usize % (i + 1));
     }
-    let majority = *class_counts.iter().max().unwrap() as f64 / truth.len() as f64;
+    let chance = score_clustering(&shuffled, &truth, gt.meta.classes.len()).unwrap();
     assert!(
-        scores.accuracy > majority + 0.1 && scores.nmi > 0.3,
-        "accuracy {} (NMI {}) vs majority share {majority}",
+        scores.accuracy > chance.accuracy + 0.1 && scores.nmi > chance.nmi + 0.3,
+        "accuracy {} (NMI {}) vs chance {} (NMI {})",
         scores.accuracy,
-        scores.nmi
+        scores.nmi,
+        chance.accuracy,
+        chance.nmi
     );
 
     // Names, then the clustering's view; bad names are a 422 naming the entry.
