@@ -841,7 +841,7 @@ impl ClusteringReport {
             &mut md,
             "\n## Table I: accuracy and NMI per method (mean ± std over seeds)\n",
         );
-        push(&mut md, "| method | accuracy (%) | NMI | own head accuracy (%) | own head NMI | training time (s, mean) |");
+        push(&mut md, "| method | accuracy (%) | NMI | own head accuracy (%) | own head NMI | training time (s, mean; DEC/IDEC include the shared AE pretraining) |");
         push(&mut md, "| --- | --- | --- | --- | --- | --- |");
         for method in METHODS {
             let runs: Vec<&MethodRun> = self.runs.iter().filter(|r| r.method == method).collect();
