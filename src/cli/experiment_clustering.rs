@@ -39,6 +39,9 @@ pub struct ClusteringArgs {
     /// Added white-noise SNRs of the noise sweep, dB, comma separated.
     #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
     pub snr_db: Option<Vec<f64>>,
+    /// Table I with image k-means and SE-R only (no AE, DEC, IDEC, DCEC, SE): a timing run.
+    #[arg(long)]
+    pub se_r_only: bool,
     /// Skip the triplet-mechanism ablation.
     #[arg(long)]
     pub no_ablation: bool,
@@ -99,6 +102,7 @@ fn experiment(args: &ClusteringArgs) -> anyhow::Result<ClusteringExperiment> {
         exp.snr_db = s.clone();
     }
     exp.ablation = !args.no_ablation;
+    exp.baselines = !args.se_r_only;
     exp.label_drives = args.label_drives.clone();
     exp.device = args.device.resolve()?;
     Ok(exp)

@@ -77,6 +77,8 @@ pub struct ClusteringExperiment {
     pub k: usize,
     /// Fine-tuning iterations at most for DEC, IDEC and DCEC.
     pub dec_iterations: usize,
+    /// Run the baselines and SE (false: image k-means and SE-R only, for timing runs).
+    pub baselines: bool,
     /// Run the triplet-mechanism ablation.
     pub ablation: bool,
     /// Triplet counts of the sweep, as fractions of the default count.
@@ -100,6 +102,7 @@ impl ClusteringExperiment {
             triplets_per_clip: 1.0,
             k: 5,
             dec_iterations: 2000,
+            baselines: true,
             ablation: true,
             triplet_fractions: vec![0.1, 0.25, 0.5, 1.0],
             snr_db: vec![10.0, 0.0, -10.0],
@@ -502,6 +505,40 @@ fn deep_clustering_runs(
     Ok(runs)
 }
 
+/// The plain autoencoder (β = 0), saved for DEC and IDEC to start from, and the deep
+/// clustering baselines.
+fn autoencoder_runs(
+    exp: &ClusteringExperiment,
+    data: &DriveData,
+    seed: u64,
+    labellers: &mut Vec<Labeller>,
+) -> Result<Vec<MethodRun>> {
+    let mut runs = Vec::new();
+    let (ae, ae_fit, ae_s) = train_and_cluster(exp, &data.spectrograms, &[], 0.0, seed)?;
+    let ae_dir = exp
+        .work_dir
+        .join("models")
+        .join(format!("{}-ae", data.drive.spec.name()));
+    ae.save(&ae_dir)?;
+    runs.push(MethodRun {
+        method: "AE",
+        seed,
+        score: data.score(&ae_fit.assignments, exp.k)?,
+        own_head: None,
+        train_s: ae_s,
+    });
+    log(&format!(
+        "seed {seed} AE: {:?} ({ae_s:.0} s)",
+        runs[0].score
+    ));
+    drop(ae);
+    runs.extend(deep_clustering_runs(
+        exp, data, seed, &ae_dir, ae_s, labellers,
+    )?);
+
+    Ok(runs)
+}
+
 /// Table I on one seed's drive; returns the runs and (for the first seed) the models that
 /// label the held-out drives.
 fn table_one(
@@ -537,33 +574,9 @@ fn table_one(
         train_s: start.elapsed().as_secs_f64(),
     });
 
-    // Plain autoencoder (β = 0), saved for DEC and IDEC to start from.
-    let (ae, ae_fit, ae_s) = train_and_cluster(exp, &data.spectrograms, &[], 0.0, seed)?;
-    let ae_dir = exp
-        .work_dir
-        .join("models")
-        .join(format!("{}-ae", data.drive.spec.name()));
-    ae.save(&ae_dir)?;
-    runs.push(MethodRun {
-        method: "AE",
-        seed,
-        score: data.score(&ae_fit.assignments, exp.k)?,
-        own_head: None,
-        train_s: ae_s,
-    });
-    log(&format!(
-        "seed {seed} AE: {:?} ({ae_s:.0} s)",
-        runs[1].score
-    ));
-    drop(ae);
-    runs.extend(deep_clustering_runs(
-        exp,
-        data,
-        seed,
-        &ae_dir,
-        ae_s,
-        &mut labellers,
-    )?);
+    if exp.baselines {
+        runs.extend(autoencoder_runs(exp, data, seed, &mut labellers)?);
+    }
 
     // SE and SE-R on the paper's triplets.
     let former = TripletFormer::new(
@@ -575,7 +588,12 @@ fn table_one(
     let count = default_triplet_count(exp, data);
     report.triplets_per_epoch.push(count);
     let triplets = former.form(count, seed)?;
-    for (name, beta) in [("SE", 1.0), ("SE-R", 0.5)] {
+    let methods: &[(&'static str, f64)] = if exp.baselines {
+        &[("SE", 1.0), ("SE-R", 0.5)]
+    } else {
+        &[("SE-R", 0.5)]
+    };
+    for &(name, beta) in methods {
         let (model, fit, train_s) =
             train_and_cluster(exp, &data.spectrograms, &triplets, beta, seed)?;
         let score = data.score(&fit.assignments, exp.k)?;
@@ -602,9 +620,11 @@ fn table_one(
             train_s,
         });
     }
-    report
-        .assignments_written
-        .push(data.drive.assignments_path("dec"));
+    if exp.baselines {
+        report
+            .assignments_written
+            .push(data.drive.assignments_path("dec"));
+    }
     Ok((runs, labellers, triplets))
 }
 
@@ -732,6 +752,11 @@ pub fn run(
     }
     drop(labellers);
     checkpoint(&report);
+
+    if !exp.baselines {
+        // A timing run: no SE to compare against in the sweeps.
+        return Ok(report);
+    }
 
     if exp.ablation {
         report.ablation = ablation(exp, &data, seed, find(&runs, "SE-R"), &triplets)?;
