@@ -82,6 +82,8 @@ pub struct DuskScores {
     pub after: SegmentationScores,
     pub finetune_epochs: usize,
     pub finetune_seconds: f64,
+    /// Example mask files written under `img/`.
+    pub images: Vec<String>,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -669,6 +671,7 @@ fn dusk_experiment(
         after,
         finetune_epochs: config.finetune_epochs,
         finetune_seconds: seconds,
+        images,
     }))
 }
 
@@ -692,7 +695,9 @@ fn write_markdown(
         "Drives: {} min each; training day seeds {:?}, held-out day seeds {:?}, dusk fine-tuning \
          seeds {:?}, held-out dusk seeds {:?}. Network: EfficientNet-Lite0 (ImageNet) + light \
          decoder, {} classes; {} epochs, batch {}, Adam lr {} with poly decay {}, frozen encoder \
-         blocks {}, crop {:?}. Held-out frames scored: every {}th kept frame. Device: {:?}.\n\n",
+         blocks {}, training crops: {}. Held-out frames scored: one kept frame in {}. The \
+         training column is the time of the run that trained the model (a rerun reuses saved \
+         models of the same configuration). Device: {:?}.\n\n",
         config.minutes,
         config.train_seeds,
         config.heldout_seeds,
@@ -704,7 +709,13 @@ fn write_markdown(
         config.train.lr,
         config.train.poly_power,
         config.train.frozen_blocks,
-        config.train.augment.crop_side,
+        config
+            .train
+            .augment
+            .crop_side
+            .map_or("none (whole frames)".to_string(), |c| format!(
+                "random {c} × {c}"
+            )),
         config.eval_stride,
         config.device,
     ));
@@ -793,7 +804,8 @@ fn write_markdown(
         md.push_str(&format!("{c} = rgb({r}, {g}, {b}); "));
     }
     md.push_str("black: not seen.\n\n");
-    for file in &report.images {
+    let dusk_images = report.dusk.iter().flat_map(|d| &d.images);
+    for file in report.images.iter().chain(dusk_images) {
         md.push_str(&format!("![{file}](img/{file})\n"));
     }
     md.push_str("\n## Training curves\n\n");
