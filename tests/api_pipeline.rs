@@ -276,6 +276,66 @@ async fn the_pipeline_runs_every_stage_and_its_results_are_served() {
     assert_eq!(status, 200, "{route}");
     assert!(route["cost"].as_f64().unwrap() >= route["length_m"].as_f64().unwrap());
 
+    // Adaptation: a dusk recording outside the dataset gets masks, then labels itself with the
+    // audio model and clustering and fine-tunes the model into a new version.
+    let dusk_dir = tempfile::tempdir().unwrap();
+    let dusk = simulate(
+        &SimParams {
+            seed: 5,
+            minutes: 0.25,
+            condition: Condition::Dusk,
+            dense_gt: false,
+            snr_db: 20.0,
+        },
+        dusk_dir.path(),
+    )
+    .unwrap();
+    let response = server
+        .upload(
+            std::fs::read(&dusk.bundle_tar).unwrap(),
+            "application/x-tar",
+        )
+        .await;
+    assert_eq!(response.status().as_u16(), 201);
+    let dusk_id = response.json::<Value>().await.unwrap()["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let dusk_mask = png(
+        &server,
+        &format!("/v1/segmentation-models/{model_id}/masks?recording_id={dusk_id}&frame_index=2"),
+    )
+    .await;
+    assert_eq!((dusk_mask.width(), dusk_mask.height()), (200, 200));
+    let dusk_dataset: Value = post_json(
+        &server,
+        "/v1/datasets",
+        json!({"name": "dusk", "recording_ids": [dusk_id], "num_classes": 3}),
+    )
+    .await
+    .json()
+    .await
+    .unwrap();
+    let job = post_job(
+        &server,
+        json!({"kind": "finetune", "dataset_id": dusk_dataset["id"],
+               "params": {"segmentation_model_id": model_id, "epochs": 1}}),
+    )
+    .await;
+    let tuned = wait_for_job_within(&server, &job, 600).await;
+    assert_eq!(tuned["status"], "succeeded", "{tuned}");
+    assert!(
+        tuned["result"]["metrics"]["clips_labelled"]
+            .as_u64()
+            .unwrap()
+            > 0
+    );
+    let tuned_id = tuned["result"]["segmentation_model_id"].as_str().unwrap();
+    let tuned_model = get_json(&server, &format!("/v1/segmentation-models/{tuned_id}")).await;
+    assert_eq!(tuned_model["parent_id"], model_id.as_str());
+    assert_eq!(tuned_model["clustering_id"], clustering_id.as_str());
+    assert_eq!(tuned_model["curve"]["epochs"].as_array().unwrap().len(), 1);
+
     // Again: every stage is reused, with the same results.
     let job = post_job(
         &server,
