@@ -5,11 +5,10 @@
 
 mod api_support;
 
-use api_support::{post_job, problem, wait_for_job, TestServer};
+use api_support::{create_dataset, post_job, problem, upload_simulated, wait_for_job, TestServer};
 use serde_json::{json, Value};
 use terrasense::evaluate::metrics::score_clustering;
-use terrasense::simulate::gt::GroundTruth;
-use terrasense::simulate::{simulate, Condition, SimParams};
+use terrasense::simulate::{Condition, SimParams};
 
 /// A network small enough to train in seconds in a debug build.
 fn tiny_training() -> Value {
@@ -22,54 +21,27 @@ fn tiny_training() -> Value {
     })
 }
 
-async fn post(server: &TestServer, path: &str, body: Value) -> reqwest::Response {
-    server
-        .client
-        .post(server.url(path))
-        .bearer_auth(&server.admin_token)
-        .json(&body)
-        .send()
-        .await
-        .unwrap()
-}
-
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn training_and_clustering_as_jobs_beat_chance() {
-    let sim_dir = tempfile::tempdir().unwrap();
-    let params = SimParams {
-        seed: 5,
-        minutes: 1.0,
-        condition: Condition::Day,
-        dense_gt: false,
-        snr_db: 20.0,
-    };
-    let summary = simulate(&params, sim_dir.path()).unwrap();
-    let gt = GroundTruth::load(&summary.gt_dir).unwrap();
     let server = TestServer::start_with(|c| c.workers = 1).await;
-    let response = server
-        .upload(
-            std::fs::read(&summary.bundle_tar).unwrap(),
-            "application/x-tar",
-        )
-        .await;
-    assert_eq!(response.status().as_u16(), 201);
-    let recording: Value = response.json().await.unwrap();
-    let recording_id = recording["id"].as_str().unwrap().to_string();
+    let drive = upload_simulated(
+        &server,
+        SimParams {
+            seed: 5,
+            minutes: 1.0,
+            condition: Condition::Day,
+            dense_gt: false,
+            snr_db: 20.0,
+        },
+    )
+    .await;
+    let (gt, recording_id) = (&drive.gt, drive.recording_id.clone());
     // K = the classes this short drive crosses, so that accuracy is not capped by empty classes.
     let mut present: Vec<u8> = gt.clips.iter().map(|c| c.class).collect();
     present.sort_unstable();
     present.dedup();
     let k = present.len().max(2);
-    let dataset: Value = post(
-        &server,
-        "/v1/datasets",
-        json!({"name": "day", "recording_ids": [recording_id], "num_classes": k}),
-    )
-    .await
-    .json()
-    .await
-    .unwrap();
-    let dataset_id = dataset["id"].as_str().unwrap().to_string();
+    let dataset_id = create_dataset(&server, &[&recording_id], k).await;
 
     // train_audio runs preprocessing and patch embedding itself, then reports every epoch.
     let job = post_job(

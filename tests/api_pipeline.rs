@@ -7,10 +7,13 @@ mod api_support;
 
 use std::time::Duration;
 
-use api_support::{post_job, problem, wait_for_job_within, TestServer};
+use api_support::{
+    create_dataset, post_admin, post_job, problem, upload_simulated, wait_for_job_within,
+    TestServer,
+};
 use serde_json::{json, Value};
-use terrasense::simulate::gt::{GroundTruth, UNSEEN};
-use terrasense::simulate::{simulate, Condition, SimParams};
+use terrasense::simulate::gt::UNSEEN;
+use terrasense::simulate::{Condition, SimParams};
 
 /// Stage parameters small enough for a debug build on two cores.
 fn tiny_pipeline(epochs: usize) -> Value {
@@ -26,10 +29,6 @@ fn tiny_pipeline(epochs: usize) -> Value {
         },
         "map": {"resolution_m": 0.1}
     })
-}
-
-async fn post_json(server: &TestServer, path: &str, body: Value) -> reqwest::Response {
-    post_as(server, &server.admin_token, path, body).await
 }
 
 async fn post_as(server: &TestServer, token: &str, path: &str, body: Value) -> reqwest::Response {
@@ -83,36 +82,20 @@ async fn segment_form(
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_pipeline_runs_every_stage_and_its_results_are_served() {
-    let sim_dir = tempfile::tempdir().unwrap();
-    let params = SimParams {
-        seed: 5,
-        minutes: 0.5,
-        condition: Condition::Day,
-        dense_gt: true,
-        snr_db: 20.0,
-    };
-    let summary = simulate(&params, sim_dir.path()).unwrap();
-    let gt = GroundTruth::load(&summary.gt_dir).unwrap();
     let server = TestServer::start_with(|c| c.workers = 1).await;
-    let response = server
-        .upload(
-            std::fs::read(&summary.bundle_tar).unwrap(),
-            "application/x-tar",
-        )
-        .await;
-    assert_eq!(response.status().as_u16(), 201);
-    let recording: Value = response.json().await.unwrap();
-    let recording_id = recording["id"].as_str().unwrap().to_string();
-    let dataset: Value = post_json(
+    let drive = upload_simulated(
         &server,
-        "/v1/datasets",
-        json!({"name": "day", "recording_ids": [recording_id], "num_classes": 3}),
+        SimParams {
+            seed: 5,
+            minutes: 0.5,
+            condition: Condition::Day,
+            dense_gt: true,
+            snr_db: 20.0,
+        },
     )
-    .await
-    .json()
-    .await
-    .unwrap();
-    let dataset_id = dataset["id"].as_str().unwrap().to_string();
+    .await;
+    let (summary, gt, recording_id) = (&drive.summary, &drive.gt, drive.recording_id.clone());
+    let dataset_id = create_dataset(&server, &[&recording_id], 3).await;
 
     let job = post_job(
         &server,
@@ -278,47 +261,28 @@ async fn the_pipeline_runs_every_stage_and_its_results_are_served() {
 
     // Adaptation: a dusk recording outside the dataset gets masks, then labels itself with the
     // audio model and clustering and fine-tunes the model into a new version.
-    let dusk_dir = tempfile::tempdir().unwrap();
-    let dusk = simulate(
-        &SimParams {
+    let dusk = upload_simulated(
+        &server,
+        SimParams {
             seed: 5,
             minutes: 0.25,
             condition: Condition::Dusk,
             dense_gt: false,
             snr_db: 20.0,
         },
-        dusk_dir.path(),
     )
-    .unwrap();
-    let response = server
-        .upload(
-            std::fs::read(&dusk.bundle_tar).unwrap(),
-            "application/x-tar",
-        )
-        .await;
-    assert_eq!(response.status().as_u16(), 201);
-    let dusk_id = response.json::<Value>().await.unwrap()["id"]
-        .as_str()
-        .unwrap()
-        .to_string();
+    .await;
+    let dusk_id = dusk.recording_id.clone();
     let dusk_mask = png(
         &server,
         &format!("/v1/segmentation-models/{model_id}/masks?recording_id={dusk_id}&frame_index=2"),
     )
     .await;
     assert_eq!((dusk_mask.width(), dusk_mask.height()), (200, 200));
-    let dusk_dataset: Value = post_json(
-        &server,
-        "/v1/datasets",
-        json!({"name": "dusk", "recording_ids": [dusk_id], "num_classes": 3}),
-    )
-    .await
-    .json()
-    .await
-    .unwrap();
+    let dusk_dataset = create_dataset(&server, &[&dusk_id], 3).await;
     let job = post_job(
         &server,
-        json!({"kind": "finetune", "dataset_id": dusk_dataset["id"],
+        json!({"kind": "finetune", "dataset_id": dusk_dataset,
                "params": {"segmentation_model_id": model_id, "epochs": 1}}),
     )
     .await;
@@ -373,7 +337,7 @@ async fn the_pipeline_runs_every_stage_and_its_results_are_served() {
         tokio::time::sleep(Duration::from_millis(100)).await;
     }
     assert!(training, "the audio stage started");
-    let response = post_json(&server, &format!("/v1/jobs/{job}/cancel"), json!({})).await;
+    let response = post_admin(&server, &format!("/v1/jobs/{job}/cancel"), json!({})).await;
     assert!(response.status().is_success());
     let cancelled = wait_for_job_within(&server, &job, 120).await;
     assert_eq!(cancelled["status"], "cancelled", "{cancelled}");

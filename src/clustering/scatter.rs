@@ -167,7 +167,11 @@ mod tests {
         let var = |a: usize| p.iter().map(|q| q[a] * q[a]).sum::<f64>() / p.len() as f64;
         assert!(var(0) > 100.0 * var(1), "{} vs {}", var(0), var(1));
         // The first coordinate is ± (t − mean t)·√2; t runs −25..24, its mean is −0.5.
-        assert!((p[0][0].abs() - 24.5 * 2f64.sqrt()).abs() < 1e-4, "{}", p[0][0]);
+        assert!(
+            (p[0][0].abs() - 24.5 * 2f64.sqrt()).abs() < 1e-4,
+            "{}",
+            p[0][0]
+        );
     }
 
     #[test]

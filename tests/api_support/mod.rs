@@ -440,3 +440,65 @@ pub async fn post_job(server: &TestServer, body: serde_json::Value) -> String {
     assert_eq!(status, 202, "{body}");
     body["id"].as_str().unwrap().to_string()
 }
+
+/// A simulated drive uploaded as a robot would: its folder, ground truth and recording id.
+pub struct SimulatedUpload {
+    /// Holds the simulator's files for the test's lifetime.
+    pub dir: tempfile::TempDir,
+    pub summary: terrasense::simulate::SimSummary,
+    pub gt: terrasense::simulate::gt::GroundTruth,
+    pub recording_id: String,
+}
+
+/// Simulates a drive and uploads its bundle; asserts the 201.
+pub async fn upload_simulated(
+    server: &TestServer,
+    params: terrasense::simulate::SimParams,
+) -> SimulatedUpload {
+    let dir = tempfile::tempdir().unwrap();
+    let summary = terrasense::simulate::simulate(&params, dir.path()).unwrap();
+    let gt = terrasense::simulate::gt::GroundTruth::load(&summary.gt_dir).unwrap();
+    let response = server
+        .upload(
+            std::fs::read(&summary.bundle_tar).unwrap(),
+            "application/x-tar",
+        )
+        .await;
+    assert_eq!(response.status().as_u16(), 201);
+    let recording: serde_json::Value = response.json().await.unwrap();
+    SimulatedUpload {
+        dir,
+        summary,
+        gt,
+        recording_id: recording["id"].as_str().unwrap().to_string(),
+    }
+}
+
+/// POSTs JSON as admin.
+pub async fn post_admin(
+    server: &TestServer,
+    path: &str,
+    body: serde_json::Value,
+) -> reqwest::Response {
+    server
+        .client
+        .post(server.url(path))
+        .bearer_auth(&server.admin_token)
+        .json(&body)
+        .send()
+        .await
+        .unwrap()
+}
+
+/// Creates a dataset of `recording_ids` with K classes; returns its id.
+pub async fn create_dataset(server: &TestServer, recording_ids: &[&str], k: usize) -> String {
+    let response = post_admin(
+        server,
+        "/v1/datasets",
+        serde_json::json!({"name": "test", "recording_ids": recording_ids, "num_classes": k}),
+    )
+    .await;
+    assert_eq!(response.status().as_u16(), 201);
+    let body: serde_json::Value = response.json().await.unwrap();
+    body["id"].as_str().unwrap().to_string()
+}
