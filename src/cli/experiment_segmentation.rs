@@ -104,7 +104,7 @@ pub fn run(args: SegmentationArgs) -> anyhow::Result<()> {
             row.labels, row.segmentation.miou
         );
     }
-    if let Some(d) = &report.dusk {
+    for d in &report.dusk {
         println!(
             "dusk ({}): before {:.3}, after {:.3}",
             d.labels, d.before.miou, d.after.miou

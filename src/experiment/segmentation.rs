@@ -94,7 +94,7 @@ pub struct SegExperimentReport {
     pub missing: Vec<String>,
     /// Audio label methods whose weak-label recall is on the training drives.
     pub recall_on_training: Vec<String>,
-    pub dusk: Option<DuskScores>,
+    pub dusk: Vec<DuskScores>,
     pub images: Vec<String>,
 }
 
@@ -584,7 +584,8 @@ pub fn run(
     Ok(report)
 }
 
-/// The first audio label source (SE-R when present) whose dusk assignments exist.
+/// The dusk experiment for each clip label source with labels on the dusk fine-tuning drives:
+/// SE-R (the audio model) and ground-truth clip classes; DEC is left out to save time.
 fn dusk_experiment(
     config: &SegExperimentConfig,
     models: &[(LabelSource, SegmentationModel)],
@@ -592,27 +593,49 @@ fn dusk_experiment(
     dusk_train: &[PreparedDrive],
     dusk_heldout: &[PreparedDrive],
     log: &dyn Fn(&str),
-) -> Result<Option<DuskScores>, ExperimentError> {
+) -> Result<Vec<DuskScores>, ExperimentError> {
     if dusk_train.is_empty() || dusk_heldout.is_empty() {
-        return Ok(None);
+        return Ok(Vec::new());
     }
+    let mut out = Vec::new();
+    for ((source, day_model), day_row) in models.iter().zip(rows) {
+        let LabelSource::Clips(method) = source else {
+            continue;
+        };
+        if method == "dec"
+            || !dusk_train
+                .iter()
+                .all(|d| d.assignments_path(method).is_file())
+        {
+            continue;
+        }
+        out.push(dusk_one(
+            config,
+            source,
+            method,
+            day_model,
+            day_row,
+            dusk_train,
+            dusk_heldout,
+            log,
+        )?);
+    }
+    Ok(out)
+}
+
+/// One label source's day model on the held-out dusk drives, before and after fine-tuning.
+#[allow(clippy::too_many_arguments)]
+fn dusk_one(
+    config: &SegExperimentConfig,
+    source: &LabelSource,
+    method: &str,
+    day_model: &SegmentationModel,
+    day_row: &RowScores,
+    dusk_train: &[PreparedDrive],
+    dusk_heldout: &[PreparedDrive],
+    log: &dyn Fn(&str),
+) -> Result<DuskScores, ExperimentError> {
     let k = config.net.num_classes as usize;
-    let pick = models
-        .iter()
-        .zip(rows)
-        .find(|((source, _), _)| match source {
-            LabelSource::Clips(m) => {
-                dusk_train.iter().all(|d| d.assignments_path(m).is_file())
-                    && dusk_heldout.iter().all(|d| d.assignments_path(m).is_file())
-            }
-            LabelSource::Dense => false,
-        });
-    let Some(((source, day_model), day_row)) = pick else {
-        return Ok(None);
-    };
-    let LabelSource::Clips(method) = source else {
-        return Ok(None);
-    };
     let classes = day_row.segmentation.per_class_iou.len();
     let eval_before = predict_drives(day_model, dusk_heldout, None, config.eval_stride)?;
     let before_matching = pixel_matching(&eval_before, k, classes, false);
@@ -664,15 +687,15 @@ fn dusk_experiment(
                 .join(format!("dusk-{method}")),
         )
         .map_err(seg_err)?;
-    Ok(Some(DuskScores {
-        labels: method.clone(),
+    Ok(DuskScores {
+        labels: method.to_string(),
         day: day_row.segmentation.miou,
         before,
         after,
         finetune_epochs: config.finetune_epochs,
         finetune_seconds: seconds,
         images,
-    }))
+    })
 }
 
 fn pct(v: f64) -> String {
@@ -780,23 +803,27 @@ fn write_markdown(
         ));
     }
     md.push_str("## Dusk\n\n");
-    match &report.dusk {
-        Some(d) => {
+    if report.dusk.is_empty() {
+        md.push_str("Not run (no dusk drives or no clip labels for them).\n\n");
+    } else {
+        md.push_str(
+            "Each day model scored on the held-out dusk drives before and after fine-tuning on \
+             the dusk fine-tuning drives labelled by the same clip labels (mIoU, %; clusters \
+             matched on the held-out dusk pixels).\n\n| labels | held-out day | dusk before \
+             | dusk after | fine-tuning |\n|---|---|---|---|---|\n",
+        );
+        for d in &report.dusk {
             md.push_str(&format!(
-                "The day model trained on `{}` labels, scored on the held-out dusk drives \
-                 before and after fine-tuning {} epochs ({:.0} s) on the dusk fine-tuning \
-                 drives labelled by the same audio labels.\n\n| | mIoU |\n|---|---|\n| day \
-                 (held-out day) | {} |\n| dusk, before fine-tuning | {} |\n| dusk, after \
-                 fine-tuning | {} |\n\n",
+                "| {} | {} | {} | {} | {} epochs, {:.0} s |\n",
                 d.labels,
-                d.finetune_epochs,
-                d.finetune_seconds,
                 pct(d.day),
                 pct(d.before.miou),
-                pct(d.after.miou)
+                pct(d.after.miou),
+                d.finetune_epochs,
+                d.finetune_seconds
             ));
         }
-        None => md.push_str("Not run (no dusk drives or no audio labels for them).\n\n"),
+        md.push('\n');
     }
     md.push_str("## Example masks\n\nColours by matched class: ");
     for (i, c) in report.classes.iter().enumerate() {
