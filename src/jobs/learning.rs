@@ -391,25 +391,25 @@ pub fn load_audio_model(
     })
 }
 
-fn newest_audio_model(env: &StageEnv, ctx: &JobContext) -> Result<String, JobError> {
+/// The newest `what` of the job's dataset, for a job given no id (`fetch` finds it; `make`
+/// names the kind that makes one).
+pub(super) fn newest_of_dataset<F, Fut>(
+    ctx: &JobContext,
+    what: &str,
+    make: &str,
+    fetch: F,
+) -> Result<String, JobError>
+where
+    F: FnOnce(String) -> Fut,
+    Fut: std::future::Future<Output = Result<Option<String>, crate::store::StoreError>>,
+{
     let dataset = ctx
         .dataset_id
-        .as_deref()
-        .ok_or_else(|| abort("cluster needs an audio_model_id or a dataset_id"))?;
-    let (rows, _) = ctx
-        .block_on(models::list_models(
-            &env.db,
-            ModelKind::Audio,
-            Some(dataset),
-            0,
-            u32::MAX / 2,
-        ))
-        .map_err(retry)?;
-    rows.last().map(|r| r.id.clone()).ok_or_else(|| {
-        abort(format!(
-            "dataset {dataset} has no audio model: run train_audio first"
-        ))
-    })
+        .clone()
+        .ok_or_else(|| abort(format!("{} needs a {what} id or a dataset_id", ctx.kind)))?;
+    ctx.block_on(fetch(dataset.clone()))
+        .map_err(retry)?
+        .ok_or_else(|| abort(format!("dataset {dataset} has no {what}: run {make} first")))
 }
 
 /// The kept clips of `recording_ids` with their spectrograms, preprocessed as `params` (made
@@ -455,7 +455,9 @@ pub fn cluster_job(env: &StageEnv, ctx: &JobContext) -> Result<serde_json::Value
     };
     let model_id = match request.audio_model_id {
         Some(id) => id,
-        None => newest_audio_model(env, ctx)?,
+        None => newest_of_dataset(ctx, "audio model", TRAIN_AUDIO, |d| async move {
+            models::newest_model_id(&env.db, ModelKind::Audio, &d).await
+        })?,
     };
     let model = load_audio_model(env, ctx, &model_id)?;
     let (recording_ids, _) = resolve_recordings(env, ctx, None, model.config.preprocess.clone())?;

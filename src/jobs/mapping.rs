@@ -5,6 +5,7 @@ use serde::Deserialize;
 use serde_json::json;
 
 use super::context::JobContext;
+use super::learning::newest_of_dataset;
 use super::registry::JobError;
 use super::stages::{resolve_recordings, retry, StageEnv};
 use crate::geometry::Trajectory;
@@ -31,27 +32,6 @@ fn abort(e: impl std::fmt::Display) -> JobError {
     JobError::Abort(e.to_string())
 }
 
-fn newest_segmentation_model(env: &StageEnv, ctx: &JobContext) -> Result<String, JobError> {
-    let dataset = ctx
-        .dataset_id
-        .as_deref()
-        .ok_or_else(|| abort("build_map needs a segmentation_model_id or a dataset_id"))?;
-    let (rows, _) = ctx
-        .block_on(models::list_models(
-            &env.db,
-            ModelKind::Segmentation,
-            Some(dataset),
-            0,
-            u32::MAX / 2,
-        ))
-        .map_err(retry)?;
-    rows.last().map(|r| r.id.clone()).ok_or_else(|| {
-        abort(format!(
-            "dataset {dataset} has no segmentation model: run train_segmentation first"
-        ))
-    })
-}
-
 pub fn build_map_job(env: &StageEnv, ctx: &JobContext) -> Result<serde_json::Value, JobError> {
     let started = std::time::Instant::now();
     let request: BuildMapRequest = ctx.params()?;
@@ -61,7 +41,12 @@ pub fn build_map_job(env: &StageEnv, ctx: &JobContext) -> Result<serde_json::Val
         .map_err(|e| abort(format!("invalid params: map: {e}")))?;
     let model_id = match request.segmentation_model_id {
         Some(id) => id,
-        None => newest_segmentation_model(env, ctx)?,
+        None => newest_of_dataset(
+            ctx,
+            "segmentation model",
+            super::segmentation::TRAIN_SEGMENTATION,
+            |d| async move { models::newest_model_id(&env.db, ModelKind::Segmentation, &d).await },
+        )?,
     };
     let row = ctx
         .block_on(models::get_model(

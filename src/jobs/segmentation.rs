@@ -10,7 +10,7 @@ use serde::Deserialize;
 use serde_json::json;
 
 use super::context::JobContext;
-use super::learning::{relative_to, write_version, ClusterAssigner};
+use super::learning::{newest_of_dataset, relative_to, write_version, ClusterAssigner};
 use super::registry::JobError;
 use super::stages::{preprocess_recording, resolve_recordings, retry, stage_error, StageEnv};
 use crate::preprocess::{Artifacts, PreprocessParams};
@@ -124,28 +124,6 @@ fn clustering_preprocess(
     Ok(config.preprocess)
 }
 
-fn newest_clustering(env: &StageEnv, ctx: &JobContext) -> Result<String, JobError> {
-    let dataset = ctx.dataset_id.as_deref().ok_or_else(|| {
-        abort(format!(
-            "{} needs a clustering_id or a dataset_id",
-            ctx.kind
-        ))
-    })?;
-    let (rows, _) = ctx
-        .block_on(models::list_clusterings(
-            &env.db,
-            Some(dataset),
-            0,
-            u32::MAX / 2,
-        ))
-        .map_err(retry)?;
-    rows.last().map(|r| r.id.clone()).ok_or_else(|| {
-        abort(format!(
-            "dataset {dataset} has no clustering: run cluster first"
-        ))
-    })
-}
-
 /// Saves a trained version and records its row.
 fn save_version(
     env: &StageEnv,
@@ -236,7 +214,12 @@ pub fn train_segmentation_job(
     let request: TrainSegmentationRequest = ctx.params()?;
     let clustering_id = match request.clustering_id {
         Some(id) => id,
-        None => newest_clustering(env, ctx)?,
+        None => newest_of_dataset(
+            ctx,
+            "clustering",
+            super::learning::CLUSTER,
+            |d| async move { models::newest_clustering_id(&env.db, &d).await },
+        )?,
     };
     let clustering = ctx
         .block_on(models::get_clustering(&env.db, &clustering_id))

@@ -108,6 +108,32 @@ pub async fn list_models(
     Ok((rows, more))
 }
 
+/// The id of the newest version of `kind` made for a dataset.
+pub async fn newest_model_id(
+    db: &Db,
+    kind: ModelKind,
+    dataset_id: &str,
+) -> Result<Option<String>, StoreError> {
+    let row: Option<(String,)> = sqlx::query_as(
+        "SELECT id FROM models WHERE kind = ? AND dataset_id = ? ORDER BY seq DESC LIMIT 1",
+    )
+    .bind(kind.as_str())
+    .bind(dataset_id)
+    .fetch_optional(&db.reader)
+    .await?;
+    Ok(row.map(|(id,)| id))
+}
+
+/// The id of the newest clustering of a dataset.
+pub async fn newest_clustering_id(db: &Db, dataset_id: &str) -> Result<Option<String>, StoreError> {
+    let row: Option<(String,)> =
+        sqlx::query_as("SELECT id FROM clusterings WHERE dataset_id = ? ORDER BY seq DESC LIMIT 1")
+            .bind(dataset_id)
+            .fetch_optional(&db.reader)
+            .await?;
+    Ok(row.map(|(id,)| id))
+}
+
 #[derive(Debug, Clone, PartialEq, sqlx::FromRow)]
 pub struct ClusteringRow {
     pub seq: i64,
