@@ -10,7 +10,7 @@ use tch::Device;
 use terrasense::audio::Spectrogram;
 use terrasense::embedding::{
     fine_tune, train, DeepClusteringConfig, DeepClusteringMethod, EmbeddingConfig, EmbeddingError,
-    InputFeatures, NetConfig, NoProgress, TrainConfig,
+    EpochTriplets, InputFeatures, NetConfig, NoProgress, TrainConfig,
 };
 use terrasense::evaluate::metrics::score_clustering;
 use terrasense::experiment::clustering::{self, ClusteringExperiment};
@@ -53,6 +53,8 @@ fn autoencoder_config(embedding_dim: i64, beta: f64) -> EmbeddingConfig {
             input: InputFeatures::Linear,
             channels: vec![4, 8],
             embedding_dim,
+            // The autoencoder baselines embed without normalising (as the experiment's do).
+            l2_normalize: beta > 0.0,
         },
         train: TrainConfig {
             epochs: 15,
@@ -83,7 +85,14 @@ fn tiny_dec_idec_and_dcec_cluster_separable_toy_data() {
         DeepClusteringMethod::Dcec,
     ] {
         let config = autoencoder_config(method.embedding_dim(8), 0.0);
-        let pretrained = train(&clips, &[], &config, Device::Cpu, &NoProgress).unwrap();
+        let pretrained = train(
+            &clips,
+            EpochTriplets::Fixed(&[]),
+            &config,
+            Device::Cpu,
+            &NoProgress,
+        )
+        .unwrap();
         let tuned = fine_tune(pretrained, &clips, &tiny_tuning(method)).unwrap();
         let scores = score_clustering(&tuned.assignments, &labels, 3).unwrap();
         assert!(
@@ -110,7 +119,14 @@ fn idec_refuses_an_encoder_without_decoder() {
         positive: 3,
         negative: 1,
     }];
-    let se = train(&clips, &triplets, &config, Device::Cpu, &NoProgress).unwrap();
+    let se = train(
+        &clips,
+        EpochTriplets::Fixed(&triplets),
+        &config,
+        Device::Cpu,
+        &NoProgress,
+    )
+    .unwrap();
     let err = fine_tune(se, &clips, &tiny_tuning(DeepClusteringMethod::Idec)).unwrap_err();
     assert!(
         matches!(

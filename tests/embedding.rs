@@ -8,9 +8,11 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 use tch::Device;
 use terrasense::audio::Spectrogram;
+use terrasense::clustering::KMeansParams;
+use terrasense::embedding::triplets::{TripletFormer, TripletMechanism};
 use terrasense::embedding::{
-    train, EmbeddingConfig, EmbeddingError, EpochLoss, InputFeatures, NetConfig, NoProgress,
-    TrainConfig, TrainProgress, TrainedEmbedding, Triplet,
+    train, EmbeddingConfig, EmbeddingError, EpochLoss, EpochTriplets, InputFeatures, NetConfig,
+    NoProgress, TrainConfig, TrainProgress, TrainedEmbedding, Triplet,
 };
 
 const BANDS: usize = 24;
@@ -71,6 +73,7 @@ fn tiny_config(beta: f64, epochs: usize, seed: u64) -> EmbeddingConfig {
             input: InputFeatures::Linear,
             channels: vec![4, 8],
             embedding_dim: 8,
+            l2_normalize: true,
         },
         train: TrainConfig {
             epochs,
@@ -123,7 +126,7 @@ fn se_r_separates_two_noise_colours() {
     let triplets = label_triplets(&labels, 320, 2);
     let model = train(
         &clips,
-        &triplets,
+        EpochTriplets::Fixed(&triplets),
         &tiny_config(0.5, 20, 3),
         Device::Cpu,
         &NoProgress,
@@ -154,8 +157,22 @@ fn the_same_seed_gives_the_same_weights() {
     let (clips, labels) = two_terrains(12, 5);
     let triplets = label_triplets(&labels, 48, 6);
     let config = tiny_config(0.5, 2, 7);
-    let a = train(&clips, &triplets, &config, Device::Cpu, &NoProgress).unwrap();
-    let b = train(&clips, &triplets, &config, Device::Cpu, &NoProgress).unwrap();
+    let a = train(
+        &clips,
+        EpochTriplets::Fixed(&triplets),
+        &config,
+        Device::Cpu,
+        &NoProgress,
+    )
+    .unwrap();
+    let b = train(
+        &clips,
+        EpochTriplets::Fixed(&triplets),
+        &config,
+        Device::Cpu,
+        &NoProgress,
+    )
+    .unwrap();
     let (va, vb) = (a.var_store().variables(), b.var_store().variables());
     assert_eq!(va.len(), vb.len());
     for (name, t) in &va {
@@ -165,7 +182,7 @@ fn the_same_seed_gives_the_same_weights() {
     // Another seed gives other weights (so the comparison above can fail).
     let c = train(
         &clips,
-        &triplets,
+        EpochTriplets::Fixed(&triplets),
         &tiny_config(0.5, 2, 8),
         Device::Cpu,
         &NoProgress,
@@ -182,7 +199,7 @@ fn a_saved_version_embeds_identically() {
     let triplets = label_triplets(&labels, 30, 12);
     let model = train(
         &clips,
-        &triplets,
+        EpochTriplets::Fixed(&triplets),
         &tiny_config(0.5, 2, 13),
         Device::Cpu,
         &NoProgress,
@@ -214,6 +231,76 @@ fn a_saved_version_embeds_identically() {
     for (x, y) in model.embed(&clips[3..4]).unwrap()[0].iter().zip(&before[3]) {
         approx::assert_abs_diff_eq!(x, y, epsilon = 1e-5);
     }
+    // On the unit sphere by default.
+    for z in &before {
+        let norm = z.iter().map(|v| v * v).sum::<f32>().sqrt();
+        approx::assert_abs_diff_eq!(norm, 1.0, epsilon = 1e-5);
+    }
+
+    // A version saved before `l2_normalize` existed embedded raw outputs, and still does.
+    let config_path = version.join("config.json");
+    let mut saved: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&config_path).unwrap()).unwrap();
+    saved["config"]["net"]
+        .as_object_mut()
+        .unwrap()
+        .remove("l2_normalize");
+    std::fs::write(&config_path, saved.to_string()).unwrap();
+    let legacy = TrainedEmbedding::load(&version, Device::Cpu).unwrap();
+    assert!(!legacy.config.net.l2_normalize);
+    let raw = legacy.embed(&clips).unwrap();
+    for (r, unit) in raw.iter().zip(&before) {
+        let norm = r.iter().map(|v| v * v).sum::<f32>().sqrt();
+        for (x, y) in r.iter().zip(unit) {
+            approx::assert_abs_diff_eq!(x / norm, y, epsilon = 1e-4);
+        }
+    }
+    assert!(raw.iter().any(|r| {
+        let norm = r.iter().map(|v| v * v).sum::<f32>().sqrt();
+        (norm - 1.0).abs() > 1e-3
+    }));
+}
+
+#[test]
+fn redrawn_triplets_change_every_epoch_and_train_like_fixed_ones() {
+    tch::set_num_threads(1);
+    let (clips, labels) = two_terrains(12, 41);
+    let embeddings: Vec<Option<Vec<f32>>> = labels
+        .iter()
+        .enumerate()
+        .map(|(i, &l)| Some(vec![l as f32 * 10.0 + (i % 5) as f32 * 0.1, 0.0]))
+        .collect();
+    let former = TripletFormer::new(
+        &embeddings,
+        None,
+        TripletMechanism::NearestDifferentCluster,
+        &KMeansParams::with_k(2),
+    )
+    .unwrap();
+    assert_ne!(former.form(20, 7).unwrap(), former.form(20, 8).unwrap());
+    let redrawn = EpochTriplets::Redrawn {
+        former: &former,
+        count: 20,
+        seed: 7,
+    };
+    let fixed = former.form(20, 7).unwrap();
+    let config = tiny_config(0.5, 3, 42);
+    let a = train(&clips, redrawn, &config, Device::Cpu, &NoProgress).unwrap();
+    let b = train(
+        &clips,
+        EpochTriplets::Fixed(&fixed),
+        &config,
+        Device::Cpu,
+        &NoProgress,
+    )
+    .unwrap();
+    // Epoch 0 draws with the base seed, so both runs start alike and then part.
+    approx::assert_relative_eq!(
+        a.curve.epochs[0].total,
+        b.curve.epochs[0].total,
+        max_relative = 1e-9
+    );
+    assert_ne!(a.curve.epochs[2].total, b.curve.epochs[2].total);
 }
 
 #[test]
@@ -223,7 +310,7 @@ fn se_trains_without_a_decoder_and_the_autoencoder_without_triplets() {
     let triplets = label_triplets(&labels, 16, 22);
     let se = train(
         &clips,
-        &triplets,
+        EpochTriplets::Fixed(&triplets),
         &tiny_config(1.0, 2, 23),
         Device::Cpu,
         &NoProgress,
@@ -233,7 +320,7 @@ fn se_trains_without_a_decoder_and_the_autoencoder_without_triplets() {
     assert!(se.reconstruct(&clips).unwrap().is_none());
     let ae = train(
         &clips,
-        &[],
+        EpochTriplets::Fixed(&[]),
         &tiny_config(0.0, 6, 24),
         Device::Cpu,
         &NoProgress,
@@ -277,7 +364,7 @@ fn progress_is_told_per_epoch_and_can_cancel() {
     };
     let err = train(
         &clips,
-        &triplets,
+        EpochTriplets::Fixed(&triplets),
         &tiny_config(0.5, 5, 33),
         Device::Cpu,
         &progress,
@@ -297,11 +384,11 @@ fn bad_inputs_are_named() {
     let config = tiny_config(0.5, 1, 0);
     let err = train(
         &clips,
-        &[Triplet {
+        EpochTriplets::Fixed(&[Triplet {
             anchor: 0,
             positive: 1,
             negative: 8,
-        }],
+        }]),
         &config,
         Device::Cpu,
         &NoProgress,
@@ -318,12 +405,26 @@ fn bad_inputs_are_named() {
         ),
         "{err}"
     );
-    let err = train(&clips, &[], &config, Device::Cpu, &NoProgress).unwrap_err();
+    let err = train(
+        &clips,
+        EpochTriplets::Fixed(&[]),
+        &config,
+        Device::Cpu,
+        &NoProgress,
+    )
+    .unwrap_err();
     assert!(matches!(err, EmbeddingError::NoTriplets), "{err}");
     let mut wrong = clips.clone();
     wrong[2].frames = 7;
     let triplets = label_triplets(&labels, 4, 42);
-    let err = train(&wrong, &triplets, &config, Device::Cpu, &NoProgress).unwrap_err();
+    let err = train(
+        &wrong,
+        EpochTriplets::Fixed(&triplets),
+        &config,
+        Device::Cpu,
+        &NoProgress,
+    )
+    .unwrap_err();
     assert!(
         matches!(
             err,
@@ -399,7 +500,14 @@ fn default_size_training_speed() {
     }
     let input = format!("{:?} batch {}", config.net.input, config.train.batch_size);
     let clock = EpochClock(RefCell::new(vec![std::time::Instant::now()]));
-    train(&clips, &triplets, &config, Device::Cpu, &clock).unwrap();
+    train(
+        &clips,
+        EpochTriplets::Fixed(&triplets),
+        &config,
+        Device::Cpu,
+        &clock,
+    )
+    .unwrap();
     let times = clock.0.borrow();
     // The first epoch includes allocator and kernel warm-up; the rest are steady.
     let rates: Vec<f64> = times

@@ -210,6 +210,7 @@ fn ground_truth_triplets_are_all_correct_even_on_overlapping_blobs() {
         count: 1000,
         seed: 4,
         kmeans: kmeans3(),
+        ..TripletParams::default()
     };
     let triplets = form_triplets(&embeddings, Some(&labels), &params).unwrap();
     check_distinct_and_embedded(&triplets, &embeddings);
@@ -251,6 +252,7 @@ fn random_triplets_score_what_chance_predicts() {
         count: 20_000,
         seed: 8,
         kmeans: kmeans3(),
+        ..TripletParams::default()
     };
     let triplets = form_triplets(&embeddings, None, &params).unwrap();
     check_distinct_and_embedded(&triplets, &embeddings);
@@ -271,6 +273,7 @@ fn deterministic_per_seed() {
             count: 200,
             seed: 12,
             kmeans: kmeans3(),
+            ..TripletParams::default()
         };
         let a = form_triplets(&embeddings, Some(&labels), &params).unwrap();
         let b = form_triplets(&embeddings, Some(&labels), &params).unwrap();

@@ -42,6 +42,17 @@ pub struct ClusteringArgs {
     /// Table I with image k-means and SE-R only (no AE, DEC, IDEC, DCEC, SE): a timing run.
     #[arg(long)]
     pub se_r_only: bool,
+    /// Train on one fixed triplet set instead of fresh triplets every epoch (the pipeline's
+    /// default redraws).
+    #[arg(long)]
+    pub fixed_triplets: bool,
+    /// Compare raw encoder outputs in the triplet loss and k-means instead of L2-normalised
+    /// ones (the pipeline's default normalises).
+    #[arg(long)]
+    pub no_l2_normalize: bool,
+    /// Margin of the triplet loss (default: the pipeline's).
+    #[arg(long)]
+    pub margin: Option<f64>,
     /// Skip the triplet-mechanism ablation.
     #[arg(long)]
     pub no_ablation: bool,
@@ -100,6 +111,11 @@ fn experiment(args: &ClusteringArgs) -> anyhow::Result<ClusteringExperiment> {
     }
     if let Some(s) = &args.snr_db {
         exp.snr_db = s.clone();
+    }
+    exp.redraw_triplets = !args.fixed_triplets;
+    exp.net.l2_normalize = !args.no_l2_normalize;
+    if let Some(m) = args.margin {
+        exp.margin = m;
     }
     exp.ablation = !args.no_ablation;
     exp.baselines = !args.se_r_only;

@@ -28,7 +28,8 @@ pub use model::{
     TrainConfig,
 };
 pub use train::{
-    train, EpochLoss, NoProgress, TrainProgress, TrainedEmbedding, TrainingCurve, Triplet,
+    train, EpochLoss, EpochTriplets, NoProgress, TrainProgress, TrainedEmbedding, TrainingCurve,
+    Triplet,
 };
 
 #[derive(Debug, thiserror::Error)]
@@ -83,4 +84,6 @@ pub enum EmbeddingError {
     },
     #[error("torch: {0}")]
     Torch(#[from] tch::TchError),
+    #[error("redrawing triplets: {0}")]
+    Triplets(#[from] triplets::TripletError),
 }

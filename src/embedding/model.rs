@@ -64,6 +64,11 @@ pub struct NetConfig {
     /// Output channels of each stride-2 conv of the encoder; the decoder mirrors them.
     pub channels: Vec<i64>,
     pub embedding_dim: i64,
+    /// Embeddings on the unit sphere: the triplet loss compares L2-normalised encoder outputs
+    /// and [`super::TrainedEmbedding::embed`] returns them normalised (FaceNet's choice).
+    /// Without it the encoder can meet any margin by scaling its outputs up, and the triplet
+    /// loss stops teaching; the decoder of SE-R still sees the raw output.
+    pub l2_normalize: bool,
 }
 
 impl Default for NetConfig {
@@ -74,6 +79,7 @@ impl Default for NetConfig {
             input: InputFeatures::Mel { bands: 64 },
             channels: vec![16, 32, 64, 128, 128],
             embedding_dim: 128,
+            l2_normalize: true,
         }
     }
 }
@@ -417,6 +423,7 @@ mod tests {
                 input: InputFeatures::Linear,
                 channels: vec![2, 3],
                 embedding_dim: 4,
+                l2_normalize: true,
             },
             train: TrainConfig::default(),
         };

@@ -8,6 +8,7 @@
 //! them. On the CPU, with a fixed seed, training is deterministic: the weights come from
 //! `tch::manual_seed`, the batch order from a seeded ChaCha RNG.
 
+use std::borrow::Cow;
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 
@@ -20,12 +21,48 @@ use tch::{nn, Device, Kind, Tensor};
 use super::adadelta::AdaDelta;
 use super::input::InputView;
 use super::loss::{combined_loss, reconstruction_loss, triplet_loss};
-use super::model::{EmbeddingConfig, SeModel};
+use super::model::{EmbeddingConfig, NetConfig, SeModel};
 use super::EmbeddingError;
 use crate::audio::{NormStats, Spectrogram};
 
 /// Indices into the spectrogram list: (anchor, positive, negative).
 pub use super::triplets::Triplet;
+use super::triplets::{TripletError, TripletFormer};
+
+/// The triplets each epoch trains on.
+#[derive(Clone, Copy)]
+pub enum EpochTriplets<'a> {
+    /// The same set every epoch (the experiments that study one fixed set).
+    Fixed(&'a [Triplet]),
+    /// `count` fresh draws from `former` every epoch, seeded by `seed + epoch`.
+    Redrawn {
+        former: &'a TripletFormer,
+        count: usize,
+        seed: u64,
+    },
+}
+
+impl EpochTriplets<'_> {
+    fn is_empty(&self) -> bool {
+        match self {
+            Self::Fixed(t) => t.is_empty(),
+            Self::Redrawn { count, .. } => *count == 0,
+        }
+    }
+
+    fn for_epoch(&self, epoch: usize) -> Result<Cow<'_, [Triplet]>, TripletError> {
+        match *self {
+            Self::Fixed(t) => Ok(Cow::Borrowed(t)),
+            Self::Redrawn {
+                former,
+                count,
+                seed,
+            } => Ok(Cow::Owned(
+                former.form(count, seed.wrapping_add(epoch as u64))?,
+            )),
+        }
+    }
+}
 
 /// Spectrograms per inference batch.
 const EMBED_BATCH: usize = 256;
@@ -198,6 +235,17 @@ fn epoch_batches(
     }
 }
 
+/// Encoder outputs as the embedding space sees them: L2-normalised rows when the net asks
+/// for it, else as they are.
+fn sphere(zs: &Tensor, net: &NetConfig) -> Tensor {
+    if net.l2_normalize {
+        // The epsilon keeps an all-zero output (possible at initialisation) finite.
+        zs / zs.norm_scalaropt_dim(2.0, [-1], true).clamp_min(1e-12)
+    } else {
+        zs.shallow_clone()
+    }
+}
+
 /// Losses of one batch: (total, triplet, reconstruction), the last two detached.
 fn batch_loss(
     model: &SeModel,
@@ -212,10 +260,11 @@ fn batch_loss(
     let beta = config.train.beta;
     let lt = if beta > 0.0 {
         let b = batch[0].len() as i64;
+        let unit = sphere(&zs, &config.net);
         triplet_loss(
-            &zs.narrow(0, 0, b),
-            &zs.narrow(0, b, b),
-            &zs.narrow(0, 2 * b, b),
+            &unit.narrow(0, 0, b),
+            &unit.narrow(0, b, b),
+            &unit.narrow(0, 2 * b, b),
             config.train.margin,
         )
     } else {
@@ -251,7 +300,7 @@ fn seeded_model(config: &EmbeddingConfig, device: Device) -> (nn::VarStore, SeMo
 /// `triplets` indexing into them, on `device`.
 pub fn train(
     spectrograms: &[Spectrogram],
-    triplets: &[Triplet],
+    triplets: EpochTriplets<'_>,
     config: &EmbeddingConfig,
     device: Device,
     progress: &dyn TrainProgress,
@@ -265,7 +314,6 @@ pub fn train(
     if beta > 0.0 && triplets.is_empty() {
         return Err(EmbeddingError::NoTriplets);
     }
-    check_triplets(triplets, spectrograms.len())?;
     let view = InputView::new(&config.net);
     let viewed = view.view_all(spectrograms);
     let norm = NormStats::fit(&viewed).ok_or(EmbeddingError::NoSpectrograms)?;
@@ -281,8 +329,15 @@ pub fn train(
         if progress.cancelled() {
             return Err(EmbeddingError::Cancelled { epoch });
         }
+        let epoch_triplets = if beta > 0.0 {
+            let t = triplets.for_epoch(epoch)?;
+            check_triplets(&t, spectrograms.len())?;
+            t
+        } else {
+            Cow::Borrowed(&[][..])
+        };
         let batches = epoch_batches(
-            triplets,
+            &epoch_triplets,
             spectrograms.len(),
             beta,
             config.train.batch_size,
@@ -340,6 +395,22 @@ fn read_json<T: for<'de> Deserialize<'de>>(path: PathBuf) -> Result<T, Embedding
     serde_json::from_str(&text).map_err(|source| EmbeddingError::Json { path, source })
 }
 
+/// `config.json` of a version folder. Versions saved before `net.l2_normalize` existed
+/// embedded without normalising: a missing field reads as `false` for them, so their stored
+/// centroids keep matching their embeddings (the default for new models is `true`).
+fn read_saved_config(path: PathBuf) -> Result<SavedConfig, EmbeddingError> {
+    let mut value: serde_json::Value = read_json(path.clone())?;
+    if let Some(net) = value
+        .get_mut("config")
+        .and_then(|c| c.get_mut("net"))
+        .and_then(serde_json::Value::as_object_mut)
+    {
+        net.entry("l2_normalize")
+            .or_insert(serde_json::Value::Bool(false));
+    }
+    serde_json::from_value(value).map_err(|source| EmbeddingError::Json { path, source })
+}
+
 impl TrainedEmbedding {
     pub fn device(&self) -> Device {
         self.vs.device()
@@ -373,7 +444,7 @@ impl TrainedEmbedding {
 
     /// Reads a version folder written by [`TrainedEmbedding::save`] onto `device`.
     pub fn load(dir: &Path, device: Device) -> Result<Self, EmbeddingError> {
-        let saved: SavedConfig = read_json(dir.join(CONFIG_FILE))?;
+        let saved = read_saved_config(dir.join(CONFIG_FILE))?;
         saved.config.validate()?;
         let curve: TrainingCurve = read_json(dir.join(CURVE_FILE))?;
         let mut vs = nn::VarStore::new(device);
@@ -402,7 +473,7 @@ impl TrainedEmbedding {
         let _guard = tch::no_grad_guard();
         for chunk in spectrograms.chunks(EMBED_BATCH) {
             let xs = model_inputs(chunk, &self.view, &self.norm, self.device())?;
-            let zs = self.model.encoder.forward_t(&xs, false);
+            let zs = sphere(&self.model.encoder.forward_t(&xs, false), &self.config.net);
             let flat: Vec<f32> = Vec::try_from(zs.f_to_device(Device::Cpu)?.f_flatten(0, -1)?)?;
             out.extend(flat.chunks(dim).map(<[f32]>::to_vec));
         }

@@ -26,6 +26,8 @@
 //! their index in the input. Sampling uses `rand_chacha::ChaCha8Rng` seeded per call, so the same
 //! inputs and seed give the same triplets.
 
+use std::borrow::Cow;
+
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -110,8 +112,12 @@ pub struct Triplet {
 #[serde(default, deny_unknown_fields)]
 pub struct TripletParams {
     pub mechanism: TripletMechanism,
-    /// Number of triplets to form.
+    /// Number of triplets to form (per epoch when they are redrawn).
     pub count: usize,
+    /// Draw fresh triplets every epoch (seeded by `seed` and the epoch) instead of training on
+    /// one fixed set: on a fixed set of one triplet per clip the triplet loss reached exactly 0
+    /// by epoch 40 of 100 (docs/results/clustering-15min-se-r.md), after which it taught nothing.
+    pub redraw_each_epoch: bool,
     /// Seed of the anchor, positive and negative draws.
     pub seed: u64,
     /// The visual k-means (used by the cluster-based mechanisms); `k` is the dataset's K.
@@ -123,6 +129,7 @@ impl Default for TripletParams {
         Self {
             mechanism: TripletMechanism::default(),
             count: 10_000,
+            redraw_each_epoch: true,
             seed: 0,
             kmeans: KMeansParams::default(),
         }
@@ -188,6 +195,9 @@ pub struct TripletFormer {
     groups: Option<Vec<usize>>,
     /// Points of each group.
     members: Vec<Vec<usize>>,
+    /// Neighbour data of every point, computed once when it is small (one or two indices a
+    /// point): triplets redrawn every epoch then cost no new distance computations.
+    cached: Option<Vec<AnchorNeighbours>>,
 }
 
 impl TripletFormer {
@@ -224,14 +234,21 @@ impl TripletFormer {
             }
             members[g].push(point);
         }
-        Ok(Self {
+        let mut former = Self {
             mechanism,
             clips,
             num_clips: embeddings.len(),
             index,
             groups,
             members,
-        })
+            cached: None,
+        };
+        // The farthest decile is n / 10 indices a point: computed per draw instead.
+        if mechanism.uses_distances() && mechanism != TripletMechanism::DistanceDistance {
+            let all: Vec<usize> = (0..former.index.len()).collect();
+            former.cached = Some(former.compute_neighbours(&all));
+        }
+        Ok(former)
     }
 
     pub fn mechanism(&self) -> TripletMechanism {
@@ -300,7 +317,14 @@ impl TripletFormer {
     }
 
     /// Neighbour data for each distinct anchor (indexed by point; empty for non-anchors).
-    fn anchor_neighbours(&self, anchors: &[usize]) -> Vec<AnchorNeighbours> {
+    fn anchor_neighbours(&self, anchors: &[usize]) -> Cow<'_, [AnchorNeighbours]> {
+        if let Some(cached) = &self.cached {
+            return Cow::Borrowed(cached);
+        }
+        Cow::Owned(self.compute_neighbours(anchors))
+    }
+
+    fn compute_neighbours(&self, anchors: &[usize]) -> Vec<AnchorNeighbours> {
         let mut out = vec![AnchorNeighbours::default(); self.index.len()];
         if !self.mechanism.uses_distances() {
             return out;

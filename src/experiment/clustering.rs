@@ -27,7 +27,7 @@ use crate::clustering::{fit_kmeans, ClusteringError, KMeansFit, KMeansParams};
 use crate::embedding::triplets::{correct_share, TripletError, TripletFormer, TripletMechanism};
 use crate::embedding::{
     fine_tune, train, DeepClusteringConfig, DeepClusteringMethod, EmbeddingConfig, EmbeddingError,
-    NetConfig, NoProgress, TrainConfig, TrainedEmbedding, Triplet,
+    EpochTriplets, NetConfig, NoProgress, TrainConfig, TrainedEmbedding, Triplet,
 };
 use crate::evaluate::metrics::{score_clustering, MetricError};
 use crate::preprocess::{PreprocessError, PreprocessParams};
@@ -79,6 +79,11 @@ pub struct ClusteringExperiment {
     pub dec_iterations: usize,
     /// Run the baselines and SE (false: image k-means and SE-R only, for timing runs).
     pub baselines: bool,
+    /// Fresh triplets every epoch, as the `train_audio` job does by default; `false` trains
+    /// on one fixed set (the earlier behaviour).
+    pub redraw_triplets: bool,
+    /// Margin α of the triplet loss.
+    pub margin: f64,
     /// Run the triplet-mechanism ablation.
     pub ablation: bool,
     /// Triplet counts of the sweep, as fractions of the default count.
@@ -103,6 +108,8 @@ impl ClusteringExperiment {
             k: 5,
             dec_iterations: 2000,
             baselines: true,
+            redraw_triplets: true,
+            margin: TrainConfig::default().margin,
             ablation: true,
             triplet_fractions: vec![0.1, 0.25, 0.5, 1.0],
             snr_db: vec![10.0, 0.0, -10.0],
@@ -159,10 +166,16 @@ impl ClusteringExperiment {
 
     fn train_config(&self, beta: f64, seed: u64) -> EmbeddingConfig {
         EmbeddingConfig {
-            net: self.net.clone(),
+            // The autoencoder baselines (β = 0) keep their unnormalised embedding, as the
+            // methods they reproduce define it.
+            net: NetConfig {
+                l2_normalize: self.net.l2_normalize && beta > 0.0,
+                ..self.net.clone()
+            },
             train: TrainConfig {
                 epochs: self.epochs,
                 beta,
+                margin: self.margin,
                 seed,
                 ..TrainConfig::default()
             },
@@ -389,11 +402,30 @@ struct Labeller {
     centroids: Vec<Vec<f32>>,
 }
 
+/// The triplets of every epoch: `count` fresh draws from `former` when the experiment
+/// redraws (as the pipeline does), else the one set `fixed`.
+fn schedule<'a>(
+    exp: &ClusteringExperiment,
+    former: &'a TripletFormer,
+    fixed: &'a [Triplet],
+    seed: u64,
+) -> EpochTriplets<'a> {
+    if exp.redraw_triplets {
+        EpochTriplets::Redrawn {
+            former,
+            count: fixed.len(),
+            seed,
+        }
+    } else {
+        EpochTriplets::Fixed(fixed)
+    }
+}
+
 /// Trains, embeds and clusters: the k-means fit on all slots and the training time.
 fn train_and_cluster(
     exp: &ClusteringExperiment,
     spectrograms: &[Spectrogram],
-    triplets: &[Triplet],
+    triplets: EpochTriplets<'_>,
     beta: f64,
     seed: u64,
 ) -> Result<(TrainedEmbedding, KMeansFit, f64)> {
@@ -456,7 +488,13 @@ fn deep_clustering_runs(
             let mut config = exp.train_config(0.0, seed);
             config.net.embedding_dim = method.embedding_dim(config.net.embedding_dim);
             let t = Instant::now();
-            let model = train(&data.spectrograms, &[], &config, exp.device, &NoProgress)?;
+            let model = train(
+                &data.spectrograms,
+                EpochTriplets::Fixed(&[]),
+                &config,
+                exp.device,
+                &NoProgress,
+            )?;
             (model, t.elapsed().as_secs_f64())
         } else {
             (TrainedEmbedding::load(ae_dir, exp.device)?, ae_train_s)
@@ -514,7 +552,13 @@ fn autoencoder_runs(
     labellers: &mut Vec<Labeller>,
 ) -> Result<Vec<MethodRun>> {
     let mut runs = Vec::new();
-    let (ae, ae_fit, ae_s) = train_and_cluster(exp, &data.spectrograms, &[], 0.0, seed)?;
+    let (ae, ae_fit, ae_s) = train_and_cluster(
+        exp,
+        &data.spectrograms,
+        EpochTriplets::Fixed(&[]),
+        0.0,
+        seed,
+    )?;
     let ae_dir = exp
         .work_dir
         .join("models")
@@ -546,7 +590,7 @@ fn table_one(
     data: &DriveData,
     seed: u64,
     report: &mut ClusteringReport,
-) -> Result<(Vec<MethodRun>, Vec<Labeller>, Vec<Triplet>)> {
+) -> Result<(Vec<MethodRun>, Vec<Labeller>, Vec<Triplet>, TripletFormer)> {
     let mut runs = Vec::new();
     let mut labellers = Vec::new();
     let kmeans = exp.kmeans(seed);
@@ -594,8 +638,13 @@ fn table_one(
         &[("SE-R", 0.5)]
     };
     for &(name, beta) in methods {
-        let (model, fit, train_s) =
-            train_and_cluster(exp, &data.spectrograms, &triplets, beta, seed)?;
+        let (model, fit, train_s) = train_and_cluster(
+            exp,
+            &data.spectrograms,
+            schedule(exp, &former, &triplets, seed),
+            beta,
+            seed,
+        )?;
         let score = data.score(&fit.assignments, exp.k)?;
         log(&format!(
             "seed {seed} {name}: accuracy {:.3} NMI {:.3} ({train_s:.0} s for {} epochs of {count} triplets)",
@@ -625,7 +674,7 @@ fn table_one(
             .assignments_written
             .push(data.drive.assignments_path("dec"));
     }
-    Ok((runs, labellers, triplets))
+    Ok((runs, labellers, triplets, former))
 }
 
 fn ablation(
@@ -649,7 +698,13 @@ fn ablation(
                 &exp.kmeans(seed),
             )?;
             let triplets = former.form(count, seed)?;
-            let (_, fit, _) = train_and_cluster(exp, &data.spectrograms, &triplets, 0.5, seed)?;
+            let (_, fit, _) = train_and_cluster(
+                exp,
+                &data.spectrograms,
+                schedule(exp, &former, &triplets, seed),
+                0.5,
+                seed,
+            )?;
             (triplets, data.score(&fit.assignments, exp.k)?)
         };
         let share = correct_share(&triplets, &labels)?;
@@ -672,7 +727,7 @@ fn se_pair(
     exp: &ClusteringExperiment,
     data: &DriveData,
     spectrograms: &[Spectrogram],
-    triplets: &[Triplet],
+    triplets: EpochTriplets<'_>,
     seed: u64,
 ) -> Result<(Score, Score)> {
     let (_, se, _) = train_and_cluster(exp, spectrograms, triplets, 1.0, seed)?;
@@ -691,7 +746,13 @@ fn find(runs: &[MethodRun], method: &str) -> Score {
 
 /// The first seed's drive, labelling models, paper triplets and Table I runs, which the
 /// held-out drives, the ablation and the sweeps reuse.
-type FirstSeed = (DriveData, Vec<Labeller>, Vec<Triplet>, Vec<MethodRun>);
+type FirstSeed = (
+    DriveData,
+    Vec<Labeller>,
+    Vec<Triplet>,
+    Vec<MethodRun>,
+    TripletFormer,
+);
 
 /// Runs the whole experiment; `checkpoint` sees the report after every stage (so a long run
 /// leaves its results so far behind).
@@ -717,14 +778,14 @@ pub fn run(
         let majority =
             counts.iter().copied().max().unwrap_or(0) as f64 / scored.len().max(1) as f64;
         report.drives.push((seed, scored.len(), majority));
-        let (runs, labellers, triplets) = table_one(exp, &data, seed, &mut report)?;
+        let (runs, labellers, triplets, former) = table_one(exp, &data, seed, &mut report)?;
         report.runs.extend(runs.iter().cloned());
         checkpoint(&report);
         if first.is_none() {
-            first = Some((data, labellers, triplets, runs));
+            first = Some((data, labellers, triplets, runs, former));
         }
     }
-    let Some((data, labellers, triplets, runs)) = first else {
+    let Some((data, labellers, triplets, runs, former)) = first else {
         return Ok(report);
     };
     let seed = exp.seeds[0];
@@ -763,22 +824,17 @@ pub fn run(
         checkpoint(&report);
     }
 
-    let former = TripletFormer::new(
-        &data.triplet_points(),
-        None,
-        TripletMechanism::NearestDifferentCluster,
-        &exp.kmeans(seed),
-    )?;
     for &fraction in &exp.triplet_fractions {
         let count = ((triplets.len() as f64 * fraction).round() as usize).max(1);
         let (se, se_r) = if count == triplets.len() {
             (find(&runs, "SE"), find(&runs, "SE-R"))
         } else {
+            let sub = former.form(count, seed)?;
             se_pair(
                 exp,
                 &data,
                 &data.spectrograms,
-                &former.form(count, seed)?,
+                schedule(exp, &former, &sub, seed),
                 seed,
             )?
         };
@@ -796,7 +852,13 @@ pub fn run(
 
     for &snr in &exp.snr_db {
         let noisy = data.noisy(snr, seed);
-        let (se, se_r) = se_pair(exp, &data, &noisy, &triplets, seed)?;
+        let (se, se_r) = se_pair(
+            exp,
+            &data,
+            &noisy,
+            schedule(exp, &former, &triplets, seed),
+            seed,
+        )?;
         log(&format!(
             "added noise at {snr} dB: SE {:.3} SE-R {:.3}",
             se.accuracy, se_r.accuracy
@@ -846,10 +908,14 @@ impl ClusteringReport {
         );
         push(&mut md, &format!("Written by `{command}` in {:.0} min on this 2-core machine (CPU, 1 torch thread).\n", total_s / 60.0));
         push(&mut md, &format!(
-            "Configuration: day drives of {} min, seeds {:?} (world, drive and training; one drive per seed; none of them used while tuning), {} epochs, {} triplets per epoch (one per scored clip × {}), K = {}, net input {:?}, channels {:?}, embedding {}; DEC/IDEC/DCEC fine-tuning at most {} iterations.\n",
+            "Configuration: day drives of {} min, seeds {:?} (world, drive and training; one drive per seed; none of them used while tuning), {} epochs, {} triplets per epoch (one per scored clip × {}), {}, K = {}, net input {:?}, channels {:?}, embedding {} ({}), triplet margin {}; DEC/IDEC/DCEC fine-tuning at most {} iterations.\n",
             exp.minutes, exp.seeds, exp.epochs,
             self.triplets_per_epoch.iter().map(|c| c.to_string()).collect::<Vec<_>>().join("/"),
-            exp.triplets_per_clip, exp.k, exp.net.input, exp.net.channels, exp.net.embedding_dim, exp.dec_iterations));
+            exp.triplets_per_clip,
+            if exp.redraw_triplets { "drawn afresh every epoch" } else { "one fixed set" },
+            exp.k, exp.net.input, exp.net.channels, exp.net.embedding_dim,
+            if exp.net.l2_normalize { "L2-normalised for SE and SE-R" } else { "not normalised" },
+            exp.margin, exp.dec_iterations));
         push(&mut md, "Scoring: Hungarian accuracy and NMI over the clips the ground truth gives a class that also have a spectrogram and a terrain patch (the same clips for every method). Every method's embedding is clustered by the same k-means (k-means++, 10 restarts); for DEC, IDEC and DCEC their own argmax-q assignment is shown too.\n");
         push(
             &mut md,

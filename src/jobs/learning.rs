@@ -18,8 +18,10 @@ use super::stages::{
 use crate::audio::Spectrogram;
 use crate::clustering::scatter::{nearest_centroid, pca_2d, scatter_image};
 use crate::clustering::{fit_kmeans, KMeansParams};
-use crate::embedding::triplets::{form_triplets, TripletMechanism, TripletParams};
-use crate::embedding::{self, EmbeddingConfig, EmbeddingError, EpochLoss, TrainedEmbedding};
+use crate::embedding::triplets::{TripletFormer, TripletMechanism, TripletParams};
+use crate::embedding::{
+    self, EmbeddingConfig, EmbeddingError, EpochLoss, EpochTriplets, TrainedEmbedding,
+};
 use crate::preprocess::{Artifacts, PreprocessParams};
 use crate::store::models::{self, AssignmentRow, ModelKind, NewClustering, NewModel};
 
@@ -46,13 +48,27 @@ fn default_patch_batch() -> usize {
 }
 
 /// How triplets are formed; the visual k-means uses the dataset's K.
-#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 struct TripletRequest {
     mechanism: TripletMechanism,
     /// Triplets per epoch; one per clip with a terrain patch when absent.
     count: Option<usize>,
+    /// Fresh triplets every epoch (the default) or one set for the whole training.
+    redraw_each_epoch: bool,
     seed: u64,
+}
+
+impl Default for TripletRequest {
+    fn default() -> Self {
+        let d = TripletParams::default();
+        Self {
+            mechanism: d.mechanism,
+            count: None,
+            redraw_each_epoch: d.redraw_each_epoch,
+            seed: d.seed,
+        }
+    }
 }
 
 /// What a model version's `config_json` records: enough to embed new recordings alike.
@@ -265,29 +281,62 @@ pub fn train_audio_job(env: &StageEnv, ctx: &JobContext) -> Result<serde_json::V
     let triplet_params = TripletParams {
         mechanism: request.triplets.mechanism,
         count: request.triplets.count.unwrap_or(with_patch).max(1),
+        redraw_each_epoch: request.triplets.redraw_each_epoch,
         seed: request.triplets.seed,
         kmeans: KMeansParams {
             seed: request.triplets.seed,
             ..KMeansParams::with_k(k)
         },
     };
-    let triplets = if request.embedding.train.beta > 0.0 {
-        form_triplets(&data.visual, None, &triplet_params).map_err(abort)?
+    let former = if request.embedding.train.beta > 0.0 {
+        Some(
+            TripletFormer::new(
+                &data.visual,
+                None,
+                triplet_params.mechanism,
+                &triplet_params.kmeans,
+            )
+            .map_err(abort)?,
+        )
     } else {
-        Vec::new()
+        None
     };
+    let fixed = match &former {
+        Some(f) if !triplet_params.redraw_each_epoch => f
+            .form(triplet_params.count, triplet_params.seed)
+            .map_err(abort)?,
+        _ => Vec::new(),
+    };
+    let triplets = match &former {
+        Some(former) if triplet_params.redraw_each_epoch => EpochTriplets::Redrawn {
+            former,
+            count: triplet_params.count,
+            seed: triplet_params.seed,
+        },
+        _ => EpochTriplets::Fixed(&fixed),
+    };
+    let per_epoch = if former.is_some() {
+        triplet_params.count
+    } else {
+        0
+    };
+    let redrawn = triplet_params.redraw_each_epoch;
     ctx.progress(
         0.3,
         TRAIN_AUDIO,
         &format!(
-            "{} clips, {with_patch} with a terrain patch, {} triplets",
+            "{} clips, {with_patch} with a terrain patch, {per_epoch} triplets per epoch{}",
             data.spectrograms.len(),
-            triplets.len()
+            if triplet_params.redraw_each_epoch {
+                " (redrawn each epoch)"
+            } else {
+                ""
+            }
         ),
     );
     let trained = embedding::train(
         &data.spectrograms,
-        &triplets,
+        triplets,
         &request.embedding,
         env.device,
         &EpochProgress { ctx, offset: 0.3 },
@@ -304,7 +353,8 @@ pub fn train_audio_job(env: &StageEnv, ctx: &JobContext) -> Result<serde_json::V
     let metrics = json!({
         "clips": data.spectrograms.len(),
         "clips_with_patch": with_patch,
-        "triplets": triplets.len(),
+        "triplets": per_epoch,
+        "triplets_redrawn_each_epoch": redrawn,
         "epochs": trained.curve.epochs.len(),
         "final_loss": final_loss,
         "train_seconds": started.elapsed().as_secs_f64(),
