@@ -1,6 +1,6 @@
 //! `terrasense experiment …`: the paper's tables reproduced on simulated drives.
 
-use super::{experiment_clustering, experiment_segmentation};
+use super::{experiment_clustering, experiment_ladder, experiment_segmentation};
 
 #[derive(Debug, clap::Args)]
 pub struct ExperimentArgs {
@@ -14,11 +14,15 @@ pub enum Which {
     Clustering(experiment_clustering::ClusteringArgs),
     /// Table II: segmentation from audio-cluster labels against dense supervision; dusk.
     Segmentation(experiment_segmentation::SegmentationArgs),
+    /// The ladder: every stage in turn replaced by its ground truth, so each stage's loss is a
+    /// number (issue 11).
+    Ladder(experiment_ladder::LadderArgs),
 }
 
 pub fn run(args: ExperimentArgs) -> anyhow::Result<()> {
     match args.which {
         Which::Clustering(args) => experiment_clustering::run(args),
         Which::Segmentation(args) => experiment_segmentation::run(args),
+        Which::Ladder(args) => experiment_ladder::run(args),
     }
 }

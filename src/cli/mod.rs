@@ -12,6 +12,7 @@ mod bench;
 mod evaluate;
 mod experiment;
 mod experiment_clustering;
+mod experiment_ladder;
 mod experiment_segmentation;
 mod simulate;
 

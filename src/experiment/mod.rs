@@ -1,10 +1,12 @@
 //! Offline experiments on simulated drives: the paper's tables reproduced on the simulator's
 //! ground truth. They call the library directly (no service), cache every drive's
 //! simulation, preprocessing and patch features under a work folder, and write Markdown
-//! results under `docs/results/`.
+//! results under `docs/results/`. `ladder` runs the whole method with each stage in turn
+//! replaced by its ground truth (issue 11).
 
 pub mod clustering;
 pub mod drives;
+pub mod ladder;
 pub mod segmentation;
 
 pub use drives::{

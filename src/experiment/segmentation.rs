@@ -100,7 +100,7 @@ pub struct SegExperimentReport {
 
 /// Where labels come from.
 #[derive(Debug, Clone, PartialEq)]
-enum LabelSource {
+pub(crate) enum LabelSource {
     /// Clip clusters of a method, on the path pixels.
     Clips(String),
     /// Dense ground-truth masks.
@@ -132,7 +132,7 @@ fn image_err(path: &Path, e: impl std::fmt::Display) -> ExperimentError {
 }
 
 /// Prints progress lines.
-struct Log<'a>(&'a dyn Fn(&str));
+pub(crate) struct Log<'a>(pub(crate) &'a dyn Fn(&str));
 
 impl SegProgress for Log<'_> {
     fn epoch_done(&self, done: usize, epochs: usize, s: &EpochStats) {
@@ -215,13 +215,13 @@ fn clusters(drive: &PreparedDrive, method: &str) -> Result<ClipClusters, Experim
     ))
 }
 
-fn visibility(artifacts: &Artifacts) -> Result<Arc<[bool]>, ExperimentError> {
+pub(crate) fn visibility(artifacts: &Artifacts) -> Result<Arc<[bool]>, ExperimentError> {
     let path = artifacts.root.join("visibility.png");
     let image = image::open(&path).map_err(|e| image_err(&path, e))?;
     Ok(image.into_luma8().pixels().map(|p| p.0[0] > 0).collect())
 }
 
-fn bev_image(artifacts: &Artifacts, frame: usize) -> Result<RgbImage, ExperimentError> {
+pub(crate) fn bev_image(artifacts: &Artifacts, frame: usize) -> Result<RgbImage, ExperimentError> {
     let path = artifacts.bev_path(frame);
     Ok(image::open(&path)
         .map_err(|e| image_err(&path, e))?
@@ -255,7 +255,7 @@ fn frame_labels(
     }
 }
 
-fn samples(
+pub(crate) fn samples(
     drives: &[PreparedDrive],
     source: &LabelSource,
     num_classes: usize,
@@ -281,7 +281,7 @@ fn samples(
 }
 
 /// Predictions and truths of the held-out frames.
-struct Evaluation {
+pub(crate) struct Evaluation {
     predictions: Vec<Prediction>,
     truths: Vec<Vec<u8>>,
     weak: Vec<Vec<u8>>,
@@ -289,7 +289,7 @@ struct Evaluation {
     frames: Vec<(usize, usize)>,
 }
 
-fn predict_drives(
+pub(crate) fn predict_drives(
     model: &SegmentationModel,
     drives: &[PreparedDrive],
     weak_method: Option<&str>,
@@ -335,7 +335,12 @@ fn predict_drives(
 
 /// Clusters matched to classes by the Hungarian algorithm on the pixel counts of the held-out
 /// masks; the identity for the supervised model.
-fn pixel_matching(eval: &Evaluation, k: usize, classes: usize, identity: bool) -> Matching {
+pub(crate) fn pixel_matching(
+    eval: &Evaluation,
+    k: usize,
+    classes: usize,
+    identity: bool,
+) -> Matching {
     if identity {
         return Matching {
             cluster_to_class: (0..k).map(|c| (c < classes).then_some(c)).collect(),
@@ -356,7 +361,7 @@ fn pixel_matching(eval: &Evaluation, k: usize, classes: usize, identity: bool) -
     }
 }
 
-fn score(
+pub(crate) fn score(
     eval: &Evaluation,
     matching: &Matching,
 ) -> Result<(SegmentationScores, Option<f64>), ExperimentError> {

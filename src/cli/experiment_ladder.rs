@@ -1,0 +1,86 @@
+//! `terrasense experiment ladder`: the method on simulated drives with each stage in turn
+//! replaced by its ground truth (issue 11), written as Markdown.
+
+use std::path::PathBuf;
+
+use terrasense::device::DeviceChoice;
+use terrasense::experiment::ladder::{self, LadderConfig, Rung};
+
+#[derive(Debug, clap::Args)]
+pub struct LadderArgs {
+    /// Work folder for the simulated drives (prepared once, shared with the other experiments).
+    #[arg(long, default_value = "target/experiments")]
+    pub work_dir: PathBuf,
+    /// Where the report goes (rewritten after every seed).
+    #[arg(long, default_value = "docs/results/ladder.md")]
+    pub out: PathBuf,
+    /// Length of each drive, minutes.
+    #[arg(long, default_value_t = 15.0)]
+    pub minutes: f64,
+    /// Training day drives, one per seed, comma separated. The simulator draws the world and
+    /// the drive from one seed, so each seed is a world of its own (none of these was used
+    /// while tuning).
+    #[arg(long, value_delimiter = ',', default_value = "201,202,203")]
+    pub seeds: Vec<u64>,
+    /// The day drive masks are scored on (never trained on).
+    #[arg(long, default_value_t = 204)]
+    pub held_out_seed: u64,
+    /// SE-R training epochs (default: the pipeline's).
+    #[arg(long)]
+    pub audio_epochs: Option<usize>,
+    /// Segmentation training epochs (default: the pipeline's).
+    #[arg(long)]
+    pub seg_epochs: Option<usize>,
+    /// Start/goal pairs per seed.
+    #[arg(long, default_value_t = 20)]
+    pub route_pairs: usize,
+    /// Cost of unknown map cells (default: the demo's).
+    #[arg(long, default_value_t = ladder::DEMO_UNKNOWN_COST)]
+    pub unknown_cost: f64,
+    /// Score every n-th kept frame of the held-out drive.
+    #[arg(long, default_value_t = 2)]
+    pub eval_stride: usize,
+    /// `auto` (CUDA when available), `cpu` or `cuda`.
+    #[arg(long, default_value = "auto", env = "TERRASENSE_DEVICE")]
+    pub device: DeviceChoice,
+}
+
+pub fn run(args: LadderArgs) -> anyhow::Result<()> {
+    let mut config = LadderConfig::new(args.work_dir, args.out);
+    config.minutes = args.minutes;
+    config.seeds = args.seeds;
+    config.held_out_seed = args.held_out_seed;
+    if let Some(e) = args.audio_epochs {
+        config.embedding.train.epochs = e;
+    }
+    if let Some(e) = args.seg_epochs {
+        config.segmentation.epochs = e;
+    }
+    config.route_pairs = args.route_pairs;
+    config.unknown_cost = args.unknown_cost;
+    config.eval_stride = args.eval_stride;
+    config.device = args.device.resolve()?;
+    config.command = format!(
+        "terrasense {}",
+        std::env::args().skip(1).collect::<Vec<_>>().join(" ")
+    );
+    let report = ladder::run(&config, &|line| eprintln!("[experiment ladder] {line}"))?;
+    for seed in &report.seeds {
+        let route = |rung| {
+            seed.rung(rung)
+                .and_then(|r| r.routes.as_ref()?.mean_ratio)
+                .map_or("–".to_string(), |v| format!("{v:.3}"))
+        };
+        println!(
+            "seed {}: route cost / optimum: learned {}, true clip classes {}, true masks {}, true map {}, shortest {}",
+            seed.seed,
+            route(Rung::Learned),
+            route(Rung::TrueClipClasses),
+            route(Rung::TrueMasks),
+            route(Rung::TrueMap),
+            route(Rung::Shortest)
+        );
+    }
+    println!("wrote {} in {:.0} s", config.out.display(), report.seconds);
+    Ok(())
+}

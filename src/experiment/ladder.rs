@@ -1,0 +1,1415 @@
+//! The ladder (issue 11): the method's stages run in-process on simulated drives, each stage in
+//! turn replaced by its ground truth, so the quality every stage loses is a number.
+//!
+//! Per training drive (one per seed; the simulator draws the world and the drive from the same
+//! seed, so every seed is a world of its own):
+//!
+//! 1. **learned**: SE-R → k-means → weak labels → segmentation → masks of the drive's frames →
+//!    fused map → routes, every stage as its job runs it with empty parameters;
+//! 2. **true clip classes**: the same from the weak labels on, each clip's true class as its
+//!    cluster;
+//! 3. **true masks**: the simulator's dense masks of the same frames, fused by the same builder
+//!    with the same (SLAM-noisy) poses;
+//! 4. **true map**: the world raster itself;
+//!
+//! beside them the reference **shortest route** (every cell costs 1) on the learned map, and
+//! the same segmentation net trained on the dense masks, the segmentation ceiling.
+//!
+//! Masks are scored on a held-out day drive (another world, never trained on), clusters matched
+//! to classes by the Hungarian algorithm on its pixels; maps and routes on the training drive's
+//! world, clusters named by the Hungarian matching of the training drive's clips (standing in for
+//! the person who names them). Every score comes from `crate::evaluate`.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use image::RgbImage;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use tch::Device;
+
+use super::clustering::{ClusteringExperimentError, DriveData};
+use super::drives::{bundle_input, prepare_drive, DriveSpec, ExperimentError, PreparedDrive};
+use super::segmentation::{
+    bev_image, pixel_matching, predict_drives, samples, score, visibility, LabelSource, Log,
+};
+use crate::clustering::{fit_kmeans, ClusteringError, KMeansParams};
+use crate::embedding::triplets::{TripletError, TripletFormer, TripletParams};
+use crate::embedding::{
+    self, EmbeddingConfig, EmbeddingError, EpochLoss, EpochTriplets, TrainProgress,
+    TrainedEmbedding,
+};
+use crate::evaluate::metrics::{
+    score_route, ClusteringScores, MapScores, Matching, MetricError, RouteScores,
+    SegmentationScores,
+};
+use crate::evaluate::report::{score_clips, score_predicted_map, Assignment, EvaluateError};
+use crate::evaluate::{Truth, TruthError};
+use crate::geometry::{Trajectory, TumError};
+use crate::mapping::{FrameLabels, FusedMap, Fusion, MapBuilder, MapError, MapParams};
+use crate::planning::{
+    plan_route, Algorithm, ClassGrid, CostError, CostTable, GridCell, UNKNOWN_CLASS,
+};
+use crate::preprocess::{Artifacts, PreprocessParams};
+use crate::segmentation::{
+    self as seg, weak_label_image, ClipClusters, Lineage, SegNetConfig, SegSample,
+    SegmentationConfig, SegmentationError, SegmentationModel, IGNORE,
+};
+use crate::vision::efficientnet::{weights_path, EfficientNetLite0};
+
+/// The ground-truth traversal costs of `scripts/demo.sh`, by class name.
+pub const GROUND_TRUTH_COSTS: [(&str, f64); 5] = [
+    ("asphalt", 1.0),
+    ("parking_lot", 1.0),
+    ("cobblestone", 2.0),
+    ("gravel", 3.0),
+    ("grass", 5.0),
+];
+/// Unknown cells cost what the demo gives them: the mean of the class costs, neither forbidden
+/// nor free (the contract's 10 applies only when a client gives no cost).
+pub const DEMO_UNKNOWN_COST: f64 = 2.0;
+/// A terrain-aware route counts as dearer than the shortest route above this ratio (issue 11).
+pub const DEARER_TOLERANCE: f64 = 1.02;
+/// Frames per prediction batch.
+const BATCH: usize = 8;
+
+#[derive(Debug, thiserror::Error)]
+pub enum LadderError {
+    #[error(transparent)]
+    Drive(#[from] ExperimentError),
+    #[error(transparent)]
+    Clips(#[from] ClusteringExperimentError),
+    #[error("embedding: {0}")]
+    Embedding(#[from] EmbeddingError),
+    #[error("triplets: {0}")]
+    Triplets(#[from] TripletError),
+    #[error("k-means: {0}")]
+    Clustering(#[from] ClusteringError),
+    #[error("segmentation: {0}")]
+    Segmentation(#[from] SegmentationError),
+    #[error("ground truth: {0}")]
+    Truth(#[from] TruthError),
+    #[error("scoring: {0}")]
+    Evaluate(#[from] EvaluateError),
+    #[error("scoring: {0}")]
+    Metric(#[from] MetricError),
+    #[error("map: {0}")]
+    Map(#[from] MapError),
+    #[error("route costs: {0}")]
+    Costs(#[from] CostError),
+    #[error("{}: poses: {source}", path.display())]
+    Poses { path: PathBuf, source: TumError },
+    #[error("{}: {source}", path.display())]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("{}: frame {frame} has no dense ground-truth mask", path.display())]
+    NoMask { path: PathBuf, frame: usize },
+    #[error("class {0:?} has no ground-truth cost")]
+    NoCost(String),
+    #[error("parameter {field}: {message}")]
+    Param {
+        field: &'static str,
+        message: String,
+    },
+}
+
+type Result<T> = std::result::Result<T, LadderError>;
+
+/// What to run. [`LadderConfig::new`] is the pipeline's defaults on 15-minute drives.
+#[derive(Debug, Clone)]
+pub struct LadderConfig {
+    pub work_dir: PathBuf,
+    /// The Markdown report.
+    pub out: PathBuf,
+    pub minutes: f64,
+    /// One training day drive per seed.
+    pub seeds: Vec<u64>,
+    /// The day drive masks are scored on; never trained on.
+    pub held_out_seed: u64,
+    /// The dataset's number of terrain classes (K of the audio k-means and the network).
+    pub k: usize,
+    pub embedding: EmbeddingConfig,
+    pub segmentation: seg::TrainConfig,
+    pub map: MapParams,
+    pub route_pairs: usize,
+    pub unknown_cost: f64,
+    /// Score every n-th kept frame of the held-out drive.
+    pub eval_stride: usize,
+    pub device: Device,
+    /// The command line, for the report.
+    pub command: String,
+}
+
+impl LadderConfig {
+    pub fn new(work_dir: PathBuf, out: PathBuf) -> Self {
+        Self {
+            work_dir,
+            out,
+            minutes: 15.0,
+            seeds: vec![201, 202, 203],
+            held_out_seed: 204,
+            k: 5,
+            embedding: EmbeddingConfig::default(),
+            segmentation: seg::TrainConfig::default(),
+            map: MapParams::default(),
+            route_pairs: 20,
+            unknown_cost: DEMO_UNKNOWN_COST,
+            eval_stride: 2,
+            device: Device::Cpu,
+            command: String::new(),
+        }
+    }
+
+    fn validate(&self) -> Result<()> {
+        let bad = |field, message: &str| {
+            Err(LadderError::Param {
+                field,
+                message: message.into(),
+            })
+        };
+        if self.seeds.is_empty() {
+            return bad("seeds", "list at least one seed");
+        }
+        if self.seeds.contains(&self.held_out_seed) {
+            return bad("held_out_seed", "must not be one of the training seeds");
+        }
+        if !(2..=254).contains(&self.k) {
+            return bad("k", "must be in 2..=254");
+        }
+        if self.route_pairs == 0 {
+            return bad("route_pairs", "must be at least 1");
+        }
+        if !(self.unknown_cost.is_finite() && self.unknown_cost >= 0.0) {
+            return bad("unknown_cost", "must be a finite number >= 0");
+        }
+        if self.eval_stride == 0 {
+            return bad("eval_stride", "must be at least 1");
+        }
+        self.embedding.validate()?;
+        self.segmentation.validate()?;
+        self.map.validate()?;
+        Ok(())
+    }
+}
+
+/// A row of the ladder.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Rung {
+    Learned,
+    TrueClipClasses,
+    DenseSupervised,
+    TrueMasks,
+    TrueMap,
+    Shortest,
+}
+
+impl Rung {
+    pub fn label(self) -> &'static str {
+        match self {
+            Rung::Learned => "1. learned (SE-R → k-means → segmentation → map)",
+            Rung::TrueClipClasses => "2. true clip classes → segmentation → map",
+            Rung::DenseSupervised => "dense-supervised segmentation (ceiling)",
+            Rung::TrueMasks => "3. true masks → map",
+            Rung::TrueMap => "4. true map",
+            Rung::Shortest => "shortest route (learned map, every cell 1)",
+        }
+    }
+}
+
+/// Routes of one map over a seed's pairs, each scored on the true map.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RouteSummary {
+    /// True cost over the true optimum per pair; `None` where no route was planned or it
+    /// crossed ground the true map does not have.
+    pub ratios: Vec<Option<f64>>,
+    pub mean_ratio: Option<f64>,
+    pub worst_ratio: Option<f64>,
+    /// Share of the pairs (both routes scored) whose route costs more than
+    /// [`DEARER_TOLERANCE`] × the shortest route on the true map.
+    pub dearer_than_shortest: Option<f64>,
+    pub failed: usize,
+}
+
+/// One rung's scores on one seed; sections a rung has nothing for are `None`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RungScores {
+    pub rung: Rung,
+    pub clips: Option<ClusteringScores>,
+    /// Held-out drive.
+    pub segmentation: Option<SegmentationScores>,
+    /// mIoU over the dense-supervised mIoU.
+    pub of_dense: Option<f64>,
+    /// The training drive's fused map against its world.
+    pub map: Option<MapScores>,
+    pub routes: Option<RouteSummary>,
+}
+
+impl RungScores {
+    fn new(rung: Rung) -> Self {
+        Self {
+            rung,
+            clips: None,
+            segmentation: None,
+            of_dense: None,
+            map: None,
+            routes: None,
+        }
+    }
+}
+
+/// Everything measured on one training drive.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SeedResult {
+    pub seed: u64,
+    pub drive: String,
+    pub clips: usize,
+    pub triplets_per_epoch: usize,
+    /// Frames the learned rung's segmentation trained on.
+    pub weak_frames: usize,
+    /// The class name each SE-R cluster was given (Hungarian on the training clips).
+    pub cluster_names: Vec<Option<String>>,
+    pub pairs: usize,
+    pub min_separation_m: f64,
+    pub rungs: Vec<RungScores>,
+    /// (stage, seconds) in the order run.
+    pub stages: Vec<(String, f64)>,
+}
+
+impl SeedResult {
+    pub fn rung(&self, rung: Rung) -> Option<&RungScores> {
+        self.rungs.iter().find(|r| r.rung == rung)
+    }
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct LadderReport {
+    pub classes: Vec<String>,
+    pub held_out: String,
+    pub seeds: Vec<SeedResult>,
+    pub seconds: f64,
+}
+
+/// Runs the ladder on every seed, writing the report after each (so a long run leaves its
+/// results so far behind). `log` gets progress lines.
+pub fn run(config: &LadderConfig, log: &dyn Fn(&str)) -> Result<LadderReport> {
+    config.validate()?;
+    let started = Instant::now();
+    log(&format!(
+        "preparing the held-out day drive (seed {})",
+        config.held_out_seed
+    ));
+    let held_out = prepare(config, config.held_out_seed)?;
+    let mut report = LadderReport {
+        classes: Truth::load(&held_out.gt_dir())?.classes().to_vec(),
+        held_out: held_out.spec.name(),
+        seeds: Vec::new(),
+        seconds: 0.0,
+    };
+    for &seed in &config.seeds {
+        let result = run_seed(config, seed, &held_out, &report.classes, log)?;
+        report.seeds.push(result);
+        report.seconds = started.elapsed().as_secs_f64();
+        write_report(config, &report)?;
+        log(&format!("seed {seed} done: wrote {}", config.out.display()));
+    }
+    Ok(report)
+}
+
+fn prepare(config: &LadderConfig, seed: u64) -> Result<PreparedDrive> {
+    let device = config.device;
+    Ok(prepare_drive(
+        &config.work_dir,
+        &DriveSpec::day(seed, config.minutes),
+        &PreprocessParams::default(),
+        &mut || Ok(EfficientNetLite0::load(weights_path(), device)?),
+    )?)
+}
+
+/// Wall time of each stage, in the order run.
+#[derive(Default)]
+struct Stopwatch {
+    stages: Vec<(String, f64)>,
+}
+
+impl Stopwatch {
+    fn time<T>(&mut self, stage: impl Into<String>, f: impl FnOnce() -> Result<T>) -> Result<T> {
+        let started = Instant::now();
+        let out = f()?;
+        self.stages
+            .push((stage.into(), started.elapsed().as_secs_f64()));
+        Ok(out)
+    }
+}
+
+/// What the rungs of one seed share.
+struct SeedData<'a> {
+    config: &'a LadderConfig,
+    drive: PreparedDrive,
+    truth: Truth,
+    held_out: &'a PreparedDrive,
+    classes: &'a [String],
+    log: &'a dyn Fn(&str),
+}
+
+fn run_seed(
+    config: &LadderConfig,
+    seed: u64,
+    held_out: &PreparedDrive,
+    classes: &[String],
+    log: &dyn Fn(&str),
+) -> Result<SeedResult> {
+    let mut clock = Stopwatch::default();
+    log(&format!("seed {seed}: preparing the training drive"));
+    let drive = clock.time("drive: simulation, preprocessing, patch features", || {
+        prepare(config, seed)
+    })?;
+    let data = DriveData::load(drive.clone())?;
+    let s = SeedData {
+        config,
+        truth: Truth::load(&drive.gt_dir())?,
+        drive,
+        held_out,
+        classes,
+        log,
+    };
+
+    log(&format!(
+        "seed {seed}: SE-R, {} epochs",
+        config.embedding.train.epochs
+    ));
+    let (audio, triplets) = clock.time("SE-R training", || train_audio(config, &data, log))?;
+    let clusters = clock.time("k-means", || cluster(config, &audio, &data))?;
+    drop(audio);
+    let learned_clips = clip_assignments(&s.drive, &data, &clusters)?;
+    let (mut learned, learned_map, naming, weak_frames) =
+        labels_to_map(&s, Rung::Learned, &learned_clips, config.k, &mut clock)?;
+
+    let true_clips = true_clip_assignments(&s);
+    let (mut true_clip, true_clip_map, true_naming, _) = labels_to_map(
+        &s,
+        Rung::TrueClipClasses,
+        &true_clips,
+        classes.len(),
+        &mut clock,
+    )?;
+
+    let dense = dense_rung(&s, &mut clock)?;
+    let dense_miou = dense.segmentation.as_ref().map(|d| d.miou);
+    for rung in [&mut learned, &mut true_clip] {
+        rung.of_dense = of_dense(rung.segmentation.as_ref(), dense_miou);
+    }
+
+    let identity = identity_matching(classes.len());
+    let masks_map = clock.time("true masks: map", || fuse_true_masks(&s))?;
+    let mut true_masks = RungScores::new(Rung::TrueMasks);
+    true_masks.map = Some(score_predicted_map(&s.truth, &masks_map.grid, &identity));
+    let mut true_map = RungScores::new(Rung::TrueMap);
+    true_map.map = Some(score_predicted_map(&s.truth, &s.truth.world, &identity));
+
+    let (pairs, min_separation_m) = route_pairs(
+        &learned_map,
+        &[&true_clip_map, &masks_map.grid],
+        &s.truth.world,
+        config.route_pairs,
+        seed,
+    );
+    log(&format!(
+        "seed {seed}: {} route pairs at least {min_separation_m:.1} m apart",
+        pairs.len()
+    ));
+    let mut shortest = RungScores::new(Rung::Shortest);
+    shortest.routes = Some(clock.time("routes", || {
+        score_routes(
+            &s,
+            &pairs,
+            [
+                (&mut learned, &learned_map, &naming),
+                (&mut true_clip, &true_clip_map, &true_naming),
+                (&mut true_masks, &masks_map.grid, &identity),
+                (&mut true_map, &s.truth.world, &identity),
+            ],
+        )
+    })?);
+
+    Ok(SeedResult {
+        seed,
+        drive: s.drive.spec.name(),
+        clips: data.spectrograms.len(),
+        triplets_per_epoch: triplets,
+        weak_frames,
+        cluster_names: naming
+            .cluster_to_class
+            .iter()
+            .map(|c| c.and_then(|c| classes.get(c).cloned()))
+            .collect(),
+        pairs: pairs.len(),
+        min_separation_m,
+        rungs: vec![learned, true_clip, dense, true_masks, true_map, shortest],
+        stages: clock.stages,
+    })
+}
+
+/// Plans the pairs on every rung's map with the ground-truth costs of its (named) classes and
+/// on the learned map with every cell 1, scores each route on the true map, and fills in each
+/// rung's routes; returns the shortest route's summary.
+fn score_routes(
+    s: &SeedData,
+    pairs: &[RoutePair],
+    maps: [(&mut RungScores, &ClassGrid, &Matching); 4],
+) -> Result<RouteSummary> {
+    let truth_costs = class_costs(
+        &identity_matching(s.classes.len()),
+        s.classes,
+        s.config.unknown_cost,
+    )?;
+    let mut unit = CostTable::default();
+    unit.set(UNKNOWN_CLASS, Some(1.0))?;
+    let learned = maps[0].1;
+    let reference = plan_all(s, learned, &unit, pairs, &truth_costs)?;
+    for (rung, grid, matching) in maps {
+        let costs = class_costs(matching, s.classes, s.config.unknown_cost)?;
+        let scores = plan_all(s, grid, &costs, pairs, &truth_costs)?;
+        rung.routes = Some(summarise(&scores, &reference));
+    }
+    Ok(summarise(&reference, &reference))
+}
+
+/// Per-epoch losses of the audio training, every tenth epoch.
+struct AudioLog<'a>(&'a dyn Fn(&str));
+
+impl TrainProgress for AudioLog<'_> {
+    fn epoch_done(&self, done: usize, epochs: usize, loss: &EpochLoss) {
+        if done % 10 == 0 || done == epochs {
+            (self.0)(&format!(
+                "  epoch {done}/{epochs}: loss {:.4} (triplet {:.4}, reconstruction {:.4})",
+                loss.total, loss.triplet, loss.reconstruction
+            ));
+        }
+    }
+    fn cancelled(&self) -> bool {
+        false
+    }
+}
+
+/// SE-R as the `train_audio` job trains it with empty parameters (src/jobs/learning.rs): the
+/// default triplet mechanism on the patch features, one triplet per clip with a patch, the
+/// visual k-means at the dataset's K, redrawn every epoch when the default says so. Returns the
+/// model and the triplets per epoch.
+fn train_audio(
+    config: &LadderConfig,
+    data: &DriveData,
+    log: &dyn Fn(&str),
+) -> Result<(TrainedEmbedding, usize)> {
+    let with_patch = data.visual.iter().filter(|v| v.is_some()).count();
+    let defaults = TripletParams::default();
+    let params = TripletParams {
+        count: with_patch.max(1),
+        kmeans: KMeansParams {
+            seed: defaults.seed,
+            ..KMeansParams::with_k(config.k)
+        },
+        ..defaults
+    };
+    let progress = AudioLog(log);
+    if config.embedding.train.beta <= 0.0 {
+        return Ok((fit(config, data, EpochTriplets::Fixed(&[]), &progress)?, 0));
+    }
+    let former = TripletFormer::new(&data.visual, None, params.mechanism, &params.kmeans)?;
+    let fixed = if params.redraw_each_epoch {
+        Vec::new()
+    } else {
+        former.form(params.count, params.seed)?
+    };
+    let triplets = if params.redraw_each_epoch {
+        EpochTriplets::Redrawn {
+            former: &former,
+            count: params.count,
+            seed: params.seed,
+        }
+    } else {
+        EpochTriplets::Fixed(&fixed)
+    };
+    Ok((fit(config, data, triplets, &progress)?, params.count))
+}
+
+fn fit(
+    config: &LadderConfig,
+    data: &DriveData,
+    triplets: EpochTriplets<'_>,
+    progress: &AudioLog,
+) -> Result<TrainedEmbedding> {
+    Ok(embedding::train(
+        &data.spectrograms,
+        triplets,
+        &config.embedding,
+        config.device,
+        progress,
+    )?)
+}
+
+/// k-means of the embeddings as the `cluster` job runs it with empty parameters.
+fn cluster(
+    config: &LadderConfig,
+    model: &TrainedEmbedding,
+    data: &DriveData,
+) -> Result<Vec<usize>> {
+    let embeddings = model.embed(&data.spectrograms)?;
+    Ok(fit_kmeans(&embeddings, &KMeansParams::with_k(config.k))?.assignments)
+}
+
+/// The clusters of the drive's kept clips in the contract's assignment form, which
+/// `evaluate` scores.
+fn clip_assignments(
+    drive: &PreparedDrive,
+    data: &DriveData,
+    clusters: &[usize],
+) -> Result<Vec<Assignment>> {
+    let spans: HashMap<usize, (f64, f64)> = drive
+        .artifacts()?
+        .clips
+        .iter()
+        .map(|c| (c.index, (c.t_start, c.t_end)))
+        .collect();
+    Ok(data
+        .clip_index
+        .iter()
+        .zip(clusters)
+        .map(|(&clip_index, &cluster)| {
+            let (t_start, t_end) = spans.get(&clip_index).copied().unwrap_or_default();
+            Assignment {
+                recording_id: drive.spec.name(),
+                clip_index,
+                t_start,
+                t_end,
+                cluster,
+            }
+        })
+        .collect())
+}
+
+/// Every clip's true class as its cluster.
+fn true_clip_assignments(s: &SeedData) -> Vec<Assignment> {
+    s.truth
+        .gt
+        .clips
+        .iter()
+        .map(|c| Assignment {
+            recording_id: s.drive.spec.name(),
+            clip_index: c.clip_index,
+            t_start: c.t_start,
+            t_end: c.t_end,
+            cluster: c.class as usize,
+        })
+        .collect()
+}
+
+fn identity_matching(classes: usize) -> Matching {
+    Matching {
+        cluster_to_class: (0..classes).map(Some).collect(),
+        num_classes: classes,
+    }
+}
+
+/// From clip clusters on: weak labels, segmentation, held-out masks, the training drive's
+/// fused map. Returns the rung's scores, its map, the clusters' naming and the frames trained on.
+fn labels_to_map(
+    s: &SeedData,
+    rung: Rung,
+    assignments: &[Assignment],
+    num_classes: usize,
+    clock: &mut Stopwatch,
+) -> Result<(RungScores, ClassGrid, Matching, usize)> {
+    let name = match rung {
+        Rung::Learned => "SE-R labels",
+        _ => "true clip classes",
+    };
+    let clips = score_clips(&s.truth, assignments, None)?;
+    let clusters =
+        ClipClusters::from_pairs(assignments.iter().map(|a| (a.clip_index, Some(a.cluster))));
+    let samples = weak_samples(&s.drive, &clusters)?;
+    let frames = samples.len();
+    (s.log)(&format!(
+        "{}: segmentation on {name}, {frames} frames, {} epochs",
+        s.drive.spec.name(),
+        s.config.segmentation.epochs
+    ));
+    let model = clock.time(format!("{name}: segmentation training"), || {
+        train_segmentation(s, &samples, num_classes, name)
+    })?;
+    drop(samples);
+    let mut scores = RungScores::new(rung);
+    scores.segmentation = Some(clock.time(format!("{name}: held-out masks"), || {
+        held_out_scores(s, &model, false)
+    })?);
+    let map = clock.time(format!("{name}: masks and map"), || {
+        fuse_predictions(s, &model)
+    })?;
+    scores.map = Some(score_predicted_map(
+        &s.truth,
+        &map.grid,
+        &clips.all.matching,
+    ));
+    let naming = clips.all.matching.clone();
+    scores.clips = Some(clips.all);
+    Ok((scores, map.grid, naming, frames))
+}
+
+/// The segmentation ceiling: the same net trained on the dense masks of the training drive.
+fn dense_rung(s: &SeedData, clock: &mut Stopwatch) -> Result<RungScores> {
+    let k = s.classes.len();
+    let samples = samples(std::slice::from_ref(&s.drive), &LabelSource::Dense, k)?;
+    (s.log)(&format!(
+        "{}: dense-supervised segmentation, {} frames",
+        s.drive.spec.name(),
+        samples.len()
+    ));
+    let model = clock.time("dense masks: segmentation training", || {
+        train_segmentation(s, &samples, k, "dense ground truth")
+    })?;
+    drop(samples);
+    let mut scores = RungScores::new(Rung::DenseSupervised);
+    let seg = clock.time("dense masks: held-out masks", || {
+        held_out_scores(s, &model, true)
+    })?;
+    scores.of_dense = of_dense(Some(&seg), Some(seg.miou));
+    scores.segmentation = Some(seg);
+    Ok(scores)
+}
+
+fn of_dense(scores: Option<&SegmentationScores>, dense_miou: Option<f64>) -> Option<f64> {
+    let (miou, dense) = (scores?.miou, dense_miou?);
+    (dense > 0.0).then(|| miou / dense)
+}
+
+/// The training frames as the `train_segmentation` job forms them (src/jobs/segmentation.rs):
+/// kept frames with at least one labelled path cell whose clip has a cluster.
+fn weak_samples(drive: &PreparedDrive, clusters: &ClipClusters) -> Result<Vec<SegSample>> {
+    let artifacts = drive.artifacts()?;
+    let visible = visibility(&artifacts)?;
+    let mut out = Vec::new();
+    for frame in artifacts
+        .frames
+        .iter()
+        .filter(|f| f.kept && f.labelled_cells > 0)
+    {
+        let labels = weak_label_image(
+            &artifacts
+                .labels(frame.index)
+                .map_err(ExperimentError::from)?,
+            clusters,
+        );
+        if labels.iter().all(|&l| l == IGNORE) {
+            continue;
+        }
+        out.push(SegSample {
+            image: bev_image(&artifacts, frame.index)?,
+            labels,
+            visible: visible.clone(),
+        });
+    }
+    Ok(out)
+}
+
+/// The network and schedule of the `train_segmentation` job with empty parameters.
+fn train_segmentation(
+    s: &SeedData,
+    samples: &[SegSample],
+    num_classes: usize,
+    labels: &str,
+) -> Result<SegmentationModel> {
+    let config = SegmentationConfig {
+        net: SegNetConfig {
+            num_classes: num_classes as i64,
+            ..SegNetConfig::default()
+        },
+        train: s.config.segmentation.clone(),
+        class_weights: Vec::new(),
+        lineage: Lineage {
+            labels: labels.to_string(),
+            parent: None,
+        },
+    };
+    Ok(seg::train(
+        samples,
+        &config,
+        None,
+        s.config.device,
+        &Log(s.log),
+    )?)
+}
+
+/// mIoU on the held-out drive, clusters matched on its pixels (identity for dense supervision).
+fn held_out_scores(
+    s: &SeedData,
+    model: &SegmentationModel,
+    identity: bool,
+) -> Result<SegmentationScores> {
+    let drives = std::slice::from_ref(s.held_out);
+    let eval = predict_drives(model, drives, None, s.config.eval_stride)?;
+    let matching = pixel_matching(&eval, model.num_classes(), s.classes.len(), identity);
+    Ok(score(&eval, &matching)?.0)
+}
+
+/// One frame's mask for the map, with class probabilities when the fusion is Bayesian.
+struct FrameMask {
+    classes: Vec<u8>,
+    probabilities: Option<Vec<f32>>,
+}
+
+/// Fuses the kept frames of the training drive by its bundle's poses, as `build_map` does;
+/// `masks` gives the masks of a batch of frame indices.
+fn fuse(
+    s: &SeedData,
+    artifacts: &Artifacts,
+    k: usize,
+    masks: &mut dyn FnMut(&[usize]) -> Result<Vec<FrameMask>>,
+) -> Result<FusedMap> {
+    let trajectory = trajectory(&s.drive)?;
+    let mut builder = MapBuilder::new(s.config.map, &artifacts.manifest.bev, k)?;
+    let frames: Vec<(usize, f64)> = artifacts
+        .frames
+        .iter()
+        .filter(|f| f.kept)
+        .map(|f| (f.index, f.timestamp))
+        .collect();
+    for group in frames.chunks(BATCH) {
+        let indices: Vec<usize> = group.iter().map(|f| f.0).collect();
+        for (&(_, t), mask) in group.iter().zip(masks(&indices)?) {
+            let labels = FrameLabels {
+                mask: &mask.classes,
+                probabilities: mask.probabilities.as_deref(),
+            };
+            builder.add_frame_at(&trajectory, t, labels)?;
+        }
+    }
+    Ok(builder.finish()?)
+}
+
+fn trajectory(drive: &PreparedDrive) -> Result<Trajectory> {
+    let path = bundle_input(&drive.bundle_dir())?.poses_path;
+    let text = std::fs::read_to_string(&path).map_err(|source| LadderError::Io {
+        path: path.clone(),
+        source,
+    })?;
+    Trajectory::parse_tum(&text).map_err(|source| LadderError::Poses { path, source })
+}
+
+/// The model's masks of the training drive's frames, fused.
+fn fuse_predictions(s: &SeedData, model: &SegmentationModel) -> Result<FusedMap> {
+    let artifacts = s.drive.artifacts()?;
+    let visible = visibility(&artifacts)?;
+    let bayes = s.config.map.fusion == Fusion::Bayes;
+    let mut masks = |frames: &[usize]| -> Result<Vec<FrameMask>> {
+        let images = frames
+            .iter()
+            .map(|&f| bev_image(&artifacts, f))
+            .collect::<std::result::Result<Vec<RgbImage>, _>>()?;
+        let inputs: Vec<(&RgbImage, &[bool])> = images.iter().map(|i| (i, &visible[..])).collect();
+        let predictions = model.predict_batch(&inputs)?;
+        predictions
+            .into_iter()
+            .zip(&images)
+            .map(|(p, image)| -> Result<FrameMask> {
+                let probabilities = if bayes {
+                    Some(model.class_probabilities(image, &visible)?)
+                } else {
+                    None
+                };
+                Ok(FrameMask {
+                    classes: p.classes,
+                    probabilities,
+                })
+            })
+            .collect()
+    };
+    fuse(s, &artifacts, model.num_classes(), &mut masks)
+}
+
+/// The simulator's dense masks of the same frames, fused (one-hot probabilities for Bayes).
+fn fuse_true_masks(s: &SeedData) -> Result<FusedMap> {
+    let artifacts = s.drive.artifacts()?;
+    let k = s.classes.len();
+    let bayes = s.config.map.fusion == Fusion::Bayes;
+    let gt = &s.truth.gt;
+    let mut masks = |frames: &[usize]| -> Result<Vec<FrameMask>> {
+        frames
+            .iter()
+            .map(|&frame| -> Result<FrameMask> {
+                let classes = gt.mask(frame).map_err(TruthError::from)?.ok_or_else(|| {
+                    LadderError::NoMask {
+                        path: gt.dir.clone(),
+                        frame,
+                    }
+                })?;
+                let probabilities = bayes.then(|| one_hot(&classes, k));
+                Ok(FrameMask {
+                    classes,
+                    probabilities,
+                })
+            })
+            .collect()
+    };
+    fuse(s, &artifacts, k, &mut masks)
+}
+
+/// K × H × W probabilities, 1 for each pixel's class.
+fn one_hot(mask: &[u8], k: usize) -> Vec<f32> {
+    let n = mask.len();
+    let mut p = vec![0.0; k * n];
+    for (i, &c) in mask.iter().enumerate().filter(|(_, &c)| (c as usize) < k) {
+        p[c as usize * n + i] = 1.0;
+    }
+    p
+}
+
+/// Costs by the ground truth's table for a map whose classes are clusters named by
+/// `matching`; an unnamed cluster keeps the contract's 1, as in the demo.
+fn class_costs(matching: &Matching, classes: &[String], unknown: f64) -> Result<CostTable> {
+    let mut table = CostTable::default();
+    table.set(UNKNOWN_CLASS, Some(unknown))?;
+    for (cluster, class) in matching.cluster_to_class.iter().enumerate() {
+        let Some(name) = class.and_then(|c| classes.get(c)) else {
+            continue;
+        };
+        let cost = GROUND_TRUTH_COSTS
+            .iter()
+            .find(|(n, _)| n == name)
+            .map(|&(_, c)| c)
+            .ok_or_else(|| LadderError::NoCost(name.clone()))?;
+        if let Ok(cluster) = u8::try_from(cluster) {
+            table.set(cluster, Some(cost))?;
+        }
+    }
+    Ok(table)
+}
+
+/// A route's start and goal, world metres.
+type RoutePair = ([f64; 2], [f64; 2]);
+
+/// Start/goal pairs: both ends at centres of cells that the learned map and every map in
+/// `others` know and the true map has a class for (every class is traversable under the
+/// ground-truth costs), at least a quarter of the diagonal of the known cells' bounding box
+/// apart so that routes cross real ground; drawn by a ChaCha RNG seeded by the drive's seed.
+/// Returns the pairs and the separation used.
+fn route_pairs(
+    learned: &ClassGrid,
+    others: &[&ClassGrid],
+    truth: &ClassGrid,
+    n: usize,
+    seed: u64,
+) -> (Vec<RoutePair>, f64) {
+    let known =
+        |g: &ClassGrid, p: [f64; 2]| g.class_at(p[0], p[1]).is_some_and(|c| c != UNKNOWN_CLASS);
+    let geo = *learned.georef();
+    let candidates: Vec<[f64; 2]> = learned
+        .cells()
+        .iter()
+        .enumerate()
+        .filter(|(_, &c)| c != UNKNOWN_CLASS)
+        .map(|(i, _)| {
+            geo.cell_centre(GridCell {
+                row: i / geo.width,
+                col: i % geo.width,
+            })
+        })
+        .filter(|&p| known(truth, p) && others.iter().all(|g| known(g, p)))
+        .collect();
+    if candidates.len() < 2 {
+        return (Vec::new(), 0.0);
+    }
+    let (mut lo, mut hi) = ([f64::MAX; 2], [f64::MIN; 2]);
+    for p in &candidates {
+        for d in 0..2 {
+            lo[d] = lo[d].min(p[d]);
+            hi[d] = hi[d].max(p[d]);
+        }
+    }
+    let min_separation = 0.25 * (hi[0] - lo[0]).hypot(hi[1] - lo[1]);
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut pairs = Vec::with_capacity(n);
+    // Bounded, so a degenerate map ends the search instead of spinning.
+    for _ in 0..1000 * n {
+        if pairs.len() == n {
+            break;
+        }
+        let a = candidates[rng.random_range(0..candidates.len())];
+        let b = candidates[rng.random_range(0..candidates.len())];
+        if (a[0] - b[0]).hypot(a[1] - b[1]) >= min_separation {
+            pairs.push((a, b));
+        }
+    }
+    (pairs, min_separation)
+}
+
+/// Plans every pair on `grid` with `costs` and scores each route on the true map; `None` for a
+/// pair the map cannot take (an end off its raster), which the summary counts as failed.
+fn plan_all(
+    s: &SeedData,
+    grid: &ClassGrid,
+    costs: &CostTable,
+    pairs: &[RoutePair],
+    truth_costs: &CostTable,
+) -> Result<Vec<Option<RouteScores>>> {
+    pairs
+        .iter()
+        .map(|&(start, goal)| {
+            let Ok(route) = plan_route(grid, costs, start, goal, Algorithm::AStar) else {
+                return Ok(None);
+            };
+            Ok(Some(score_route(&route.path, &s.truth.world, truth_costs)?))
+        })
+        .collect()
+}
+
+fn summarise(scores: &[Option<RouteScores>], shortest: &[Option<RouteScores>]) -> RouteSummary {
+    let ratios: Vec<Option<f64>> = scores
+        .iter()
+        .map(|s| s.as_ref().and_then(|s| s.ratio))
+        .collect();
+    let ok: Vec<f64> = ratios.iter().flatten().copied().collect();
+    let dearer: Vec<bool> = scores
+        .iter()
+        .zip(shortest)
+        .filter_map(|(a, b)| {
+            let (a, b) = (a.as_ref()?.route_cost?, b.as_ref()?.route_cost?);
+            Some(a > DEARER_TOLERANCE * b)
+        })
+        .collect();
+    RouteSummary {
+        mean_ratio: mean(&ok),
+        worst_ratio: ok.iter().copied().max_by(f64::total_cmp),
+        dearer_than_shortest: mean(
+            &dearer
+                .iter()
+                .map(|&d| if d { 1.0 } else { 0.0 })
+                .collect::<Vec<_>>(),
+        ),
+        failed: ratios.iter().filter(|r| r.is_none()).count(),
+        ratios,
+    }
+}
+
+fn mean(values: &[f64]) -> Option<f64> {
+    (!values.is_empty()).then(|| values.iter().sum::<f64>() / values.len() as f64)
+}
+
+fn write_report(config: &LadderConfig, report: &LadderReport) -> Result<()> {
+    let io = |path: &Path| {
+        let path = path.to_path_buf();
+        move |source| LadderError::Io { path, source }
+    };
+    if let Some(parent) = config.out.parent().filter(|p| !p.as_os_str().is_empty()) {
+        std::fs::create_dir_all(parent).map_err(io(parent))?;
+    }
+    std::fs::write(&config.out, report.to_markdown(config)).map_err(io(&config.out))
+}
+
+/// A metric of a rung, read from its scores; `higher` says which way is better.
+struct Metric {
+    name: &'static str,
+    higher: bool,
+    percent: bool,
+    get: fn(&RungScores) -> Option<f64>,
+}
+
+const CLIP_ACCURACY: Metric = Metric::new("clip accuracy (%)", true, true, |r| {
+    r.clips.as_ref().map(|c| c.accuracy)
+});
+const CLIP_NMI: Metric = Metric::new("clip NMI", true, false, |r| r.clips.as_ref().map(|c| c.nmi));
+const MIOU: Metric = Metric::new("held-out mIoU (%)", true, true, |r| {
+    r.segmentation.as_ref().map(|s| s.miou)
+});
+const OF_DENSE: Metric = Metric::new("of dense mIoU (%)", true, true, |r| r.of_dense);
+const MAP_ACCURACY: Metric = Metric::new("map accuracy (%)", true, true, |r| {
+    r.map.as_ref().map(|m| m.accuracy)
+});
+const MAP_COVERAGE: Metric = Metric::new("map coverage (%)", true, true, |r| {
+    r.map.as_ref().map(|m| m.coverage)
+});
+const ROUTE_MEAN: Metric = Metric::new("route cost / optimum, mean", false, false, |r| {
+    r.routes.as_ref().and_then(|x| x.mean_ratio)
+});
+const ROUTE_WORST: Metric = Metric::new("route cost / optimum, worst", false, false, |r| {
+    r.routes.as_ref().and_then(|x| x.worst_ratio)
+});
+const DEARER: Metric = Metric::new("dearer than shortest > 2 % (%)", false, true, |r| {
+    r.routes.as_ref().and_then(|x| x.dearer_than_shortest)
+});
+const METRICS: [&Metric; 9] = [
+    &CLIP_ACCURACY,
+    &CLIP_NMI,
+    &MIOU,
+    &OF_DENSE,
+    &MAP_ACCURACY,
+    &MAP_COVERAGE,
+    &ROUTE_MEAN,
+    &ROUTE_WORST,
+    &DEARER,
+];
+const RUNGS: [Rung; 6] = [
+    Rung::Learned,
+    Rung::TrueClipClasses,
+    Rung::DenseSupervised,
+    Rung::TrueMasks,
+    Rung::TrueMap,
+    Rung::Shortest,
+];
+
+impl Metric {
+    const fn new(
+        name: &'static str,
+        higher: bool,
+        percent: bool,
+        get: fn(&RungScores) -> Option<f64>,
+    ) -> Self {
+        Self {
+            name,
+            higher,
+            percent,
+            get,
+        }
+    }
+
+    fn format(&self, v: f64) -> String {
+        if self.percent {
+            format!("{:.1}", 100.0 * v)
+        } else {
+            format!("{v:.3}")
+        }
+    }
+
+    fn better_or_equal(&self, v: f64, bound: f64) -> bool {
+        if self.higher {
+            v >= bound
+        } else {
+            v <= bound
+        }
+    }
+
+    /// The mean over seeds and the worst seed's value.
+    fn over_seeds(&self, report: &LadderReport, rung: Rung) -> Option<(f64, f64)> {
+        let values: Vec<f64> = report
+            .seeds
+            .iter()
+            .filter_map(|s| s.rung(rung).and_then(self.get))
+            .collect();
+        let worst = if self.higher {
+            values.iter().copied().min_by(f64::total_cmp)
+        } else {
+            values.iter().copied().max_by(f64::total_cmp)
+        };
+        Some((mean(&values)?, worst?))
+    }
+
+    fn summary_cell(&self, report: &LadderReport, rung: Rung) -> String {
+        match self.over_seeds(report, rung) {
+            None => "–".into(),
+            Some((m, _)) if report.seeds.len() < 2 => self.format(m),
+            Some((m, w)) => format!("{} ({})", self.format(m), self.format(w)),
+        }
+    }
+}
+
+/// A target of issue 11: a bound on the mean over seeds of one rung's metric and, for some,
+/// a bound on the worst seed's value of a metric.
+struct Target {
+    what: &'static str,
+    rung: Rung,
+    mean: (&'static Metric, f64),
+    worst: Option<(&'static Metric, f64)>,
+}
+
+const TARGETS: [Target; 7] = [
+    Target::new(
+        "audio clustering accuracy ≥ 95 % (worst seed ≥ 92 %)",
+        Rung::Learned,
+        (&CLIP_ACCURACY, 0.95),
+        Some((&CLIP_ACCURACY, 0.92)),
+    ),
+    Target::new(
+        "audio clustering NMI ≥ 0.88",
+        Rung::Learned,
+        (&CLIP_NMI, 0.88),
+        None,
+    ),
+    Target::new(
+        "segmentation, true clip labels ≥ 95 % of dense",
+        Rung::TrueClipClasses,
+        (&OF_DENSE, 0.95),
+        None,
+    ),
+    Target::new(
+        "segmentation, SE-R labels ≥ 90 % of dense",
+        Rung::Learned,
+        (&OF_DENSE, 0.90),
+        None,
+    ),
+    Target::new(
+        "map accuracy on known cells ≥ 92 %",
+        Rung::Learned,
+        (&MAP_ACCURACY, 0.92),
+        None,
+    ),
+    Target::new(
+        "routes ≤ 1.05 × optimum on average, ≤ 1.10 × worst",
+        Rung::Learned,
+        (&ROUTE_MEAN, 1.05),
+        Some((&ROUTE_WORST, 1.10)),
+    ),
+    Target::new(
+        "never dearer than the shortest route by more than 2 %",
+        Rung::Learned,
+        (&DEARER, 0.0),
+        None,
+    ),
+];
+
+impl Target {
+    const fn new(
+        what: &'static str,
+        rung: Rung,
+        mean: (&'static Metric, f64),
+        worst: Option<(&'static Metric, f64)>,
+    ) -> Self {
+        Self {
+            what,
+            rung,
+            mean,
+            worst,
+        }
+    }
+
+    /// Whether the mean (and the worst seed, where bounded) meet the target.
+    fn met(&self, report: &LadderReport) -> Option<bool> {
+        let (metric, bound) = self.mean;
+        let (m, _) = metric.over_seeds(report, self.rung)?;
+        let worst_ok = match self.worst {
+            None => true,
+            Some((metric, bound)) => {
+                let (_, w) = metric.over_seeds(report, self.rung)?;
+                metric.better_or_equal(w, bound)
+            }
+        };
+        Some(metric.better_or_equal(m, bound) && worst_ok)
+    }
+}
+
+impl LadderReport {
+    /// The Markdown of docs/results/ladder.md.
+    pub fn to_markdown(&self, config: &LadderConfig) -> String {
+        let mut md = String::new();
+        let mut line = |text: &str| {
+            md.push_str(text);
+            md.push('\n');
+        };
+        line("# The ladder: where the method loses quality (issue 11)\n");
+        line(&format!(
+            "Written by `{}` (`src/experiment/ladder.rs`) in {:.1} min on {:?}; {} of {} seeds done{}.\n",
+            config.command,
+            self.seconds / 60.0,
+            config.device,
+            self.seeds.len(),
+            config.seeds.len(),
+            if self.seeds.len() < config.seeds.len() {
+                " (partial: the report is written after every seed)"
+            } else {
+                ""
+            }
+        ));
+        line(&self.configuration(config));
+        line("## Summary: mean over seeds (worst seed)\n");
+        line(&self.table(|metric, rung| metric.summary_cell(self, rung)));
+        line("\n## Against the targets of issue 11 (mean over the seeds run)\n");
+        line("| target | rung | measured | met |");
+        line("| --- | --- | --- | --- |");
+        for t in &TARGETS {
+            let met = match t.met(self) {
+                Some(true) => "yes",
+                Some(false) => "no",
+                None => "–",
+            };
+            line(&format!(
+                "| {} | {} | {} | {met} |",
+                t.what,
+                t.rung.label(),
+                t.mean.0.summary_cell(self, t.rung)
+            ));
+        }
+        for s in &self.seeds {
+            line(&self.seed_section(s));
+        }
+        md
+    }
+
+    fn configuration(&self, config: &LadderConfig) -> String {
+        let e = &config.embedding;
+        let t = &config.segmentation;
+        let defaults = TripletParams::default();
+        let mut out = String::from("## Configuration\n\n");
+        let mut item = |text: String| {
+            out.push_str("- ");
+            out.push_str(&text);
+            out.push('\n');
+        };
+        item(format!(
+            "Drives: day, {} min, training seeds {:?}; the simulator draws the world and the \
+             drive from one seed, so every seed is its own world, and none of these was used \
+             while tuning. Held-out day drive `{}` (seed {}, never trained on): the masks are \
+             scored there. Maps and routes: the training drive's own world.",
+            config.minutes, config.seeds, self.held_out, config.held_out_seed
+        ));
+        item(format!(
+            "Audio (as `train_audio` with empty params): SE-R, {} epochs, β = {}, margin {}, \
+             batch {}, net input {:?}, channels {:?}, embedding {}; triplets {:?}, one per clip \
+             with a patch per epoch{}; K = {}. Clusters: k-means as `cluster` with empty params \
+             (k-means++, {} restarts).",
+            e.train.epochs,
+            e.train.beta,
+            e.train.margin,
+            e.train.batch_size,
+            e.net.input,
+            e.net.channels,
+            e.net.embedding_dim,
+            defaults.mechanism,
+            if defaults.redraw_each_epoch {
+                ", redrawn every epoch"
+            } else {
+                ", one fixed set"
+            },
+            config.k,
+            KMeansParams::default().n_runs
+        ));
+        item(format!(
+            "Segmentation (as `train_segmentation` with empty params, weak samples as it forms \
+             them: kept frames with a labelled path cell): EfficientNet-Lite0 + skip decoder, \
+             {} epochs, batch {}, Adam lr {}, frozen encoder blocks {}, crops {}. The \
+             dense-supervised row: the same net and schedule on every kept frame's dense mask. \
+             Held-out masks: one kept frame in {}, clusters matched to classes by the Hungarian \
+             algorithm on the held-out pixels (identity for dense supervision).",
+            t.epochs,
+            t.batch_size,
+            t.lr,
+            t.frozen_blocks,
+            t.augment
+                .crop_side
+                .map_or("none (whole frames)".to_string(), |c| format!("{c} × {c}")),
+            config.eval_stride
+        ));
+        item(format!(
+            "Map (as `build_map` with empty params): every kept frame of the training drive, \
+             {} m cells, {} fusion, by the bundle's (SLAM-noisy) poses; the true-masks rung \
+             fuses the simulator's dense masks of the same frames by the same poses. Accuracy \
+             on the map's known cells; coverage: their area over the true map's.",
+            config.map.resolution_m,
+            config.map.fusion.as_str()
+        ));
+        item(format!(
+            "Naming: the learned map's clusters get class names by the Hungarian matching of \
+             the training drive's clips (`evaluate`), standing in for the person who names \
+             clusters. Routes: {} start/goal pairs per seed, drawn by a ChaCha RNG seeded by \
+             the drive's seed among the centres of cells known to the learned, true-clip and \
+             true-masks maps and the true map, at least a quarter of the known area's diagonal \
+             apart; A* on each rung's map with the demo's ground-truth costs ({}), unknown \
+             cells {} (the demo's); each route's cost on the true map over the true optimum \
+             (`evaluate::metrics::score_route`). \"Dearer\": true cost above {} × the shortest \
+             route's, planned on the learned map with every cell 1.",
+            config.route_pairs,
+            GROUND_TRUTH_COSTS
+                .iter()
+                .map(|(n, c)| format!("{n} {c}"))
+                .collect::<Vec<_>>()
+                .join(", "),
+            config.unknown_cost,
+            DEARER_TOLERANCE
+        ));
+        item(format!(
+            "Exact parameters: embedding `{:?}`; segmentation `{:?}`; map `{:?}`.",
+            config.embedding, config.segmentation, config.map
+        ));
+        out
+    }
+
+    /// A table with a row per rung and a column per metric.
+    fn table(&self, cell: impl Fn(&Metric, Rung) -> String) -> String {
+        let mut out = String::from("| rung |");
+        for m in METRICS {
+            out.push_str(&format!(" {} |", m.name));
+        }
+        out.push_str("\n| --- |");
+        out.push_str(&" --- |".repeat(METRICS.len()));
+        for rung in RUNGS {
+            out.push_str(&format!("\n| {} |", rung.label()));
+            for m in METRICS {
+                out.push_str(&format!(" {} |", cell(m, rung)));
+            }
+        }
+        out
+    }
+
+    fn seed_section(&self, s: &SeedResult) -> String {
+        let mut out = format!(
+            "\n## Seed {} (`{}`)\n\n{} clips, {} triplets per epoch, {} weakly labelled frames; \
+             clusters named {}; {} route pairs at least {:.1} m apart.\n\n",
+            s.seed,
+            s.drive,
+            s.clips,
+            s.triplets_per_epoch,
+            s.weak_frames,
+            s.cluster_names
+                .iter()
+                .enumerate()
+                .map(|(i, n)| format!("{i} = {}", n.as_deref().unwrap_or("–")))
+                .collect::<Vec<_>>()
+                .join(", "),
+            s.pairs,
+            s.min_separation_m
+        );
+        out.push_str(&self.table(|metric, rung| {
+            s.rung(rung)
+                .and_then(metric.get)
+                .map_or("–".into(), |v| metric.format(v))
+        }));
+        let failed: Vec<String> = s
+            .rungs
+            .iter()
+            .filter_map(|r| {
+                let f = r.routes.as_ref()?.failed;
+                (f > 0).then(|| format!("{}: {f}", r.rung.label()))
+            })
+            .collect();
+        if !failed.is_empty() {
+            out.push_str(&format!(
+                "\n\nPairs with no scored route (left out of the route figures): {}.",
+                failed.join("; ")
+            ));
+        }
+        out.push_str("\n\nHeld-out IoU per class (%):\n\n| rung |");
+        for c in &self.classes {
+            out.push_str(&format!(" {c} |"));
+        }
+        out.push_str("\n| --- |");
+        out.push_str(&" --- |".repeat(self.classes.len()));
+        for r in s.rungs.iter() {
+            let Some(seg) = &r.segmentation else {
+                continue;
+            };
+            out.push_str(&format!("\n| {} |", r.rung.label()));
+            for iou in &seg.per_class_iou {
+                out.push_str(&format!(
+                    " {} |",
+                    iou.map_or("–".into(), |v| format!("{:.1}", 100.0 * v))
+                ));
+            }
+        }
+        out.push_str("\n\nWall time per stage:\n\n| stage | seconds |\n| --- | --- |");
+        for (stage, seconds) in &s.stages {
+            out.push_str(&format!("\n| {stage} | {seconds:.0} |"));
+        }
+        let total: f64 = s.stages.iter().map(|(_, t)| t).sum();
+        out.push_str(&format!("\n| total | {total:.0} |\n"));
+        out
+    }
+}
