@@ -932,18 +932,23 @@ components:
             1280-d EfficientNet-Lite0 (ImageNet) features of every clip's terrain patch.
             `train_audio` (needs `dataset_id`): `preprocess`, `triplets` (`mechanism`
             nearest_different_cluster|random|cluster_cluster|distance_distance|cluster_distance,
-            `count` (one per clip with a patch), `seed`), `embedding` (`net`, `train`: epochs
-            100, batch_size, beta 0.5 (1 = SE), margin 1, seed, optimiser), `patch_batch_size`;
+            `count` (per epoch; one per clip with a patch), `redraw_each_epoch` (true), `seed`),
+            `embedding` (`net`: `l2_normalize` true, input, channels, embedding_dim; `train`:
+            epochs 100, batch_size, beta 0.5 (1 = SE), margin 1, seed, optimiser),
+            `patch_batch_size`;
             result `audio_model_id`. `cluster`: `audio_model_id` (the dataset's newest when
             absent), `num_classes` (the dataset's K), `kmeans` (`n_runs` 10, `max_iter`, `seed`);
             result `clustering_id`. `train_segmentation`: `clustering_id` (the dataset's newest),
-            `train` (epochs 10, batch_size 8, lr 1e-3, poly_power 0.9, seed, augment,
-            class_weight_c 1.02, frozen_blocks), `net` (`decoder_channels`, `skip_channels`);
+            `train` (epochs 10, batch_size 8, lr 1e-3, poly_power 0.9, seed, augment
+            (with `exposure_stops` [-1.5, 0], `white_balance` 0, `noise` 0), class_weight_c
+            1.02, frozen_blocks, `self_training` (`epochs` 3, `min_confidence` 0.9)), `net` (`decoder_channels`, `skip_channels`);
             result `segmentation_model_id`. `finetune` (the dataset holds the new recordings):
-            `segmentation_model_id`, `clustering_id` (the model's), `epochs` (10), `train`;
+            `segmentation_model_id`, `clustering_id` (the model's), `epochs` (10, the whole
+            fine-tuning: no self-training epochs follow), `train`;
             clips are labelled by the clustering's audio model and centroids, the audio side
             is not retrained. `build_map`: `segmentation_model_id` (the dataset's newest), `map`
-            (`resolution_m` 0.05, `fusion` majority|bayes, `margin_m`); result `map_id`.
+            (`resolution_m` 0.05, `fusion` majority|bayes, `margin_m`, `range_weight_half_m`
+            1.5 or null); result `map_id`.
         priority: { type: integer, default: 0 }
         max_attempts: { type: integer, minimum: 1, maximum: 100 }
     JobStatus:

@@ -86,6 +86,8 @@ echo "-- dusk drive (held out: never clustered or trained on): masks, clusters m
   --json "$out/eval-dusk.json" | grep -v -E '^ *(clip|clips|accuracy|NMI|cluster ->)' | sed 's/^/   /' || true
 
 echo "== routes on the fused map"
+echo "   (the clusters are named from the simulator's ground truth, standing in for the person who"
+echo "    names them on a real fleet: each cluster gets the true class most of its day clips have)"
 # An operator names the clusters after looking at them; the demo names them by the
 # ground-truth matching of the day drive, then asks for costs by name.
 "$py" - "$out" "$url" "$clustering" "$map" <<'PY'
@@ -127,11 +129,17 @@ done
 "$py" - "$out" <<'PY'
 import json, sys
 out = sys.argv[1]
+routes = {}
 for kind in ["aware", "shortest"]:
     r = json.load(open(f"{out}/eval-route-{kind}.json"))["route"]
+    routes[kind] = r["route_cost"]
     cost = "not traversable" if r["route_cost"] is None else f"{r['route_cost']:.1f}"
     ratio = "" if r["ratio"] is None else f" ({r['ratio']:.3f} x the ground-truth optimum {r['optimal_cost']:.1f})"
     print(f"   {kind:<9} route: ground-truth cost {cost}{ratio}")
+aware, shortest = routes["aware"], routes["shortest"]
+if aware is not None and shortest is not None:
+    verdict = "cheaper" if aware < shortest else "dearer"
+    print(f"   on the true map the terrain-aware route is {abs(1 - aware / shortest) * 100:.1f}% {verdict} than the shortest")
 PY
 
 echo "== pictures"

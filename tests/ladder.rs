@@ -50,6 +50,18 @@ fn the_ladder_on_a_tiny_drive_scores_every_rung_and_writes_its_report() {
     assert!(shortest.worst_ratio.unwrap() >= 1.0 - 1e-9);
     let map = rung(Rung::TrueMap).map.as_ref().unwrap();
     assert_eq!((map.accuracy, map.coverage), (1.0, 1.0));
+    // Within the mapped area the true map is the optimum there too, and every rung's route
+    // stays on that area (none fails for leaving it).
+    let known = rung(Rung::TrueMap).routes_known.as_ref().unwrap();
+    for ratio in &known.ratios {
+        let ratio = ratio.unwrap();
+        assert!((ratio - 1.0).abs() < 1e-9, "{ratio}");
+    }
+    for r in [Rung::Learned, Rung::TrueClipClasses, Rung::TrueMasks] {
+        assert_eq!(rung(r).routes_known.as_ref().unwrap().failed, 0, "{r:?}");
+    }
+    // An equal-votes map of the same masks is scored beside the range-weighted default.
+    assert!(rung(Rung::Learned).map_equal_votes.is_some());
 
     // The true masks' map only suffers the SLAM noise of the poses: far better than masks
     // learned in one epoch, and it knows a sliver of the world.

@@ -11,7 +11,8 @@ use terrasense::experiment::{prepare_drive, DriveSpec, PreparedDrive};
 use terrasense::preprocess::PreprocessParams;
 use terrasense::segmentation::{
     mask_png, train, weak_label_image, AugmentConfig, ClipClusters, Lineage, NoProgress,
-    SegNetConfig, SegSample, SegmentationConfig, SegmentationModel, TrainConfig, IGNORE,
+    SegNetConfig, SegSample, SegmentationConfig, SegmentationModel, SelfTraining, TrainConfig,
+    IGNORE,
 };
 use terrasense::simulate::gt::GroundTruth;
 use terrasense::vision::efficientnet::{weights_path, EfficientNetLite0};
@@ -135,13 +136,17 @@ fn a_short_training_on_weak_labels_beats_chance_and_reloads_identically() {
             skip_channels: 16,
         },
         train: TrainConfig {
-            epochs: 6,
+            epochs: 5,
             batch_size: 4,
             seed: 5,
             frozen_blocks: 3,
             augment: AugmentConfig {
                 crop_side: Some(112),
                 ..AugmentConfig::default()
+            },
+            self_training: SelfTraining {
+                epochs: 1,
+                min_confidence: 0.6,
             },
             ..TrainConfig::default()
         },
@@ -167,6 +172,16 @@ fn a_short_training_on_weak_labels_beats_chance_and_reloads_identically() {
             .collect::<Vec<_>>()
     );
     assert_eq!(model.config.class_weights.len(), 5);
+    // The self-training epoch follows the five on the weak labels and sees more labelled
+    // pixels: the path's plus the confident predictions off it.
+    let curve = &model.curve.epochs;
+    assert_eq!(curve.len(), 6);
+    let weak_pixels = curve[4].labelled_pixels;
+    assert!(
+        curve[5].labelled_pixels as f64 > 1.3 * weak_pixels as f64,
+        "self-training saw {} labelled pixels, the weak epochs {weak_pixels}",
+        curve[5].labelled_pixels
+    );
     let (path_acc, path_majority) = path_accuracy(&model, &train_data);
     eprintln!("path-pixel accuracy {path_acc:.3}, majority label share {path_majority:.3}");
     assert!(

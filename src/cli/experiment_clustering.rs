@@ -53,6 +53,12 @@ pub struct ClusteringArgs {
     /// Margin of the triplet loss (default: the pipeline's).
     #[arg(long)]
     pub margin: Option<f64>,
+    /// Table I without the AE, DEC, IDEC and DCEC (image k-means, SE and SE-R).
+    #[arg(long)]
+    pub no_deep_baselines: bool,
+    /// Skip the triplet-count and noise sweeps.
+    #[arg(long)]
+    pub no_sweeps: bool,
     /// Skip the triplet-mechanism ablation.
     #[arg(long)]
     pub no_ablation: bool,
@@ -118,6 +124,8 @@ fn experiment(args: &ClusteringArgs) -> anyhow::Result<ClusteringExperiment> {
         exp.margin = m;
     }
     exp.ablation = !args.no_ablation;
+    exp.deep_baselines = !args.no_deep_baselines;
+    exp.sweeps = !args.no_sweeps;
     exp.baselines = !args.se_r_only;
     exp.label_drives = args.label_drives.clone();
     exp.device = args.device.resolve()?;

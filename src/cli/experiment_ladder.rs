@@ -31,6 +31,12 @@ pub struct LadderArgs {
     /// Segmentation training epochs (default: the pipeline's).
     #[arg(long)]
     pub seg_epochs: Option<usize>,
+    /// Self-training epochs after the segmentation epochs (default: the pipeline's).
+    #[arg(long)]
+    pub self_training_epochs: Option<usize>,
+    /// Train segmentation without the exposure augmentation (the earlier default).
+    #[arg(long)]
+    pub no_exposure_augment: bool,
     /// Start/goal pairs per seed.
     #[arg(long, default_value_t = 20)]
     pub route_pairs: usize,
@@ -55,6 +61,12 @@ pub fn run(args: LadderArgs) -> anyhow::Result<()> {
     }
     if let Some(e) = args.seg_epochs {
         config.segmentation.epochs = e;
+    }
+    if let Some(e) = args.self_training_epochs {
+        config.segmentation.self_training.epochs = e;
+    }
+    if args.no_exposure_augment {
+        config.segmentation.augment.exposure_stops = [0.0, 0.0];
     }
     config.route_pairs = args.route_pairs;
     config.unknown_cost = args.unknown_cost;

@@ -82,6 +82,10 @@ pub struct ClusteringExperiment {
     /// Fresh triplets every epoch, as the `train_audio` job does by default; `false` trains
     /// on one fixed set (the earlier behaviour).
     pub redraw_triplets: bool,
+    /// With `baselines`: also the AE, DEC, IDEC and DCEC (else image k-means, SE and SE-R).
+    pub deep_baselines: bool,
+    /// With `baselines`: the triplet-count and noise sweeps.
+    pub sweeps: bool,
     /// Margin α of the triplet loss.
     pub margin: f64,
     /// Run the triplet-mechanism ablation.
@@ -109,6 +113,8 @@ impl ClusteringExperiment {
             dec_iterations: 2000,
             baselines: true,
             redraw_triplets: true,
+            deep_baselines: true,
+            sweeps: true,
             margin: TrainConfig::default().margin,
             ablation: true,
             triplet_fractions: vec![0.1, 0.25, 0.5, 1.0],
@@ -585,12 +591,16 @@ fn autoencoder_runs(
 
 /// Table I on one seed's drive; returns the runs and (for the first seed) the models that
 /// label the held-out drives.
+/// Table I's runs on one seed, the labelling models, the paper's triplets (the first epoch's
+/// when redrawn) and their former.
+type TableOne = (Vec<MethodRun>, Vec<Labeller>, Vec<Triplet>, TripletFormer);
+
 fn table_one(
     exp: &ClusteringExperiment,
     data: &DriveData,
     seed: u64,
     report: &mut ClusteringReport,
-) -> Result<(Vec<MethodRun>, Vec<Labeller>, Vec<Triplet>, TripletFormer)> {
+) -> Result<TableOne> {
     let mut runs = Vec::new();
     let mut labellers = Vec::new();
     let kmeans = exp.kmeans(seed);
@@ -618,7 +628,7 @@ fn table_one(
         train_s: start.elapsed().as_secs_f64(),
     });
 
-    if exp.baselines {
+    if exp.baselines && exp.deep_baselines {
         runs.extend(autoencoder_runs(exp, data, seed, &mut labellers)?);
     }
 
@@ -669,7 +679,7 @@ fn table_one(
             train_s,
         });
     }
-    if exp.baselines {
+    if exp.baselines && exp.deep_baselines {
         report
             .assignments_written
             .push(data.drive.assignments_path("dec"));
@@ -822,6 +832,9 @@ pub fn run(
     if exp.ablation {
         report.ablation = ablation(exp, &data, seed, find(&runs, "SE-R"), &triplets)?;
         checkpoint(&report);
+    }
+    if !exp.sweeps {
+        return Ok(report);
     }
 
     for &fraction in &exp.triplet_fractions {

@@ -96,6 +96,8 @@ pub enum LadderError {
     Metric(#[from] MetricError),
     #[error("map: {0}")]
     Map(#[from] MapError),
+    #[error("raster: {0}")]
+    Raster(#[from] crate::planning::RasterError),
     #[error("route costs: {0}")]
     Costs(#[from] CostError),
     #[error("{}: poses: {source}", path.display())]
@@ -244,7 +246,15 @@ pub struct RungScores {
     pub of_dense: Option<f64>,
     /// The training drive's fused map against its world.
     pub map: Option<MapScores>,
+    /// The same masks fused with equal votes (when the configured fusion weighs by range).
+    pub map_equal_votes: Option<MapScores>,
+    /// Routes that may cross ground the map does not know (at the unknown cost), scored
+    /// against the optimum over the whole true map.
     pub routes: Option<RouteSummary>,
+    /// Routes kept to the ground the learned map knows (unknown cells impassable), scored
+    /// against the optimum over the true map restricted to that ground: map quality alone,
+    /// without the loss of ground no frame saw.
+    pub routes_known: Option<RouteSummary>,
 }
 
 impl RungScores {
@@ -255,7 +265,9 @@ impl RungScores {
             segmentation: None,
             of_dense: None,
             map: None,
+            map_equal_votes: None,
             routes: None,
+            routes_known: None,
         }
     }
 }
@@ -403,9 +415,11 @@ fn run_seed(
     }
 
     let identity = identity_matching(classes.len());
-    let masks_map = clock.time("true masks: map", || fuse_true_masks(&s))?;
+    let (masks_map, masks_equal) = clock.time("true masks: map", || fuse_true_masks(&s))?;
     let mut true_masks = RungScores::new(Rung::TrueMasks);
     true_masks.map = Some(score_predicted_map(&s.truth, &masks_map.grid, &identity));
+    true_masks.map_equal_votes =
+        masks_equal.map(|m| score_predicted_map(&s.truth, &m.grid, &identity));
     let mut true_map = RungScores::new(Rung::TrueMap);
     true_map.map = Some(score_predicted_map(&s.truth, &s.truth.world, &identity));
 
@@ -421,7 +435,7 @@ fn run_seed(
         pairs.len()
     ));
     let mut shortest = RungScores::new(Rung::Shortest);
-    shortest.routes = Some(clock.time("routes", || {
+    let (anywhere, known) = clock.time("routes", || {
         score_routes(
             &s,
             &pairs,
@@ -432,7 +446,9 @@ fn run_seed(
                 (&mut true_map, &s.truth.world, &identity),
             ],
         )
-    })?);
+    })?;
+    shortest.routes = Some(anywhere);
+    shortest.routes_known = Some(known);
 
     Ok(SeedResult {
         seed,
@@ -454,27 +470,85 @@ fn run_seed(
 
 /// Plans the pairs on every rung's map with the ground-truth costs of its (named) classes and
 /// on the learned map with every cell 1, scores each route on the true map, and fills in each
-/// rung's routes; returns the shortest route's summary.
+/// rung's routes, twice: crossing unknown ground at the unknown cost, and kept to the ground
+/// the learned map knows; returns the shortest route's two summaries.
 fn score_routes(
     s: &SeedData,
     pairs: &[RoutePair],
     maps: [(&mut RungScores, &ClassGrid, &Matching); 4],
-) -> Result<RouteSummary> {
-    let truth_costs = class_costs(
-        &identity_matching(s.classes.len()),
-        s.classes,
-        s.config.unknown_cost,
+) -> Result<(RouteSummary, RouteSummary)> {
+    let [(l, lg, lm), (c, cg, cm), (t, tg, tm), (m, _, mm)] = maps;
+    let known_truth = restrict_to_known(&s.truth.world, lg)?;
+    let anywhere = score_routes_on(
+        s,
+        pairs,
+        &mut [
+            (&mut *l, lg, lm),
+            (&mut *c, cg, cm),
+            (&mut *t, tg, tm),
+            (&mut *m, &s.truth.world, mm),
+        ],
+        Some(s.config.unknown_cost),
+        &s.truth.world,
     )?;
+    // Within the mapped area the true-map rung knows the truth of that area only.
+    let known = score_routes_on(
+        s,
+        pairs,
+        &mut [(l, lg, lm), (c, cg, cm), (t, tg, tm), (m, &known_truth, mm)],
+        None,
+        &known_truth,
+    )?;
+    Ok((anywhere, known))
+}
+
+/// One pass of [`score_routes`]: unknown cells cost `unknown` (`None`: impassable) on every
+/// map, routes are scored on `truth`; fills `routes` or `routes_known` accordingly.
+fn score_routes_on(
+    s: &SeedData,
+    pairs: &[RoutePair],
+    maps: &mut [(&mut RungScores, &ClassGrid, &Matching); 4],
+    unknown: Option<f64>,
+    truth: &ClassGrid,
+) -> Result<RouteSummary> {
+    let truth_costs = class_costs(&identity_matching(s.classes.len()), s.classes, unknown)?;
     let mut unit = CostTable::default();
-    unit.set(UNKNOWN_CLASS, Some(1.0))?;
-    let learned = maps[0].1;
-    let reference = plan_all(s, learned, &unit, pairs, &truth_costs)?;
-    for (rung, grid, matching) in maps {
-        let costs = class_costs(matching, s.classes, s.config.unknown_cost)?;
-        let scores = plan_all(s, grid, &costs, pairs, &truth_costs)?;
-        rung.routes = Some(summarise(&scores, &reference));
+    unit.set(UNKNOWN_CLASS, unknown.map(|_| 1.0))?;
+    let reference = plan_all(maps[0].1, &unit, pairs, truth, &truth_costs)?;
+    for (rung, grid, matching) in maps.iter_mut() {
+        let costs = class_costs(matching, s.classes, unknown)?;
+        let summary = summarise(
+            &plan_all(grid, &costs, pairs, truth, &truth_costs)?,
+            &reference,
+        );
+        match unknown {
+            Some(_) => rung.routes = Some(summary),
+            None => rung.routes_known = Some(summary),
+        }
     }
     Ok(summarise(&reference, &reference))
+}
+
+/// The true map with every cell the learned map does not know (by the cell centre's world
+/// position) made unknown.
+fn restrict_to_known(truth: &ClassGrid, learned: &ClassGrid) -> Result<ClassGrid> {
+    let geo = *truth.georef();
+    let cells = truth
+        .cells()
+        .iter()
+        .enumerate()
+        .map(|(i, &c)| {
+            let p = geo.cell_centre(GridCell {
+                row: i / geo.width,
+                col: i % geo.width,
+            });
+            match learned.class_at(p[0], p[1]) {
+                Some(k) if k != UNKNOWN_CLASS => c,
+                _ => UNKNOWN_CLASS,
+            }
+        })
+        .collect();
+    Ok(ClassGrid::new(geo, cells)?)
 }
 
 /// Per-epoch losses of the audio training, every tenth epoch.
@@ -644,7 +718,7 @@ fn labels_to_map(
     scores.segmentation = Some(clock.time(format!("{name}: held-out masks"), || {
         held_out_scores(s, &model, false)
     })?);
-    let map = clock.time(format!("{name}: masks and map"), || {
+    let (map, equal_votes) = clock.time(format!("{name}: masks and map"), || {
         fuse_predictions(s, &model)
     })?;
     scores.map = Some(score_predicted_map(
@@ -652,6 +726,8 @@ fn labels_to_map(
         &map.grid,
         &clips.all.matching,
     ));
+    scores.map_equal_votes =
+        equal_votes.map(|m| score_predicted_map(&s.truth, &m.grid, &clips.all.matching));
     let naming = clips.all.matching.clone();
     scores.clips = Some(clips.all);
     Ok((scores, map.grid, naming, frames))
@@ -766,9 +842,21 @@ fn fuse(
     artifacts: &Artifacts,
     k: usize,
     masks: &mut dyn FnMut(&[usize]) -> Result<Vec<FrameMask>>,
-) -> Result<FusedMap> {
+) -> Result<(FusedMap, Option<FusedMap>)> {
     let trajectory = trajectory(&s.drive)?;
     let mut builder = MapBuilder::new(s.config.map, &artifacts.manifest.bev, k)?;
+    // The same masks with equal votes, to measure what weighting votes by range does.
+    let mut equal = match s.config.map.range_weight_half_m {
+        Some(_) => Some(MapBuilder::new(
+            MapParams {
+                range_weight_half_m: None,
+                ..s.config.map
+            },
+            &artifacts.manifest.bev,
+            k,
+        )?),
+        None => None,
+    };
     let frames: Vec<(usize, f64)> = artifacts
         .frames
         .iter()
@@ -783,9 +871,15 @@ fn fuse(
                 probabilities: mask.probabilities.as_deref(),
             };
             builder.add_frame_at(&trajectory, t, labels)?;
+            if let Some(e) = equal.as_mut() {
+                e.add_frame_at(&trajectory, t, labels)?;
+            }
         }
     }
-    Ok(builder.finish()?)
+    Ok((
+        builder.finish()?,
+        equal.map(MapBuilder::finish).transpose()?,
+    ))
 }
 
 fn trajectory(drive: &PreparedDrive) -> Result<Trajectory> {
@@ -798,7 +892,10 @@ fn trajectory(drive: &PreparedDrive) -> Result<Trajectory> {
 }
 
 /// The model's masks of the training drive's frames, fused.
-fn fuse_predictions(s: &SeedData, model: &SegmentationModel) -> Result<FusedMap> {
+fn fuse_predictions(
+    s: &SeedData,
+    model: &SegmentationModel,
+) -> Result<(FusedMap, Option<FusedMap>)> {
     let artifacts = s.drive.artifacts()?;
     let visible = visibility(&artifacts)?;
     let bayes = s.config.map.fusion == Fusion::Bayes;
@@ -829,7 +926,7 @@ fn fuse_predictions(s: &SeedData, model: &SegmentationModel) -> Result<FusedMap>
 }
 
 /// The simulator's dense masks of the same frames, fused (one-hot probabilities for Bayes).
-fn fuse_true_masks(s: &SeedData) -> Result<FusedMap> {
+fn fuse_true_masks(s: &SeedData) -> Result<(FusedMap, Option<FusedMap>)> {
     let artifacts = s.drive.artifacts()?;
     let k = s.classes.len();
     let bayes = s.config.map.fusion == Fusion::Bayes;
@@ -867,9 +964,9 @@ fn one_hot(mask: &[u8], k: usize) -> Vec<f32> {
 
 /// Costs by the ground truth's table for a map whose classes are clusters named by
 /// `matching`; an unnamed cluster keeps the contract's 1, as in the demo.
-fn class_costs(matching: &Matching, classes: &[String], unknown: f64) -> Result<CostTable> {
+fn class_costs(matching: &Matching, classes: &[String], unknown: Option<f64>) -> Result<CostTable> {
     let mut table = CostTable::default();
-    table.set(UNKNOWN_CLASS, Some(unknown))?;
+    table.set(UNKNOWN_CLASS, unknown)?;
     for (cluster, class) in matching.cluster_to_class.iter().enumerate() {
         let Some(name) = class.and_then(|c| classes.get(c)) else {
             continue;
@@ -947,10 +1044,10 @@ fn route_pairs(
 /// Plans every pair on `grid` with `costs` and scores each route on the true map; `None` for a
 /// pair the map cannot take (an end off its raster), which the summary counts as failed.
 fn plan_all(
-    s: &SeedData,
     grid: &ClassGrid,
     costs: &CostTable,
     pairs: &[RoutePair],
+    truth: &ClassGrid,
     truth_costs: &CostTable,
 ) -> Result<Vec<Option<RouteScores>>> {
     pairs
@@ -959,7 +1056,7 @@ fn plan_all(
             let Ok(route) = plan_route(grid, costs, start, goal, Algorithm::AStar) else {
                 return Ok(None);
             };
-            Ok(Some(score_route(&route.path, &s.truth.world, truth_costs)?))
+            Ok(Some(score_route(&route.path, truth, truth_costs)?))
         })
         .collect()
 }
@@ -1029,6 +1126,9 @@ const MAP_ACCURACY: Metric = Metric::new("map accuracy (%)", true, true, |r| {
 const MAP_COVERAGE: Metric = Metric::new("map coverage (%)", true, true, |r| {
     r.map.as_ref().map(|m| m.coverage)
 });
+const MAP_EQUAL_VOTES: Metric = Metric::new("map accuracy, equal votes (%)", true, true, |r| {
+    r.map_equal_votes.as_ref().map(|m| m.accuracy)
+});
 const ROUTE_MEAN: Metric = Metric::new("route cost / optimum, mean", false, false, |r| {
     r.routes.as_ref().and_then(|x| x.mean_ratio)
 });
@@ -1038,16 +1138,35 @@ const ROUTE_WORST: Metric = Metric::new("route cost / optimum, worst", false, fa
 const DEARER: Metric = Metric::new("dearer than shortest > 2 % (%)", false, true, |r| {
     r.routes.as_ref().and_then(|x| x.dearer_than_shortest)
 });
-const METRICS: [&Metric; 9] = [
+const ROUTE_KNOWN_MEAN: Metric = Metric::new(
+    "within the mapped area: route cost / optimum, mean",
+    false,
+    false,
+    |r| r.routes_known.as_ref().and_then(|x| x.mean_ratio),
+);
+const ROUTE_KNOWN_WORST: Metric = Metric::new("within the mapped area: worst", false, false, |r| {
+    r.routes_known.as_ref().and_then(|x| x.worst_ratio)
+});
+const DEARER_KNOWN: Metric = Metric::new(
+    "within the mapped area: dearer than shortest > 2 % (%)",
+    false,
+    true,
+    |r| r.routes_known.as_ref().and_then(|x| x.dearer_than_shortest),
+);
+const METRICS: [&Metric; 13] = [
     &CLIP_ACCURACY,
     &CLIP_NMI,
     &MIOU,
     &OF_DENSE,
     &MAP_ACCURACY,
+    &MAP_EQUAL_VOTES,
     &MAP_COVERAGE,
     &ROUTE_MEAN,
     &ROUTE_WORST,
     &DEARER,
+    &ROUTE_KNOWN_MEAN,
+    &ROUTE_KNOWN_WORST,
+    &DEARER_KNOWN,
 ];
 const RUNGS: [Rung; 6] = [
     Rung::Learned,
@@ -1122,7 +1241,7 @@ struct Target {
     worst: Option<(&'static Metric, f64)>,
 }
 
-const TARGETS: [Target; 7] = [
+const TARGETS: [Target; 9] = [
     Target::new(
         "audio clustering accuracy ≥ 95 % (worst seed ≥ 92 %)",
         Rung::Learned,
@@ -1163,6 +1282,18 @@ const TARGETS: [Target; 7] = [
         "never dearer than the shortest route by more than 2 %",
         Rung::Learned,
         (&DEARER, 0.0),
+        None,
+    ),
+    Target::new(
+        "within the mapped area: routes ≤ 1.05 × optimum on average, ≤ 1.10 × worst",
+        Rung::Learned,
+        (&ROUTE_KNOWN_MEAN, 1.05),
+        Some((&ROUTE_KNOWN_WORST, 1.10)),
+    ),
+    Target::new(
+        "within the mapped area: never dearer than the shortest by more than 2 %",
+        Rung::Learned,
+        (&DEARER_KNOWN, 0.0),
         None,
     ),
 ];

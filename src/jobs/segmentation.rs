@@ -16,7 +16,7 @@ use super::stages::{preprocess_recording, resolve_recordings, retry, stage_error
 use crate::preprocess::{Artifacts, PreprocessParams};
 use crate::segmentation::{
     self, weak_label_image, ClipClusters, EpochStats, Lineage, SegNetConfig, SegSample,
-    SegmentationConfig, SegmentationError, SegmentationModel, TrainConfig,
+    SegmentationConfig, SegmentationError, SegmentationModel, SelfTraining, TrainConfig,
 };
 use crate::store::models::{self, ModelKind, NewModel};
 
@@ -368,6 +368,9 @@ pub fn finetune_job(env: &StageEnv, ctx: &JobContext) -> Result<serde_json::Valu
         config.train = train;
     }
     config.train.epochs = request.epochs;
+    // `epochs` is the whole fine-tuning: the new recordings' clips are labelled by the
+    // audio model, and no self-training epochs follow.
+    config.train.self_training = SelfTraining::off();
     config.lineage = Lineage {
         labels: clustering_id.clone(),
         parent: Some(parent_row.id.clone()),

@@ -24,6 +24,9 @@ use crate::planning::{ClassGrid, GridGeoref, RasterError, UNKNOWN_CLASS};
 pub const DEFAULT_RESOLUTION_M: f64 = 0.05;
 /// Default margin of unknown cells around the seen area, metres.
 pub const DEFAULT_MARGIN_M: f64 = 0.5;
+/// Default distance at which a vote weighs half a near one, metres (about the middle of the
+/// contract's default BEV, which reaches 4 m ahead).
+pub const DEFAULT_RANGE_WEIGHT_HALF_M: f64 = 1.5;
 /// The largest raster [`MapBuilder::finish`] builds (10 000 × 10 000 cells).
 pub const MAX_MAP_CELLS: usize = 100_000_000;
 /// The most classes a map holds; 255 marks unknown cells.
@@ -65,6 +68,10 @@ pub struct MapParams {
     pub fusion: Fusion,
     /// Unknown cells added around the seen area on every side, metres (rounded up to cells).
     pub margin_m: f64,
+    /// Votes weigh 1 / (1 + (d / this)²), d the pixel's ground distance from `base_link`, so
+    /// a cell seen both near and far is decided by the near views, whose BEV pixels come
+    /// from many camera pixels where far ones are stretched from few (`None`: equal votes).
+    pub range_weight_half_m: Option<f64>,
 }
 
 impl Default for MapParams {
@@ -73,6 +80,7 @@ impl Default for MapParams {
             resolution_m: DEFAULT_RESOLUTION_M,
             fusion: Fusion::Majority,
             margin_m: DEFAULT_MARGIN_M,
+            range_weight_half_m: Some(DEFAULT_RANGE_WEIGHT_HALF_M),
         }
     }
 }
@@ -84,6 +92,8 @@ pub enum MapError {
     BadResolution(f64),
     #[error("margin_m must be a finite number in [0, 100] m, got {0}")]
     BadMargin(f64),
+    #[error("range_weight_half_m must be a finite number in [0.05, 100] m or null, got {0}")]
+    BadRangeWeight(f64),
     #[error("num_classes must be in 1..={MAX_CLASSES}, got {0}")]
     BadNumClasses(usize),
     #[error("bev: {0}")]
@@ -124,6 +134,11 @@ impl MapParams {
         }
         if !(self.margin_m.is_finite() && (0.0..=100.0).contains(&self.margin_m)) {
             return Err(MapError::BadMargin(self.margin_m));
+        }
+        if let Some(h) = self.range_weight_half_m {
+            if !(h.is_finite() && (0.05..=100.0).contains(&h)) {
+                return Err(MapError::BadRangeWeight(h));
+            }
         }
         Ok(())
     }
@@ -177,6 +192,8 @@ pub struct MapBuilder {
     num_classes: usize,
     /// `base_link` ground position of every BEV pixel centre, row-major.
     pixel_ground: Vec<(f64, f64)>,
+    /// Weight of each BEV pixel's vote (see [`MapParams::range_weight_half_m`]).
+    pixel_weight: Vec<f32>,
     tiles: HashMap<(i64, i64), Tile>,
     frames: usize,
     frames_skipped: usize,
@@ -193,14 +210,19 @@ impl MapBuilder {
         bev.validate()
             .map_err(|e| MapError::BadBev(e.to_string()))?;
         let (w, h) = (bev.width(), bev.height());
-        let pixel_ground = (0..h)
+        let pixel_ground: Vec<(f64, f64)> = (0..h)
             .flat_map(|row| (0..w).map(move |col| BevCell { row, col }))
             .map(|cell| bev.cell_centre(cell))
+            .collect();
+        let pixel_weight = pixel_ground
+            .iter()
+            .map(|&(x, y)| range_weight(x.hypot(y), params.range_weight_half_m))
             .collect();
         Ok(Self {
             params,
             num_classes,
             pixel_ground,
+            pixel_weight,
             tiles: HashMap::new(),
             frames: 0,
             frames_skipped: 0,
@@ -238,11 +260,12 @@ impl MapBuilder {
             let local = tile_local(ix, iy);
             tile.counts[local] += 1;
             let scores = &mut tile.scores[local * k..(local + 1) * k];
+            let weight = self.pixel_weight[pixel];
             match probabilities {
-                None => scores[class as usize] += 1.0,
+                None => scores[class as usize] += weight,
                 Some(probs) => {
                     for (c, score) in scores.iter_mut().enumerate() {
-                        *score += probs[c * pixels + pixel].max(MIN_PROBABILITY).ln();
+                        *score += weight * probs[c * pixels + pixel].max(MIN_PROBABILITY).ln();
                     }
                 }
             }
@@ -379,6 +402,14 @@ impl MapBuilder {
     }
 }
 
+/// A vote's weight at ground distance `d_m` from `base_link`.
+fn range_weight(d_m: f64, half_m: Option<f64>) -> f32 {
+    match half_m {
+        Some(h) => (1.0 / (1.0 + (d_m / h).powi(2))) as f32,
+        None => 1.0,
+    }
+}
+
 /// Index of a world cell inside its tile (row-major by y then x).
 fn tile_local(ix: i64, iy: i64) -> usize {
     let mask = TILE_SIDE as i64 - 1;
@@ -435,6 +466,7 @@ mod tests {
             resolution_m: 0.25,
             fusion,
             margin_m: 0.0,
+            range_weight_half_m: None,
         }
     }
 
@@ -460,6 +492,42 @@ mod tests {
             mask,
             probabilities: None,
         }
+    }
+
+    #[test]
+    fn near_views_outvote_more_numerous_far_ones_when_votes_weigh_range() {
+        let g = BevGrid {
+            x_min_m: 1.0,
+            x_max_m: 5.0,
+            y_min_m: -0.5,
+            y_max_m: 0.5,
+            resolution_m: 0.1,
+        };
+        let n = g.width() * g.height();
+        let (zeros, ones) = (vec![0u8; n], vec![1u8; n]);
+        let fused = |half: Option<f64>| {
+            let p = MapParams {
+                range_weight_half_m: half,
+                ..params(Fusion::Majority)
+            };
+            let mut b = MapBuilder::new(p, &g, 2).unwrap();
+            // World x in [1, 2] is seen once from 1-2 m (class 0), twice from 4-5 m (class 1).
+            b.add_frame(&yaw_pose(0.0, 0.0, 0.0), majority(&zeros))
+                .unwrap();
+            for _ in 0..2 {
+                b.add_frame(&yaw_pose(-3.0, 0.0, 0.0), majority(&ones))
+                    .unwrap();
+            }
+            b.finish().unwrap().grid.class_at(1.6, 0.1)
+        };
+        assert_eq!(fused(None), Some(1), "equal votes: the two far views win");
+        assert_eq!(
+            fused(Some(1.5)),
+            Some(0),
+            "range-weighted: the near view wins"
+        );
+        assert!((range_weight(1.5, Some(1.5)) - 0.5).abs() < 1e-6);
+        assert_eq!(range_weight(9.0, None), 1.0);
     }
 
     #[test]

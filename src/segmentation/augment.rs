@@ -1,7 +1,8 @@
 //! Training-time augmentation of BEV images with their label images (paper §III-E): the
 //! dihedral symmetries of the square grid (rotations by multiples of 90° and flips; only the
-//! flips and the half turn on non-square grids), an optional random square crop, and colour
-//! jitter in brightness, contrast, saturation and hue. Geometry moves the image, the labels
+//! flips and the half turn on non-square grids), an optional random square crop, a change of
+//! exposure and light colour in linear light with sensor noise (what low light does to a
+//! camera), and colour jitter in brightness, contrast, saturation and hue. Geometry moves the image, the labels
 //! and the visibility mask together through one pixel map, so they stay aligned; colour only
 //! touches visible pixels, unseen ones stay black as at inference.
 //!
@@ -32,6 +33,16 @@ pub struct AugmentConfig {
     pub saturation: f32,
     /// Hue rotation drawn from [−h, h] degrees.
     pub hue_deg: f32,
+    /// Exposure change in stops (powers of two of linear light), drawn uniformly from
+    /// [min, max]; [0, 0] leaves it. Dusk light is about 1.5 stops under day light, further
+    /// than the sRGB brightness jitter reaches, and a day-trained net fell from 75 to 25 mIoU
+    /// there (docs/results/segmentation.md).
+    pub exposure_stops: [f32; 2],
+    /// Per-channel gain in linear light drawn from [1 − w, 1 + w]: the colour of the light.
+    pub white_balance: f32,
+    /// Sensor noise: Gaussian per pixel and channel, its σ drawn per image from [0, noise]
+    /// (sRGB units in [0, 1]).
+    pub noise: f32,
 }
 
 impl Default for AugmentConfig {
@@ -44,6 +55,12 @@ impl Default for AugmentConfig {
             contrast: 0.2,
             saturation: 0.2,
             hue_deg: 10.0,
+            // Darker only: the light a day drive was recorded in is the brightest it will see.
+            // Light colour and sensor noise are off: on a tiny drive's training they cost 4
+            // and 10 points of pixel accuracy where the exposure alone gained 6.
+            exposure_stops: [-1.5, 0.0],
+            white_balance: 0.0,
+            noise: 0.0,
         }
     }
 }
@@ -59,6 +76,9 @@ impl AugmentConfig {
             contrast: 0.0,
             saturation: 0.0,
             hue_deg: 0.0,
+            exposure_stops: [0.0, 0.0],
+            white_balance: 0.0,
+            noise: 0.0,
         }
     }
 
@@ -75,6 +95,24 @@ impl AugmentConfig {
                     message: format!("must be in [0, {max}], got {v}"),
                 });
             }
+        }
+        for (field, v, max) in [
+            ("augment.white_balance", self.white_balance, 0.9),
+            ("augment.noise", self.noise, 0.5),
+        ] {
+            if !(0.0..=max).contains(&v) {
+                return Err(SegmentationError::Config {
+                    field,
+                    message: format!("must be in [0, {max}], got {v}"),
+                });
+            }
+        }
+        let [lo, hi] = self.exposure_stops;
+        if !(lo.is_finite() && hi.is_finite() && lo <= hi && lo >= -8.0 && hi <= 8.0) {
+            return Err(SegmentationError::Config {
+                field: "augment.exposure_stops",
+                message: format!("must be [min, max] with -8 ≤ min ≤ max ≤ 8, got [{lo}, {hi}]"),
+            });
         }
         if self.crop_side == Some(0) {
             return Err(SegmentationError::Config {
@@ -195,6 +233,7 @@ impl Augmenter {
                 0.0
             },
         };
+        let exposure = Exposure::draw(c, rng);
         let n = (cw * ch) as usize;
         let mut rgb = vec![[0f32; 3]; n];
         let mut seen = vec![false; n];
@@ -210,6 +249,7 @@ impl Augmenter {
                 out_labels[o] = labels.get(s).copied().unwrap_or(super::IGNORE);
             }
         }
+        exposure.apply(&mut rgb, &seen, rng);
         jitter.apply(&mut rgb, &seen);
         Augmented {
             width: cw,
@@ -217,6 +257,74 @@ impl Augmenter {
             chw: normalise_chw(&rgb, &seen),
             labels: out_labels,
         }
+    }
+}
+
+/// The per-image light and sensor change, in linear light.
+#[derive(Debug, Clone, Copy)]
+struct Exposure {
+    /// Linear gain per channel (exposure × light colour).
+    gain: [f32; 3],
+    noise_sigma: f32,
+}
+
+impl Exposure {
+    fn draw<R: Rng>(c: &AugmentConfig, rng: &mut R) -> Self {
+        let [lo, hi] = c.exposure_stops;
+        let stops = if hi > lo {
+            rng.random_range(lo..=hi)
+        } else {
+            lo
+        };
+        let scale = stops.exp2();
+        let gain = [0; 3].map(|_| scale * factor(rng, c.white_balance));
+        let noise_sigma = if c.noise > 0.0 {
+            rng.random_range(0.0..=c.noise)
+        } else {
+            0.0
+        };
+        Self { gain, noise_sigma }
+    }
+
+    fn is_identity(&self) -> bool {
+        self.gain == [1.0; 3] && self.noise_sigma == 0.0
+    }
+
+    /// `rgb` holds sRGB values in [0, 1]; they stay sRGB, clamped to [0, 1].
+    fn apply<R: Rng>(&self, rgb: &mut [[f32; 3]], seen: &[bool], rng: &mut R) {
+        if self.is_identity() {
+            return;
+        }
+        let noise = rand_distr::Normal::new(0.0f32, self.noise_sigma.max(f32::MIN_POSITIVE))
+            .ok()
+            .filter(|_| self.noise_sigma > 0.0);
+        for (p, _) in rgb.iter_mut().zip(seen).filter(|(_, s)| **s) {
+            for (v, g) in p.iter_mut().zip(self.gain) {
+                let mut out = linear_to_srgb(srgb_to_linear(*v) * g);
+                if let Some(n) = &noise {
+                    out += rand_distr::Distribution::sample(n, rng);
+                }
+                *v = out.clamp(0.0, 1.0);
+            }
+        }
+    }
+}
+
+/// The sRGB transfer function's inverse (IEC 61966-2-1).
+fn srgb_to_linear(v: f32) -> f32 {
+    if v <= 0.040_45 {
+        v / 12.92
+    } else {
+        ((v + 0.055) / 1.055).powf(2.4)
+    }
+}
+
+fn linear_to_srgb(l: f32) -> f32 {
+    let l = l.clamp(0.0, 1.0);
+    if l <= 0.003_130_8 {
+        12.92 * l
+    } else {
+        1.055 * l.powf(1.0 / 2.4) - 0.055
     }
 }
 
@@ -403,6 +511,43 @@ mod tests {
             }
         }
         assert_ne!(a.chw, plain, "jitter did something");
+    }
+
+    #[test]
+    fn one_stop_under_halves_linear_light() {
+        let (image, labels, visible) = fixture(6, 6);
+        let augmenter = Augmenter::new(AugmentConfig {
+            exposure_stops: [-1.0, -1.0],
+            ..AugmentConfig::none()
+        });
+        let a = augmenter.apply(&image, &labels, &visible, &mut ChaCha8Rng::seed_from_u64(3));
+        let n = 36;
+        for (i, p) in image.pixels().enumerate() {
+            for k in 0..3 {
+                let before = srgb_to_linear(p.0[k] as f32 / 255.0);
+                let after = srgb_to_linear(a.chw[k * n + i] * IMAGENET_STD[k] + IMAGENET_MEAN[k]);
+                assert!(
+                    (after - before / 2.0).abs() < 1e-4,
+                    "pixel {i}: {before} -> {after}"
+                );
+            }
+        }
+        for v in [0.0, 0.02, 0.3, 0.7, 1.0] {
+            assert!((linear_to_srgb(srgb_to_linear(v)) - v).abs() < 1e-5, "{v}");
+        }
+    }
+
+    #[test]
+    fn bad_exposure_ranges_are_refused_by_name() {
+        for stops in [[0.5, -0.5], [f32::NAN, 0.0], [-9.0, 0.0]] {
+            let err = AugmentConfig {
+                exposure_stops: stops,
+                ..AugmentConfig::default()
+            }
+            .validate()
+            .unwrap_err();
+            assert!(err.to_string().contains("augment.exposure_stops"), "{err}");
+        }
     }
 
     impl AugmentConfig {

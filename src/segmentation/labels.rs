@@ -52,6 +52,30 @@ pub fn weak_label_image(clip_labels: &[u32], clusters: &ClipClusters) -> Vec<u8>
         .collect()
 }
 
+/// Self-training labels for one frame: its weak labels where it has them, elsewhere the
+/// model's own prediction where that is at least `min_confidence` sure (its max softmax),
+/// [`IGNORE`] where it is less sure or the pixel is unseen. `predicted` and `confidence` are
+/// the model's, row-major like `weak`.
+pub fn pseudo_labels(
+    weak: &[u8],
+    predicted: &[u8],
+    confidence: &[f32],
+    min_confidence: f32,
+) -> Vec<u8> {
+    weak.iter()
+        .zip(predicted.iter().zip(confidence))
+        .map(|(&w, (&p, &c))| {
+            if w != IGNORE {
+                w
+            } else if p != IGNORE && c >= min_confidence {
+                p
+            } else {
+                IGNORE
+            }
+        })
+        .collect()
+}
+
 /// A dense ground-truth mask as labels: classes below `num_classes` kept, everything else
 /// (the simulator's unseen 255 included) ignored.
 pub fn dense_labels(mask: &[u8], num_classes: usize) -> Vec<u8> {
@@ -109,6 +133,17 @@ mod tests {
         let clusters = ClipClusters::from_pairs([(0, Some(2)), (1, None), (3, Some(0))]);
         let labels = weak_label_image(&[0, 1, 2, 3, NO_CLIP, 99], &clusters);
         assert_eq!(labels, vec![2, IGNORE, IGNORE, 0, IGNORE, IGNORE]);
+    }
+
+    #[test]
+    fn pseudo_labels_keep_weak_labels_and_add_only_confident_seen_predictions() {
+        let weak = [3, IGNORE, IGNORE, IGNORE, 1];
+        let predicted = [0, 2, 2, IGNORE, 4];
+        let confidence = [0.99, 0.95, 0.5, 0.0, 0.99];
+        assert_eq!(
+            pseudo_labels(&weak, &predicted, &confidence, 0.9),
+            vec![3, 2, IGNORE, IGNORE, 1]
+        );
     }
 
     #[test]

@@ -21,14 +21,15 @@ use std::path::PathBuf;
 
 pub use augment::{AugmentConfig, Augmenter};
 pub use labels::{
-    class_histogram, class_weights, dense_labels, weak_label_image, ClipClusters, IGNORE, WEIGHT_C,
+    class_histogram, class_weights, dense_labels, pseudo_labels, weak_label_image, ClipClusters,
+    IGNORE, WEIGHT_C,
 };
 pub use loss::weighted_cross_entropy;
 pub use model::{SegNet, SegNetConfig};
 pub use predict::{color_png, confidence_png, mask_png, palette, Prediction};
 pub use train::{
     train, EpochStats, Lineage, NoProgress, SegProgress, SegSample, SegmentationConfig,
-    SegmentationModel, TrainConfig, TrainingCurve,
+    SegmentationModel, SelfTraining, TrainConfig, TrainingCurve,
 };
 
 #[derive(Debug, thiserror::Error)]

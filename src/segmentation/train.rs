@@ -21,7 +21,7 @@ use serde::{Deserialize, Serialize};
 use tch::{nn, nn::OptimizerConfig, Device, Kind, Tensor};
 
 use super::augment::{AugmentConfig, Augmenter};
-use super::labels::{class_histogram, class_weights, WEIGHT_C};
+use super::labels::{class_histogram, class_weights, pseudo_labels, WEIGHT_C};
 use super::loss::weighted_cross_entropy;
 use super::model::{SegNet, SegNetConfig, ENCODER};
 use super::SegmentationError;
@@ -63,6 +63,40 @@ pub struct TrainConfig {
     pub pretrained: bool,
     /// The ImageNet safetensors (`None`: `$TERRASENSE_WEIGHTS` or the default path).
     pub imagenet_weights: Option<PathBuf>,
+    /// Epochs on the model's own confident predictions after the `epochs` on the labels.
+    pub self_training: SelfTraining,
+}
+
+/// Self-training: after the epochs on the given labels, every sample is relabelled with its
+/// labels where it has them and the model's prediction where the model is sure, and training
+/// goes on for `epochs` more on those (the learning-rate decay spans both phases). Weak labels
+/// cover only the path; the confident predictions carry what the net learnt there to the rest
+/// of each frame.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SelfTraining {
+    /// Epochs on the pseudo-labels (0: no self-training).
+    pub epochs: usize,
+    /// Least max-softmax probability for a prediction to become a label.
+    pub min_confidence: f32,
+}
+
+impl Default for SelfTraining {
+    fn default() -> Self {
+        Self {
+            epochs: 3,
+            min_confidence: 0.9,
+        }
+    }
+}
+
+impl SelfTraining {
+    pub fn off() -> Self {
+        Self {
+            epochs: 0,
+            ..Self::default()
+        }
+    }
 }
 
 impl Default for TrainConfig {
@@ -78,6 +112,7 @@ impl Default for TrainConfig {
             frozen_blocks: 3,
             pretrained: true,
             imagenet_weights: None,
+            self_training: SelfTraining::default(),
         }
     }
 }
@@ -104,6 +139,15 @@ impl TrainConfig {
             return bad(
                 "train.class_weight_c",
                 format!("must be > 1, got {}", self.class_weight_c),
+            );
+        }
+        if !(0.0..1.0).contains(&self.self_training.min_confidence) {
+            return bad(
+                "train.self_training.min_confidence",
+                format!(
+                    "must be in [0, 1), got {}",
+                    self.self_training.min_confidence
+                ),
             );
         }
         if self.frozen_blocks > 16 {
@@ -277,6 +321,7 @@ fn check_samples(samples: &[SegSample]) -> Result<(u32, u32), SegmentationError>
 /// One batch as tensors on `device`: inputs N×3×H×W and labels N×H×W.
 fn batch_tensors(
     samples: &[SegSample],
+    label_images: &[&[u8]],
     order: &[usize],
     augmenter: &Augmenter,
     rng: &mut ChaCha8Rng,
@@ -287,7 +332,7 @@ fn batch_tensors(
     let (mut w, mut h) = (0, 0);
     for &i in order {
         let s = &samples[i];
-        let a = augmenter.apply(&s.image, &s.labels, &s.visible, rng);
+        let a = augmenter.apply(&s.image, label_images[i], &s.visible, rng);
         (w, h) = (a.width as i64, a.height as i64);
         chw.extend_from_slice(&a.chw);
         labels.extend_from_slice(&a.labels);
@@ -304,8 +349,123 @@ fn batch_tensors(
     Ok((xs, ys, labelled))
 }
 
+/// The optimisation state of one training run, shared by its phases.
+struct Trainer {
+    optimiser: nn::Optimizer,
+    augmenter: Augmenter,
+    rng: ChaCha8Rng,
+    lr: f64,
+    poly_power: f64,
+    batch_size: usize,
+    step: usize,
+    total_steps: f64,
+    total_epochs: usize,
+    curve: TrainingCurve,
+}
+
+impl Trainer {
+    /// Epochs `epochs` of the run on `samples` with `labels` (one label image per sample),
+    /// each pixel's loss weighted by its class's weight in `class_w`.
+    fn run(
+        &mut self,
+        net: &SegNet,
+        samples: &[SegSample],
+        labels: &[&[u8]],
+        class_w: &Tensor,
+        epochs: std::ops::Range<usize>,
+        progress: &dyn SegProgress,
+    ) -> Result<(), SegmentationError> {
+        let device = class_w.device();
+        let batches_per_epoch = samples.len().div_ceil(self.batch_size);
+        for epoch in epochs {
+            let started = Instant::now();
+            let mut order: Vec<usize> = (0..samples.len()).collect();
+            order.shuffle(&mut self.rng);
+            let (mut loss_sum, mut labelled_sum) = (0f64, 0u64);
+            for batch in order.chunks(self.batch_size) {
+                if progress.cancelled() {
+                    return Err(SegmentationError::Cancelled { epoch });
+                }
+                let lr =
+                    self.lr * (1.0 - self.step as f64 / self.total_steps).powf(self.poly_power);
+                self.optimiser.set_lr(lr);
+                let (xs, ys, labelled) = batch_tensors(
+                    samples,
+                    labels,
+                    batch,
+                    &self.augmenter,
+                    &mut self.rng,
+                    device,
+                )?;
+                let logits = net.forward_t(&xs, true);
+                let loss = weighted_cross_entropy(&logits, &ys, class_w);
+                self.optimiser.zero_grad();
+                loss.f_backward()?;
+                self.optimiser.step();
+                loss_sum += loss.f_double_value(&[])?;
+                labelled_sum += labelled;
+                self.step += 1;
+            }
+            let stats = EpochStats {
+                epoch,
+                loss: loss_sum / batches_per_epoch as f64,
+                labelled_pixels: labelled_sum,
+                seconds: started.elapsed().as_secs_f64(),
+            };
+            if !stats.loss.is_finite() {
+                return Err(SegmentationError::NotFinite { epoch });
+            }
+            progress.epoch_done(epoch + 1, self.total_epochs, &stats);
+            self.curve.epochs.push(stats);
+        }
+        Ok(())
+    }
+}
+
+/// Frames predicted per batch when pseudo-labelling.
+const PSEUDO_LABEL_BATCH: usize = 8;
+
+/// Every sample's self-training labels from `model` (see [`SelfTraining`]).
+fn pseudo_label_all(
+    model: &SegmentationModel,
+    samples: &[SegSample],
+    min_confidence: f32,
+) -> Result<Vec<Vec<u8>>, SegmentationError> {
+    let mut out = Vec::with_capacity(samples.len());
+    for chunk in samples.chunks(PSEUDO_LABEL_BATCH) {
+        let inputs: Vec<(&RgbImage, &[bool])> =
+            chunk.iter().map(|s| (&s.image, &s.visible[..])).collect();
+        for (s, p) in chunk.iter().zip(model.predict_batch(&inputs)?) {
+            out.push(pseudo_labels(
+                &s.labels,
+                &p.classes,
+                &p.confidence,
+                min_confidence,
+            ));
+        }
+    }
+    Ok(out)
+}
+
+fn class_weight_tensor(
+    labels: impl IntoIterator<Item = impl AsRef<[u8]>>,
+    k: usize,
+    c: f64,
+    device: Device,
+) -> Result<(Vec<f32>, Tensor), SegmentationError> {
+    let labels: Vec<_> = labels.into_iter().collect();
+    let histogram = class_histogram(labels.iter().map(AsRef::as_ref), k);
+    if histogram.iter().all(|&n| n == 0) {
+        return Err(SegmentationError::NoLabels);
+    }
+    let weights = class_weights(&histogram, c);
+    let tensor = Tensor::f_from_slice(&weights)?.f_to_device(device)?;
+    Ok((weights, tensor))
+}
+
 /// Trains a model on `samples`: from the ImageNet encoder and a fresh decoder, or, with
-/// `init`, from that model's weights (fine-tuning; its class count must match).
+/// `init`, from that model's weights (fine-tuning; its class count must match); then, when
+/// configured, self-trains it on its own confident predictions ([`SelfTraining`]).
 pub fn train(
     samples: &[SegSample],
     config: &SegmentationConfig,
@@ -317,12 +477,13 @@ pub fn train(
     config.train.validate()?;
     check_samples(samples)?;
     let k = config.net.num_classes as usize;
-    let histogram = class_histogram(samples.iter().map(|s| s.labels.as_slice()), k);
-    if histogram.iter().all(|&n| n == 0) {
-        return Err(SegmentationError::NoLabels);
-    }
-    let weights = class_weights(&histogram, config.train.class_weight_c);
     let tc = &config.train;
+    let (weights, class_w) = class_weight_tensor(
+        samples.iter().map(|s| s.labels.as_slice()),
+        k,
+        tc.class_weight_c,
+        device,
+    )?;
 
     let (mut vs, net) = seeded_net(&config.net, tc.seed, device);
     match init {
@@ -342,56 +503,45 @@ pub fn train(
         None => {}
     }
     freeze_encoder_layers(&vs, tc.frozen_blocks);
-    let mut optimiser = nn::Adam::default().build(&vs, tc.lr)?;
-    let class_w = Tensor::f_from_slice(&weights)?.f_to_device(device)?;
-    let augmenter = Augmenter::new(tc.augment.clone());
-    let mut rng = ChaCha8Rng::seed_from_u64(tc.seed);
-    let batches_per_epoch = samples.len().div_ceil(tc.batch_size);
-    let total_steps = (tc.epochs * batches_per_epoch) as f64;
-    let mut step = 0usize;
-    let mut curve = TrainingCurve::default();
-    for epoch in 0..tc.epochs {
-        let started = Instant::now();
-        let mut order: Vec<usize> = (0..samples.len()).collect();
-        order.shuffle(&mut rng);
-        let (mut loss_sum, mut labelled_sum) = (0f64, 0u64);
-        for batch in order.chunks(tc.batch_size) {
-            if progress.cancelled() {
-                return Err(SegmentationError::Cancelled { epoch });
-            }
-            let lr = tc.lr * (1.0 - step as f64 / total_steps).powf(tc.poly_power);
-            optimiser.set_lr(lr);
-            let (xs, ys, labelled) = batch_tensors(samples, batch, &augmenter, &mut rng, device)?;
-            let logits = net.forward_t(&xs, true);
-            let loss = weighted_cross_entropy(&logits, &ys, &class_w);
-            optimiser.zero_grad();
-            loss.f_backward()?;
-            optimiser.step();
-            loss_sum += loss.f_double_value(&[])?;
-            labelled_sum += labelled;
-            step += 1;
-        }
-        let stats = EpochStats {
-            epoch,
-            loss: loss_sum / batches_per_epoch as f64,
-            labelled_pixels: labelled_sum,
-            seconds: started.elapsed().as_secs_f64(),
-        };
-        if !stats.loss.is_finite() {
-            return Err(SegmentationError::NotFinite { epoch });
-        }
-        progress.epoch_done(epoch + 1, tc.epochs, &stats);
-        curve.epochs.push(stats);
-    }
+    let total_epochs = tc.epochs + tc.self_training.epochs;
+    let mut trainer = Trainer {
+        optimiser: nn::Adam::default().build(&vs, tc.lr)?,
+        augmenter: Augmenter::new(tc.augment.clone()),
+        rng: ChaCha8Rng::seed_from_u64(tc.seed),
+        lr: tc.lr,
+        poly_power: tc.poly_power,
+        batch_size: tc.batch_size,
+        step: 0,
+        total_steps: (total_epochs * samples.len().div_ceil(tc.batch_size)) as f64,
+        total_epochs,
+        curve: TrainingCurve::default(),
+    };
+    let given: Vec<&[u8]> = samples.iter().map(|s| s.labels.as_slice()).collect();
+    trainer.run(&net, samples, &given, &class_w, 0..tc.epochs, progress)?;
     let mut config = config.clone();
     config.class_weights = weights;
-    Ok(SegmentationModel {
+    let mut model = SegmentationModel {
         vs,
         net,
         config,
-        curve,
+        curve: TrainingCurve::default(),
         metrics: None,
-    })
+    };
+    if tc.self_training.epochs > 0 {
+        let pseudo = pseudo_label_all(&model, samples, tc.self_training.min_confidence)?;
+        let (_, pseudo_w) = class_weight_tensor(&pseudo, k, tc.class_weight_c, device)?;
+        let pseudo: Vec<&[u8]> = pseudo.iter().map(Vec::as_slice).collect();
+        trainer.run(
+            &model.net,
+            samples,
+            &pseudo,
+            &pseudo_w,
+            tc.epochs..total_epochs,
+            progress,
+        )?;
+    }
+    model.curve = trainer.curve;
+    Ok(model)
 }
 
 fn write_json<T: Serialize>(path: PathBuf, value: &T) -> Result<(), SegmentationError> {
