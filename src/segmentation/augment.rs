@@ -56,8 +56,8 @@ impl Default for AugmentConfig {
             saturation: 0.2,
             hue_deg: 10.0,
             // Darker only: the light a day drive was recorded in is the brightest it will see.
-            // Light colour and sensor noise are off: on a tiny drive's training they cost 4
-            // and 10 points of pixel accuracy where the exposure alone gained 6.
+            // Light colour and sensor noise are off: with them a tiny drive's training lost
+            // pixel accuracy where the exposure alone gained (docs/segmentation.md).
             exposure_stops: [-1.5, 0.0],
             white_balance: 0.0,
             noise: 0.0,
