@@ -28,8 +28,8 @@ pub use model::{
     TrainConfig,
 };
 pub use train::{
-    train, EpochLoss, EpochTriplets, NoProgress, TrainProgress, TrainedEmbedding, TrainingCurve,
-    Triplet,
+    train, train_from_visual, EpochLoss, EpochTriplets, NoProgress, TrainProgress,
+    TrainedEmbedding, TrainingCurve, Triplet,
 };
 
 #[derive(Debug, thiserror::Error)]

@@ -27,7 +27,7 @@ use crate::audio::{NormStats, Spectrogram};
 
 /// Indices into the spectrogram list: (anchor, positive, negative).
 pub use super::triplets::Triplet;
-use super::triplets::{TripletError, TripletFormer};
+use super::triplets::{TripletError, TripletFormer, TripletParams};
 
 /// The triplets each epoch trains on.
 #[derive(Clone, Copy)]
@@ -377,6 +377,47 @@ pub fn train(
         norm,
         curve,
     })
+}
+
+/// Forms the triplets `params` asks for from the clips' visual embeddings (`visual[c]`: clip
+/// `c`'s patch feature, `None` without a patch) and trains on them: the visual side's
+/// self-supervision (paper §III-C) and the training in one call, as the `train_audio` job runs
+/// it. A plain autoencoder (β = 0) forms none. Returns the model and the triplets per epoch.
+pub fn train_from_visual(
+    spectrograms: &[Spectrogram],
+    visual: &[Option<Vec<f32>>],
+    params: &TripletParams,
+    config: &EmbeddingConfig,
+    device: Device,
+    progress: &dyn TrainProgress,
+) -> Result<(TrainedEmbedding, usize), EmbeddingError> {
+    if config.train.beta <= 0.0 {
+        let model = train(
+            spectrograms,
+            EpochTriplets::Fixed(&[]),
+            config,
+            device,
+            progress,
+        )?;
+        return Ok((model, 0));
+    }
+    let former = TripletFormer::new(visual, None, params.mechanism, &params.kmeans)?;
+    let fixed = if params.redraw_each_epoch {
+        Vec::new()
+    } else {
+        former.form(params.count, params.seed)?
+    };
+    let triplets = if params.redraw_each_epoch {
+        EpochTriplets::Redrawn {
+            former: &former,
+            count: params.count,
+            seed: params.seed,
+        }
+    } else {
+        EpochTriplets::Fixed(&fixed)
+    };
+    let model = train(spectrograms, triplets, config, device, progress)?;
+    Ok((model, params.count))
 }
 
 fn write_json<T: Serialize>(path: PathBuf, value: &T) -> Result<(), EmbeddingError> {

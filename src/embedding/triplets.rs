@@ -136,6 +136,23 @@ impl Default for TripletParams {
     }
 }
 
+impl TripletParams {
+    /// The pipeline's triplets for clips whose visual embeddings are `visual` and a dataset of
+    /// `k` terrains: the default mechanism and seed, one triplet per clip with a patch per
+    /// epoch, the visual k-means at K = `k`.
+    pub fn for_clips(visual: &[Option<Vec<f32>>], k: usize) -> Self {
+        let defaults = Self::default();
+        Self {
+            count: visual.iter().filter(|v| v.is_some()).count().max(1),
+            kmeans: KMeansParams {
+                seed: defaults.seed,
+                ..KMeansParams::with_k(k)
+            },
+            ..defaults
+        }
+    }
+}
+
 /// Why triplets cannot be formed or scored.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum TripletError {

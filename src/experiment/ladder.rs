@@ -35,10 +35,9 @@ use super::segmentation::{
     bev_image, pixel_matching, predict_drives, samples, score, visibility, LabelSource, Log,
 };
 use crate::clustering::{fit_kmeans, ClusteringError, KMeansParams};
-use crate::embedding::triplets::{TripletError, TripletFormer, TripletParams};
+use crate::embedding::triplets::{TripletError, TripletParams};
 use crate::embedding::{
-    self, EmbeddingConfig, EmbeddingError, EpochLoss, EpochTriplets, TrainProgress,
-    TrainedEmbedding,
+    train_from_visual, EmbeddingConfig, EmbeddingError, EpochLoss, TrainProgress, TrainedEmbedding,
 };
 use crate::evaluate::metrics::{
     score_route, ClusteringScores, MapScores, Matching, MetricError, RouteScores,
@@ -577,50 +576,14 @@ fn train_audio(
     data: &DriveData,
     log: &dyn Fn(&str),
 ) -> Result<(TrainedEmbedding, usize)> {
-    let with_patch = data.visual.iter().filter(|v| v.is_some()).count();
-    let defaults = TripletParams::default();
-    let params = TripletParams {
-        count: with_patch.max(1),
-        kmeans: KMeansParams {
-            seed: defaults.seed,
-            ..KMeansParams::with_k(config.k)
-        },
-        ..defaults
-    };
-    let progress = AudioLog(log);
-    if config.embedding.train.beta <= 0.0 {
-        return Ok((fit(config, data, EpochTriplets::Fixed(&[]), &progress)?, 0));
-    }
-    let former = TripletFormer::new(&data.visual, None, params.mechanism, &params.kmeans)?;
-    let fixed = if params.redraw_each_epoch {
-        Vec::new()
-    } else {
-        former.form(params.count, params.seed)?
-    };
-    let triplets = if params.redraw_each_epoch {
-        EpochTriplets::Redrawn {
-            former: &former,
-            count: params.count,
-            seed: params.seed,
-        }
-    } else {
-        EpochTriplets::Fixed(&fixed)
-    };
-    Ok((fit(config, data, triplets, &progress)?, params.count))
-}
-
-fn fit(
-    config: &LadderConfig,
-    data: &DriveData,
-    triplets: EpochTriplets<'_>,
-    progress: &AudioLog,
-) -> Result<TrainedEmbedding> {
-    Ok(embedding::train(
+    let params = TripletParams::for_clips(&data.visual, config.k);
+    Ok(train_from_visual(
         &data.spectrograms,
-        triplets,
+        &data.visual,
+        &params,
         &config.embedding,
         config.device,
-        progress,
+        &AudioLog(log),
     )?)
 }
 

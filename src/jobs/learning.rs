@@ -18,10 +18,8 @@ use super::stages::{
 use crate::audio::Spectrogram;
 use crate::clustering::scatter::{nearest_centroid, pca_2d, scatter_image};
 use crate::clustering::{fit_kmeans, KMeansParams};
-use crate::embedding::triplets::{TripletFormer, TripletMechanism, TripletParams};
-use crate::embedding::{
-    self, EmbeddingConfig, EmbeddingError, EpochLoss, EpochTriplets, TrainedEmbedding,
-};
+use crate::embedding::triplets::{TripletMechanism, TripletParams};
+use crate::embedding::{self, EmbeddingConfig, EmbeddingError, EpochLoss, TrainedEmbedding};
 use crate::preprocess::{Artifacts, PreprocessParams};
 use crate::store::models::{self, AssignmentRow, ModelKind, NewClustering, NewModel};
 
@@ -278,65 +276,32 @@ pub fn train_audio_job(env: &StageEnv, ctx: &JobContext) -> Result<serde_json::V
         return Err(abort("the dataset has no kept audio clip"));
     }
     let with_patch = data.visual.iter().filter(|v| v.is_some()).count();
+    let defaults = TripletParams::for_clips(&data.visual, k);
     let triplet_params = TripletParams {
         mechanism: request.triplets.mechanism,
-        count: request.triplets.count.unwrap_or(with_patch).max(1),
+        count: request.triplets.count.unwrap_or(defaults.count).max(1),
         redraw_each_epoch: request.triplets.redraw_each_epoch,
         seed: request.triplets.seed,
         kmeans: KMeansParams {
             seed: request.triplets.seed,
-            ..KMeansParams::with_k(k)
+            ..defaults.kmeans
         },
-    };
-    let former = if request.embedding.train.beta > 0.0 {
-        Some(
-            TripletFormer::new(
-                &data.visual,
-                None,
-                triplet_params.mechanism,
-                &triplet_params.kmeans,
-            )
-            .map_err(abort)?,
-        )
-    } else {
-        None
-    };
-    let fixed = match &former {
-        Some(f) if !triplet_params.redraw_each_epoch => f
-            .form(triplet_params.count, triplet_params.seed)
-            .map_err(abort)?,
-        _ => Vec::new(),
-    };
-    let triplets = match &former {
-        Some(former) if triplet_params.redraw_each_epoch => EpochTriplets::Redrawn {
-            former,
-            count: triplet_params.count,
-            seed: triplet_params.seed,
-        },
-        _ => EpochTriplets::Fixed(&fixed),
-    };
-    let per_epoch = if former.is_some() {
-        triplet_params.count
-    } else {
-        0
     };
     let redrawn = triplet_params.redraw_each_epoch;
     ctx.progress(
         0.3,
         TRAIN_AUDIO,
         &format!(
-            "{} clips, {with_patch} with a terrain patch, {per_epoch} triplets per epoch{}",
+            "{} clips, {with_patch} with a terrain patch, {} triplets per epoch{}",
             data.spectrograms.len(),
-            if triplet_params.redraw_each_epoch {
-                " (redrawn each epoch)"
-            } else {
-                ""
-            }
+            triplet_params.count,
+            if redrawn { " (redrawn each epoch)" } else { "" }
         ),
     );
-    let trained = embedding::train(
+    let (trained, per_epoch) = embedding::train_from_visual(
         &data.spectrograms,
-        triplets,
+        &data.visual,
+        &triplet_params,
         &request.embedding,
         env.device,
         &EpochProgress { ctx, offset: 0.3 },
