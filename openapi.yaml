@@ -948,7 +948,7 @@ components:
             clips are labelled by the clustering's audio model and centroids, the audio side
             is not retrained. `build_map`: `segmentation_model_id` (the dataset's newest), `map`
             (`resolution_m` 0.05, `fusion` majority|bayes, `margin_m`, `range_weight_half_m`
-            1.5 or null); result `map_id`.
+            null (equal votes) or metres); result `map_id`.
         priority: { type: integer, default: 0 }
         max_attempts: { type: integer, minimum: 1, maximum: 100 }
     JobStatus:

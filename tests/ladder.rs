@@ -61,7 +61,7 @@ fn the_ladder_on_a_tiny_drive_scores_every_rung_and_writes_its_report() {
         assert_eq!(rung(r).routes_known.as_ref().unwrap().failed, 0, "{r:?}");
     }
     // An equal-votes map of the same masks is scored beside the range-weighted default.
-    assert!(rung(Rung::Learned).map_equal_votes.is_some());
+    assert!(rung(Rung::Learned).map_other_weighting.is_some());
 
     // The true masks' map only suffers the SLAM noise of the poses: far better than masks
     // learned in one epoch, and it knows a sliver of the world.

@@ -46,6 +46,7 @@ use crate::evaluate::metrics::{
 use crate::evaluate::report::{score_clips, score_predicted_map, Assignment, EvaluateError};
 use crate::evaluate::{Truth, TruthError};
 use crate::geometry::{Trajectory, TumError};
+use crate::mapping::fusion::RANGE_WEIGHT_HALF_M;
 use crate::mapping::{FrameLabels, FusedMap, Fusion, MapBuilder, MapError, MapParams};
 use crate::planning::{
     plan_route, Algorithm, ClassGrid, CostError, CostTable, GridCell, UNKNOWN_CLASS,
@@ -245,8 +246,10 @@ pub struct RungScores {
     pub of_dense: Option<f64>,
     /// The training drive's fused map against its world.
     pub map: Option<MapScores>,
-    /// The same masks fused with equal votes (when the configured fusion weighs by range).
-    pub map_equal_votes: Option<MapScores>,
+    /// The same masks fused with the other vote weighting: votes weighted by range at
+    /// [`RANGE_WEIGHT_HALF_M`] when the configured map counts them equally, equal votes when
+    /// it weighs them.
+    pub map_other_weighting: Option<MapScores>,
     /// Routes that may cross ground the map does not know (at the unknown cost), scored
     /// against the optimum over the whole true map.
     pub routes: Option<RouteSummary>,
@@ -264,7 +267,7 @@ impl RungScores {
             segmentation: None,
             of_dense: None,
             map: None,
-            map_equal_votes: None,
+            map_other_weighting: None,
             routes: None,
             routes_known: None,
         }
@@ -417,8 +420,8 @@ fn run_seed(
     let (masks_map, masks_equal) = clock.time("true masks: map", || fuse_true_masks(&s))?;
     let mut true_masks = RungScores::new(Rung::TrueMasks);
     true_masks.map = Some(score_predicted_map(&s.truth, &masks_map.grid, &identity));
-    true_masks.map_equal_votes =
-        masks_equal.map(|m| score_predicted_map(&s.truth, &m.grid, &identity));
+    true_masks.map_other_weighting =
+        Some(score_predicted_map(&s.truth, &masks_equal.grid, &identity));
     let mut true_map = RungScores::new(Rung::TrueMap);
     true_map.map = Some(score_predicted_map(&s.truth, &s.truth.world, &identity));
 
@@ -681,7 +684,7 @@ fn labels_to_map(
     scores.segmentation = Some(clock.time(format!("{name}: held-out masks"), || {
         held_out_scores(s, &model, false)
     })?);
-    let (map, equal_votes) = clock.time(format!("{name}: masks and map"), || {
+    let (map, other_weighting) = clock.time(format!("{name}: masks and map"), || {
         fuse_predictions(s, &model)
     })?;
     scores.map = Some(score_predicted_map(
@@ -689,8 +692,11 @@ fn labels_to_map(
         &map.grid,
         &clips.all.matching,
     ));
-    scores.map_equal_votes =
-        equal_votes.map(|m| score_predicted_map(&s.truth, &m.grid, &clips.all.matching));
+    scores.map_other_weighting = Some(score_predicted_map(
+        &s.truth,
+        &other_weighting.grid,
+        &clips.all.matching,
+    ));
     let naming = clips.all.matching.clone();
     scores.clips = Some(clips.all);
     Ok((scores, map.grid, naming, frames))
@@ -805,21 +811,18 @@ fn fuse(
     artifacts: &Artifacts,
     k: usize,
     masks: &mut dyn FnMut(&[usize]) -> Result<Vec<FrameMask>>,
-) -> Result<(FusedMap, Option<FusedMap>)> {
+) -> Result<(FusedMap, FusedMap)> {
     let trajectory = trajectory(&s.drive)?;
     let mut builder = MapBuilder::new(s.config.map, &artifacts.manifest.bev, k)?;
-    // The same masks with equal votes, to measure what weighting votes by range does.
-    let mut equal = match s.config.map.range_weight_half_m {
-        Some(_) => Some(MapBuilder::new(
-            MapParams {
-                range_weight_half_m: None,
-                ..s.config.map
-            },
-            &artifacts.manifest.bev,
-            k,
-        )?),
-        None => None,
+    // The same masks with the other vote weighting, to measure what weighting by range does.
+    let other = MapParams {
+        range_weight_half_m: match s.config.map.range_weight_half_m {
+            Some(_) => None,
+            None => Some(RANGE_WEIGHT_HALF_M),
+        },
+        ..s.config.map
     };
+    let mut alternative = MapBuilder::new(other, &artifacts.manifest.bev, k)?;
     let frames: Vec<(usize, f64)> = artifacts
         .frames
         .iter()
@@ -834,15 +837,10 @@ fn fuse(
                 probabilities: mask.probabilities.as_deref(),
             };
             builder.add_frame_at(&trajectory, t, labels)?;
-            if let Some(e) = equal.as_mut() {
-                e.add_frame_at(&trajectory, t, labels)?;
-            }
+            alternative.add_frame_at(&trajectory, t, labels)?;
         }
     }
-    Ok((
-        builder.finish()?,
-        equal.map(MapBuilder::finish).transpose()?,
-    ))
+    Ok((builder.finish()?, alternative.finish()?))
 }
 
 fn trajectory(drive: &PreparedDrive) -> Result<Trajectory> {
@@ -855,10 +853,7 @@ fn trajectory(drive: &PreparedDrive) -> Result<Trajectory> {
 }
 
 /// The model's masks of the training drive's frames, fused.
-fn fuse_predictions(
-    s: &SeedData,
-    model: &SegmentationModel,
-) -> Result<(FusedMap, Option<FusedMap>)> {
+fn fuse_predictions(s: &SeedData, model: &SegmentationModel) -> Result<(FusedMap, FusedMap)> {
     let artifacts = s.drive.artifacts()?;
     let visible = visibility(&artifacts)?;
     let bayes = s.config.map.fusion == Fusion::Bayes;
@@ -889,7 +884,7 @@ fn fuse_predictions(
 }
 
 /// The simulator's dense masks of the same frames, fused (one-hot probabilities for Bayes).
-fn fuse_true_masks(s: &SeedData) -> Result<(FusedMap, Option<FusedMap>)> {
+fn fuse_true_masks(s: &SeedData) -> Result<(FusedMap, FusedMap)> {
     let artifacts = s.drive.artifacts()?;
     let k = s.classes.len();
     let bayes = s.config.map.fusion == Fusion::Bayes;
@@ -1089,9 +1084,10 @@ const MAP_ACCURACY: Metric = Metric::new("map accuracy (%)", true, true, |r| {
 const MAP_COVERAGE: Metric = Metric::new("map coverage (%)", true, true, |r| {
     r.map.as_ref().map(|m| m.coverage)
 });
-const MAP_EQUAL_VOTES: Metric = Metric::new("map accuracy, equal votes (%)", true, true, |r| {
-    r.map_equal_votes.as_ref().map(|m| m.accuracy)
-});
+const MAP_OTHER_WEIGHTING: Metric =
+    Metric::new("map accuracy, other vote weighting (%)", true, true, |r| {
+        r.map_other_weighting.as_ref().map(|m| m.accuracy)
+    });
 const ROUTE_MEAN: Metric = Metric::new("route cost / optimum, mean", false, false, |r| {
     r.routes.as_ref().and_then(|x| x.mean_ratio)
 });
@@ -1122,7 +1118,7 @@ const METRICS: [&Metric; 13] = [
     &MIOU,
     &OF_DENSE,
     &MAP_ACCURACY,
-    &MAP_EQUAL_VOTES,
+    &MAP_OTHER_WEIGHTING,
     &MAP_COVERAGE,
     &ROUTE_MEAN,
     &ROUTE_WORST,

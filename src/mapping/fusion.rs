@@ -24,9 +24,9 @@ use crate::planning::{ClassGrid, GridGeoref, RasterError, UNKNOWN_CLASS};
 pub const DEFAULT_RESOLUTION_M: f64 = 0.05;
 /// Default margin of unknown cells around the seen area, metres.
 pub const DEFAULT_MARGIN_M: f64 = 0.5;
-/// Default distance at which a vote weighs half a near one, metres (about the middle of the
-/// contract's default BEV, which reaches 4 m ahead).
-pub const DEFAULT_RANGE_WEIGHT_HALF_M: f64 = 1.5;
+/// A distance at which a vote weighs half a near one, metres (about the middle of the
+/// contract's default BEV, which reaches 4 m ahead), for `range_weight_half_m`.
+pub const RANGE_WEIGHT_HALF_M: f64 = 1.5;
 /// The largest raster [`MapBuilder::finish`] builds (10 000 × 10 000 cells).
 pub const MAX_MAP_CELLS: usize = 100_000_000;
 /// The most classes a map holds; 255 marks unknown cells.
@@ -80,7 +80,10 @@ impl Default for MapParams {
             resolution_m: DEFAULT_RESOLUTION_M,
             fusion: Fusion::Majority,
             margin_m: DEFAULT_MARGIN_M,
-            range_weight_half_m: Some(DEFAULT_RANGE_WEIGHT_HALF_M),
+            // Off: on the ladder's seed 205 the same masks fused with votes weighted at 1.5 m
+            // gave 73.7 % map accuracy against 74.0 % with equal votes (87.4 against 88.8 %
+            // for masks trained on true clip classes; docs/mapping.md).
+            range_weight_half_m: None,
         }
     }
 }
