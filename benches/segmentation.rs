@@ -15,7 +15,7 @@ use image::{Rgb, RgbImage};
 use tch::Device;
 use terrasense::segmentation::{
     train, Lineage, NoProgress, SegNetConfig, SegSample, SegmentationConfig, SegmentationModel,
-    TrainConfig,
+    SelfTraining, TrainConfig,
 };
 use terrasense::vision::efficientnet::weights_path;
 
@@ -84,6 +84,8 @@ fn bench_training(
             epochs: runs,
             batch_size: 8,
             frozen_blocks,
+            // Timed per epoch: no self-training epochs after the timed ones.
+            self_training: SelfTraining::off(),
             ..TrainConfig::default()
         },
         class_weights: Vec::new(),

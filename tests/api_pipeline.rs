@@ -24,7 +24,8 @@ fn tiny_pipeline(epochs: usize) -> Value {
         },
         "triplets": {"seed": 2},
         "segmentation": {
-            "train": {"epochs": 1, "batch_size": 4, "frozen_blocks": 12, "seed": 3},
+            "train": {"epochs": 1, "batch_size": 4, "frozen_blocks": 12, "seed": 3,
+                      "self_training": {"epochs": 1}},
             "net": {"decoder_channels": 16, "skip_channels": 8}
         },
         "map": {"resolution_m": 0.1}

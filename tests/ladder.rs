@@ -25,6 +25,7 @@ fn the_ladder_on_a_tiny_drive_scores_every_rung_and_writes_its_report() {
     config.held_out_seed = 204;
     config.embedding.train.epochs = 2;
     config.segmentation.epochs = 1;
+    config.segmentation.self_training.epochs = 1;
     config.route_pairs = 4;
     config.eval_stride = 3;
     config.device = Device::Cpu;
