@@ -140,12 +140,12 @@ fn idec_refuses_an_encoder_without_decoder() {
     );
 }
 
-fn efficientnet_present() -> bool {
+/// The test fails, naming the file, when the ImageNet weights are absent.
+fn require_efficientnet() {
     match EfficientNetLite0::load(weights_path(), Device::Cpu) {
-        Ok(_) => true,
+        Ok(_) => {}
         Err(e @ VisionError::WeightsMissing { .. }) => {
-            eprintln!("skipping: {e}");
-            false
+            panic!("{e}: the ImageNet weights are this test's prerequisite; `make setup` installs them")
         }
         Err(e) => panic!("{e}"),
     }
@@ -153,9 +153,7 @@ fn efficientnet_present() -> bool {
 
 #[test]
 fn experiment_on_a_tiny_drive_beats_chance_and_writes_assignments() {
-    if !efficientnet_present() {
-        return;
-    }
+    require_efficientnet();
     tch::set_num_threads(1);
     let work = tempfile::tempdir().unwrap();
     let mut exp = ClusteringExperiment::quick(work.path().to_path_buf());

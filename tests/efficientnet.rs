@@ -15,13 +15,13 @@ const CHELSEA: &str = "tests/fixtures/chelsea.png";
 /// ImageNet's domestic cats: tabby, tiger cat, Persian, Siamese, Egyptian cat.
 const CAT_CLASSES: std::ops::RangeInclusive<i64> = 281..=285;
 
-/// The model, or `None` (with a message) when the weights file is absent.
-fn model() -> Option<EfficientNetLite0> {
+/// The model; the test fails, naming the file, when the weights are absent.
+fn model() -> EfficientNetLite0 {
     match EfficientNetLite0::load(weights_path(), Device::Cpu) {
-        Ok(model) => Some(model),
+        Ok(model) => model,
+        // A missing prerequisite fails the test rather than skipping it.
         Err(e @ VisionError::WeightsMissing { .. }) => {
-            eprintln!("skipping: {e}");
-            None
+            panic!("{e}: the ImageNet weights are this test's prerequisite; `make setup` installs them")
         }
         Err(e) => panic!("{e}"),
     }
@@ -63,7 +63,7 @@ fn chelsea() -> image::RgbImage {
 
 #[test]
 fn logits_match_pytorch_reference() {
-    let Some(model) = model() else { return };
+    let model = model();
     let input = hash_input();
     let head = fixture("hash_input_head");
     assert_eq!(
@@ -81,7 +81,7 @@ fn logits_match_pytorch_reference() {
 
 #[test]
 fn chelsea_is_a_cat_like_in_pytorch() {
-    let Some(model) = model() else { return };
+    let model = model();
     let photo = chelsea();
     assert_eq!(photo.dimensions(), (224, 224));
     let xs = preprocess_patch(&photo).unsqueeze(0);
@@ -103,7 +103,7 @@ fn chelsea_is_a_cat_like_in_pytorch() {
 
 #[test]
 fn features_are_what_the_classifier_sees() {
-    let Some(model) = model() else { return };
+    let model = model();
     let xs = preprocess_patch(&chelsea()).unsqueeze(0);
     let (features, logits) = tch::no_grad(|| (model.features(&xs), model.forward_logits(&xs)));
     assert_eq!(features.size(), [1, FEATURE_DIM as i64]);
@@ -115,7 +115,7 @@ fn features_are_what_the_classifier_sees() {
 
 #[test]
 fn embed_patches_matches_features_and_batches_agree() {
-    let Some(model) = model() else { return };
+    let model = model();
     let photo = chelsea();
     // A smaller patch exercises the resize path; the photo itself needs none.
     let small = image::imageops::resize(&photo, 96, 96, image::imageops::FilterType::Triangle);
@@ -163,7 +163,7 @@ fn embed_patches_matches_features_and_batches_agree() {
 
 #[test]
 fn feature_maps_have_strides_4_8_16_32() {
-    let Some(model) = model() else { return };
+    let model = model();
     // 200 is not a multiple of 32: "SAME" padding rounds each stride-2 stage up.
     let xs = Tensor::zeros([1, 3, 200, 200], (Kind::Float, Device::Cpu));
     let maps = tch::no_grad(|| model.forward_features(&xs));

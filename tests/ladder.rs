@@ -1,7 +1,7 @@
 //! The ladder's library path on a tiny drive with tiny epochs: every rung is scored, the report
 //! has its sections, and the rungs that are ground truth behave as ground truth must (the true
 //! map's routes are the optimum, the true masks' map beats the learned one, dense supervision
-//! is its own ceiling). Needs the ImageNet weights (`make setup`); skipped without them.
+//! is its own ceiling). Needs the ImageNet weights (`make setup`); fails without them.
 
 use tch::Device;
 use terrasense::experiment::ladder::{self, LadderConfig, Rung};
@@ -9,13 +9,12 @@ use terrasense::vision::efficientnet::weights_path;
 
 #[test]
 fn the_ladder_on_a_tiny_drive_scores_every_rung_and_writes_its_report() {
-    if !weights_path().is_file() {
-        eprintln!(
-            "skipping: no ImageNet weights at {}",
-            weights_path().display()
-        );
-        return;
-    }
+    // A missing prerequisite fails the test rather than skipping it.
+    assert!(
+        weights_path().is_file(),
+        "no ImageNet weights at {}: `make setup` installs them",
+        weights_path().display()
+    );
     tch::set_num_threads(1);
     let work = std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join("ladder");
     let out = tempfile::tempdir().unwrap();

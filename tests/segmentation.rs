@@ -2,7 +2,7 @@
 //! true classes, a short training run whose masks beat chance (on the path pixels it was
 //! labelled on and on every visible pixel, most of which carry no label), and a saved
 //! and reloaded model giving identical masks. Needs the ImageNet weights (`make setup`);
-//! skipped with a message without them.
+//! fails, naming the file, without them.
 
 use std::sync::Arc;
 
@@ -66,15 +66,13 @@ fn samples(drive: &PreparedDrive) -> Vec<(SegSample, Vec<u8>)> {
         .collect()
 }
 
-fn have_weights() -> bool {
-    let ok = weights_path().is_file();
-    if !ok {
-        eprintln!(
-            "skipping: no ImageNet weights at {}",
-            weights_path().display()
-        );
-    }
-    ok
+/// A missing prerequisite fails the test rather than skipping it.
+fn require_weights() {
+    assert!(
+        weights_path().is_file(),
+        "no ImageNet weights at {}: `make setup` installs them",
+        weights_path().display()
+    );
 }
 
 fn accuracy(model: &SegmentationModel, data: &[(SegSample, Vec<u8>)]) -> (f64, f64) {
@@ -115,9 +113,7 @@ fn path_accuracy(model: &SegmentationModel, data: &[(SegSample, Vec<u8>)]) -> (f
 
 #[test]
 fn a_short_training_on_weak_labels_beats_chance_and_reloads_identically() {
-    if !have_weights() {
-        return;
-    }
+    require_weights();
     tch::set_num_threads(1);
     let train_data = samples(&drive(11));
     // Tiny drives see few classes, and another drive may see others: the masks are scored on
