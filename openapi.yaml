@@ -932,12 +932,16 @@ components:
             1280-d EfficientNet-Lite0 (ImageNet) features of every clip's terrain patch.
             `train_audio` (needs `dataset_id`): `preprocess`, `triplets` (`mechanism`
             nearest_different_cluster|random|cluster_cluster|distance_distance|cluster_distance,
-            `count` (per epoch; one per clip with a patch), `redraw_each_epoch` (true), `seed`),
+            `count` (per epoch; one per clip with a patch), `redraw_each_epoch` (true), `seed`,
+            `positive_min_gap_s` (0: a nearest-neighbour positive heard at least this long from
+            its anchor), `normalize_visual` (true: patch features L2-normalised first)),
             `embedding` (`net`: `l2_normalize` true, input, channels, embedding_dim; `train`:
             epochs 100, batch_size, beta 0.5 (1 = SE), margin 1, seed, optimiser),
             `patch_batch_size`;
             result `audio_model_id`. `cluster`: `audio_model_id` (the dataset's newest when
-            absent), `num_classes` (the dataset's K), `kmeans` (`n_runs` 10, `max_iter`, `seed`);
+            absent), `num_classes` (the dataset's K), `method` (kmeans|gaussian_mixture),
+            `kmeans` (`n_runs` 100, `max_iter`, `seed`), `mixture` (`components` 16 principal
+            components, `n_runs` 10, `seed`);
             result `clustering_id`. `train_segmentation`: `clustering_id` (the dataset's newest),
             `train` (epochs 10, batch_size 8, lr 1e-3, poly_power 0.9, seed, augment
             (with `exposure_stops` [-1.5, 0], `white_balance` 0, `noise` 0), class_weight_c
@@ -945,7 +949,7 @@ components:
             result `segmentation_model_id`. `finetune` (the dataset holds the new recordings):
             `segmentation_model_id`, `clustering_id` (the model's), `epochs` (10, the whole
             fine-tuning: no self-training epochs follow), `train`;
-            clips are labelled by the clustering's audio model and centroids, the audio side
+            clips are labelled by the clustering's audio model and its clusters, the audio side
             is not retrained. `build_map`: `segmentation_model_id` (the dataset's newest), `map`
             (`resolution_m` 0.05, `fusion` majority|bayes, `margin_m`, `range_weight_half_m`
             null (equal votes) or metres); result `map_id`.

@@ -17,7 +17,9 @@ fn tiny_training() -> Value {
             "net": {"channels": [4, 8, 8], "embedding_dim": 8},
             "train": {"epochs": 20, "batch_size": 16, "seed": 1}
         },
-        "triplets": {"seed": 2}
+        // Raw patch features: on this 1-minute drive with an 8-d net the normalised default
+        // scored 44 % against 37 % for chance, too close to tell a broken job from a weak one.
+        "triplets": {"seed": 2, "normalize_visual": false}
     })
 }
 
@@ -163,6 +165,46 @@ async fn training_and_clustering_as_jobs_beat_chance() {
         .await;
     assert_eq!(scatter.status().as_u16(), 200);
     image::load_from_memory(&scatter.bytes().await.unwrap()).unwrap();
+
+    // The Gaussian mixture instead of k-means: every clip assigned, and its fit recorded.
+    let job = post_job(
+        &server,
+        json!({"kind": "cluster", "dataset_id": dataset_id,
+               "params": {"method": "gaussian_mixture", "mixture": {"components": 4, "n_runs": 3}}}),
+    )
+    .await;
+    let mixture = wait_for_job(&server, &job).await;
+    assert_eq!(mixture["status"], "succeeded", "{mixture}");
+    let metrics = &mixture["result"]["metrics"];
+    assert_eq!(
+        metrics["clustering"]["method"], "gaussian_mixture",
+        "{metrics}"
+    );
+    assert!(metrics["mean_log_likelihood"].is_f64(), "{metrics}");
+    let mixture_id = mixture["result"]["clustering_id"].as_str().unwrap();
+    let rows: Vec<Value> = server
+        .get(&format!("/v1/clusterings/{mixture_id}/assignments"))
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(rows.len(), gt.clips.len());
+    assert!(rows
+        .iter()
+        .all(|r| (r["cluster"].as_u64().unwrap() as usize) < k));
+    // An unknown method fails the job, naming the field's choices.
+    let job = post_job(
+        &server,
+        json!({"kind": "cluster", "dataset_id": dataset_id, "params": {"method": "dbscan"}}),
+    )
+    .await;
+    let failed = wait_for_job(&server, &job).await;
+    assert_eq!(failed["status"], "failed");
+    let error = failed["error"].as_str().unwrap();
+    assert!(
+        error.contains("dbscan") && error.contains("kmeans"),
+        "{error}"
+    );
 
     let missing = server.get("/v1/clusterings/nope/assignments").await;
     assert_eq!(missing.status().as_u16(), 404);

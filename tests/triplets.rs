@@ -7,8 +7,8 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 use terrasense::clustering::KMeansParams;
 use terrasense::embedding::triplets::{
-    correct_share, form_triplets, Triplet, TripletError, TripletFormer, TripletMechanism,
-    TripletParams,
+    correct_share, form_triplets, unit_rows, ClipTime, PositiveGap, Triplet, TripletError,
+    TripletFormer, TripletMechanism, TripletParams,
 };
 use terrasense::evaluate::metrics::score_clustering;
 
@@ -135,6 +135,107 @@ fn default_mechanism_nearest_positive_other_cluster_negative() {
     anchors.sort_unstable();
     anchors.dedup();
     assert!(anchors.len() > 90, "{} distinct anchors", anchors.len());
+}
+
+/// Clip `c` heard at `c` seconds; clips from 100 on belong to a second recording.
+fn clip_times(n: usize) -> Vec<ClipTime> {
+    (0..n)
+        .map(|c| ClipTime {
+            recording: usize::from(c >= 100),
+            t_mid_s: c as f64,
+        })
+        .collect()
+}
+
+#[test]
+fn positives_are_the_nearest_clip_heard_far_enough_from_the_anchor() {
+    let (embeddings, labels) = toy_clips([50, 50, 50], 1.0, 2);
+    let times = clip_times(embeddings.len());
+    let gap = PositiveGap {
+        times: times.clone(),
+        min_gap_s: 8.0,
+    };
+    let mechanism = TripletMechanism::default();
+    let f = TripletFormer::apart(&embeddings, Some(&labels), mechanism, &kmeans3(), &gap).unwrap();
+    let triplets = f.form(400, 5).unwrap();
+    check_distinct_and_embedded(&triplets, &embeddings);
+    let far = |a: usize, j: usize| {
+        times[a].recording != times[j].recording
+            || (times[a].t_mid_s - times[j].t_mid_s).abs() >= 8.0
+    };
+    let mut moved = 0;
+    for t in &triplets {
+        assert_eq!(
+            t.positive,
+            naive_nearest(&embeddings, t.anchor, |j| far(t.anchor, j)),
+            "{t:?}"
+        );
+        moved += usize::from(t.positive != naive_nearest(&embeddings, t.anchor, |_| true));
+    }
+    // The gap changes some positives (a blob's clips are spread over the whole time line, so
+    // about one nearest neighbour in ten lies within 8 s).
+    assert!(moved > 10, "only {moved} positives moved");
+    // A gap of 0 is the plain nearest neighbour.
+    let none = PositiveGap {
+        times,
+        min_gap_s: 0.0,
+    };
+    let f0 =
+        TripletFormer::apart(&embeddings, Some(&labels), mechanism, &kmeans3(), &none).unwrap();
+    assert_eq!(
+        f0.form(400, 5).unwrap(),
+        former(&embeddings, &labels, mechanism)
+            .form(400, 5)
+            .unwrap()
+    );
+    // Wrong lengths and gaps are named.
+    let short = PositiveGap {
+        times: clip_times(10),
+        min_gap_s: 1.0,
+    };
+    assert_eq!(
+        TripletFormer::apart(&embeddings, None, mechanism, &kmeans3(), &short).unwrap_err(),
+        TripletError::TimeCount {
+            times: 10,
+            clips: 150
+        }
+    );
+    let negative = PositiveGap {
+        times: clip_times(150),
+        min_gap_s: -1.0,
+    };
+    assert_eq!(
+        TripletFormer::apart(&embeddings, None, mechanism, &kmeans3(), &negative).unwrap_err(),
+        TripletError::InvalidGap(-1.0)
+    );
+}
+
+#[test]
+fn unit_rows_keep_directions_and_missing_patches() {
+    let rows = vec![Some(vec![3.0, 4.0]), None, Some(vec![0.0, 0.0])];
+    assert_eq!(
+        unit_rows(&rows),
+        vec![Some(vec![0.6, 0.8]), None, Some(vec![0.0, 0.0])]
+    );
+    // Scaling a patch's features does not change its triplets once normalised.
+    let (embeddings, labels) = toy_clips([30, 30, 30], 1.0, 4);
+    let scaled: Vec<Option<Vec<f32>>> = embeddings
+        .iter()
+        .enumerate()
+        .map(|(c, e)| {
+            e.as_ref()
+                .map(|v| v.iter().map(|x| x * (1.0 + c as f32)).collect())
+        })
+        .collect();
+    let m = TripletMechanism::default();
+    assert_eq!(
+        former(&unit_rows(&scaled), &labels, m)
+            .form(200, 3)
+            .unwrap(),
+        former(&unit_rows(&embeddings), &labels, m)
+            .form(200, 3)
+            .unwrap()
+    );
 }
 
 #[test]

@@ -53,6 +53,18 @@ pub struct ClusteringArgs {
     /// Margin of the triplet loss (default: the pipeline's).
     #[arg(long)]
     pub margin: Option<f64>,
+    /// Seconds a nearest-neighbour positive lies at least from its anchor (default: the
+    /// pipeline's; 0 is the paper's plain nearest neighbour).
+    #[arg(long)]
+    pub positive_gap_s: Option<f64>,
+    /// L2-normalise the patch features before forming triplets, or not (default: the
+    /// pipeline's).
+    #[arg(long)]
+    pub normalize_visual: Option<bool>,
+    /// Cluster the audio embeddings by a Gaussian mixture on principal components instead of
+    /// the pipeline's k-means.
+    #[arg(long)]
+    pub gaussian_mixture: bool,
     /// Table I without the AE, DEC, IDEC and DCEC (image k-means, SE and SE-R).
     #[arg(long)]
     pub no_deep_baselines: bool,
@@ -122,6 +134,13 @@ fn experiment(args: &ClusteringArgs) -> anyhow::Result<ClusteringExperiment> {
     exp.net.l2_normalize = !args.no_l2_normalize;
     if let Some(m) = args.margin {
         exp.margin = m;
+    }
+    if let Some(g) = args.positive_gap_s {
+        exp.positive_min_gap_s = g;
+    }
+    exp.mixture_audio = args.gaussian_mixture;
+    if let Some(n) = args.normalize_visual {
+        exp.normalize_visual = n;
     }
     exp.ablation = !args.no_ablation;
     exp.deep_baselines = !args.no_deep_baselines;

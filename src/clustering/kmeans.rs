@@ -79,21 +79,41 @@ impl KMeansParams {
 
     /// Validates the parameters; the error names the offending field.
     pub fn check(&self) -> Result<&Self, ClusteringError> {
-        let invalid = |field, reason| Err(ClusteringError::InvalidParam { field, reason });
-        if self.k == 0 {
-            return invalid("k", "must be at least 1");
-        }
-        if self.n_runs == 0 {
-            return invalid("n_runs", "must be at least 1");
-        }
-        if self.max_iter == 0 {
-            return invalid("max_iter", "must be at least 1");
-        }
-        if !(self.tolerance.is_finite() && self.tolerance > 0.0) {
-            return invalid("tolerance", "must be finite and greater than 0");
-        }
+        check_restarts(self.k, self.n_runs, self.max_iter, self.tolerance)?;
         Ok(self)
     }
+}
+
+/// The checks k-means and the mixture share: `k`, restarts, iterations and tolerance.
+pub(super) fn check_restarts(
+    k: usize,
+    n_runs: usize,
+    max_iter: u64,
+    tolerance: f64,
+) -> Result<(), ClusteringError> {
+    let invalid = |field, reason| Err(ClusteringError::InvalidParam { field, reason });
+    if k == 0 {
+        return invalid("k", "must be at least 1");
+    }
+    if n_runs == 0 {
+        return invalid("n_runs", "must be at least 1");
+    }
+    if max_iter == 0 {
+        return invalid("max_iter", "must be at least 1");
+    }
+    if !(tolerance.is_finite() && tolerance > 0.0) {
+        return invalid("tolerance", "must be finite and greater than 0");
+    }
+    Ok(())
+}
+
+/// Number of assignments in each of `k` clusters.
+pub fn cluster_sizes(assignments: &[usize], k: usize) -> Vec<usize> {
+    let mut sizes = vec![0; k];
+    for &a in assignments {
+        sizes[a] += 1;
+    }
+    sizes
 }
 
 /// The result of k-means.
@@ -111,11 +131,7 @@ pub struct KMeansFit {
 impl KMeansFit {
     /// Number of embeddings in each cluster.
     pub fn cluster_sizes(&self) -> Vec<usize> {
-        let mut sizes = vec![0; self.centroids.len()];
-        for &a in &self.assignments {
-            sizes[a] += 1;
-        }
-        sizes
+        cluster_sizes(&self.assignments, self.centroids.len())
     }
 }
 

@@ -27,7 +27,9 @@ use crate::audio::{NormStats, Spectrogram};
 
 /// Indices into the spectrogram list: (anchor, positive, negative).
 pub use super::triplets::Triplet;
-use super::triplets::{TripletError, TripletFormer, TripletParams};
+use super::triplets::{
+    unit_rows, ClipTime, PositiveGap, TripletError, TripletFormer, TripletParams,
+};
 
 /// The triplets each epoch trains on.
 #[derive(Clone, Copy)]
@@ -382,10 +384,13 @@ pub fn train(
 /// Forms the triplets `params` asks for from the clips' visual embeddings (`visual[c]`: clip
 /// `c`'s patch feature, `None` without a patch) and trains on them: the visual side's
 /// self-supervision (paper §III-C) and the training in one call, as the `train_audio` job runs
-/// it. A plain autoencoder (β = 0) forms none. Returns the model and the triplets per epoch.
+/// it. `times[c]` is when clip `c` was heard (positives are kept `params.positive_min_gap_s`
+/// from their anchors). A plain autoencoder (β = 0) forms none. Returns the model and the
+/// triplets per epoch.
 pub fn train_from_visual(
     spectrograms: &[Spectrogram],
     visual: &[Option<Vec<f32>>],
+    times: &[ClipTime],
     params: &TripletParams,
     config: &EmbeddingConfig,
     device: Device,
@@ -401,7 +406,16 @@ pub fn train_from_visual(
         )?;
         return Ok((model, 0));
     }
-    let former = TripletFormer::new(visual, None, params.mechanism, &params.kmeans)?;
+    let gap = PositiveGap {
+        times: times.to_vec(),
+        min_gap_s: params.positive_min_gap_s,
+    };
+    let visual = if params.normalize_visual {
+        std::borrow::Cow::Owned(unit_rows(visual))
+    } else {
+        std::borrow::Cow::Borrowed(visual)
+    };
+    let former = TripletFormer::apart(&visual, None, params.mechanism, &params.kmeans, &gap)?;
     let fixed = if params.redraw_each_epoch {
         Vec::new()
     } else {

@@ -122,6 +122,16 @@ pub struct TripletParams {
     pub seed: u64,
     /// The visual k-means (used by the cluster-based mechanisms); `k` is the dataset's K.
     pub kmeans: KMeansParams,
+    /// A nearest-neighbour positive must have been heard at least this long before or after
+    /// its anchor (clips of other recordings always qualify); 0 (the default, the paper's)
+    /// allows any clip. The nearest patch is usually the next clip, driven at the same speed;
+    /// a gap of 5 s decorrelates their speeds but did not raise the clustering accuracy on
+    /// four drives (docs/embedding.md), so it is an option, not the default.
+    pub positive_min_gap_s: f64,
+    /// Compare patch features by direction: L2-normalise them before the visual k-means and
+    /// the nearest neighbours (the default; absent in versions saved before it, which did not).
+    #[serde(default)]
+    pub normalize_visual: bool,
 }
 
 impl Default for TripletParams {
@@ -132,8 +142,55 @@ impl Default for TripletParams {
             redraw_each_epoch: true,
             seed: 0,
             kmeans: KMeansParams::default(),
+            positive_min_gap_s: 0.0,
+            normalize_visual: NORMALIZE_VISUAL,
         }
     }
+}
+
+/// Whether patch features are L2-normalised for triplet forming by default: EfficientNet's
+/// pooled features differ in length more than in direction between looks of one terrain, and
+/// the visual k-means on raw features merged asphalt with gravel on two of three new worlds,
+/// so those terrains were never each other's negatives (docs/embedding.md).
+pub const NORMALIZE_VISUAL: bool = true;
+
+/// The embeddings scaled to unit length (a zero vector stays zero).
+pub fn unit_rows(embeddings: &[Option<Vec<f32>>]) -> Vec<Option<Vec<f32>>> {
+    embeddings
+        .iter()
+        .map(|e| {
+            e.as_ref().map(|v| {
+                let norm = v.iter().map(|x| x * x).sum::<f32>().sqrt();
+                if norm > 0.0 {
+                    v.iter().map(|x| x / norm).collect()
+                } else {
+                    v.clone()
+                }
+            })
+        })
+        .collect()
+}
+
+/// When a clip was heard: its recording (any index that tells recordings apart) and the
+/// middle of its span, seconds.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ClipTime {
+    pub recording: usize,
+    pub t_mid_s: f64,
+}
+
+impl ClipTime {
+    /// Whether `self` and `other` were heard at least `min_gap_s` apart.
+    fn apart(&self, other: &ClipTime, min_gap_s: f64) -> bool {
+        self.recording != other.recording || (self.t_mid_s - other.t_mid_s).abs() >= min_gap_s
+    }
+}
+
+/// Positives kept apart in time from their anchors: `times[c]` is clip `c`'s time.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PositiveGap {
+    pub times: Vec<ClipTime>,
+    pub min_gap_s: f64,
 }
 
 impl TripletParams {
@@ -170,6 +227,10 @@ pub enum TripletError {
     NonFinite { clip: usize, dim: usize },
     #[error("{labels} ground-truth labels for {clips} clips")]
     LabelCount { labels: usize, clips: usize },
+    #[error("{times} clip times for {clips} clips")]
+    TimeCount { times: usize, clips: usize },
+    #[error("the positive gap must be finite and at least 0 s, not {0}")]
+    InvalidGap(f64),
     #[error("mechanism `{}` needs ground-truth labels", mechanism.name())]
     MissingLabels { mechanism: TripletMechanism },
     #[error("mechanism `{}` has no eligible anchor: {reason}", mechanism.name())]
@@ -215,6 +276,8 @@ pub struct TripletFormer {
     /// Neighbour data of every point, computed once when it is small (one or two indices a
     /// point): triplets redrawn every epoch then cost no new distance computations.
     cached: Option<Vec<AnchorNeighbours>>,
+    /// Times of the points (not clips) when positives must be apart from their anchors.
+    gap: Option<(Vec<ClipTime>, f64)>,
 }
 
 impl TripletFormer {
@@ -225,6 +288,37 @@ impl TripletFormer {
         labels: Option<&[usize]>,
         mechanism: TripletMechanism,
         kmeans: &KMeansParams,
+    ) -> Result<Self, TripletError> {
+        Self::build(embeddings, labels, mechanism, kmeans, None)
+    }
+
+    /// As [`TripletFormer::new`], with nearest-neighbour positives at least `gap.min_gap_s`
+    /// from their anchors in time; an anchor with no such clip takes its plain nearest.
+    pub fn apart(
+        embeddings: &[Option<Vec<f32>>],
+        labels: Option<&[usize]>,
+        mechanism: TripletMechanism,
+        kmeans: &KMeansParams,
+        gap: &PositiveGap,
+    ) -> Result<Self, TripletError> {
+        if gap.times.len() != embeddings.len() {
+            return Err(TripletError::TimeCount {
+                times: gap.times.len(),
+                clips: embeddings.len(),
+            });
+        }
+        if !(gap.min_gap_s.is_finite() && gap.min_gap_s >= 0.0) {
+            return Err(TripletError::InvalidGap(gap.min_gap_s));
+        }
+        Self::build(embeddings, labels, mechanism, kmeans, Some(gap))
+    }
+
+    fn build(
+        embeddings: &[Option<Vec<f32>>],
+        labels: Option<&[usize]>,
+        mechanism: TripletMechanism,
+        kmeans: &KMeansParams,
+        gap: Option<&PositiveGap>,
     ) -> Result<Self, TripletError> {
         if let Some(labels) = labels {
             if labels.len() != embeddings.len() {
@@ -259,7 +353,14 @@ impl TripletFormer {
             groups,
             members,
             cached: None,
+            gap: None,
         };
+        former.gap = gap.filter(|g| g.min_gap_s > 0.0).map(|g| {
+            (
+                former.clips.iter().map(|&c| g.times[c]).collect(),
+                g.min_gap_s,
+            )
+        });
         // The farthest decile is n / 10 indices a point: computed per draw instead.
         if mechanism.uses_distances() && mechanism != TripletMechanism::DistanceDistance {
             let all: Vec<usize> = (0..former.index.len()).collect();
@@ -366,7 +467,14 @@ impl TripletFormer {
             self.mechanism,
             M::NearestDifferentCluster | M::DistanceDistance
         ) {
-            out.nearest = nearest_in_row(a, dists, |_| true).map(|n| n.index);
+            out.nearest = self
+                .gap
+                .as_ref()
+                .and_then(|(times, min_gap_s)| {
+                    nearest_in_row(a, dists, |j| times[a].apart(&times[j], *min_gap_s))
+                })
+                .or_else(|| nearest_in_row(a, dists, |_| true))
+                .map(|n| n.index);
         }
         if self.mechanism == M::DistanceDistance {
             let mut others: Vec<usize> = (0..dists.len())

@@ -23,8 +23,14 @@ use super::drives::{
     prepare_drive, write_assignments, ClipAssignment, DriveSpec, ExperimentError, PreparedDrive,
 };
 use crate::audio::Spectrogram;
-use crate::clustering::{fit_kmeans, ClusteringError, KMeansFit, KMeansParams};
-use crate::embedding::triplets::{correct_share, TripletError, TripletFormer, TripletMechanism};
+use crate::clustering::{
+    cluster_terrains, fit_kmeans, ClusteringError, KMeansFit, KMeansParams, MixtureParams,
+    TerrainClustering, TerrainFit, TerrainModel, AUDIO_KMEANS_RUNS,
+};
+use crate::embedding::triplets::{
+    correct_share, unit_rows, ClipTime, PositiveGap, TripletError, TripletFormer, TripletMechanism,
+    TripletParams,
+};
 use crate::embedding::{
     fine_tune, train, DeepClusteringConfig, DeepClusteringMethod, EmbeddingConfig, EmbeddingError,
     EpochTriplets, NetConfig, NoProgress, TrainConfig, TrainedEmbedding, Triplet,
@@ -88,6 +94,12 @@ pub struct ClusteringExperiment {
     pub sweeps: bool,
     /// Margin α of the triplet loss.
     pub margin: f64,
+    /// Seconds a nearest-neighbour positive lies at least from its anchor.
+    pub positive_min_gap_s: f64,
+    /// L2-normalise the patch features before forming triplets.
+    pub normalize_visual: bool,
+    /// Cluster the audio embeddings by the Gaussian mixture instead of the pipeline's k-means.
+    pub mixture_audio: bool,
     /// Run the triplet-mechanism ablation.
     pub ablation: bool,
     /// Triplet counts of the sweep, as fractions of the default count.
@@ -116,6 +128,9 @@ impl ClusteringExperiment {
             deep_baselines: true,
             sweeps: true,
             margin: TrainConfig::default().margin,
+            positive_min_gap_s: TripletParams::default().positive_min_gap_s,
+            normalize_visual: TripletParams::default().normalize_visual,
+            mixture_audio: false,
             ablation: true,
             triplet_fractions: vec![0.1, 0.25, 0.5, 1.0],
             snr_db: vec![10.0, 0.0, -10.0],
@@ -195,6 +210,23 @@ impl ClusteringExperiment {
             ..KMeansParams::default()
         }
     }
+
+    /// How every method's audio embedding is clustered: as the `cluster` job does by default
+    /// (k-means with more restarts than the visual side's), or by the Gaussian mixture.
+    fn audio_clustering(&self, seed: u64) -> TerrainClustering {
+        if self.mixture_audio {
+            TerrainClustering::GaussianMixture(MixtureParams {
+                k: self.k,
+                seed,
+                ..MixtureParams::default()
+            })
+        } else {
+            TerrainClustering::KMeans(KMeansParams {
+                n_runs: AUDIO_KMEANS_RUNS,
+                ..self.kmeans(seed)
+            })
+        }
+    }
 }
 
 /// One drive's clips as the methods see them, indexed by spectrogram slot.
@@ -209,6 +241,10 @@ pub struct DriveData {
     pub truth: Vec<Option<usize>>,
     /// Every clip of the drive (kept or not), for the assignments files.
     pub all_clips: Vec<usize>,
+    /// The robot's ground speed over each slot's clip, m/s.
+    pub speed_m_s: Vec<Option<f64>>,
+    /// When each slot's clip was heard.
+    pub times: Vec<ClipTime>,
 }
 
 impl DriveData {
@@ -216,9 +252,19 @@ impl DriveData {
         let artifacts = drive.artifacts()?;
         let spectrograms = artifacts.spectrograms()?;
         let mut clip_index = vec![usize::MAX; spectrograms.len()];
+        let mut speed_m_s = vec![None; spectrograms.len()];
+        let mut times = vec![
+            ClipTime {
+                recording: 0,
+                t_mid_s: f64::NAN,
+            };
+            spectrograms.len()
+        ];
         for clip in &artifacts.clips {
             if let Some(slot) = clip.spectrogram.filter(|&s| s < spectrograms.len()) {
                 clip_index[slot] = clip.index;
+                speed_m_s[slot] = clip.speed_m_s;
+                times[slot].t_mid_s = 0.5 * (clip.t_start + clip.t_end);
             }
         }
         let features = drive.patch_features()?;
@@ -241,7 +287,17 @@ impl DriveData {
             clip_index,
             visual,
             truth,
+            speed_m_s,
+            times,
         })
+    }
+
+    /// The pipeline's separation of positives from their anchors, `min_gap_s` apart.
+    pub fn positive_gap(&self, min_gap_s: f64) -> PositiveGap {
+        PositiveGap {
+            times: self.times.clone(),
+            min_gap_s,
+        }
     }
 
     /// Slots every method is scored on: with a class and a patch.
@@ -251,11 +307,17 @@ impl DriveData {
             .collect()
     }
 
-    /// Visual features of the scored slots only, so triplets are drawn among them.
-    fn triplet_points(&self) -> Vec<Option<Vec<f32>>> {
-        (0..self.spectrograms.len())
+    /// Visual features of the scored slots only, so triplets are drawn among them; unit
+    /// length when `normalize`.
+    fn triplet_points(&self, normalize: bool) -> Vec<Option<Vec<f32>>> {
+        let points: Vec<Option<Vec<f32>>> = (0..self.spectrograms.len())
             .map(|s| self.truth[s].and(self.visual[s].clone()))
-            .collect()
+            .collect();
+        if normalize {
+            unit_rows(&points)
+        } else {
+            points
+        }
     }
 
     /// Class of each slot (0 where unknown: such slots are never drawn into triplets).
@@ -302,6 +364,38 @@ impl DriveData {
             })
             .collect();
         Ok(write_assignments(&self.drive, method, &assignments)?)
+    }
+
+    /// Writes each slot's embedding with its clip, class and speed (for plots and analysis)
+    /// next to the assignments, as `METHOD-embeddings.json`.
+    fn write_embeddings(&self, method: &str, embeddings: &[Vec<f32>]) -> Result<PathBuf> {
+        #[derive(serde::Serialize)]
+        struct Row<'a> {
+            clip_index: usize,
+            class: Option<usize>,
+            speed_m_s: Option<f64>,
+            embedding: &'a [f32],
+        }
+        let rows: Vec<Row> = embeddings
+            .iter()
+            .enumerate()
+            .map(|(slot, e)| Row {
+                clip_index: self.clip_index[slot],
+                class: self.truth[slot],
+                speed_m_s: self.speed_m_s[slot],
+                embedding: e,
+            })
+            .collect();
+        let path = self.drive.assignments_path(&format!("{method}-embeddings"));
+        let text = serde_json::to_vec(&rows).map_err(|e| ExperimentError::Data {
+            path: path.clone(),
+            message: e.to_string(),
+        })?;
+        std::fs::write(&path, text).map_err(|e| ExperimentError::Io {
+            path: path.clone(),
+            source: e,
+        })?;
+        Ok(path)
     }
 }
 
@@ -375,7 +469,19 @@ pub struct ClusteringReport {
 }
 
 const IMAGE_KMEANS: &str = "image k-means";
-pub const METHODS: [&str; 7] = [IMAGE_KMEANS, "AE", "DEC", "IDEC", "DCEC", "SE", "SE-R"];
+const SE_R_KMEANS_10: &str = "SE-R, k-means with 10 restarts";
+const SE_R_MIXTURE: &str = "SE-R, Gaussian mixture";
+pub const METHODS: [&str; 9] = [
+    IMAGE_KMEANS,
+    "AE",
+    "DEC",
+    "IDEC",
+    "DCEC",
+    "SE",
+    "SE-R",
+    SE_R_KMEANS_10,
+    SE_R_MIXTURE,
+];
 
 fn log(message: &str) {
     tracing::info!("{message}");
@@ -386,26 +492,16 @@ fn kmeans_on(embeddings: &[Vec<f32>], params: &KMeansParams) -> Result<KMeansFit
     Ok(fit_kmeans(embeddings, params)?)
 }
 
-fn nearest_centroid(embedding: &[f32], centroids: &[Vec<f32>]) -> usize {
-    let d2 = |c: &Vec<f32>| -> f64 {
-        c.iter()
-            .zip(embedding)
-            .map(|(a, b)| ((a - b) as f64).powi(2))
-            .sum()
-    };
-    centroids
-        .iter()
-        .enumerate()
-        .min_by(|a, b| d2(a.1).total_cmp(&d2(b.1)))
-        .map_or(0, |(i, _)| i)
+fn cluster_on(embeddings: &[Vec<f32>], params: &TerrainClustering) -> Result<TerrainFit> {
+    Ok(cluster_terrains(embeddings, params)?)
 }
 
-/// A method's model kept to label the held-out drives: embedding and k-means centroids.
+/// A method's model kept to label the held-out drives: embedding and its clustering.
 struct Labeller {
     method: &'static str,
     file: &'static str,
     model: TrainedEmbedding,
-    centroids: Vec<Vec<f32>>,
+    terrains: TerrainModel,
 }
 
 /// The triplets of every epoch: `count` fresh draws from `former` when the experiment
@@ -434,7 +530,7 @@ fn train_and_cluster(
     triplets: EpochTriplets<'_>,
     beta: f64,
     seed: u64,
-) -> Result<(TrainedEmbedding, KMeansFit, f64)> {
+) -> Result<(TrainedEmbedding, TerrainFit, f64)> {
     let start = Instant::now();
     let model = train(
         spectrograms,
@@ -444,7 +540,7 @@ fn train_and_cluster(
         &NoProgress,
     )?;
     let train_s = start.elapsed().as_secs_f64();
-    let fit = kmeans_on(&model.embed(spectrograms)?, &exp.kmeans(seed))?;
+    let fit = cluster_on(&model.embed(spectrograms)?, &exp.audio_clustering(seed))?;
     Ok((model, fit, train_s))
 }
 
@@ -511,9 +607,9 @@ fn deep_clustering_runs(
         let tuned = fine_tune(pretrained, &data.spectrograms, &config)?;
         let tune_s = tune_start.elapsed().as_secs_f64();
         let own_head = data.score(&tuned.assignments, exp.k)?;
-        let fit = kmeans_on(
+        let fit = cluster_on(
             &tuned.embedding.embed(&data.spectrograms)?,
-            &exp.kmeans(seed),
+            &exp.audio_clustering(seed),
         )?;
         let score = data.score(&fit.assignments, exp.k)?;
         let name = match method {
@@ -534,7 +630,7 @@ fn deep_clustering_runs(
                 method: "DEC",
                 file: "dec",
                 model: tuned.embedding,
-                centroids: fit.centroids.clone(),
+                terrains: fit.model.clone(),
             });
             data.write("dec", &fit.assignments)?;
         }
@@ -633,11 +729,12 @@ fn table_one(
     }
 
     // SE and SE-R on the paper's triplets.
-    let former = TripletFormer::new(
-        &data.triplet_points(),
+    let former = TripletFormer::apart(
+        &data.triplet_points(exp.normalize_visual),
         None,
         TripletMechanism::NearestDifferentCluster,
         &kmeans,
+        &data.positive_gap(exp.positive_min_gap_s),
     )?;
     let count = default_triplet_count(exp, data);
     report.triplets_per_epoch.push(count);
@@ -664,11 +761,14 @@ fn table_one(
             report
                 .assignments_written
                 .push(data.write("se-r", &fit.assignments)?);
+            let embeddings = model.embed(&data.spectrograms)?;
+            data.write_embeddings("se-r", &embeddings)?;
+            runs.extend(other_clusterings(exp, data, &embeddings, seed, train_s)?);
             labellers.push(Labeller {
                 method: "SE-R",
                 file: "se-r",
                 model,
-                centroids: fit.centroids,
+                terrains: fit.model,
             });
         }
         runs.push(MethodRun {
@@ -687,6 +787,52 @@ fn table_one(
     Ok((runs, labellers, triplets, former))
 }
 
+/// The SE-R embedding clustered the other ways: k-means with linfa's 10 restarts (the earlier
+/// default) and the Gaussian mixture, side by side with the default on the same embedding.
+fn other_clusterings(
+    exp: &ClusteringExperiment,
+    data: &DriveData,
+    embeddings: &[Vec<f32>],
+    seed: u64,
+    train_s: f64,
+) -> Result<Vec<MethodRun>> {
+    let alternatives = [
+        (
+            SE_R_KMEANS_10,
+            TerrainClustering::KMeans(KMeansParams {
+                n_runs: 10,
+                ..exp.kmeans(seed)
+            }),
+        ),
+        (
+            SE_R_MIXTURE,
+            TerrainClustering::GaussianMixture(MixtureParams {
+                k: exp.k,
+                seed,
+                ..MixtureParams::default()
+            }),
+        ),
+    ];
+    alternatives
+        .into_iter()
+        .map(|(method, params)| {
+            let fit = cluster_on(embeddings, &params)?;
+            let score = data.score(&fit.assignments, exp.k)?;
+            log(&format!(
+                "seed {seed} {method}: accuracy {:.3} NMI {:.3}",
+                score.accuracy, score.nmi
+            ));
+            Ok(MethodRun {
+                method,
+                seed,
+                score,
+                own_head: None,
+                train_s,
+            })
+        })
+        .collect()
+}
+
 fn ablation(
     exp: &ClusteringExperiment,
     data: &DriveData,
@@ -701,11 +847,12 @@ fn ablation(
         let (triplets, score) = if mechanism == TripletMechanism::NearestDifferentCluster {
             (paper_triplets.to_vec(), paper_score)
         } else {
-            let former = TripletFormer::new(
-                &data.triplet_points(),
+            let former = TripletFormer::apart(
+                &data.triplet_points(exp.normalize_visual),
                 Some(&labels),
                 mechanism,
                 &exp.kmeans(seed),
+                &data.positive_gap(exp.positive_min_gap_s),
             )?;
             let triplets = former.form(count, seed)?;
             let (_, fit, _) = train_and_cluster(
@@ -803,12 +950,9 @@ pub fn run(
     for spec in &exp.label_drives {
         let held_out = prepare(exp, spec)?;
         for labeller in &labellers {
-            let clusters: Vec<usize> = labeller
-                .model
-                .embed(&held_out.spectrograms)?
-                .iter()
-                .map(|z| nearest_centroid(z, &labeller.centroids))
-                .collect();
+            let clusters = labeller
+                .terrains
+                .assign_all(&labeller.model.embed(&held_out.spectrograms)?)?;
             let path = held_out.write(labeller.file, &clusters)?;
             let score = held_out.score(&clusters, exp.k)?;
             log(&format!(
@@ -921,15 +1065,22 @@ impl ClusteringReport {
         );
         push(&mut md, &format!("Written by `{command}` in {:.0} min on this 2-core machine (CPU, 1 torch thread).\n", total_s / 60.0));
         push(&mut md, &format!(
-            "Configuration: day drives of {} min, seeds {:?} (world, drive and training; one drive per seed; none of them used while tuning), {} epochs, {} triplets per epoch (one per scored clip × {}), {}, K = {}, net input {:?}, channels {:?}, embedding {} ({}), triplet margin {}; DEC/IDEC/DCEC fine-tuning at most {} iterations.\n",
+            "Configuration: day drives of {} min, seeds {:?} (world, drive and training; one drive per seed; none of them used while tuning), {} epochs, {} triplets per epoch (one per scored clip × {}), {}, positives at least {} s from their anchors, patch features {}, K = {}, net input {:?}, channels {:?}, embedding {} ({}), triplet margin {}; DEC/IDEC/DCEC fine-tuning at most {} iterations.\n",
             exp.minutes, exp.seeds, exp.epochs,
             self.triplets_per_epoch.iter().map(|c| c.to_string()).collect::<Vec<_>>().join("/"),
             exp.triplets_per_clip,
             if exp.redraw_triplets { "drawn afresh every epoch" } else { "one fixed set" },
+            exp.positive_min_gap_s,
+            if exp.normalize_visual { "L2-normalised" } else { "raw" },
             exp.k, exp.net.input, exp.net.channels, exp.net.embedding_dim,
             if exp.net.l2_normalize { "L2-normalised for SE and SE-R" } else { "not normalised" },
             exp.margin, exp.dec_iterations));
-        push(&mut md, "Scoring: Hungarian accuracy and NMI over the clips the ground truth gives a class that also have a spectrogram and a terrain patch (the same clips for every method). Every method's embedding is clustered by the same k-means (k-means++, 10 restarts); for DEC, IDEC and DCEC their own argmax-q assignment is shown too.\n");
+        let audio_clustering = if exp.mixture_audio {
+            "Gaussian mixture (full covariances on principal components, restarts from k-means starts)".to_string()
+        } else {
+            format!("k-means (k-means++, {AUDIO_KMEANS_RUNS} restarts; image k-means 10)")
+        };
+        push(&mut md, &format!("Scoring: Hungarian accuracy and NMI over the clips the ground truth gives a class that also have a spectrogram and a terrain patch (the same clips for every method). Every method's embedding is clustered by the same {audio_clustering}; for DEC, IDEC and DCEC their own argmax-q assignment is shown too.\n"));
         push(
             &mut md,
             "| drive seed | scored clips | majority class share (one-cluster accuracy) |",

@@ -34,7 +34,7 @@ use super::drives::{bundle_input, prepare_drive, DriveSpec, ExperimentError, Pre
 use super::segmentation::{
     bev_image, pixel_matching, predict_drives, samples, score, visibility, LabelSource, Log,
 };
-use crate::clustering::{fit_kmeans, ClusteringError, KMeansParams};
+use crate::clustering::{cluster_terrains, ClusteringError, TerrainClustering, AUDIO_KMEANS_RUNS};
 use crate::embedding::triplets::{TripletError, TripletParams};
 use crate::embedding::{
     train_from_visual, EmbeddingConfig, EmbeddingError, EpochLoss, TrainProgress, TrainedEmbedding,
@@ -583,6 +583,7 @@ fn train_audio(
     Ok(train_from_visual(
         &data.spectrograms,
         &data.visual,
+        &data.times,
         &params,
         &config.embedding,
         config.device,
@@ -590,14 +591,14 @@ fn train_audio(
     )?)
 }
 
-/// k-means of the embeddings as the `cluster` job runs it with empty parameters.
+/// The embeddings clustered as the `cluster` job clusters them with empty parameters.
 fn cluster(
     config: &LadderConfig,
     model: &TrainedEmbedding,
     data: &DriveData,
 ) -> Result<Vec<usize>> {
     let embeddings = model.embed(&data.spectrograms)?;
-    Ok(fit_kmeans(&embeddings, &KMeansParams::with_k(config.k))?.assignments)
+    Ok(cluster_terrains(&embeddings, &TerrainClustering::with_k(config.k))?.assignments)
 }
 
 /// The clusters of the drive's kept clips in the contract's assignment form, which
@@ -1354,8 +1355,8 @@ impl LadderReport {
         item(format!(
             "Audio (as `train_audio` with empty params): SE-R, {} epochs, β = {}, margin {}, \
              batch {}, net input {:?}, channels {:?}, embedding {}; triplets {:?}, one per clip \
-             with a patch per epoch{}; K = {}. Clusters: k-means as `cluster` with empty params \
-             (k-means++, {} restarts).",
+             with a patch per epoch{}, positives at least {} s from their anchors; K = {}. \
+             Clusters: k-means as `cluster` with empty params (k-means++, {} restarts).",
             e.train.epochs,
             e.train.beta,
             e.train.margin,
@@ -1369,8 +1370,9 @@ impl LadderReport {
             } else {
                 ", one fixed set"
             },
+            defaults.positive_min_gap_s,
             config.k,
-            KMeansParams::default().n_runs
+            AUDIO_KMEANS_RUNS
         ));
         item(format!(
             "Segmentation (as `train_segmentation` with empty params, weak samples as it forms \

@@ -16,9 +16,12 @@ use super::stages::{
     StageEnv, StageOutput,
 };
 use crate::audio::Spectrogram;
-use crate::clustering::scatter::{nearest_centroid, pca_2d, scatter_image};
-use crate::clustering::{fit_kmeans, KMeansParams};
-use crate::embedding::triplets::{TripletMechanism, TripletParams};
+use crate::clustering::scatter::{pca_2d, scatter_image};
+use crate::clustering::{
+    cluster_terrains, KMeansParams, MixtureParams, TerrainClustering, TerrainModel,
+    AUDIO_KMEANS_RUNS,
+};
+use crate::embedding::triplets::{ClipTime, TripletMechanism, TripletParams};
 use crate::embedding::{self, EmbeddingConfig, EmbeddingError, EpochLoss, TrainedEmbedding};
 use crate::preprocess::{Artifacts, PreprocessParams};
 use crate::store::models::{self, AssignmentRow, ModelKind, NewClustering, NewModel};
@@ -55,6 +58,10 @@ struct TripletRequest {
     /// Fresh triplets every epoch (the default) or one set for the whole training.
     redraw_each_epoch: bool,
     seed: u64,
+    /// Seconds a nearest-neighbour positive lies at least from its anchor (0: any clip).
+    positive_min_gap_s: f64,
+    /// L2-normalise the patch features before forming triplets.
+    normalize_visual: bool,
 }
 
 impl Default for TripletRequest {
@@ -65,6 +72,8 @@ impl Default for TripletRequest {
             count: None,
             redraw_each_epoch: d.redraw_each_epoch,
             seed: d.seed,
+            positive_min_gap_s: d.positive_min_gap_s,
+            normalize_visual: d.normalize_visual,
         }
     }
 }
@@ -83,6 +92,29 @@ struct DatasetClips {
     clips: Vec<ClipRef>,
     spectrograms: Vec<Spectrogram>,
     visual: Vec<Option<Vec<f32>>>,
+}
+
+impl DatasetClips {
+    /// When each clip was heard, recordings told apart by their order in the dataset.
+    fn times(&self) -> Vec<ClipTime> {
+        let mut recordings: Vec<&str> = Vec::new();
+        self.clips
+            .iter()
+            .map(|c| {
+                let recording = recordings
+                    .iter()
+                    .position(|r| *r == c.recording_id)
+                    .unwrap_or_else(|| {
+                        recordings.push(&c.recording_id);
+                        recordings.len() - 1
+                    });
+                ClipTime {
+                    recording,
+                    t_mid_s: 0.5 * (c.t_start + c.t_end),
+                }
+            })
+            .collect()
+    }
 }
 
 #[derive(Debug, Clone)]
@@ -286,6 +318,8 @@ pub fn train_audio_job(env: &StageEnv, ctx: &JobContext) -> Result<serde_json::V
             seed: request.triplets.seed,
             ..defaults.kmeans
         },
+        positive_min_gap_s: request.triplets.positive_min_gap_s,
+        normalize_visual: request.triplets.normalize_visual,
     };
     let redrawn = triplet_params.redraw_each_epoch;
     ctx.progress(
@@ -301,6 +335,7 @@ pub fn train_audio_job(env: &StageEnv, ctx: &JobContext) -> Result<serde_json::V
     let (trained, per_epoch) = embedding::train_from_visual(
         &data.spectrograms,
         &data.visual,
+        &data.times(),
         &triplet_params,
         &request.embedding,
         env.device,
@@ -356,8 +391,61 @@ struct ClusterRequest {
     audio_model_id: Option<String>,
     /// The dataset's K when absent.
     num_classes: Option<usize>,
+    /// `kmeans` (the default) or `gaussian_mixture`.
+    #[serde(default)]
+    method: ClusterMethod,
     #[serde(default)]
     kmeans: KMeansSettings,
+    #[serde(default)]
+    mixture: MixtureSettings,
+}
+
+#[derive(Debug, Clone, Copy, Default, Deserialize)]
+#[serde(rename_all = "snake_case")]
+enum ClusterMethod {
+    #[default]
+    Kmeans,
+    GaussianMixture,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+struct MixtureSettings {
+    components: usize,
+    n_runs: usize,
+    seed: u64,
+}
+
+impl Default for MixtureSettings {
+    fn default() -> Self {
+        let d = MixtureParams::default();
+        Self {
+            components: d.components,
+            n_runs: d.n_runs,
+            seed: d.seed,
+        }
+    }
+}
+
+impl ClusterRequest {
+    fn clustering(&self, k: usize) -> TerrainClustering {
+        match self.method {
+            ClusterMethod::GaussianMixture => TerrainClustering::GaussianMixture(MixtureParams {
+                k,
+                components: self.mixture.components,
+                n_runs: self.mixture.n_runs,
+                seed: self.mixture.seed,
+                ..MixtureParams::default()
+            }),
+            ClusterMethod::Kmeans => TerrainClustering::KMeans(KMeansParams {
+                k,
+                n_runs: self.kmeans.n_runs,
+                max_iter: self.kmeans.max_iter,
+                seed: self.kmeans.seed,
+                ..KMeansParams::default()
+            }),
+        }
+    }
 }
 
 #[derive(Debug, Deserialize)]
@@ -372,7 +460,7 @@ impl Default for KMeansSettings {
     fn default() -> Self {
         let d = KMeansParams::default();
         Self {
-            n_runs: d.n_runs,
+            n_runs: AUDIO_KMEANS_RUNS,
             max_iter: d.max_iter,
             seed: d.seed,
         }
@@ -458,7 +546,11 @@ fn recordings_clips(
 #[derive(Serialize, Deserialize)]
 struct CentroidsFile {
     audio_model_id: String,
+    /// A representative point of each cluster (kept for readers of the k-means era).
     centroids: Vec<Vec<f32>>,
+    /// What assigns new clips; absent in clusterings stored before it, which were k-means.
+    #[serde(default)]
+    model: Option<TerrainModel>,
 }
 
 pub fn cluster_job(env: &StageEnv, ctx: &JobContext) -> Result<serde_json::Value, JobError> {
@@ -468,6 +560,7 @@ pub fn cluster_job(env: &StageEnv, ctx: &JobContext) -> Result<serde_json::Value
         None => dataset_classes(env, ctx)?
             .ok_or_else(|| abort("cluster needs num_classes or a dataset_id"))?,
     };
+    let params = request.clustering(k);
     let model_id = match request.audio_model_id {
         Some(id) => id,
         None => newest_of_dataset(ctx, "audio model", TRAIN_AUDIO, |d| async move {
@@ -500,15 +593,8 @@ pub fn cluster_job(env: &StageEnv, ctx: &JobContext) -> Result<serde_json::Value
         .embed(&data.spectrograms)
         .map_err(embedding_error)?;
     ctx.checkpoint()?;
-    ctx.progress(0.6, CLUSTER, &format!("k-means, k = {k}"));
-    let params = KMeansParams {
-        k,
-        n_runs: request.kmeans.n_runs,
-        max_iter: request.kmeans.max_iter,
-        seed: request.kmeans.seed,
-        ..KMeansParams::default()
-    };
-    let fit = fit_kmeans(&embeddings, &params).map_err(abort)?;
+    ctx.progress(0.6, CLUSTER, &format!("{}, k = {k}", params.name()));
+    let fit = cluster_terrains(&embeddings, &params).map_err(abort)?;
     ctx.checkpoint()?;
 
     let id = uuid::Uuid::new_v4().to_string();
@@ -525,20 +611,14 @@ pub fn cluster_job(env: &StageEnv, ctx: &JobContext) -> Result<serde_json::Value
         })
         .collect();
     let dir = write_version(&env.data_dir.clusterings_dir(), &id, |tmp| {
-        write_clustering_files(
-            tmp,
-            &model.id,
-            &fit.centroids,
-            &embeddings,
-            &fit.assignments,
-        )
+        write_clustering_files(tmp, &model.id, &fit.model, &embeddings, &fit.assignments)
     })?;
-    let metrics = json!({
+    let mut metrics = json!({
         "clips": assignments.len(),
         "cluster_sizes": fit.cluster_sizes(),
-        "inertia": fit.inertia,
-        "kmeans": params,
+        "clustering": params,
     });
+    metrics[fit.fit_measure.0] = json!(fit.fit_measure.1);
     let row = ctx
         .block_on(models::insert_clustering(
             &env.db,
@@ -562,14 +642,15 @@ pub fn cluster_job(env: &StageEnv, ctx: &JobContext) -> Result<serde_json::Value
 fn write_clustering_files(
     dir: &Path,
     audio_model_id: &str,
-    centroids: &[Vec<f32>],
+    model: &TerrainModel,
     embeddings: &[Vec<f32>],
     assignments: &[usize],
 ) -> Result<(), JobError> {
     let io = |path: PathBuf| move |e: std::io::Error| retry(format!("{}: {e}", path.display()));
     let file = CentroidsFile {
         audio_model_id: audio_model_id.to_string(),
-        centroids: centroids.to_vec(),
+        centroids: model.centroids(),
+        model: Some(model.clone()),
     };
     let path = dir.join("centroids.json");
     std::fs::write(&path, serde_json::to_vec(&file).map_err(abort)?).map_err(io(path))?;
@@ -589,12 +670,12 @@ fn write_clustering_files(
     std::fs::write(&path, b"").map_err(io(path))
 }
 
-/// A stored clustering's centroids and the audio model they live in, to assign the clips of
-/// recordings outside its dataset (fine-tuning on new recordings).
+/// A stored clustering and the audio model it lives in, to assign the clips of recordings
+/// outside its dataset (fine-tuning on new recordings).
 pub struct ClusterAssigner {
     pub clustering_id: String,
     pub model: AudioModel,
-    centroids: Vec<Vec<f32>>,
+    terrains: TerrainModel,
 }
 
 impl ClusterAssigner {
@@ -609,15 +690,18 @@ impl ClusterAssigner {
         )
         .map_err(|e| abort(format!("{}: {e}", path.display())))?;
         let model = load_audio_model(env, ctx, &file.audio_model_id)?;
+        let terrains = file.model.unwrap_or(TerrainModel::KMeans {
+            centroids: file.centroids,
+        });
         Ok(Self {
             clustering_id: row.id,
             model,
-            centroids: file.centroids,
+            terrains,
         })
     }
 
     pub fn num_classes(&self) -> usize {
-        self.centroids.len()
+        self.terrains.k()
     }
 
     /// Clip index → cluster for every kept clip of a preprocessed recording.
@@ -632,12 +716,11 @@ impl ClusterAssigner {
             .collect();
         let inputs: Vec<Spectrogram> = kept.iter().map(|&(_, s)| spectrograms[s].clone()).collect();
         let embeddings = self.model.trained.embed(&inputs).map_err(embedding_error)?;
+        let clusters = self.terrains.assign_all(&embeddings).map_err(abort)?;
         Ok(kept
             .iter()
-            .zip(&embeddings)
-            .filter_map(|(&(clip, _), e)| {
-                nearest_centroid(&self.centroids, e).map(|c| (clip, c as u8))
-            })
+            .zip(clusters)
+            .map(|(&(clip, _), c)| (clip, c as u8))
             .collect())
     }
 }

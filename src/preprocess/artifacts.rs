@@ -88,6 +88,11 @@ pub struct ClipRecord {
     pub patch: Option<PatchWindow>,
     /// Slot in spectrograms.f32.
     pub spectrogram: Option<usize>,
+    /// The robot's mean ground speed over the clip (odometry distance / duration), m/s.
+    /// Wheel sound changes with speed as much as with terrain; absent in artifacts written
+    /// before it was recorded.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub speed_m_s: Option<f64>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -311,6 +311,7 @@ impl AudioStage {
                 ground: None,
                 patch: None,
                 spectrogram: None,
+                speed_m_s: None,
             })
             .collect();
         for (slot, span) in kept_spans.iter().enumerate() {
@@ -318,6 +319,7 @@ impl AudioStage {
             clip.kept = true;
             clip.spectrogram = Some(slot);
             clip.ground = contact_in_world(trajectory, span.t_mid(), contact);
+            clip.speed_m_s = mean_speed_m_s(trajectory, span.t_start, span.t_end);
         }
         let shape = spectrograms
             .first()
@@ -429,6 +431,28 @@ fn contact_in_world(trajectory: &Trajectory, t: f64, contact: [f64; 2]) -> Optio
         .pose_at(t)?
         .transform_point(&Point3::new(contact[0], contact[1], 0.0));
     Some([p.x, p.y])
+}
+
+/// Distance the base travelled from `t0` to `t1` over the time taken, sampled every
+/// 0.1 s so that a turn within the clip is not cut short.
+fn mean_speed_m_s(trajectory: &Trajectory, t0: f64, t1: f64) -> Option<f64> {
+    const STEP_S: f64 = 0.1;
+    let duration = t1 - t0;
+    if duration <= 0.0 {
+        return None;
+    }
+    let steps = (duration / STEP_S).ceil().max(1.0) as usize;
+    let mut previous = trajectory.pose_at(t0)?.translation.vector;
+    let mut distance = 0.0;
+    for k in 1..=steps {
+        let here = trajectory
+            .pose_at(t0 + duration * k as f64 / steps as f64)?
+            .translation
+            .vector;
+        distance += (here - previous).xy().norm();
+        previous = here;
+    }
+    Some(distance / duration)
 }
 
 /// The contact point's trajectory at `rate_hz` over the trajectory's span (and its last pose).
