@@ -638,6 +638,14 @@ paths:
                     t_start: { type: number }
                     t_end: { type: number }
                     cluster: { type: integer, minimum: 0 }
+                    confidence:
+                      type: number
+                      minimum: 0
+                      maximum: 1
+                      description: >-
+                        How clearly the clip belongs to its cluster (k-means: the relative
+                        margin between the nearest two centroids; mixture: the posterior).
+                        Absent in clusterings made before it was recorded.
         "401": { $ref: "#/components/responses/Unauthorized" }
         "403": { $ref: "#/components/responses/Forbidden" }
         "404": { $ref: "#/components/responses/Problem" }
@@ -945,10 +953,11 @@ components:
             result `clustering_id`. `train_segmentation`: `clustering_id` (the dataset's newest),
             `train` (epochs 10, batch_size 8, lr 1e-3, poly_power 0.9, seed, augment
             (with `exposure_stops` [-1.5, 0], `white_balance` 0, `noise` 0), class_weight_c
-            1.02, frozen_blocks, `self_training` (`epochs` 3, `min_confidence` 0.9)), `net` (`decoder_channels`, `skip_channels`);
+            1.02, frozen_blocks, `self_training` (`epochs` 3, `min_confidence` 0.9)), `net` (`decoder_channels`, `skip_channels`),
+            `label_share` (0.8: each cluster's most confident clips that label the path);
             result `segmentation_model_id`. `finetune` (the dataset holds the new recordings):
             `segmentation_model_id`, `clustering_id` (the model's), `epochs` (10, the whole
-            fine-tuning: no self-training epochs follow), `train`;
+            fine-tuning: no self-training epochs follow), `train`, `label_share` (0.8);
             clips are labelled by the clustering's audio model and its clusters, the audio side
             is not retrained. `build_map`: `segmentation_model_id` (the dataset's newest), `map`
             (`resolution_m` 0.05, `fusion` majority|bayes, `margin_m`, `range_weight_half_m`

@@ -104,6 +104,8 @@ async fn training_and_clustering_as_jobs_beat_chance() {
         assert!((row["t_end"].as_f64().unwrap() - clip.t_end).abs() < 1e-6);
         let cluster = row["cluster"].as_u64().unwrap() as usize;
         assert!(cluster < k);
+        let confidence = row["confidence"].as_f64().unwrap();
+        assert!((0.0..=1.0).contains(&confidence), "{row}");
         predicted.push(cluster);
         truth.push(clip.class as usize);
     }
@@ -192,6 +194,25 @@ async fn training_and_clustering_as_jobs_beat_chance() {
     assert!(rows
         .iter()
         .all(|r| (r["cluster"].as_u64().unwrap() as usize) < k));
+    // A mixture's confidence is the chosen component's posterior: at least 1 / k.
+    let posterior = 1.0 / k as f64 - 1e-6..=1.0 + 1e-6;
+    assert!(rows
+        .iter()
+        .all(|r| posterior.contains(&r["confidence"].as_f64().unwrap())));
+    // A label share outside (0, 1] fails the segmentation job, naming the field.
+    let job = post_job(
+        &server,
+        json!({"kind": "train_segmentation", "dataset_id": dataset_id,
+               "params": {"clustering_id": mixture_id, "label_share": 1.5}}),
+    )
+    .await;
+    let failed = wait_for_job(&server, &job).await;
+    assert_eq!(failed["status"], "failed");
+    let error = failed["error"].as_str().unwrap();
+    assert!(
+        error.contains("label_share") && error.contains("1.5"),
+        "{error}"
+    );
     // An unknown method fails the job, naming the field's choices.
     let job = post_job(
         &server,

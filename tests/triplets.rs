@@ -137,12 +137,14 @@ fn default_mechanism_nearest_positive_other_cluster_negative() {
     assert!(anchors.len() > 90, "{} distinct anchors", anchors.len());
 }
 
-/// Clip `c` heard at `c` seconds; clips from 100 on belong to a second recording.
+/// Clip `c` heard at `c` seconds, driven at 0.2 + 0.1 (c mod 9) m/s (clip 7's speed unknown);
+/// clips from 100 on belong to a second recording.
 fn clip_times(n: usize) -> Vec<ClipTime> {
     (0..n)
         .map(|c| ClipTime {
             recording: usize::from(c >= 100),
             t_mid_s: c as f64,
+            speed_m_s: (c != 7).then(|| 0.2 + 0.1 * (c % 9) as f64),
         })
         .collect()
 }
@@ -154,6 +156,7 @@ fn positives_are_the_nearest_clip_heard_far_enough_from_the_anchor() {
     let gap = PositiveGap {
         times: times.clone(),
         min_gap_s: 8.0,
+        min_speed_diff_m_s: 0.0,
     };
     let mechanism = TripletMechanism::default();
     let f = TripletFormer::apart(&embeddings, Some(&labels), mechanism, &kmeans3(), &gap).unwrap();
@@ -179,6 +182,7 @@ fn positives_are_the_nearest_clip_heard_far_enough_from_the_anchor() {
     let none = PositiveGap {
         times,
         min_gap_s: 0.0,
+        min_speed_diff_m_s: 0.0,
     };
     let f0 =
         TripletFormer::apart(&embeddings, Some(&labels), mechanism, &kmeans3(), &none).unwrap();
@@ -192,6 +196,7 @@ fn positives_are_the_nearest_clip_heard_far_enough_from_the_anchor() {
     let short = PositiveGap {
         times: clip_times(10),
         min_gap_s: 1.0,
+        min_speed_diff_m_s: 0.0,
     };
     assert_eq!(
         TripletFormer::apart(&embeddings, None, mechanism, &kmeans3(), &short).unwrap_err(),
@@ -203,11 +208,54 @@ fn positives_are_the_nearest_clip_heard_far_enough_from_the_anchor() {
     let negative = PositiveGap {
         times: clip_times(150),
         min_gap_s: -1.0,
+        min_speed_diff_m_s: 0.0,
     };
     assert_eq!(
         TripletFormer::apart(&embeddings, None, mechanism, &kmeans3(), &negative).unwrap_err(),
         TripletError::InvalidGap(-1.0)
     );
+}
+
+#[test]
+fn positives_are_the_nearest_clip_driven_at_another_speed() {
+    let (embeddings, labels) = toy_clips([50, 50, 50], 1.0, 2);
+    let times = clip_times(embeddings.len());
+    let gap = PositiveGap {
+        times: times.clone(),
+        min_gap_s: 0.0,
+        min_speed_diff_m_s: 0.25,
+    };
+    let mechanism = TripletMechanism::default();
+    let f = TripletFormer::apart(&embeddings, Some(&labels), mechanism, &kmeans3(), &gap).unwrap();
+    let triplets = f.form(400, 5).unwrap();
+    check_distinct_and_embedded(&triplets, &embeddings);
+    let other_speed = |a: usize, j: usize| match (times[a].speed_m_s, times[j].speed_m_s) {
+        (Some(x), Some(y)) => (x - y).abs() >= 0.25,
+        _ => false,
+    };
+    for t in triplets.iter().filter(|t| t.anchor != 7) {
+        assert!(other_speed(t.anchor, t.positive), "{t:?}");
+        assert_eq!(
+            t.positive,
+            naive_nearest(&embeddings, t.anchor, |j| other_speed(t.anchor, j)),
+            "{t:?}"
+        );
+    }
+    // Clip 7, of unknown speed, is never a positive under the rule; as an anchor it has no
+    // qualifying clip and takes its plain nearest neighbour.
+    assert!(triplets.iter().all(|t| t.positive != 7));
+    for t in triplets.iter().filter(|t| t.anchor == 7) {
+        assert_eq!(t.positive, naive_nearest(&embeddings, 7, |_| true));
+    }
+    let bad = PositiveGap {
+        times,
+        min_gap_s: 0.0,
+        min_speed_diff_m_s: f64::NAN,
+    };
+    assert!(matches!(
+        TripletFormer::apart(&embeddings, None, mechanism, &kmeans3(), &bad).unwrap_err(),
+        TripletError::InvalidSpeedDiff(d) if d.is_nan()
+    ));
 }
 
 #[test]

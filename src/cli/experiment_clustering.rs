@@ -57,6 +57,10 @@ pub struct ClusteringArgs {
     /// pipeline's; 0 is the paper's plain nearest neighbour).
     #[arg(long)]
     pub positive_gap_s: Option<f64>,
+    /// Speed difference, m/s, a nearest-neighbour positive has at least from its anchor
+    /// (default: the pipeline's; 0 allows any).
+    #[arg(long)]
+    pub positive_speed_diff: Option<f64>,
     /// L2-normalise the patch features before forming triplets, or not (default: the
     /// pipeline's).
     #[arg(long)]
@@ -134,6 +138,9 @@ fn experiment(args: &ClusteringArgs) -> anyhow::Result<ClusteringExperiment> {
     exp.net.l2_normalize = !args.no_l2_normalize;
     if let Some(m) = args.margin {
         exp.margin = m;
+    }
+    if let Some(d) = args.positive_speed_diff {
+        exp.positive_min_speed_diff_m_s = d;
     }
     if let Some(g) = args.positive_gap_s {
         exp.positive_min_gap_s = g;

@@ -34,6 +34,10 @@ pub struct LadderArgs {
     /// Self-training epochs after the segmentation epochs (default: the pipeline's).
     #[arg(long)]
     pub self_training_epochs: Option<usize>,
+    /// Share of each audio cluster's clips, most confident first, that label the path
+    /// (default: the pipeline's; 1 labels with every clip).
+    #[arg(long)]
+    pub label_share: Option<f64>,
     /// Train segmentation without the exposure augmentation (the earlier default).
     #[arg(long)]
     pub no_exposure_augment: bool,
@@ -64,6 +68,13 @@ pub fn run(args: LadderArgs) -> anyhow::Result<()> {
     }
     if let Some(e) = args.self_training_epochs {
         config.segmentation.self_training.epochs = e;
+    }
+    if let Some(share) = args.label_share {
+        anyhow::ensure!(
+            share > 0.0 && share <= 1.0,
+            "--label-share must be in (0, 1], not {share}"
+        );
+        config.label_share = share;
     }
     if args.no_exposure_augment {
         config.segmentation.augment.exposure_stops = [0.0, 0.0];

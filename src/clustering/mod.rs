@@ -18,5 +18,6 @@ pub use kmeans::{fit_kmeans, fit_kmeans_array, ClusteringError, KMeansFit, KMean
 pub use mixture::{fit_mixture, MixtureFit, MixtureModel, MixtureParams};
 pub use nearest::{Neighbour, NeighbourIndex};
 pub use terrains::{
-    cluster_terrains, TerrainClustering, TerrainFit, TerrainModel, AUDIO_KMEANS_RUNS,
+    cluster_terrains, most_confident, Assignment, TerrainClustering, TerrainFit, TerrainModel,
+    AUDIO_KMEANS_RUNS, LABEL_SHARE,
 };

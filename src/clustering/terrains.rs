@@ -88,6 +88,36 @@ impl TerrainModel {
         }
     }
 
+    /// The cluster of each embedding and how clearly it belongs there, in [0, 1]: for k-means
+    /// the relative margin (d₂ − d₁) / (d₂ + d₁) between the distances to the nearest and the
+    /// second-nearest centroid, for a mixture the chosen component's posterior.
+    pub fn assign_with_confidence(
+        &self,
+        embeddings: &[Vec<f32>],
+    ) -> Result<Vec<Assignment>, ClusteringError> {
+        match self {
+            Self::GaussianMixture(m) => Ok(m
+                .assign_with_posterior(embeddings)?
+                .into_iter()
+                .map(|(cluster, p)| Assignment {
+                    cluster,
+                    confidence: p as f32,
+                })
+                .collect()),
+            Self::KMeans { centroids } => {
+                let clusters = self.assign_all(embeddings)?;
+                Ok(embeddings
+                    .iter()
+                    .zip(clusters)
+                    .map(|(e, cluster)| Assignment {
+                        cluster,
+                        confidence: centroid_margin(centroids, e, cluster),
+                    })
+                    .collect())
+            }
+        }
+    }
+
     /// A representative point of each cluster in embedding space.
     pub fn centroids(&self) -> Vec<Vec<f32>> {
         match self {
@@ -95,6 +125,76 @@ impl TerrainModel {
             Self::KMeans { centroids } => centroids.clone(),
         }
     }
+}
+
+/// One embedding's cluster and the confidence of that choice (see
+/// [`TerrainModel::assign_with_confidence`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Assignment {
+    pub cluster: usize,
+    pub confidence: f32,
+}
+
+/// (d₂ − d₁) / (d₂ + d₁) for the distance d₁ to `centroids[nearest]` and d₂ to the next one;
+/// 1 with a single centroid, 0 where the two are equally near.
+fn centroid_margin(centroids: &[Vec<f32>], x: &[f32], nearest: usize) -> f32 {
+    let dist = |c: &[f32]| {
+        c.iter()
+            .zip(x)
+            .map(|(a, b)| (a - b) * (a - b))
+            .sum::<f32>()
+            .sqrt()
+    };
+    let d1 = dist(&centroids[nearest]);
+    let d2 = centroids
+        .iter()
+        .enumerate()
+        .filter(|&(i, _)| i != nearest)
+        .map(|(_, c)| dist(c))
+        .fold(f32::INFINITY, f32::min);
+    if !d2.is_finite() {
+        return 1.0;
+    }
+    if d1 + d2 > 0.0 {
+        (d2 - d1) / (d2 + d1)
+    } else {
+        0.0
+    }
+}
+
+/// The share of each cluster's clips, most confident first, whose clusters label the path by
+/// default (see [`most_confident`]).
+pub const LABEL_SHARE: f64 = 0.8;
+
+/// Which assignments are confident enough to label: within each cluster, the `share` (0, 1]
+/// most confident (at least one a cluster, ties kept). Taken per cluster so that no terrain
+/// drops out of the labels. On four simulated 5-minute drives, keeping 0.8 of each k-means
+/// cluster raised the share of correct clip labels from 93.3 / 93.3 / 87.8 / 73.2 % to
+/// 97.3 / 99.0 / 96.2 / 80.8 % (docs/embedding.md).
+pub fn most_confident(assignments: &[Assignment], k: usize, share: f64) -> Vec<bool> {
+    let thresholds: Vec<f32> = (0..k)
+        .map(|cluster| {
+            let mut c: Vec<f32> = assignments
+                .iter()
+                .filter(|a| a.cluster == cluster)
+                .map(|a| a.confidence)
+                .collect();
+            if c.is_empty() {
+                return f32::INFINITY;
+            }
+            c.sort_by(|a, b| b.total_cmp(a));
+            let keep = ((share * c.len() as f64).ceil() as usize).clamp(1, c.len());
+            c[keep - 1]
+        })
+        .collect();
+    assignments
+        .iter()
+        .map(|a| {
+            thresholds
+                .get(a.cluster)
+                .is_some_and(|&t| a.confidence >= t)
+        })
+        .collect()
 }
 
 /// The result of [`cluster_terrains`].
@@ -139,5 +239,55 @@ pub fn cluster_terrains(
                 fit_measure: ("inertia", fit.inertia),
             })
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn a(cluster: usize, confidence: f32) -> Assignment {
+        Assignment {
+            cluster,
+            confidence,
+        }
+    }
+
+    #[test]
+    fn the_margin_is_zero_between_two_centroids_and_grows_towards_one() {
+        let centroids = vec![vec![0.0, 0.0], vec![4.0, 0.0]];
+        assert_eq!(centroid_margin(&centroids, &[2.0, 0.0], 0), 0.0);
+        // d1 = 1, d2 = 3: (3 - 1) / (3 + 1).
+        assert!((centroid_margin(&centroids, &[1.0, 0.0], 0) - 0.5).abs() < 1e-6);
+        assert_eq!(centroid_margin(&centroids, &[0.0, 0.0], 0), 1.0);
+        assert_eq!(centroid_margin(&centroids[..1], &[3.0, 0.0], 0), 1.0);
+        let model = TerrainModel::KMeans { centroids };
+        let assigned = model
+            .assign_with_confidence(&[vec![3.0, 0.0], vec![1.9, 0.0]])
+            .unwrap();
+        assert_eq!(assigned[0].cluster, 1);
+        assert_eq!(assigned[1].cluster, 0);
+        assert!(assigned[0].confidence > assigned[1].confidence);
+    }
+
+    #[test]
+    fn each_cluster_keeps_its_most_confident_share() {
+        let assignments = [
+            a(0, 0.9),
+            a(0, 0.1),
+            a(0, 0.5),
+            a(0, 0.7),
+            a(0, 0.3),
+            a(1, 0.05),
+            a(2, 0.2),
+            a(2, 0.2),
+        ];
+        let keep = most_confident(&assignments, 3, 0.6);
+        // Cluster 0 keeps ceil(0.6 · 5) = 3; cluster 1 its only clip, however unsure; cluster 2
+        // ceil(1.2) = 2 (a tie keeps both).
+        assert_eq!(keep, [true, false, true, true, false, true, true, true]);
+        assert!(most_confident(&assignments, 3, 1.0).iter().all(|&k| k));
+        // A cluster index outside `k` never labels.
+        assert_eq!(most_confident(&[a(5, 1.0)], 3, 1.0), [false]);
     }
 }

@@ -409,6 +409,7 @@ pub fn train_from_visual(
     let gap = PositiveGap {
         times: times.to_vec(),
         min_gap_s: params.positive_min_gap_s,
+        min_speed_diff_m_s: params.positive_min_speed_diff_m_s,
     };
     let visual = if params.normalize_visual {
         std::borrow::Cow::Owned(unit_rows(visual))

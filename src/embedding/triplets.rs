@@ -132,6 +132,10 @@ pub struct TripletParams {
     /// the nearest neighbours (the default; absent in versions saved before it, which did not).
     #[serde(default)]
     pub normalize_visual: bool,
+    /// A nearest-neighbour positive must have been driven at a speed at least this far from
+    /// its anchor's (m/s); 0 (the default) allows any. The wheel's sound moves with speed, so
+    /// positives at other speeds teach the embedding to hear the ground, not the speed.
+    pub positive_min_speed_diff_m_s: f64,
 }
 
 impl Default for TripletParams {
@@ -144,6 +148,7 @@ impl Default for TripletParams {
             kmeans: KMeansParams::default(),
             positive_min_gap_s: 0.0,
             normalize_visual: NORMALIZE_VISUAL,
+            positive_min_speed_diff_m_s: 0.0,
         }
     }
 }
@@ -171,26 +176,41 @@ pub fn unit_rows(embeddings: &[Option<Vec<f32>>]) -> Vec<Option<Vec<f32>>> {
         .collect()
 }
 
-/// When a clip was heard: its recording (any index that tells recordings apart) and the
-/// middle of its span, seconds.
+/// When a clip was heard: its recording (any index that tells recordings apart), the middle
+/// of its span, seconds, and the robot's ground speed over it when odometry gave one.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ClipTime {
     pub recording: usize,
     pub t_mid_s: f64,
+    pub speed_m_s: Option<f64>,
 }
 
 impl ClipTime {
-    /// Whether `self` and `other` were heard at least `min_gap_s` apart.
-    fn apart(&self, other: &ClipTime, min_gap_s: f64) -> bool {
-        self.recording != other.recording || (self.t_mid_s - other.t_mid_s).abs() >= min_gap_s
+    /// Whether `other` may be `self`'s positive under `gap`: heard at least `min_gap_s` apart
+    /// and driven at speeds at least `min_speed_diff_m_s` apart (unknown speeds never are).
+    fn apart(&self, other: &ClipTime, gap: &PositiveGap) -> bool {
+        let in_time = self.recording != other.recording
+            || (self.t_mid_s - other.t_mid_s).abs() >= gap.min_gap_s;
+        let in_speed = gap.min_speed_diff_m_s <= 0.0
+            || matches!((self.speed_m_s, other.speed_m_s),
+                (Some(a), Some(b)) if (a - b).abs() >= gap.min_speed_diff_m_s);
+        in_time && in_speed
     }
 }
 
-/// Positives kept apart in time from their anchors: `times[c]` is clip `c`'s time.
+/// Positives kept apart from their anchors in time and in speed: `times[c]` is clip `c`'s.
 #[derive(Debug, Clone, PartialEq)]
 pub struct PositiveGap {
     pub times: Vec<ClipTime>,
     pub min_gap_s: f64,
+    /// 0 allows any speed.
+    pub min_speed_diff_m_s: f64,
+}
+
+impl PositiveGap {
+    fn is_active(&self) -> bool {
+        self.min_gap_s > 0.0 || self.min_speed_diff_m_s > 0.0
+    }
 }
 
 impl TripletParams {
@@ -231,6 +251,8 @@ pub enum TripletError {
     TimeCount { times: usize, clips: usize },
     #[error("the positive gap must be finite and at least 0 s, not {0}")]
     InvalidGap(f64),
+    #[error("the positive speed difference must be finite and at least 0 m/s, not {0}")]
+    InvalidSpeedDiff(f64),
     #[error("mechanism `{}` needs ground-truth labels", mechanism.name())]
     MissingLabels { mechanism: TripletMechanism },
     #[error("mechanism `{}` has no eligible anchor: {reason}", mechanism.name())]
@@ -277,7 +299,7 @@ pub struct TripletFormer {
     /// point): triplets redrawn every epoch then cost no new distance computations.
     cached: Option<Vec<AnchorNeighbours>>,
     /// Times of the points (not clips) when positives must be apart from their anchors.
-    gap: Option<(Vec<ClipTime>, f64)>,
+    gap: Option<(Vec<ClipTime>, PositiveGap)>,
 }
 
 impl TripletFormer {
@@ -309,6 +331,9 @@ impl TripletFormer {
         }
         if !(gap.min_gap_s.is_finite() && gap.min_gap_s >= 0.0) {
             return Err(TripletError::InvalidGap(gap.min_gap_s));
+        }
+        if !(gap.min_speed_diff_m_s.is_finite() && gap.min_speed_diff_m_s >= 0.0) {
+            return Err(TripletError::InvalidSpeedDiff(gap.min_speed_diff_m_s));
         }
         Self::build(embeddings, labels, mechanism, kmeans, Some(gap))
     }
@@ -355,10 +380,13 @@ impl TripletFormer {
             cached: None,
             gap: None,
         };
-        former.gap = gap.filter(|g| g.min_gap_s > 0.0).map(|g| {
+        former.gap = gap.filter(|g| g.is_active()).map(|g| {
             (
                 former.clips.iter().map(|&c| g.times[c]).collect(),
-                g.min_gap_s,
+                PositiveGap {
+                    times: Vec::new(),
+                    ..g.clone()
+                },
             )
         });
         // The farthest decile is n / 10 indices a point: computed per draw instead.
@@ -470,8 +498,8 @@ impl TripletFormer {
             out.nearest = self
                 .gap
                 .as_ref()
-                .and_then(|(times, min_gap_s)| {
-                    nearest_in_row(a, dists, |j| times[a].apart(&times[j], *min_gap_s))
+                .and_then(|(times, gap)| {
+                    nearest_in_row(a, dists, |j| times[a].apart(&times[j], gap))
                 })
                 .or_else(|| nearest_in_row(a, dists, |_| true))
                 .map(|n| n.index);

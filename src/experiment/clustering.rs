@@ -96,6 +96,8 @@ pub struct ClusteringExperiment {
     pub margin: f64,
     /// Seconds a nearest-neighbour positive lies at least from its anchor.
     pub positive_min_gap_s: f64,
+    /// Speed difference (m/s) a nearest-neighbour positive has at least from its anchor.
+    pub positive_min_speed_diff_m_s: f64,
     /// L2-normalise the patch features before forming triplets.
     pub normalize_visual: bool,
     /// Cluster the audio embeddings by the Gaussian mixture instead of the pipeline's k-means.
@@ -129,6 +131,7 @@ impl ClusteringExperiment {
             sweeps: true,
             margin: TrainConfig::default().margin,
             positive_min_gap_s: TripletParams::default().positive_min_gap_s,
+            positive_min_speed_diff_m_s: TripletParams::default().positive_min_speed_diff_m_s,
             normalize_visual: TripletParams::default().normalize_visual,
             mixture_audio: false,
             ablation: true,
@@ -257,6 +260,7 @@ impl DriveData {
             ClipTime {
                 recording: 0,
                 t_mid_s: f64::NAN,
+                speed_m_s: None,
             };
             spectrograms.len()
         ];
@@ -265,6 +269,7 @@ impl DriveData {
                 clip_index[slot] = clip.index;
                 speed_m_s[slot] = clip.speed_m_s;
                 times[slot].t_mid_s = 0.5 * (clip.t_start + clip.t_end);
+                times[slot].speed_m_s = clip.speed_m_s;
             }
         }
         let features = drive.patch_features()?;
@@ -292,11 +297,13 @@ impl DriveData {
         })
     }
 
-    /// The pipeline's separation of positives from their anchors, `min_gap_s` apart.
-    pub fn positive_gap(&self, min_gap_s: f64) -> PositiveGap {
+    /// The pipeline's separation of positives from their anchors: `min_gap_s` apart in time,
+    /// `min_speed_diff_m_s` in speed.
+    pub fn positive_gap(&self, min_gap_s: f64, min_speed_diff_m_s: f64) -> PositiveGap {
         PositiveGap {
             times: self.times.clone(),
             min_gap_s,
+            min_speed_diff_m_s,
         }
     }
 
@@ -734,7 +741,7 @@ fn table_one(
         None,
         TripletMechanism::NearestDifferentCluster,
         &kmeans,
-        &data.positive_gap(exp.positive_min_gap_s),
+        &data.positive_gap(exp.positive_min_gap_s, exp.positive_min_speed_diff_m_s),
     )?;
     let count = default_triplet_count(exp, data);
     report.triplets_per_epoch.push(count);
@@ -852,7 +859,7 @@ fn ablation(
                 Some(&labels),
                 mechanism,
                 &exp.kmeans(seed),
-                &data.positive_gap(exp.positive_min_gap_s),
+                &data.positive_gap(exp.positive_min_gap_s, exp.positive_min_speed_diff_m_s),
             )?;
             let triplets = former.form(count, seed)?;
             let (_, fit, _) = train_and_cluster(
@@ -1065,12 +1072,13 @@ impl ClusteringReport {
         );
         push(&mut md, &format!("Written by `{command}` in {:.0} min on this 2-core machine (CPU, 1 torch thread).\n", total_s / 60.0));
         push(&mut md, &format!(
-            "Configuration: day drives of {} min, seeds {:?} (world, drive and training; one drive per seed; none of them used while tuning), {} epochs, {} triplets per epoch (one per scored clip × {}), {}, positives at least {} s from their anchors, patch features {}, K = {}, net input {:?}, channels {:?}, embedding {} ({}), triplet margin {}; DEC/IDEC/DCEC fine-tuning at most {} iterations.\n",
+            "Configuration: day drives of {} min, seeds {:?} (world, drive and training; one drive per seed; none of them used while tuning), {} epochs, {} triplets per epoch (one per scored clip × {}), {}, positives at least {} s and {} m/s from their anchors, patch features {}, K = {}, net input {:?}, channels {:?}, embedding {} ({}), triplet margin {}; DEC/IDEC/DCEC fine-tuning at most {} iterations.\n",
             exp.minutes, exp.seeds, exp.epochs,
             self.triplets_per_epoch.iter().map(|c| c.to_string()).collect::<Vec<_>>().join("/"),
             exp.triplets_per_clip,
             if exp.redraw_triplets { "drawn afresh every epoch" } else { "one fixed set" },
             exp.positive_min_gap_s,
+            exp.positive_min_speed_diff_m_s,
             if exp.normalize_visual { "L2-normalised" } else { "raw" },
             exp.k, exp.net.input, exp.net.channels, exp.net.embedding_dim,
             if exp.net.l2_normalize { "L2-normalised for SE and SE-R" } else { "not normalised" },

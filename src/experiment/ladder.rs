@@ -34,7 +34,10 @@ use super::drives::{bundle_input, prepare_drive, DriveSpec, ExperimentError, Pre
 use super::segmentation::{
     bev_image, pixel_matching, predict_drives, samples, score, visibility, LabelSource, Log,
 };
-use crate::clustering::{cluster_terrains, ClusteringError, TerrainClustering, AUDIO_KMEANS_RUNS};
+use crate::clustering::{
+    cluster_terrains, most_confident, ClusteringError, TerrainClustering, AUDIO_KMEANS_RUNS,
+    LABEL_SHARE,
+};
 use crate::embedding::triplets::{TripletError, TripletParams};
 use crate::embedding::{
     train_from_visual, EmbeddingConfig, EmbeddingError, EpochLoss, TrainProgress, TrainedEmbedding,
@@ -134,6 +137,8 @@ pub struct LadderConfig {
     /// The dataset's number of terrain classes (K of the audio k-means and the network).
     pub k: usize,
     pub embedding: EmbeddingConfig,
+    /// Share of each cluster's clips, most confident first, whose clusters label the path.
+    pub label_share: f64,
     pub segmentation: seg::TrainConfig,
     pub map: MapParams,
     pub route_pairs: usize,
@@ -155,6 +160,7 @@ impl LadderConfig {
             held_out_seed: 204,
             k: 5,
             embedding: EmbeddingConfig::default(),
+            label_share: LABEL_SHARE,
             segmentation: seg::TrainConfig::default(),
             map: MapParams::default(),
             route_pairs: 20,
@@ -395,17 +401,24 @@ fn run_seed(
         config.embedding.train.epochs
     ));
     let (audio, triplets) = clock.time("SE-R training", || train_audio(config, &data, log))?;
-    let clusters = clock.time("k-means", || cluster(config, &audio, &data))?;
+    let (clusters, confident) = clock.time("k-means", || cluster(config, &audio, &data))?;
     drop(audio);
     let learned_clips = clip_assignments(&s.drive, &data, &clusters)?;
-    let (mut learned, learned_map, naming, weak_frames) =
-        labels_to_map(&s, Rung::Learned, &learned_clips, config.k, &mut clock)?;
+    let (mut learned, learned_map, naming, weak_frames) = labels_to_map(
+        &s,
+        Rung::Learned,
+        &learned_clips,
+        &confident,
+        config.k,
+        &mut clock,
+    )?;
 
     let true_clips = true_clip_assignments(&s);
     let (mut true_clip, true_clip_map, true_naming, _) = labels_to_map(
         &s,
         Rung::TrueClipClasses,
         &true_clips,
+        &vec![true; true_clips.len()],
         classes.len(),
         &mut clock,
     )?;
@@ -591,14 +604,18 @@ fn train_audio(
     )?)
 }
 
-/// The embeddings clustered as the `cluster` job clusters them with empty parameters.
+/// The embeddings clustered as the `cluster` job clusters them with empty parameters, and
+/// which clips label the path as `train_segmentation` picks them by default.
 fn cluster(
     config: &LadderConfig,
     model: &TrainedEmbedding,
     data: &DriveData,
-) -> Result<Vec<usize>> {
+) -> Result<(Vec<usize>, Vec<bool>)> {
     let embeddings = model.embed(&data.spectrograms)?;
-    Ok(cluster_terrains(&embeddings, &TerrainClustering::with_k(config.k))?.assignments)
+    let fit = cluster_terrains(&embeddings, &TerrainClustering::with_k(config.k))?;
+    let scored = fit.model.assign_with_confidence(&embeddings)?;
+    let confident = most_confident(&scored, config.k, config.label_share);
+    Ok((fit.assignments, confident))
 }
 
 /// The clusters of the drive's kept clips in the contract's assignment form, which
@@ -654,12 +671,14 @@ fn identity_matching(classes: usize) -> Matching {
     }
 }
 
-/// From clip clusters on: weak labels, segmentation, held-out masks, the training drive's
-/// fused map. Returns the rung's scores, its map, the clusters' naming and the frames trained on.
+/// From clip clusters on: weak labels (from the clips `labelling` marks), segmentation,
+/// held-out masks, the training drive's fused map. Returns the rung's scores (the clip scores
+/// over every clip), its map, the clusters' naming and the frames trained on.
 fn labels_to_map(
     s: &SeedData,
     rung: Rung,
     assignments: &[Assignment],
+    labelling: &[bool],
     num_classes: usize,
     clock: &mut Stopwatch,
 ) -> Result<(RungScores, ClassGrid, Matching, usize)> {
@@ -668,8 +687,12 @@ fn labels_to_map(
         _ => "true clip classes",
     };
     let clips = score_clips(&s.truth, assignments, None)?;
-    let clusters =
-        ClipClusters::from_pairs(assignments.iter().map(|a| (a.clip_index, Some(a.cluster))));
+    let clusters = ClipClusters::from_pairs(
+        assignments
+            .iter()
+            .zip(labelling)
+            .map(|(a, &labels)| (a.clip_index, labels.then_some(a.cluster))),
+    );
     let samples = weak_samples(&s.drive, &clusters)?;
     let frames = samples.len();
     (s.log)(&format!(
@@ -1376,11 +1399,13 @@ impl LadderReport {
         ));
         item(format!(
             "Segmentation (as `train_segmentation` with empty params, weak samples as it forms \
-             them: kept frames with a labelled path cell): EfficientNet-Lite0 + skip decoder, \
+             them: kept frames with a labelled path cell, the learned rung's path labelled by \
+             each cluster's {} most confident clips): EfficientNet-Lite0 + skip decoder, \
              {} epochs, batch {}, Adam lr {}, frozen encoder blocks {}, crops {}. The \
              dense-supervised row: the same net and schedule on every kept frame's dense mask. \
              Held-out masks: one kept frame in {}, clusters matched to classes by the Hungarian \
              algorithm on the held-out pixels (identity for dense supervision).",
+            config.label_share,
             t.epochs,
             t.batch_size,
             t.lr,

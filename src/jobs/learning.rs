@@ -18,7 +18,7 @@ use super::stages::{
 use crate::audio::Spectrogram;
 use crate::clustering::scatter::{pca_2d, scatter_image};
 use crate::clustering::{
-    cluster_terrains, KMeansParams, MixtureParams, TerrainClustering, TerrainModel,
+    cluster_terrains, most_confident, KMeansParams, MixtureParams, TerrainClustering, TerrainModel,
     AUDIO_KMEANS_RUNS,
 };
 use crate::embedding::triplets::{ClipTime, TripletMechanism, TripletParams};
@@ -62,6 +62,8 @@ struct TripletRequest {
     positive_min_gap_s: f64,
     /// L2-normalise the patch features before forming triplets.
     normalize_visual: bool,
+    /// Speed difference, m/s, a nearest-neighbour positive has at least from its anchor.
+    positive_min_speed_diff_m_s: f64,
 }
 
 impl Default for TripletRequest {
@@ -74,6 +76,7 @@ impl Default for TripletRequest {
             seed: d.seed,
             positive_min_gap_s: d.positive_min_gap_s,
             normalize_visual: d.normalize_visual,
+            positive_min_speed_diff_m_s: d.positive_min_speed_diff_m_s,
         }
     }
 }
@@ -111,6 +114,7 @@ impl DatasetClips {
                 ClipTime {
                     recording,
                     t_mid_s: 0.5 * (c.t_start + c.t_end),
+                    speed_m_s: c.speed_m_s,
                 }
             })
             .collect()
@@ -123,6 +127,7 @@ struct ClipRef {
     clip_index: usize,
     t_start: f64,
     t_end: f64,
+    speed_m_s: Option<f64>,
 }
 
 fn abort(e: impl std::fmt::Display) -> JobError {
@@ -167,6 +172,7 @@ fn add_recording(
             clip_index: clip.index,
             t_start: clip.t_start,
             t_end: clip.t_end,
+            speed_m_s: clip.speed_m_s,
         });
         out.spectrograms.push(spectrogram);
         out.visual.push(visual.get(&clip.index).cloned());
@@ -320,6 +326,7 @@ pub fn train_audio_job(env: &StageEnv, ctx: &JobContext) -> Result<serde_json::V
         },
         positive_min_gap_s: request.triplets.positive_min_gap_s,
         normalize_visual: request.triplets.normalize_visual,
+        positive_min_speed_diff_m_s: request.triplets.positive_min_speed_diff_m_s,
     };
     let redrawn = triplet_params.redraw_each_epoch;
     ctx.progress(
@@ -597,17 +604,23 @@ pub fn cluster_job(env: &StageEnv, ctx: &JobContext) -> Result<serde_json::Value
     let fit = cluster_terrains(&embeddings, &params).map_err(abort)?;
     ctx.checkpoint()?;
 
+    let confidences = fit
+        .model
+        .assign_with_confidence(&embeddings)
+        .map_err(abort)?;
     let id = uuid::Uuid::new_v4().to_string();
     let assignments: Vec<AssignmentRow> = data
         .clips
         .iter()
         .zip(&fit.assignments)
-        .map(|(c, &cluster)| AssignmentRow {
+        .zip(&confidences)
+        .map(|((c, &cluster), a)| AssignmentRow {
             recording_id: c.recording_id.clone(),
             clip_index: c.clip_index as i64,
             t_start: c.t_start,
             t_end: c.t_end,
             cluster: cluster as i64,
+            confidence: Some(f64::from(a.confidence)),
         })
         .collect();
     let dir = write_version(&env.data_dir.clusterings_dir(), &id, |tmp| {
@@ -704,8 +717,13 @@ impl ClusterAssigner {
         self.terrains.k()
     }
 
-    /// Clip index → cluster for every kept clip of a preprocessed recording.
-    pub fn assign(&self, artifacts: &Artifacts) -> Result<HashMap<usize, u8>, JobError> {
+    /// Clip index → cluster for the kept clips of a preprocessed recording: each cluster's
+    /// `share` most confident of them.
+    pub fn assign(
+        &self,
+        artifacts: &Artifacts,
+        share: f64,
+    ) -> Result<HashMap<usize, u8>, JobError> {
         let spectrograms = artifacts.spectrograms().map_err(stage_error)?;
         let kept: Vec<(usize, usize)> = artifacts
             .clips
@@ -716,11 +734,17 @@ impl ClusterAssigner {
             .collect();
         let inputs: Vec<Spectrogram> = kept.iter().map(|&(_, s)| spectrograms[s].clone()).collect();
         let embeddings = self.model.trained.embed(&inputs).map_err(embedding_error)?;
-        let clusters = self.terrains.assign_all(&embeddings).map_err(abort)?;
+        let assigned = self
+            .terrains
+            .assign_with_confidence(&embeddings)
+            .map_err(abort)?;
+        let confident = most_confident(&assigned, self.terrains.k(), share);
         Ok(kept
             .iter()
-            .zip(clusters)
-            .map(|(&(clip, _), c)| (clip, c as u8))
+            .zip(assigned)
+            .zip(confident)
+            .filter(|(_, keep)| *keep)
+            .map(|((&(clip, _), a), _)| (clip, a.cluster as u8))
             .collect())
     }
 }

@@ -13,6 +13,7 @@ use super::context::JobContext;
 use super::learning::{newest_of_dataset, relative_to, write_version, ClusterAssigner};
 use super::registry::JobError;
 use super::stages::{preprocess_recording, resolve_recordings, retry, stage_error, StageEnv};
+use crate::clustering::{most_confident, Assignment, LABEL_SHARE};
 use crate::preprocess::{Artifacts, PreprocessParams};
 use crate::segmentation::{
     self, weak_label_image, ClipClusters, EpochStats, Lineage, SegNetConfig, SegSample,
@@ -168,6 +169,23 @@ struct TrainSegmentationRequest {
     /// Decoder widths; the number of classes is the clustering's.
     #[serde(default)]
     net: NetWidths,
+    /// Share of each cluster's clips, most confident first, whose clusters label the path
+    /// (the rest stay unlabelled); 1 labels with every clip.
+    #[serde(default = "default_label_share")]
+    label_share: f64,
+}
+
+fn default_label_share() -> f64 {
+    LABEL_SHARE
+}
+
+/// `label_share` as a checked share in (0, 1].
+fn check_label_share(share: f64) -> Result<f64, JobError> {
+    if share > 0.0 && share <= 1.0 {
+        Ok(share)
+    } else {
+        Err(abort(format!("label_share must be in (0, 1], not {share}")))
+    }
 }
 
 #[derive(Debug, Deserialize)]
@@ -187,23 +205,39 @@ impl Default for NetWidths {
     }
 }
 
-/// The clustering's assignments of one recording as a clip → cluster lookup.
+/// The clustering's assignments as a clip → cluster lookup per recording, each cluster's
+/// `label_share` most confident clips only (rows without a confidence, from clusterings made
+/// before it was stored, all count as confident).
 fn stored_clusters(
     env: &StageEnv,
     ctx: &JobContext,
     clustering_id: &str,
-    recording_id: &str,
-) -> Result<ClipClusters, JobError> {
+    num_classes: usize,
+    label_share: f64,
+) -> Result<HashMap<String, ClipClusters>, JobError> {
     let rows = ctx
-        .block_on(models::assignments(
-            &env.db,
-            clustering_id,
-            Some(recording_id),
-        ))
+        .block_on(models::assignments(&env.db, clustering_id, None))
         .map_err(retry)?;
-    Ok(ClipClusters::from_pairs(rows.iter().map(|r| {
-        (r.clip_index as usize, usize::try_from(r.cluster).ok())
-    })))
+    let scored: Vec<Assignment> = rows
+        .iter()
+        .map(|r| Assignment {
+            cluster: usize::try_from(r.cluster).unwrap_or(usize::MAX),
+            confidence: r.confidence.map_or(1.0, |c| c as f32),
+        })
+        .collect();
+    let keep = most_confident(&scored, num_classes, label_share);
+    let mut pairs: HashMap<String, Vec<(usize, Option<usize>)>> = HashMap::new();
+    for ((row, a), keep) in rows.iter().zip(&scored).zip(keep) {
+        let clip = usize::try_from(row.clip_index).unwrap_or(usize::MAX);
+        pairs
+            .entry(row.recording_id.clone())
+            .or_default()
+            .push((clip, keep.then_some(a.cluster)));
+    }
+    Ok(pairs
+        .into_iter()
+        .map(|(recording, p)| (recording, ClipClusters::from_pairs(p)))
+        .collect())
 }
 
 pub fn train_segmentation_job(
@@ -227,6 +261,15 @@ pub fn train_segmentation_job(
         .ok_or_else(|| abort(format!("no clustering {clustering_id}")))?;
     let preprocess = clustering_preprocess(env, ctx, &clustering_id)?;
     let (recording_ids, preprocess) = resolve_recordings(env, ctx, None, preprocess)?;
+    let label_share = check_label_share(request.label_share)?;
+    let clusters = stored_clusters(
+        env,
+        ctx,
+        &clustering_id,
+        clustering.num_classes as usize,
+        label_share,
+    )?;
+    let no_labels = ClipClusters::from_pairs([]);
     let mut samples = Vec::new();
     for (i, recording_id) in recording_ids.iter().enumerate() {
         let n = recording_ids.len() as f64;
@@ -239,8 +282,8 @@ pub fn train_segmentation_job(
         )?;
         let artifacts =
             Artifacts::open(&env.data_dir.root().join(&pre.path)).map_err(stage_error)?;
-        let clusters = stored_clusters(env, ctx, &clustering_id, recording_id)?;
-        weak_samples(&artifacts, &clusters, &mut samples)?;
+        let recording_clusters = clusters.get(recording_id).unwrap_or(&no_labels);
+        weak_samples(&artifacts, recording_clusters, &mut samples)?;
         ctx.checkpoint()?;
     }
     if samples.is_empty() {
@@ -299,6 +342,9 @@ struct FinetuneRequest {
     epochs: usize,
     /// Training settings other than the epochs; the version's own when absent.
     train: Option<TrainConfig>,
+    /// Share of each cluster's new clips, most confident first, that label the path.
+    #[serde(default = "default_label_share")]
+    label_share: f64,
 }
 
 fn default_finetune_epochs() -> usize {
@@ -327,6 +373,7 @@ pub fn finetune_job(env: &StageEnv, ctx: &JobContext) -> Result<serde_json::Valu
         .ok_or_else(|| abort("the model records no clustering: give clustering_id"))?;
     let parent = SegmentationModel::load(&env.data_dir.root().join(&parent_row.path), env.device)
         .map_err(segmentation_error)?;
+    let label_share = check_label_share(request.label_share)?;
     let assigner = ClusterAssigner::load(env, ctx, &clustering_id)?;
     if assigner.num_classes() != parent.num_classes() {
         return Err(abort(format!(
@@ -351,7 +398,7 @@ pub fn finetune_job(env: &StageEnv, ctx: &JobContext) -> Result<serde_json::Valu
         let artifacts =
             Artifacts::open(&env.data_dir.root().join(&pre.path)).map_err(stage_error)?;
         // The audio side is not retrained: the new clips go to the nearest existing centroid.
-        let assigned: HashMap<usize, u8> = assigner.assign(&artifacts)?;
+        let assigned: HashMap<usize, u8> = assigner.assign(&artifacts, label_share)?;
         labelled_clips += assigned.len();
         let clusters =
             ClipClusters::from_pairs(assigned.into_iter().map(|(c, k)| (c, Some(k as usize))));

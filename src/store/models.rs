@@ -164,6 +164,10 @@ pub struct AssignmentRow {
     pub t_start: f64,
     pub t_end: f64,
     pub cluster: i64,
+    /// How clearly the clip belongs to its cluster, in [0, 1]; absent in clusterings made
+    /// before it was recorded.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub confidence: Option<f64>,
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -198,7 +202,7 @@ pub async fn insert_clustering(db: &Db, new: &NewClustering) -> Result<Clusterin
     .await?;
     for a in &new.assignments {
         sqlx::query(
-            "INSERT INTO cluster_assignments (clustering_id, recording_id, clip_index, t_start, t_end, cluster) VALUES (?, ?, ?, ?, ?, ?)",
+            "INSERT INTO cluster_assignments (clustering_id, recording_id, clip_index, t_start, t_end, cluster, confidence) VALUES (?, ?, ?, ?, ?, ?, ?)",
         )
         .bind(&new.id)
         .bind(&a.recording_id)
@@ -206,6 +210,7 @@ pub async fn insert_clustering(db: &Db, new: &NewClustering) -> Result<Clusterin
         .bind(a.t_start)
         .bind(a.t_end)
         .bind(a.cluster)
+        .bind(a.confidence)
         .execute(&mut *tx)
         .await?;
     }
@@ -272,7 +277,7 @@ pub async fn assignments(
     recording_id: Option<&str>,
 ) -> Result<Vec<AssignmentRow>, StoreError> {
     Ok(sqlx::query_as::<_, AssignmentRow>(
-        "SELECT a.recording_id, a.clip_index, a.t_start, a.t_end, a.cluster FROM cluster_assignments a \
+        "SELECT a.recording_id, a.clip_index, a.t_start, a.t_end, a.cluster, a.confidence FROM cluster_assignments a \
          JOIN clusterings c ON c.id = a.clustering_id \
          LEFT JOIN dataset_recordings d ON d.dataset_id = c.dataset_id AND d.recording_id = a.recording_id \
          WHERE a.clustering_id = ? AND (? IS NULL OR a.recording_id = ?) \
