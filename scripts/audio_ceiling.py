@@ -9,7 +9,7 @@ the SE-R embeddings it wrote (assignments/se-r-embeddings.json) and the true cla
 - a supervised ceiling: the 5-fold cross-validated accuracy of a linear discriminant (shared
   covariance, shrunk) trained on the TRUE classes; the information the representation holds,
   not something the method may use;
-- the unsupervised figure: Hungarian accuracy of k-means (best of 10 restarts by inertia).
+- the unsupervised figure: Hungarian accuracy of k-means (best of 20 restarts by inertia).
 
 Representations: hand-made audio statistics (per mel band: mean and std over time of the log
 power), the same with the clip's speed, the SE-R embedding, the patch features, and the SE-R
@@ -17,13 +17,12 @@ embedding joined with the patch features (each block scaled to unit mean norm).
 
 Usage: .venv/bin/python scripts/audio_ceiling.py DRIVE_DIR [K]
 """
-import csv
 import json
 import sys
 
 import numpy as np
 
-from cluster_analysis import best_kmeans, table
+from cluster_analysis import best_kmeans, drive_and_truth, table
 
 
 def hungarian(labels, truth, k):
@@ -76,15 +75,7 @@ def unit_block(x):
 
 
 def main():
-    if len(sys.argv) < 2:
-        sys.exit(__doc__)
-    drive = sys.argv[1]
-    k = int(sys.argv[2]) if len(sys.argv) > 2 else 5
-    truth = {
-        int(r["clip_index"]): int(r["class"])
-        for r in csv.DictReader(open(f"{drive}/gt/clips.csv"))
-        if r["class"] != ""
-    }
+    drive, k, truth = drive_and_truth(__doc__)
     manifest = json.load(open(f"{drive}/artifacts/manifest.json"))
     bands, frames = manifest["spectrogram_bands"], manifest["spectrogram_frames"]
     clips = {c["index"]: c for c in json.load(open(f"{drive}/artifacts/clips.json"))}
@@ -127,7 +118,7 @@ def main():
     for name, x in reps.items():
         probe = lda_cv(x, y, k)
         z = (x - x.mean(0)) / (x.std(0) + 1e-9) if "statistics" in name else x
-        km = hungarian(best_kmeans(z, k), y, k)
+        km = hungarian(best_kmeans(z, k, restarts=20), y, k)
         print(f"| {name} | {100 * probe:.1f} | {100 * km:.1f} |")
 
 

@@ -39,9 +39,10 @@ def table(labels, truth, k):
     return counts, counts[rows, cols].sum() / counts.sum()
 
 
-def main():
+def drive_and_truth(usage):
+    """DRIVE_DIR [K] from the command line, and the drive's true class of each clip."""
     if len(sys.argv) < 2:
-        sys.exit(__doc__)
+        sys.exit(usage)
     drive = sys.argv[1]
     k = int(sys.argv[2]) if len(sys.argv) > 2 else 5
     truth = {
@@ -49,6 +50,11 @@ def main():
         for r in csv.DictReader(open(f"{drive}/gt/clips.csv"))
         if r["class"] != ""
     }
+    return drive, k, truth
+
+
+def main():
+    drive, k, truth = drive_and_truth(__doc__)
     features = json.load(open(f"{drive}/features/clips.json"))
     clips = features["clips"]
     x = np.fromfile(f"{drive}/features/features.f32", dtype="<f4").reshape(len(clips), -1)

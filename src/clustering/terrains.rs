@@ -168,9 +168,9 @@ pub const LABEL_SHARE: f64 = 0.8;
 
 /// Which assignments are confident enough to label: within each cluster, the `share` (0, 1]
 /// most confident (at least one a cluster, ties kept). Taken per cluster so that no terrain
-/// drops out of the labels. On four simulated 5-minute drives, keeping 0.8 of each k-means
-/// cluster raised the share of correct clip labels from 93.3 / 93.3 / 87.8 / 73.2 % to
-/// 97.3 / 99.0 / 96.2 / 80.8 % (docs/embedding.md).
+/// drops out of the labels. On two simulated 5-minute drives, keeping 0.8 of each k-means
+/// cluster raised the share of correct clip labels from 93.3 and 73.2 % to 97.3 and 80.7 %
+/// (docs/embedding.md).
 pub fn most_confident(assignments: &[Assignment], k: usize, share: f64) -> Vec<bool> {
     let thresholds: Vec<f32> = (0..k)
         .map(|cluster| {
