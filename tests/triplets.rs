@@ -144,7 +144,7 @@ fn clip_times(n: usize) -> Vec<ClipTime> {
         .map(|c| ClipTime {
             recording: usize::from(c >= 100),
             t_mid_s: c as f64,
-            speed_m_s: (c != 7).then(|| 0.2 + 0.1 * (c % 9) as f64),
+            speed_m_s: (c != 7).then_some(0.2 + 0.1 * (c % 9) as f64),
         })
         .collect()
 }
