@@ -19,7 +19,7 @@ const CAT_CLASSES: std::ops::RangeInclusive<i64> = 281..=285;
 fn model() -> EfficientNetLite0 {
     match EfficientNetLite0::load(weights_path(), Device::Cpu) {
         Ok(model) => model,
-        // A missing prerequisite fails the test rather than skipping it.
+        // A missing prerequisite is a test failure, never a silent pass.
         Err(e @ VisionError::WeightsMissing { .. }) => {
             panic!("{e}: the ImageNet weights are this test's prerequisite; `make setup` installs them")
         }

@@ -9,7 +9,7 @@ use terrasense::vision::efficientnet::weights_path;
 
 #[test]
 fn the_ladder_on_a_tiny_drive_scores_every_rung_and_writes_its_report() {
-    // A missing prerequisite fails the test rather than skipping it.
+    // A missing prerequisite is a test failure, never a silent pass.
     assert!(
         weights_path().is_file(),
         "no ImageNet weights at {}: `make setup` installs them",

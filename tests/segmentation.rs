@@ -66,7 +66,7 @@ fn samples(drive: &PreparedDrive) -> Vec<(SegSample, Vec<u8>)> {
         .collect()
 }
 
-/// A missing prerequisite fails the test rather than skipping it.
+/// A missing prerequisite is a test failure, never a silent pass.
 fn require_weights() {
     assert!(
         weights_path().is_file(),
