@@ -430,6 +430,57 @@ async fn a_corrupt_jpeg_is_rejected() {
     .await;
 }
 
+/// A bundle whose frame `file` (replacing `frames/000003.png`) is `bytes`.
+fn bundle_with_frame(file: &str, bytes: Vec<u8>) -> Vec<u8> {
+    let bundle = Bundle::valid().with_file(file, bytes);
+    let csv = String::from_utf8(bundle.files["frames.csv"].clone())
+        .unwrap()
+        .replace("frames/000003.png", file);
+    bundle.with_file("frames.csv", csv).tar()
+}
+
+#[tokio::test]
+async fn frames_cut_short_are_rejected() {
+    let server = TestServer::start().await;
+    // The JPEG decoder reads a file cut in the middle of its scan without an error (the
+    // missing rows come out grey): the end-of-image check refuses it. The PNG decoder itself
+    // fails on a file cut after its image data, before the IEND chunk.
+    let jpeg = jpeg(CAMERA_W, CAMERA_H, 1);
+    let scan = jpeg.windows(2).position(|w| w == [0xFF, 0xDA]).unwrap();
+    let png = png(CAMERA_W, CAMERA_H, 3);
+    let cases = [
+        (
+            "frames/000003.jpg",
+            jpeg.clone(),
+            scan + (jpeg.len() - scan) / 2,
+            "is cut short",
+        ),
+        (
+            "frames/000003.png",
+            png.clone(),
+            png.len() - 12,
+            "cannot be decoded",
+        ),
+    ];
+    for (file, mut bytes, cut, why) in cases {
+        bytes.truncate(cut);
+        assert_rejected(
+            &server,
+            bundle_with_frame(file, bytes),
+            TAR,
+            Expect {
+                status: 422,
+                slug: "invalid-image",
+                file: Some(file),
+                line: None,
+                field: None,
+                detail_contains: why,
+            },
+        )
+        .await;
+    }
+}
+
 #[tokio::test]
 async fn unsorted_poses_are_rejected() {
     let server = TestServer::start().await;
@@ -548,6 +599,39 @@ async fn a_gzip_bomb_is_stopped_at_the_unpacked_cap() {
             line: None,
             field: None,
             detail_contains: "unpacks to more than",
+        },
+    )
+    .await;
+}
+
+#[tokio::test]
+async fn a_long_name_bomb_is_refused_at_its_header() {
+    let server = TestServer::start().await;
+    // A GNU long-name entry claiming 3 GiB, followed by 64 MiB of real zeros (the `tar` crate
+    // would read them all into one buffer), then a valid bundle: a 64 kB tar.gz.
+    let mut header = tar::Header::new_gnu();
+    header.set_path("././@LongLink").unwrap();
+    header.set_entry_type(tar::EntryType::GNULongName);
+    header.set_size(3 << 30);
+    header.set_cksum();
+    let mut stream = header.as_bytes().to_vec();
+    stream.extend(vec![0u8; 64 << 20]);
+    stream.extend(Bundle::valid().tar());
+    let mut gz = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::fast());
+    std::io::Write::write_all(&mut gz, &stream).unwrap();
+    let bomb = gz.finish().unwrap();
+    assert!(bomb.len() < 1 << 20, "the bomb is {} bytes", bomb.len());
+    assert_rejected(
+        &server,
+        bomb,
+        GZIP,
+        Expect {
+            status: 413,
+            slug: "unpacked-too-large",
+            file: None,
+            line: None,
+            field: None,
+            detail_contains: "a GNU long name entry claims 3221225472 bytes",
         },
     )
     .await;

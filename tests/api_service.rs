@@ -278,6 +278,17 @@ async fn deleting_a_recording_keeps_blobs_another_one_shares() {
 }
 
 #[tokio::test]
+async fn readiness_failure_does_not_leak_the_database_error() {
+    let server = TestServer::start().await;
+    // Closing the pool makes every query fail with sqlx's own text ("... closed pool").
+    server.db.reader.close().await;
+    let ready = server.get("/readyz").await;
+    assert_eq!(ready.status().as_u16(), 503);
+    let body: serde_json::Value = ready.json().await.unwrap();
+    assert_eq!(body["detail"], "the database does not answer", "{body}");
+}
+
+#[tokio::test]
 async fn health_readiness_and_metrics() {
     let server = TestServer::start().await;
     let health = server

@@ -53,7 +53,12 @@ async fn readyz(State(state): State<AppState>) -> Result<AppJson<Health>, ApiErr
     sqlx::query("SELECT 1")
         .execute(&state.db.reader)
         .await
-        .map_err(|e| ApiError::Unavailable(format!("the database does not answer: {e}")))?;
+        .map_err(|e| {
+            // The cause goes to the log only: /readyz is unauthenticated, and a database
+            // error's text can name paths, hosts or users.
+            tracing::warn!(error = %e, "readiness check: the database does not answer");
+            ApiError::Unavailable("the database does not answer".into())
+        })?;
     Ok(AppJson(Health { status: "ready" }))
 }
 

@@ -127,12 +127,12 @@ fn bundle_problem(error: BundleError) -> ApiError {
                 bad("unsafe-archive-entry")
             }
             ArchiveError::Duplicate { .. } => bad("duplicate-archive-entry"),
-            ArchiveError::TooManyEntries { .. } | ArchiveError::TooLarge { .. } => {
-                ApiError::UnpackedTooLarge {
-                    detail: detail.clone(),
-                    location: location.clone(),
-                }
-            }
+            ArchiveError::TooManyEntries { .. }
+            | ArchiveError::TooLarge { .. }
+            | ArchiveError::TarGuard(_) => ApiError::UnpackedTooLarge {
+                detail: detail.clone(),
+                location: location.clone(),
+            },
             ArchiveError::Io { .. } => ApiError::internal("ingest-io", &detail),
         },
         BundleError::MissingFile { .. } => invalid("missing-file"),

@@ -553,6 +553,50 @@ mod tests {
         assert_eq!(hungarian_max(&counts), vec![Some(1), Some(0)]);
     }
 
+    /// The largest total of a matching of rows to distinct columns (a row may stay unmatched),
+    /// by trying every matching.
+    fn brute_force_max(counts: &[Vec<u64>], row: usize, used: &mut Vec<bool>) -> u64 {
+        let Some(values) = counts.get(row) else {
+            return 0;
+        };
+        let mut best = brute_force_max(counts, row + 1, used);
+        for (c, &count) in values.iter().enumerate() {
+            if !used[c] {
+                used[c] = true;
+                best = best.max(count + brute_force_max(counts, row + 1, used));
+                used[c] = false;
+            }
+        }
+        best
+    }
+
+    #[test]
+    fn hungarian_matches_brute_force_on_random_matrices() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        for trial in 0..600 {
+            let (rows, cols) = (rng.random_range(1..=6), rng.random_range(1..=6));
+            // Small values make ties common; large ones make them rare.
+            let top = if trial % 2 == 0 { 4 } else { 1000 };
+            let counts: Vec<Vec<u64>> = (0..rows)
+                .map(|_| (0..cols).map(|_| rng.random_range(0..=top)).collect())
+                .collect();
+            let matching = hungarian_max(&counts);
+            assert_eq!(matching.len(), rows);
+            let mut seen = vec![false; cols];
+            let mut total = 0;
+            for (r, c) in matching.iter().enumerate() {
+                if let Some(c) = *c {
+                    assert!(!seen[c], "column {c} matched twice in {counts:?}");
+                    seen[c] = true;
+                    total += counts[r][c];
+                }
+            }
+            let best = brute_force_max(&counts, 0, &mut vec![false; cols]);
+            assert_eq!(total, best, "{counts:?} -> {matching:?}");
+        }
+    }
+
     #[test]
     fn hungarian_with_fewer_clusters_than_classes() {
         let counts = vec![vec![1, 7, 2]];

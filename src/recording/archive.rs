@@ -3,11 +3,15 @@
 //! Uploads come from the field and are untrusted: absolute paths, `..` components, links
 //! (symbolic and hard) and special files are rejected, not sanitised; the number of entries
 //! and the bytes written (decompressed, counted while copying, so a gzip or zip bomb stops at
-//! the cap) are bounded; files are created with `create_new`, so nothing existing is overwritten.
+//! the cap) are bounded, and so are a tar's metadata entries and its whole stream
+//! ([`super::tar_guard`]); files are created with `create_new`, so nothing existing is
+//! overwritten.
 
 use std::fs::{File, OpenOptions};
 use std::io::{BufReader, Read, Seek, Write};
 use std::path::{Component, Path, PathBuf};
+
+use super::tar_guard::{TarGuard, TarGuardError, MAX_METADATA_BYTES};
 
 /// The archive formats the service accepts, by media type.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -93,6 +97,9 @@ pub enum ArchiveError {
     TooManyEntries { max: usize },
     #[error("the archive unpacks to more than {max_bytes} bytes (stopped at entry {path:?})")]
     TooLarge { max_bytes: u64, path: String },
+    /// A tar metadata entry or the whole tar stream over its cap (`tar_guard`).
+    #[error(transparent)]
+    TarGuard(#[from] TarGuardError),
     #[error("I/O error writing {path}: {source}")]
     Io {
         path: String,
@@ -210,9 +217,12 @@ impl<'a> Unpacker<'a> {
         let remaining = self.limits.max_unpacked_bytes.saturating_sub(self.bytes);
         let mut limited = content.take(remaining.saturating_add(1));
         let copied = copy_counting(&mut limited, &mut file).map_err(|e| match e {
-            CopyError::Read(e) => ArchiveError::Unreadable {
-                format: self.format,
-                detail: format!("entry {name:?}: {e}"),
+            CopyError::Read(e) => match TarGuardError::from_io(&e) {
+                Some(guard) => ArchiveError::TarGuard(guard),
+                None => ArchiveError::Unreadable {
+                    format: self.format,
+                    detail: format!("entry {name:?}: {e}"),
+                },
             },
             CopyError::Write(e) => io(e),
         })?;
@@ -272,11 +282,17 @@ pub fn extract(
         files: Vec::new(),
     };
     let reader = BufReader::with_capacity(256 * 1024, file);
+    // Headers, padding and metadata on top of the file data the limits allow.
+    let max_stream = limits
+        .max_unpacked_bytes
+        .saturating_add((limits.max_entries as u64).saturating_mul(2048))
+        .saturating_add(2 * MAX_METADATA_BYTES);
     match format {
-        ArchiveFormat::Tar => extract_tar(reader, &mut unpacker)?,
-        ArchiveFormat::TarGz => {
-            extract_tar(flate2::read::MultiGzDecoder::new(reader), &mut unpacker)?
-        }
+        ArchiveFormat::Tar => extract_tar(TarGuard::new(reader, max_stream), &mut unpacker)?,
+        ArchiveFormat::TarGz => extract_tar(
+            TarGuard::new(flate2::read::MultiGzDecoder::new(reader), max_stream),
+            &mut unpacker,
+        )?,
         ArchiveFormat::Zip => extract_zip(reader, &mut unpacker)?,
     }
     Ok(unpacker.files)
@@ -284,17 +300,18 @@ pub fn extract(
 
 fn extract_tar(reader: impl Read, unpacker: &mut Unpacker<'_>) -> Result<(), ArchiveError> {
     use tar::EntryType;
-    let unreadable = |e: std::io::Error| ArchiveError::Unreadable {
-        format: unpacker.format,
-        detail: e.to_string(),
+    let format = unpacker.format;
+    let unreadable = |e: std::io::Error| match TarGuardError::from_io(&e) {
+        Some(guard) => ArchiveError::TarGuard(guard),
+        None => ArchiveError::Unreadable {
+            format,
+            detail: e.to_string(),
+        },
     };
     let mut archive = tar::Archive::new(reader);
     let entries = archive.entries().map_err(unreadable)?;
     for entry in entries {
-        let mut entry = entry.map_err(|e| ArchiveError::Unreadable {
-            format: unpacker.format,
-            detail: e.to_string(),
-        })?;
+        let mut entry = entry.map_err(unreadable)?;
         unpacker.count_entry()?;
         let name = String::from_utf8_lossy(&entry.path_bytes()).into_owned();
         let kind = match entry.header().entry_type() {

@@ -98,6 +98,7 @@ impl BundleError {
                 | ArchiveError::TooLarge { path, .. } => at(path, None, None),
                 ArchiveError::Unreadable { .. }
                 | ArchiveError::TooManyEntries { .. }
+                | ArchiveError::TarGuard(_)
                 | ArchiveError::Io { .. } => BundleLocation::default(),
             },
             Self::MissingFile {
@@ -307,6 +308,7 @@ fn check_image(
         }
         None => return Err(image_error("is neither JPEG nor PNG".to_string())),
     }
+    let format = reader.format();
     let mut limits = image::Limits::default();
     limits.max_image_width = Some(max_side);
     limits.max_image_height = Some(max_side);
@@ -314,6 +316,9 @@ fn check_image(
     let image = reader
         .decode()
         .map_err(|e| image_error(format!("cannot be decoded: {e}")))?;
+    if format == Some(ImageFormat::Jpeg) {
+        check_jpeg_end(&root.join(&row.file)).map_err(image_error)?;
+    }
     if (image.width(), image.height()) != (width, height) {
         return Err(image_error(format!(
             "is {}x{} pixels; the camera is {width}x{height}",
@@ -322,6 +327,26 @@ fn check_image(
         )));
     }
     Ok(())
+}
+
+/// The end-of-image marker a complete JPEG file ends with.
+const JPEG_END: [u8; 2] = [0xFF, 0xD9];
+
+/// Checks that a JPEG file ends with its end-of-image marker: the decoder fills the rows of a
+/// file cut short with grey without an error, so a frame cut in transfer would otherwise be
+/// stored as if whole. (The PNG decoder already fails on a file without its IEND chunk.)
+fn check_jpeg_end(path: &Path) -> Result<(), String> {
+    use std::io::{Read, Seek, SeekFrom};
+    let mut file = std::fs::File::open(path).map_err(|e| format!("cannot read: {e}"))?;
+    let mut tail = [0u8; 2];
+    let whole = file.seek(SeekFrom::End(-2)).is_ok()
+        && file.read_exact(&mut tail).is_ok()
+        && tail == JPEG_END;
+    if whole {
+        Ok(())
+    } else {
+        Err("is cut short: a complete JPEG file ends with its end-of-image marker (FF D9)".into())
+    }
 }
 
 fn span_of(times: impl Iterator<Item = f64>) -> Option<TimeSpan> {

@@ -8,6 +8,7 @@ pub mod bundle;
 pub mod clips;
 pub mod frames_index;
 pub mod manifest;
+pub mod tar_guard;
 pub mod wav_check;
 
 pub use clips::{clip_spans, ClipSpan};

@@ -19,6 +19,8 @@ pub struct TestServer {
     pub upload_token: String,
     pub read_token: String,
     pub admin_token: String,
+    /// The server's own database handle, for tests that break it on purpose.
+    pub db: terrasense::store::db::Db,
     shutdown: Option<tokio::sync::oneshot::Sender<()>>,
     task: Option<tokio::task::JoinHandle<()>>,
 }
@@ -59,6 +61,7 @@ impl TestServer {
             upload_token,
             read_token,
             admin_token,
+            db,
             shutdown: Some(tx),
             task: Some(task),
         }
