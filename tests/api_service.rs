@@ -332,3 +332,26 @@ async fn health_readiness_and_metrics() {
         assert!(text.contains(line), "metrics lack {line:?}:\n{text}");
     }
 }
+
+#[test]
+fn compose_publishes_plain_http_on_loopback_only() {
+    let compose =
+        std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/docker/compose.yaml"))
+            .unwrap();
+    let ports: Vec<&str> = compose
+        .lines()
+        .map(str::trim)
+        .filter(|l| l.starts_with("ports:"))
+        .collect();
+    assert!(!ports.is_empty(), "compose.yaml publishes no port");
+    for line in ports {
+        assert!(
+            line.contains("\"127.0.0.1:"),
+            "{line}: published on every interface"
+        );
+    }
+    assert!(
+        compose.contains("TLS"),
+        "compose.yaml must say a TLS proxy belongs in front"
+    );
+}
