@@ -777,6 +777,70 @@ paths:
         "404": { $ref: "#/components/responses/Problem" }
         "413": { $ref: "#/components/responses/Problem" }
         "422": { $ref: "#/components/responses/Problem" }
+  /v1/tokens:
+    post:
+      summary: Create an API token (scope admin); its secret is in this answer only.
+      requestBody:
+        required: true
+        content:
+          application/json:
+            schema:
+              type: object
+              additionalProperties: false
+              required: [scopes]
+              properties:
+                scopes:
+                  type: array
+                  items: { type: string, enum: [upload, read, admin] }
+                expires_in_days: { type: integer, minimum: 1, maximum: 36500 }
+      responses:
+        "201":
+          description: Created.
+          content:
+            application/json:
+              schema:
+                type: object
+                required: [id, token, scopes, expires_at]
+                properties:
+                  id: { type: string }
+                  token: { type: string }
+                  scopes: { type: array, items: { type: string } }
+                  expires_at: { type: [string, "null"], format: date-time }
+        "400": { $ref: "#/components/responses/Problem" }
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "403": { $ref: "#/components/responses/Forbidden" }
+        "415": { $ref: "#/components/responses/Problem" }
+        "422":
+          description: An unknown scope, no scope, or `expires_in_days` out of range (`invalid-token-request`, `field` names it).
+          content:
+            application/problem+json:
+              schema: { $ref: "#/components/schemas/Problem" }
+    get:
+      summary: List the API tokens, oldest first (scope admin); never their secrets.
+      responses:
+        "200":
+          description: Every token.
+          content:
+            application/json:
+              schema:
+                type: object
+                required: [items]
+                properties:
+                  items:
+                    type: array
+                    items: { $ref: "#/components/schemas/TokenInfo" }
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "403": { $ref: "#/components/responses/Forbidden" }
+  /v1/tokens/{id}:
+    delete:
+      summary: Revoke a token (scope admin); it is refused with 401 from the next request on.
+      parameters:
+        - { name: id, in: path, required: true, schema: { type: string } }
+      responses:
+        "204": { description: Revoked (again, when it already was; the first time is kept). }
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "403": { $ref: "#/components/responses/Forbidden" }
+        "404": { $ref: "#/components/responses/Problem" }
 components:
   securitySchemes:
     bearer:
@@ -811,6 +875,15 @@ components:
         application/problem+json:
           schema: { $ref: "#/components/schemas/Problem" }
   schemas:
+    TokenInfo:
+      type: object
+      required: [id, scopes, created_at, expires_at, revoked_at]
+      properties:
+        id: { type: string }
+        scopes: { type: array, items: { type: string } }
+        created_at: { type: string, format: date-time }
+        expires_at: { type: [string, "null"], format: date-time }
+        revoked_at: { type: [string, "null"], format: date-time }
     Problem:
       type: object
       required: [type, title, status, detail]

@@ -355,3 +355,151 @@ fn compose_publishes_plain_http_on_loopback_only() {
         "compose.yaml must say a TLS proxy belongs in front"
     );
 }
+
+/// GET `path` with `token` (none when `None`); the status.
+async fn status_with(server: &TestServer, path: &str, token: Option<&str>) -> u16 {
+    let mut request = server.client.get(server.url(path));
+    if let Some(token) = token {
+        request = request.bearer_auth(token);
+    }
+    request.send().await.unwrap().status().as_u16()
+}
+
+#[tokio::test]
+async fn tokens_are_created_listed_revoked_and_expire_over_the_api() {
+    let server = TestServer::start().await;
+    let created = post_admin(
+        &server,
+        "/v1/tokens",
+        json!({"scopes": ["read"], "expires_in_days": 30}),
+    )
+    .await;
+    assert_eq!(created.status().as_u16(), 201);
+    let created: Value = created.json().await.unwrap();
+    let (id, secret) = (
+        created["id"].as_str().unwrap(),
+        created["token"].as_str().unwrap(),
+    );
+    assert_eq!(created["scopes"], json!(["read"]));
+    assert!(
+        created["expires_at"].as_str().unwrap() > "2026",
+        "{created}"
+    );
+    assert_eq!(
+        status_with(&server, "/v1/recordings", Some(secret)).await,
+        200
+    );
+    // A read token cannot manage tokens.
+    assert_eq!(status_with(&server, "/v1/tokens", Some(secret)).await, 403);
+
+    // Listed without its secret.
+    let list = server
+        .client
+        .get(server.url("/v1/tokens"))
+        .bearer_auth(&server.admin_token)
+        .send()
+        .await
+        .unwrap();
+    let list: Value = list.json().await.unwrap();
+    let row = list["items"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|t| t["id"] == id)
+        .unwrap();
+    assert_eq!(row["revoked_at"], Value::Null);
+    assert!(!list.to_string().contains(secret), "a list shows a secret");
+
+    // Revoked: refused at once; revoking again is still 204; an unknown id is a 404.
+    let revoke = |id: String| {
+        let server = &server;
+        async move {
+            server
+                .client
+                .delete(server.url(&format!("/v1/tokens/{id}")))
+                .bearer_auth(&server.admin_token)
+                .send()
+                .await
+                .unwrap()
+                .status()
+                .as_u16()
+        }
+    };
+    assert_eq!(revoke(id.to_string()).await, 204);
+    assert_eq!(
+        status_with(&server, "/v1/recordings", Some(secret)).await,
+        401
+    );
+    assert_eq!(revoke(id.to_string()).await, 204);
+    assert_eq!(revoke("no-such-token".into()).await, 404);
+
+    // Expired: refused at once (the expiry moved into the past in the database).
+    let other: Value = post_admin(&server, "/v1/tokens", json!({"scopes": ["read"]}))
+        .await
+        .json()
+        .await
+        .unwrap();
+    let other_secret = other["token"].as_str().unwrap();
+    assert_eq!(other["expires_at"], Value::Null);
+    assert_eq!(
+        status_with(&server, "/v1/recordings", Some(other_secret)).await,
+        200
+    );
+    sqlx::query("UPDATE tokens SET expires_at = '2020-01-01T00:00:00.000Z' WHERE id = ?")
+        .bind(other["id"].as_str().unwrap())
+        .execute(&server.db.writer)
+        .await
+        .unwrap();
+    assert_eq!(
+        status_with(&server, "/v1/recordings", Some(other_secret)).await,
+        401
+    );
+
+    // Bad requests name the field.
+    for (body, field) in [
+        (json!({"scopes": ["write"]}), "scopes[0]"),
+        (json!({"scopes": []}), "scopes"),
+        (
+            json!({"scopes": ["read"], "expires_in_days": 0}),
+            "expires_in_days",
+        ),
+    ] {
+        let response = post_admin(&server, "/v1/tokens", body).await;
+        assert_eq!(response.status().as_u16(), 422);
+        assert_eq!(problem(response).await["field"], field);
+    }
+}
+
+#[tokio::test]
+async fn every_v1_route_needs_a_token_and_a_scope() {
+    let server = TestServer::start().await;
+    // A token with no scope at all: every /v1 route must answer 403 to it, and 401 to no token,
+    // so a route that forgets its `Authorized<...>` extractor fails here.
+    let scopeless = terrasense::store::tokens::create_token(&server.db, &[])
+        .await
+        .unwrap()
+        .secret;
+    let mut checked = 0;
+    for route in terrasense::api::route_table() {
+        if !route.path.starts_with("/v1/") {
+            continue;
+        }
+        let path = route.path.replace("{id}", "x").replace("{index}", "0");
+        for (token, expected) in [(None, 401), (Some(scopeless.as_str()), 403)] {
+            let mut request = server
+                .client
+                .request(route.method.clone(), server.url(&path));
+            if let Some(token) = token {
+                request = request.bearer_auth(token);
+            }
+            let status = request.send().await.unwrap().status().as_u16();
+            assert_eq!(
+                status, expected,
+                "{} {path} with token {token:?}",
+                route.method
+            );
+        }
+        checked += 1;
+    }
+    assert!(checked > 20, "only {checked} routes checked");
+}

@@ -17,6 +17,7 @@ pub mod models;
 pub mod recordings;
 pub mod routes;
 pub mod segmentation;
+pub mod tokens;
 pub mod views;
 
 use std::convert::Infallible;
@@ -80,6 +81,7 @@ pub fn route_table() -> Vec<RouteSpec> {
         segmentation::ROUTES,
         maps::ROUTES,
         routes::ROUTES,
+        tokens::ROUTES,
     ];
     tables.iter().flat_map(|t| t.iter().cloned()).collect()
 }

@@ -85,35 +85,107 @@ pub struct NewToken {
     pub id: String,
     pub secret: String,
     pub scopes: Vec<Scope>,
+    /// RFC 3339 UTC; `None` never expires.
+    pub expires_at: Option<String>,
 }
 
-/// Creates a token with the given scopes.
+/// A stored token as listed: never its secret or hash.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct TokenInfo {
+    pub id: String,
+    pub scopes: Vec<String>,
+    pub created_at: String,
+    pub expires_at: Option<String>,
+    pub revoked_at: Option<String>,
+}
+
+/// The longest lifetime `expires_in_days` may ask for (100 years).
+pub const MAX_EXPIRES_IN_DAYS: u32 = 36_500;
+
+/// Creates a token with the given scopes that never expires.
 pub async fn create_token(db: &Db, scopes: &[Scope]) -> Result<NewToken, StoreError> {
+    create_token_expiring(db, scopes, None).await
+}
+
+/// Creates a token with the given scopes, expiring `expires_in_days` days from now (1 to
+/// [`MAX_EXPIRES_IN_DAYS`]; callers check the range) or never.
+pub async fn create_token_expiring(
+    db: &Db,
+    scopes: &[Scope],
+    expires_in_days: Option<u32>,
+) -> Result<NewToken, StoreError> {
     let mut bytes = [0u8; 32];
     rand::rng().fill_bytes(&mut bytes);
     let secret = format!("ts_{}", hex::encode(bytes));
     let id = uuid::Uuid::new_v4().to_string();
     let mut tx = db.begin_write().await?;
-    sqlx::query("INSERT INTO tokens (id, token_sha256, scopes) VALUES (?, ?, ?)")
-        .bind(&id)
-        .bind(token_sha256(&secret))
-        .bind(join_scopes(scopes))
-        .execute(&mut *tx)
-        .await?;
+    let (expires_at,): (Option<String>,) = sqlx::query_as(
+        "INSERT INTO tokens (id, token_sha256, scopes, expires_at) VALUES (?, ?, ?, \
+         CASE WHEN ? IS NULL THEN NULL \
+         ELSE strftime('%Y-%m-%dT%H:%M:%fZ', 'now', '+' || ? || ' days') END) \
+         RETURNING expires_at",
+    )
+    .bind(&id)
+    .bind(token_sha256(&secret))
+    .bind(join_scopes(scopes))
+    .bind(expires_in_days)
+    .bind(expires_in_days)
+    .fetch_one(&mut *tx)
+    .await?;
     tx.commit().await?;
     Ok(NewToken {
         id,
         secret,
         scopes: scopes.to_vec(),
+        expires_at,
     })
 }
 
-/// The scopes of a token, or `None` when no such token exists.
+/// Every token, oldest first.
+pub async fn list_tokens(db: &Db) -> Result<Vec<TokenInfo>, StoreError> {
+    let rows: Vec<(String, String, String, Option<String>, Option<String>)> = sqlx::query_as(
+        "SELECT id, scopes, created_at, expires_at, revoked_at FROM tokens \
+         ORDER BY created_at, id",
+    )
+    .fetch_all(&db.reader)
+    .await?;
+    Ok(rows
+        .into_iter()
+        .map(
+            |(id, scopes, created_at, expires_at, revoked_at)| TokenInfo {
+                id,
+                scopes: scopes.split(',').map(str::to_string).collect(),
+                created_at,
+                expires_at,
+                revoked_at,
+            },
+        )
+        .collect())
+}
+
+/// Revokes a token; `false` when no token has that id. Revoking twice keeps the first time.
+pub async fn revoke_token(db: &Db, id: &str) -> Result<bool, StoreError> {
+    let mut tx = db.begin_write().await?;
+    let done = sqlx::query(
+        "UPDATE tokens SET revoked_at = COALESCE(revoked_at, \
+         strftime('%Y-%m-%dT%H:%M:%fZ', 'now')) WHERE id = ?",
+    )
+    .bind(id)
+    .execute(&mut *tx)
+    .await?;
+    tx.commit().await?;
+    Ok(done.rows_affected() > 0)
+}
+
+/// The scopes of a live token: `None` when no such token exists, or it is revoked or expired.
 pub async fn lookup_token(db: &Db, token: &str) -> Result<Option<Vec<Scope>>, StoreError> {
-    let row: Option<(String,)> = sqlx::query_as("SELECT scopes FROM tokens WHERE token_sha256 = ?")
-        .bind(token_sha256(token))
-        .fetch_optional(&db.reader)
-        .await?;
+    let row: Option<(String,)> = sqlx::query_as(
+        "SELECT scopes FROM tokens WHERE token_sha256 = ? AND revoked_at IS NULL \
+         AND (expires_at IS NULL OR expires_at > strftime('%Y-%m-%dT%H:%M:%fZ', 'now'))",
+    )
+    .bind(token_sha256(token))
+    .fetch_optional(&db.reader)
+    .await?;
     match row {
         None => Ok(None),
         Some((scopes,)) => parse_scopes(&scopes)

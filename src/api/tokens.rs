@@ -1,0 +1,133 @@
+//! `/v1/tokens` (admin): create, list and revoke API tokens, as `terrasense token` does on the
+//! host. A token's secret is in the creation answer only; lists show ids, scopes and dates.
+//! Revoked and expired tokens are a 401 at once: every request looks its token up.
+
+use axum::extract::{Path, State};
+use axum::http::{Method, StatusCode};
+use axum::routing::on;
+use serde::{Deserialize, Serialize};
+
+use super::auth::{Admin, Authorized};
+use super::{ApiError, AppJson, BodyKind, Location, RouteSpec};
+use crate::service::AppState;
+use crate::store::tokens::{
+    create_token_expiring, list_tokens, revoke_token, Scope, TokenInfo, MAX_EXPIRES_IN_DAYS,
+};
+
+pub const ROUTES: &[RouteSpec] = &[
+    RouteSpec {
+        method: Method::POST,
+        path: "/v1/tokens",
+        body: BodyKind::Small,
+        handler: |f| on(f, create),
+    },
+    RouteSpec {
+        method: Method::GET,
+        path: "/v1/tokens",
+        body: BodyKind::Small,
+        handler: |f| on(f, list),
+    },
+    RouteSpec {
+        method: Method::DELETE,
+        path: "/v1/tokens/{id}",
+        body: BodyKind::Small,
+        handler: |f| on(f, revoke),
+    },
+];
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct CreateToken {
+    scopes: Vec<String>,
+    /// Whole days from now; absent: never expires.
+    expires_in_days: Option<u32>,
+}
+
+#[derive(Debug, Serialize)]
+struct Created {
+    id: String,
+    /// Shown only in this answer; the service keeps its SHA-256.
+    token: String,
+    scopes: Vec<&'static str>,
+    expires_at: Option<String>,
+}
+
+#[derive(Debug, Serialize)]
+struct TokenList {
+    items: Vec<TokenInfo>,
+}
+
+fn check(request: &CreateToken) -> Result<Vec<Scope>, ApiError> {
+    let mut scopes = Vec::new();
+    for (i, name) in request.scopes.iter().enumerate() {
+        let scope: Scope = name
+            .parse()
+            .map_err(|e: crate::store::tokens::UnknownScope| {
+                ApiError::unprocessable(
+                    "invalid-token-request",
+                    e.to_string(),
+                    Location::field(format!("scopes[{i}]")),
+                )
+            })?;
+        if !scopes.contains(&scope) {
+            scopes.push(scope);
+        }
+    }
+    if scopes.is_empty() {
+        return Err(ApiError::unprocessable(
+            "invalid-token-request",
+            "scopes names no scope; give one or more of upload, read, admin",
+            Location::field("scopes"),
+        ));
+    }
+    if let Some(days) = request.expires_in_days {
+        if !(1..=MAX_EXPIRES_IN_DAYS).contains(&days) {
+            return Err(ApiError::unprocessable(
+                "invalid-token-request",
+                format!("expires_in_days must be in [1, {MAX_EXPIRES_IN_DAYS}], found {days}"),
+                Location::field("expires_in_days"),
+            ));
+        }
+    }
+    Ok(scopes)
+}
+
+async fn create(
+    _: Authorized<Admin>,
+    State(state): State<AppState>,
+    AppJson(request): AppJson<CreateToken>,
+) -> Result<(StatusCode, AppJson<Created>), ApiError> {
+    let scopes = check(&request)?;
+    let token = create_token_expiring(&state.db, &scopes, request.expires_in_days).await?;
+    Ok((
+        StatusCode::CREATED,
+        AppJson(Created {
+            id: token.id,
+            token: token.secret,
+            scopes: token.scopes.iter().map(|s| s.as_str()).collect(),
+            expires_at: token.expires_at,
+        }),
+    ))
+}
+
+async fn list(
+    _: Authorized<Admin>,
+    State(state): State<AppState>,
+) -> Result<AppJson<TokenList>, ApiError> {
+    Ok(AppJson(TokenList {
+        items: list_tokens(&state.db).await?,
+    }))
+}
+
+/// 204 once revoked (again: still 204, the first revocation time kept); 404 for no such id.
+async fn revoke(
+    _: Authorized<Admin>,
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<StatusCode, ApiError> {
+    if revoke_token(&state.db, &id).await? {
+        Ok(StatusCode::NO_CONTENT)
+    } else {
+        Err(ApiError::NotFound { kind: "token", id })
+    }
+}
