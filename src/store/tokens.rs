@@ -141,9 +141,19 @@ pub async fn create_token_expiring(
     })
 }
 
+/// A `tokens` row as listed: the scopes still comma-separated.
+#[derive(sqlx::FromRow)]
+struct TokenRow {
+    id: String,
+    scopes: String,
+    created_at: String,
+    expires_at: Option<String>,
+    revoked_at: Option<String>,
+}
+
 /// Every token, oldest first.
 pub async fn list_tokens(db: &Db) -> Result<Vec<TokenInfo>, StoreError> {
-    let rows: Vec<(String, String, String, Option<String>, Option<String>)> = sqlx::query_as(
+    let rows: Vec<TokenRow> = sqlx::query_as(
         "SELECT id, scopes, created_at, expires_at, revoked_at FROM tokens \
          ORDER BY created_at, id",
     )
@@ -151,15 +161,18 @@ pub async fn list_tokens(db: &Db) -> Result<Vec<TokenInfo>, StoreError> {
     .await?;
     Ok(rows
         .into_iter()
-        .map(
-            |(id, scopes, created_at, expires_at, revoked_at)| TokenInfo {
-                id,
-                scopes: scopes.split(',').map(str::to_string).collect(),
-                created_at,
-                expires_at,
-                revoked_at,
-            },
-        )
+        .map(|row| TokenInfo {
+            id: row.id,
+            scopes: row
+                .scopes
+                .split(',')
+                .filter(|s| !s.is_empty())
+                .map(str::to_string)
+                .collect(),
+            created_at: row.created_at,
+            expires_at: row.expires_at,
+            revoked_at: row.revoked_at,
+        })
         .collect())
 }
 
