@@ -1033,7 +1033,7 @@ components:
             fine-tuning: no self-training epochs follow), `train`, `label_share` (0.8);
             clips are labelled by the clustering's audio model and its clusters, the audio side
             is not retrained. `build_map`: `segmentation_model_id` (the dataset's newest), `map`
-            (`resolution_m` 0.05, `fusion` majority|bayes, `margin_m`, `range_weight_half_m`
+            (`resolution_m` 0.05, `fusion` majority|confidence|bayes, `margin_m`, `range_weight_half_m`
             null (equal votes) or metres); result `map_id`.
         priority: { type: integer, default: 0 }
         max_attempts: { type: integer, minimum: 1, maximum: 100 }
@@ -1080,7 +1080,7 @@ components:
         width: { type: integer }
         height: { type: integer }
         num_classes: { type: integer }
-        fusion: { type: string, enum: [majority, bayes] }
+        fusion: { type: string, enum: [majority, confidence, bayes] }
         dataset_id: { type: [string, "null"] }
         segmentation_model_id: { type: [string, "null"] }
         job_id: { type: [string, "null"] }

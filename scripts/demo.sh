@@ -111,8 +111,8 @@ start, goal = max(((a, b) for a in points for b in points),
                   key=lambda ab: (ab[0][0] - ab[1][0]) ** 2 + (ab[0][1] - ab[1][1]) ** 2)
 start, goal = list(start), list(goal)
 costs = {n: gt_costs[n] for n in names if n in gt_costs}
-# Ground the robot never saw: the mean of the class costs (neither forbidden nor free).
-costs["unknown"] = 2.0
+# Ground the robot never saw is left at the contract's default cost (10): unseen ground is a
+# risk, so the route keeps to mapped ground unless leaving it saves ten times the distance.
 aware = call("POST", "/v1/routes", {"map_id": map_id, "start": start, "goal": goal, "costs": costs})
 shortest = call("POST", "/v1/routes", {"map_id": map_id, "start": start, "goal": goal,
                                       "costs": {**{n: 1.0 for n in names if n}, "unknown": 1.0}})

@@ -4,7 +4,7 @@
 //! is its own ceiling). Needs the ImageNet weights (`make setup`); fails without them.
 
 use tch::Device;
-use terrasense::experiment::ladder::{self, LadderConfig, Rung};
+use terrasense::experiment::ladder::{self, LadderConfig, Rung, MAP_VARIANTS};
 use terrasense::vision::efficientnet::weights_path;
 
 #[test]
@@ -60,8 +60,14 @@ fn the_ladder_on_a_tiny_drive_scores_every_rung_and_writes_its_report() {
     for r in [Rung::Learned, Rung::TrueClipClasses, Rung::TrueMasks] {
         assert_eq!(rung(r).routes_known.as_ref().unwrap().failed, 0, "{r:?}");
     }
-    // An equal-votes map of the same masks is scored beside the range-weighted default.
-    assert!(rung(Rung::Learned).map_other_weighting.is_some());
+    // Every fusion variant's map of the same masks is scored beside the configured one; on
+    // the true masks (confidence 1 everywhere) confidence fusion is majority fusion.
+    for r in [Rung::Learned, Rung::TrueClipClasses, Rung::TrueMasks] {
+        assert_eq!(rung(r).map_by_fusion.len(), MAP_VARIANTS.len(), "{r:?}");
+    }
+    let by_fusion = &rung(Rung::TrueMasks).map_by_fusion;
+    assert_eq!(by_fusion[0], by_fusion[2]);
+    assert_eq!(by_fusion[1], by_fusion[3]);
 
     // The true masks' map only suffers the SLAM noise of the poses: far better than masks
     // learned in one epoch, and it knows a sliver of the world.
@@ -92,6 +98,8 @@ fn the_ladder_on_a_tiny_drive_scores_every_rung_and_writes_its_report() {
         "Written by `test`",
         "## Summary",
         "## Against the targets of issue 11",
+        "## Map accuracy by fusion",
+        "| confidence, range 1.5 m |",
         "## Seed 201",
         Rung::Learned.label(),
         Rung::TrueMasks.label(),

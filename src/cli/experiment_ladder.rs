@@ -44,8 +44,8 @@ pub struct LadderArgs {
     /// Start/goal pairs per seed.
     #[arg(long, default_value_t = 20)]
     pub route_pairs: usize,
-    /// Cost of unknown map cells (default: the demo's).
-    #[arg(long, default_value_t = ladder::DEMO_UNKNOWN_COST)]
+    /// Cost of unknown map cells (default: the contract's, as in the demo).
+    #[arg(long, default_value_t = ladder::UNKNOWN_COST)]
     pub unknown_cost: f64,
     /// Score every n-th kept frame of the held-out drive.
     #[arg(long, default_value_t = 2)]

@@ -69,9 +69,18 @@ pub const GROUND_TRUTH_COSTS: [(&str, f64); 5] = [
     ("gravel", 3.0),
     ("grass", 5.0),
 ];
-/// Unknown cells cost what the demo gives them: the mean of the class costs, neither forbidden
-/// nor free (the contract's 10 applies only when a client gives no cost).
-pub const DEMO_UNKNOWN_COST: f64 = 2.0;
+/// Unknown cells cost what a client gets when it gives no cost (the contract's 10), as in the
+/// demo: ground no frame saw is a risk, worth a detour over known ground (at 2, the mean of
+/// the class costs, routes cut across unseen ground and paid for it in the demo: docs/benchmarks.md).
+pub use crate::planning::costs::DEFAULT_UNKNOWN_COST as UNKNOWN_COST;
+/// The fusions every rung's masks are also fused by (fusion, range weight half distance),
+/// so one run compares them; the routes use the configured map.
+pub const MAP_VARIANTS: [(Fusion, Option<f64>); 4] = [
+    (Fusion::Majority, None),
+    (Fusion::Majority, Some(RANGE_WEIGHT_HALF_M)),
+    (Fusion::Confidence, None),
+    (Fusion::Confidence, Some(RANGE_WEIGHT_HALF_M)),
+];
 /// A terrain-aware route counts as dearer than the shortest route above this ratio (issue 11).
 pub const DEARER_TOLERANCE: f64 = 1.02;
 /// Frames per prediction batch.
@@ -164,7 +173,7 @@ impl LadderConfig {
             segmentation: seg::TrainConfig::default(),
             map: MapParams::default(),
             route_pairs: 20,
-            unknown_cost: DEMO_UNKNOWN_COST,
+            unknown_cost: UNKNOWN_COST,
             eval_stride: 2,
             device: Device::Cpu,
             command: String::new(),
@@ -252,10 +261,9 @@ pub struct RungScores {
     pub of_dense: Option<f64>,
     /// The training drive's fused map against its world.
     pub map: Option<MapScores>,
-    /// The same masks fused with the other vote weighting: votes weighted by range at
-    /// [`RANGE_WEIGHT_HALF_M`] when the configured map counts them equally, equal votes when
-    /// it weighs them.
-    pub map_other_weighting: Option<MapScores>,
+    /// The same masks fused by each of [`MAP_VARIANTS`], in its order (empty for rungs with
+    /// no masks): what the vote weighting does, at no extra training.
+    pub map_by_fusion: Vec<MapScores>,
     /// Routes that may cross ground the map does not know (at the unknown cost), scored
     /// against the optimum over the whole true map.
     pub routes: Option<RouteSummary>,
@@ -273,7 +281,7 @@ impl RungScores {
             segmentation: None,
             of_dense: None,
             map: None,
-            map_other_weighting: None,
+            map_by_fusion: Vec::new(),
             routes: None,
             routes_known: None,
         }
@@ -430,11 +438,13 @@ fn run_seed(
     }
 
     let identity = identity_matching(classes.len());
-    let (masks_map, masks_equal) = clock.time("true masks: map", || fuse_true_masks(&s))?;
+    let (masks_map, masks_variants) = clock.time("true masks: map", || fuse_true_masks(&s))?;
     let mut true_masks = RungScores::new(Rung::TrueMasks);
     true_masks.map = Some(score_predicted_map(&s.truth, &masks_map.grid, &identity));
-    true_masks.map_other_weighting =
-        Some(score_predicted_map(&s.truth, &masks_equal.grid, &identity));
+    true_masks.map_by_fusion = masks_variants
+        .iter()
+        .map(|m| score_predicted_map(&s.truth, &m.grid, &identity))
+        .collect();
     let mut true_map = RungScores::new(Rung::TrueMap);
     true_map.map = Some(score_predicted_map(&s.truth, &s.truth.world, &identity));
 
@@ -708,7 +718,7 @@ fn labels_to_map(
     scores.segmentation = Some(clock.time(format!("{name}: held-out masks"), || {
         held_out_scores(s, &model, false)
     })?);
-    let (map, other_weighting) = clock.time(format!("{name}: masks and map"), || {
+    let (map, variants) = clock.time(format!("{name}: masks and map"), || {
         fuse_predictions(s, &model)
     })?;
     scores.map = Some(score_predicted_map(
@@ -716,11 +726,10 @@ fn labels_to_map(
         &map.grid,
         &clips.all.matching,
     ));
-    scores.map_other_weighting = Some(score_predicted_map(
-        &s.truth,
-        &other_weighting.grid,
-        &clips.all.matching,
-    ));
+    scores.map_by_fusion = variants
+        .iter()
+        .map(|m| score_predicted_map(&s.truth, &m.grid, &clips.all.matching))
+        .collect();
     let naming = clips.all.matching.clone();
     scores.clips = Some(clips.all);
     Ok((scores, map.grid, naming, frames))
@@ -826,6 +835,8 @@ fn held_out_scores(
 struct FrameMask {
     classes: Vec<u8>,
     probabilities: Option<Vec<f32>>,
+    /// Each pixel's max softmax (1 where the mask is the truth).
+    confidence: Vec<f32>,
 }
 
 /// Fuses the kept frames of the training drive by its bundle's poses, as `build_map` does;
@@ -835,18 +846,20 @@ fn fuse(
     artifacts: &Artifacts,
     k: usize,
     masks: &mut dyn FnMut(&[usize]) -> Result<Vec<FrameMask>>,
-) -> Result<(FusedMap, FusedMap)> {
+) -> Result<(FusedMap, Vec<FusedMap>)> {
     let trajectory = trajectory(&s.drive)?;
     let mut builder = MapBuilder::new(s.config.map, &artifacts.manifest.bev, k)?;
-    // The same masks with the other vote weighting, to measure what weighting by range does.
-    let other = MapParams {
-        range_weight_half_m: match s.config.map.range_weight_half_m {
-            Some(_) => None,
-            None => Some(RANGE_WEIGHT_HALF_M),
-        },
-        ..s.config.map
-    };
-    let mut alternative = MapBuilder::new(other, &artifacts.manifest.bev, k)?;
+    let mut variants = MAP_VARIANTS
+        .iter()
+        .map(|&(fusion, range_weight_half_m)| {
+            let params = MapParams {
+                fusion,
+                range_weight_half_m,
+                ..s.config.map
+            };
+            MapBuilder::new(params, &artifacts.manifest.bev, k)
+        })
+        .collect::<std::result::Result<Vec<_>, _>>()?;
     let frames: Vec<(usize, f64)> = artifacts
         .frames
         .iter()
@@ -859,12 +872,19 @@ fn fuse(
             let labels = FrameLabels {
                 mask: &mask.classes,
                 probabilities: mask.probabilities.as_deref(),
+                confidence: Some(&mask.confidence),
             };
             builder.add_frame_at(&trajectory, t, labels)?;
-            alternative.add_frame_at(&trajectory, t, labels)?;
+            for variant in &mut variants {
+                variant.add_frame_at(&trajectory, t, labels)?;
+            }
         }
     }
-    Ok((builder.finish()?, alternative.finish()?))
+    let variants = variants
+        .into_iter()
+        .map(MapBuilder::finish)
+        .collect::<std::result::Result<Vec<_>, _>>()?;
+    Ok((builder.finish()?, variants))
 }
 
 fn trajectory(drive: &PreparedDrive) -> Result<Trajectory> {
@@ -877,7 +897,7 @@ fn trajectory(drive: &PreparedDrive) -> Result<Trajectory> {
 }
 
 /// The model's masks of the training drive's frames, fused.
-fn fuse_predictions(s: &SeedData, model: &SegmentationModel) -> Result<(FusedMap, FusedMap)> {
+fn fuse_predictions(s: &SeedData, model: &SegmentationModel) -> Result<(FusedMap, Vec<FusedMap>)> {
     let artifacts = s.drive.artifacts()?;
     let visible = visibility(&artifacts)?;
     let bayes = s.config.map.fusion == Fusion::Bayes;
@@ -900,6 +920,7 @@ fn fuse_predictions(s: &SeedData, model: &SegmentationModel) -> Result<(FusedMap
                 Ok(FrameMask {
                     classes: p.classes,
                     probabilities,
+                    confidence: p.confidence,
                 })
             })
             .collect()
@@ -908,7 +929,7 @@ fn fuse_predictions(s: &SeedData, model: &SegmentationModel) -> Result<(FusedMap
 }
 
 /// The simulator's dense masks of the same frames, fused (one-hot probabilities for Bayes).
-fn fuse_true_masks(s: &SeedData) -> Result<(FusedMap, FusedMap)> {
+fn fuse_true_masks(s: &SeedData) -> Result<(FusedMap, Vec<FusedMap>)> {
     let artifacts = s.drive.artifacts()?;
     let k = s.classes.len();
     let bayes = s.config.map.fusion == Fusion::Bayes;
@@ -925,6 +946,7 @@ fn fuse_true_masks(s: &SeedData) -> Result<(FusedMap, FusedMap)> {
                 })?;
                 let probabilities = bayes.then(|| one_hot(&classes, k));
                 Ok(FrameMask {
+                    confidence: vec![1.0; classes.len()],
                     classes,
                     probabilities,
                 })
@@ -1108,10 +1130,6 @@ const MAP_ACCURACY: Metric = Metric::new("map accuracy (%)", true, true, |r| {
 const MAP_COVERAGE: Metric = Metric::new("map coverage (%)", true, true, |r| {
     r.map.as_ref().map(|m| m.coverage)
 });
-const MAP_OTHER_WEIGHTING: Metric =
-    Metric::new("map accuracy, other vote weighting (%)", true, true, |r| {
-        r.map_other_weighting.as_ref().map(|m| m.accuracy)
-    });
 const ROUTE_MEAN: Metric = Metric::new("route cost / optimum, mean", false, false, |r| {
     r.routes.as_ref().and_then(|x| x.mean_ratio)
 });
@@ -1136,13 +1154,12 @@ const DEARER_KNOWN: Metric = Metric::new(
     true,
     |r| r.routes_known.as_ref().and_then(|x| x.dearer_than_shortest),
 );
-const METRICS: [&Metric; 13] = [
+const METRICS: [&Metric; 12] = [
     &CLIP_ACCURACY,
     &CLIP_NMI,
     &MIOU,
     &OF_DENSE,
     &MAP_ACCURACY,
-    &MAP_OTHER_WEIGHTING,
     &MAP_COVERAGE,
     &ROUTE_MEAN,
     &ROUTE_WORST,
@@ -1336,6 +1353,8 @@ impl LadderReport {
         line(&self.configuration(config));
         line("## Summary: mean over seeds (worst seed)\n");
         line(&self.table(|metric, rung| metric.summary_cell(self, rung)));
+        line("\n## Map accuracy by fusion: mean over seeds (worst seed)\n");
+        line(&self.fusion_table(&self.seeds.iter().collect::<Vec<_>>()));
         line("\n## Against the targets of issue 11 (mean over the seeds run)\n");
         line("| target | rung | measured | met |");
         line("| --- | --- | --- | --- |");
@@ -1430,7 +1449,7 @@ impl LadderReport {
              the drive's seed among the centres of cells known to the learned, true-clip and \
              true-masks maps and the true map, at least a quarter of the known area's diagonal \
              apart; A* on each rung's map with the demo's ground-truth costs ({}), unknown \
-             cells {} (the demo's); each route's cost on the true map over the true optimum \
+             cells {} (the contract's default, as in the demo); each route's cost on the true map over the true optimum \
              (`evaluate::metrics::score_route`). \"Dearer\": true cost above {} × the shortest \
              route's, planned on the learned map with every cell 1.",
             config.route_pairs,
@@ -1461,6 +1480,41 @@ impl LadderReport {
             out.push_str(&format!("\n| {} |", rung.label()));
             for m in METRICS {
                 out.push_str(&format!(" {} |", cell(m, rung)));
+            }
+        }
+        out
+    }
+
+    /// Map accuracy (%) per rung with masks and per [`MAP_VARIANTS`] fusion: the mean over
+    /// `seeds`, the worst seed in brackets when there are several.
+    fn fusion_table(&self, seeds: &[&SeedResult]) -> String {
+        let mut out = String::from("| rung |");
+        for (fusion, half) in MAP_VARIANTS {
+            let weighting = half.map_or("equal votes".to_string(), |h| format!("range {h} m"));
+            out.push_str(&format!(" {}, {weighting} |", fusion.as_str()));
+        }
+        out.push_str("\n| --- |");
+        out.push_str(&" --- |".repeat(MAP_VARIANTS.len()));
+        for rung in RUNGS {
+            let per_seed: Vec<&[MapScores]> = seeds
+                .iter()
+                .filter_map(|s| s.rung(rung))
+                .map(|r| r.map_by_fusion.as_slice())
+                .filter(|v| v.len() == MAP_VARIANTS.len())
+                .collect();
+            if per_seed.is_empty() {
+                continue;
+            }
+            out.push_str(&format!("\n| {} |", rung.label()));
+            for v in 0..MAP_VARIANTS.len() {
+                let values: Vec<f64> = per_seed.iter().map(|m| 100.0 * m[v].accuracy).collect();
+                let mean = values.iter().sum::<f64>() / values.len() as f64;
+                let worst = values.iter().copied().fold(f64::INFINITY, f64::min);
+                out.push_str(&if values.len() > 1 {
+                    format!(" {mean:.1} ({worst:.1}) |")
+                } else {
+                    format!(" {mean:.1} |")
+                });
             }
         }
         out
@@ -1503,6 +1557,8 @@ impl LadderReport {
                 failed.join("; ")
             ));
         }
+        out.push_str("\n\nMap accuracy by fusion (%):\n\n");
+        out.push_str(&self.fusion_table(&[s]));
         out.push_str("\n\nHeld-out IoU per class (%):\n\n| rung |");
         for c in &self.classes {
             out.push_str(&format!(" {c} |"));

@@ -89,7 +89,7 @@ pub fn build_map_job(env: &StageEnv, ctx: &JobContext) -> Result<serde_json::Val
             let bev = warp_frame(&input, frame.index).map_err(abort)?;
             let prediction = model.predict_bev(&bev).map_err(abort)?;
             let probabilities = match request.map.fusion {
-                Fusion::Majority => None,
+                Fusion::Majority | Fusion::Confidence => None,
                 Fusion::Bayes => Some(
                     model
                         .class_probabilities(&bev.rgb, &bev.visible)
@@ -102,6 +102,7 @@ pub fn build_map_job(env: &StageEnv, ctx: &JobContext) -> Result<serde_json::Val
                 FrameLabels {
                     mask: &prediction.classes,
                     probabilities: probabilities.as_deref(),
+                    confidence: Some(&prediction.confidence),
                 },
             )
             .map_err(|e| abort(format!("recording {recording_id}: {e}")))?;

@@ -43,11 +43,16 @@ const TILE_CELLS: usize = TILE_SIDE * TILE_SIDE;
 #[serde(rename_all = "snake_case")]
 pub enum Fusion {
     /// Count each class's votes; the most voted class wins, ties to the lowest index.
-    #[default]
     Majority,
     /// Sum the log of each class's softmax probability over the votes; the largest sum wins
     /// (naive Bayes with a uniform prior, each pixel an independent observation).
     Bayes,
+    /// Majority where each vote weighs the pixel's max softmax probability: a cell's doubtful
+    /// views (far, at the frame's sides, off the driven terrain) count less than its sure ones.
+    /// The default: at least as accurate as majority on every ladder rung measured
+    /// (docs/mapping.md), at no extra cost (the confidence comes with every mask).
+    #[default]
+    Confidence,
 }
 
 impl Fusion {
@@ -55,6 +60,7 @@ impl Fusion {
         match self {
             Fusion::Majority => "majority",
             Fusion::Bayes => "bayes",
+            Fusion::Confidence => "confidence",
         }
     }
 }
@@ -120,6 +126,12 @@ pub enum MapError {
         expected: usize,
         got: usize,
     },
+    #[error("frame {frame}: confidence fusion needs each pixel's confidence ({expected} values, H x W), got {got}")]
+    ConfidenceSize {
+        frame: usize,
+        expected: usize,
+        got: usize,
+    },
     #[error("frame {frame}: the pose is not finite")]
     BadPose { frame: usize },
     #[error("no frame saw any ground: the map would be empty")]
@@ -148,11 +160,13 @@ impl MapParams {
 }
 
 /// One frame's segmentation: its class mask (BEV grid, row-major, 255 = unseen) and, for
-/// Bayes fusion, its class probabilities (K × H × W, class-major, each pixel's softmax).
+/// Bayes fusion, its class probabilities (K × H × W, class-major, each pixel's softmax); for
+/// confidence fusion, each pixel's max softmax (H × W).
 #[derive(Debug, Clone, Copy)]
 pub struct FrameLabels<'a> {
     pub mask: &'a [u8],
     pub probabilities: Option<&'a [f32]>,
+    pub confidence: Option<&'a [f32]>,
 }
 
 /// How many votes the known cells received.
@@ -239,8 +253,12 @@ impl MapBuilder {
         let frame = self.frames;
         self.check_frame(frame, pose, &labels)?;
         let probabilities = match self.params.fusion {
-            Fusion::Majority => None,
             Fusion::Bayes => labels.probabilities,
+            Fusion::Majority | Fusion::Confidence => None,
+        };
+        let confidence = match self.params.fusion {
+            Fusion::Confidence => labels.confidence,
+            Fusion::Majority | Fusion::Bayes => None,
         };
         let pixels = self.pixel_ground.len();
         let k = self.num_classes;
@@ -263,7 +281,7 @@ impl MapBuilder {
             let local = tile_local(ix, iy);
             tile.counts[local] += 1;
             let scores = &mut tile.scores[local * k..(local + 1) * k];
-            let weight = self.pixel_weight[pixel];
+            let weight = self.pixel_weight[pixel] * confidence.map_or(1.0, |c| c[pixel]);
             match probabilities {
                 None => scores[class as usize] += weight,
                 Some(probs) => {
@@ -322,15 +340,28 @@ impl MapBuilder {
                 num_classes: self.num_classes,
             });
         }
-        if self.params.fusion == Fusion::Bayes {
-            let expected = pixels * self.num_classes;
-            let got = labels.probabilities.map_or(0, <[f32]>::len);
-            if got != expected {
-                return Err(MapError::ProbabilitiesSize {
-                    frame,
-                    expected,
-                    got,
-                });
+        match self.params.fusion {
+            Fusion::Majority => {}
+            Fusion::Bayes => {
+                let expected = pixels * self.num_classes;
+                let got = labels.probabilities.map_or(0, <[f32]>::len);
+                if got != expected {
+                    return Err(MapError::ProbabilitiesSize {
+                        frame,
+                        expected,
+                        got,
+                    });
+                }
+            }
+            Fusion::Confidence => {
+                let got = labels.confidence.map_or(0, <[f32]>::len);
+                if got != pixels {
+                    return Err(MapError::ConfidenceSize {
+                        frame,
+                        expected: pixels,
+                        got,
+                    });
+                }
             }
         }
         Ok(())
@@ -494,6 +525,7 @@ mod tests {
         FrameLabels {
             mask,
             probabilities: None,
+            confidence: None,
         }
     }
 
@@ -631,6 +663,7 @@ mod tests {
                     FrameLabels {
                         mask: &mask,
                         probabilities: Some(&probs),
+                        confidence: None,
                     },
                 )
                 .unwrap();
@@ -639,6 +672,37 @@ mod tests {
         }
         assert!(fused[0].grid.cells().iter().all(|&c| c == 0));
         assert!(fused[1].grid.cells().iter().all(|&c| c == 1));
+    }
+
+    #[test]
+    fn confidence_fusion_lets_sure_views_outvote_doubtful_ones() {
+        let g = bev();
+        let n = g.width() * g.height();
+        let pose = yaw_pose(0.0, 0.0, 0.0);
+        // Two doubtful views of class 0 (0.4 each) against one sure view of class 1 (0.95).
+        let frames: [(u8, f32); 3] = [(0, 0.4), (0, 0.4), (1, 0.95)];
+        let mut fused = Vec::new();
+        for fusion in [Fusion::Majority, Fusion::Confidence] {
+            let mut b = MapBuilder::new(params(fusion), &g, 2).unwrap();
+            for (class, c) in frames {
+                let (mask, confidence) = (vec![class; n], vec![c; n]);
+                let labels = FrameLabels {
+                    mask: &mask,
+                    probabilities: None,
+                    confidence: Some(&confidence),
+                };
+                b.add_frame(&pose, labels).unwrap();
+            }
+            fused.push(b.finish().unwrap());
+        }
+        assert!(fused[0].grid.cells().iter().all(|&c| c == 0));
+        assert!(fused[1].grid.cells().iter().all(|&c| c == 1));
+        // Confidence fusion without confidences is refused, naming what is missing.
+        let mut b = MapBuilder::new(params(Fusion::Confidence), &g, 2).unwrap();
+        assert!(matches!(
+            b.add_frame(&pose, majority(&vec![0; n])),
+            Err(MapError::ConfidenceSize { got: 0, .. })
+        ));
     }
 
     #[test]
@@ -811,6 +875,7 @@ mod tests {
                 let labels = FrameLabels {
                     mask: &mask,
                     probabilities: Some(&probs),
+                    confidence: None,
                 };
                 b.add_frame(&pose, labels).unwrap();
             }
