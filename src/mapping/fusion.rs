@@ -84,7 +84,7 @@ impl Default for MapParams {
     fn default() -> Self {
         Self {
             resolution_m: DEFAULT_RESOLUTION_M,
-            fusion: Fusion::Majority,
+            fusion: Fusion::default(),
             margin_m: DEFAULT_MARGIN_M,
             // Off: on the ladder's seed 205 the same masks fused with votes weighted at 1.5 m
             // gave 73.7 % map accuracy against 74.0 % with equal votes (87.4 against 88.8 %
@@ -697,6 +697,8 @@ mod tests {
         }
         assert!(fused[0].grid.cells().iter().all(|&c| c == 0));
         assert!(fused[1].grid.cells().iter().all(|&c| c == 1));
+        // The default fusion of a map job with empty params.
+        assert_eq!(MapParams::default().fusion, Fusion::Confidence);
         // Confidence fusion without confidences is refused, naming what is missing.
         let mut b = MapBuilder::new(params(Fusion::Confidence), &g, 2).unwrap();
         assert!(matches!(
@@ -798,6 +800,7 @@ mod tests {
         };
         let p = MapParams {
             resolution_m: 0.05,
+            fusion: Fusion::Majority,
             ..MapParams::default()
         };
         let mut b = MapBuilder::new(p, &g, 3).unwrap();
@@ -859,7 +862,8 @@ mod tests {
         let n = g.width() * g.height();
         let mask: Vec<u8> = (0..n).map(|i| ((i / 37) % 5) as u8).collect();
         let probs: Vec<f32> = vec![0.2; 5 * n];
-        for fusion in [Fusion::Majority, Fusion::Bayes] {
+        let confidence: Vec<f32> = vec![0.6; n];
+        for fusion in [Fusion::Majority, Fusion::Confidence, Fusion::Bayes] {
             let p = MapParams {
                 fusion,
                 ..MapParams::default()
@@ -875,7 +879,7 @@ mod tests {
                 let labels = FrameLabels {
                     mask: &mask,
                     probabilities: Some(&probs),
-                    confidence: None,
+                    confidence: Some(&confidence),
                 };
                 b.add_frame(&pose, labels).unwrap();
             }
