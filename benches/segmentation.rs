@@ -51,7 +51,7 @@ fn parse_args() -> Args {
     args
 }
 
-/// A deterministic frame: smooth colour fields plus a hashed texture.
+/// A deterministic frame: smooth color fields plus a hashed texture.
 fn frame(side: u32) -> RgbImage {
     RgbImage::from_fn(side, side, |x, y| {
         let h = (x.wrapping_mul(2_654_435_761) ^ y.wrapping_mul(40_503)) >> 7;

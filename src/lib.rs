@@ -22,4 +22,5 @@ pub mod segmentation;
 pub mod service;
 pub mod simulate;
 pub mod store;
+pub mod training;
 pub mod vision;

@@ -256,7 +256,7 @@ async fn geojson_and_png_answers() {
         .unwrap()
         .into_rgb8();
     assert_eq!(image.dimensions(), (W as u32, H as u32));
-    // The route's colour is on the picture.
+    // The route's color is on the picture.
     assert!(image.pixels().any(|p| p.0 == [255, 0, 255]));
     let response = route_with(&server, "?render=svg", None, walled_costs(&row.id)).await;
     assert_eq!(response.status(), 422);

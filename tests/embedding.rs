@@ -18,7 +18,7 @@ use terrasense::embedding::{
 const BANDS: usize = 24;
 const FRAMES: usize = 8;
 
-/// Log-power spectrograms of two noise colours: white (flat) and a steeper, pink-like roll-off,
+/// Log-power spectrograms of two noise colors: white (flat) and a steeper, pink-like roll-off,
 /// each with a random loudness per clip and unit noise per cell.
 fn two_terrains(per_class: usize, seed: u64) -> (Vec<Spectrogram>, Vec<usize>) {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
@@ -120,7 +120,7 @@ fn nearest_centroid_accuracy(
 }
 
 #[test]
-fn se_r_separates_two_noise_colours() {
+fn se_r_separates_two_noise_colors() {
     tch::set_num_threads(1);
     let (clips, labels) = two_terrains(40, 1);
     let triplets = label_triplets(&labels, 320, 2);
@@ -340,7 +340,7 @@ struct StopAfter {
     asked: Cell<usize>,
 }
 
-impl TrainProgress for StopAfter {
+impl TrainProgress<EpochLoss> for StopAfter {
     fn epoch_done(&self, done: usize, epochs: usize, loss: &EpochLoss) {
         assert_eq!(epochs, 5);
         assert_eq!(done, loss.epoch + 1);
@@ -441,7 +441,7 @@ fn bad_inputs_are_named() {
 /// Records when each epoch ended.
 struct EpochClock(RefCell<Vec<std::time::Instant>>);
 
-impl TrainProgress for EpochClock {
+impl TrainProgress<EpochLoss> for EpochClock {
     fn epoch_done(&self, _: usize, _: usize, _: &EpochLoss) {
         self.0.borrow_mut().push(std::time::Instant::now());
     }

@@ -61,7 +61,7 @@ fn bev_warping_matches_the_dense_masks() {
             Shading::FlatClass,
             0,
         );
-        // Flat shading gives one exact colour per class: learn them from the rendered pixels.
+        // Flat shading gives one exact color per class: learn them from the rendered pixels.
         let mut palette: Vec<([u8; 3], u8)> = Vec::new();
         for (u, v, px) in frame.enumerate_pixels() {
             if let Some((bx, by)) = setup.ground_of(u as usize, v as usize) {

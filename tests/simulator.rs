@@ -12,7 +12,7 @@ use terrasense::recording::manifest::Manifest;
 use terrasense::simulate::drive::PlanarState;
 use terrasense::simulate::gt::{GroundTruth, UNSEEN};
 use terrasense::simulate::render::{fields_for, render_frame, RenderSetup, Shading};
-use terrasense::simulate::texture::flat_colour;
+use terrasense::simulate::texture::flat_color;
 use terrasense::simulate::{
     example_manifest, simulate, world, Condition, SimParams, SimSummary, TerrainClass,
 };
@@ -254,7 +254,7 @@ fn dense_masks_agree_with_the_world_raster_through_the_bev_formula() {
 }
 
 /// World points of known class, away from boundaries, project through the contract's pinhole
-/// model onto pixels rendered in that class's flat debug colour.
+/// model onto pixels rendered in that class's flat debug color.
 #[test]
 fn a_world_point_of_known_class_projects_onto_a_pixel_of_that_class() {
     let world = world::generate(9);
@@ -268,7 +268,7 @@ fn a_world_point_of_known_class_projects_onto_a_pixel_of_that_class() {
     let t = Vector3::from(manifest.camera.base_to_camera.translation);
     let expected: Vec<[u8; 3]> = TerrainClass::ALL
         .iter()
-        .map(|&c| flat_colour(c).map(img_srgb))
+        .map(|&c| flat_color(c).map(img_srgb))
         .collect();
     let (mut checked, mut classes) = (0, std::collections::BTreeSet::new());
     for n in 0..12 {

@@ -1,5 +1,5 @@
 //! `/v1/maps`: the fused terrain maps. The contract's metadata and grey class raster, and for
-//! people and robots a colour picture and a nav2 `map_server` pair (YAML + PGM) of the cost
+//! people and robots a color picture and a nav2 `map_server` pair (YAML + PGM) of the cost
 //! raster for costs given in the query. The drawing is in [`crate::mapping::export`].
 
 use std::io::Cursor;
@@ -16,7 +16,7 @@ use super::auth::{Authorized, Read};
 use super::recordings::{Page, PageQuery};
 use super::routes::{class_names, cost_table};
 use super::{ApiError, AppJson, AppQuery, BodyKind, Location, RouteSpec};
-use crate::mapping::export::{colour_image, nav2_pgm, nav2_yaml};
+use crate::mapping::export::{color_image, nav2_pgm, nav2_yaml};
 use crate::mapping::Nav2Mode;
 use crate::planning::{ClassGrid, CostTable};
 use crate::service::AppState;
@@ -203,7 +203,7 @@ async fn color_png(
 ) -> Result<Response, ApiError> {
     let row = load_row(&state, &id).await?;
     let grid = load_grid(&state, &row).await?;
-    let image = tokio::task::spawn_blocking(move || colour_image(&grid))
+    let image = tokio::task::spawn_blocking(move || color_image(&grid))
         .await
         .map_err(|e| ApiError::internal("render-join", e))?;
     png_response(image).await

@@ -3,7 +3,7 @@
 //! holding up the rest of the API; the map's raster comes from [`AppState::map_cache`].
 //!
 //! Answers: the contract's JSON `{"path", "length_m", "cost"}`; a GeoJSON Feature with
-//! `Accept: application/geo+json`; the colour map with the route drawn on it with
+//! `Accept: application/geo+json`; the color map with the route drawn on it with
 //! `?render=png`.
 
 use std::collections::BTreeMap;
@@ -19,7 +19,7 @@ use serde_json::json;
 use super::auth::{Authorized, Read};
 use super::maps::{load_grid, load_row, png_response};
 use super::{ApiError, AppJson, AppQuery, BodyKind, Location, RouteSpec};
-use crate::mapping::export::{colour_image, draw_route, route_feature};
+use crate::mapping::export::{color_image, draw_route, route_feature};
 use crate::planning::{
     plan_route, Algorithm, ClassGrid, CostError, CostTable, PlanError, Route, RouteEnd,
 };
@@ -50,7 +50,7 @@ pub struct RouteRequest {
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RouteQuery {
-    /// `png`: answer with the colour map and the route drawn on it.
+    /// `png`: answer with the color map and the route drawn on it.
     render: Option<String>,
 }
 
@@ -205,7 +205,7 @@ async fn create(
 
 async fn render(grid: Arc<ClassGrid>, route: Route) -> Result<Response, ApiError> {
     let image = tokio::task::spawn_blocking(move || {
-        let mut image = colour_image(&grid);
+        let mut image = color_image(&grid);
         draw_route(&mut image, &route);
         image
     })

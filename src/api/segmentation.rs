@@ -128,7 +128,7 @@ async fn get(
 enum MaskFormat {
     /// The contract's 8-bit grey class mask.
     Classes,
-    /// The classes' colours over the BEV image, for people.
+    /// The classes' colors over the BEV image, for people.
     Color,
     /// Max softmax per pixel, 0–255.
     Confidence,

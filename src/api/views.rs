@@ -1,5 +1,5 @@
 //! Pictures of a stored recording for people: a frame's bird's-eye view (optionally with the
-//! robot path coloured by clip) and a clip's spectrogram, as PNG. The drawing is in
+//! robot path colored by clip) and a clip's spectrogram, as PNG. The drawing is in
 //! [`crate::preprocess::views`]; this module fetches the recording and maps errors.
 
 use std::io::Cursor;

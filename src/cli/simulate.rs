@@ -19,7 +19,7 @@ pub struct SimulateArgs {
     /// Length of the drive in minutes.
     #[arg(long, default_value_t = 10.0)]
     pub minutes: f64,
-    /// Lighting: `day`, or `dusk` (darker, colour cast, more noise, motion blur).
+    /// Lighting: `day`, or `dusk` (darker, color cast, more noise, motion blur).
     #[arg(long, value_enum, default_value = "day")]
     pub condition: ConditionArg,
     /// Output folder: bundle/, bundle.tar and gt/ are written inside it.

@@ -1,6 +1,6 @@
 //! Pictures and lookups over a clustering's embeddings: nearest-centroid assignment of new
 //! clips (recordings outside the clustered dataset), and a 2-D PCA scatter of the embeddings
-//! coloured by cluster, so people can see how well the terrain classes separate.
+//! colored by cluster, so people can see how well the terrain classes separate.
 
 use image::{Rgb, RgbImage};
 
@@ -101,11 +101,11 @@ pub const PALETTE: [[u8; 3]; 10] = [
     [23, 190, 207],
 ];
 
-pub fn cluster_colour(cluster: usize) -> [u8; 3] {
+pub fn cluster_color(cluster: usize) -> [u8; 3] {
     PALETTE[cluster % PALETTE.len()]
 }
 
-/// A `side × side` scatter of 2-D points coloured by cluster on white, with a margin.
+/// A `side × side` scatter of 2-D points colored by cluster on white, with a margin.
 pub fn scatter_image(points: &[[f64; 2]], clusters: &[usize], side: u32) -> RgbImage {
     let mut img = RgbImage::from_pixel(side, side, Rgb([255, 255, 255]));
     if points.is_empty() || side < 8 {
@@ -126,7 +126,7 @@ pub fn scatter_image(points: &[[f64; 2]], clusters: &[usize], side: u32) -> RgbI
     };
     for (p, &c) in points.iter().zip(clusters) {
         let (x, y) = (scale(p[0], 0), side as f64 - scale(p[1], 1));
-        let colour = Rgb(cluster_colour(c));
+        let color = Rgb(cluster_color(c));
         for dy in -2i64..=2 {
             for dx in -2i64..=2 {
                 let (px, py) = (x as i64 + dx, y as i64 + dy);
@@ -134,7 +134,7 @@ pub fn scatter_image(points: &[[f64; 2]], clusters: &[usize], side: u32) -> RgbI
                     && (0..side as i64).contains(&px)
                     && (0..side as i64).contains(&py)
                 {
-                    img.put_pixel(px as u32, py as u32, colour);
+                    img.put_pixel(px as u32, py as u32, color);
                 }
             }
         }
@@ -175,9 +175,9 @@ mod tests {
     }
 
     #[test]
-    fn scatter_draws_each_cluster_in_its_colour() {
+    fn scatter_draws_each_cluster_in_its_color() {
         let img = scatter_image(&[[0.0, 0.0], [1.0, 1.0]], &[0, 1], 100);
         let has = |c: [u8; 3]| img.pixels().any(|p| p.0 == c);
-        assert!(has(cluster_colour(0)) && has(cluster_colour(1)));
+        assert!(has(cluster_color(0)) && has(cluster_color(1)));
     }
 }

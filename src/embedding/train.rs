@@ -24,6 +24,7 @@ use super::loss::{combined_loss, reconstruction_loss, triplet_loss};
 use super::model::{EmbeddingConfig, NetConfig, SeModel};
 use super::EmbeddingError;
 use crate::audio::{NormStats, Spectrogram};
+pub use crate::training::{NoProgress, TrainProgress, TrainingCurve};
 
 /// Indices into the spectrogram list: (anchor, positive, negative).
 pub use super::triplets::Triplet;
@@ -83,27 +84,6 @@ pub struct EpochLoss {
     pub reconstruction: f64,
 }
 
-#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
-pub struct TrainingCurve {
-    pub epochs: Vec<EpochLoss>,
-}
-
-/// Told after every epoch; asked before every epoch whether to stop.
-pub trait TrainProgress {
-    fn epoch_done(&self, done: usize, epochs: usize, loss: &EpochLoss);
-    fn cancelled(&self) -> bool;
-}
-
-/// Reports nothing and never cancels.
-pub struct NoProgress;
-
-impl TrainProgress for NoProgress {
-    fn epoch_done(&self, _: usize, _: usize, _: &EpochLoss) {}
-    fn cancelled(&self) -> bool {
-        false
-    }
-}
-
 /// What `config.json` holds.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 struct SavedConfig {
@@ -119,7 +99,7 @@ pub struct TrainedEmbedding {
     view: InputView,
     pub config: EmbeddingConfig,
     pub norm: NormStats,
-    pub curve: TrainingCurve,
+    pub curve: TrainingCurve<EpochLoss>,
 }
 
 fn check_shapes(
@@ -305,7 +285,7 @@ pub fn train(
     triplets: EpochTriplets<'_>,
     config: &EmbeddingConfig,
     device: Device,
-    progress: &dyn TrainProgress,
+    progress: &dyn TrainProgress<EpochLoss>,
 ) -> Result<TrainedEmbedding, EmbeddingError> {
     config.validate()?;
     if spectrograms.is_empty() {
@@ -394,7 +374,7 @@ pub fn train_from_visual(
     params: &TripletParams,
     config: &EmbeddingConfig,
     device: Device,
-    progress: &dyn TrainProgress,
+    progress: &dyn TrainProgress<EpochLoss>,
 ) -> Result<(TrainedEmbedding, usize), EmbeddingError> {
     if config.train.beta <= 0.0 {
         let model = train(
@@ -502,7 +482,7 @@ impl TrainedEmbedding {
     pub fn load(dir: &Path, device: Device) -> Result<Self, EmbeddingError> {
         let saved = read_saved_config(dir.join(CONFIG_FILE))?;
         saved.config.validate()?;
-        let curve: TrainingCurve = read_json(dir.join(CURVE_FILE))?;
+        let curve: TrainingCurve<EpochLoss> = read_json(dir.join(CURVE_FILE))?;
         let mut vs = nn::VarStore::new(device);
         let model = SeModel::new(&vs.root(), &saved.config);
         let weights = dir.join(WEIGHTS_FILE);

@@ -96,7 +96,7 @@ pub fn read_grey_png(path: &Path) -> Result<GreyImage, TruthError> {
     })
 }
 
-/// Decodes an 8-bit grey PNG; other colour types are refused, since converting them would
+/// Decodes an 8-bit grey PNG; other color types are refused, since converting them would
 /// change the class indices the pixels hold.
 pub fn decode_grey_png(bytes: &[u8]) -> Result<GreyImage, String> {
     let mut reader =
@@ -124,7 +124,7 @@ mod tests {
     use super::*;
 
     #[test]
-    fn colour_pngs_are_refused() {
+    fn color_pngs_are_refused() {
         let mut bytes = Vec::new();
         image::RgbImage::new(2, 2)
             .write_to(

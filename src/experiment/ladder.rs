@@ -579,7 +579,7 @@ fn restrict_to_known(truth: &ClassGrid, learned: &ClassGrid) -> Result<ClassGrid
 /// Per-epoch losses of the audio training, every tenth epoch.
 struct AudioLog<'a>(&'a dyn Fn(&str));
 
-impl TrainProgress for AudioLog<'_> {
+impl TrainProgress<EpochLoss> for AudioLog<'_> {
     fn epoch_done(&self, done: usize, epochs: usize, loss: &EpochLoss) {
         if done % 10 == 0 || done == epochs {
             (self.0)(&format!(

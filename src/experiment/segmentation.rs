@@ -26,8 +26,8 @@ use crate::evaluate::metrics::{
 use crate::preprocess::{Artifacts, PreprocessParams};
 use crate::segmentation::{
     color_png, dense_labels, palette, train, weak_label_image, ClipClusters, EpochStats, Lineage,
-    Prediction, SegNetConfig, SegProgress, SegSample, SegmentationConfig, SegmentationError,
-    SegmentationModel, TrainConfig, IGNORE,
+    Prediction, SegNetConfig, SegSample, SegmentationConfig, SegmentationError, SegmentationModel,
+    TrainConfig, TrainProgress, IGNORE,
 };
 use crate::simulate::gt::GroundTruth;
 use crate::simulate::Condition;
@@ -134,7 +134,7 @@ fn image_err(path: &Path, e: impl std::fmt::Display) -> ExperimentError {
 /// Prints progress lines.
 pub(crate) struct Log<'a>(pub(crate) &'a dyn Fn(&str));
 
-impl SegProgress for Log<'_> {
+impl TrainProgress<EpochStats> for Log<'_> {
     fn epoch_done(&self, done: usize, epochs: usize, s: &EpochStats) {
         (self.0)(&format!(
             "  epoch {done}/{epochs}: loss {:.4}, {:.0} s",
@@ -382,8 +382,8 @@ pub(crate) fn score(
     Ok((acc.finish(), weak))
 }
 
-/// Writes the colour PNGs of a few held-out frames: input, ground truth and each model's mask
-/// (clusters recoloured by their matched class so the colours compare).
+/// Writes the color PNGs of a few held-out frames: input, ground truth and each model's mask
+/// (clusters recolored by their matched class so the colors compare).
 fn write_examples(
     config: &SegExperimentConfig,
     drives: &[PreparedDrive],
@@ -830,7 +830,7 @@ fn write_markdown(
         }
         md.push('\n');
     }
-    md.push_str("## Example masks\n\nColours by matched class: ");
+    md.push_str("## Example masks\n\nColors by matched class: ");
     for (i, c) in report.classes.iter().enumerate() {
         let [r, g, b] = palette(i as u8);
         md.push_str(&format!("{c} = rgb({r}, {g}, {b}); "));

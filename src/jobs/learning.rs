@@ -232,7 +232,7 @@ struct EpochProgress<'a> {
     offset: f64,
 }
 
-impl embedding::TrainProgress for EpochProgress<'_> {
+impl embedding::TrainProgress<embedding::EpochLoss> for EpochProgress<'_> {
     fn epoch_done(&self, done: usize, total: usize, loss: &EpochLoss) {
         self.ctx.progress(
             self.offset + (1.0 - self.offset) * done as f64 / total.max(1) as f64,

@@ -85,7 +85,7 @@ struct EpochProgress<'a> {
     offset: f64,
 }
 
-impl segmentation::SegProgress for EpochProgress<'_> {
+impl segmentation::TrainProgress<segmentation::EpochStats> for EpochProgress<'_> {
     fn epoch_done(&self, done: usize, epochs: usize, stats: &EpochStats) {
         self.ctx.progress(
             self.offset + (1.0 - self.offset) * done as f64 / epochs.max(1) as f64,

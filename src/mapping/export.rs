@@ -1,4 +1,4 @@
-//! The fused map's exports: the grey class raster of the contract, a colour picture for
+//! The fused map's exports: the grey class raster of the contract, a color picture for
 //! people (optionally with a route drawn on it), a nav2 `map_server` pair (YAML + PGM) of the
 //! cost raster, and a route as a GeoJSON feature.
 //!
@@ -11,10 +11,10 @@ use serde_json::{json, Value};
 
 use crate::planning::{ClassGrid, CostTable, GridCell, GridGeoref, Route, UNKNOWN_CLASS};
 
-/// Colour of cells with no class.
-pub const UNKNOWN_COLOUR: [u8; 3] = [128, 128, 128];
-/// Colours of classes 0, 1, ... (repeating past the end); none is grey, magenta or white, the
-/// colours of unknown cells and of routes.
+/// Color of cells with no class.
+pub const UNKNOWN_COLOR: [u8; 3] = [128, 128, 128];
+/// Colors of classes 0, 1, ... (repeating past the end); none is grey, magenta or white, the
+/// colors of unknown cells and of routes.
 pub const PALETTE: [[u8; 3]; 12] = [
     [31, 119, 180],
     [255, 127, 14],
@@ -30,9 +30,9 @@ pub const PALETTE: [[u8; 3]; 12] = [
     [96, 64, 0],
 ];
 /// The route's line, and its start and goal markers.
-pub const ROUTE_COLOUR: [u8; 3] = [255, 0, 255];
-pub const START_COLOUR: [u8; 3] = [255, 255, 255];
-pub const GOAL_COLOUR: [u8; 3] = [0, 0, 0];
+pub const ROUTE_COLOR: [u8; 3] = [255, 0, 255];
+pub const START_COLOR: [u8; 3] = [255, 255, 255];
+pub const GOAL_COLOR: [u8; 3] = [0, 0, 0];
 
 /// Grey of the cheapest class in the nav2 PGM: free.
 pub const PGM_FREE: u8 = 254;
@@ -69,10 +69,10 @@ impl Nav2Mode {
     }
 }
 
-/// The colour of a class index (255 = unknown).
-pub fn class_colour(class: u8) -> [u8; 3] {
+/// The color of a class index (255 = unknown).
+pub fn class_color(class: u8) -> [u8; 3] {
     if class == UNKNOWN_CLASS {
-        UNKNOWN_COLOUR
+        UNKNOWN_COLOR
     } else {
         PALETTE[class as usize % PALETTE.len()]
     }
@@ -86,37 +86,37 @@ pub fn classes_image(grid: &ClassGrid) -> GrayImage {
         .unwrap_or_else(|| GrayImage::new(g.width as u32, g.height as u32))
 }
 
-/// The map in colour, one pixel per cell.
-pub fn colour_image(grid: &ClassGrid) -> RgbImage {
+/// The map in color, one pixel per cell.
+pub fn color_image(grid: &ClassGrid) -> RgbImage {
     let g = grid.georef();
     let mut image = RgbImage::new(g.width as u32, g.height as u32);
     for (pixel, &class) in image.pixels_mut().zip(grid.cells()) {
-        *pixel = Rgb(class_colour(class));
+        *pixel = Rgb(class_color(class));
     }
     image
 }
 
-/// Draws a route on a colour map: its cells in [`ROUTE_COLOUR`], thicker on large maps so it
+/// Draws a route on a color map: its cells in [`ROUTE_COLOR`], thicker on large maps so it
 /// stays visible when the picture is shown scaled down, and square markers at both ends.
 pub fn draw_route(image: &mut RgbImage, route: &Route) {
     let side = image.width().min(image.height());
     let brush = (side / 400) as i64;
     for cell in &route.cells {
-        fill_square(image, *cell, brush, ROUTE_COLOUR);
+        fill_square(image, *cell, brush, ROUTE_COLOR);
     }
     let marker = 2 * brush + 1;
     if let (Some(first), Some(last)) = (route.cells.first(), route.cells.last()) {
-        fill_square(image, *first, marker, START_COLOUR);
-        fill_square(image, *last, marker, GOAL_COLOUR);
+        fill_square(image, *first, marker, START_COLOR);
+        fill_square(image, *last, marker, GOAL_COLOR);
     }
 }
 
-fn fill_square(image: &mut RgbImage, centre: GridCell, half: i64, colour: [u8; 3]) {
+fn fill_square(image: &mut RgbImage, centre: GridCell, half: i64, color: [u8; 3]) {
     let (w, h) = (image.width() as i64, image.height() as i64);
     let (cx, cy) = (centre.col as i64, centre.row as i64);
     for y in (cy - half).max(0)..=(cy + half).min(h - 1) {
         for x in (cx - half).max(0)..=(cx + half).min(w - 1) {
-            image.put_pixel(x as u32, y as u32, Rgb(colour));
+            image.put_pixel(x as u32, y as u32, Rgb(color));
         }
     }
 }
@@ -227,12 +227,12 @@ mod tests {
     }
 
     #[test]
-    fn colour_image_uses_the_palette_and_grey_for_unknown() {
-        let image = colour_image(&grid());
+    fn color_image_uses_the_palette_and_grey_for_unknown() {
+        let image = color_image(&grid());
         assert_eq!(image.get_pixel(0, 0).0, PALETTE[0]);
         assert_eq!(image.get_pixel(1, 1).0, PALETTE[2]);
-        assert_eq!(image.get_pixel(2, 2).0, UNKNOWN_COLOUR);
-        assert!(!PALETTE.contains(&ROUTE_COLOUR) && !PALETTE.contains(&UNKNOWN_COLOUR));
+        assert_eq!(image.get_pixel(2, 2).0, UNKNOWN_COLOR);
+        assert!(!PALETTE.contains(&ROUTE_COLOR) && !PALETTE.contains(&UNKNOWN_COLOR));
     }
 
     #[test]
@@ -317,17 +317,17 @@ mod tests {
             Algorithm::AStar,
         )
         .unwrap();
-        let mut image = colour_image(&g);
+        let mut image = color_image(&g);
         draw_route(&mut image, &route);
         let first = route.cells[0];
         assert_eq!(
             image.get_pixel(first.col as u32, first.row as u32).0,
-            START_COLOUR
+            START_COLOR
         );
         let last = route.cells[route.cells.len() - 1];
         assert_eq!(
             image.get_pixel(last.col as u32, last.row as u32).0,
-            GOAL_COLOUR
+            GOAL_COLOR
         );
     }
 }

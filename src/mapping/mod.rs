@@ -4,7 +4,7 @@
 //!
 //! [`MapBuilder`] takes frames one at a time and votes their seen pixels into world cells
 //! (majority, or Bayesian fusion of the softmax); [`MapBuilder::finish`] gives a
-//! [`FusedMap`]. [`export`] writes it for clients: the contract's grey class raster, a colour
+//! [`FusedMap`]. [`export`] writes it for clients: the contract's grey class raster, a color
 //! picture, a nav2 `map_server` pair and GeoJSON routes. See docs/mapping.md.
 
 pub mod export;

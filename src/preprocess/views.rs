@@ -1,4 +1,4 @@
-//! Pictures for people: a frame's bird's-eye view with the robot path coloured by clip, and a
+//! Pictures for people: a frame's bird's-eye view with the robot path colored by clip, and a
 //! clip's spectrogram. Computed on demand from the recording's files (cheap: one frame, one
 //! clip), so they work before or without a preprocessing job.
 
@@ -71,7 +71,7 @@ pub fn warp_frame(input: &RecordingInput, frame_index: usize) -> Result<BevImage
 }
 
 /// The frame warped into its BEV grid; with `overlay_path`, path cells are tinted by the
-/// colour of their clip (consecutive clips get well-separated hues).
+/// color of their clip (consecutive clips get well-separated hues).
 pub fn frame_bev(
     input: &RecordingInput,
     frame_index: usize,
@@ -130,7 +130,7 @@ pub fn frame_bev(
             if clip != NO_CLIP {
                 let (x, y) = ((index % labels.width) as u32, (index / labels.width) as u32);
                 let base = bev.rgb.get_pixel(x, y).0;
-                let tint = clip_colour(clip);
+                let tint = clip_color(clip);
                 bev.rgb.put_pixel(
                     x,
                     y,
@@ -181,7 +181,7 @@ pub fn clip_spectrogram(
 }
 
 /// A spectrogram as a picture: time to the right, low frequencies at the bottom, a
-/// perceptually ordered dark-blue → yellow colour map over the clip's own range.
+/// perceptually ordered dark-blue → yellow color map over the clip's own range.
 pub fn spectrogram_image(s: &Spectrogram) -> RgbImage {
     let (lo, hi) = s
         .data
@@ -192,11 +192,11 @@ pub fn spectrogram_image(s: &Spectrogram) -> RgbImage {
     let span = (hi - lo).max(1e-6);
     RgbImage::from_fn(s.frames as u32, s.bands as u32, |x, y| {
         let band = s.bands - 1 - y as usize;
-        colour_map((s.at(band, x as usize) - lo) / span)
+        color_map((s.at(band, x as usize) - lo) / span)
     })
 }
 
-fn colour_map(t: f32) -> Rgb<u8> {
+fn color_map(t: f32) -> Rgb<u8> {
     const STOPS: [[f32; 3]; 5] = [
         [68.0, 1.0, 84.0],
         [59.0, 82.0, 139.0],
@@ -212,8 +212,8 @@ fn colour_map(t: f32) -> Rgb<u8> {
     }))
 }
 
-/// A saturated colour per clip; the golden-angle hue step keeps neighbours apart.
-pub fn clip_colour(clip: u32) -> [u8; 3] {
+/// A saturated color per clip; the golden-angle hue step keeps neighbours apart.
+pub fn clip_color(clip: u32) -> [u8; 3] {
     let hue = (clip as f32 * 137.508) % 360.0;
     let x = 1.0 - ((hue / 60.0) % 2.0 - 1.0).abs();
     let (r, g, b) = match (hue / 60.0) as u32 {

@@ -1,9 +1,9 @@
 //! Training-time augmentation of BEV images with their label images (paper §III-E): the
 //! dihedral symmetries of the square grid (rotations by multiples of 90° and flips; only the
 //! flips and the half turn on non-square grids), an optional random square crop, a change of
-//! exposure and light colour in linear light with sensor noise (what low light does to a
-//! camera), and colour jitter in brightness, contrast, saturation and hue. Geometry moves the image, the labels
-//! and the visibility mask together through one pixel map, so they stay aligned; colour only
+//! exposure and light color in linear light with sensor noise (what low light does to a
+//! camera), and color jitter in brightness, contrast, saturation and hue. Geometry moves the image, the labels
+//! and the visibility mask together through one pixel map, so they stay aligned; color only
 //! touches visible pixels, unseen ones stay black as at inference.
 //!
 //! The output is the network's input directly: 3×H×W f32, ImageNet-normalised, so a sample is
@@ -38,7 +38,7 @@ pub struct AugmentConfig {
     /// than the sRGB brightness jitter reaches, and a day-trained net fell from 75 to 25 mIoU
     /// there (docs/results/segmentation.md).
     pub exposure_stops: [f32; 2],
-    /// Per-channel gain in linear light drawn from [1 − w, 1 + w]: the colour of the light.
+    /// Per-channel gain in linear light drawn from [1 − w, 1 + w]: the color of the light.
     pub white_balance: f32,
     /// Sensor noise: Gaussian per pixel and channel, its σ drawn per image from [0, noise]
     /// (sRGB units in [0, 1]).
@@ -56,7 +56,7 @@ impl Default for AugmentConfig {
             saturation: 0.2,
             hue_deg: 10.0,
             // Darker only: the light a day drive was recorded in is the brightest it will see.
-            // Light colour and sensor noise are off: with them a tiny drive's training lost
+            // Light color and sensor noise are off: with them a tiny drive's training lost
             // pixel accuracy where the exposure alone gained (docs/segmentation.md).
             exposure_stops: [-1.5, 0.0],
             white_balance: 0.0,
@@ -179,7 +179,7 @@ pub struct Augmenter {
     config: AugmentConfig,
 }
 
-/// The per-image colour transform.
+/// The per-image color transform.
 #[derive(Debug, Clone, Copy)]
 struct Jitter {
     brightness: f32,
@@ -263,7 +263,7 @@ impl Augmenter {
 /// The per-image light and sensor change, in linear light.
 #[derive(Debug, Clone, Copy)]
 struct Exposure {
-    /// Linear gain per channel (exposure × light colour).
+    /// Linear gain per channel (exposure × light color).
     gain: [f32; 3],
     noise_sigma: f32,
 }
@@ -487,7 +487,7 @@ mod tests {
     }
 
     #[test]
-    fn colour_jitter_changes_visible_pixels_only_and_stays_in_range() {
+    fn color_jitter_changes_visible_pixels_only_and_stays_in_range() {
         let (image, labels, mut visible) = fixture(8, 8);
         visible[..8].iter_mut().for_each(|v| *v = false);
         let augmenter = Augmenter::new(AugmentConfig {

@@ -7,7 +7,7 @@
 //! weights; [`model`] is the network; [`loss`] the class-weighted cross-entropy that ignores
 //! unlabelled pixels; [`augment`] the label-preserving augmentations; [`train`] the training
 //! loop (also fine-tuning from an existing model) and model version folders; [`predict`]
-//! inference and the mask, colour and confidence PNGs.
+//! inference and the mask, color and confidence PNGs.
 
 pub mod augment;
 pub mod labels;
@@ -28,8 +28,8 @@ pub use loss::weighted_cross_entropy;
 pub use model::{SegNet, SegNetConfig};
 pub use predict::{color_png, confidence_png, mask_png, palette, Prediction};
 pub use train::{
-    train, EpochStats, Lineage, NoProgress, SegProgress, SegSample, SegmentationConfig,
-    SegmentationModel, SelfTraining, TrainConfig, TrainingCurve,
+    train, EpochStats, Lineage, NoProgress, SegSample, SegmentationConfig, SegmentationModel,
+    SelfTraining, TrainConfig, TrainProgress, TrainingCurve,
 };
 
 #[derive(Debug, thiserror::Error)]

@@ -1,7 +1,7 @@
 //! Inference: a BEV image (any size) in, per pixel the most likely cluster and its softmax
 //! probability out, [`IGNORE`] / 0 where the camera does not see the ground; and the PNGs the
 //! service returns: the contract's mask (8-bit grey, W × H, cluster index, 255 unseen), a
-//! colour overlay for people and a confidence image (max softmax × 255).
+//! color overlay for people and a confidence image (max softmax × 255).
 
 use std::io::Cursor;
 
@@ -114,9 +114,9 @@ impl SegmentationModel {
     }
 }
 
-/// Distinct colours for cluster indices (cycling after ten).
+/// Distinct colors for cluster indices (cycling after ten).
 pub fn palette(cluster: u8) -> [u8; 3] {
-    const COLOURS: [[u8; 3]; 10] = [
+    const COLORS: [[u8; 3]; 10] = [
         [230, 25, 75],
         [60, 180, 75],
         [255, 225, 25],
@@ -128,7 +128,7 @@ pub fn palette(cluster: u8) -> [u8; 3] {
         [210, 245, 60],
         [128, 128, 128],
     ];
-    COLOURS[cluster as usize % COLOURS.len()]
+    COLORS[cluster as usize % COLORS.len()]
 }
 
 /// The contract's mask PNG: 8-bit grey, W × H, cluster index per pixel, 255 unseen.
@@ -146,7 +146,7 @@ pub fn confidence_png(p: &Prediction) -> Result<Vec<u8>, SegmentationError> {
     grey_png(p.width, p.height, pixels)
 }
 
-/// The clusters' colours, half blended over `base` (the BEV image) when given; black unseen.
+/// The clusters' colors, half blended over `base` (the BEV image) when given; black unseen.
 pub fn color_png(p: &Prediction, base: Option<&RgbImage>) -> Result<Vec<u8>, SegmentationError> {
     let base = base.filter(|b| b.dimensions() == (p.width, p.height));
     let image = RgbImage::from_fn(p.width, p.height, |x, y| {
@@ -155,13 +155,13 @@ pub fn color_png(p: &Prediction, base: Option<&RgbImage>) -> Result<Vec<u8>, Seg
         if c == IGNORE {
             return Rgb([0, 0, 0]);
         }
-        let colour = palette(c);
+        let color = palette(c);
         match base {
             Some(b) => {
                 let under = b.get_pixel(x, y).0;
-                Rgb([0, 1, 2].map(|k| ((colour[k] as u16 + under[k] as u16) / 2) as u8))
+                Rgb([0, 1, 2].map(|k| ((color[k] as u16 + under[k] as u16) / 2) as u8))
             }
-            None => Rgb(colour),
+            None => Rgb(color),
         }
     });
     let mut out = Cursor::new(Vec::new());
@@ -205,15 +205,15 @@ mod tests {
     }
 
     #[test]
-    fn confidence_and_colour_pngs_decode() {
+    fn confidence_and_color_pngs_decode() {
         let conf = image::load_from_memory(&confidence_png(&prediction()).unwrap())
             .unwrap()
             .into_luma8();
         assert_eq!(conf.into_raw(), vec![128, 255, 0, 64, 230, 0]);
-        let colour = image::load_from_memory(&color_png(&prediction(), None).unwrap())
+        let color = image::load_from_memory(&color_png(&prediction(), None).unwrap())
             .unwrap()
             .into_rgb8();
-        assert_eq!(colour.get_pixel(1, 0).0, palette(1));
-        assert_eq!(colour.get_pixel(2, 0).0, [0, 0, 0]);
+        assert_eq!(color.get_pixel(1, 0).0, palette(1));
+        assert_eq!(color.get_pixel(2, 0).0, [0, 0, 0]);
     }
 }

@@ -13,6 +13,7 @@ use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
+pub use crate::training::{NoProgress, TrainProgress, TrainingCurve};
 use image::RgbImage;
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
@@ -190,33 +191,12 @@ pub struct EpochStats {
     pub seconds: f64,
 }
 
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
-pub struct TrainingCurve {
-    pub epochs: Vec<EpochStats>,
-}
-
-/// Told after every epoch; asked before every batch whether to stop.
-pub trait SegProgress {
-    fn epoch_done(&self, done: usize, epochs: usize, stats: &EpochStats);
-    fn cancelled(&self) -> bool;
-}
-
-/// Reports nothing and never cancels.
-pub struct NoProgress;
-
-impl SegProgress for NoProgress {
-    fn epoch_done(&self, _: usize, _: usize, _: &EpochStats) {}
-    fn cancelled(&self) -> bool {
-        false
-    }
-}
-
 /// A trained segmentation model version.
 pub struct SegmentationModel {
     pub(super) vs: nn::VarStore,
     pub(super) net: SegNet,
     pub config: SegmentationConfig,
-    pub curve: TrainingCurve,
+    pub curve: TrainingCurve<EpochStats>,
     /// Evaluation results the caller attaches (saved as `metrics.json`).
     pub metrics: Option<serde_json::Value>,
 }
@@ -360,7 +340,7 @@ struct Trainer {
     step: usize,
     total_steps: f64,
     total_epochs: usize,
-    curve: TrainingCurve,
+    curve: TrainingCurve<EpochStats>,
 }
 
 impl Trainer {
@@ -373,7 +353,7 @@ impl Trainer {
         labels: &[&[u8]],
         class_w: &Tensor,
         epochs: std::ops::Range<usize>,
-        progress: &dyn SegProgress,
+        progress: &dyn TrainProgress<EpochStats>,
     ) -> Result<(), SegmentationError> {
         let device = class_w.device();
         let batches_per_epoch = samples.len().div_ceil(self.batch_size);
@@ -471,7 +451,7 @@ pub fn train(
     config: &SegmentationConfig,
     init: Option<&SegmentationModel>,
     device: Device,
-    progress: &dyn SegProgress,
+    progress: &dyn TrainProgress<EpochStats>,
 ) -> Result<SegmentationModel, SegmentationError> {
     config.net.validate()?;
     config.train.validate()?;
@@ -629,7 +609,7 @@ impl SegmentationModel {
     pub fn load(dir: &Path, device: Device) -> Result<Self, SegmentationError> {
         let config: SegmentationConfig = read_json(dir.join(CONFIG_FILE))?;
         config.net.validate()?;
-        let curve: TrainingCurve = read_json(dir.join(CURVE_FILE))?;
+        let curve: TrainingCurve<EpochStats> = read_json(dir.join(CURVE_FILE))?;
         let metrics_path = dir.join(METRICS_FILE);
         let metrics = if metrics_path.is_file() {
             Some(read_json(metrics_path)?)

@@ -9,15 +9,15 @@ use image::{Rgb, RgbImage};
 use super::drive::PlanarState;
 use super::gt::{GroundTruth, UNSEEN};
 use super::sound::class_sample;
-use super::texture::flat_colour;
+use super::texture::flat_color;
 use super::{SimError, SimParams, TerrainClass};
 use crate::geometry::pose::Trajectory;
 use rand::Rng;
 
-/// An sRGB display colour per class (the flat debug colours, gamma-encoded).
+/// An sRGB display color per class (the flat debug colors, gamma-encoded).
 pub fn class_rgb(class: u8) -> Rgb<u8> {
     match TerrainClass::from_index(class) {
-        Some(c) => Rgb(flat_colour(c).map(|l| (255.0 * l.powf(1.0 / 2.2)).round() as u8)),
+        Some(c) => Rgb(flat_color(c).map(|l| (255.0 * l.powf(1.0 / 2.2)).round() as u8)),
         None => Rgb([0, 0, 0]),
     }
 }

@@ -2,19 +2,19 @@
 //! `base_link` at a point that is the same in every frame (the camera is rigid on a planar
 //! robot), so the rays are cast once through [`CameraModel::pixel_to_ground`] and each frame
 //! only moves those points into the world by the robot's pose and shades them. Dusk adds a
-//! darker, colour-cast exposure, sensor noise and motion blur along each pixel's image motion.
+//! darker, color-cast exposure, sensor noise and motion blur along each pixel's image motion.
 
 use image::RgbImage;
 use nalgebra::Point3;
 
 use super::drive::PlanarState;
 use super::rng::mix64;
-use super::texture::{albedo, flat_colour, GroundFields};
+use super::texture::{albedo, flat_color, GroundFields};
 use super::world::WorldMap;
 use super::{Condition, TerrainClass};
 use crate::geometry::camera::CameraModel;
 
-/// How ground is shaded: the textured look, or one flat colour per class (geometry checks).
+/// How ground is shaded: the textured look, or one flat color per class (geometry checks).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Shading {
     Textured,
@@ -202,7 +202,7 @@ pub fn render_frame(
     let look = look(condition);
     let (w, h) = (setup.width, setup.height);
     let (s, c) = state.yaw.sin_cos();
-    // Linear colour of pixel i.
+    // Linear color of pixel i.
     let shade = |i: usize| -> [f32; 3] {
         let g = setup.ground[i];
         if g[0].is_nan() {
@@ -212,7 +212,7 @@ pub fn render_frame(
         let (wx, wy) = (state.x + c * bx - s * by, state.y + s * bx + c * by);
         let class = TerrainClass::from_index(world.class_at(wx, wy)).unwrap_or(TerrainClass::Grass);
         match shading {
-            Shading::FlatClass => flat_colour(class),
+            Shading::FlatClass => flat_color(class),
             Shading::Textured => {
                 let (xf, yf) = (wx as f32, wy as f32);
                 let slow = fields.sample(xf, yf);

@@ -1,5 +1,5 @@
 //! Procedural ground shading per terrain class, evaluated at a world point. Textures vary within
-//! a class (colour, scale, wear, patches) and asphalt and gravel are deliberately alike, as the
+//! a class (color, scale, wear, patches) and asphalt and gravel are deliberately alike, as the
 //! paper found them hardest to tell apart by eye. Every noise band fades out once a pixel's
 //! ground footprint exceeds its wavelength, so that far, grazing ground blurs instead of aliasing.
 
@@ -79,8 +79,8 @@ fn scale3(a: [f32; 3], k: f32) -> [f32; 3] {
     [a[0] * k, a[1] * k, a[2] * k]
 }
 
-/// The flat debug colour of each class (linear RGB), for geometry tests and figures.
-pub fn flat_colour(class: TerrainClass) -> [f32; 3] {
+/// The flat debug color of each class (linear RGB), for geometry tests and figures.
+pub fn flat_color(class: TerrainClass) -> [f32; 3] {
     match class {
         TerrainClass::Asphalt => [0.05, 0.05, 0.05],
         TerrainClass::Grass => [0.05, 0.6, 0.05],
@@ -287,7 +287,7 @@ fn cobblestone(x: f32, y: f32, f: f32, wear: f32) -> [f32; 3] {
     let brown = [0.13, 0.10, 0.075];
     let w = resolved(0.05, f);
     if w <= 0.0 {
-        // Setts below the pixel size: only the far mean colour (below) would remain.
+        // Setts below the pixel size: only the far mean color (below) would remain.
         let far = lerp3(
             scale3(lerp3(grey, brown, 0.5), 0.85),
             [0.025, 0.023, 0.02],
@@ -311,11 +311,11 @@ fn cobblestone(x: f32, y: f32, f: f32, wear: f32) -> [f32; 3] {
     let dome = 1.0 - 0.4 * edge * edge;
     c = scale3(c, 1.0 + w * (dome - 1.0));
     let moss = 0.35 * value_noise(x * 3.0, y * 3.0, 53);
-    let joint_colour = lerp3([0.025, 0.023, 0.02], [0.03, 0.05, 0.02], moss);
-    // Far away the joints blend into the area-weighted mean colour.
+    let joint_color = lerp3([0.025, 0.023, 0.02], [0.03, 0.05, 0.02], moss);
+    // Far away the joints blend into the area-weighted mean color.
     let stone_mean = scale3(lerp3(grey, brown, 0.5), 0.85);
-    c = lerp3(c, joint_colour, joint * w);
-    c = lerp3(c, lerp3(stone_mean, joint_colour, 0.15), 1.0 - w);
+    c = lerp3(c, joint_color, joint * w);
+    c = lerp3(c, lerp3(stone_mean, joint_color, 0.15), 1.0 - w);
     let grain = 0.35 * band(x, y, 0.006, 54, f);
     scale3(c, (1.0 + 0.35 * wear + grain).max(0.05))
 }

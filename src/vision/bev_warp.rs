@@ -28,7 +28,7 @@ pub struct BevWarp {
     lookup: Vec<Option<(f32, f32)>>,
 }
 
-/// A frame in its BEV grid: colours (black where unseen) and the visibility mask.
+/// A frame in its BEV grid: colors (black where unseen) and the visibility mask.
 #[derive(Debug, Clone)]
 pub struct BevImage {
     pub rgb: RgbImage,
@@ -178,7 +178,7 @@ mod tests {
                     Rgb([0, 0, 255])
                 };
                 let got = *bev.rgb.get_pixel(col as u32, row as u32);
-                // Cells near the boundary blend the two colours.
+                // Cells near the boundary blend the two colors.
                 if (x - 2.5).abs() > 0.15 {
                     agree += (got == want) as usize;
                 } else {
