@@ -1012,7 +1012,8 @@ components:
             (its parameters; missing artifacts are made first), `batch_size` (32): stores the
             1280-d EfficientNet-Lite0 (ImageNet) features of every clip's terrain patch.
             `train_audio` (needs `dataset_id`): `preprocess`, `triplets` (`mechanism`
-            nearest_different_cluster|random|cluster_cluster|distance_distance|cluster_distance,
+            distance_distance (the default) |nearest_different_cluster (the paper's)|random|
+            cluster_cluster|cluster_distance|nearest_random,
             `count` (per epoch; one per clip with a patch), `redraw_each_epoch` (true), `seed`,
             `positive_min_gap_s` (0: a nearest-neighbour positive heard at least this long from
             its anchor), `normalize_visual` (true: patch features L2-normalised first)),

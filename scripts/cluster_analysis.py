@@ -53,14 +53,17 @@ def drive_and_truth(usage):
     return drive, k, truth
 
 
-def main():
-    drive, k, truth = drive_and_truth(__doc__)
-    features = json.load(open(f"{drive}/features/clips.json"))
-    clips = features["clips"]
+def patch_features(drive, truth):
+    """The patch features (float64 rows) and true classes of the clips the truth classes."""
+    clips = json.load(open(f"{drive}/features/clips.json"))["clips"]
     x = np.fromfile(f"{drive}/features/features.f32", dtype="<f4").reshape(len(clips), -1)
     keep = [i for i, c in enumerate(clips) if c in truth]
-    x = x[keep].astype(np.float64)
-    y = np.array([truth[clips[i]] for i in keep])
+    return x[keep].astype(np.float64), np.array([truth[clips[i]] for i in keep])
+
+
+def main():
+    drive, k, truth = drive_and_truth(__doc__)
+    x, y = patch_features(drive, truth)
     for name, rows in [("raw", x), ("L2-normalised", x / np.linalg.norm(x, axis=1, keepdims=True))]:
         counts, accuracy = table(best_kmeans(rows, k), y, k)
         print(f"visual k-means on {name} patch features: accuracy {100 * accuracy:.1f} %")

@@ -76,6 +76,16 @@ fn former(embeddings: &[Option<Vec<f32>>], labels: &[usize], m: TripletMechanism
     TripletFormer::new(embeddings, Some(labels), m, &kmeans3()).unwrap()
 }
 
+fn assert_nearest_positives(triplets: &[Triplet], embeddings: &[Option<Vec<f32>>]) {
+    for t in triplets {
+        assert_eq!(
+            t.positive,
+            naive_nearest(embeddings, t.anchor, |_| true),
+            "{t:?}"
+        );
+    }
+}
+
 fn check_distinct_and_embedded(triplets: &[Triplet], embeddings: &[Option<Vec<f32>>]) {
     for t in triplets {
         assert!(
@@ -113,20 +123,20 @@ fn visual_clusters_recover_the_blobs() {
 }
 
 #[test]
-fn default_mechanism_nearest_positive_other_cluster_negative() {
+fn nearest_different_cluster_nearest_positive_other_cluster_negative() {
     let (embeddings, labels) = toy_clips([40, 40, 40], 1.0, 2);
-    let f = former(&embeddings, &labels, TripletMechanism::default());
+    let f = former(
+        &embeddings,
+        &labels,
+        TripletMechanism::NearestDifferentCluster,
+    );
     assert_eq!(f.mechanism(), TripletMechanism::NearestDifferentCluster);
     let clusters = f.visual_clusters().unwrap();
     let triplets = f.form(500, 5).unwrap();
     assert_eq!(triplets.len(), 500);
     check_distinct_and_embedded(&triplets, &embeddings);
+    assert_nearest_positives(&triplets, &embeddings);
     for t in &triplets {
-        assert_eq!(
-            t.positive,
-            naive_nearest(&embeddings, t.anchor, |_| true),
-            "{t:?}"
-        );
         assert_ne!(clusters[t.negative], clusters[t.anchor], "{t:?}");
     }
     assert_eq!(correct_share(&triplets, &labels).unwrap(), 1.0);
@@ -315,14 +325,10 @@ fn distance_distance_nearest_positive_farthest_decile_negative() {
     assert!(f.visual_clusters().is_none());
     let triplets = f.form(300, 2).unwrap();
     check_distinct_and_embedded(&triplets, &embeddings);
+    assert_nearest_positives(&triplets, &embeddings);
     let embedded = embeddings.iter().flatten().count();
     let decile = (embedded - 1).div_ceil(10);
     for t in &triplets {
-        assert_eq!(
-            t.positive,
-            naive_nearest(&embeddings, t.anchor, |_| true),
-            "{t:?}"
-        );
         let a = emb(&embeddings, t.anchor);
         let d_neg = sq_dist(a, emb(&embeddings, t.negative));
         let farther = (0..embeddings.len())
@@ -334,6 +340,29 @@ fn distance_distance_nearest_positive_farthest_decile_negative() {
         );
     }
     assert_eq!(correct_share(&triplets, &labels).unwrap(), 1.0);
+}
+
+#[test]
+fn nearest_random_nearest_positive_any_other_negative() {
+    let (embeddings, labels) = toy_clips([40, 40, 40], 1.0, 6);
+    let f = former(&embeddings, &labels, TripletMechanism::NearestRandom);
+    assert!(f.visual_clusters().is_none());
+    let triplets = f.form(600, 3).unwrap();
+    check_distinct_and_embedded(&triplets, &embeddings);
+    assert_nearest_positives(&triplets, &embeddings);
+    // No clustering decides the negative: about one in three shares the anchor's blob.
+    let same = triplets
+        .iter()
+        .filter(|t| labels[t.negative] == labels[t.anchor])
+        .count();
+    assert!(
+        (120..=280).contains(&same),
+        "{same} of 600 negatives in the anchor's blob"
+    );
+    assert_eq!(
+        TripletMechanism::from_name("nearest_random"),
+        Some(TripletMechanism::NearestRandom)
+    );
 }
 
 #[test]
@@ -479,6 +508,7 @@ fn errors_name_what_is_wrong() {
         Err(TripletError::NoEligibleAnchor { .. })
     ));
     let bad_k = TripletParams {
+        mechanism: TripletMechanism::NearestDifferentCluster,
         kmeans: KMeansParams {
             n_runs: 0,
             ..KMeansParams::with_k(3)
@@ -527,7 +557,7 @@ fn mechanisms_serialise_by_their_paper_names() {
     assert_eq!((p.count, p.kmeans.k, p.kmeans.n_runs), (7, 4, 10));
     assert_eq!(
         TripletParams::default().mechanism,
-        TripletMechanism::NearestDifferentCluster
+        TripletMechanism::DistanceDistance
     );
 }
 

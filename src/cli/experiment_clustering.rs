@@ -5,6 +5,7 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use terrasense::device::DeviceChoice;
+use terrasense::embedding::triplets::TripletMechanism;
 use terrasense::experiment::clustering::{self, ClusteringExperiment};
 use terrasense::experiment::DriveSpec;
 use terrasense::simulate::Condition;
@@ -65,6 +66,10 @@ pub struct ClusteringArgs {
     /// pipeline's).
     #[arg(long)]
     pub normalize_visual: Option<bool>,
+    /// How Table I's SE and SE-R triplets are formed (default: the pipeline's), e.g.
+    /// nearest_random.
+    #[arg(long, value_parser = parse_mechanism)]
+    pub triplet_mechanism: Option<TripletMechanism>,
     /// Cluster the audio embeddings by a Gaussian mixture on principal components instead of
     /// the pipeline's k-means.
     #[arg(long)]
@@ -85,6 +90,13 @@ pub struct ClusteringArgs {
     /// Torch device: auto, cpu or cuda.
     #[arg(long, default_value = "cpu")]
     pub device: DeviceChoice,
+}
+
+fn parse_mechanism(text: &str) -> Result<TripletMechanism, String> {
+    TripletMechanism::from_name(text).ok_or_else(|| {
+        let names: Vec<&str> = TripletMechanism::ALL.iter().map(|m| m.name()).collect();
+        format!("{text:?}: expected one of {}", names.join(", "))
+    })
 }
 
 fn parse_drive(text: &str) -> Result<DriveSpec, String> {
@@ -146,6 +158,9 @@ fn experiment(args: &ClusteringArgs) -> anyhow::Result<ClusteringExperiment> {
         exp.positive_min_gap_s = g;
     }
     exp.mixture_audio = args.gaussian_mixture;
+    if let Some(m) = args.triplet_mechanism {
+        exp.mechanism = m;
+    }
     if let Some(n) = args.normalize_visual {
         exp.normalize_visual = n;
     }

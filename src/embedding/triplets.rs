@@ -8,13 +8,20 @@
 //! how the negative is chosen", where *distance* means by distance to the anchor in visual
 //! embedding space and *cluster* means by membership of a visual k-means cluster:
 //!
-//! - `nearest_different_cluster` (default, the paper's best): positive = the anchor's nearest
+//! - `nearest_different_cluster` (the paper's best): positive = the anchor's nearest
 //!   neighbour; negative = a random clip of a different visual cluster.
 //! - `random`: positive and negative are random clips other than the anchor (the floor).
 //! - `cluster_cluster`: positive random from the anchor's cluster, negative random from another.
-//! - `distance_distance`: positive = nearest neighbour; negative = random among the farthest
-//!   decile of clips from the anchor (at least one). Our choice: the single farthest clip is
-//!   nearly always one of a few outliers, which would make almost every negative the same clip.
+//! - `distance_distance` (the default): positive = nearest neighbour; negative = random among
+//!   the farthest decile of clips from the anchor (at least one). Our choice: the single
+//!   farthest clip is nearly always one of a few outliers, which would make almost every
+//!   negative the same clip. Why the default: a visual k-means that confuses two terrains
+//!   makes one negative in ten or so share the anchor's terrain, and the triplet loss then
+//!   pulls that terrain apart; the farthest decile almost never does (docs/embedding.md:
+//!   SE-R 84.8 → 94.3 % clip accuracy on six worlds, the worst 72.6 → 81.0 %).
+//! - `nearest_random`: positive = nearest neighbour; negative = any other clip at random. No
+//!   visual k-means: every pair of terrains is contrasted, at the price of a negative of the
+//!   anchor's own terrain about once in K draws (docs/embedding.md measures it).
 //! - `cluster_distance`: positive random from the anchor's cluster; negative = the anchor's
 //!   nearest clip outside its cluster (the hardest negative the clustering allows). Our reading
 //!   of the paper: clusters decide *which* clips may be positive or negative, distance picks
@@ -39,23 +46,25 @@ use crate::clustering::{fit_kmeans, ClusteringError, KMeansParams, NeighbourInde
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum TripletMechanism {
-    #[default]
     NearestDifferentCluster,
     Random,
     ClusterCluster,
+    #[default]
     DistanceDistance,
     ClusterDistance,
+    NearestRandom,
     GroundTruth,
 }
 
 impl TripletMechanism {
     /// Every mechanism, in the order of the paper's ablation.
-    pub const ALL: [Self; 6] = [
+    pub const ALL: [Self; 7] = [
         Self::NearestDifferentCluster,
         Self::Random,
         Self::ClusterCluster,
         Self::DistanceDistance,
         Self::ClusterDistance,
+        Self::NearestRandom,
         Self::GroundTruth,
     ];
 
@@ -67,8 +76,14 @@ impl TripletMechanism {
             Self::ClusterCluster => "cluster_cluster",
             Self::DistanceDistance => "distance_distance",
             Self::ClusterDistance => "cluster_distance",
+            Self::NearestRandom => "nearest_random",
             Self::GroundTruth => "ground_truth",
         }
+    }
+
+    /// The mechanism of a name as [`TripletMechanism::name`] writes it.
+    pub fn from_name(name: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|m| m.name() == name)
     }
 
     /// Whether the mechanism groups clips by visual k-means cluster.
@@ -83,7 +98,10 @@ impl TripletMechanism {
     pub fn uses_distances(self) -> bool {
         matches!(
             self,
-            Self::NearestDifferentCluster | Self::DistanceDistance | Self::ClusterDistance
+            Self::NearestDifferentCluster
+                | Self::DistanceDistance
+                | Self::ClusterDistance
+                | Self::NearestRandom
         )
     }
 
@@ -98,6 +116,10 @@ impl TripletMechanism {
         self.uses_visual_clusters() || self == Self::GroundTruth
     }
 }
+
+/// Up to this many embedded clips, the farthest decile of every clip is computed once instead
+/// of at every draw (redrawn triplets would otherwise recompute every distance every epoch).
+const FARTHEST_CACHE_MAX_POINTS: usize = 6000;
 
 /// Three clip indices: the anchor, a clip that should sound like it, one that should not.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -389,8 +411,12 @@ impl TripletFormer {
                 },
             )
         });
-        // The farthest decile is n / 10 indices a point: computed per draw instead.
-        if mechanism.uses_distances() && mechanism != TripletMechanism::DistanceDistance {
+        // The farthest decile is n / 10 indices a point: kept for drives of a few thousand
+        // clips (29 MB at the bound), computed per draw for bigger datasets.
+        if mechanism.uses_distances()
+            && (mechanism != TripletMechanism::DistanceDistance
+                || former.index.len() <= FARTHEST_CACHE_MAX_POINTS)
+        {
             let all: Vec<usize> = (0..former.index.len()).collect();
             former.cached = Some(former.compute_neighbours(&all));
         }
@@ -493,7 +519,7 @@ impl TripletFormer {
         let mut out = AnchorNeighbours::default();
         if matches!(
             self.mechanism,
-            M::NearestDifferentCluster | M::DistanceDistance
+            M::NearestDifferentCluster | M::DistanceDistance | M::NearestRandom
         ) {
             out.nearest = self
                 .gap
@@ -533,12 +559,14 @@ impl TripletFormer {
         // Eligibility guarantees each `unwrap_or` fallback is never needed; they keep the
         // draw total without panicking.
         let positive = match self.mechanism {
-            M::NearestDifferentCluster | M::DistanceDistance => neighbours.nearest.unwrap_or(a),
+            M::NearestDifferentCluster | M::DistanceDistance | M::NearestRandom => {
+                neighbours.nearest.unwrap_or(a)
+            }
             M::Random => random_except(n, &[a], rng),
             M::ClusterCluster | M::ClusterDistance | M::GroundTruth => self.random_in_group(a, rng),
         };
         let negative = match self.mechanism {
-            M::Random => random_except(n, &[a, positive], rng),
+            M::Random | M::NearestRandom => random_except(n, &[a, positive], rng),
             M::DistanceDistance => neighbours
                 .farthest
                 .get(rng.random_range(0..neighbours.farthest.len().max(1)))

@@ -100,6 +100,8 @@ pub struct ClusteringExperiment {
     pub positive_min_speed_diff_m_s: f64,
     /// L2-normalise the patch features before forming triplets.
     pub normalize_visual: bool,
+    /// How Table I's SE and SE-R triplets are formed (the pipeline's by default).
+    pub mechanism: TripletMechanism,
     /// Cluster the audio embeddings by the Gaussian mixture instead of the pipeline's k-means.
     pub mixture_audio: bool,
     /// Run the triplet-mechanism ablation.
@@ -133,6 +135,7 @@ impl ClusteringExperiment {
             positive_min_gap_s: TripletParams::default().positive_min_gap_s,
             positive_min_speed_diff_m_s: TripletParams::default().positive_min_speed_diff_m_s,
             normalize_visual: TripletParams::default().normalize_visual,
+            mechanism: TripletParams::default().mechanism,
             mixture_audio: false,
             ablation: true,
             triplet_fractions: vec![0.1, 0.25, 0.5, 1.0],
@@ -739,7 +742,7 @@ fn table_one(
     let former = TripletFormer::apart(
         &data.triplet_points(exp.normalize_visual),
         None,
-        TripletMechanism::NearestDifferentCluster,
+        exp.mechanism,
         &kmeans,
         &data.positive_gap(exp.positive_min_gap_s, exp.positive_min_speed_diff_m_s),
     )?;
@@ -851,7 +854,7 @@ fn ablation(
     let count = paper_triplets.len();
     let mut rows = Vec::new();
     for mechanism in TripletMechanism::ALL {
-        let (triplets, score) = if mechanism == TripletMechanism::NearestDifferentCluster {
+        let (triplets, score) = if mechanism == exp.mechanism {
             (paper_triplets.to_vec(), paper_score)
         } else {
             let former = TripletFormer::apart(
@@ -1072,10 +1075,11 @@ impl ClusteringReport {
         );
         push(&mut md, &format!("Written by `{command}` in {:.0} min on this 2-core machine (CPU, 1 torch thread).\n", total_s / 60.0));
         push(&mut md, &format!(
-            "Configuration: day drives of {} min, seeds {:?} (world, drive and training; one drive per seed; none of them used while tuning), {} epochs, {} triplets per epoch (one per scored clip × {}), {}, positives at least {} s and {} m/s from their anchors, patch features {}, K = {}, net input {:?}, channels {:?}, embedding {} ({}), triplet margin {}; DEC/IDEC/DCEC fine-tuning at most {} iterations.\n",
+            "Configuration: day drives of {} min, seeds {:?} (world, drive and training; one drive per seed; none of them used while tuning), {} epochs, {} triplets per epoch (one per scored clip × {}, mechanism {}), {}, positives at least {} s and {} m/s from their anchors, patch features {}, K = {}, net input {:?}, channels {:?}, embedding {} ({}), triplet margin {}; DEC/IDEC/DCEC fine-tuning at most {} iterations.\n",
             exp.minutes, exp.seeds, exp.epochs,
             self.triplets_per_epoch.iter().map(|c| c.to_string()).collect::<Vec<_>>().join("/"),
             exp.triplets_per_clip,
+            exp.mechanism.name(),
             if exp.redraw_triplets { "drawn afresh every epoch" } else { "one fixed set" },
             exp.positive_min_gap_s,
             exp.positive_min_speed_diff_m_s,
