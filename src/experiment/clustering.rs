@@ -843,19 +843,20 @@ fn other_clusterings(
         .collect()
 }
 
+/// The triplet mechanisms side by side on one drive; Table I's own mechanism reuses its SE-R run.
 fn ablation(
     exp: &ClusteringExperiment,
     data: &DriveData,
     seed: u64,
-    paper_score: Score,
-    paper_triplets: &[Triplet],
+    table_one_score: Score,
+    table_one_triplets: &[Triplet],
 ) -> Result<Vec<AblationRow>> {
     let labels = data.labels();
-    let count = paper_triplets.len();
+    let count = table_one_triplets.len();
     let mut rows = Vec::new();
     for mechanism in TripletMechanism::ALL {
         let (triplets, score) = if mechanism == exp.mechanism {
-            (paper_triplets.to_vec(), paper_score)
+            (table_one_triplets.to_vec(), table_one_score)
         } else {
             let former = TripletFormer::apart(
                 &data.triplet_points(exp.normalize_visual),
