@@ -1018,7 +1018,9 @@ components:
             `positive_min_gap_s` (0: a nearest-neighbour positive heard at least this long from
             its anchor), `normalize_visual` (true: patch features L2-normalised first)),
             `embedding` (`net`: `l2_normalize` true, input, channels, embedding_dim; `train`:
-            epochs 100, batch_size, beta 0.5 (1 = SE), margin 1, seed, optimiser),
+            epochs 100, batch_size, beta 0.5 (1 = SE), margin 1, seed, optimiser, `augment`
+            (`frequency_scale` S: each training view's spectrum scaled in frequency by a factor
+            from [1/S, S], `gain_db` G: its level moved by up to ±G dB; 1 and 0 turn it off))),
             `patch_batch_size`;
             result `audio_model_id`. `cluster`: `audio_model_id` (the dataset's newest when
             absent), `num_classes` (the dataset's K), `method` (kmeans|gaussian_mixture),
@@ -1026,7 +1028,7 @@ components:
             components, `n_runs` 10, `seed`);
             result `clustering_id`. `train_segmentation`: `clustering_id` (the dataset's newest),
             `train` (epochs 10, batch_size 8, lr 1e-3, poly_power 0.9, seed, augment
-            (with `exposure_stops` [-1.5, 0], `white_balance` 0, `noise` 0), class_weight_c
+            (with `exposure_stops` [-2.5, 0], `white_balance` 0.2, `noise` 0.03), class_weight_c
             1.02, frozen_blocks, `self_training` (`epochs` 3, `min_confidence` 0.9)), `net` (`decoder_channels`, `skip_channels`),
             `label_share` (0.8: each cluster's most confident clips that label the path);
             result `segmentation_model_id`. `finetune` (the dataset holds the new recordings):

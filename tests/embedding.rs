@@ -12,7 +12,7 @@ use terrasense::clustering::KMeansParams;
 use terrasense::embedding::triplets::{TripletFormer, TripletMechanism};
 use terrasense::embedding::{
     train, EmbeddingConfig, EmbeddingError, EpochLoss, EpochTriplets, InputFeatures, NetConfig,
-    NoProgress, TrainConfig, TrainProgress, TrainedEmbedding, Triplet,
+    NoProgress, SpectrumAugment, TrainConfig, TrainProgress, TrainedEmbedding, Triplet,
 };
 
 const BANDS: usize = 24;
@@ -431,6 +431,58 @@ fn bad_inputs_are_named() {
             EmbeddingError::Shape {
                 index: 2,
                 frames: 7,
+                ..
+            }
+        ),
+        "{err}"
+    );
+}
+
+#[test]
+fn spectrum_augmentation_is_seeded_and_applied_on_either_input() {
+    tch::set_num_threads(1);
+    let (clips, labels) = two_terrains(12, 51);
+    let triplets = label_triplets(&labels, 48, 52);
+    let run = |config: &EmbeddingConfig| {
+        train(
+            &clips,
+            EpochTriplets::Fixed(&triplets),
+            config,
+            Device::Cpu,
+            &NoProgress,
+        )
+    };
+    // On by default.
+    assert_eq!(TrainConfig::default().augment, SpectrumAugment::default());
+    assert!(SpectrumAugment::default().is_active());
+    let mut mel = tiny_config(0.5, 2, 53);
+    mel.net.input = InputFeatures::Mel { bands: 8 };
+    mel.train.augment = SpectrumAugment::none();
+    let plain = run(&mel).unwrap();
+    mel.train.augment = SpectrumAugment {
+        frequency_scale: 1.25,
+        gain_db: 6.0,
+    };
+    let (a, b) = (run(&mel).unwrap(), run(&mel).unwrap());
+    assert_eq!(a.curve, b.curve, "augmented training is not deterministic");
+    // The first batch's loss already differs: its inputs were scaled and shifted.
+    assert_ne!(a.curve, plain.curve);
+    // Inference sees the clips as they are, whatever the training views were.
+    let again = a.embed(&clips[..2]).unwrap();
+    assert_eq!(again, a.embed(&clips[..2]).unwrap());
+
+    let mut linear = tiny_config(0.5, 2, 53);
+    linear.train.augment = SpectrumAugment::none();
+    let plain = run(&linear).unwrap();
+    linear.train.augment = mel.train.augment.clone();
+    assert_ne!(run(&linear).unwrap().curve, plain.curve);
+    linear.train.augment.gain_db = -1.0;
+    let err = run(&linear).unwrap_err();
+    assert!(
+        matches!(
+            err,
+            EmbeddingError::Config {
+                field: "train.augment.gain_db",
                 ..
             }
         ),

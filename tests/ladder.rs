@@ -1,7 +1,7 @@
 //! The ladder's library path on a tiny drive with tiny epochs: every rung is scored, the report
 //! has its sections, and the rungs that are ground truth behave as ground truth must (the true
 //! map's routes are the optimum, the true masks' map beats the learned one, dense supervision
-//! is its own ceiling). Needs the ImageNet weights (`make setup`); fails without them.
+//! is its own ceiling), and the masks are scored at dusk too. Needs the ImageNet weights (`make setup`); fails without them.
 
 use tch::Device;
 use terrasense::experiment::ladder::{self, LadderConfig, Rung, MAP_VARIANTS};
@@ -91,7 +91,15 @@ fn the_ladder_on_a_tiny_drive_scores_every_rung_and_writes_its_report() {
         let seg = rung(r).segmentation.as_ref().unwrap();
         assert!(seg.pixels > 0, "{r:?}");
         assert!(rung(r).of_dense.is_some(), "{r:?}");
+        // The same held-out world and path at dusk: as many frames, other light.
+        let dusk = rung(r).dusk_segmentation.as_ref().unwrap();
+        assert_eq!(dusk.pixels, seg.pixels, "{r:?}");
     }
+    assert!(report
+        .held_out_dusk
+        .as_deref()
+        .unwrap()
+        .starts_with("dusk-s204"));
 
     let md = std::fs::read_to_string(&config.out).unwrap();
     for needle in [
@@ -106,6 +114,8 @@ fn the_ladder_on_a_tiny_drive_scores_every_rung_and_writes_its_report() {
         Rung::Shortest.label(),
         "| grass |",
         "| SE-R training |",
+        "| held-out dusk mIoU, no adaptation (%) |",
+        "(ceiling), dusk |",
     ] {
         assert!(md.contains(needle), "{needle:?} missing from\n{md}");
     }

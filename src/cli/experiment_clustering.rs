@@ -6,6 +6,7 @@ use std::path::PathBuf;
 use anyhow::Context;
 use terrasense::device::DeviceChoice;
 use terrasense::embedding::triplets::TripletMechanism;
+use terrasense::embedding::SpectrumAugment;
 use terrasense::experiment::clustering::{self, ClusteringExperiment};
 use terrasense::experiment::DriveSpec;
 use terrasense::simulate::Condition;
@@ -70,6 +71,10 @@ pub struct ClusteringArgs {
     /// nearest_random.
     #[arg(long, value_parser = parse_mechanism)]
     pub triplet_mechanism: Option<TripletMechanism>,
+    /// Spectrum augmentation of the training views as `SCALE,GAIN_DB`: frequency scale from
+    /// [1/SCALE, SCALE], gain from ±GAIN_DB (default: the pipeline's; `1,0` turns it off).
+    #[arg(long, value_delimiter = ',')]
+    pub spectrum_augment: Option<Vec<f64>>,
     /// Cluster the audio embeddings by a Gaussian mixture on principal components instead of
     /// the pipeline's k-means.
     #[arg(long)]
@@ -160,6 +165,15 @@ fn experiment(args: &ClusteringArgs) -> anyhow::Result<ClusteringExperiment> {
     exp.mixture_audio = args.gaussian_mixture;
     if let Some(m) = args.triplet_mechanism {
         exp.mechanism = m;
+    }
+    if let Some(v) = &args.spectrum_augment {
+        let [frequency_scale, gain_db] = v[..] else {
+            anyhow::bail!("--spectrum-augment takes SCALE,GAIN_DB, not {v:?}");
+        };
+        exp.spectrum_augment = SpectrumAugment {
+            frequency_scale,
+            gain_db,
+        };
     }
     if let Some(n) = args.normalize_visual {
         exp.normalize_visual = n;

@@ -39,8 +39,20 @@ pub struct LadderArgs {
     #[arg(long)]
     pub label_share: Option<f64>,
     /// Train segmentation without the exposure augmentation (the earlier default).
-    #[arg(long)]
+    #[arg(long, conflicts_with = "exposure_stops")]
     pub no_exposure_augment: bool,
+    /// Exposure augmentation range in stops, `MIN,MAX` (default: the pipeline's).
+    #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
+    pub exposure_stops: Option<Vec<f32>>,
+    /// Light-color augmentation: per-channel gain from [1 − w, 1 + w] (default: the pipeline's).
+    #[arg(long)]
+    pub white_balance: Option<f32>,
+    /// Sensor-noise augmentation: the largest per-image σ, sRGB units (default: the pipeline's).
+    #[arg(long)]
+    pub sensor_noise: Option<f32>,
+    /// Do not score the masks on the held-out drive at dusk.
+    #[arg(long)]
+    pub no_dusk: bool,
     /// Start/goal pairs per seed.
     #[arg(long, default_value_t = 20)]
     pub route_pairs: usize,
@@ -76,9 +88,23 @@ pub fn run(args: LadderArgs) -> anyhow::Result<()> {
         );
         config.label_share = share;
     }
+    let augment = &mut config.segmentation.augment;
     if args.no_exposure_augment {
-        config.segmentation.augment.exposure_stops = [0.0, 0.0];
+        augment.exposure_stops = [0.0, 0.0];
     }
+    if let Some(stops) = args.exposure_stops {
+        let [lo, hi] = stops[..] else {
+            anyhow::bail!("--exposure-stops takes MIN,MAX, not {stops:?}");
+        };
+        augment.exposure_stops = [lo, hi];
+    }
+    if let Some(w) = args.white_balance {
+        augment.white_balance = w;
+    }
+    if let Some(n) = args.sensor_noise {
+        augment.noise = n;
+    }
+    config.held_out_dusk = !args.no_dusk;
     config.route_pairs = args.route_pairs;
     config.unknown_cost = args.unknown_cost;
     config.eval_stride = args.eval_stride;

@@ -9,10 +9,14 @@
 use crate::audio::spectrogram::REFERENCE_RATE_HZ;
 use crate::audio::Spectrogram;
 
+use super::augment::{pool, power_of};
 use super::model::{InputFeatures, NetConfig};
 
 /// Added to the pooled power before the logarithm (the preprocessing's default floor).
-const LOG_FLOOR: f32 = 1e-10;
+pub(crate) const LOG_FLOOR: f32 = 1e-10;
+
+/// A mel filter bank: per band, its (bin, weight) pairs.
+pub type MelFilters = Vec<Vec<(usize, f32)>>;
 
 fn hz_to_mel(hz: f64) -> f64 {
     2595.0 * (1.0 + hz / 700.0).log10()
@@ -25,12 +29,19 @@ fn mel_to_hz(mel: f64) -> f64 {
 /// Mel filters over `bins` linear bins (bin k at k · R / (2 (bins − 1)) Hz), as sparse rows of
 /// (bin, weight). A filter too narrow to cover any bin (low bands of a coarse grid) takes the
 /// bin nearest its centre, so no band is empty.
-pub fn mel_filters(mel_bands: usize, bins: usize) -> Vec<Vec<(usize, f32)>> {
+pub fn mel_filters(mel_bands: usize, bins: usize) -> MelFilters {
+    mel_filters_scaled(mel_bands, bins, 1.0)
+}
+
+/// The filters of [`mel_filters`] with every edge divided by `scale`: pooling a spectrum under
+/// them is pooling the spectrum scaled in frequency by `scale` under the plain ones. Filters
+/// pushed past Nyquist take the nearest (top) bin.
+pub fn mel_filters_scaled(mel_bands: usize, bins: usize, scale: f64) -> MelFilters {
     let nyquist = REFERENCE_RATE_HZ as f64 / 2.0;
     let bin_hz = nyquist / (bins.max(2) - 1) as f64;
     let top = hz_to_mel(nyquist);
     let edges: Vec<f64> = (0..mel_bands + 2)
-        .map(|i| mel_to_hz(top * i as f64 / (mel_bands + 1) as f64))
+        .map(|i| mel_to_hz(top * i as f64 / (mel_bands + 1) as f64) / scale)
         .collect();
     (0..mel_bands)
         .map(|b| {
@@ -62,7 +73,7 @@ pub fn mel_filters(mel_bands: usize, bins: usize) -> Vec<Vec<(usize, f32)>> {
 /// Turns stored spectrograms into what the encoder sees under `net.input`.
 #[derive(Debug, Clone)]
 pub struct InputView {
-    filters: Option<Vec<Vec<(usize, f32)>>>,
+    filters: Option<MelFilters>,
 }
 
 impl InputView {
@@ -79,25 +90,7 @@ impl InputView {
         let Some(filters) = &self.filters else {
             return stored.clone();
         };
-        let frames = stored.frames;
-        let power: Vec<f32> = stored.data.iter().map(|&x| x.exp()).collect();
-        let mut data = vec![0.0f32; filters.len() * frames];
-        for (band, row) in filters.iter().enumerate() {
-            let out = &mut data[band * frames..(band + 1) * frames];
-            for &(bin, w) in row {
-                for (o, &p) in out.iter_mut().zip(&power[bin * frames..(bin + 1) * frames]) {
-                    *o += w * p;
-                }
-            }
-            for o in out.iter_mut() {
-                *o = (*o + LOG_FLOOR).ln();
-            }
-        }
-        Spectrogram {
-            bands: filters.len(),
-            frames,
-            data,
-        }
+        pool(filters, &power_of(stored), stored.frames)
     }
 
     pub fn view_all(&self, stored: &[Spectrogram]) -> Vec<Spectrogram> {

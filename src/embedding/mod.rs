@@ -5,10 +5,12 @@
 //!
 //! [`model`] holds the networks and their configuration, [`loss`] the losses, [`adadelta`] the
 //! optimiser of the paper, [`train`] the training loop, save/load of model versions and
-//! inference; [`input`] turns stored spectrograms into the encoder's view (linear or mel);
+//! inference; [`input`] turns stored spectrograms into the encoder's view (linear or mel),
+//! [`augment`] draws training views at other frequency scales and gains;
 //! [`baselines`] fine-tunes autoencoders into DEC, IDEC and DCEC; [`triplets`] forms the triplets from the clips' visual embeddings (paper §III-C).
 
 pub mod adadelta;
+pub mod augment;
 pub mod baselines;
 pub mod input;
 pub mod loss;
@@ -19,6 +21,7 @@ pub mod triplets;
 use std::path::PathBuf;
 
 pub use adadelta::{AdaDelta, AdaDeltaConfig};
+pub use augment::SpectrumAugment;
 pub use baselines::{
     fine_tune, DeepClustering, DeepClusteringConfig, DeepClusteringMethod, FineTuneOptimiser,
 };

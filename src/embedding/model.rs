@@ -37,6 +37,7 @@ use serde::{Deserialize, Serialize};
 use tch::{nn, Tensor};
 
 use super::adadelta::AdaDeltaConfig;
+use super::augment::SpectrumAugment;
 use super::EmbeddingError;
 
 /// What the networks see of a stored spectrogram.
@@ -99,6 +100,8 @@ pub struct TrainConfig {
     /// Seeds the weight initialisation and the shuffling.
     pub seed: u64,
     pub optimiser: AdaDeltaConfig,
+    /// Random frequency scale and gain of each training view.
+    pub augment: SpectrumAugment,
 }
 
 impl Default for TrainConfig {
@@ -110,6 +113,7 @@ impl Default for TrainConfig {
             margin: 1.0,
             seed: 0,
             optimiser: AdaDeltaConfig::default(),
+            augment: SpectrumAugment::default(),
         }
     }
 }
@@ -180,6 +184,9 @@ impl EmbeddingConfig {
                 "train.margin",
                 "must be finite and non-negative",
             ));
+        }
+        if let Some((field, message)) = train.augment.problem() {
+            return Err(config_error(field, message));
         }
         train.optimiser.validate()
     }

@@ -19,6 +19,7 @@ use serde::{Deserialize, Serialize};
 use tch::{nn, Device, Kind, Tensor};
 
 use super::adadelta::AdaDelta;
+use super::augment::{power_of, SpectrumAugmenter};
 use super::input::InputView;
 use super::loss::{combined_loss, reconstruction_loss, triplet_loss};
 use super::model::{EmbeddingConfig, NetConfig, SeModel};
@@ -181,6 +182,48 @@ fn input_tensor(
         .f_to_device(device)?)
 }
 
+/// Where each batch's encoder inputs come from: the views computed once, or, with the spectrum
+/// augmentation on, views drawn afresh at a random frequency scale and gain.
+enum BatchInputs<'a> {
+    Fixed(Tensor),
+    Augmented {
+        stored: &'a [Spectrogram],
+        augmenter: SpectrumAugmenter,
+        norm: NormStats,
+        /// Its own stream, so the batch order is the same with and without augmentation.
+        rng: ChaCha8Rng,
+        device: Device,
+    },
+}
+
+impl BatchInputs<'_> {
+    /// The N × 1 × bands × frames inputs of the clips `index`.
+    fn gather(&mut self, index: &[i64]) -> Result<Tensor, EmbeddingError> {
+        match self {
+            BatchInputs::Fixed(inputs) => {
+                let device = inputs.device();
+                Ok(inputs.f_index_select(0, &Tensor::f_from_slice(index)?.f_to_device(device)?)?)
+            }
+            BatchInputs::Augmented {
+                stored,
+                augmenter,
+                norm,
+                rng,
+                device,
+            } => {
+                let views: Vec<Spectrogram> = index
+                    .iter()
+                    .map(|&i| {
+                        let clip = &stored[i as usize];
+                        augmenter.view(&power_of(clip), clip.frames, rng)
+                    })
+                    .collect();
+                input_tensor(&views, norm, *device)
+            }
+        }
+    }
+}
+
 /// Batches of one epoch: triplets when the triplet loss is on, else single clips (a plain
 /// autoencoder, β = 0), each as (anchor, positive, negative) index lists (positives and
 /// negatives empty for clips).
@@ -231,13 +274,13 @@ fn sphere(zs: &Tensor, net: &NetConfig) -> Tensor {
 /// Losses of one batch: (total, triplet, reconstruction), the last two detached.
 fn batch_loss(
     model: &SeModel,
-    inputs: &Tensor,
+    inputs: &mut BatchInputs,
     batch: &[Vec<i64>; 3],
     config: &EmbeddingConfig,
 ) -> Result<(Tensor, f64, f64), EmbeddingError> {
     let index: Vec<i64> = batch.iter().flatten().copied().collect();
-    let device = inputs.device();
-    let xs = inputs.f_index_select(0, &Tensor::f_from_slice(&index)?.f_to_device(device)?)?;
+    let xs = inputs.gather(&index)?;
+    let device = xs.device();
     let zs = model.encoder.forward_t(&xs, true);
     let beta = config.train.beta;
     let lt = if beta > 0.0 {
@@ -263,6 +306,9 @@ fn batch_loss(
     };
     Ok((total, lt.f_double_value(&[])?, lr_value))
 }
+
+/// Salt of the augmentation's random stream.
+const AUGMENT_STREAM: u64 = 0x5045_4354_5255_4d00;
 
 /// libtorch's generator is global: seeding and drawing the initial weights under one lock keeps
 /// trainings on other threads from interleaving their draws (nothing later in training draws).
@@ -299,7 +345,17 @@ pub fn train(
     let view = InputView::new(&config.net);
     let viewed = view.view_all(spectrograms);
     let norm = NormStats::fit(&viewed).ok_or(EmbeddingError::NoSpectrograms)?;
-    let inputs = input_tensor(&viewed, &norm, device)?;
+    let mut inputs = if config.train.augment.is_active() {
+        BatchInputs::Augmented {
+            stored: spectrograms,
+            augmenter: SpectrumAugmenter::new(&config.train.augment, &config.net),
+            norm: norm.clone(),
+            rng: ChaCha8Rng::seed_from_u64(config.train.seed ^ AUGMENT_STREAM),
+            device,
+        }
+    } else {
+        BatchInputs::Fixed(input_tensor(&viewed, &norm, device)?)
+    };
     drop(viewed);
 
     let (vs, model) = seeded_model(config, device);
@@ -327,7 +383,7 @@ pub fn train(
         );
         let (mut sums, mut count) = ([0.0f64; 3], 0usize);
         for batch in &batches {
-            let (total, lt, lr) = batch_loss(&model, &inputs, batch, config)?;
+            let (total, lt, lr) = batch_loss(&model, &mut inputs, batch, config)?;
             optimiser.zero_grad();
             total.f_backward()?;
             optimiser.step();

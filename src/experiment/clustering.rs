@@ -33,7 +33,7 @@ use crate::embedding::triplets::{
 };
 use crate::embedding::{
     fine_tune, train, DeepClusteringConfig, DeepClusteringMethod, EmbeddingConfig, EmbeddingError,
-    EpochTriplets, NetConfig, NoProgress, TrainConfig, TrainedEmbedding, Triplet,
+    EpochTriplets, NetConfig, NoProgress, SpectrumAugment, TrainConfig, TrainedEmbedding, Triplet,
 };
 use crate::evaluate::metrics::{score_clustering, MetricError};
 use crate::preprocess::{PreprocessError, PreprocessParams};
@@ -102,6 +102,8 @@ pub struct ClusteringExperiment {
     pub normalize_visual: bool,
     /// How Table I's SE and SE-R triplets are formed (the pipeline's by default).
     pub mechanism: TripletMechanism,
+    /// Random frequency scale and gain of the training views (the pipeline's by default).
+    pub spectrum_augment: SpectrumAugment,
     /// Cluster the audio embeddings by the Gaussian mixture instead of the pipeline's k-means.
     pub mixture_audio: bool,
     /// Run the triplet-mechanism ablation.
@@ -136,6 +138,7 @@ impl ClusteringExperiment {
             positive_min_speed_diff_m_s: TripletParams::default().positive_min_speed_diff_m_s,
             normalize_visual: TripletParams::default().normalize_visual,
             mechanism: TripletParams::default().mechanism,
+            spectrum_augment: TrainConfig::default().augment,
             mixture_audio: false,
             ablation: true,
             triplet_fractions: vec![0.1, 0.25, 0.5, 1.0],
@@ -204,6 +207,12 @@ impl ClusteringExperiment {
                 beta,
                 margin: self.margin,
                 seed,
+                // The autoencoder baselines train as the methods they reproduce define them.
+                augment: if beta > 0.0 {
+                    self.spectrum_augment.clone()
+                } else {
+                    SpectrumAugment::none()
+                },
                 ..TrainConfig::default()
             },
         }
@@ -1076,7 +1085,7 @@ impl ClusteringReport {
         );
         push(&mut md, &format!("Written by `{command}` in {:.0} min on this 2-core machine (CPU, 1 torch thread).\n", total_s / 60.0));
         push(&mut md, &format!(
-            "Configuration: day drives of {} min, seeds {:?} (world, drive and training; one drive per seed; none of them used while tuning), {} epochs, {} triplets per epoch (one per scored clip × {}, mechanism {}), {}, positives at least {} s and {} m/s from their anchors, patch features {}, K = {}, net input {:?}, channels {:?}, embedding {} ({}), triplet margin {}; DEC/IDEC/DCEC fine-tuning at most {} iterations.\n",
+            "Configuration: day drives of {} min, seeds {:?} (world, drive and training; one drive per seed; none of them used while tuning), {} epochs, {} triplets per epoch (one per scored clip × {}, mechanism {}), {}, positives at least {} s and {} m/s from their anchors, patch features {}, K = {}, net input {:?}, channels {:?}, embedding {} ({}), triplet margin {}, spectrum augmentation {:?}; DEC/IDEC/DCEC fine-tuning at most {} iterations.\n",
             exp.minutes, exp.seeds, exp.epochs,
             self.triplets_per_epoch.iter().map(|c| c.to_string()).collect::<Vec<_>>().join("/"),
             exp.triplets_per_clip,
@@ -1087,7 +1096,7 @@ impl ClusteringReport {
             if exp.normalize_visual { "L2-normalised" } else { "raw" },
             exp.k, exp.net.input, exp.net.channels, exp.net.embedding_dim,
             if exp.net.l2_normalize { "L2-normalised for SE and SE-R" } else { "not normalised" },
-            exp.margin, exp.dec_iterations));
+            exp.margin, exp.spectrum_augment, exp.dec_iterations));
         let audio_clustering = if exp.mixture_audio {
             "Gaussian mixture (full covariances on principal components, restarts from k-means starts)".to_string()
         } else {

@@ -73,6 +73,14 @@ impl DriveSpec {
         }
     }
 
+    /// The same world and drive as [`DriveSpec::day`] of `seed`, in dusk light.
+    pub fn dusk(seed: u64, minutes: f64) -> Self {
+        Self {
+            condition: Condition::Dusk,
+            ..Self::day(seed, minutes)
+        }
+    }
+
     /// The folder name: every field that changes the data.
     pub fn name(&self) -> String {
         format!(

@@ -15,8 +15,9 @@
 //! beside them the reference **shortest route** (every cell costs 1) on the learned map, and
 //! the same segmentation net trained on the dense masks, the segmentation ceiling.
 //!
-//! Masks are scored on a held-out day drive (another world, never trained on), clusters matched
-//! to classes by the Hungarian algorithm on its pixels; maps and routes on the training drive's
+//! Masks are scored on a held-out day drive (another world, never trained on) and, with no
+//! adaptation, on the same drive at dusk, clusters matched to classes by the Hungarian
+//! algorithm on its pixels; maps and routes on the training drive's
 //! world, clusters named by the Hungarian matching of the training drive's clips (standing in for
 //! the person who names them). Every score comes from `crate::evaluate`.
 
@@ -143,6 +144,9 @@ pub struct LadderConfig {
     pub seeds: Vec<u64>,
     /// The day drive masks are scored on; never trained on.
     pub held_out_seed: u64,
+    /// Also score the masks on the held-out drive at dusk (the same world and path), with no
+    /// adaptation: what a day model is worth when the light changes.
+    pub held_out_dusk: bool,
     /// The dataset's number of terrain classes (K of the audio k-means and the network).
     pub k: usize,
     pub embedding: EmbeddingConfig,
@@ -167,6 +171,7 @@ impl LadderConfig {
             minutes: 15.0,
             seeds: vec![201, 202, 203],
             held_out_seed: 204,
+            held_out_dusk: true,
             k: 5,
             embedding: EmbeddingConfig::default(),
             label_share: LABEL_SHARE,
@@ -257,6 +262,8 @@ pub struct RungScores {
     pub clips: Option<ClusteringScores>,
     /// Held-out drive.
     pub segmentation: Option<SegmentationScores>,
+    /// The held-out drive at dusk, no adaptation.
+    pub dusk_segmentation: Option<SegmentationScores>,
     /// mIoU over the dense-supervised mIoU.
     pub of_dense: Option<f64>,
     /// The training drive's fused map against its world.
@@ -279,6 +286,7 @@ impl RungScores {
             rung,
             clips: None,
             segmentation: None,
+            dusk_segmentation: None,
             of_dense: None,
             map: None,
             map_by_fusion: Vec::new(),
@@ -316,6 +324,8 @@ impl SeedResult {
 pub struct LadderReport {
     pub classes: Vec<String>,
     pub held_out: String,
+    /// The held-out drive at dusk, when scored.
+    pub held_out_dusk: Option<String>,
     pub seeds: Vec<SeedResult>,
     pub seconds: f64,
 }
@@ -329,10 +339,26 @@ pub fn run(config: &LadderConfig, log: &dyn Fn(&str)) -> Result<LadderReport> {
         "preparing the held-out day drive (seed {})",
         config.held_out_seed
     ));
-    let held_out = prepare(config, config.held_out_seed)?;
+    let held_out = HeldOut {
+        day: prepare(
+            config,
+            &DriveSpec::day(config.held_out_seed, config.minutes),
+        )?,
+        dusk: match config.held_out_dusk {
+            true => {
+                log("preparing the held-out drive at dusk");
+                Some(prepare(
+                    config,
+                    &DriveSpec::dusk(config.held_out_seed, config.minutes),
+                )?)
+            }
+            false => None,
+        },
+    };
     let mut report = LadderReport {
-        classes: Truth::load(&held_out.gt_dir())?.classes().to_vec(),
-        held_out: held_out.spec.name(),
+        classes: Truth::load(&held_out.day.gt_dir())?.classes().to_vec(),
+        held_out: held_out.day.spec.name(),
+        held_out_dusk: held_out.dusk.as_ref().map(|d| d.spec.name()),
         seeds: Vec::new(),
         seconds: 0.0,
     };
@@ -346,11 +372,18 @@ pub fn run(config: &LadderConfig, log: &dyn Fn(&str)) -> Result<LadderReport> {
     Ok(report)
 }
 
-fn prepare(config: &LadderConfig, seed: u64) -> Result<PreparedDrive> {
+/// The drives masks are scored on: never trained on.
+struct HeldOut {
+    day: PreparedDrive,
+    /// The same world and path at dusk.
+    dusk: Option<PreparedDrive>,
+}
+
+fn prepare(config: &LadderConfig, spec: &DriveSpec) -> Result<PreparedDrive> {
     let device = config.device;
     Ok(prepare_drive(
         &config.work_dir,
-        &DriveSpec::day(seed, config.minutes),
+        spec,
         &PreprocessParams::default(),
         &mut || Ok(EfficientNetLite0::load(weights_path(), device)?),
     )?)
@@ -377,7 +410,7 @@ struct SeedData<'a> {
     config: &'a LadderConfig,
     drive: PreparedDrive,
     truth: Truth,
-    held_out: &'a PreparedDrive,
+    held_out: &'a HeldOut,
     classes: &'a [String],
     log: &'a dyn Fn(&str),
 }
@@ -385,14 +418,14 @@ struct SeedData<'a> {
 fn run_seed(
     config: &LadderConfig,
     seed: u64,
-    held_out: &PreparedDrive,
+    held_out: &HeldOut,
     classes: &[String],
     log: &dyn Fn(&str),
 ) -> Result<SeedResult> {
     let mut clock = Stopwatch::default();
     log(&format!("seed {seed}: preparing the training drive"));
     let drive = clock.time("drive: simulation, preprocessing, patch features", || {
-        prepare(config, seed)
+        prepare(config, &DriveSpec::day(seed, config.minutes))
     })?;
     let data = DriveData::load(drive.clone())?;
     let s = SeedData {
@@ -715,9 +748,10 @@ fn labels_to_map(
     })?;
     drop(samples);
     let mut scores = RungScores::new(rung);
-    scores.segmentation = Some(clock.time(format!("{name}: held-out masks"), || {
-        held_out_scores(s, &model, false)
-    })?);
+    (scores.segmentation, scores.dusk_segmentation) = clock
+        .time(format!("{name}: held-out masks"), || {
+            held_out_scores(s, &model, false)
+        })?;
     let (map, variants) = clock.time(format!("{name}: masks and map"), || {
         fuse_predictions(s, &model)
     })?;
@@ -749,11 +783,12 @@ fn dense_rung(s: &SeedData, clock: &mut Stopwatch) -> Result<RungScores> {
     })?;
     drop(samples);
     let mut scores = RungScores::new(Rung::DenseSupervised);
-    let seg = clock.time("dense masks: held-out masks", || {
+    let (seg, dusk) = clock.time("dense masks: held-out masks", || {
         held_out_scores(s, &model, true)
     })?;
-    scores.of_dense = of_dense(Some(&seg), Some(seg.miou));
-    scores.segmentation = Some(seg);
+    scores.of_dense = of_dense(seg.as_ref(), seg.as_ref().map(|d| d.miou));
+    scores.segmentation = seg;
+    scores.dusk_segmentation = dusk;
     Ok(scores)
 }
 
@@ -819,16 +854,25 @@ fn train_segmentation(
     )?)
 }
 
-/// mIoU on the held-out drive, clusters matched on its pixels (identity for dense supervision).
+/// Scores on the held-out day drive and, when scored, at dusk, clusters matched on each drive's
+/// pixels (identity for dense supervision).
 fn held_out_scores(
     s: &SeedData,
     model: &SegmentationModel,
     identity: bool,
-) -> Result<SegmentationScores> {
-    let drives = std::slice::from_ref(s.held_out);
-    let eval = predict_drives(model, drives, None, s.config.eval_stride)?;
-    let matching = pixel_matching(&eval, model.num_classes(), s.classes.len(), identity);
-    Ok(score(&eval, &matching)?.0)
+) -> Result<(Option<SegmentationScores>, Option<SegmentationScores>)> {
+    let on = |drive: &PreparedDrive| -> Result<SegmentationScores> {
+        let eval = predict_drives(
+            model,
+            std::slice::from_ref(drive),
+            None,
+            s.config.eval_stride,
+        )?;
+        let matching = pixel_matching(&eval, model.num_classes(), s.classes.len(), identity);
+        Ok(score(&eval, &matching)?.0)
+    };
+    let dusk = s.held_out.dusk.as_ref().map(on).transpose()?;
+    Ok((Some(on(&s.held_out.day)?), dusk))
 }
 
 /// One frame's mask for the map, with class probabilities when the fusion is Bayesian.
@@ -1123,6 +1167,9 @@ const CLIP_NMI: Metric = Metric::new("clip NMI", true, false, |r| r.clips.as_ref
 const MIOU: Metric = Metric::new("held-out mIoU (%)", true, true, |r| {
     r.segmentation.as_ref().map(|s| s.miou)
 });
+const DUSK_MIOU: Metric = Metric::new("held-out dusk mIoU, no adaptation (%)", true, true, |r| {
+    r.dusk_segmentation.as_ref().map(|s| s.miou)
+});
 const OF_DENSE: Metric = Metric::new("of dense mIoU (%)", true, true, |r| r.of_dense);
 const MAP_ACCURACY: Metric = Metric::new("map accuracy (%)", true, true, |r| {
     r.map.as_ref().map(|m| m.accuracy)
@@ -1154,11 +1201,12 @@ const DEARER_KNOWN: Metric = Metric::new(
     true,
     |r| r.routes_known.as_ref().and_then(|x| x.dearer_than_shortest),
 );
-const METRICS: [&Metric; 12] = [
+const METRICS: [&Metric; 13] = [
     &CLIP_ACCURACY,
     &CLIP_NMI,
     &MIOU,
     &OF_DENSE,
+    &DUSK_MIOU,
     &MAP_ACCURACY,
     &MAP_COVERAGE,
     &ROUTE_MEAN,
@@ -1391,8 +1439,17 @@ impl LadderReport {
             "Drives: day, {} min, training seeds {:?}; the simulator draws the world and the \
              drive from one seed, so every seed is its own world, and none of these was used \
              while tuning. Held-out day drive `{}` (seed {}, never trained on): the masks are \
-             scored there. Maps and routes: the training drive's own world.",
-            config.minutes, config.seeds, self.held_out, config.held_out_seed
+             scored there{}. Maps and routes: the training drive's own world.",
+            config.minutes,
+            config.seeds,
+            self.held_out,
+            config.held_out_seed,
+            self.held_out_dusk
+                .as_ref()
+                .map_or(String::new(), |d| format!(
+                    ", and on `{d}`, the same world and path at dusk, by the day model with no \
+                 adaptation"
+                ))
         ));
         item(format!(
             "Audio (as `train_audio` with empty params): SE-R, {} epochs, β = {}, margin {}, \
@@ -1565,11 +1622,20 @@ impl LadderReport {
         }
         out.push_str("\n| --- |");
         out.push_str(&" --- |".repeat(self.classes.len()));
-        for r in s.rungs.iter() {
-            let Some(seg) = &r.segmentation else {
-                continue;
-            };
-            out.push_str(&format!("\n| {} |", r.rung.label()));
+        let scored = s.rungs.iter().flat_map(|r| {
+            [
+                r.segmentation
+                    .as_ref()
+                    .map(|seg| (r.rung.label().to_string(), seg)),
+                r.dusk_segmentation
+                    .as_ref()
+                    .map(|seg| (format!("{}, dusk", r.rung.label()), seg)),
+            ]
+            .into_iter()
+            .flatten()
+        });
+        for (label, seg) in scored {
+            out.push_str(&format!("\n| {label} |"));
             for iou in &seg.per_class_iou {
                 out.push_str(&format!(
                     " {} |",

@@ -56,11 +56,12 @@ impl Default for AugmentConfig {
             saturation: 0.2,
             hue_deg: 10.0,
             // Darker only: the light a day drive was recorded in is the brightest it will see.
-            // Light color and sensor noise are off: with them a tiny drive's training lost
-            // pixel accuracy where the exposure alone gained (docs/segmentation.md).
-            exposure_stops: [-1.5, 0.0],
-            white_balance: 0.0,
-            noise: 0.0,
+            // Down to 2.5 stops, with the light's color and the sensor's noise: on the ladder's
+            // held-out world at dusk this lifted a day model from 52.0 to 71.6 mIoU, at a cost in
+            // daylight (docs/segmentation.md, "Dusk without adaptation").
+            exposure_stops: [-2.5, 0.0],
+            white_balance: 0.2,
+            noise: 0.03,
         }
     }
 }
