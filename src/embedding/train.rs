@@ -190,8 +190,9 @@ enum BatchInputs<'a> {
         stored: &'a [Spectrogram],
         augmenter: SpectrumAugmenter,
         norm: NormStats,
-        /// Its own stream, so the batch order is the same with and without augmentation.
-        rng: ChaCha8Rng,
+        /// Its own stream, so the batch order is the same with and without augmentation
+        /// (boxed: the generator's state would make every variant as large).
+        rng: Box<ChaCha8Rng>,
         device: Device,
     },
 }
@@ -350,7 +351,9 @@ pub fn train(
             stored: spectrograms,
             augmenter: SpectrumAugmenter::new(&config.train.augment, &config.net),
             norm: norm.clone(),
-            rng: ChaCha8Rng::seed_from_u64(config.train.seed ^ AUGMENT_STREAM),
+            rng: Box::new(ChaCha8Rng::seed_from_u64(
+                config.train.seed ^ AUGMENT_STREAM,
+            )),
             device,
         }
     } else {
