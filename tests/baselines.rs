@@ -10,7 +10,7 @@ use tch::Device;
 use terrasense::audio::Spectrogram;
 use terrasense::embedding::{
     fine_tune, train, DeepClusteringConfig, DeepClusteringMethod, EmbeddingConfig, EmbeddingError,
-    EpochTriplets, InputFeatures, NetConfig, NoProgress, TrainConfig,
+    EpochTriplets, InputFeatures, NetConfig, NoProgress, SpectrumAugment, TrainConfig,
 };
 use terrasense::evaluate::metrics::score_clustering;
 use terrasense::experiment::clustering::{self, ClusteringExperiment};
@@ -61,6 +61,9 @@ fn autoencoder_config(embedding_dim: i64, beta: f64) -> EmbeddingConfig {
             batch_size: 16,
             beta,
             seed: 5,
+            // Pretrained as the clustering experiment pretrains the baselines: as their methods
+            // define them, without the spectrum augmentation.
+            augment: SpectrumAugment::none(),
             ..TrainConfig::default()
         },
     }
