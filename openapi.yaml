@@ -1029,7 +1029,10 @@ components:
             result `clustering_id`. `train_segmentation`: `clustering_id` (the dataset's newest),
             `train` (epochs 10, batch_size 8, lr 1e-3, poly_power 0.9, seed, augment
             (with `exposure_stops` [-2.5, 0], `white_balance` 0.2, `noise` 0.03), class_weight_c
-            1.02, frozen_blocks, `self_training` (`epochs` 3, `min_confidence` 0.9)), `net` (`decoder_channels`, `skip_channels`),
+            1.02, frozen_blocks, `self_training` (`epochs` 3, `min_confidence` 0.9),
+            `color_constancy` true: each recording's frames scaled per channel so that its
+            ground's mean color matches the training recordings', in training and in every mask
+            the model serves), `net` (`decoder_channels`, `skip_channels`),
             `label_share` (0.8: each cluster's most confident clips that label the path);
             result `segmentation_model_id`. `finetune` (the dataset holds the new recordings):
             `segmentation_model_id`, `clustering_id` (the model's), `epochs` (10, the whole

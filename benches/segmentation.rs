@@ -76,6 +76,7 @@ fn bench_training(
             image: image.clone(),
             labels: (0..n).map(|p| ((p / 997 + i as usize) % 5) as u8).collect(),
             visible: visible.clone(),
+            recording: 0,
         })
         .collect();
     let config = SegmentationConfig {
@@ -90,6 +91,7 @@ fn bench_training(
         },
         class_weights: Vec::new(),
         lineage: Lineage::default(),
+        color_reference: None,
     };
     let model = train(&samples, &config, None, Device::Cpu, &NoProgress)?;
     let per_frame: Vec<f64> = model

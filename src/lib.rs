@@ -7,6 +7,7 @@
 
 pub mod api;
 pub mod audio;
+pub mod cache;
 pub mod clustering;
 pub mod device;
 pub mod embedding;

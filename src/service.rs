@@ -140,6 +140,7 @@ pub struct AppState {
     pub map_cache: Arc<MapCache>,
     /// Segmentation networks loaded for masks, shared across requests.
     pub seg_models: Arc<crate::api::segmentation::SegModelCache>,
+    pub ground_colors: Arc<crate::api::segmentation::GroundColorCache>,
 }
 
 impl AppState {
@@ -175,6 +176,7 @@ impl AppState {
             device,
             map_cache: Arc::new(MapCache::default()),
             seg_models: Arc::default(),
+            ground_colors: Arc::default(),
         })
     }
 }

@@ -171,7 +171,9 @@ async fn the_pipeline_runs_every_stage_and_its_results_are_served() {
         assert_eq!(problem(response).await["status"], status);
     }
 
-    // POST /v1/segment: the same frame and calibration give the same mask.
+    // POST /v1/segment: the same frame and calibration give nearly the same mask (the masks
+    // endpoint scales the frame by its recording's color-constancy gains, close to 1 on the
+    // drive the model trained on; a lone posted frame is predicted as sent).
     let manifest: Value =
         serde_json::from_slice(&std::fs::read(summary.bundle_dir.join("recording.json")).unwrap())
             .unwrap();
@@ -183,7 +185,22 @@ async fn the_pipeline_runs_every_stage_and_its_results_are_served() {
     assert_eq!(response.status().as_u16(), 200);
     let posted = image::load_from_memory(&response.bytes().await.unwrap()).unwrap();
     let posted = posted.as_luma8().unwrap();
-    assert!(posted.dimensions() == mask.dimensions() && posted.as_raw() == mask.as_raw());
+    assert_eq!(posted.dimensions(), mask.dimensions());
+    let same = posted
+        .as_raw()
+        .iter()
+        .zip(mask.as_raw())
+        .filter(|(a, b)| a == b)
+        .count();
+    let agreement = same as f64 / mask.as_raw().len() as f64;
+    assert!(
+        agreement > 0.9,
+        "posted and served masks agree on {agreement:.3}"
+    );
+    // Unseen pixels are unseen in both.
+    for (a, b) in posted.as_raw().iter().zip(mask.as_raw()) {
+        assert_eq!(*a == 255, *b == 255);
+    }
     let small = {
         let mut bytes = Vec::new();
         image::RgbImage::new(8, 8)

@@ -6,6 +6,7 @@
 
 use std::sync::Arc;
 
+use image::RgbImage;
 use tch::Device;
 use terrasense::experiment::{prepare_drive, DriveSpec, PreparedDrive};
 use terrasense::preprocess::PreprocessParams;
@@ -16,6 +17,7 @@ use terrasense::segmentation::{
 };
 use terrasense::simulate::gt::GroundTruth;
 use terrasense::vision::efficientnet::{weights_path, EfficientNetLite0};
+use terrasense::vision::{ColorGains, GroundColor, LinearRgb};
 
 fn drive(seed: u64) -> PreparedDrive {
     let work = std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join("segmentation");
@@ -59,11 +61,20 @@ fn samples(drive: &PreparedDrive) -> Vec<(SegSample, Vec<u8>)> {
                     image,
                     labels,
                     visible: visible.clone(),
+                    recording: 0,
                 },
                 truth,
             )
         })
         .collect()
+}
+
+/// libtorch seeds new networks from one process-wide generator: tests that build networks
+/// hold this lock, so the training test's seeded run is not drawn from by a test beside it.
+static TORCH_RNG: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn torch_rng() -> std::sync::MutexGuard<'static, ()> {
+    TORCH_RNG.lock().unwrap_or_else(|p| p.into_inner())
 }
 
 /// A missing prerequisite is a test failure, never a silent pass.
@@ -115,6 +126,7 @@ fn path_accuracy(model: &SegmentationModel, data: &[(SegSample, Vec<u8>)]) -> (f
 fn a_short_training_on_weak_labels_beats_chance_and_reloads_identically() {
     require_weights();
     tch::set_num_threads(1);
+    let _rng = torch_rng();
     let train_data = samples(&drive(11));
     // Tiny drives see few classes, and another drive may see others: the masks are scored on
     // every visible pixel of the training drive's frames, of which the weak labels cover only
@@ -151,6 +163,7 @@ fn a_short_training_on_weak_labels_beats_chance_and_reloads_identically() {
             labels: "ground-truth".into(),
             parent: None,
         },
+        color_reference: None,
     };
     let train_samples: Vec<SegSample> = train_data.iter().map(|(s, _)| s.clone()).collect();
     let started = std::time::Instant::now();
@@ -207,7 +220,66 @@ fn a_short_training_on_weak_labels_beats_chance_and_reloads_identically() {
         }
     }
 
+    // Color constancy: the reference is the mean ground color of the training frames, and a
+    // recording under light three to five times dimmer and warmer is scaled back to it, so
+    // its masks are closer to the day frames' masks than the dim frames' are.
+    let mut day_color = GroundColor::default();
+    for s in &train_samples {
+        day_color.add(&s.image, &s.visible);
+    }
+    assert_eq!(model.config.color_reference, day_color.mean());
+    let dimming = [0.33f32, 0.25, 0.2];
+    let dim = ColorGains::toward(LinearRgb(dimming), LinearRgb([1.0; 3]));
+    let dusk: Vec<RgbImage> = test_data
+        .iter()
+        .map(|(s, _)| dim.applied(&s.image))
+        .collect();
+    let mut dusk_color = GroundColor::default();
+    for (image, (s, _)) in dusk.iter().zip(&test_data) {
+        dusk_color.add(image, &s.visible);
+    }
+    let gains = model.color_gains(&dusk_color);
+    for (g, d) in gains.gains().iter().zip(dimming) {
+        assert!((g * d - 1.0).abs() < 0.05, "gain {g} for dimming {d}");
+    }
+    let agreement = |scale: ColorGains| {
+        let (mut same, mut seen) = (0usize, 0usize);
+        for (image, (s, _)) in dusk.iter().zip(&test_data).take(6) {
+            let day = model.predict(&s.image, &s.visible).unwrap().classes;
+            let other = model
+                .predict(&scale.applied(image), &s.visible)
+                .unwrap()
+                .classes;
+            for ((a, b), v) in day.iter().zip(&other).zip(s.visible.iter()) {
+                seen += *v as usize;
+                same += (*v && a == b) as usize;
+            }
+        }
+        same as f64 / seen as f64
+    };
+    let (served, as_recorded) = (agreement(gains), agreement(ColorGains::IDENTITY));
+    eprintln!(
+        "gains {:?}; dusk masks agree with the day masks on {served:.3} of the pixels scaled \
+         back, on {as_recorded:.3} as recorded",
+        gains.gains()
+    );
+    // Not all agree (0.82 against 0.72 as recorded here): the dim frames lost detail to 8-bit
+    // quantisation, and this tiny net is fragile.
+    assert!(
+        served > as_recorded,
+        "dusk masks agree with the day masks on {served:.3} scaled back, {as_recorded:.3} as recorded"
+    );
+
     // Fine-tuning starts from the given model: one epoch at a tiny learning rate stays close.
+    // Its frames come from a dim recording of their own; the parent's reference is kept.
+    let dim_samples: Vec<SegSample> = train_samples[..8]
+        .iter()
+        .map(|s| SegSample {
+            image: dim.applied(&s.image),
+            recording: 1,
+            ..s.clone()
+        })
+        .collect();
     let tuned_config = SegmentationConfig {
         train: TrainConfig {
             epochs: 1,
@@ -217,13 +289,14 @@ fn a_short_training_on_weak_labels_beats_chance_and_reloads_identically() {
         ..config.clone()
     };
     let tuned = train(
-        &train_samples[..8],
+        &dim_samples,
         &tuned_config,
         Some(&model),
         Device::Cpu,
         &NoProgress,
     )
     .unwrap();
+    assert_eq!(tuned.config.color_reference, model.config.color_reference);
     let (tuned_acc, _) = accuracy(&tuned, &test_data[..4]);
     let (base_acc, _) = accuracy(&model, &test_data[..4]);
     assert!(
@@ -234,8 +307,10 @@ fn a_short_training_on_weak_labels_beats_chance_and_reloads_identically() {
 
 #[test]
 fn an_untrained_model_masks_any_size_and_marks_unseen_pixels() {
-    let model =
-        SegmentationModel::untrained(&SegNetConfig::default(), None, 1, Device::Cpu).unwrap();
+    let model = {
+        let _rng = torch_rng();
+        SegmentationModel::untrained(&SegNetConfig::default(), None, 1, Device::Cpu).unwrap()
+    };
     let image = image::RgbImage::from_pixel(37, 23, image::Rgb([90, 120, 60]));
     let mut visible = vec![true; 37 * 23];
     visible[..37].iter_mut().for_each(|v| *v = false);
@@ -246,4 +321,32 @@ fn an_untrained_model_masks_any_size_and_marks_unseen_pixels() {
     assert!(p.confidence[37..].iter().all(|&c| (0.2..=1.0).contains(&c)));
     let err = model.predict(&image, &visible[1..]).unwrap_err();
     assert!(err.to_string().contains("visibility"), "{err}");
+}
+
+#[test]
+fn a_model_saved_before_color_constancy_loads_without_it() {
+    let model = {
+        let _rng = torch_rng();
+        SegmentationModel::untrained(&SegNetConfig::default(), None, 1, Device::Cpu).unwrap()
+    };
+    let dir = tempfile::tempdir().unwrap();
+    model.save(dir.path()).unwrap();
+    let path = dir.path().join("config.json");
+    let mut config: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    assert!(config
+        .as_object_mut()
+        .unwrap()
+        .remove("color_reference")
+        .is_some());
+    std::fs::write(&path, config.to_string()).unwrap();
+    let loaded = SegmentationModel::load(dir.path(), Device::Cpu).unwrap();
+    assert_eq!(loaded.config.color_reference, None);
+    assert!(!loaded.uses_color_constancy());
+    let mut dim = GroundColor::default();
+    dim.add(
+        &RgbImage::from_pixel(2, 2, image::Rgb([20, 20, 20])),
+        &[true; 4],
+    );
+    assert!(loaded.color_gains(&dim).is_identity());
 }

@@ -15,14 +15,17 @@ use super::auth::{Authorized, Read};
 use super::models::{list_models, model_row, ListQuery, ModelView};
 use super::recordings::Page;
 use super::{ApiError, AppJson, AppQuery, BodyKind, Location, RouteSpec};
+use crate::cache::SharedLru;
 use crate::geometry::BevGrid;
-use crate::preprocess::views::{warp_frame, ViewError};
+use crate::preprocess::views::{
+    recording_ground_color, warp_frame, ViewError, GROUND_COLOR_FRAMES,
+};
 use crate::recording::manifest::CameraSpec;
 use crate::segmentation::{color_png, confidence_png, mask_png, Prediction, SegmentationModel};
 use crate::service::AppState;
 use crate::store::models::{ModelKind, ModelRow};
 use crate::store::recordings;
-use crate::vision::{BevImage, BevWarp};
+use crate::vision::{BevImage, BevWarp, ColorGains, GroundColor};
 
 pub const ROUTES: &[RouteSpec] = &[
     RouteSpec {
@@ -51,37 +54,30 @@ pub const ROUTES: &[RouteSpec] = &[
     },
 ];
 
-/// Loaded models, most recently used last; a few stay in memory.
-#[derive(Default)]
-pub struct SegModelCache {
-    models: Mutex<Vec<(String, Arc<Mutex<SegmentationModel>>)>>,
-}
-
-impl std::fmt::Debug for SegModelCache {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str("SegModelCache")
-    }
-}
-
+/// Models held in memory (loading one reads its weights from disk).
 const CACHED_MODELS: usize = 3;
 
-impl SegModelCache {
-    fn get(&self, id: &str) -> Option<Arc<Mutex<SegmentationModel>>> {
-        let mut models = self.models.lock().unwrap_or_else(|p| p.into_inner());
-        let at = models.iter().position(|(m, _)| m == id)?;
-        let entry = models.remove(at);
-        let model = Arc::clone(&entry.1);
-        models.push(entry);
-        Some(model)
-    }
+/// Loaded models by id; a few stay in memory.
+#[derive(Debug)]
+pub struct SegModelCache(SharedLru<Arc<Mutex<SegmentationModel>>>);
 
-    fn put(&self, id: &str, model: Arc<Mutex<SegmentationModel>>) {
-        let mut models = self.models.lock().unwrap_or_else(|p| p.into_inner());
-        models.retain(|(m, _)| m != id);
-        models.push((id.to_string(), model));
-        while models.len() > CACHED_MODELS {
-            models.remove(0);
-        }
+impl Default for SegModelCache {
+    fn default() -> Self {
+        Self(SharedLru::new(CACHED_MODELS))
+    }
+}
+
+/// Recordings' ground colors (color constancy) held in memory: measuring one warps 64 frames.
+const CACHED_GROUND_COLORS: usize = 64;
+
+/// The ground color of each recording a mask was asked for, by recording id. A stored
+/// recording never changes, so an entry never goes stale.
+#[derive(Debug)]
+pub struct GroundColorCache(SharedLru<GroundColor>);
+
+impl Default for GroundColorCache {
+    fn default() -> Self {
+        Self(SharedLru::new(CACHED_GROUND_COLORS))
     }
 }
 
@@ -90,7 +86,7 @@ async fn loaded_model(
     state: &AppState,
     row: &ModelRow,
 ) -> Result<Arc<Mutex<SegmentationModel>>, ApiError> {
-    if let Some(model) = state.seg_models.get(&row.id) {
+    if let Some(model) = state.seg_models.0.get(&row.id) {
         return Ok(model);
     }
     let dir = state.data_dir.root().join(&row.path);
@@ -100,7 +96,7 @@ async fn loaded_model(
         .map_err(|e| ApiError::internal("model-join", e))?
         .map_err(|e| ApiError::internal("model-load", e))?;
     let model = Arc::new(Mutex::new(model));
-    state.seg_models.put(&row.id, Arc::clone(&model));
+    state.seg_models.0.put(&row.id, Arc::clone(&model));
     Ok(model)
 }
 
@@ -147,15 +143,17 @@ fn mask_format(value: Option<&str>) -> Result<MaskFormat, ApiError> {
     }
 }
 
-/// Runs the model on a warped frame and encodes the answer, on the blocking pool.
+/// Runs the model on a warped frame scaled by `gains` and encodes the answer (the color
+/// overlay over the frame as recorded), on the blocking pool.
 async fn predict_png(
     model: Arc<Mutex<SegmentationModel>>,
     bev: BevImage,
+    gains: ColorGains,
     format: MaskFormat,
 ) -> Result<Response, ApiError> {
     let bytes = tokio::task::spawn_blocking(move || {
         let model = model.lock().unwrap_or_else(|p| p.into_inner());
-        let prediction: Prediction = model.predict_bev(&bev)?;
+        let prediction: Prediction = model.predict(&gains.applied(&bev.rgb), &bev.visible)?;
         match format {
             MaskFormat::Classes => mask_png(&prediction),
             MaskFormat::Color => color_png(&prediction, Some(&bev.rgb)),
@@ -191,18 +189,31 @@ async fn masks(
             id: query.recording_id.clone(),
         })?;
     let frame_index = query.frame_index;
-    let bev = tokio::task::spawn_blocking(move || warp_frame(&input, frame_index))
-        .await
-        .map_err(|e| ApiError::internal("warp-join", e))?
-        .map_err(|e| match e {
-            ViewError::NoSuchFrame { index, .. } => ApiError::NotFound {
-                kind: "frame",
-                id: index.to_string(),
-            },
-            other => ApiError::internal("frame-read", other),
-        })?;
     let model = loaded_model(&state, &row).await?;
-    predict_png(model, bev, format).await
+    let colors = Arc::clone(&state.ground_colors);
+    let recording_id = query.recording_id.clone();
+    let handle = Arc::clone(&model);
+    let (bev, gains) = tokio::task::spawn_blocking(move || {
+        let bev = warp_frame(&input, frame_index)?;
+        let model = handle.lock().unwrap_or_else(|p| p.into_inner());
+        if !model.uses_color_constancy() {
+            return Ok((bev, ColorGains::IDENTITY));
+        }
+        let color = colors.0.get_or_try_load(&recording_id, || {
+            recording_ground_color(&input, GROUND_COLOR_FRAMES)
+        })?;
+        Ok((bev, model.color_gains(&color)))
+    })
+    .await
+    .map_err(|e| ApiError::internal("warp-join", e))?
+    .map_err(|e| match e {
+        ViewError::NoSuchFrame { index, .. } => ApiError::NotFound {
+            kind: "frame",
+            id: index.to_string(),
+        },
+        other => ApiError::internal("frame-read", other),
+    })?;
+    predict_png(model, bev, gains, format).await
 }
 
 fn invalid_part(part: &str, detail: impl Into<String>) -> ApiError {
@@ -331,5 +342,6 @@ async fn segment(
     .await
     .map_err(|e| ApiError::internal("warp-join", e))??;
     let model = loaded_model(&state, &row).await?;
-    predict_png(model, bev, format).await
+    // A lone frame is predicted as sent: color constancy needs a drive's worth of ground.
+    predict_png(model, bev, ColorGains::IDENTITY, format).await
 }

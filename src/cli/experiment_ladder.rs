@@ -53,6 +53,9 @@ pub struct LadderArgs {
     /// Do not score the masks on the held-out drive at dusk.
     #[arg(long)]
     pub no_dusk: bool,
+    /// Train and predict without color constancy per recording (frames as recorded).
+    #[arg(long)]
+    pub no_color_constancy: bool,
     /// Start/goal pairs per seed.
     #[arg(long, default_value_t = 20)]
     pub route_pairs: usize,
@@ -103,6 +106,9 @@ pub fn run(args: LadderArgs) -> anyhow::Result<()> {
     }
     if let Some(n) = args.sensor_noise {
         augment.noise = n;
+    }
+    if args.no_color_constancy {
+        config.segmentation.color_constancy = false;
     }
     config.held_out_dusk = !args.no_dusk;
     config.route_pairs = args.route_pairs;

@@ -33,7 +33,8 @@ use tch::Device;
 use super::clustering::{ClusteringExperimentError, DriveData};
 use super::drives::{bundle_input, prepare_drive, DriveSpec, ExperimentError, PreparedDrive};
 use super::segmentation::{
-    bev_image, pixel_matching, predict_drives, samples, score, visibility, LabelSource, Log,
+    bev_image, drive_gains, pixel_matching, predict_drives, samples, score, visibility,
+    FrameColors, LabelSource, Log,
 };
 use crate::clustering::{
     cluster_terrains, most_confident, ClusteringError, TerrainClustering, AUDIO_KMEANS_RUNS,
@@ -255,6 +256,13 @@ pub struct RouteSummary {
     pub failed: usize,
 }
 
+/// A model's masks scored on the held-out day drive and, when scored, at dusk.
+#[derive(Debug, Clone, PartialEq)]
+pub struct HeldOutScores {
+    pub day: SegmentationScores,
+    pub dusk: Option<SegmentationScores>,
+}
+
 /// One rung's scores on one seed; sections a rung has nothing for are `None`.
 #[derive(Debug, Clone, PartialEq)]
 pub struct RungScores {
@@ -264,6 +272,9 @@ pub struct RungScores {
     pub segmentation: Option<SegmentationScores>,
     /// The held-out drive at dusk, no adaptation.
     pub dusk_segmentation: Option<SegmentationScores>,
+    /// The same model scored on the held-out frames as recorded, when it has color
+    /// constancy (what that step buys).
+    pub as_recorded: Option<HeldOutScores>,
     /// mIoU over the dense-supervised mIoU.
     pub of_dense: Option<f64>,
     /// The training drive's fused map against its world.
@@ -287,6 +298,7 @@ impl RungScores {
             clips: None,
             segmentation: None,
             dusk_segmentation: None,
+            as_recorded: None,
             of_dense: None,
             map: None,
             map_by_fusion: Vec::new(),
@@ -748,10 +760,9 @@ fn labels_to_map(
     })?;
     drop(samples);
     let mut scores = RungScores::new(rung);
-    (scores.segmentation, scores.dusk_segmentation) = clock
-        .time(format!("{name}: held-out masks"), || {
-            held_out_scores(s, &model, false)
-        })?;
+    clock.time(format!("{name}: held-out masks"), || {
+        score_held_out(s, &model, false, &mut scores)
+    })?;
     let (map, variants) = clock.time(format!("{name}: masks and map"), || {
         fuse_predictions(s, &model)
     })?;
@@ -783,12 +794,11 @@ fn dense_rung(s: &SeedData, clock: &mut Stopwatch) -> Result<RungScores> {
     })?;
     drop(samples);
     let mut scores = RungScores::new(Rung::DenseSupervised);
-    let (seg, dusk) = clock.time("dense masks: held-out masks", || {
-        held_out_scores(s, &model, true)
+    clock.time("dense masks: held-out masks", || {
+        score_held_out(s, &model, true, &mut scores)
     })?;
-    scores.of_dense = of_dense(seg.as_ref(), seg.as_ref().map(|d| d.miou));
-    scores.segmentation = seg;
-    scores.dusk_segmentation = dusk;
+    let seg = scores.segmentation.as_ref();
+    scores.of_dense = of_dense(seg, seg.map(|d| d.miou));
     Ok(scores)
 }
 
@@ -821,6 +831,7 @@ fn weak_samples(drive: &PreparedDrive, clusters: &ClipClusters) -> Result<Vec<Se
             image: bev_image(&artifacts, frame.index)?,
             labels,
             visible: visible.clone(),
+            recording: 0,
         });
     }
     Ok(out)
@@ -844,6 +855,7 @@ fn train_segmentation(
             labels: labels.to_string(),
             parent: None,
         },
+        color_reference: None,
     };
     Ok(seg::train(
         samples,
@@ -860,19 +872,60 @@ fn held_out_scores(
     s: &SeedData,
     model: &SegmentationModel,
     identity: bool,
-) -> Result<(Option<SegmentationScores>, Option<SegmentationScores>)> {
+    colors: FrameColors,
+) -> Result<HeldOutScores> {
     let on = |drive: &PreparedDrive| -> Result<SegmentationScores> {
         let eval = predict_drives(
             model,
             std::slice::from_ref(drive),
             None,
             s.config.eval_stride,
+            colors,
         )?;
         let matching = pixel_matching(&eval, model.num_classes(), s.classes.len(), identity);
         Ok(score(&eval, &matching)?.0)
     };
-    let dusk = s.held_out.dusk.as_ref().map(on).transpose()?;
-    Ok((Some(on(&s.held_out.day)?), dusk))
+    Ok(HeldOutScores {
+        day: on(&s.held_out.day)?,
+        dusk: s.held_out.dusk.as_ref().map(on).transpose()?,
+    })
+}
+
+/// A rung's held-out scores as the service serves its masks and, for a model with color
+/// constancy, with the frames as recorded too.
+fn score_held_out(
+    s: &SeedData,
+    model: &SegmentationModel,
+    identity: bool,
+    scores: &mut RungScores,
+) -> Result<()> {
+    let served = held_out_scores(s, model, identity, FrameColors::AsServed)?;
+    scores.segmentation = Some(served.day);
+    scores.dusk_segmentation = served.dusk;
+    if model.uses_color_constancy() {
+        scores.as_recorded = Some(held_out_scores(
+            s,
+            model,
+            identity,
+            FrameColors::AsRecorded,
+        )?);
+    }
+    Ok(())
+}
+
+/// A table cell: the mean of `values` and, over several seeds, the worst in brackets; "–"
+/// when there is none.
+fn mean_worst_cell(values: &[f64]) -> String {
+    if values.is_empty() {
+        return " – |".to_string();
+    }
+    let mean = values.iter().sum::<f64>() / values.len() as f64;
+    let worst = values.iter().copied().fold(f64::INFINITY, f64::min);
+    if values.len() > 1 {
+        format!(" {mean:.1} ({worst:.1}) |")
+    } else {
+        format!(" {mean:.1} |")
+    }
 }
 
 /// One frame's mask for the map, with class probabilities when the fusion is Bayesian.
@@ -945,10 +998,11 @@ fn fuse_predictions(s: &SeedData, model: &SegmentationModel) -> Result<(FusedMap
     let artifacts = s.drive.artifacts()?;
     let visible = visibility(&artifacts)?;
     let bayes = s.config.map.fusion == Fusion::Bayes;
+    let gains = drive_gains(model, &s.drive)?;
     let mut masks = |frames: &[usize]| -> Result<Vec<FrameMask>> {
         let images = frames
             .iter()
-            .map(|&f| bev_image(&artifacts, f))
+            .map(|&f| bev_image(&artifacts, f).map(|image| gains.applied(&image)))
             .collect::<std::result::Result<Vec<RgbImage>, _>>()?;
         let inputs: Vec<(&RgbImage, &[bool])> = images.iter().map(|i| (i, &visible[..])).collect();
         let predictions = model.predict_batch(&inputs)?;
@@ -1403,6 +1457,10 @@ impl LadderReport {
         line(&self.table(|metric, rung| metric.summary_cell(self, rung)));
         line("\n## Map accuracy by fusion: mean over seeds (worst seed)\n");
         line(&self.fusion_table(&self.seeds.iter().collect::<Vec<_>>()));
+        if let Some(table) = self.color_constancy_table(&self.seeds.iter().collect::<Vec<_>>()) {
+            line("\n## Color constancy: held-out mIoU as served and as recorded, mean over seeds (worst seed)\n");
+            line(&table);
+        }
         line("\n## Against the targets of issue 11 (mean over the seeds run)\n");
         line("| target | rung | measured | met |");
         line("| --- | --- | --- | --- |");
@@ -1565,16 +1623,58 @@ impl LadderReport {
             out.push_str(&format!("\n| {} |", rung.label()));
             for v in 0..MAP_VARIANTS.len() {
                 let values: Vec<f64> = per_seed.iter().map(|m| 100.0 * m[v].accuracy).collect();
-                let mean = values.iter().sum::<f64>() / values.len() as f64;
-                let worst = values.iter().copied().fold(f64::INFINITY, f64::min);
-                out.push_str(&if values.len() > 1 {
-                    format!(" {mean:.1} ({worst:.1}) |")
-                } else {
-                    format!(" {mean:.1} |")
-                });
+                out.push_str(&mean_worst_cell(&values));
             }
         }
         out
+    }
+
+    /// Held-out mIoU (%) per rung whose model has color constancy: as served (frames scaled
+    /// per drive) and as recorded, by day and at dusk; `None` when no rung has it.
+    fn color_constancy_table(&self, seeds: &[&SeedResult]) -> Option<String> {
+        type Pick = fn(&RungScores) -> Option<f64>;
+        const COLUMNS: [(&str, Pick); 4] = [
+            ("day, as served", |r| {
+                r.segmentation.as_ref().map(|x| x.miou)
+            }),
+            ("day, as recorded", |r| {
+                r.as_recorded.as_ref().map(|x| x.day.miou)
+            }),
+            ("dusk, as served", |r| {
+                r.dusk_segmentation.as_ref().map(|x| x.miou)
+            }),
+            ("dusk, as recorded", |r| {
+                r.as_recorded.as_ref()?.dusk.as_ref().map(|x| x.miou)
+            }),
+        ];
+        let mut out = String::from("| rung |");
+        for (name, _) in COLUMNS {
+            out.push_str(&format!(" {name} |"));
+        }
+        out.push_str("\n| --- |");
+        out.push_str(&" --- |".repeat(COLUMNS.len()));
+        let mut any = false;
+        for rung in RUNGS {
+            let per_seed: Vec<&RungScores> = seeds
+                .iter()
+                .filter_map(|s| s.rung(rung))
+                .filter(|r| r.as_recorded.is_some())
+                .collect();
+            if per_seed.is_empty() {
+                continue;
+            }
+            any = true;
+            out.push_str(&format!("\n| {} |", rung.label()));
+            for (_, pick) in COLUMNS {
+                let values: Vec<f64> = per_seed
+                    .iter()
+                    .filter_map(|r| pick(r))
+                    .map(|v| 100.0 * v)
+                    .collect();
+                out.push_str(&mean_worst_cell(&values));
+            }
+        }
+        any.then_some(out)
     }
 
     fn seed_section(&self, s: &SeedResult) -> String {
@@ -1616,6 +1716,10 @@ impl LadderReport {
         }
         out.push_str("\n\nMap accuracy by fusion (%):\n\n");
         out.push_str(&self.fusion_table(&[s]));
+        if let Some(table) = self.color_constancy_table(&[s]) {
+            out.push_str("\n\nColor constancy, held-out mIoU (%):\n\n");
+            out.push_str(&table);
+        }
         out.push_str("\n\nHeld-out IoU per class (%):\n\n| rung |");
         for c in &self.classes {
             out.push_str(&format!(" {c} |"));

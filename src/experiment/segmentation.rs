@@ -17,12 +17,13 @@ use serde::Serialize;
 use tch::Device;
 
 use super::drives::{
-    prepare_drive, read_assignments, write_assignments, ClipAssignment, DriveSpec, ExperimentError,
-    PreparedDrive,
+    bundle_input, prepare_drive, read_assignments, write_assignments, ClipAssignment, DriveSpec,
+    ExperimentError, PreparedDrive,
 };
 use crate::evaluate::metrics::{
     hungarian_max, Matching, SegmentationAccumulator, SegmentationScores, WeakLabelScores,
 };
+use crate::preprocess::views::{recording_ground_color, GROUND_COLOR_FRAMES};
 use crate::preprocess::{Artifacts, PreprocessParams};
 use crate::segmentation::{
     color_png, dense_labels, palette, train, weak_label_image, ClipClusters, EpochStats, Lineage,
@@ -32,6 +33,7 @@ use crate::segmentation::{
 use crate::simulate::gt::GroundTruth;
 use crate::simulate::Condition;
 use crate::vision::efficientnet::{weights_path, EfficientNetLite0};
+use crate::vision::ColorGains;
 
 /// Label methods the clustering experiment writes, in the order of the table.
 pub const AUDIO_METHODS: [&str; 2] = ["se-r", "dec"];
@@ -261,7 +263,7 @@ pub(crate) fn samples(
     num_classes: usize,
 ) -> Result<Vec<SegSample>, ExperimentError> {
     let mut out = Vec::new();
-    for drive in drives {
+    for (recording, drive) in drives.iter().enumerate() {
         let artifacts = drive.artifacts()?;
         let gt = GroundTruth::load(&drive.gt_dir()).map_err(gt_err)?;
         let visible = visibility(&artifacts)?;
@@ -274,6 +276,7 @@ pub(crate) fn samples(
                 image: bev_image(&artifacts, frame)?,
                 labels: frame_labels(&artifacts, &gt, clips.as_ref(), frame, num_classes)?,
                 visible: visible.clone(),
+                recording,
             });
         }
     }
@@ -289,11 +292,36 @@ pub(crate) struct Evaluation {
     frames: Vec<(usize, usize)>,
 }
 
+/// The gains `model` wants on `drive`'s frames, measured as the service measures a stored
+/// recording's (color constancy; identity for a model without it).
+pub(crate) fn drive_gains(
+    model: &SegmentationModel,
+    drive: &PreparedDrive,
+) -> Result<ColorGains, ExperimentError> {
+    if !model.uses_color_constancy() {
+        return Ok(ColorGains::IDENTITY);
+    }
+    let dir = drive.bundle_dir();
+    let color = recording_ground_color(&bundle_input(&dir)?, GROUND_COLOR_FRAMES)
+        .map_err(|e| ExperimentError::Other(format!("{}: {e}", dir.display())))?;
+    Ok(model.color_gains(&color))
+}
+
+/// How frames reach a model when it is scored.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum FrameColors {
+    /// Scaled by the model's color constancy per drive, as the service serves masks.
+    AsServed,
+    /// As recorded (what the model sees without color constancy).
+    AsRecorded,
+}
+
 pub(crate) fn predict_drives(
     model: &SegmentationModel,
     drives: &[PreparedDrive],
     weak_method: Option<&str>,
     stride: usize,
+    colors: FrameColors,
 ) -> Result<Evaluation, ExperimentError> {
     let k = model.num_classes();
     let mut eval = Evaluation {
@@ -310,10 +338,14 @@ pub(crate) fn predict_drives(
             Some(m) => Some(clusters(drive, m)?),
             None => None,
         };
+        let gains = match colors {
+            FrameColors::AsServed => drive_gains(model, drive)?,
+            FrameColors::AsRecorded => ColorGains::IDENTITY,
+        };
         for group in kept_frames(&artifacts, stride).chunks(8) {
             let images = group
                 .iter()
-                .map(|&f| bev_image(&artifacts, f))
+                .map(|&f| bev_image(&artifacts, f).map(|image| gains.applied(&image)))
                 .collect::<Result<Vec<_>, _>>()?;
             let inputs: Vec<(&RgbImage, &[bool])> =
                 images.iter().map(|i| (i, &visible[..])).collect();
@@ -452,6 +484,7 @@ fn train_model(
             ..config.train.clone()
         },
         class_weights: Vec::new(),
+        color_reference: None,
         lineage: Lineage {
             labels: source.name(),
             parent: init.map(|m| m.config.lineage.labels.clone()),
@@ -543,13 +576,25 @@ pub fn run(
             LabelSource::Clips(m) => (Some(m.as_str()), None),
             LabelSource::Dense => (None, None),
         };
-        let eval = predict_drives(&model, &heldout, weak, config.eval_stride)?;
+        let eval = predict_drives(
+            &model,
+            &heldout,
+            weak,
+            config.eval_stride,
+            FrameColors::AsServed,
+        )?;
         let matching = pixel_matching(&eval, k, classes.len(), *source == LabelSource::Dense);
         let (scores, mut recall) = score(&eval, &matching)?;
         if let Some(m) = weak_on_training {
             // The held-out drives have no labels from this method: the weak labels' recall
             // is taken on the training drives (masks there are not scored).
-            let on_train = predict_drives(&model, &train_drives, Some(m), config.eval_stride)?;
+            let on_train = predict_drives(
+                &model,
+                &train_drives,
+                Some(m),
+                config.eval_stride,
+                FrameColors::AsServed,
+            )?;
             recall = score(&on_train, &matching)?.1;
         }
         log(&format!("  held-out day mIoU {:.3}", scores.miou));
@@ -642,7 +687,13 @@ fn dusk_one(
 ) -> Result<DuskScores, ExperimentError> {
     let k = config.net.num_classes as usize;
     let classes = day_row.segmentation.per_class_iou.len();
-    let eval_before = predict_drives(day_model, dusk_heldout, None, config.eval_stride)?;
+    let eval_before = predict_drives(
+        day_model,
+        dusk_heldout,
+        None,
+        config.eval_stride,
+        FrameColors::AsServed,
+    )?;
     let before_matching = pixel_matching(&eval_before, k, classes, false);
     let (before, _) = score(&eval_before, &before_matching)?;
     log(&format!("dusk before fine-tuning: mIoU {:.3}", before.miou));
@@ -660,7 +711,13 @@ fn dusk_one(
         log,
     )?;
     drop(s);
-    let eval_after = predict_drives(&tuned, dusk_heldout, None, config.eval_stride)?;
+    let eval_after = predict_drives(
+        &tuned,
+        dusk_heldout,
+        None,
+        config.eval_stride,
+        FrameColors::AsServed,
+    )?;
     let after_matching = pixel_matching(&eval_after, k, classes, false);
     let (after, _) = score(&eval_after, &after_matching)?;
     log(&format!("dusk after fine-tuning: mIoU {:.3}", after.miou));

@@ -10,12 +10,13 @@ use super::registry::JobError;
 use super::stages::{resolve_recordings, retry, StageEnv};
 use crate::geometry::Trajectory;
 use crate::mapping::{FrameLabels, Fusion, MapBuilder, MapParams};
-use crate::preprocess::views::warp_frame;
-use crate::preprocess::PreprocessParams;
+use crate::preprocess::views::{recording_ground_color, warp_frame, GROUND_COLOR_FRAMES};
+use crate::preprocess::{PreprocessParams, RecordingInput};
 use crate::segmentation::SegmentationModel;
 use crate::store::maps::{save_map, MapLineage};
 use crate::store::models::{self, ModelKind};
 use crate::store::recordings;
+use crate::vision::ColorGains;
 
 pub const BUILD_MAP: &str = "build_map";
 
@@ -30,6 +31,19 @@ struct BuildMapRequest {
 
 fn abort(e: impl std::fmt::Display) -> JobError {
     JobError::Abort(e.to_string())
+}
+
+/// The gains `model` wants on the frames of `input` (color constancy; identity for models
+/// without it, so their recordings are not read twice).
+fn recording_gains(
+    model: &SegmentationModel,
+    input: &RecordingInput,
+) -> Result<ColorGains, JobError> {
+    if !model.uses_color_constancy() {
+        return Ok(ColorGains::IDENTITY);
+    }
+    let color = recording_ground_color(input, GROUND_COLOR_FRAMES).map_err(abort)?;
+    Ok(model.color_gains(&color))
 }
 
 pub fn build_map_job(env: &StageEnv, ctx: &JobContext) -> Result<serde_json::Value, JobError> {
@@ -80,13 +94,15 @@ pub fn build_map_job(env: &StageEnv, ctx: &JobContext) -> Result<serde_json::Val
                 Some(MapBuilder::new(request.map, &input.bev, model.num_classes()).map_err(abort)?);
         }
         let map = builder.as_mut().ok_or_else(|| abort("no map builder"))?;
+        let gains = recording_gains(&model, &input)?;
         for frame in &input.frames {
             ctx.checkpoint()?;
             if trajectory.pose_at(frame.timestamp).is_none() {
                 skipped += 1;
                 continue;
             }
-            let bev = warp_frame(&input, frame.index).map_err(abort)?;
+            let mut bev = warp_frame(&input, frame.index).map_err(abort)?;
+            gains.apply(&mut bev.rgb);
             let prediction = model.predict_bev(&bev).map_err(abort)?;
             let probabilities = match request.map.fusion {
                 Fusion::Majority | Fusion::Confidence => None,

@@ -45,11 +45,12 @@ fn visibility(artifacts: &Artifacts) -> Result<Arc<[bool]>, JobError> {
     Ok(image.pixels().map(|p| p.0[0] > 127).collect())
 }
 
-/// The weakly labelled BEV images of one preprocessed recording: frames with at least one
-/// labelled path pixel.
+/// The weakly labelled BEV images of one preprocessed recording (numbered `recording` in
+/// the training set): frames with at least one labelled path pixel.
 fn weak_samples(
     artifacts: &Artifacts,
     clusters: &ClipClusters,
+    recording: usize,
     out: &mut Vec<SegSample>,
 ) -> Result<(), JobError> {
     let visible = visibility(artifacts)?;
@@ -73,6 +74,7 @@ fn weak_samples(
             image,
             labels,
             visible: Arc::clone(&visible),
+            recording,
         });
     }
     Ok(())
@@ -283,7 +285,7 @@ pub fn train_segmentation_job(
         let artifacts =
             Artifacts::open(&env.data_dir.root().join(&pre.path)).map_err(stage_error)?;
         let recording_clusters = clusters.get(recording_id).unwrap_or(&no_labels);
-        weak_samples(&artifacts, recording_clusters, &mut samples)?;
+        weak_samples(&artifacts, recording_clusters, i, &mut samples)?;
         ctx.checkpoint()?;
     }
     if samples.is_empty() {
@@ -306,6 +308,7 @@ pub fn train_segmentation_job(
             labels: clustering_id.clone(),
             parent: None,
         },
+        color_reference: None,
     };
     let model = segmentation::train(
         &samples,
@@ -402,7 +405,7 @@ pub fn finetune_job(env: &StageEnv, ctx: &JobContext) -> Result<serde_json::Valu
         labelled_clips += assigned.len();
         let clusters =
             ClipClusters::from_pairs(assigned.into_iter().map(|(c, k)| (c, Some(k as usize))));
-        weak_samples(&artifacts, &clusters, &mut samples)?;
+        weak_samples(&artifacts, &clusters, i, &mut samples)?;
         ctx.checkpoint()?;
     }
     if samples.is_empty() {

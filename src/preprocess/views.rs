@@ -14,7 +14,7 @@ use crate::audio::{
 use crate::geometry::path::{rasterise_path, ClipTimeline, NO_CLIP};
 use crate::geometry::Trajectory;
 use crate::recording::clip_spans;
-use crate::vision::{BevImage, BevWarp};
+use crate::vision::{BevImage, BevWarp, GroundColor};
 
 #[derive(Debug, thiserror::Error)]
 pub enum ViewError {
@@ -68,6 +68,35 @@ pub fn warp_frame(input: &RecordingInput, frame_index: usize) -> Result<BevImage
             message: e.to_string(),
         })
     })
+}
+
+/// Frames a recording's ground color is measured on: evenly spaced over the drive, enough
+/// for a stable mean (the ground of 64 frames is over a million pixels) and cheap to warp.
+pub const GROUND_COLOR_FRAMES: usize = 64;
+
+/// The mean color of the ground a recording sees, over up to `max_frames` evenly spaced
+/// frames (color constancy, [`crate::vision::color`]).
+pub fn recording_ground_color(
+    input: &RecordingInput,
+    max_frames: usize,
+) -> Result<GroundColor, ViewError> {
+    let n = input.frames.len();
+    let take = max_frames.min(n).max(1);
+    let mut color = GroundColor::default();
+    let camera = input.manifest.camera_model();
+    let warp = BevWarp::new(&input.bev, &camera);
+    for k in 0..take.min(n) {
+        let index = k * n / take;
+        let image = decode_frame(&input.frames[index].path, camera.width, camera.height)?;
+        let bev = warp.warp(&image).map_err(|e| {
+            ViewError::Preprocess(PreprocessError::Frame {
+                index,
+                message: e.to_string(),
+            })
+        })?;
+        color.add(&bev.rgb, &bev.visible);
+    }
+    Ok(color)
 }
 
 /// The frame warped into its BEV grid; with `overlay_path`, path cells are tinted by the

@@ -14,6 +14,7 @@ use rand::Rng;
 use serde::{Deserialize, Serialize};
 
 use super::SegmentationError;
+use crate::vision::color::{linear_to_srgb, srgb_to_linear};
 use crate::vision::efficientnet::{IMAGENET_MEAN, IMAGENET_STD};
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -308,24 +309,6 @@ impl Exposure {
                 *v = out.clamp(0.0, 1.0);
             }
         }
-    }
-}
-
-/// The sRGB transfer function's inverse (IEC 61966-2-1).
-fn srgb_to_linear(v: f32) -> f32 {
-    if v <= 0.040_45 {
-        v / 12.92
-    } else {
-        ((v + 0.055) / 1.055).powf(2.4)
-    }
-}
-
-fn linear_to_srgb(l: f32) -> f32 {
-    let l = l.clamp(0.0, 1.0);
-    if l <= 0.003_130_8 {
-        12.92 * l
-    } else {
-        1.055 * l.powf(1.0 / 2.4) - 0.055
     }
 }
 

@@ -26,6 +26,7 @@ use super::labels::{class_histogram, class_weights, pseudo_labels, WEIGHT_C};
 use super::loss::weighted_cross_entropy;
 use super::model::{SegNet, SegNetConfig, ENCODER};
 use super::SegmentationError;
+use crate::vision::color::{ColorGains, GroundColor, LinearRgb};
 use crate::vision::efficientnet::weights_path;
 
 pub const WEIGHTS_FILE: &str = "weights.safetensors";
@@ -40,6 +41,9 @@ pub struct SegSample {
     pub image: RgbImage,
     pub labels: Vec<u8>,
     pub visible: Arc<[bool]>,
+    /// Which recording of the training set the frame comes from (any numbering): color
+    /// constancy scales each recording's frames by that recording's gains.
+    pub recording: usize,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -66,6 +70,10 @@ pub struct TrainConfig {
     pub imagenet_weights: Option<PathBuf>,
     /// Epochs on the model's own confident predictions after the `epochs` on the labels.
     pub self_training: SelfTraining,
+    /// Color constancy per recording ([`crate::vision::color`]): each recording's frames are scaled
+    /// so that its ground's mean color matches the training set's, in training and wherever
+    /// the model predicts. Off: frames are used as recorded.
+    pub color_constancy: bool,
 }
 
 /// Self-training: after the epochs on the given labels, every sample is relabelled with its
@@ -114,6 +122,7 @@ impl Default for TrainConfig {
             pretrained: true,
             imagenet_weights: None,
             self_training: SelfTraining::default(),
+            color_constancy: true,
         }
     }
 }
@@ -180,6 +189,12 @@ pub struct SegmentationConfig {
     /// The class weights the loss used (from the training labels).
     pub class_weights: Vec<f32>,
     pub lineage: Lineage,
+    /// The mean linear color of the training recordings' ground, which every recording's
+    /// frames are scaled to (set by training with `train.color_constancy`; a fine-tuned model
+    /// keeps its parent's). `None`: frames are used as recorded (also models saved before
+    /// color constancy existed).
+    #[serde(default)]
+    pub color_reference: Option<LinearRgb>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -298,9 +313,22 @@ fn check_samples(samples: &[SegSample]) -> Result<(u32, u32), SegmentationError>
     Ok((w, h))
 }
 
+/// The training frames and the color-constancy gains of each (one per sample).
+struct Frames<'a> {
+    samples: &'a [SegSample],
+    gains: Vec<ColorGains>,
+}
+
+impl Frames<'_> {
+    /// Sample `i`'s image as the network sees it (scaled by its recording's gains).
+    fn image(&self, i: usize) -> RgbImage {
+        self.gains[i].applied(&self.samples[i].image)
+    }
+}
+
 /// One batch as tensors on `device`: inputs N×3×H×W and labels N×H×W.
 fn batch_tensors(
-    samples: &[SegSample],
+    frames: &Frames,
     label_images: &[&[u8]],
     order: &[usize],
     augmenter: &Augmenter,
@@ -311,8 +339,8 @@ fn batch_tensors(
     let mut labels = Vec::new();
     let (mut w, mut h) = (0, 0);
     for &i in order {
-        let s = &samples[i];
-        let a = augmenter.apply(&s.image, label_images[i], &s.visible, rng);
+        let image = frames.image(i);
+        let a = augmenter.apply(&image, label_images[i], &frames.samples[i].visible, rng);
         (w, h) = (a.width as i64, a.height as i64);
         chw.extend_from_slice(&a.chw);
         labels.extend_from_slice(&a.labels);
@@ -349,17 +377,17 @@ impl Trainer {
     fn run(
         &mut self,
         net: &SegNet,
-        samples: &[SegSample],
+        frames: &Frames,
         labels: &[&[u8]],
         class_w: &Tensor,
         epochs: std::ops::Range<usize>,
         progress: &dyn TrainProgress<EpochStats>,
     ) -> Result<(), SegmentationError> {
         let device = class_w.device();
-        let batches_per_epoch = samples.len().div_ceil(self.batch_size);
+        let batches_per_epoch = frames.samples.len().div_ceil(self.batch_size);
         for epoch in epochs {
             let started = Instant::now();
-            let mut order: Vec<usize> = (0..samples.len()).collect();
+            let mut order: Vec<usize> = (0..frames.samples.len()).collect();
             order.shuffle(&mut self.rng);
             let (mut loss_sum, mut labelled_sum) = (0f64, 0u64);
             for batch in order.chunks(self.batch_size) {
@@ -370,7 +398,7 @@ impl Trainer {
                     self.lr * (1.0 - self.step as f64 / self.total_steps).powf(self.poly_power);
                 self.optimiser.set_lr(lr);
                 let (xs, ys, labelled) = batch_tensors(
-                    samples,
+                    frames,
                     labels,
                     batch,
                     &self.augmenter,
@@ -408,13 +436,19 @@ const PSEUDO_LABEL_BATCH: usize = 8;
 /// Every sample's self-training labels from `model` (see [`SelfTraining`]).
 fn pseudo_label_all(
     model: &SegmentationModel,
-    samples: &[SegSample],
+    frames: &Frames,
     min_confidence: f32,
 ) -> Result<Vec<Vec<u8>>, SegmentationError> {
-    let mut out = Vec::with_capacity(samples.len());
-    for chunk in samples.chunks(PSEUDO_LABEL_BATCH) {
-        let inputs: Vec<(&RgbImage, &[bool])> =
-            chunk.iter().map(|s| (&s.image, &s.visible[..])).collect();
+    let mut out = Vec::with_capacity(frames.samples.len());
+    let indices: Vec<usize> = (0..frames.samples.len()).collect();
+    for batch in indices.chunks(PSEUDO_LABEL_BATCH) {
+        let images: Vec<RgbImage> = batch.iter().map(|&i| frames.image(i)).collect();
+        let chunk: Vec<&SegSample> = batch.iter().map(|&i| &frames.samples[i]).collect();
+        let inputs: Vec<(&RgbImage, &[bool])> = images
+            .iter()
+            .zip(&chunk)
+            .map(|(image, s)| (image, &s.visible[..]))
+            .collect();
         for (s, p) in chunk.iter().zip(model.predict_batch(&inputs)?) {
             out.push(pseudo_labels(
                 &s.labels,
@@ -441,6 +475,47 @@ fn class_weight_tensor(
     let weights = class_weights(&histogram, c);
     let tensor = Tensor::f_from_slice(&weights)?.f_to_device(device)?;
     Ok((weights, tensor))
+}
+
+/// The ground color of each recording among `samples`, by recording number.
+fn recording_colors(samples: &[SegSample]) -> HashMap<usize, GroundColor> {
+    let mut colors: HashMap<usize, GroundColor> = HashMap::new();
+    for s in samples {
+        colors
+            .entry(s.recording)
+            .or_default()
+            .add(&s.image, &s.visible);
+    }
+    colors
+}
+
+/// The mean ground color of all training frames together (`None` if they see no ground).
+fn training_reference(samples: &[SegSample]) -> Option<LinearRgb> {
+    let mut all = GroundColor::default();
+    for color in recording_colors(samples).values() {
+        all.merge(color);
+    }
+    all.mean()
+}
+
+/// Each sample's gains toward `reference` (identity without one).
+fn sample_gains(samples: &[SegSample], reference: Option<LinearRgb>) -> Vec<ColorGains> {
+    let Some(reference) = reference else {
+        return vec![ColorGains::IDENTITY; samples.len()];
+    };
+    let per_recording: HashMap<usize, ColorGains> = recording_colors(samples)
+        .into_iter()
+        .map(|(r, color)| {
+            let gains = color.mean().map_or(ColorGains::IDENTITY, |mean| {
+                ColorGains::toward(reference, mean)
+            });
+            (r, gains)
+        })
+        .collect();
+    samples
+        .iter()
+        .map(|s| per_recording[&s.recording])
+        .collect()
 }
 
 /// Trains a model on `samples`: from the ImageNet encoder and a fresh decoder, or, with
@@ -483,6 +558,15 @@ pub fn train(
         None => {}
     }
     freeze_encoder_layers(&vs, tc.frozen_blocks);
+    let color_reference = match init {
+        Some(model) => model.config.color_reference,
+        None if tc.color_constancy => training_reference(samples),
+        None => None,
+    };
+    let frames = Frames {
+        samples,
+        gains: sample_gains(samples, color_reference),
+    };
     let total_epochs = tc.epochs + tc.self_training.epochs;
     let mut trainer = Trainer {
         optimiser: nn::Adam::default().build(&vs, tc.lr)?,
@@ -497,9 +581,10 @@ pub fn train(
         curve: TrainingCurve::default(),
     };
     let given: Vec<&[u8]> = samples.iter().map(|s| s.labels.as_slice()).collect();
-    trainer.run(&net, samples, &given, &class_w, 0..tc.epochs, progress)?;
+    trainer.run(&net, &frames, &given, &class_w, 0..tc.epochs, progress)?;
     let mut config = config.clone();
     config.class_weights = weights;
+    config.color_reference = color_reference;
     let mut model = SegmentationModel {
         vs,
         net,
@@ -508,12 +593,12 @@ pub fn train(
         metrics: None,
     };
     if tc.self_training.epochs > 0 {
-        let pseudo = pseudo_label_all(&model, samples, tc.self_training.min_confidence)?;
+        let pseudo = pseudo_label_all(&model, &frames, tc.self_training.min_confidence)?;
         let (_, pseudo_w) = class_weight_tensor(&pseudo, k, tc.class_weight_c, device)?;
         let pseudo: Vec<&[u8]> = pseudo.iter().map(Vec::as_slice).collect();
         trainer.run(
             &model.net,
-            samples,
+            &frames,
             &pseudo,
             &pseudo_w,
             tc.epochs..total_epochs,
@@ -569,6 +654,7 @@ impl SegmentationModel {
                 train,
                 class_weights: vec![1.0; net.num_classes as usize],
                 lineage: Lineage::default(),
+                color_reference: None,
             },
             curve: TrainingCurve::default(),
             metrics: None,
@@ -581,6 +667,21 @@ impl SegmentationModel {
 
     pub fn num_classes(&self) -> usize {
         self.config.net.num_classes as usize
+    }
+
+    /// The gains to apply to every frame of a recording whose ground is `recording` before
+    /// this model predicts on it (identity for models without color constancy, or when the
+    /// recording sees no ground).
+    pub fn color_gains(&self, recording: &GroundColor) -> ColorGains {
+        match (self.config.color_reference, recording.mean()) {
+            (Some(reference), Some(mean)) => ColorGains::toward(reference, mean),
+            _ => ColorGains::IDENTITY,
+        }
+    }
+
+    /// Whether predictions need the recording's ground color ([`Self::color_gains`]).
+    pub fn uses_color_constancy(&self) -> bool {
+        self.config.color_reference.is_some()
     }
 
     /// Writes the version folder: `weights.safetensors`, `config.json`, `curve.json` and, when

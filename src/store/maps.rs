@@ -5,16 +5,16 @@
 //! and the raster with [`load_grid`], through a small [`MapCache`] so that route requests
 //! do not decode the PNG each time.
 
-use std::collections::VecDeque;
 use std::io::Cursor;
 use std::path::{Path, PathBuf};
-use std::sync::{Arc, Mutex};
+use std::sync::Arc;
 
 use serde::{Deserialize, Serialize};
 use serde_json::{json, Value};
 
 use super::db::{Db, StoreError};
 use super::DataDir;
+use crate::cache::SharedLru;
 use crate::mapping::export::classes_image;
 use crate::mapping::{FusedMap, MapParams, VoteStats};
 use crate::planning::{ClassGrid, GridGeoref};
@@ -273,10 +273,7 @@ pub fn load_grid(data_root: &Path, row: &MapRow) -> Result<ClassGrid, StoreError
 /// The few most recently used decoded maps, by id. Maps never change once stored, so an
 /// entry never goes stale.
 #[derive(Debug)]
-pub struct MapCache {
-    capacity: usize,
-    entries: Mutex<VecDeque<(String, Arc<ClassGrid>)>>,
-}
+pub struct MapCache(SharedLru<Arc<ClassGrid>>);
 
 impl Default for MapCache {
     fn default() -> Self {
@@ -286,10 +283,7 @@ impl Default for MapCache {
 
 impl MapCache {
     pub fn new(capacity: usize) -> Self {
-        Self {
-            capacity: capacity.max(1),
-            entries: Mutex::new(VecDeque::new()),
-        }
+        Self(SharedLru::new(capacity))
     }
 
     /// The map's grid, decoded from its folder if it is not cached (blocking on a miss).
@@ -298,37 +292,13 @@ impl MapCache {
         data_root: &Path,
         row: &MapRow,
     ) -> Result<Arc<ClassGrid>, StoreError> {
-        if let Some(grid) = self.lookup(&row.id) {
-            return Ok(grid);
-        }
-        // Decoded outside the lock: two misses of one map may both decode it, which is cheaper
-        // than making every other map's request wait.
-        let grid = Arc::new(load_grid(data_root, row)?);
-        let mut entries = self.lock();
-        if !entries.iter().any(|(id, _)| id == &row.id) {
-            entries.push_front((row.id.clone(), Arc::clone(&grid)));
-            entries.truncate(self.capacity);
-        }
-        Ok(grid)
-    }
-
-    fn lookup(&self, id: &str) -> Option<Arc<ClassGrid>> {
-        let mut entries = self.lock();
-        let at = entries.iter().position(|(key, _)| key == id)?;
-        let entry = entries.remove(at)?;
-        let grid = Arc::clone(&entry.1);
-        entries.push_front(entry);
-        Some(grid)
-    }
-
-    fn lock(&self) -> std::sync::MutexGuard<'_, VecDeque<(String, Arc<ClassGrid>)>> {
-        // A panic while holding the lock leaves a list that is still consistent.
-        self.entries.lock().unwrap_or_else(|e| e.into_inner())
+        self.0
+            .get_or_try_load(&row.id, || load_grid(data_root, row).map(Arc::new))
     }
 
     /// Cached map ids, most recent first.
     pub fn cached_ids(&self) -> Vec<String> {
-        self.lock().iter().map(|(id, _)| id.clone()).collect()
+        self.0.keys()
     }
 }
 
