@@ -17,7 +17,11 @@ info:
     `read`). `/healthz`, `/readyz`, `/metrics` and `/openapi.yaml` need no token.
 
     Body limits: uploads up to `--max-upload-bytes` (default 4 GiB) with a timeout between
-    body chunks; every other route 1 MiB and a 30 s request timeout.
+    body chunks; every other route 1 MiB and a 30 s request timeout. Requests that compute
+    (masks, `/v1/segment`, routes) wait for one of a few slots per kind (`--max-inference-requests`,
+    `--max-route-requests`) within that timeout, and each token may send `--token-rate` of
+    them per second after a burst of `--token-burst` (past it, 429 `rate-limited` with
+    `Retry-After`).
 servers:
   - url: http://127.0.0.1:8080
 security:
@@ -549,6 +553,8 @@ paths:
           content:
             application/problem+json:
               schema: { $ref: "#/components/schemas/Problem" }
+        "429": { $ref: "#/components/responses/RateLimited" }
+
   /v1/audio-models:
     get:
       summary: Audio model versions, oldest first (scope read).
@@ -749,6 +755,8 @@ paths:
         "403": { $ref: "#/components/responses/Forbidden" }
         "404": { $ref: "#/components/responses/Problem" }
         "422": { $ref: "#/components/responses/Problem" }
+        "429": { $ref: "#/components/responses/RateLimited" }
+
   /v1/segment:
     post:
       summary: Segments an image sent with its camera calibration (scope read).
@@ -777,6 +785,8 @@ paths:
         "404": { $ref: "#/components/responses/Problem" }
         "413": { $ref: "#/components/responses/Problem" }
         "422": { $ref: "#/components/responses/Problem" }
+        "429": { $ref: "#/components/responses/RateLimited" }
+
   /v1/tokens:
     post:
       summary: Create an API token (scope admin); its secret is in this answer only.
@@ -859,6 +869,16 @@ components:
   responses:
     Problem:
       description: A problem document.
+      content:
+        application/problem+json:
+          schema: { $ref: "#/components/schemas/Problem" }
+    RateLimited:
+      description: >
+        The token's budget of requests that compute (masks, `/v1/segment`, routes) is spent
+        for now (`rate-limited`, `--token-rate` per second after a burst of `--token-burst`);
+        `Retry-After` says in how many seconds one more is allowed.
+      headers:
+        Retry-After: { schema: { type: integer, minimum: 1 } }
       content:
         application/problem+json:
           schema: { $ref: "#/components/schemas/Problem" }

@@ -67,6 +67,8 @@ pub struct ServeConfig {
     /// Whole-request timeout for every route but uploads (those have
     /// [`IngestLimits::upload_body_timeout`] between body chunks instead).
     pub request_timeout: Duration,
+    /// Concurrency and per-token rate of the requests that run the network or the planner.
+    pub compute: crate::api::ComputeLimits,
 }
 
 impl ServeConfig {
@@ -80,6 +82,7 @@ impl ServeConfig {
             queue: QueueConfig::default(),
             ingest: IngestLimits::default(),
             request_timeout: Duration::from_secs(30),
+            compute: crate::api::ComputeLimits::default(),
         }
     }
 
@@ -141,6 +144,8 @@ pub struct AppState {
     /// Segmentation networks loaded for masks, shared across requests.
     pub seg_models: Arc<crate::api::segmentation::SegModelCache>,
     pub ground_colors: Arc<crate::api::segmentation::GroundColorCache>,
+    /// The compute classes' concurrency limits and the per-token rate budget.
+    pub compute_gates: Arc<crate::api::ComputeGates>,
 }
 
 impl AppState {
@@ -177,6 +182,10 @@ impl AppState {
             map_cache: Arc::new(MapCache::default()),
             seg_models: Arc::default(),
             ground_colors: Arc::default(),
+            compute_gates: Arc::new(
+                crate::api::ComputeGates::new(&config.compute)
+                    .map_err(|e| ServiceError::Config(e.to_string()))?,
+            ),
         })
     }
 }

@@ -1,6 +1,7 @@
 //! The map and route endpoints over a hand-made map stored through `store::maps::save_map`:
 //! metadata and rasters read back, routes are optimal and respect impassable classes, the
-//! contract's 422s and 404s, GeoJSON and PNG answers, and concurrent route requests.
+//! contract's 422s and 404s, GeoJSON and PNG answers, concurrent route requests (queued for a
+//! planning slot) and the per-token rate limit (429 with Retry-After).
 
 mod api_support;
 
@@ -41,7 +42,13 @@ fn grid() -> ClassGrid {
 }
 
 async fn server_with_map() -> (TestServer, MapRow) {
-    let server = TestServer::start().await;
+    server_with_map_and(|_| {}).await
+}
+
+async fn server_with_map_and(
+    configure: impl FnOnce(&mut terrasense::service::ServeConfig),
+) -> (TestServer, MapRow) {
+    let server = TestServer::start_with(configure).await;
     let data_dir = DataDir::new(server.data_dir.path());
     // A second handle on the server's database, as a separate worker process would have.
     let (db, _) = data_dir.open().await.unwrap();
@@ -297,7 +304,8 @@ async fn nav2_pair_describes_the_cost_raster() {
 
 #[tokio::test]
 async fn two_route_requests_at_once_both_succeed() {
-    let (server, row) = server_with_map().await;
+    // One planning slot: the second request waits for it instead of failing.
+    let (server, row) = server_with_map_and(|c| c.compute.planning_concurrency = 1).await;
     let (a, b) = tokio::join!(
         route(&server, walled_costs(&row.id)),
         route_with(&server, "?render=png", None, walled_costs(&row.id))
@@ -312,6 +320,52 @@ async fn two_route_requests_at_once_both_succeed() {
         .await
         .unwrap();
     assert_eq!(unauthenticated.status(), 401);
+}
+
+#[tokio::test]
+async fn a_token_past_its_budget_gets_429_with_retry_after() {
+    let (server, row) = server_with_map_and(|c| {
+        c.compute.token_requests_per_second = 0.05;
+        c.compute.token_burst = 2;
+    })
+    .await;
+    for _ in 0..2 {
+        assert_eq!(route(&server, walled_costs(&row.id)).await.status(), 200);
+    }
+    let refused = route(&server, walled_costs(&row.id)).await;
+    assert_eq!(refused.status(), 429);
+    let retry_after: u64 = refused.headers()["retry-after"]
+        .to_str()
+        .unwrap()
+        .parse()
+        .unwrap();
+    assert!((1..=20).contains(&retry_after), "Retry-After {retry_after}");
+    assert_eq!(
+        refused.headers()["content-type"],
+        "application/problem+json"
+    );
+    let body = problem(refused).await;
+    assert_eq!(body["type"], "urn:terrasense:problem:rate-limited");
+    assert_eq!(body["status"], 429);
+    // The budget is the token's and covers only the routes that compute: reads still pass.
+    let read = server
+        .client
+        .get(server.url(&format!("/v1/maps/{}", row.id)))
+        .bearer_auth(&server.read_token)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(read.status(), 200);
+    let other_token = server
+        .client
+        .post(server.url("/v1/routes"))
+        .bearer_auth(&server.admin_token)
+        .json(&walled_costs(&row.id))
+        .send()
+        .await
+        .unwrap();
+    // The admin token has no read scope: past the rate limit (its own bucket), auth refuses it.
+    assert_eq!(other_token.status(), 403);
 }
 
 /// Route latency over HTTP on a 2000 × 2000 map (a 100 m square at 0.05 m) of three classes in

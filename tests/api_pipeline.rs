@@ -226,6 +226,23 @@ async fn the_pipeline_runs_every_stage_and_its_results_are_served() {
         assert_eq!(response.status().as_u16(), status);
         assert_eq!(problem(response).await["status"], status);
     }
+    // Sizes are bounded before any decoding: a 16384² camera, a BEV grid of 1 mm cells.
+    let mut huge_camera = camera.clone();
+    huge_camera["width"] = json!(16384);
+    huge_camera["height"] = json!(16384);
+    let response = segment_form(&server, &model_id, frame.clone(), &huge_camera, bev).await;
+    assert_eq!(response.status(), 422);
+    assert_eq!(problem(response).await["field"], "camera.width");
+    let mut fine_bev = bev.clone();
+    fine_bev["resolution_m"] = json!(0.001);
+    let response = segment_form(&server, &model_id, frame.clone(), camera, &fine_bev).await;
+    assert_eq!(response.status(), 422);
+    let body = problem(response).await;
+    assert_eq!(body["field"], "bev");
+    assert!(
+        body["detail"].as_str().unwrap().contains("at most"),
+        "{body}"
+    );
 
     // Contract: the map and a route on it, with a cluster addressed by its name.
     let map = get_json(&server, &format!("/v1/maps/{map_id}")).await;

@@ -7,6 +7,7 @@ use axum::routing::on;
 use serde::{Deserialize, Serialize};
 
 use super::auth::{Admin, Authorized, Read};
+use super::limits::Compute;
 use super::recordings::{Page, PageQuery};
 use super::{ApiError, AppJson, AppQuery, BodyKind, Location, RouteSpec};
 use crate::service::AppState;
@@ -17,18 +18,21 @@ pub const ROUTES: &[RouteSpec] = &[
         method: Method::POST,
         path: "/v1/datasets",
         body: BodyKind::Small,
+        compute: Compute::Light,
         handler: |f| on(f, create),
     },
     RouteSpec {
         method: Method::GET,
         path: "/v1/datasets",
         body: BodyKind::Small,
+        compute: Compute::Light,
         handler: |f| on(f, list),
     },
     RouteSpec {
         method: Method::GET,
         path: "/v1/datasets/{id}",
         body: BodyKind::Small,
+        compute: Compute::Light,
         handler: |f| on(f, get),
     },
 ];

@@ -84,6 +84,9 @@ pub enum ApiError {
     },
     #[error("the request did not complete within {0:?}")]
     Timeout(Duration),
+    /// The token's budget of expensive requests is spent for now.
+    #[error("too many expensive requests with this token: retry in {retry_after_s} s")]
+    TooManyRequests { retry_after_s: u64 },
     #[error("{0}")]
     Unavailable(String),
     /// A fault of ours. `code` is stable and shown to the client; `detail` only goes to the log.
@@ -158,6 +161,11 @@ impl ApiError {
                 "Unprocessable content",
             ),
             Self::Timeout(_) => (StatusCode::REQUEST_TIMEOUT, "timeout", "Request timed out"),
+            Self::TooManyRequests { .. } => (
+                StatusCode::TOO_MANY_REQUESTS,
+                "rate-limited",
+                "Too many requests",
+            ),
             Self::Unavailable(_) => (
                 StatusCode::SERVICE_UNAVAILABLE,
                 "unavailable",
@@ -185,6 +193,7 @@ impl ApiError {
             | Self::PayloadTooLarge { .. }
             | Self::UnsupportedMediaType { .. }
             | Self::Timeout(_)
+            | Self::TooManyRequests { .. }
             | Self::Unavailable(_)
             | Self::Internal { .. } => None,
         }
@@ -296,6 +305,11 @@ impl IntoResponse for ApiError {
                 header::WWW_AUTHENTICATE,
                 HeaderValue::from_static("Bearer realm=\"terrasense\""),
             );
+        }
+        if let Self::TooManyRequests { retry_after_s } = self {
+            response
+                .headers_mut()
+                .insert(header::RETRY_AFTER, HeaderValue::from(retry_after_s));
         }
         response.extensions_mut().insert(Arc::new(self));
         response

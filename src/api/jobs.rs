@@ -18,6 +18,7 @@ use serde::{Deserialize, Serialize};
 use tokio::sync::broadcast;
 
 use super::auth::{Admin, Authorized, Read};
+use super::limits::Compute;
 use super::{ApiError, AppJson, AppQuery, BodyKind, Location, RouteSpec};
 use crate::jobs::{JobEvent, Queue, QueueError};
 use crate::service::AppState;
@@ -28,30 +29,35 @@ pub const ROUTES: &[RouteSpec] = &[
         method: Method::POST,
         path: "/v1/jobs",
         body: BodyKind::Small,
+        compute: Compute::Light,
         handler: |f| on(f, create_job),
     },
     RouteSpec {
         method: Method::GET,
         path: "/v1/jobs",
         body: BodyKind::Small,
+        compute: Compute::Light,
         handler: |f| on(f, list_jobs),
     },
     RouteSpec {
         method: Method::GET,
         path: "/v1/jobs/{id}",
         body: BodyKind::Small,
+        compute: Compute::Light,
         handler: |f| on(f, get_job),
     },
     RouteSpec {
         method: Method::POST,
         path: "/v1/jobs/{id}/cancel",
         body: BodyKind::Small,
+        compute: Compute::Light,
         handler: |f| on(f, cancel_job),
     },
     RouteSpec {
         method: Method::GET,
         path: "/v1/jobs/{id}/events",
         body: BodyKind::Small,
+        compute: Compute::Light,
         handler: |f| on(f, job_events),
     },
 ];

@@ -13,6 +13,7 @@ use image::RgbImage;
 use serde::{Deserialize, Serialize};
 
 use super::auth::{Authorized, Read};
+use super::limits::Compute;
 use super::recordings::{Page, PageQuery};
 use super::routes::{class_names, cost_table};
 use super::{ApiError, AppJson, AppQuery, BodyKind, Location, RouteSpec};
@@ -27,36 +28,42 @@ pub const ROUTES: &[RouteSpec] = &[
         method: Method::GET,
         path: "/v1/maps",
         body: BodyKind::Small,
+        compute: Compute::Light,
         handler: |f| on(f, list),
     },
     RouteSpec {
         method: Method::GET,
         path: "/v1/maps/{id}",
         body: BodyKind::Small,
+        compute: Compute::Light,
         handler: |f| on(f, get),
     },
     RouteSpec {
         method: Method::GET,
         path: "/v1/maps/{id}/classes.png",
         body: BodyKind::Small,
+        compute: Compute::Light,
         handler: |f| on(f, classes_png),
     },
     RouteSpec {
         method: Method::GET,
         path: "/v1/maps/{id}/color.png",
         body: BodyKind::Small,
+        compute: Compute::Light,
         handler: |f| on(f, color_png),
     },
     RouteSpec {
         method: Method::GET,
         path: "/v1/maps/{id}/nav2.yaml",
         body: BodyKind::Small,
+        compute: Compute::Light,
         handler: |f| on(f, nav2_yaml_file),
     },
     RouteSpec {
         method: Method::GET,
         path: "/v1/maps/{id}/nav2.pgm",
         body: BodyKind::Small,
+        compute: Compute::Light,
         handler: |f| on(f, nav2_pgm_file),
     },
 ];

@@ -5,6 +5,7 @@ use axum::http::{header, Method};
 use axum::response::IntoResponse;
 use axum::routing::on;
 
+use super::limits::Compute;
 use super::{ApiError, AppJson, BodyKind, RouteSpec};
 use crate::service::AppState;
 
@@ -13,24 +14,28 @@ pub const ROUTES: &[RouteSpec] = &[
         method: Method::GET,
         path: "/healthz",
         body: BodyKind::Small,
+        compute: Compute::Light,
         handler: |f| on(f, healthz),
     },
     RouteSpec {
         method: Method::GET,
         path: "/readyz",
         body: BodyKind::Small,
+        compute: Compute::Light,
         handler: |f| on(f, readyz),
     },
     RouteSpec {
         method: Method::GET,
         path: "/metrics",
         body: BodyKind::Small,
+        compute: Compute::Light,
         handler: |f| on(f, metrics),
     },
     RouteSpec {
         method: Method::GET,
         path: "/openapi.yaml",
         body: BodyKind::Small,
+        compute: Compute::Light,
         handler: |f| on(f, openapi),
     },
 ];

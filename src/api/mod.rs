@@ -10,6 +10,7 @@ pub mod datasets;
 pub mod error;
 pub mod jobs;
 pub mod json;
+pub mod limits;
 pub mod maps;
 pub mod meta;
 pub mod metrics;
@@ -39,6 +40,7 @@ use tower_http::trace::{DefaultOnResponse, TraceLayer};
 
 pub use error::{ApiError, Location, Problem};
 pub use json::{AppJson, AppQuery};
+pub use limits::{Compute, ComputeGates, ComputeLimits};
 
 use crate::service::{AppState, ServeConfig};
 
@@ -65,6 +67,8 @@ pub struct RouteSpec {
     pub method: Method,
     pub path: &'static str,
     pub body: BodyKind,
+    /// Which compute limits apply ([`limits`]).
+    pub compute: Compute,
     /// Builds the method router, e.g. `|f| axum::routing::on(f, recordings::create)`.
     pub handler: fn(MethodFilter) -> MethodRouter<AppState>,
 }
@@ -105,6 +109,8 @@ pub fn router(state: AppState, config: &ServeConfig) -> Router {
     let mut router = Router::new();
     for spec in route_table() {
         let method_router = (spec.handler)(method_filter(&spec.method));
+        // Inside the timeout: a request waiting for a compute slot is still timed.
+        let method_router = state.compute_gates.apply(spec.compute, method_router);
         let method_router = match spec.body {
             BodyKind::Small => method_router
                 .layer::<_, Infallible>(middleware::from_fn_with_state(

@@ -8,6 +8,7 @@ use axum::routing::on;
 use serde::{Deserialize, Serialize};
 
 use super::auth::{Admin, Authorized, Read};
+use super::limits::Compute;
 use super::recordings::{Page, PageQuery};
 use super::{ApiError, AppJson, AppQuery, BodyKind, Location, RouteSpec};
 use crate::service::AppState;
@@ -18,42 +19,49 @@ pub const ROUTES: &[RouteSpec] = &[
         method: Method::GET,
         path: "/v1/audio-models",
         body: BodyKind::Small,
+        compute: Compute::Light,
         handler: |f| on(f, list_audio_models),
     },
     RouteSpec {
         method: Method::GET,
         path: "/v1/audio-models/{id}",
         body: BodyKind::Small,
+        compute: Compute::Light,
         handler: |f| on(f, get_audio_model),
     },
     RouteSpec {
         method: Method::GET,
         path: "/v1/clusterings",
         body: BodyKind::Small,
+        compute: Compute::Light,
         handler: |f| on(f, list_clusterings),
     },
     RouteSpec {
         method: Method::GET,
         path: "/v1/clusterings/{id}",
         body: BodyKind::Small,
+        compute: Compute::Light,
         handler: |f| on(f, get_clustering),
     },
     RouteSpec {
         method: Method::GET,
         path: "/v1/clusterings/{id}/assignments",
         body: BodyKind::Small,
+        compute: Compute::Light,
         handler: |f| on(f, assignments),
     },
     RouteSpec {
         method: Method::PUT,
         path: "/v1/clusterings/{id}/names",
         body: BodyKind::Small,
+        compute: Compute::Light,
         handler: |f| on(f, set_names),
     },
     RouteSpec {
         method: Method::GET,
         path: "/v1/clusterings/{id}/scatter.png",
         body: BodyKind::Small,
+        compute: Compute::Light,
         handler: |f| on(f, scatter),
     },
 ];

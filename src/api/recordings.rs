@@ -12,6 +12,7 @@ use sha2::{Digest, Sha256};
 use tokio::io::AsyncWriteExt;
 
 use super::auth::{Admin, Authorized, Read, Upload};
+use super::limits::Compute;
 use super::{ApiError, AppJson, AppQuery, BodyKind, Location, RouteSpec};
 use crate::recording::archive::{self, ArchiveError, ArchiveFormat, ExtractLimits};
 use crate::recording::bundle::{self, BundleError, ValidateOptions, ValidatedBundle};
@@ -25,24 +26,28 @@ pub const ROUTES: &[RouteSpec] = &[
         method: Method::POST,
         path: "/v1/recordings",
         body: BodyKind::Upload,
+        compute: Compute::Light,
         handler: |f| on(f, create),
     },
     RouteSpec {
         method: Method::GET,
         path: "/v1/recordings",
         body: BodyKind::Small,
+        compute: Compute::Light,
         handler: |f| on(f, list),
     },
     RouteSpec {
         method: Method::GET,
         path: "/v1/recordings/{id}",
         body: BodyKind::Small,
+        compute: Compute::Light,
         handler: |f| on(f, get),
     },
     RouteSpec {
         method: Method::DELETE,
         path: "/v1/recordings/{id}",
         body: BodyKind::Small,
+        compute: Compute::Light,
         handler: |f| on(f, delete),
     },
 ];

@@ -17,6 +17,7 @@ use serde::{Deserialize, Serialize};
 use serde_json::json;
 
 use super::auth::{Authorized, Read};
+use super::limits::Compute;
 use super::maps::{load_grid, load_row, png_response};
 use super::{ApiError, AppJson, AppQuery, BodyKind, Location, RouteSpec};
 use crate::mapping::export::{color_image, draw_route, route_feature};
@@ -30,6 +31,7 @@ pub const ROUTES: &[RouteSpec] = &[RouteSpec {
     method: Method::POST,
     path: "/v1/routes",
     body: BodyKind::Small,
+    compute: Compute::Planning,
     handler: |f| on(f, create),
 }];
 

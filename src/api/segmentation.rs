@@ -12,6 +12,7 @@ use axum::routing::on;
 use serde::Deserialize;
 
 use super::auth::{Authorized, Read};
+use super::limits::Compute;
 use super::models::{list_models, model_row, ListQuery, ModelView};
 use super::recordings::Page;
 use super::{ApiError, AppJson, AppQuery, BodyKind, Location, RouteSpec};
@@ -32,24 +33,28 @@ pub const ROUTES: &[RouteSpec] = &[
         method: Method::GET,
         path: "/v1/segmentation-models",
         body: BodyKind::Small,
+        compute: Compute::Light,
         handler: |f| on(f, list),
     },
     RouteSpec {
         method: Method::GET,
         path: "/v1/segmentation-models/{id}",
         body: BodyKind::Small,
+        compute: Compute::Light,
         handler: |f| on(f, get),
     },
     RouteSpec {
         method: Method::GET,
         path: "/v1/segmentation-models/{id}/masks",
         body: BodyKind::Small,
+        compute: Compute::Inference,
         handler: |f| on(f, masks),
     },
     RouteSpec {
         method: Method::POST,
         path: "/v1/segment",
         body: BodyKind::Image,
+        compute: Compute::Inference,
         handler: |f| on(f, segment),
     },
 ];
@@ -253,6 +258,13 @@ async fn read_form(mut multipart: Multipart) -> Result<SegmentForm, ApiError> {
     Ok(form)
 }
 
+/// Largest camera image `POST /v1/segment` decodes (a 16-megapixel frame; decoding and warping
+/// cost grow with it).
+pub const MAX_SEGMENT_IMAGE_PIXELS: u64 = 4096 * 4096;
+/// Largest BEV grid it predicts on (the network's cost grows with it; the bundles' grids are
+/// a few hundred cells a side).
+pub const MAX_SEGMENT_BEV_CELLS: usize = 1024 * 1024;
+
 /// The camera block (the manifest's `camera`), validated; errors name the field.
 fn parse_camera(bytes: &[u8]) -> Result<CameraSpec, ApiError> {
     let camera: CameraSpec = serde_json::from_slice(bytes)
@@ -260,7 +272,33 @@ fn parse_camera(bytes: &[u8]) -> Result<CameraSpec, ApiError> {
     camera
         .validate()
         .map_err(|e| invalid_part("camera", e.to_string()))?;
+    let pixels = camera.width as u64 * camera.height as u64;
+    if pixels > MAX_SEGMENT_IMAGE_PIXELS {
+        return Err(invalid_part(
+            "camera.width",
+            format!(
+                "camera: {}×{} is {pixels} pixels; /v1/segment takes at most \
+                 {MAX_SEGMENT_IMAGE_PIXELS}",
+                camera.width, camera.height
+            ),
+        ));
+    }
     Ok(camera)
+}
+
+/// Refuses BEV grids past [`MAX_SEGMENT_BEV_CELLS`].
+fn check_bev_size(grid: BevGrid) -> Result<BevGrid, ApiError> {
+    let (w, h) = (grid.width(), grid.height());
+    if w.saturating_mul(h) > MAX_SEGMENT_BEV_CELLS {
+        return Err(invalid_part(
+            "bev",
+            format!(
+                "bev: the grid is {w}×{h} cells; /v1/segment takes at most \
+                 {MAX_SEGMENT_BEV_CELLS} (coarser resolution_m or a smaller extent)"
+            ),
+        ));
+    }
+    Ok(grid)
 }
 
 fn parse_bev(
@@ -331,7 +369,7 @@ async fn segment(
             .ok_or_else(|| invalid_part("camera", "the form needs a camera part (JSON)"))?,
     )?;
     let camera_model = camera.model();
-    let grid = parse_bev(form.bev.as_deref(), &camera_model)?;
+    let grid = check_bev_size(parse_bev(form.bev.as_deref(), &camera_model)?)?;
     let row = model_row(&state, ModelKind::Segmentation, &model_id).await?;
     let bev = tokio::task::spawn_blocking(move || {
         let image = decode_image(&image, &camera)?;

@@ -8,6 +8,7 @@ use axum::routing::on;
 use serde::{Deserialize, Serialize};
 
 use super::auth::{Admin, Authorized};
+use super::limits::Compute;
 use super::{ApiError, AppJson, BodyKind, Location, RouteSpec};
 use crate::service::AppState;
 use crate::store::tokens::{
@@ -19,18 +20,21 @@ pub const ROUTES: &[RouteSpec] = &[
         method: Method::POST,
         path: "/v1/tokens",
         body: BodyKind::Small,
+        compute: Compute::Light,
         handler: |f| on(f, create),
     },
     RouteSpec {
         method: Method::GET,
         path: "/v1/tokens",
         body: BodyKind::Small,
+        compute: Compute::Light,
         handler: |f| on(f, list),
     },
     RouteSpec {
         method: Method::DELETE,
         path: "/v1/tokens/{id}",
         body: BodyKind::Small,
+        compute: Compute::Light,
         handler: |f| on(f, revoke),
     },
 ];

@@ -12,6 +12,7 @@ use image::RgbImage;
 use serde::Deserialize;
 
 use super::auth::{Authorized, Read};
+use super::limits::Compute;
 use super::{ApiError, AppQuery, BodyKind, Location, RouteSpec};
 use crate::audio::StftParams;
 use crate::preprocess::views::{self, ViewError};
@@ -24,12 +25,14 @@ pub const ROUTES: &[RouteSpec] = &[
         method: Method::GET,
         path: "/v1/recordings/{id}/frames/{index}/bev.png",
         body: BodyKind::Small,
+        compute: Compute::Light,
         handler: |f| on(f, frame_bev),
     },
     RouteSpec {
         method: Method::GET,
         path: "/v1/recordings/{id}/clips/{index}/spectrogram.png",
         body: BodyKind::Small,
+        compute: Compute::Light,
         handler: |f| on(f, clip_spectrogram),
     },
 ];

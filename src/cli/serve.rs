@@ -47,6 +47,20 @@ pub struct ServeArgs {
     /// Torch device of the in-process workers: auto, cpu or cuda.
     #[arg(long, default_value = "auto", env = "TERRASENSE_DEVICE")]
     pub device: DeviceChoice,
+    /// Requests that run the segmentation network at once (masks, `/v1/segment`); more wait
+    /// their turn [default: the number of cores].
+    #[arg(long, env = "TERRASENSE_MAX_INFERENCE_REQUESTS")]
+    pub max_inference_requests: Option<usize>,
+    /// Route requests planned at once; more wait their turn [default: twice the cores].
+    #[arg(long, env = "TERRASENSE_MAX_ROUTE_REQUESTS")]
+    pub max_route_requests: Option<usize>,
+    /// Each token's sustained rate of masks, segment and route requests per second; past it
+    /// and its burst, a 429 with Retry-After.
+    #[arg(long, default_value_t = 20.0, env = "TERRASENSE_TOKEN_RATE")]
+    pub token_rate: f64,
+    /// How many such requests a token may send at once after a quiet spell.
+    #[arg(long, default_value_t = 100, env = "TERRASENSE_TOKEN_BURST")]
+    pub token_burst: u32,
 }
 
 /// Installs the tracing subscriber; `RUST_LOG` filters (default `info`).
@@ -67,6 +81,14 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
     config.workers = args.workers;
     config.device = args.device;
     config.ingest.max_upload_bytes = args.max_upload_bytes;
+    if let Some(n) = args.max_inference_requests {
+        config.compute.inference_concurrency = n;
+    }
+    if let Some(n) = args.max_route_requests {
+        config.compute.planning_concurrency = n;
+    }
+    config.compute.token_requests_per_second = args.token_rate;
+    config.compute.token_burst = args.token_burst;
     config.auth = match args.auth {
         OnOff::On => AuthMode::On,
         OnOff::Off => AuthMode::Off,
