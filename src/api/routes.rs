@@ -7,6 +7,7 @@
 //! `?render=png`.
 
 use std::collections::BTreeMap;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 
 use axum::extract::State;
@@ -22,7 +23,7 @@ use super::maps::{load_grid, load_row, png_response};
 use super::{ApiError, AppJson, AppQuery, BodyKind, Location, RouteSpec};
 use crate::mapping::export::{color_image, draw_route, route_feature};
 use crate::planning::{
-    plan_route, Algorithm, ClassGrid, CostError, CostTable, PlanError, Route, RouteEnd,
+    plan_route_until, Algorithm, ClassGrid, CostError, CostTable, PlanError, Route, RouteEnd,
 };
 use crate::service::AppState;
 use crate::store::maps::MapRow;
@@ -130,6 +131,25 @@ fn plan_error(e: PlanError) -> ApiError {
         PlanError::NoPath => ApiError::unprocessable("no-path", e.to_string(), Location::default()),
         // Stored maps are far below the planner's limit; a map above it is ours to fix.
         PlanError::TooLarge { .. } => ApiError::internal("map-too-large", e),
+        // Only when the request was dropped: nobody reads this answer.
+        PlanError::Cancelled { .. } => ApiError::Unavailable(e.to_string()),
+    }
+}
+
+/// Raises its flag when dropped: blocking work started for a request watches the flag, so it
+/// stops when the request's future is dropped (a timeout, or a client that went away).
+#[derive(Debug, Default)]
+pub struct CancelOnDrop(Arc<AtomicBool>);
+
+impl CancelOnDrop {
+    pub fn flag(&self) -> Arc<AtomicBool> {
+        Arc::clone(&self.0)
+    }
+}
+
+impl Drop for CancelOnDrop {
+    fn drop(&mut self) {
+        self.0.store(true, Ordering::Relaxed);
     }
 }
 
@@ -183,8 +203,12 @@ async fn create(
     )?;
     let grid = load_grid(&state, &row).await?;
     let (start, goal) = (request.start, request.goal);
+    // Dropped with this future (timeout, client gone): the search then stops on its own.
+    let cancel = CancelOnDrop::default();
+    let cancelled = cancel.flag();
     let planned = tokio::task::spawn_blocking(move || {
-        let route = plan_route(&grid, &costs, start, goal, Algorithm::AStar)?;
+        let stop = || cancelled.load(Ordering::Relaxed);
+        let route = plan_route_until(&grid, &costs, start, goal, Algorithm::AStar, &stop)?;
         Ok::<_, PlanError>((grid, route))
     })
     .await
@@ -214,4 +238,18 @@ async fn render(grid: Arc<ClassGrid>, route: Route) -> Result<Response, ApiError
     .await
     .map_err(|e| ApiError::internal("render-join", e))?;
     png_response(image).await
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn dropping_the_guard_raises_the_flag() {
+        let guard = CancelOnDrop::default();
+        let flag = guard.flag();
+        assert!(!flag.load(Ordering::Relaxed));
+        drop(guard);
+        assert!(flag.load(Ordering::Relaxed));
+    }
 }

@@ -12,4 +12,6 @@ pub mod route;
 
 pub use costs::{CostError, CostTable};
 pub use raster::{ClassGrid, GridCell, GridGeoref, RasterError, UNKNOWN_CLASS};
-pub use route::{path_cost, plan_route, polyline_length, Algorithm, PlanError, Route, RouteEnd};
+pub use route::{
+    path_cost, plan_route, plan_route_until, polyline_length, Algorithm, PlanError, Route, RouteEnd,
+};

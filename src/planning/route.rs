@@ -38,7 +38,13 @@ pub enum PlanError {
     NoPath,
     #[error("the map has {cells} cells; the planner indexes at most {max}")]
     TooLarge { cells: usize, max: usize },
+    /// The caller gave up (its request timed out or its client went away).
+    #[error("the search was cancelled after {expanded} cells")]
+    Cancelled { expanded: usize },
 }
+
+/// Cells expanded between two looks at the cancel flag (a few hundred microseconds).
+const CANCEL_CHECK_CELLS: usize = 4096;
 
 /// The search used; both return an optimal route.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -80,6 +86,19 @@ pub fn plan_route(
     goal: [f64; 2],
     algorithm: Algorithm,
 ) -> Result<Route, PlanError> {
+    plan_route_until(grid, costs, start, goal, algorithm, &|| false)
+}
+
+/// [`plan_route`] that stops with [`PlanError::Cancelled`] once `cancelled` says so (it is
+/// asked every few thousand expanded cells).
+pub fn plan_route_until(
+    grid: &ClassGrid,
+    costs: &CostTable,
+    start: [f64; 2],
+    goal: [f64; 2],
+    algorithm: Algorithm,
+    cancelled: &dyn Fn() -> bool,
+) -> Result<Route, PlanError> {
     let georef = grid.georef();
     let start_cell = end_cell(grid, costs, start, RouteEnd::Start)?;
     let goal_cell = end_cell(grid, costs, goal, RouteEnd::Goal)?;
@@ -88,7 +107,8 @@ pub fn plan_route(
         Algorithm::Dijkstra => 0.0,
         Algorithm::AStar => search.min_cost * georef.resolution,
     };
-    let (cost, parents, expanded) = search.run(start_cell, goal_cell, heuristic_scale)?;
+    let (cost, parents, expanded) =
+        search.run(start_cell, goal_cell, heuristic_scale, cancelled)?;
     let cells = search.trace_back(&parents, start_cell, goal_cell);
     let path: Vec<[f64; 2]> = cells.iter().map(|c| georef.cell_centre(*c)).collect();
     Ok(Route {
@@ -198,6 +218,7 @@ impl Search {
         start: GridCell,
         goal: GridCell,
         heuristic_scale: f64,
+        cancelled: &dyn Fn() -> bool,
     ) -> Result<(f64, Vec<u8>, usize), PlanError> {
         let offsets: [isize; 8] = MOVES.map(|(dr, dc)| dr * self.padded_width as isize + dc);
         // Half the move's length: a move costs len · (a + b) / 2.
@@ -236,6 +257,9 @@ impl Search {
             }
             closed[i] = true;
             expanded += 1;
+            if expanded % CANCEL_CHECK_CELLS == 0 && cancelled() {
+                return Err(PlanError::Cancelled { expanded });
+            }
             let g = dist[i];
             if i == goal_i {
                 return Ok((g, parents, expanded));
@@ -303,6 +327,33 @@ mod tests {
 
     fn centre(g: &ClassGrid, row: usize, col: usize) -> [f64; 2] {
         g.georef().cell_centre(GridCell { row, col })
+    }
+
+    #[test]
+    fn a_cancelled_search_stops_early_and_says_so() {
+        let g = grid(300, 300, 0.1, vec![0; 300 * 300]);
+        let costs = CostTable::default();
+        let (start, goal) = (centre(&g, 0, 0), centre(&g, 299, 299));
+        let looks = std::cell::Cell::new(0usize);
+        let stop = || {
+            looks.set(looks.get() + 1);
+            true
+        };
+        let err =
+            plan_route_until(&g, &costs, start, goal, Algorithm::Dijkstra, &stop).unwrap_err();
+        assert_eq!(
+            err,
+            PlanError::Cancelled {
+                expanded: CANCEL_CHECK_CELLS
+            }
+        );
+        assert_eq!(looks.get(), 1);
+        // Never cancelled: the same route as plan_route.
+        let full = plan_route_until(&g, &costs, start, goal, Algorithm::Dijkstra, &|| false);
+        assert_eq!(
+            full.unwrap(),
+            plan_route(&g, &costs, start, goal, Algorithm::Dijkstra).unwrap()
+        );
     }
 
     /// Bellman-Ford over all cells: the reference optimum of the contract's cost rule.
