@@ -54,9 +54,11 @@ paths:
       description: |
         `terrasense_http_requests_total{method,route,status}`,
         `terrasense_http_request_duration_seconds{route}` (histogram),
-        `terrasense_jobs{state}` (queue depth, read from the store at each scrape),
-        `terrasense_job_duration_seconds{kind}` (histogram, jobs finished by this process).
-        Routes are templates such as `/v1/recordings/{id}`.
+        `terrasense_jobs{state}` and `terrasense_jobs_by_kind{kind,state}` (queue depth, read
+        from the store at each scrape), `terrasense_job_duration_seconds{kind}` (histogram, jobs
+        finished by this process), and `process_*` (resident memory, open file descriptors, CPU
+        time, threads; Linux). Routes are templates such as `/v1/recordings/{id}` (`unmatched`
+        otherwise); methods outside the standard seven are `other`.
       security: []
       responses:
         "200":

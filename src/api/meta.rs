@@ -69,7 +69,8 @@ async fn readyz(State(state): State<AppState>) -> Result<AppJson<Health>, ApiErr
 
 async fn metrics(State(state): State<AppState>) -> impl IntoResponse {
     // Every state, zeros included, so dashboards see a queue drain to 0.
-    let depth: Vec<(String, i64)> = match state.queue.store().counts_by_status().await {
+    let store = state.queue.store();
+    let depth: Vec<(String, i64)> = match store.counts_by_status().await {
         Ok(counts) => counts
             .into_iter()
             .map(|(s, n)| (s.as_str().to_string(), n))
@@ -79,12 +80,22 @@ async fn metrics(State(state): State<AppState>) -> impl IntoResponse {
             Vec::new()
         }
     };
+    let by_kind: Vec<(String, String, i64)> = match store.counts_by_kind_and_status().await {
+        Ok(counts) => counts
+            .into_iter()
+            .map(|(kind, s, n)| (kind, s.as_str().to_string(), n))
+            .collect(),
+        Err(e) => {
+            tracing::warn!(error = %e, "queue depth by kind unavailable");
+            Vec::new()
+        }
+    };
     (
         [(
             header::CONTENT_TYPE,
             "text/plain; version=0.0.4; charset=utf-8",
         )],
-        state.metrics.render(&depth),
+        state.metrics.render(&depth, &by_kind),
     )
 }
 

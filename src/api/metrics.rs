@@ -1,15 +1,20 @@
-//! A small Prometheus registry: requests by route template and status, a latency histogram
-//! per route, job durations by kind (the queue reports them), and queue depth by state (read
-//! from the store when `/metrics` is scraped). Rendered in the Prometheus text format 0.0.4.
+//! The service's Prometheus metrics, through the `prometheus` crate: requests by method, route
+//! template and status, a latency histogram per route, job durations by kind (the queue reports
+//! them), queue depth by state and by kind and state (read from the store when `/metrics` is
+//! scraped), and the process's own (resident memory, open file descriptors, CPU time, threads).
+//! Every label takes values from a bounded set: methods outside the standard ones count as
+//! `other`, paths as their route template or `unmatched`, kinds and states as the queue knows
+//! them. Rendered in the Prometheus text format 0.0.4.
 
-use std::collections::BTreeMap;
-use std::fmt::Write;
-use std::sync::Mutex;
 use std::time::Instant;
 
 use axum::extract::{MatchedPath, Request, State};
+use axum::http::Method;
 use axum::middleware::Next;
 use axum::response::Response;
+use prometheus::{
+    Encoder, HistogramOpts, HistogramVec, IntCounterVec, IntGaugeVec, Opts, Registry, TextEncoder,
+};
 
 use crate::service::AppState;
 
@@ -20,151 +25,128 @@ const LATENCY_BUCKETS_S: [f64; 12] = [
 /// Job duration buckets, seconds: training runs for minutes to hours.
 const JOB_BUCKETS_S: [f64; 9] = [1.0, 5.0, 15.0, 60.0, 300.0, 900.0, 3600.0, 14400.0, 86400.0];
 
-#[derive(Debug, Clone)]
-struct Histogram {
-    bounds: &'static [f64],
-    /// Non-cumulative counts per bucket; the last entry is +Inf.
-    counts: Vec<u64>,
-    sum: f64,
-    count: u64,
-}
-
-impl Histogram {
-    fn new(bounds: &'static [f64]) -> Self {
-        Self {
-            bounds,
-            counts: vec![0; bounds.len() + 1],
-            sum: 0.0,
-            count: 0,
-        }
-    }
-
-    fn observe(&mut self, value: f64) {
-        let bucket = self
-            .bounds
-            .iter()
-            .position(|&b| value <= b)
-            .unwrap_or(self.bounds.len());
-        self.counts[bucket] += 1;
-        self.sum += value;
-        self.count += 1;
-    }
-
-    fn render(&self, out: &mut String, name: &str, labels: &str) {
-        let mut cumulative = 0;
-        for (i, count) in self.counts.iter().enumerate() {
-            cumulative += count;
-            let le = self
-                .bounds
-                .get(i)
-                .map_or_else(|| "+Inf".to_string(), |b| b.to_string());
-            let _ = writeln!(out, "{name}_bucket{{{labels},le=\"{le}\"}} {cumulative}");
-        }
-        let _ = writeln!(out, "{name}_sum{{{labels}}} {}", self.sum);
-        let _ = writeln!(out, "{name}_count{{{labels}}} {}", self.count);
-    }
-}
-
-#[derive(Debug, Default)]
-struct Registry {
-    /// (method, route template, status) → count.
-    requests: BTreeMap<(String, String, u16), u64>,
-    /// route template → latency.
-    latency: BTreeMap<String, Histogram>,
-    /// job kind → duration.
-    job_durations: BTreeMap<String, Histogram>,
-}
-
 /// The process's metrics; shared through [`AppState`].
-#[derive(Debug, Default)]
 pub struct Metrics {
-    registry: Mutex<Registry>,
+    registry: Registry,
+    requests: IntCounterVec,
+    latency: HistogramVec,
+    job_durations: HistogramVec,
+    jobs: IntGaugeVec,
+    jobs_by_kind: IntGaugeVec,
 }
 
-/// Prometheus label values escape `\`, `"` and newlines.
-fn escape(value: &str) -> String {
-    value
-        .replace('\\', "\\\\")
-        .replace('"', "\\\"")
-        .replace('\n', "\\n")
+impl std::fmt::Debug for Metrics {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("Metrics")
+    }
+}
+
+impl Default for Metrics {
+    fn default() -> Self {
+        Self::new().expect("the metric names and labels are valid and registered once")
+    }
+}
+
+/// The method as a label: the standard methods by name, anything else `other`.
+fn method_label(method: &Method) -> &'static str {
+    const KNOWN: [Method; 7] = [
+        Method::GET,
+        Method::HEAD,
+        Method::POST,
+        Method::PUT,
+        Method::DELETE,
+        Method::PATCH,
+        Method::OPTIONS,
+    ];
+    KNOWN
+        .iter()
+        .find(|m| *m == method)
+        .map_or("other", |m| m.as_str())
 }
 
 impl Metrics {
-    pub fn observe_request(&self, method: &str, route: &str, status: u16, seconds: f64) {
-        // A poisoned lock only means a panic elsewhere mid-update; the counts stay usable.
-        let mut registry = self
-            .registry
-            .lock()
-            .unwrap_or_else(|poisoned| poisoned.into_inner());
-        *registry
-            .requests
-            .entry((method.to_string(), route.to_string(), status))
-            .or_default() += 1;
-        registry
-            .latency
-            .entry(route.to_string())
-            .or_insert_with(|| Histogram::new(&LATENCY_BUCKETS_S))
-            .observe(seconds);
+    fn new() -> prometheus::Result<Self> {
+        let registry = Registry::new();
+        let requests = IntCounterVec::new(
+            Opts::new(
+                "terrasense_http_requests_total",
+                "HTTP requests by route template and status.",
+            ),
+            &["method", "route", "status"],
+        )?;
+        let latency = HistogramVec::new(
+            HistogramOpts::new(
+                "terrasense_http_request_duration_seconds",
+                "HTTP request latency by route template.",
+            )
+            .buckets(LATENCY_BUCKETS_S.to_vec()),
+            &["route"],
+        )?;
+        let job_durations = HistogramVec::new(
+            HistogramOpts::new("terrasense_job_duration_seconds", "Job run time by kind.")
+                .buckets(JOB_BUCKETS_S.to_vec()),
+            &["kind"],
+        )?;
+        let jobs = IntGaugeVec::new(
+            Opts::new("terrasense_jobs", "Jobs in the queue by state."),
+            &["state"],
+        )?;
+        let jobs_by_kind = IntGaugeVec::new(
+            Opts::new(
+                "terrasense_jobs_by_kind",
+                "Jobs in the queue by kind and state.",
+            ),
+            &["kind", "state"],
+        )?;
+        registry.register(Box::new(requests.clone()))?;
+        registry.register(Box::new(latency.clone()))?;
+        registry.register(Box::new(job_durations.clone()))?;
+        registry.register(Box::new(jobs.clone()))?;
+        registry.register(Box::new(jobs_by_kind.clone()))?;
+        #[cfg(target_os = "linux")]
+        registry.register(Box::new(
+            prometheus::process_collector::ProcessCollector::for_self(),
+        ))?;
+        Ok(Self {
+            registry,
+            requests,
+            latency,
+            job_durations,
+            jobs,
+            jobs_by_kind,
+        })
+    }
+
+    pub fn observe_request(&self, method: &Method, route: &str, status: u16, seconds: f64) {
+        self.requests
+            .with_label_values(&[method_label(method), route, &status.to_string()])
+            .inc();
+        self.latency.with_label_values(&[route]).observe(seconds);
     }
 
     /// Called by the job queue when a job finishes (any final state).
     pub fn observe_job(&self, kind: &str, seconds: f64) {
-        let mut registry = self
-            .registry
-            .lock()
-            .unwrap_or_else(|poisoned| poisoned.into_inner());
-        registry
-            .job_durations
-            .entry(kind.to_string())
-            .or_insert_with(|| Histogram::new(&JOB_BUCKETS_S))
+        self.job_durations
+            .with_label_values(&[kind])
             .observe(seconds);
     }
 
-    /// The text exposition; `queue_depth` is (state, count) as read from the store.
-    pub fn render(&self, queue_depth: &[(String, i64)]) -> String {
-        let registry = self
-            .registry
-            .lock()
-            .unwrap_or_else(|poisoned| poisoned.into_inner());
-        let mut out = String::new();
-        out.push_str(
-            "# HELP terrasense_http_requests_total HTTP requests by route template and status.\n",
-        );
-        out.push_str("# TYPE terrasense_http_requests_total counter\n");
-        for ((method, route, status), count) in &registry.requests {
-            let _ = writeln!(
-                out,
-                "terrasense_http_requests_total{{method=\"{}\",route=\"{}\",status=\"{status}\"}} {count}",
-                escape(method),
-                escape(route)
-            );
+    /// The text exposition; `by_state` is (state, count) for every state, `by_kind` (kind,
+    /// state, count) for the pairs the queue holds, both as read from the store.
+    pub fn render(&self, by_state: &[(String, i64)], by_kind: &[(String, String, i64)]) -> String {
+        for (state, n) in by_state {
+            self.jobs.with_label_values(&[state]).set(*n);
         }
-        out.push_str("# HELP terrasense_http_request_duration_seconds HTTP request latency by route template.\n");
-        out.push_str("# TYPE terrasense_http_request_duration_seconds histogram\n");
-        for (route, histogram) in &registry.latency {
-            let labels = format!("route=\"{}\"", escape(route));
-            histogram.render(
-                &mut out,
-                "terrasense_http_request_duration_seconds",
-                &labels,
-            );
+        // Pairs that left the queue must not linger at their last value.
+        self.jobs_by_kind.reset();
+        for (kind, state, n) in by_kind {
+            self.jobs_by_kind.with_label_values(&[kind, state]).set(*n);
         }
-        out.push_str("# HELP terrasense_jobs Jobs in the queue by state.\n");
-        out.push_str("# TYPE terrasense_jobs gauge\n");
-        for (state, count) in queue_depth {
-            let _ = writeln!(
-                out,
-                "terrasense_jobs{{state=\"{}\"}} {count}",
-                escape(state)
-            );
+        let mut out = Vec::new();
+        if let Err(e) = TextEncoder::new().encode(&self.registry.gather(), &mut out) {
+            tracing::warn!(error = %e, "cannot encode the metrics");
         }
-        out.push_str("# HELP terrasense_job_duration_seconds Job run time by kind.\n");
-        out.push_str("# TYPE terrasense_job_duration_seconds histogram\n");
-        for (kind, histogram) in &registry.job_durations {
-            let labels = format!("kind=\"{}\"", escape(kind));
-            histogram.render(&mut out, "terrasense_job_duration_seconds", &labels);
-        }
-        out
+        String::from_utf8(out).unwrap_or_default()
     }
 }
 
@@ -179,7 +161,7 @@ pub async fn metrics_middleware(
         .extensions()
         .get::<MatchedPath>()
         .map_or_else(|| "unmatched".to_string(), |p| p.as_str().to_string());
-    let method = request.method().to_string();
+    let method = request.method().clone();
     let started = Instant::now();
     let response = next.run(request).await;
     state.metrics.observe_request(
@@ -198,10 +180,13 @@ mod tests {
     #[test]
     fn histograms_are_cumulative_and_requests_counted_by_template() {
         let metrics = Metrics::default();
-        metrics.observe_request("GET", "/v1/recordings/{id}", 200, 0.002);
-        metrics.observe_request("GET", "/v1/recordings/{id}", 200, 0.3);
-        metrics.observe_request("GET", "/v1/recordings/{id}", 404, 0.001);
-        let text = metrics.render(&[("queued".into(), 3)]);
+        metrics.observe_request(&Method::GET, "/v1/recordings/{id}", 200, 0.002);
+        metrics.observe_request(&Method::GET, "/v1/recordings/{id}", 200, 0.3);
+        metrics.observe_request(&Method::GET, "/v1/recordings/{id}", 404, 0.001);
+        let text = metrics.render(
+            &[("queued".into(), 3)],
+            &[("pipeline".into(), "queued".into(), 2)],
+        );
         assert!(text.contains(
             "terrasense_http_requests_total{method=\"GET\",route=\"/v1/recordings/{id}\",status=\"200\"} 2"
         ));
@@ -212,5 +197,32 @@ mod tests {
             "terrasense_http_request_duration_seconds_bucket{route=\"/v1/recordings/{id}\",le=\"+Inf\"} 3"
         ));
         assert!(text.contains("terrasense_jobs{state=\"queued\"} 3"));
+        assert!(text.contains("terrasense_jobs_by_kind{kind=\"pipeline\",state=\"queued\"} 2"));
+        // A pair that left the queue is gone at the next scrape.
+        let text = metrics.render(&[("queued".into(), 0)], &[]);
+        assert!(!text.contains("terrasense_jobs_by_kind{"), "{text}");
+    }
+
+    #[test]
+    fn unknown_methods_share_one_label() {
+        let metrics = Metrics::default();
+        for name in ["BREW", "WHEN", "PROPFIND"] {
+            let method = Method::from_bytes(name.as_bytes()).unwrap();
+            metrics.observe_request(&method, "unmatched", 405, 0.001);
+        }
+        let text = metrics.render(&[], &[]);
+        assert!(text.contains(
+            "terrasense_http_requests_total{method=\"other\",route=\"unmatched\",status=\"405\"} 3"
+        ));
+        assert!(!text.contains("BREW"));
+    }
+
+    #[cfg(target_os = "linux")]
+    #[test]
+    fn process_metrics_are_exported() {
+        let text = Metrics::default().render(&[], &[]);
+        for name in ["process_resident_memory_bytes", "process_open_fds"] {
+            assert!(text.contains(&format!("\n{name} ")), "{name} missing");
+        }
     }
 }

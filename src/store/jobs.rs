@@ -604,6 +604,29 @@ impl JobStore {
         }
         Ok(counts)
     }
+
+    /// Jobs per (kind, status) pair the queue holds; pairs with no job are absent.
+    pub async fn counts_by_kind_and_status(
+        &self,
+    ) -> Result<Vec<(String, JobStatus, i64)>, JobStoreError> {
+        let rows = sqlx::query(
+            "SELECT kind, status, COUNT(*) AS n FROM jobs GROUP BY kind, status ORDER BY kind, status",
+        )
+        .fetch_all(&self.db.reader)
+        .await?;
+        let mut counts = Vec::with_capacity(rows.len());
+        for row in rows {
+            let kind: String = row.try_get("kind")?;
+            let text: String = row.try_get("status")?;
+            let status = JobStatus::parse(&text).ok_or_else(|| JobStoreError::Corrupt {
+                id: format!("kind {kind}"),
+                column: "status",
+                detail: format!("unknown status {text:?}"),
+            })?;
+            counts.push((kind, status, row.try_get("n")?));
+        }
+        Ok(counts)
+    }
 }
 
 async fn status_in(
