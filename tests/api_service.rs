@@ -503,3 +503,53 @@ async fn every_v1_route_needs_a_token_and_a_scope() {
     }
     assert!(checked > 20, "only {checked} routes checked");
 }
+
+/// A worker or a serving process with workers that cannot find the ImageNet weights refuses to
+/// start, naming the path, instead of failing every learning job later.
+#[test]
+fn without_weights_a_worker_refuses_to_start() {
+    let data = tempfile::tempdir().unwrap();
+    let missing = data.path().join("no-such-weights.safetensors");
+    for args in [
+        vec!["worker", "--data-dir"],
+        vec!["serve", "--workers", "1", "--data-dir"],
+    ] {
+        let output = std::process::Command::new(env!("CARGO_BIN_EXE_terrasense"))
+            .args(&args)
+            .arg(data.path())
+            .env("TERRASENSE_WEIGHTS", &missing)
+            .output()
+            .unwrap();
+        assert!(!output.status.success(), "{args:?} started");
+        let stderr = String::from_utf8_lossy(&output.stderr);
+        assert!(
+            stderr.contains("no-such-weights.safetensors") && stderr.contains("make setup"),
+            "{args:?}: {stderr}"
+        );
+    }
+}
+
+/// Started from another directory with no TERRASENSE_WEIGHTS, a worker finds the weights
+/// `make setup` installed in the checkout its binary was built in, and keeps running.
+#[test]
+fn a_worker_started_elsewhere_finds_the_checkouts_weights() {
+    let data = tempfile::tempdir().unwrap();
+    let elsewhere = tempfile::tempdir().unwrap();
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_terrasense"))
+        .args(["worker", "--data-dir"])
+        .arg(data.path())
+        .current_dir(elsewhere.path())
+        .env_remove("TERRASENSE_WEIGHTS")
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(std::time::Duration::from_secs(3));
+    let exited = child.try_wait().unwrap();
+    let _ = child.kill();
+    let output = child.wait_with_output().unwrap();
+    assert!(
+        exited.is_none(),
+        "the worker stopped: {}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+}

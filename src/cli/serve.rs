@@ -77,6 +77,9 @@ pub fn init_logging(format: LogFormat) {
 
 pub fn run(args: ServeArgs) -> anyhow::Result<()> {
     init_logging(args.log_format);
+    if args.workers > 0 {
+        super::worker::require_weights()?;
+    }
     let mut config = ServeConfig::new(args.data_dir, args.bind);
     config.workers = args.workers;
     config.device = args.device;

@@ -40,9 +40,23 @@ pub struct WorkerArgs {
     pub log_format: LogFormat,
 }
 
+/// Learning jobs need the ImageNet weights: a worker without them refuses to start instead of
+/// failing its jobs one by one.
+pub fn require_weights() -> anyhow::Result<()> {
+    let path = terrasense::vision::efficientnet::weights_path();
+    anyhow::ensure!(
+        path.is_file(),
+        "no EfficientNet-Lite0 ImageNet weights at {}: the learning jobs need them; run \
+         `make setup` in the checkout or set TERRASENSE_WEIGHTS to the file",
+        path.display()
+    );
+    Ok(())
+}
+
 pub fn run(args: WorkerArgs) -> anyhow::Result<()> {
     init_logging(args.log_format);
     anyhow::ensure!(args.workers >= 1, "--workers must be at least 1");
+    require_weights()?;
     let device = args.device.resolve()?;
     let config = QueueConfig {
         lease: Duration::from_secs(args.lease_seconds),

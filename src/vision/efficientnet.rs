@@ -124,11 +124,46 @@ pub enum VisionError {
     Readback(#[from] TchError),
 }
 
-/// The weights file: `$TERRASENSE_WEIGHTS`, else [`DEFAULT_WEIGHTS`].
+/// The weights file, resolved once per process: `$TERRASENSE_WEIGHTS`, else
+/// [`DEFAULT_WEIGHTS`] under the working directory or, failing that, under the nearest
+/// folder above the executable that has it (the checkout a `target/release` binary was built
+/// in), so that a worker started from another directory still finds the weights `make setup`
+/// installed. When none has the file, the working directory's candidate is returned, and
+/// loading it names that path.
 pub fn weights_path() -> PathBuf {
-    std::env::var_os(WEIGHTS_ENV)
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from(DEFAULT_WEIGHTS))
+    static RESOLVED: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
+    RESOLVED
+        .get_or_init(|| {
+            let cwd = std::env::current_dir().unwrap_or_default();
+            resolve_weights(
+                std::env::var_os(WEIGHTS_ENV).map(PathBuf::from),
+                &cwd,
+                std::env::current_exe().ok().as_deref(),
+            )
+        })
+        .clone()
+}
+
+/// [`weights_path`]'s rule, on given inputs.
+pub fn resolve_weights(from_env: Option<PathBuf>, cwd: &Path, exe: Option<&Path>) -> PathBuf {
+    if let Some(path) = from_env {
+        return if path.is_absolute() {
+            path
+        } else {
+            cwd.join(path)
+        };
+    }
+    let here = cwd.join(DEFAULT_WEIGHTS);
+    if here.is_file() {
+        return here;
+    }
+    exe.and_then(|exe| {
+        exe.ancestors()
+            .skip(1)
+            .map(|dir| dir.join(DEFAULT_WEIGHTS))
+            .find(|p| p.is_file())
+    })
+    .unwrap_or(here)
 }
 
 /// Convolution without bias, BatchNorm, optional ReLU6.
@@ -494,4 +529,36 @@ pub fn preprocess_patch(patch: &RgbImage) -> Tensor {
         .to_kind(Kind::Float)
         / 255.0;
     (xs - mean) / std
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn weights_resolve_from_the_environment_the_working_directory_or_the_checkout() {
+        let tmp = tempfile::tempdir().unwrap();
+        let checkout = tmp.path().join("checkout");
+        let installed = checkout.join(DEFAULT_WEIGHTS);
+        std::fs::create_dir_all(installed.parent().unwrap()).unwrap();
+        std::fs::write(&installed, b"weights").unwrap();
+        let exe = checkout.join("target/release/terrasense");
+        let elsewhere = tmp.path().join("elsewhere");
+        std::fs::create_dir_all(&elsewhere).unwrap();
+        // Started from another directory: the checkout above the binary has them.
+        assert_eq!(resolve_weights(None, &elsewhere, Some(&exe)), installed);
+        // From the checkout itself: its own.
+        assert_eq!(resolve_weights(None, &checkout, None), installed);
+        // The variable wins, relative to the working directory.
+        assert_eq!(
+            resolve_weights(Some("w.safetensors".into()), &elsewhere, Some(&exe)),
+            elsewhere.join("w.safetensors")
+        );
+        // Nowhere: the working directory's candidate, which the error then names.
+        let lone = tmp.path().join("lone/bin/terrasense");
+        assert_eq!(
+            resolve_weights(None, &elsewhere, Some(&lone)),
+            elsewhere.join(DEFAULT_WEIGHTS)
+        );
+    }
 }
