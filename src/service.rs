@@ -153,7 +153,6 @@ impl AppState {
     pub async fn open(config: &ServeConfig) -> Result<Self, ServiceError> {
         let data_dir = DataDir::new(&config.data_dir);
         let (db, blobs) = data_dir.open().await?;
-        sweep_unpack_dirs(&blobs);
         let device = config.device.resolve()?;
         let env = StageEnv {
             device,
@@ -187,22 +186,6 @@ impl AppState {
                     .map_err(|e| ServiceError::Config(e.to_string()))?,
             ),
         })
-    }
-}
-
-/// Removes the folders that uploads unpack into, left in `blobs/tmp` by a crash (the blob
-/// store sweeps only temp files).
-fn sweep_unpack_dirs(blobs: &BlobStore) {
-    let Ok(entries) = std::fs::read_dir(blobs.tmp_dir()) else {
-        return;
-    };
-    for entry in entries.flatten() {
-        let path = entry.path();
-        if path.is_dir() {
-            if let Err(e) = std::fs::remove_dir_all(&path) {
-                tracing::warn!(path = %path.display(), error = %e, "cannot remove a stale unpack folder");
-            }
-        }
     }
 }
 

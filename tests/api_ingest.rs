@@ -657,31 +657,43 @@ async fn concurrent_uploads_of_one_archive_store_one_recording() {
     assert!(snapshot.tmp.is_empty());
 }
 
-#[tokio::test]
-async fn an_upload_in_flight_finishes_during_graceful_shutdown() {
-    let mut server = TestServer::start().await;
-    let archive = Bundle::valid().tar();
+/// Starts uploading `archive` in two halves: the second goes only once `release` completes.
+/// The receiver fires when the first half has been sent.
+fn upload_in_halves(
+    server: &TestServer,
+    archive: Vec<u8>,
+    release: impl std::future::Future<Output = ()> + Send + 'static,
+) -> (
+    tokio::task::JoinHandle<reqwest::Result<reqwest::Response>>,
+    tokio::sync::oneshot::Receiver<()>,
+) {
     let (sent_half_tx, sent_half_rx) = tokio::sync::oneshot::channel::<()>();
     let half = archive.len() / 2;
     let first = archive[..half].to_vec();
     let second = archive[half..].to_vec();
-    // The body's second half comes only after the shutdown has begun.
-    let body = futures::stream::unfold((0, Some(sent_half_tx)), move |(step, tx)| {
-        let (first, second) = (first.clone(), second.clone());
-        async move {
-            match step {
-                0 => Some((Ok::<_, std::io::Error>(first), (1, tx))),
-                1 => {
-                    if let Some(tx) = tx {
-                        let _ = tx.send(());
+    let release: std::pin::Pin<Box<dyn std::future::Future<Output = ()> + Send>> =
+        Box::pin(release);
+    let body = futures::stream::unfold(
+        (0, Some(sent_half_tx), Some(release)),
+        move |(step, tx, release)| {
+            let (first, second) = (first.clone(), second.clone());
+            async move {
+                match step {
+                    0 => Some((Ok::<_, std::io::Error>(first), (1, tx, release))),
+                    1 => {
+                        if let Some(tx) = tx {
+                            let _ = tx.send(());
+                        }
+                        if let Some(release) = release {
+                            release.await;
+                        }
+                        Some((Ok(second), (2, None, None)))
                     }
-                    tokio::time::sleep(std::time::Duration::from_millis(300)).await;
-                    Some((Ok(second), (2, None)))
+                    _ => None,
                 }
-                _ => None,
             }
-        }
-    });
+        },
+    );
     let request = server
         .client
         .post(server.url("/v1/recordings"))
@@ -689,10 +701,51 @@ async fn an_upload_in_flight_finishes_during_graceful_shutdown() {
         .header("content-type", TAR)
         .body(reqwest::Body::wrap_stream(body))
         .send();
-    let upload = tokio::spawn(request);
-    sent_half_rx.await.unwrap();
+    (tokio::spawn(request), sent_half_rx)
+}
+
+#[tokio::test]
+async fn an_upload_in_flight_finishes_during_graceful_shutdown() {
+    let mut server = TestServer::start().await;
+    // The body's second half comes only after the shutdown has begun.
+    let (upload, sent_half) = upload_in_halves(
+        &server,
+        Bundle::valid().tar(),
+        tokio::time::sleep(std::time::Duration::from_millis(300)),
+    );
+    sent_half.await.unwrap();
     tokio::time::sleep(std::time::Duration::from_millis(50)).await;
     server.shutdown().await;
+    let response = upload.await.unwrap().unwrap();
+    assert_eq!(response.status().as_u16(), 201);
+}
+
+/// A worker started on the same data directory while an upload streams and unpacks (it opens
+/// the store, which sweeps temp files) leaves the upload's files alone: the upload succeeds.
+#[tokio::test]
+async fn an_upload_in_flight_survives_a_worker_starting() {
+    let server = TestServer::start().await;
+    let (worker_up_tx, worker_up_rx) = tokio::sync::oneshot::channel::<()>();
+    let (upload, sent_half) = upload_in_halves(&server, Bundle::valid().tar(), async {
+        let _ = worker_up_rx.await;
+    });
+    sent_half.await.unwrap();
+    tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+    let in_flight = server.snapshot().await.tmp;
+    assert!(
+        !in_flight.is_empty(),
+        "the upload's temp file should be on disk"
+    );
+    // What `terrasense worker --data-dir` does first, in another process.
+    let worker = terrasense::store::DataDir::new(server.data_dir.path());
+    let (_db, _blobs) = worker.open().await.unwrap();
+    for file in &in_flight {
+        assert!(
+            server.blobs_dir().join(file).exists(),
+            "{file} was swept by the starting worker"
+        );
+    }
+    worker_up_tx.send(()).unwrap();
     let response = upload.await.unwrap().unwrap();
     assert_eq!(response.status().as_u16(), 201);
 }

@@ -626,7 +626,7 @@ struct AudioLog<'a>(&'a dyn Fn(&str));
 
 impl TrainProgress<EpochLoss> for AudioLog<'_> {
     fn epoch_done(&self, done: usize, epochs: usize, loss: &EpochLoss) {
-        if done % 10 == 0 || done == epochs {
+        if done.is_multiple_of(10) || done == epochs {
             (self.0)(&format!(
                 "  epoch {done}/{epochs}: loss {:.4} (triplet {:.4}, reconstruction {:.4})",
                 loss.total, loss.triplet, loss.reconstruction

@@ -257,7 +257,7 @@ impl Search {
             }
             closed[i] = true;
             expanded += 1;
-            if expanded % CANCEL_CHECK_CELLS == 0 && cancelled() {
+            if expanded.is_multiple_of(CANCEL_CHECK_CELLS) && cancelled() {
                 return Err(PlanError::Cancelled { expanded });
             }
             let g = dist[i];

@@ -294,7 +294,7 @@ impl Artifacts {
             .chunks_exact(4)
             .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
             .collect();
-        if per == 0 || values.len() % per != 0 {
+        if per == 0 || !values.len().is_multiple_of(per) {
             return Ok(Vec::new());
         }
         Ok(values

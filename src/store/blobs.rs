@@ -1,9 +1,17 @@
 //! Files on disk, content-addressed by SHA-256: `blobs/ab/cdef…`. A blob is written to a
 //! temp file in the same directory tree and renamed into place, so a reader never sees a
-//! partial blob and a crash leaves at most a temp file (swept at start).
+//! partial blob and a crash leaves at most a temp file.
+//!
+//! Several processes share one data directory (`serve` and `terrasense worker`), so temp
+//! files are per process: each open store owns `blobs/tmp/<name>/`, announced by
+//! `blobs/tmp/<name>.lock`, which it holds locked (an OS file lock, released when the process
+//! dies, however it dies). Opening a store sweeps only what no live process holds: folders
+//! whose lock can be taken, and loose files and folders of earlier versions.
 
+use std::fs::{File, TryLockError};
 use std::io::Write;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 use sha2::{Digest, Sha256};
 
@@ -12,6 +20,77 @@ use super::db::StoreError;
 #[derive(Debug, Clone)]
 pub struct BlobStore {
     root: PathBuf,
+    tmp: Arc<OwnedTmp>,
+}
+
+/// This process's temp folder and the locked file that says it is alive; both removed when
+/// the last handle of the store goes.
+#[derive(Debug)]
+struct OwnedTmp {
+    dir: PathBuf,
+    lock_path: PathBuf,
+    _lock: File,
+}
+
+impl Drop for OwnedTmp {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.dir);
+        let _ = std::fs::remove_file(&self.lock_path);
+    }
+}
+
+const LOCK_SUFFIX: &str = ".lock";
+
+/// Whether the owner of `lock_path` is gone: its lock can be taken (and is let go at once).
+fn owner_gone(lock_path: &Path) -> bool {
+    match File::options().read(true).write(true).open(lock_path) {
+        Ok(file) => !matches!(file.try_lock(), Err(TryLockError::WouldBlock)),
+        Err(e) => e.kind() == std::io::ErrorKind::NotFound,
+    }
+}
+
+/// Removes what no live process holds under `tmp`: folders whose lock file is free or
+/// missing (missing: an earlier version's unpack folder), lock files of the dead, loose files.
+fn sweep_tmp(tmp: &Path) {
+    let Ok(entries) = std::fs::read_dir(tmp) else {
+        return;
+    };
+    for entry in entries.flatten() {
+        let path = entry.path();
+        let name = entry.file_name().to_string_lossy().into_owned();
+        if let Some(owner) = name.strip_suffix(LOCK_SUFFIX) {
+            // A live owner creates its lock before its folder, so a free lock means dead.
+            if owner_gone(&path) {
+                let _ = std::fs::remove_dir_all(tmp.join(owner));
+                let _ = std::fs::remove_file(&path);
+            }
+        } else if path.is_dir() {
+            if owner_gone(&tmp.join(format!("{name}{LOCK_SUFFIX}"))) {
+                let _ = std::fs::remove_dir_all(&path);
+            }
+        } else {
+            let _ = std::fs::remove_file(&path);
+        }
+    }
+}
+
+/// Creates and locks this process's temp folder under `tmp`.
+fn own_tmp(tmp: &Path) -> Result<OwnedTmp, StoreError> {
+    let name = format!(
+        "p{}-{}",
+        std::process::id(),
+        &uuid::Uuid::new_v4().simple().to_string()[..12]
+    );
+    let lock_path = tmp.join(format!("{name}{LOCK_SUFFIX}"));
+    let lock = File::create_new(&lock_path).map_err(io_err(&lock_path))?;
+    lock.lock().map_err(io_err(&lock_path))?;
+    let dir = tmp.join(&name);
+    std::fs::create_dir(&dir).map_err(io_err(&dir))?;
+    Ok(OwnedTmp {
+        dir,
+        lock_path,
+        _lock: lock,
+    })
 }
 
 /// A SHA-256 digest as 64 lower-case hex characters.
@@ -25,21 +104,22 @@ fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> StoreError + '_ {
 }
 
 impl BlobStore {
-    /// Opens the store under `root`, creating it, and removes temp files left by a crash.
+    /// Opens the store under `root`, creating it; removes the temp files of processes that
+    /// are gone (a crash) and takes a temp folder of its own.
     pub fn open(root: &Path) -> Result<Self, StoreError> {
         let tmp = root.join("tmp");
         std::fs::create_dir_all(&tmp).map_err(io_err(&tmp))?;
-        for entry in std::fs::read_dir(&tmp).map_err(io_err(&tmp))?.flatten() {
-            let _ = std::fs::remove_file(entry.path());
-        }
+        sweep_tmp(&tmp);
         Ok(Self {
             root: root.to_path_buf(),
+            tmp: Arc::new(own_tmp(&tmp)?),
         })
     }
 
-    /// Directory for temp files; on the same file system as the blobs, so renames are atomic.
+    /// This process's directory for temp files (uploads, unpacked bundles); on the same file
+    /// system as the blobs, so renames are atomic.
     pub fn tmp_dir(&self) -> PathBuf {
-        self.root.join("tmp")
+        self.tmp.dir.clone()
     }
 
     pub fn path_of(&self, hash: &str) -> PathBuf {
@@ -109,5 +189,39 @@ mod tests {
         store.remove(&h).unwrap();
         assert!(!store.contains(&h));
         assert_eq!(std::fs::read_dir(store.tmp_dir()).unwrap().count(), 0);
+    }
+
+    #[test]
+    fn opening_sweeps_only_what_no_live_process_holds() {
+        let dir = tempfile::tempdir().unwrap();
+        let tmp = dir.path().join("tmp");
+        let live = BlobStore::open(dir.path()).unwrap();
+        let in_flight = live.tmp_dir().join("upload-in-flight");
+        std::fs::write(&in_flight, b"half an upload").unwrap();
+        // What a process killed mid-upload leaves: its folder and an unlocked lock file.
+        std::fs::create_dir(tmp.join("pdead")).unwrap();
+        std::fs::write(tmp.join("pdead/unpacked"), b"x").unwrap();
+        std::fs::write(tmp.join("pdead.lock"), b"").unwrap();
+        // An earlier version's leftovers: a loose temp file and an unpack folder.
+        std::fs::write(tmp.join(".tmpAbc"), b"x").unwrap();
+        std::fs::create_dir(tmp.join("unpack-old")).unwrap();
+
+        let other = BlobStore::open(dir.path()).unwrap();
+        assert!(in_flight.is_file(), "a live process's temp file was swept");
+        for gone in ["pdead", "pdead.lock", ".tmpAbc", "unpack-old"] {
+            assert!(!tmp.join(gone).exists(), "{gone} survived the sweep");
+        }
+        assert_ne!(other.tmp_dir(), live.tmp_dir());
+        // A store's folder and lock go with its last handle.
+        let (live_dir, clone) = (live.tmp_dir(), live.clone());
+        drop(live);
+        assert!(live_dir.is_dir());
+        drop(clone);
+        assert!(!live_dir.exists());
+        let names: Vec<String> = std::fs::read_dir(&tmp)
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .collect();
+        assert_eq!(names.len(), 2, "{names:?}"); // `other`'s folder and lock
     }
 }

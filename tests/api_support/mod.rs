@@ -135,15 +135,33 @@ impl TestServer {
     }
 }
 
+/// Blob files, and what lies in the temp tree: the files and folders in the processes' own
+/// temp folders (`tmp/<owner>/...`) and anything else under `tmp/` but the owners' folders and
+/// lock files themselves.
 fn walk(root: &Path, dir: &Path, blobs: &mut Vec<String>, tmp: &mut Vec<String>) {
     for entry in std::fs::read_dir(dir).unwrap().flatten() {
         let path = entry.path();
         let rel = path.strip_prefix(root).unwrap().display().to_string();
-        if rel.starts_with("tmp") {
-            if rel != "tmp" {
-                tmp.push(rel);
-            } else {
-                walk(root, &path, blobs, tmp);
+        if rel == "tmp" {
+            for owner in std::fs::read_dir(&path).unwrap().flatten() {
+                let owner_path = owner.path();
+                let name = owner.file_name().to_string_lossy().into_owned();
+                let is_lock = name.ends_with(".lock");
+                let locked_dir = owner_path.is_dir() && path.join(format!("{name}.lock")).exists();
+                if locked_dir {
+                    for inner in std::fs::read_dir(&owner_path).unwrap().flatten() {
+                        tmp.push(
+                            inner
+                                .path()
+                                .strip_prefix(root)
+                                .unwrap()
+                                .display()
+                                .to_string(),
+                        );
+                    }
+                } else if !is_lock {
+                    tmp.push(format!("tmp/{name}"));
+                }
             }
         } else if path.is_dir() {
             walk(root, &path, blobs, tmp);
