@@ -200,14 +200,15 @@ async fn masks(
     let handle = Arc::clone(&model);
     let (bev, gains) = tokio::task::spawn_blocking(move || {
         let bev = warp_frame(&input, frame_index)?;
-        let model = handle.lock().unwrap_or_else(|p| p.into_inner());
-        if !model.uses_color_constancy() {
+        let lock = || handle.lock().unwrap_or_else(|p| p.into_inner());
+        if !lock().uses_color_constancy() {
             return Ok((bev, ColorGains::IDENTITY));
         }
+        // Measured without the model's lock: other masks of this model need not wait for it.
         let color = colors.0.get_or_try_load(&recording_id, || {
             recording_ground_color(&input, GROUND_COLOR_FRAMES)
         })?;
-        Ok((bev, model.color_gains(&color)))
+        Ok((bev, lock().color_gains(&color)))
     })
     .await
     .map_err(|e| ApiError::internal("warp-join", e))?

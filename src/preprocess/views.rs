@@ -81,11 +81,11 @@ pub fn recording_ground_color(
     max_frames: usize,
 ) -> Result<GroundColor, ViewError> {
     let n = input.frames.len();
-    let take = max_frames.min(n).max(1);
+    let take = max_frames.min(n);
     let mut color = GroundColor::default();
     let camera = input.manifest.camera_model();
     let warp = BevWarp::new(&input.bev, &camera);
-    for k in 0..take.min(n) {
+    for k in 0..take {
         let index = k * n / take;
         let image = decode_frame(&input.frames[index].path, camera.width, camera.height)?;
         let bev = warp.warp(&image).map_err(|e| {

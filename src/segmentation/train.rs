@@ -8,6 +8,7 @@
 //! the `init` model when fine-tuning), the batch order and augmentations from a seeded ChaCha
 //! RNG, so a CPU run is reproducible. Samples stay u8 until their batch is built.
 
+use std::borrow::Cow;
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
@@ -320,9 +321,15 @@ struct Frames<'a> {
 }
 
 impl Frames<'_> {
-    /// Sample `i`'s image as the network sees it (scaled by its recording's gains).
-    fn image(&self, i: usize) -> RgbImage {
-        self.gains[i].applied(&self.samples[i].image)
+    /// Sample `i`'s image as the network sees it (scaled by its recording's gains; borrowed
+    /// when they are 1, as for every single-recording training).
+    fn image(&self, i: usize) -> Cow<'_, RgbImage> {
+        let image = &self.samples[i].image;
+        if self.gains[i].is_identity() {
+            Cow::Borrowed(image)
+        } else {
+            Cow::Owned(self.gains[i].applied(image))
+        }
     }
 }
 
@@ -442,12 +449,12 @@ fn pseudo_label_all(
     let mut out = Vec::with_capacity(frames.samples.len());
     let indices: Vec<usize> = (0..frames.samples.len()).collect();
     for batch in indices.chunks(PSEUDO_LABEL_BATCH) {
-        let images: Vec<RgbImage> = batch.iter().map(|&i| frames.image(i)).collect();
+        let images: Vec<Cow<'_, RgbImage>> = batch.iter().map(|&i| frames.image(i)).collect();
         let chunk: Vec<&SegSample> = batch.iter().map(|&i| &frames.samples[i]).collect();
         let inputs: Vec<(&RgbImage, &[bool])> = images
             .iter()
             .zip(&chunk)
-            .map(|(image, s)| (image, &s.visible[..]))
+            .map(|(image, s)| (&**image, &s.visible[..]))
             .collect();
         for (s, p) in chunk.iter().zip(model.predict_batch(&inputs)?) {
             out.push(pseudo_labels(
