@@ -242,15 +242,14 @@ fn nmi_from_counts(counts: &[Vec<u64>]) -> f64 {
     (mutual / normaliser).min(1.0)
 }
 
-/// Accumulates per-class IoU and pixel accuracy over many masks.
+/// Accumulates the confusion of many masks against their ground truth: per-class IoU, pixel
+/// accuracy and where each class's errors go.
 #[derive(Debug, Clone)]
 pub struct SegmentationAccumulator {
     matching: Matching,
-    true_pos: Vec<u64>,
-    false_pos: Vec<u64>,
-    false_neg: Vec<u64>,
-    correct: u64,
-    scored: u64,
+    /// `confusion[t][p]`: pixels of true class `t` predicted as class `p`; column
+    /// `num_classes` holds those of an unmatched cluster.
+    confusion: Vec<Vec<u64>>,
     masks: usize,
 }
 
@@ -265,6 +264,19 @@ pub struct SegmentationScores {
     pub per_class_iou: Vec<Option<f64>>,
     /// Mean over the classes with an IoU.
     pub miou: f64,
+    /// `confusion[t][p]`: scored pixels of true class `t` predicted as class `p` (through the
+    /// matching); the last column counts those predicted as an unmatched cluster.
+    pub confusion: Vec<Vec<u64>>,
+}
+
+impl SegmentationScores {
+    /// Of true class `t`'s scored pixels, the share predicted as each class (the last entry:
+    /// unmatched clusters); `None` if the ground truth has none of `t`.
+    pub fn confusion_row_shares(&self, t: usize) -> Option<Vec<f64>> {
+        let row = self.confusion.get(t)?;
+        let total: u64 = row.iter().sum();
+        (total > 0).then(|| row.iter().map(|&n| ratio(n, total)).collect())
+    }
 }
 
 impl SegmentationAccumulator {
@@ -272,18 +284,15 @@ impl SegmentationAccumulator {
         let k = matching.num_classes;
         Self {
             matching,
-            true_pos: vec![0; k],
-            false_pos: vec![0; k],
-            false_neg: vec![0; k],
-            correct: 0,
-            scored: 0,
+            confusion: vec![vec![0; k + 1]; k],
             masks: 0,
         }
     }
 
     /// Adds one mask of predicted cluster indices against its ground-truth class mask; pixels
-    /// that are 255 in either are ignored. A pixel of an unmatched cluster is wrong for its
-    /// true class and counts against no other class.
+    /// that are 255 in either are ignored, and so are true classes beyond the matching's. A
+    /// pixel of an unmatched cluster is wrong for its true class and counts against no other
+    /// class.
     pub fn add(&mut self, predicted: &[u8], truth: &[u8]) -> Result<(), MetricError> {
         if predicted.len() != truth.len() {
             return Err(MetricError::MaskSizeMismatch {
@@ -296,45 +305,42 @@ impl SegmentationAccumulator {
             if *p == IGNORE || *t == IGNORE {
                 continue;
             }
-            let t = *t as usize;
-            let p = self.matching.class_of(*p);
-            self.scored += 1;
-            if p == Some(t) {
-                self.correct += 1;
-                if t < k {
-                    self.true_pos[t] += 1;
-                }
+            let Some(row) = self.confusion.get_mut(*t as usize) else {
                 continue;
-            }
-            if t < k {
-                self.false_neg[t] += 1;
-            }
-            if let Some(p) = p.filter(|p| *p < k) {
-                self.false_pos[p] += 1;
-            }
+            };
+            let p = self.matching.class_of(*p).filter(|p| *p < k).unwrap_or(k);
+            row[p] += 1;
         }
         self.masks += 1;
         Ok(())
     }
 
     pub fn finish(&self) -> SegmentationScores {
-        let per_class_iou: Vec<Option<f64>> = (0..self.matching.num_classes)
+        let k = self.matching.num_classes;
+        let m = &self.confusion;
+        let per_class_iou: Vec<Option<f64>> = (0..k)
             .map(|c| {
-                let union = self.true_pos[c] + self.false_pos[c] + self.false_neg[c];
-                (union > 0).then(|| self.true_pos[c] as f64 / union as f64)
+                let true_pos = m[c][c];
+                let false_neg: u64 = m[c].iter().sum::<u64>() - true_pos;
+                let false_pos: u64 = (0..k).filter(|&t| t != c).map(|t| m[t][c]).sum();
+                let union = true_pos + false_pos + false_neg;
+                (union > 0).then(|| true_pos as f64 / union as f64)
             })
             .collect();
         let present: Vec<f64> = per_class_iou.iter().flatten().copied().collect();
+        let correct: u64 = (0..k).map(|c| m[c][c]).sum();
+        let scored: u64 = m.iter().flatten().sum();
         SegmentationScores {
             masks: self.masks,
-            pixels: self.scored,
-            pixel_accuracy: ratio(self.correct, self.scored),
+            pixels: scored,
+            pixel_accuracy: ratio(correct, scored),
             miou: if present.is_empty() {
                 0.0
             } else {
                 present.iter().sum::<f64>() / present.len() as f64
             },
             per_class_iou,
+            confusion: m.clone(),
         }
     }
 }
@@ -631,6 +637,12 @@ mod tests {
         assert_abs_diff_eq!(s.per_class_iou[0].unwrap(), 0.5, epsilon = 1e-12);
         assert_abs_diff_eq!(s.per_class_iou[1].unwrap(), 1.0 / 3.0, epsilon = 1e-12);
         assert_abs_diff_eq!(s.miou, (0.5 + 1.0 / 3.0) / 2.0, epsilon = 1e-12);
+        // Rows: truth; columns: predicted class, then unmatched.
+        assert_eq!(s.confusion, vec![vec![2, 1, 0], vec![1, 1, 0]]);
+        assert_eq!(
+            s.confusion_row_shares(0).unwrap(),
+            vec![2.0 / 3.0, 1.0 / 3.0, 0.0]
+        );
     }
 
     #[test]
@@ -643,6 +655,7 @@ mod tests {
         acc.add(&[0, 1], &[0, 1]).unwrap();
         let s = acc.finish();
         assert_eq!(s.per_class_iou, vec![Some(1.0), Some(0.0)]);
+        assert_eq!(s.confusion, vec![vec![1, 0, 0], vec![0, 0, 1]]);
         assert!(acc.add(&[0], &[0, 1]).is_err());
     }
 

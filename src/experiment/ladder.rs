@@ -1602,6 +1602,29 @@ impl LadderReport {
 
     /// Map accuracy (%) per rung with masks and per [`MAP_VARIANTS`] fusion: the mean over
     /// `seeds`, the worst seed in brackets when there are several.
+    /// A confusion matrix as row shares: one row per true class, one column per predicted
+    /// class and one for unmatched clusters.
+    fn confusion_table(&self, seg: &SegmentationScores) -> String {
+        let mut out = String::from("| truth \\ predicted |");
+        for c in &self.classes {
+            out.push_str(&format!(" {c} |"));
+        }
+        out.push_str(" unmatched |\n| --- |");
+        out.push_str(&" --- |".repeat(self.classes.len() + 1));
+        for (t, class) in self.classes.iter().enumerate() {
+            out.push_str(&format!("\n| {class} |"));
+            match seg.confusion_row_shares(t) {
+                Some(shares) => {
+                    for share in shares {
+                        out.push_str(&format!(" {:.1} |", 100.0 * share));
+                    }
+                }
+                None => out.push_str(&" – |".repeat(self.classes.len() + 1)),
+            }
+        }
+        out
+    }
+
     fn fusion_table(&self, seeds: &[&SeedResult]) -> String {
         let mut out = String::from("| rung |");
         for (fusion, half) in MAP_VARIANTS {
@@ -1745,6 +1768,15 @@ impl LadderReport {
                     " {} |",
                     iou.map_or("–".into(), |v| format!("{:.1}", 100.0 * v))
                 ));
+            }
+        }
+        for r in &s.rungs {
+            if let Some(seg) = &r.segmentation {
+                out.push_str(&format!(
+                    "\n\nHeld-out day confusion, {} (% of each true class's pixels; rows: truth, columns: predicted):\n\n",
+                    r.rung.label()
+                ));
+                out.push_str(&self.confusion_table(seg));
             }
         }
         out.push_str("\n\nWall time per stage:\n\n| stage | seconds |\n| --- | --- |");

@@ -51,6 +51,12 @@ pub struct SegSample {
 #[serde(default, deny_unknown_fields)]
 pub struct TrainConfig {
     pub epochs: usize,
+    /// Frames drawn (without replacement, anew each epoch) per epoch; `None`: every frame.
+    /// Consecutive frames of a drive overlap, so a long drive's epochs need not visit each
+    /// one: the cap keeps an epoch's cost that of a 3-minute drive (about 360 frames are
+    /// kept), which trains as before, while a 15-minute drive's epochs draw from all its
+    /// frames.
+    pub frames_per_epoch: Option<usize>,
     pub batch_size: usize,
     /// Adam's initial learning rate.
     pub lr: f64,
@@ -113,6 +119,7 @@ impl Default for TrainConfig {
     fn default() -> Self {
         Self {
             epochs: 10,
+            frames_per_epoch: Some(DEFAULT_FRAMES_PER_EPOCH),
             batch_size: 8,
             lr: 1e-3,
             poly_power: 0.9,
@@ -136,6 +143,12 @@ impl TrainConfig {
         }
         if self.batch_size == 0 {
             return bad("train.batch_size", "must be at least 1".into());
+        }
+        if self.frames_per_epoch == Some(0) {
+            return bad(
+                "train.frames_per_epoch",
+                "must be at least 1 (or null for every frame)".into(),
+            );
         }
         if !(self.lr > 0.0 && self.lr.is_finite()) {
             return bad("train.lr", format!("must be positive, got {}", self.lr));
@@ -364,6 +377,9 @@ fn batch_tensors(
     Ok((xs, ys, labelled))
 }
 
+/// Frames per epoch unless configured ([`TrainConfig::frames_per_epoch`]).
+pub const DEFAULT_FRAMES_PER_EPOCH: usize = 400;
+
 /// The optimisation state of one training run, shared by its phases.
 struct Trainer {
     optimiser: nn::Optimizer,
@@ -372,6 +388,7 @@ struct Trainer {
     lr: f64,
     poly_power: f64,
     batch_size: usize,
+    frames_per_epoch: usize,
     step: usize,
     total_steps: f64,
     total_epochs: usize,
@@ -391,11 +408,12 @@ impl Trainer {
         progress: &dyn TrainProgress<EpochStats>,
     ) -> Result<(), SegmentationError> {
         let device = class_w.device();
-        let batches_per_epoch = frames.samples.len().div_ceil(self.batch_size);
+        let batches_per_epoch = self.frames_per_epoch.div_ceil(self.batch_size);
         for epoch in epochs {
             let started = Instant::now();
             let mut order: Vec<usize> = (0..frames.samples.len()).collect();
             order.shuffle(&mut self.rng);
+            order.truncate(self.frames_per_epoch);
             let (mut loss_sum, mut labelled_sum) = (0f64, 0u64);
             for batch in order.chunks(self.batch_size) {
                 if progress.cancelled() {
@@ -575,6 +593,9 @@ pub fn train(
         gains: sample_gains(samples, color_reference),
     };
     let total_epochs = tc.epochs + tc.self_training.epochs;
+    let frames_per_epoch = tc
+        .frames_per_epoch
+        .map_or(samples.len(), |cap| cap.min(samples.len()));
     let mut trainer = Trainer {
         optimiser: nn::Adam::default().build(&vs, tc.lr)?,
         augmenter: Augmenter::new(tc.augment.clone()),
@@ -582,8 +603,9 @@ pub fn train(
         lr: tc.lr,
         poly_power: tc.poly_power,
         batch_size: tc.batch_size,
+        frames_per_epoch,
         step: 0,
-        total_steps: (total_epochs * samples.len().div_ceil(tc.batch_size)) as f64,
+        total_steps: (total_epochs * frames_per_epoch.div_ceil(tc.batch_size)) as f64,
         total_epochs,
         curve: TrainingCurve::default(),
     };
@@ -740,5 +762,87 @@ impl SegmentationModel {
             curve,
             metrics,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::segmentation::augment::AugmentConfig;
+
+    /// `n` frames of `side` × `side` pixels, every pixel seen and labelled (class by column).
+    fn frames(n: usize, side: u32) -> Vec<SegSample> {
+        let pixels = (side * side) as usize;
+        (0..n)
+            .map(|i| SegSample {
+                image: RgbImage::from_fn(side, side, |x, y| {
+                    image::Rgb([(x * 7 + i as u32) as u8, (y * 5) as u8, 90])
+                }),
+                labels: (0..pixels).map(|p| (p % side as usize % 2) as u8).collect(),
+                visible: vec![true; pixels].into(),
+                recording: 0,
+            })
+            .collect()
+    }
+
+    fn config(frames_per_epoch: Option<usize>) -> SegmentationConfig {
+        SegmentationConfig {
+            net: SegNetConfig {
+                num_classes: 2,
+                decoder_channels: 8,
+                skip_channels: 8,
+            },
+            train: TrainConfig {
+                epochs: 2,
+                frames_per_epoch,
+                batch_size: 2,
+                pretrained: false,
+                augment: AugmentConfig::none(),
+                self_training: SelfTraining::off(),
+                ..TrainConfig::default()
+            },
+            class_weights: Vec::new(),
+            lineage: Lineage::default(),
+            color_reference: None,
+        }
+    }
+
+    fn labelled_per_epoch(samples: &[SegSample], frames_per_epoch: Option<usize>) -> Vec<u64> {
+        let model = train(
+            samples,
+            &config(frames_per_epoch),
+            None,
+            Device::Cpu,
+            &NoProgress,
+        )
+        .unwrap();
+        model
+            .curve
+            .epochs
+            .iter()
+            .map(|e| e.labelled_pixels)
+            .collect()
+    }
+
+    #[test]
+    fn an_epoch_draws_at_most_frames_per_epoch_frames() {
+        let samples = frames(5, 32);
+        let per_frame = 32 * 32;
+        assert_eq!(
+            labelled_per_epoch(&samples, Some(3)),
+            vec![3 * per_frame; 2]
+        );
+        // A cap above the frame count, and no cap, visit every frame.
+        assert_eq!(
+            labelled_per_epoch(&samples, Some(9)),
+            vec![5 * per_frame; 2]
+        );
+        assert_eq!(labelled_per_epoch(&samples, None), vec![5 * per_frame; 2]);
+    }
+
+    #[test]
+    fn a_cap_of_zero_frames_is_refused_by_name() {
+        let err = config(Some(0)).train.validate().unwrap_err();
+        assert!(err.to_string().contains("train.frames_per_epoch"), "{err}");
     }
 }
