@@ -77,6 +77,7 @@ fn bench_training(
             labels: (0..n).map(|p| ((p / 997 + i as usize) % 5) as u8).collect(),
             visible: visible.clone(),
             recording: 0,
+            pose: None,
         })
         .collect();
     let config = SegmentationConfig {

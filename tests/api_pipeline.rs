@@ -15,7 +15,8 @@ use serde_json::{json, Value};
 use terrasense::simulate::gt::UNSEEN;
 use terrasense::simulate::{Condition, SimParams};
 
-/// Stage parameters small enough for a debug build on two cores.
+/// Stage parameters small enough for a debug build on two cores (self-training from the
+/// map, which the default confident labels do not exercise through a job).
 fn tiny_pipeline(epochs: usize) -> Value {
     json!({
         "embedding": {
@@ -25,7 +26,7 @@ fn tiny_pipeline(epochs: usize) -> Value {
         "triplets": {"seed": 2},
         "segmentation": {
             "train": {"epochs": 1, "batch_size": 4, "frozen_blocks": 12, "seed": 3,
-                      "self_training": {"epochs": 1}},
+                      "self_training": {"epochs": 1, "labels": "map"}},
             "net": {"decoder_channels": 16, "skip_channels": 8}
         },
         "map": {"resolution_m": 0.1}
@@ -123,6 +124,16 @@ async fn the_pipeline_runs_every_stage_and_its_results_are_served() {
         id_of("segmentation_model_id"),
         id_of("map_id"),
     );
+    // Map self-training labelled each frame's seen ground, far beyond its path.
+    let model = get_json(&server, &format!("/v1/segmentation-models/{model_id}")).await;
+    let labelled: Vec<u64> = model["curve"]["epochs"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| e["labelled_pixels"].as_u64().unwrap())
+        .collect();
+    assert_eq!(labelled.len(), 2, "{model}");
+    assert!(labelled[1] > 3 * labelled[0], "labelled pixels per epoch {labelled:?}");
     // Each stage ran as a child job of the pipeline.
     let children = get_json(&server, &format!("/v1/jobs?parent_id={job}")).await;
     assert_eq!(children["jobs"].as_array().unwrap().len(), 6, "{children}");

@@ -62,6 +62,7 @@ fn samples(drive: &PreparedDrive) -> Vec<(SegSample, Vec<u8>)> {
                     labels,
                     visible: visible.clone(),
                     recording: 0,
+                    pose: None,
                 },
                 truth,
             )
@@ -155,6 +156,7 @@ fn a_short_training_on_weak_labels_beats_chance_and_reloads_identically() {
             self_training: SelfTraining {
                 epochs: 1,
                 min_confidence: 0.6,
+                ..SelfTraining::default()
             },
             ..TrainConfig::default()
         },
@@ -277,6 +279,7 @@ fn a_short_training_on_weak_labels_beats_chance_and_reloads_identically() {
         .map(|s| SegSample {
             image: dim.applied(&s.image),
             recording: 1,
+            pose: None,
             ..s.clone()
         })
         .collect();

@@ -5,6 +5,7 @@ use std::path::PathBuf;
 
 use terrasense::device::DeviceChoice;
 use terrasense::experiment::ladder::{self, LadderConfig, Rung};
+use terrasense::segmentation::PseudoLabels;
 
 #[derive(Debug, clap::Args)]
 pub struct LadderArgs {
@@ -34,6 +35,11 @@ pub struct LadderArgs {
     /// Self-training epochs after the segmentation epochs (default: the pipeline's).
     #[arg(long)]
     pub self_training_epochs: Option<usize>,
+    /// Where self-training's labels off the path come from: `confident` (each frame's own
+    /// confident predictions) or `map` (the map fused from all of the drive's predictions)
+    /// (default: the pipeline's).
+    #[arg(long, value_parser = parse_pseudo_labels)]
+    pub self_training_labels: Option<PseudoLabels>,
     /// Share of each audio cluster's clips, most confident first, that label the path
     /// (default: the pipeline's; 1 labels with every clip).
     #[arg(long)]
@@ -70,6 +76,11 @@ pub struct LadderArgs {
     pub device: DeviceChoice,
 }
 
+fn parse_pseudo_labels(name: &str) -> Result<PseudoLabels, String> {
+    serde_json::from_value(serde_json::Value::String(name.to_string()))
+        .map_err(|_| format!("`confident` or `map`, not `{name}`"))
+}
+
 pub fn run(args: LadderArgs) -> anyhow::Result<()> {
     let mut config = LadderConfig::new(args.work_dir, args.out);
     config.minutes = args.minutes;
@@ -83,6 +94,9 @@ pub fn run(args: LadderArgs) -> anyhow::Result<()> {
     }
     if let Some(e) = args.self_training_epochs {
         config.segmentation.self_training.epochs = e;
+    }
+    if let Some(labels) = args.self_training_labels {
+        config.segmentation.self_training.labels = labels;
     }
     if let Some(share) = args.label_share {
         anyhow::ensure!(

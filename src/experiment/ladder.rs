@@ -52,7 +52,9 @@ use crate::evaluate::report::{score_clips, score_predicted_map, Assignment, Eval
 use crate::evaluate::{Truth, TruthError};
 use crate::geometry::{Trajectory, TumError};
 use crate::mapping::fusion::RANGE_WEIGHT_HALF_M;
-use crate::mapping::{FrameLabels, FusedMap, Fusion, MapBuilder, MapError, MapParams};
+use crate::mapping::{
+    self_training_labeller, FrameLabels, FusedMap, Fusion, MapBuilder, MapError, MapParams,
+};
 use crate::planning::{
     plan_route, Algorithm, ClassGrid, CostError, CostTable, GridCell, UNKNOWN_CLASS,
 };
@@ -808,10 +810,12 @@ fn of_dense(scores: Option<&SegmentationScores>, dense_miou: Option<f64>) -> Opt
 }
 
 /// The training frames as the `train_segmentation` job forms them (src/jobs/segmentation.rs):
-/// kept frames with at least one labelled path cell whose clip has a cluster.
+/// kept frames with at least one labelled path cell whose clip has a cluster, with their
+/// poses from the bundle.
 fn weak_samples(drive: &PreparedDrive, clusters: &ClipClusters) -> Result<Vec<SegSample>> {
     let artifacts = drive.artifacts()?;
     let visible = visibility(&artifacts)?;
+    let trajectory = trajectory(drive)?;
     let mut out = Vec::new();
     for frame in artifacts
         .frames
@@ -832,6 +836,7 @@ fn weak_samples(drive: &PreparedDrive, clusters: &ClipClusters) -> Result<Vec<Se
             labels,
             visible: visible.clone(),
             recording: 0,
+            pose: trajectory.pose_at(frame.timestamp),
         });
     }
     Ok(out)
@@ -857,12 +862,16 @@ fn train_segmentation(
         },
         color_reference: None,
     };
-    Ok(seg::train(
+    let bev = s.drive.artifacts()?.manifest.bev;
+    let mut labeller =
+        self_training_labeller(&config.train.self_training, &bev, config.net.num_classes)?;
+    Ok(seg::train_self_labelled(
         samples,
         &config,
         None,
         s.config.device,
         &Log(s.log),
+        labeller.as_mut(),
     )?)
 }
 

@@ -277,6 +277,7 @@ pub(crate) fn samples(
                 labels: frame_labels(&artifacts, &gt, clips.as_ref(), frame, num_classes)?,
                 visible: visible.clone(),
                 recording,
+                pose: None,
             });
         }
     }

@@ -46,6 +46,31 @@ fn recording_gains(
     Ok(model.color_gains(&color))
 }
 
+/// A recording's poses (the TUM trajectory of its bundle).
+pub(super) fn recording_trajectory(
+    input: &RecordingInput,
+    recording_id: &str,
+) -> Result<Trajectory, JobError> {
+    let text = std::fs::read_to_string(&input.poses_path)
+        .map_err(|e| retry(format!("{}: {e}", input.poses_path.display())))?;
+    Trajectory::parse_tum(&text).map_err(|e| abort(format!("recording {recording_id}: poses: {e}")))
+}
+
+/// The recording a job reads, or why not.
+pub(super) fn load_recording_input(
+    env: &StageEnv,
+    ctx: &JobContext,
+    recording_id: &str,
+) -> Result<RecordingInput, JobError> {
+    ctx.block_on(recordings::recording_input(
+        &env.db,
+        &env.blobs,
+        recording_id,
+    ))
+    .map_err(retry)?
+    .ok_or_else(|| abort(format!("no recording {recording_id}")))
+}
+
 pub fn build_map_job(env: &StageEnv, ctx: &JobContext) -> Result<serde_json::Value, JobError> {
     let started = std::time::Instant::now();
     let request: BuildMapRequest = ctx.params()?;
@@ -77,18 +102,8 @@ pub fn build_map_job(env: &StageEnv, ctx: &JobContext) -> Result<serde_json::Val
     let mut builder: Option<MapBuilder> = None;
     let (mut fused, mut skipped) = (0usize, 0usize);
     for (r, recording_id) in recording_ids.iter().enumerate() {
-        let input = ctx
-            .block_on(recordings::recording_input(
-                &env.db,
-                &env.blobs,
-                recording_id,
-            ))
-            .map_err(retry)?
-            .ok_or_else(|| abort(format!("no recording {recording_id}")))?;
-        let text = std::fs::read_to_string(&input.poses_path)
-            .map_err(|e| retry(format!("{}: {e}", input.poses_path.display())))?;
-        let trajectory = Trajectory::parse_tum(&text)
-            .map_err(|e| abort(format!("recording {recording_id}: poses: {e}")))?;
+        let input = load_recording_input(env, ctx, recording_id)?;
+        let trajectory = recording_trajectory(&input, recording_id)?;
         if builder.is_none() {
             builder =
                 Some(MapBuilder::new(request.map, &input.bev, model.num_classes()).map_err(abort)?);

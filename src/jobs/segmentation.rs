@@ -11,9 +11,12 @@ use serde_json::json;
 
 use super::context::JobContext;
 use super::learning::{newest_of_dataset, relative_to, write_version, ClusterAssigner};
+use super::mapping::{load_recording_input, recording_trajectory};
 use super::registry::JobError;
 use super::stages::{preprocess_recording, resolve_recordings, retry, stage_error, StageEnv};
 use crate::clustering::{most_confident, Assignment, LABEL_SHARE};
+use crate::geometry::Trajectory;
+use crate::mapping::self_training_labeller;
 use crate::preprocess::{Artifacts, PreprocessParams};
 use crate::segmentation::{
     self, weak_label_image, ClipClusters, EpochStats, Lineage, SegNetConfig, SegSample,
@@ -46,11 +49,13 @@ fn visibility(artifacts: &Artifacts) -> Result<Arc<[bool]>, JobError> {
 }
 
 /// The weakly labelled BEV images of one preprocessed recording (numbered `recording` in
-/// the training set): frames with at least one labelled path pixel.
+/// the training set): frames with at least one labelled path pixel, with their poses where
+/// `trajectory` is given.
 fn weak_samples(
     artifacts: &Artifacts,
     clusters: &ClipClusters,
     recording: usize,
+    trajectory: Option<&Trajectory>,
     out: &mut Vec<SegSample>,
 ) -> Result<(), JobError> {
     let visible = visibility(artifacts)?;
@@ -75,6 +80,7 @@ fn weak_samples(
             labels,
             visible: Arc::clone(&visible),
             recording,
+            pose: trajectory.and_then(|t| t.pose_at(frame.timestamp)),
         });
     }
     Ok(())
@@ -273,6 +279,7 @@ pub fn train_segmentation_job(
     )?;
     let no_labels = ClipClusters::from_pairs([]);
     let mut samples = Vec::new();
+    let mut bev = None;
     for (i, recording_id) in recording_ids.iter().enumerate() {
         let n = recording_ids.len() as f64;
         let pre = preprocess_recording(
@@ -285,7 +292,16 @@ pub fn train_segmentation_job(
         let artifacts =
             Artifacts::open(&env.data_dir.root().join(&pre.path)).map_err(stage_error)?;
         let recording_clusters = clusters.get(recording_id).unwrap_or(&no_labels);
-        weak_samples(&artifacts, recording_clusters, i, &mut samples)?;
+        let input = load_recording_input(env, ctx, recording_id)?;
+        let trajectory = recording_trajectory(&input, recording_id)?;
+        weak_samples(
+            &artifacts,
+            recording_clusters,
+            i,
+            Some(&trajectory),
+            &mut samples,
+        )?;
+        bev = Some(input.bev);
         ctx.checkpoint()?;
     }
     if samples.is_empty() {
@@ -310,7 +326,11 @@ pub fn train_segmentation_job(
         },
         color_reference: None,
     };
-    let model = segmentation::train(
+    let bev = bev.ok_or_else(|| abort("the dataset has no recording"))?;
+    let mut labeller =
+        self_training_labeller(&config.train.self_training, &bev, config.net.num_classes)
+            .map_err(|e| abort(format!("self-training: {e}")))?;
+    let model = segmentation::train_self_labelled(
         &samples,
         &config,
         None,
@@ -320,6 +340,7 @@ pub fn train_segmentation_job(
             stage: TRAIN_SEGMENTATION,
             offset: 0.1,
         },
+        labeller.as_mut(),
     )
     .map_err(segmentation_error)?;
     let metrics = json!({
@@ -405,7 +426,8 @@ pub fn finetune_job(env: &StageEnv, ctx: &JobContext) -> Result<serde_json::Valu
         labelled_clips += assigned.len();
         let clusters =
             ClipClusters::from_pairs(assigned.into_iter().map(|(c, k)| (c, Some(k as usize))));
-        weak_samples(&artifacts, &clusters, i, &mut samples)?;
+        // No self-training follows, so no poses are needed.
+        weak_samples(&artifacts, &clusters, i, None, &mut samples)?;
         ctx.checkpoint()?;
     }
     if samples.is_empty() {

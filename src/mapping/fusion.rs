@@ -217,6 +217,15 @@ pub struct MapBuilder {
     votes: u64,
 }
 
+/// The `base_link` ground position of every BEV pixel centre, row-major.
+pub(crate) fn bev_pixel_ground(bev: &BevGrid) -> Vec<(f64, f64)> {
+    let (w, h) = (bev.width(), bev.height());
+    (0..h)
+        .flat_map(|row| (0..w).map(move |col| BevCell { row, col }))
+        .map(|cell| bev.cell_centre(cell))
+        .collect()
+}
+
 impl MapBuilder {
     /// A builder for masks on `bev` with `num_classes` classes.
     pub fn new(params: MapParams, bev: &BevGrid, num_classes: usize) -> Result<Self, MapError> {
@@ -226,11 +235,7 @@ impl MapBuilder {
         }
         bev.validate()
             .map_err(|e| MapError::BadBev(e.to_string()))?;
-        let (w, h) = (bev.width(), bev.height());
-        let pixel_ground: Vec<(f64, f64)> = (0..h)
-            .flat_map(|row| (0..w).map(move |col| BevCell { row, col }))
-            .map(|cell| bev.cell_centre(cell))
-            .collect();
+        let pixel_ground = bev_pixel_ground(bev);
         let pixel_weight = pixel_ground
             .iter()
             .map(|&(x, y)| range_weight(x.hypot(y), params.range_weight_half_m))

@@ -6,7 +6,8 @@
 //! [`labels`] turns weak-label maps and dense masks into u8 label images and computes class
 //! weights; [`model`] is the network; [`loss`] the class-weighted cross-entropy that ignores
 //! unlabelled pixels; [`augment`] the label-preserving augmentations; [`train`] the training
-//! loop (also fine-tuning from an existing model) and model version folders; [`predict`]
+//! loop (also fine-tuning from an existing model) and model version folders; [`self_training`]
+//! where the labels of its second phase come from; [`predict`]
 //! inference and the mask, color and confidence PNGs.
 
 pub mod augment;
@@ -15,6 +16,7 @@ pub mod loss;
 pub mod model;
 pub mod predict;
 pub mod probabilities;
+pub mod self_training;
 pub mod train;
 
 use std::path::PathBuf;
@@ -27,9 +29,10 @@ pub use labels::{
 pub use loss::weighted_cross_entropy;
 pub use model::{SegNet, SegNetConfig};
 pub use predict::{color_png, confidence_png, mask_png, palette, Prediction};
+pub use self_training::{ConfidentPredictions, PseudoLabeller, PseudoLabels, SelfTraining};
 pub use train::{
-    train, EpochStats, Lineage, NoProgress, SegSample, SegmentationConfig, SegmentationModel,
-    SelfTraining, TrainConfig, TrainProgress, TrainingCurve,
+    train, train_self_labelled, EpochStats, Lineage, NoProgress, SegSample, SegmentationConfig,
+    SegmentationModel, TrainConfig, TrainProgress, TrainingCurve,
 };
 
 #[derive(Debug, thiserror::Error)]
@@ -93,4 +96,6 @@ pub enum SegmentationError {
     Png(#[from] image::ImageError),
     #[error("torch: {0}")]
     Torch(#[from] tch::TchError),
+    #[error("self-training labels: {0}")]
+    PseudoLabels(String),
 }

@@ -23,10 +23,12 @@ use serde::{Deserialize, Serialize};
 use tch::{nn, nn::OptimizerConfig, Device, Kind, Tensor};
 
 use super::augment::{AugmentConfig, Augmenter};
-use super::labels::{class_histogram, class_weights, pseudo_labels, WEIGHT_C};
+use super::labels::{class_histogram, class_weights, WEIGHT_C};
 use super::loss::weighted_cross_entropy;
 use super::model::{SegNet, SegNetConfig, ENCODER};
+use super::self_training::{ConfidentPredictions, PseudoLabeller, PseudoLabels, SelfTraining};
 use super::SegmentationError;
+use crate::geometry::Pose;
 use crate::vision::color::{ColorGains, GroundColor, LinearRgb};
 use crate::vision::efficientnet::weights_path;
 
@@ -45,6 +47,9 @@ pub struct SegSample {
     /// Which recording of the training set the frame comes from (any numbering): color
     /// constancy scales each recording's frames by that recording's gains.
     pub recording: usize,
+    /// `base_link` in the recording's world frame when the frame was taken (map
+    /// self-training needs it; `None`: unknown).
+    pub pose: Option<Pose>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -75,44 +80,13 @@ pub struct TrainConfig {
     pub pretrained: bool,
     /// The ImageNet safetensors (`None`: `$TERRASENSE_WEIGHTS` or the default path).
     pub imagenet_weights: Option<PathBuf>,
-    /// Epochs on the model's own confident predictions after the `epochs` on the labels.
+    /// Epochs on the model's own predictions after the `epochs` on the labels, and where
+    /// those labels come from.
     pub self_training: SelfTraining,
     /// Color constancy per recording ([`crate::vision::color`]): each recording's frames are scaled
     /// so that its ground's mean color matches the training set's, in training and wherever
     /// the model predicts. Off: frames are used as recorded.
     pub color_constancy: bool,
-}
-
-/// Self-training: after the epochs on the given labels, every sample is relabelled with its
-/// labels where it has them and the model's prediction where the model is sure, and training
-/// goes on for `epochs` more on those (the learning-rate decay spans both phases). Weak labels
-/// cover only the path; the confident predictions carry what the net learnt there to the rest
-/// of each frame.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct SelfTraining {
-    /// Epochs on the pseudo-labels (0: no self-training).
-    pub epochs: usize,
-    /// Least max-softmax probability for a prediction to become a label.
-    pub min_confidence: f32,
-}
-
-impl Default for SelfTraining {
-    fn default() -> Self {
-        Self {
-            epochs: 3,
-            min_confidence: 0.9,
-        }
-    }
-}
-
-impl SelfTraining {
-    pub fn off() -> Self {
-        Self {
-            epochs: 0,
-            ..Self::default()
-        }
-    }
 }
 
 impl Default for TrainConfig {
@@ -458,13 +432,12 @@ impl Trainer {
 /// Frames predicted per batch when pseudo-labelling.
 const PSEUDO_LABEL_BATCH: usize = 8;
 
-/// Every sample's self-training labels from `model` (see [`SelfTraining`]).
+/// Every sample's self-training labels from `model`'s predictions through `labeller`.
 fn pseudo_label_all(
     model: &SegmentationModel,
     frames: &Frames,
-    min_confidence: f32,
+    labeller: &mut dyn PseudoLabeller,
 ) -> Result<Vec<Vec<u8>>, SegmentationError> {
-    let mut out = Vec::with_capacity(frames.samples.len());
     let indices: Vec<usize> = (0..frames.samples.len()).collect();
     for batch in indices.chunks(PSEUDO_LABEL_BATCH) {
         let images: Vec<Cow<'_, RgbImage>> = batch.iter().map(|&i| frames.image(i)).collect();
@@ -474,16 +447,14 @@ fn pseudo_label_all(
             .zip(&chunk)
             .map(|(image, s)| (&**image, &s.visible[..]))
             .collect();
-        for (s, p) in chunk.iter().zip(model.predict_batch(&inputs)?) {
-            out.push(pseudo_labels(
-                &s.labels,
-                &p.classes,
-                &p.confidence,
-                min_confidence,
-            ));
+        for ((&i, s), p) in batch.iter().zip(&chunk).zip(model.predict_batch(&inputs)?) {
+            labeller.observe(i, s, &p)?;
         }
     }
-    Ok(out)
+    indices
+        .iter()
+        .map(|&i| labeller.labels(i, &frames.samples[i]))
+        .collect()
 }
 
 fn class_weight_tensor(
@@ -545,13 +516,37 @@ fn sample_gains(samples: &[SegSample], reference: Option<LinearRgb>) -> Vec<Colo
 
 /// Trains a model on `samples`: from the ImageNet encoder and a fresh decoder, or, with
 /// `init`, from that model's weights (fine-tuning; its class count must match); then, when
-/// configured, self-trains it on its own confident predictions ([`SelfTraining`]).
+/// configured, self-trains it on its own confident predictions ([`SelfTraining`]). Map
+/// self-training needs the frames' geometry: [`train_self_labelled`] with a map labeller.
 pub fn train(
     samples: &[SegSample],
     config: &SegmentationConfig,
     init: Option<&SegmentationModel>,
     device: Device,
     progress: &dyn TrainProgress<EpochStats>,
+) -> Result<SegmentationModel, SegmentationError> {
+    let self_training = &config.train.self_training;
+    if self_training.epochs > 0 && self_training.labels != PseudoLabels::Confident {
+        return Err(SegmentationError::Config {
+            field: "train.self_training.labels",
+            message: format!(
+                "{:?} labels need the frames' poses and BEV grid (train_self_labelled)",
+                self_training.labels
+            ),
+        });
+    }
+    let mut labeller = ConfidentPredictions::new(self_training.min_confidence);
+    train_self_labelled(samples, config, init, device, progress, &mut labeller)
+}
+
+/// [`train`] with the self-training labels (if any epochs are configured) from `labeller`.
+pub fn train_self_labelled(
+    samples: &[SegSample],
+    config: &SegmentationConfig,
+    init: Option<&SegmentationModel>,
+    device: Device,
+    progress: &dyn TrainProgress<EpochStats>,
+    labeller: &mut dyn PseudoLabeller,
 ) -> Result<SegmentationModel, SegmentationError> {
     config.net.validate()?;
     config.train.validate()?;
@@ -622,7 +617,7 @@ pub fn train(
         metrics: None,
     };
     if tc.self_training.epochs > 0 {
-        let pseudo = pseudo_label_all(&model, &frames, tc.self_training.min_confidence)?;
+        let pseudo = pseudo_label_all(&model, &frames, labeller)?;
         let (_, pseudo_w) = class_weight_tensor(&pseudo, k, tc.class_weight_c, device)?;
         let pseudo: Vec<&[u8]> = pseudo.iter().map(Vec::as_slice).collect();
         trainer.run(
@@ -781,6 +776,7 @@ mod tests {
                 labels: (0..pixels).map(|p| (p % side as usize % 2) as u8).collect(),
                 visible: vec![true; pixels].into(),
                 recording: 0,
+                pose: None,
             })
             .collect()
     }
