@@ -1049,9 +1049,13 @@ components:
             `kmeans` (`n_runs` 100, `max_iter`, `seed`), `mixture` (`components` 16 principal
             components, `n_runs` 10, `seed`);
             result `clustering_id`. `train_segmentation`: `clustering_id` (the dataset's newest),
-            `train` (epochs 10, batch_size 8, lr 1e-3, poly_power 0.9, seed, augment
+            `train` (epochs 10, `frames_per_epoch` 400 (frames drawn per epoch; null: every
+            frame), batch_size 8, lr 1e-3, poly_power 0.9, seed, augment
             (with `exposure_stops` [-2.5, 0], `white_balance` 0.2, `noise` 0.03), class_weight_c
-            1.02, frozen_blocks, `self_training` (`epochs` 3, `min_confidence` 0.9),
+            1.02, frozen_blocks, `self_training` (`epochs` 3, `min_confidence` 0.9, `labels`
+            confident|map: off the path, each frame's own predictions at least that sure, or
+            the class of each pixel's world cell in the map fused from the recording's
+            predictions),
             `color_constancy` true: each recording's frames scaled per channel so that its
             ground's mean color matches the training recordings', in training and in every mask
             the model serves), `net` (`decoder_channels`, `skip_channels`),
