@@ -133,7 +133,10 @@ async fn the_pipeline_runs_every_stage_and_its_results_are_served() {
         .map(|e| e["labelled_pixels"].as_u64().unwrap())
         .collect();
     assert_eq!(labelled.len(), 2, "{model}");
-    assert!(labelled[1] > 3 * labelled[0], "labelled pixels per epoch {labelled:?}");
+    assert!(
+        labelled[1] > 3 * labelled[0],
+        "labelled pixels per epoch {labelled:?}"
+    );
     // Each stage ran as a child job of the pipeline.
     let children = get_json(&server, &format!("/v1/jobs?parent_id={job}")).await;
     assert_eq!(children["jobs"].as_array().unwrap().len(), 6, "{children}");

@@ -165,16 +165,8 @@ async fn list(
     AppQuery(query): AppQuery<PageQuery>,
 ) -> Result<AppJson<Page<DatasetView>>, ApiError> {
     let (after, limit) = query.bounds()?;
-    let (datasets, more) = store::list(&state.db, after, limit).await?;
-    let next = if more {
-        datasets.last().map(|d| d.row.seq.to_string())
-    } else {
-        None
-    };
-    Ok(AppJson(Page {
-        items: datasets.into_iter().map(DatasetView::from).collect(),
-        next,
-    }))
+    let page = store::list(&state.db, after, limit).await?;
+    Ok(AppJson(Page::from_store(page.map(DatasetView::from))))
 }
 
 async fn get(

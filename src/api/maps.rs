@@ -166,16 +166,8 @@ async fn list(
     AppQuery(query): AppQuery<PageQuery>,
 ) -> Result<AppJson<Page<MapView>>, ApiError> {
     let (after, limit) = query.bounds()?;
-    let (rows, more) = store::list(&state.db, after, limit).await?;
-    let next = if more {
-        rows.last().map(|r| r.seq.to_string())
-    } else {
-        None
-    };
-    Ok(AppJson(Page {
-        items: rows.into_iter().map(MapView::from).collect(),
-        next,
-    }))
+    let page = store::list(&state.db, after, limit).await?;
+    Ok(AppJson(Page::from_store(page.map(MapView::from))))
 }
 
 async fn get(

@@ -141,18 +141,11 @@ pub async fn list_models(
     query: &ListQuery,
 ) -> Result<Page<ModelView>, ApiError> {
     let (after, limit) = query.bounds()?;
-    let (rows, more) =
+    let page =
         store::list_models(&state.db, kind, query.dataset_id.as_deref(), after, limit).await?;
-    let next = more
-        .then(|| rows.last().map(|r| r.seq.to_string()))
-        .flatten();
-    Ok(Page {
-        items: rows
-            .into_iter()
-            .map(|r| ModelView::new(state, r, false))
-            .collect(),
-        next,
-    })
+    Ok(Page::from_store(
+        page.map(|r| ModelView::new(state, r, false)),
+    ))
 }
 
 /// The version `id` of `kind`, or a 404 naming what was asked for.
@@ -230,16 +223,17 @@ async fn list_clusterings(
     AppQuery(query): AppQuery<ListQuery>,
 ) -> Result<AppJson<Page<ClusteringView>>, ApiError> {
     let (after, limit) = query.bounds()?;
-    let (rows, more) =
-        store::list_clusterings(&state.db, query.dataset_id.as_deref(), after, limit).await?;
-    let next = more
-        .then(|| rows.last().map(|r| r.seq.to_string()))
-        .flatten();
-    let mut items = Vec::with_capacity(rows.len());
-    for row in rows {
+    let page = Page::from_store(
+        store::list_clusterings(&state.db, query.dataset_id.as_deref(), after, limit).await?,
+    );
+    let mut items = Vec::with_capacity(page.items.len());
+    for row in page.items {
         items.push(clustering_view(&state, row).await?);
     }
-    Ok(AppJson(Page { items, next }))
+    Ok(AppJson(Page {
+        items,
+        next: page.next,
+    }))
 }
 
 async fn get_clustering(

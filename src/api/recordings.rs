@@ -20,6 +20,7 @@ use crate::service::AppState;
 use crate::store::recordings::{
     self as store, DeleteOutcome, NewRecording, RecordingRow, StoreOutcome,
 };
+use crate::store::SeqPage;
 
 pub const ROUTES: &[RouteSpec] = &[
     RouteSpec {
@@ -435,23 +436,32 @@ pub struct Page<T> {
     pub next: Option<String>,
 }
 
+impl<T> Page<T> {
+    /// A stored page as served: its cursor is the next page's `seq`, as text.
+    pub fn from_store(page: SeqPage<T>) -> Self {
+        Self {
+            items: page.rows,
+            next: page.next_seq.map(|seq| seq.to_string()),
+        }
+    }
+}
+
 async fn list(
     _: Authorized<Read>,
     State(state): State<AppState>,
     AppQuery(query): AppQuery<PageQuery>,
 ) -> Result<AppJson<Page<RecordingView>>, ApiError> {
     let (after, limit) = query.bounds()?;
-    let (rows, more) = store::list(&state.db, after, limit).await?;
-    let next = if more {
-        rows.last().map(|r| r.seq.to_string())
-    } else {
-        None
-    };
-    let items = rows
+    let page = Page::from_store(store::list(&state.db, after, limit).await?);
+    let items = page
+        .items
         .into_iter()
         .map(RecordingView::from_row)
         .collect::<Result<_, _>>()?;
-    Ok(AppJson(Page { items, next }))
+    Ok(AppJson(Page {
+        items,
+        next: page.next,
+    }))
 }
 
 async fn get(

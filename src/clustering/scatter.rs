@@ -4,6 +4,8 @@
 
 use image::{Rgb, RgbImage};
 
+use super::pca::Pca;
+
 /// Index of the centroid nearest to `x` (squared Euclidean); `None` without centroids.
 pub fn nearest_centroid(centroids: &[Vec<f32>], x: &[f32]) -> Option<usize> {
     centroids
@@ -14,77 +16,18 @@ pub fn nearest_centroid(centroids: &[Vec<f32>], x: &[f32]) -> Option<usize> {
         .map(|(i, _)| i)
 }
 
-/// Projects the rows onto their first two principal components (power iteration with
-/// deflation on the covariance; deterministic). Rows must share one dimension.
+/// Projects the rows onto their first two principal components ([`Pca`]: nalgebra's
+/// symmetric eigendecomposition, with a sign convention, so deterministic). Rows that cannot
+/// be fitted (none, ragged, non-finite) give no points; a single dimension gives 0 on the
+/// second axis.
 pub fn pca_2d(rows: &[Vec<f32>]) -> Vec<[f64; 2]> {
-    let Some(dim) = rows.first().map(Vec::len) else {
+    let Ok(pca) = Pca::fit(rows, 2) else {
         return Vec::new();
     };
-    let n = rows.len() as f64;
-    let mut mean = vec![0.0f64; dim];
-    for r in rows {
-        for (m, &v) in mean.iter_mut().zip(r) {
-            *m += v as f64 / n;
-        }
-    }
-    let centred: Vec<Vec<f64>> = rows
-        .iter()
-        .map(|r| r.iter().zip(&mean).map(|(&v, m)| v as f64 - m).collect())
-        .collect();
-    let mut cov = vec![0.0f64; dim * dim];
-    for r in &centred {
-        for i in 0..dim {
-            for j in i..dim {
-                cov[i * dim + j] += r[i] * r[j];
-            }
-        }
-    }
-    for i in 0..dim {
-        for j in 0..i {
-            cov[i * dim + j] = cov[j * dim + i];
-        }
-    }
-    let first = principal_axis(&cov, dim);
-    // Deflate: remove the first component's variance before finding the second.
-    let lambda = rayleigh(&cov, &first, dim);
-    for i in 0..dim {
-        for j in 0..dim {
-            cov[i * dim + j] -= lambda * first[i] * first[j];
-        }
-    }
-    let second = principal_axis(&cov, dim);
-    centred
-        .iter()
-        .map(|r| [dot(r, &first), dot(r, &second)])
+    rows.iter()
+        .filter_map(|r| pca.project(r).ok())
+        .map(|c| [c[0], c.get(1).copied().unwrap_or(0.0)])
         .collect()
-}
-
-fn dot(a: &[f64], b: &[f64]) -> f64 {
-    a.iter().zip(b).map(|(x, y)| x * y).sum()
-}
-
-fn mat_vec(m: &[f64], v: &[f64], dim: usize) -> Vec<f64> {
-    (0..dim)
-        .map(|i| dot(&m[i * dim..(i + 1) * dim], v))
-        .collect()
-}
-
-fn rayleigh(m: &[f64], v: &[f64], dim: usize) -> f64 {
-    dot(v, &mat_vec(m, v, dim))
-}
-
-fn principal_axis(m: &[f64], dim: usize) -> Vec<f64> {
-    // A fixed, non-symmetric start so that no axis is orthogonal to it by construction.
-    let mut v: Vec<f64> = (0..dim).map(|i| 1.0 + (i as f64) * 0.01).collect();
-    for _ in 0..200 {
-        let w = mat_vec(m, &v, dim);
-        let norm = dot(&w, &w).sqrt();
-        if norm < 1e-12 {
-            break;
-        }
-        v = w.into_iter().map(|x| x / norm).collect();
-    }
-    v
 }
 
 /// A fixed palette for cluster indices (repeats after its length), shared by pictures.

@@ -2,6 +2,7 @@
 //! clustering) and the audio clip length that the method's stages use.
 
 use super::db::{Db, StoreError};
+use super::{page_fetch_limit, SeqPage, Sequenced};
 
 #[derive(Debug, Clone, PartialEq, sqlx::FromRow)]
 pub struct DatasetRow {
@@ -13,11 +14,23 @@ pub struct DatasetRow {
     pub created_at: String,
 }
 
+impl Sequenced for DatasetRow {
+    fn seq(&self) -> i64 {
+        self.seq
+    }
+}
+
 /// A dataset with its recordings in the order given at creation.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Dataset {
     pub row: DatasetRow,
     pub recording_ids: Vec<String>,
+}
+
+impl Sequenced for Dataset {
+    fn seq(&self) -> i64 {
+        self.row.seq
+    }
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -113,20 +126,22 @@ pub async fn get(db: &Db, id: &str) -> Result<Option<Dataset>, StoreError> {
     }
 }
 
-/// A page of datasets in creation order after `after_seq`, and whether more follow.
-pub async fn list(db: &Db, after_seq: i64, limit: u32) -> Result<(Vec<Dataset>, bool), StoreError> {
-    let mut rows =
+/// A page of datasets in creation order after `after_seq`.
+pub async fn list(db: &Db, after_seq: i64, limit: u32) -> Result<SeqPage<Dataset>, StoreError> {
+    let rows =
         sqlx::query_as::<_, DatasetRow>(select_dataset!("WHERE seq > ? ORDER BY seq LIMIT ?"))
             .bind(after_seq)
-            .bind(i64::from(limit) + 1)
+            .bind(page_fetch_limit(limit))
             .fetch_all(&db.reader)
             .await?;
-    let more = rows.len() > limit as usize;
-    rows.truncate(limit as usize);
-    let mut datasets = Vec::with_capacity(rows.len());
-    for row in rows {
+    let page = SeqPage::from_overfetch(rows, limit);
+    let mut datasets = Vec::with_capacity(page.rows.len());
+    for row in page.rows {
         let recording_ids = recording_ids(db, &row.id).await?;
         datasets.push(Dataset { row, recording_ids });
     }
-    Ok((datasets, more))
+    Ok(SeqPage {
+        rows: datasets,
+        next_seq: page.next_seq,
+    })
 }

@@ -13,7 +13,7 @@ use serde::{Deserialize, Serialize};
 use serde_json::{json, Value};
 
 use super::db::{Db, StoreError};
-use super::DataDir;
+use super::{page_fetch_limit, DataDir, SeqPage, Sequenced};
 use crate::cache::SharedLru;
 use crate::mapping::export::classes_image;
 use crate::mapping::{FusedMap, MapParams, VoteStats};
@@ -43,6 +43,12 @@ pub struct MapRow {
     pub path: String,
     pub metrics_json: String,
     pub created_at: String,
+}
+
+impl Sequenced for MapRow {
+    fn seq(&self) -> i64 {
+        self.seq
+    }
 }
 
 impl MapRow {
@@ -228,16 +234,14 @@ pub async fn get(db: &Db, id: &str) -> Result<Option<MapRow>, StoreError> {
         .await?)
 }
 
-/// A page of maps in creation order after `after_seq`, and whether more follow.
-pub async fn list(db: &Db, after_seq: i64, limit: u32) -> Result<(Vec<MapRow>, bool), StoreError> {
-    let mut rows = sqlx::query_as::<_, MapRow>(select_map!("WHERE seq > ? ORDER BY seq LIMIT ?"))
+/// A page of maps in creation order after `after_seq`.
+pub async fn list(db: &Db, after_seq: i64, limit: u32) -> Result<SeqPage<MapRow>, StoreError> {
+    let rows = sqlx::query_as::<_, MapRow>(select_map!("WHERE seq > ? ORDER BY seq LIMIT ?"))
         .bind(after_seq)
-        .bind(i64::from(limit) + 1)
+        .bind(page_fetch_limit(limit))
         .fetch_all(&db.reader)
         .await?;
-    let more = rows.len() > limit as usize;
-    rows.truncate(limit as usize);
-    Ok((rows, more))
+    Ok(SeqPage::from_overfetch(rows, limit))
 }
 
 /// Reads a stored map's raster and checks it against its row (blocking: file I/O and PNG
@@ -354,10 +358,12 @@ mod tests {
         let second = save_map(&data_dir, &db, &fused(), MapLineage::default())
             .await
             .unwrap();
-        let (page, more) = list(&db, 0, 1).await.unwrap();
-        assert_eq!((page[0].id.clone(), more), (row.id.clone(), true));
-        let (page, more) = list(&db, page[0].seq, 10).await.unwrap();
-        assert_eq!((page[0].id.clone(), more), (second.id.clone(), false));
+        let page = list(&db, 0, 1).await.unwrap();
+        assert_eq!(page.rows[0].id, row.id);
+        assert_eq!(page.next_seq, Some(page.rows[0].seq), "more follow");
+        let page = list(&db, page.rows[0].seq, 10).await.unwrap();
+        assert_eq!(page.rows[0].id, second.id);
+        assert_eq!(page.next_seq, None, "the last page");
         assert!(get(&db, "nope").await.unwrap().is_none());
     }
 

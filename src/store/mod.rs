@@ -16,6 +16,45 @@ use std::path::{Path, PathBuf};
 pub use blobs::BlobStore;
 pub use db::{Db, StoreError};
 
+/// A row with a creation sequence number: the key every listing pages on.
+pub trait Sequenced {
+    fn seq(&self) -> i64;
+}
+
+/// One page of a listing in `seq` order after a cursor (keyset pagination: a page is
+/// fetched with one row more than asked, [`page_fetch_limit`], to learn whether more follow).
+#[derive(Debug, Clone, PartialEq)]
+pub struct SeqPage<T> {
+    pub rows: Vec<T>,
+    /// The cursor of the next page (the last row's `seq`) when more rows follow.
+    pub next_seq: Option<i64>,
+}
+
+/// The `LIMIT` that fetches a page of `limit` rows and tells whether more follow.
+pub fn page_fetch_limit(limit: u32) -> i64 {
+    i64::from(limit) + 1
+}
+
+impl<T: Sequenced> SeqPage<T> {
+    /// The page of `limit` rows out of rows fetched with [`page_fetch_limit`].
+    pub fn from_overfetch(mut rows: Vec<T>, limit: u32) -> Self {
+        let more = rows.len() > limit as usize;
+        rows.truncate(limit as usize);
+        let next_seq = if more { rows.last().map(T::seq) } else { None };
+        Self { rows, next_seq }
+    }
+}
+
+impl<T> SeqPage<T> {
+    /// The same page with each row replaced by `f`'s (the cursor is unchanged).
+    pub fn map<U>(self, f: impl FnMut(T) -> U) -> SeqPage<U> {
+        SeqPage {
+            rows: self.rows.into_iter().map(f).collect(),
+            next_seq: self.next_seq,
+        }
+    }
+}
+
 /// The data directory's layout, in one place: `DIR/terrasense.db` and `DIR/blobs/`.
 #[derive(Debug, Clone)]
 pub struct DataDir {
@@ -64,5 +103,30 @@ impl DataDir {
         let db = Db::open(&self.db_path()).await?;
         let blobs = BlobStore::open(&self.blobs_dir())?;
         Ok((db, blobs))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    struct Row(i64);
+
+    impl Sequenced for Row {
+        fn seq(&self) -> i64 {
+            self.0
+        }
+    }
+
+    #[test]
+    fn an_overfetched_page_is_cut_to_its_limit_with_the_next_cursor() {
+        let rows = |n: i64| (1..=n).map(Row).collect::<Vec<_>>();
+        let page = SeqPage::from_overfetch(rows(4), 3);
+        assert_eq!(page.rows.iter().map(|r| r.0).collect::<Vec<_>>(), [1, 2, 3]);
+        assert_eq!(page.next_seq, Some(3));
+        let last = SeqPage::from_overfetch(rows(3), 3);
+        assert_eq!((last.rows.len(), last.next_seq), (3, None));
+        assert_eq!(page_fetch_limit(3), 4);
+        assert_eq!(page.map(|r| r.0 * 10).rows, [10, 20, 30]);
     }
 }

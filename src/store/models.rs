@@ -5,6 +5,7 @@
 use serde::Serialize;
 
 use super::db::{Db, StoreError};
+use super::{page_fetch_limit, SeqPage, Sequenced};
 
 /// What a model version is a version of.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -36,6 +37,12 @@ pub struct ModelRow {
     pub config_json: String,
     pub metrics_json: String,
     pub created_at: String,
+}
+
+impl Sequenced for ModelRow {
+    fn seq(&self) -> i64 {
+        self.seq
+    }
 }
 
 /// A version to record; its folder is already in place.
@@ -92,20 +99,18 @@ pub async fn list_models(
     dataset_id: Option<&str>,
     after_seq: i64,
     limit: u32,
-) -> Result<(Vec<ModelRow>, bool), StoreError> {
-    let mut rows = sqlx::query_as::<_, ModelRow>(
+) -> Result<SeqPage<ModelRow>, StoreError> {
+    let rows = sqlx::query_as::<_, ModelRow>(
         "SELECT * FROM models WHERE kind = ? AND (? IS NULL OR dataset_id = ?) AND seq > ? ORDER BY seq LIMIT ?",
     )
     .bind(kind.as_str())
     .bind(dataset_id)
     .bind(dataset_id)
     .bind(after_seq)
-    .bind(i64::from(limit) + 1)
+    .bind(page_fetch_limit(limit))
     .fetch_all(&db.reader)
     .await?;
-    let more = rows.len() > limit as usize;
-    rows.truncate(limit as usize);
-    Ok((rows, more))
+    Ok(SeqPage::from_overfetch(rows, limit))
 }
 
 /// The id of the newest version of `kind` made for a dataset.
@@ -146,6 +151,12 @@ pub struct ClusteringRow {
     pub path: String,
     pub metrics_json: String,
     pub created_at: String,
+}
+
+impl Sequenced for ClusteringRow {
+    fn seq(&self) -> i64 {
+        self.seq
+    }
 }
 
 impl ClusteringRow {
@@ -234,19 +245,17 @@ pub async fn list_clusterings(
     dataset_id: Option<&str>,
     after_seq: i64,
     limit: u32,
-) -> Result<(Vec<ClusteringRow>, bool), StoreError> {
-    let mut rows = sqlx::query_as::<_, ClusteringRow>(
+) -> Result<SeqPage<ClusteringRow>, StoreError> {
+    let rows = sqlx::query_as::<_, ClusteringRow>(
         "SELECT * FROM clusterings WHERE (? IS NULL OR dataset_id = ?) AND seq > ? ORDER BY seq LIMIT ?",
     )
     .bind(dataset_id)
     .bind(dataset_id)
     .bind(after_seq)
-    .bind(i64::from(limit) + 1)
+    .bind(page_fetch_limit(limit))
     .fetch_all(&db.reader)
     .await?;
-    let more = rows.len() > limit as usize;
-    rows.truncate(limit as usize);
-    Ok((rows, more))
+    Ok(SeqPage::from_overfetch(rows, limit))
 }
 
 /// Replaces the cluster names; `None` if there is no such clustering.

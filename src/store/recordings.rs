@@ -15,6 +15,7 @@ use tokio::sync::Mutex;
 
 use super::blobs::{BlobHash, BlobStore};
 use super::db::{Db, StoreError};
+use super::{page_fetch_limit, SeqPage, Sequenced};
 use crate::recording::archive::ExtractedFile;
 
 /// A stored recording's metadata.
@@ -36,6 +37,12 @@ pub struct RecordingRow {
     pub skipped_frames: i64,
     pub summary_json: String,
     pub created_at: String,
+}
+
+impl Sequenced for RecordingRow {
+    fn seq(&self) -> i64 {
+        self.seq
+    }
 }
 
 /// One file of a stored recording.
@@ -101,21 +108,19 @@ pub async fn find_by_archive(db: &Db, sha256: &str) -> Result<Option<RecordingRo
     )
 }
 
-/// A page of recordings in ingest order after `after_seq`, and whether more follow.
+/// A page of recordings in ingest order after `after_seq`.
 pub async fn list(
     db: &Db,
     after_seq: i64,
     limit: u32,
-) -> Result<(Vec<RecordingRow>, bool), StoreError> {
-    let mut rows =
+) -> Result<SeqPage<RecordingRow>, StoreError> {
+    let rows =
         sqlx::query_as::<_, RecordingRow>(select_recording!("WHERE seq > ? ORDER BY seq LIMIT ?"))
             .bind(after_seq)
-            .bind(i64::from(limit) + 1)
+            .bind(page_fetch_limit(limit))
             .fetch_all(&db.reader)
             .await?;
-    let more = rows.len() > limit as usize;
-    rows.truncate(limit as usize);
-    Ok((rows, more))
+    Ok(SeqPage::from_overfetch(rows, limit))
 }
 
 /// The files of a recording, by path.
