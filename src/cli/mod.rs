@@ -8,6 +8,7 @@ pub mod worker;
 
 use clap::{Parser, Subcommand};
 
+mod backup;
 mod bench;
 mod evaluate;
 mod experiment;
@@ -49,6 +50,10 @@ pub enum Command {
     BenchIngest(bench_ingest::BenchIngestArgs),
     /// Runs job workers in a separate process on the same data directory.
     Worker(worker::WorkerArgs),
+    /// Writes a consistent backup of a data directory, also while the service runs.
+    Backup(backup::BackupArgs),
+    /// Restores a backup into a new data directory.
+    Restore(backup::RestoreArgs),
 }
 
 #[derive(Debug, clap::Args)]
@@ -72,6 +77,8 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Token(args) => token::run(args),
         Command::BenchIngest(args) => bench_ingest::run(args),
         Command::Worker(args) => worker::run(args),
+        Command::Backup(args) => backup::run_backup(args),
+        Command::Restore(args) => backup::run_restore(args),
         Command::Experiment(args) => experiment::run(args),
     }
 }

@@ -2,6 +2,7 @@
 //! metadata and the job queue, and a content-addressed blob store on disk for files.
 
 pub mod artifacts;
+pub mod backup;
 pub mod blobs;
 pub mod datasets;
 pub mod db;

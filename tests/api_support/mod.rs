@@ -31,7 +31,14 @@ impl TestServer {
     }
 
     pub async fn start_with(configure: impl FnOnce(&mut ServeConfig)) -> Self {
-        let data_dir = tempfile::tempdir().unwrap();
+        Self::start_in(tempfile::tempdir().unwrap(), configure).await
+    }
+
+    /// A server on an existing data directory (a restored backup, say).
+    pub async fn start_in(
+        data_dir: tempfile::TempDir,
+        configure: impl FnOnce(&mut ServeConfig),
+    ) -> Self {
         let mut config = ServeConfig::new(data_dir.path(), "127.0.0.1:0".parse().unwrap());
         config.workers = 0;
         configure(&mut config);

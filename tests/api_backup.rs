@@ -1,0 +1,133 @@
+//! `terrasense backup` and `restore` (issue 16): a backup taken while the service runs holds
+//! what was stored at its snapshot (recordings, datasets, tokens, stage artifacts) and
+//! nothing after; a server on the restored directory serves the same answers; neither command
+//! overwrites a folder that holds anything.
+
+mod api_support;
+
+use api_support::{create_dataset, post_job, upload_simulated, wait_for_job, TestServer};
+use serde_json::{json, Value};
+use terrasense::simulate::{Condition, SimParams};
+use terrasense::store::backup::{backup, restore};
+use terrasense::store::DataDir;
+
+fn drive(seed: u64) -> SimParams {
+    SimParams {
+        seed,
+        minutes: 0.2,
+        condition: Condition::Day,
+        dense_gt: false,
+        snr_db: 20.0,
+    }
+}
+
+async fn body(server: &TestServer, token: &str, path: &str) -> (u16, Vec<u8>) {
+    let response = server
+        .client
+        .get(server.url(path))
+        .bearer_auth(token)
+        .send()
+        .await
+        .unwrap();
+    let status = response.status().as_u16();
+    (status, response.bytes().await.unwrap().to_vec())
+}
+
+fn json_of(bytes: &[u8]) -> Value {
+    serde_json::from_slice(bytes).unwrap()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_backup_of_a_running_service_restores_to_the_same_answers() {
+    let mut live = TestServer::start_with(|c| c.workers = 1).await;
+    let first = upload_simulated(&live, drive(3)).await;
+    let dataset = create_dataset(&live, &[&first.recording_id], 3).await;
+    let job = post_job(
+        &live,
+        json!({"kind": "preprocess", "params": {"recording_id": first.recording_id}}),
+    )
+    .await;
+    let done = wait_for_job(&live, &job).await;
+    assert_eq!(done["status"], "succeeded", "{done}");
+
+    let backups = tempfile::tempdir().unwrap();
+    let dest = backups.path().join("b1");
+    let data = DataDir::new(live.data_dir.path());
+    let manifest = backup(&data, &live.db, &dest).await.unwrap();
+    assert!(manifest.blobs > 0, "{manifest:?}");
+    assert_eq!(
+        manifest.folders, 1,
+        "the preprocess artifacts: {manifest:?}"
+    );
+    // Stored after the snapshot: not in the backup.
+    let later = upload_simulated(&live, drive(4)).await;
+
+    let paths = [
+        format!("/v1/recordings/{}", first.recording_id),
+        format!("/v1/datasets/{dataset}"),
+        format!("/v1/recordings/{}/frames/0/bev.png", first.recording_id),
+        format!(
+            "/v1/recordings/{}/clips/0/spectrogram.png",
+            first.recording_id
+        ),
+    ];
+    let mut before = Vec::new();
+    for path in &paths {
+        before.push(body(&live, &live.read_token, path).await);
+    }
+    let read_token = live.read_token.clone();
+    live.shutdown().await;
+
+    let restored_dir = tempfile::tempdir().unwrap();
+    let restored_data = DataDir::new(restored_dir.path());
+    let restored_manifest = restore(&dest, &restored_data).await.unwrap();
+    assert_eq!(restored_manifest, manifest);
+    let restored = TestServer::start_in(restored_dir, |c| c.workers = 1).await;
+    // The tokens came along: the live server's read token works here.
+    for (path, want) in paths.iter().zip(&before) {
+        let got = body(&restored, &read_token, path).await;
+        assert_eq!(got.0, 200, "{path}");
+        assert_eq!(&got, want, "{path}");
+    }
+    let (status, listed) = body(&restored, &read_token, "/v1/recordings").await;
+    assert_eq!(status, 200);
+    let ids: Vec<String> = json_of(&listed)["items"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| r["id"].as_str().unwrap().to_string())
+        .collect();
+    assert_eq!(
+        ids,
+        [first.recording_id.clone()],
+        "not {}",
+        later.recording_id
+    );
+    let (status, _) = body(
+        &restored,
+        &read_token,
+        &format!("/v1/recordings/{}", later.recording_id),
+    )
+    .await;
+    assert_eq!(status, 404);
+
+    // The stage artifacts came along: preprocessing on the restored directory reuses them.
+    let job = post_job(
+        &restored,
+        json!({"kind": "preprocess", "params": {"recording_id": first.recording_id}}),
+    )
+    .await;
+    let done = wait_for_job(&restored, &job).await;
+    assert_eq!(done["status"], "succeeded", "{done}");
+    assert_eq!(done["result"]["recordings"][0]["reused"], true, "{done}");
+
+    // Neither command writes over a folder that holds anything.
+    let err = backup(&DataDir::new(restored.data_dir.path()), &restored.db, &dest)
+        .await
+        .unwrap_err();
+    assert!(err.to_string().contains("not empty"), "{err}");
+    let err = restore(&dest, &DataDir::new(restored.data_dir.path()))
+        .await
+        .unwrap_err();
+    assert!(err.to_string().contains("not empty"), "{err}");
+}
