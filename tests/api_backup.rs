@@ -99,7 +99,7 @@ async fn a_backup_of_a_running_service_restores_to_the_same_answers() {
         .collect();
     assert_eq!(
         ids,
-        [first.recording_id.clone()],
+        std::slice::from_ref(&first.recording_id),
         "not {}",
         later.recording_id
     );
