@@ -153,6 +153,7 @@ impl AppState {
     pub async fn open(config: &ServeConfig) -> Result<Self, ServiceError> {
         let data_dir = DataDir::new(&config.data_dir);
         let (db, blobs) = data_dir.open().await?;
+        spawn_garbage_collection(&data_dir, &db);
         let device = config.device.resolve()?;
         let env = StageEnv {
             device,
@@ -187,6 +188,26 @@ impl AppState {
             ),
         })
     }
+}
+
+/// Collects, in the background, what earlier processes left behind: blobs and folders no row
+/// references and unfinished writes, older than the grace period (`store::gc`).
+fn spawn_garbage_collection(data_dir: &DataDir, db: &crate::store::Db) {
+    let (data_dir, db) = (data_dir.clone(), db.clone());
+    tokio::spawn(async move {
+        use crate::store::gc::{collect_garbage, DEFAULT_MIN_AGE};
+        match collect_garbage(&data_dir, &db, DEFAULT_MIN_AGE, false).await {
+            Ok(r) if r.removed.is_empty() => {}
+            Ok(r) => tracing::info!(
+                blobs = r.blobs,
+                folders = r.folders,
+                temp = r.temp,
+                bytes = r.bytes,
+                "collected what no row references"
+            ),
+            Err(e) => tracing::warn!(error = %e, "garbage collection at start failed"),
+        }
+    });
 }
 
 /// A service bound to its socket, not yet serving; tests read the ephemeral port from it.

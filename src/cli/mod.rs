@@ -54,6 +54,8 @@ pub enum Command {
     Backup(backup::BackupArgs),
     /// Restores a backup into a new data directory.
     Restore(backup::RestoreArgs),
+    /// Removes blobs and folders that no row references (also done at `serve` start).
+    Gc(backup::GcArgs),
 }
 
 #[derive(Debug, clap::Args)]
@@ -79,6 +81,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Worker(args) => worker::run(args),
         Command::Backup(args) => backup::run_backup(args),
         Command::Restore(args) => backup::run_restore(args),
+        Command::Gc(args) => backup::run_gc(args),
         Command::Experiment(args) => experiment::run(args),
     }
 }

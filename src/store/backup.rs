@@ -74,12 +74,17 @@ async fn open_read_only(path: &Path) -> Result<SqlitePool, StoreError> {
         .await?)
 }
 
-/// Every path, relative to the data directory, that a database's rows reference.
-async fn referenced_paths(pool: &SqlitePool) -> Result<(Vec<PathBuf>, Vec<PathBuf>), StoreError> {
-    let hashes: Vec<(String,)> =
-        sqlx::query_as("SELECT DISTINCT blob_sha256 FROM recording_files ORDER BY blob_sha256")
-            .fetch_all(pool)
-            .await?;
+/// Every path, relative to the data directory, that a database's rows reference: the blobs
+/// (recordings' archives and files) and the folders (versions, maps, stage artifacts).
+pub(super) async fn referenced_paths(
+    pool: &SqlitePool,
+) -> Result<(Vec<PathBuf>, Vec<PathBuf>), StoreError> {
+    let hashes: Vec<(String,)> = sqlx::query_as(
+        "SELECT blob_sha256 FROM recording_files UNION SELECT archive_sha256 FROM recordings \
+         ORDER BY 1",
+    )
+    .fetch_all(pool)
+    .await?;
     let mut blobs = Vec::with_capacity(hashes.len());
     for (hash,) in hashes {
         if hash.len() < 3 || !hash.bytes().all(|b| b.is_ascii_hexdigit()) {

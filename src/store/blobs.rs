@@ -130,10 +130,26 @@ impl BlobStore {
         self.path_of(hash).is_file()
     }
 
+    /// Whether the blob is stored, for a writer about to reference it instead of storing it
+    /// again: its modification time is set to now, so a garbage collection that listed the
+    /// rows before this reference exists sees it as young and keeps it (`store::gc`).
+    pub fn claim(&self, hash: &str) -> bool {
+        let path = self.path_of(hash);
+        match std::fs::File::open(&path) {
+            Ok(file) => {
+                if let Err(e) = file.set_modified(std::time::SystemTime::now()) {
+                    tracing::warn!(path = %path.display(), error = %e, "cannot refresh a blob's time");
+                }
+                true
+            }
+            Err(_) => false,
+        }
+    }
+
     /// Stores bytes; returns their hash. Storing the same content twice is a no-op.
     pub fn put_bytes(&self, bytes: &[u8]) -> Result<BlobHash, StoreError> {
         let hash = hex::encode(Sha256::digest(bytes));
-        if self.contains(&hash) {
+        if self.claim(&hash) {
             return Ok(hash);
         }
         let tmp_dir = self.tmp_dir();

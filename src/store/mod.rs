@@ -6,6 +6,7 @@ pub mod backup;
 pub mod blobs;
 pub mod datasets;
 pub mod db;
+pub mod gc;
 pub mod jobs;
 pub mod maps;
 pub mod models;

@@ -190,7 +190,7 @@ fn place_blobs(
     use rayon::prelude::*;
     let mut created = Vec::new();
     let result = (|| {
-        if !blobs.contains(archive_sha256) {
+        if !blobs.claim(archive_sha256) {
             archive
                 .as_file()
                 .sync_all()
@@ -211,7 +211,7 @@ fn place_blobs(
         // Placing is sequential, so that a content twice in one bundle is created once.
         let mut stored = Vec::with_capacity(files.len());
         for (file, hash) in files.iter().zip(hashes) {
-            if !blobs.contains(&hash) {
+            if !blobs.claim(&hash) {
                 let dest = blobs.path_of(&hash);
                 if let Some(dir) = dest.parent() {
                     std::fs::create_dir_all(dir).map_err(io_err(dir))?;
