@@ -144,6 +144,13 @@ paths:
             application/problem+json:
               schema: { $ref: "#/components/schemas/Problem" }
         "500": { $ref: "#/components/responses/Problem" }
+        "507":
+          description: |
+            The service's disk is full (`storage-full`): nothing of the upload was stored;
+            retry once space is free.
+          content:
+            application/problem+json:
+              schema: { $ref: "#/components/schemas/Problem" }
     get:
       summary: List recordings in upload order (scope read).
       parameters:

@@ -788,3 +788,98 @@ async fn a_stalled_upload_times_out_with_408() {
     );
     assert_eq!(server.snapshot().await, before);
 }
+
+/// A tmpfs of `megabytes` mounted on a fresh folder, unmounted (and the folder removed) on
+/// drop, after the server that owns the folder is gone.
+struct SmallDisk {
+    path: std::path::PathBuf,
+}
+
+impl SmallDisk {
+    /// The disk and its folder for a server; `Err` where this process may not mount (not
+    /// root, no CAP_SYS_ADMIN), with the reason.
+    fn mount(megabytes: u32) -> Result<(Self, tempfile::TempDir), String> {
+        let dir = tempfile::tempdir().unwrap();
+        let out = std::process::Command::new("mount")
+            .args(["-t", "tmpfs", "-o", &format!("size={megabytes}m"), "tmpfs"])
+            .arg(dir.path())
+            .output()
+            .map_err(|e| format!("cannot run mount: {e}"))?;
+        if !out.status.success() {
+            return Err(String::from_utf8_lossy(&out.stderr).trim().to_string());
+        }
+        let path = dir.path().to_path_buf();
+        Ok((Self { path }, dir))
+    }
+}
+
+impl Drop for SmallDisk {
+    fn drop(&mut self) {
+        let _ = std::process::Command::new("umount")
+            .arg(&self.path)
+            .status();
+        let _ = std::fs::remove_dir(&self.path);
+    }
+}
+
+/// Issue 16: a disk that fills during an upload gives a 507 problem, stores nothing of it,
+/// and the service goes on serving reads and, once space is free, uploads.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_full_disk_during_an_upload_is_a_507_and_stores_nothing() {
+    let (_disk, data_dir) = match SmallDisk::mount(12) {
+        Ok(mounted) => mounted,
+        // `make test` runs as root (CI does); elsewhere say why this test could not run.
+        Err(why) if std::env::var_os("TERRASENSE_REQUIRE_MOUNT").is_none() => {
+            eprintln!("SKIPPED: cannot mount a small tmpfs here ({why}); set TERRASENSE_REQUIRE_MOUNT to fail instead");
+            return;
+        }
+        Err(why) => panic!("cannot mount a small tmpfs: {why}"),
+    };
+    let small_sim = tempfile::tempdir().unwrap();
+    let small = terrasense::simulate::simulate(&sim_params(2, 0.1), small_sim.path()).unwrap();
+    let big_sim = tempfile::tempdir().unwrap();
+    let big = terrasense::simulate::simulate(&sim_params(3, 1.5), big_sim.path()).unwrap();
+    let big_bytes = std::fs::read(&big.bundle_tar).unwrap();
+    assert!(
+        big_bytes.len() > 12 << 20,
+        "{} bytes fit the disk",
+        big_bytes.len()
+    );
+
+    let mut server = TestServer::start_in(data_dir, |_| {}).await;
+    let before = server.snapshot().await;
+    let response = server.upload(big_bytes, TAR).await;
+    assert_eq!(response.status().as_u16(), 507);
+    let problem: Value = response.json().await.unwrap();
+    assert_eq!(
+        problem["type"], "urn:terrasense:problem:storage-full",
+        "{problem}"
+    );
+    assert_eq!(
+        server.snapshot().await,
+        before,
+        "nothing of the upload is kept"
+    );
+    assert_eq!(server.get("/v1/recordings").await.status().as_u16(), 200);
+    // The failed upload's space is free again: a small drive goes in.
+    let response = server
+        .upload(std::fs::read(&small.bundle_tar).unwrap(), TAR)
+        .await;
+    assert_eq!(
+        response.status().as_u16(),
+        201,
+        "{}",
+        response.text().await.unwrap()
+    );
+    server.shutdown().await;
+}
+
+fn sim_params(seed: u64, minutes: f64) -> terrasense::simulate::SimParams {
+    terrasense::simulate::SimParams {
+        seed,
+        minutes,
+        condition: terrasense::simulate::Condition::Day,
+        dense_gt: false,
+        snr_db: 20.0,
+    }
+}

@@ -89,6 +89,9 @@ pub enum ApiError {
     TooManyRequests { retry_after_s: u64 },
     #[error("{0}")]
     Unavailable(String),
+    /// The disk of the data directory is full (or over quota): nothing was stored.
+    #[error("the service's storage is full: nothing was stored; retry later")]
+    InsufficientStorage,
     /// A fault of ours. `code` is stable and shown to the client; `detail` only goes to the log.
     #[error("internal error {code}: {detail}")]
     Internal { code: &'static str, detail: String },
@@ -119,6 +122,17 @@ impl ApiError {
         Self::Internal {
             code,
             detail: detail.to_string(),
+        }
+    }
+
+    /// An I/O failure on our side: a 507 when the disk is full, else an internal error with
+    /// `code` (the full disk is logged here, since a 507 carries no detail).
+    pub fn io(code: &'static str, error: &std::io::Error, detail: impl ToString) -> Self {
+        if is_storage_full(error) {
+            tracing::error!(code, detail = %detail.to_string(), "storage full");
+            Self::InsufficientStorage
+        } else {
+            Self::internal(code, detail)
         }
     }
 
@@ -171,6 +185,11 @@ impl ApiError {
                 "unavailable",
                 "Service unavailable",
             ),
+            Self::InsufficientStorage => (
+                StatusCode::INSUFFICIENT_STORAGE,
+                "storage-full",
+                "Insufficient storage",
+            ),
             Self::Internal { .. } => (
                 StatusCode::INTERNAL_SERVER_ERROR,
                 "internal",
@@ -195,6 +214,7 @@ impl ApiError {
             | Self::Timeout(_)
             | Self::TooManyRequests { .. }
             | Self::Unavailable(_)
+            | Self::InsufficientStorage
             | Self::Internal { .. } => None,
         }
     }
@@ -229,8 +249,31 @@ impl ApiError {
     }
 }
 
+/// Whether an I/O error means the disk is full or over quota.
+pub fn is_storage_full(error: &std::io::Error) -> bool {
+    matches!(
+        error.kind(),
+        std::io::ErrorKind::StorageFull | std::io::ErrorKind::QuotaExceeded
+    )
+}
+
+/// SQLite's result code when the database cannot grow (SQLITE_FULL).
+const SQLITE_FULL: &str = "13";
+
 impl From<StoreError> for ApiError {
     fn from(e: StoreError) -> Self {
+        let full = match &e {
+            StoreError::Io { source, .. } => is_storage_full(source),
+            StoreError::Sqlx(sqlx::Error::Database(db)) => {
+                db.code().as_deref() == Some(SQLITE_FULL)
+            }
+            StoreError::Sqlx(sqlx::Error::Io(source)) => is_storage_full(source),
+            _ => false,
+        };
+        if full {
+            tracing::error!(error = %e, "storage full");
+            return Self::InsufficientStorage;
+        }
         let code = match &e {
             StoreError::Sqlx(_) => "store-db",
             StoreError::Migrate(_) => "store-migrate",

@@ -139,7 +139,7 @@ fn bundle_problem(error: BundleError) -> ApiError {
                 detail: detail.clone(),
                 location: location.clone(),
             },
-            ArchiveError::Io { .. } => ApiError::internal("ingest-io", &detail),
+            ArchiveError::Io { source, .. } => ApiError::io("ingest-io", source, &detail),
         },
         BundleError::MissingFile { .. } => invalid("missing-file"),
         BundleError::Manifest { .. } => invalid("invalid-manifest"),
@@ -152,7 +152,7 @@ fn bundle_problem(error: BundleError) -> ApiError {
         }
         BundleError::NoOverlap { .. } => invalid("time-spans-disjoint"),
         BundleError::NoBev => invalid("no-bev"),
-        BundleError::Io { .. } => ApiError::internal("ingest-io", &detail),
+        BundleError::Io { source, .. } => ApiError::io("ingest-io", source, &detail),
     }
 }
 
@@ -187,8 +187,8 @@ async fn receive(state: &AppState, body: Body) -> Result<ReceivedUpload, ApiErro
     let limit_bytes = state.ingest.max_upload_bytes;
     let tmp_dir = state.blobs.tmp_dir();
     let tmp = tempfile::NamedTempFile::new_in(&tmp_dir)
-        .map_err(|e| ApiError::internal("upload-tmp", format!("{}: {e}", tmp_dir.display())))?;
-    let write_err = |e: std::io::Error| ApiError::internal("upload-write", e);
+        .map_err(|e| ApiError::io("upload-tmp", &e, format!("{}: {e}", tmp_dir.display())))?;
+    let write_err = |e: std::io::Error| ApiError::io("upload-write", &e, &e);
     let file = tmp.reopen().map_err(write_err)?;
     let mut writer = tokio::io::BufWriter::with_capacity(1 << 20, tokio::fs::File::from_std(file));
     let mut hasher = Sha256::new();
@@ -269,7 +269,7 @@ fn unpack_and_validate(
     let dest = tempfile::Builder::new()
         .prefix("unpack-")
         .tempdir_in(&tmp_dir)
-        .map_err(|e| ApiError::internal("upload-tmp", e))?;
+        .map_err(|e| ApiError::io("upload-tmp", &e, &e))?;
     let limits = ExtractLimits {
         max_entries: state.ingest.max_entries,
         max_unpacked_bytes: state.ingest.max_unpacked_bytes,
