@@ -667,6 +667,26 @@ fn upload_in_halves(
     tokio::task::JoinHandle<reqwest::Result<reqwest::Response>>,
     tokio::sync::oneshot::Receiver<()>,
 ) {
+    upload_in_halves_to(
+        &server.client,
+        server.url("/v1/recordings"),
+        &server.upload_token,
+        archive,
+        release,
+    )
+}
+
+/// [`upload_in_halves`] to any server's upload URL.
+fn upload_in_halves_to(
+    client: &reqwest::Client,
+    url: String,
+    token: &str,
+    archive: Vec<u8>,
+    release: impl std::future::Future<Output = ()> + Send + 'static,
+) -> (
+    tokio::task::JoinHandle<reqwest::Result<reqwest::Response>>,
+    tokio::sync::oneshot::Receiver<()>,
+) {
     let (sent_half_tx, sent_half_rx) = tokio::sync::oneshot::channel::<()>();
     let half = archive.len() / 2;
     let first = archive[..half].to_vec();
@@ -694,10 +714,9 @@ fn upload_in_halves(
             }
         },
     );
-    let request = server
-        .client
-        .post(server.url("/v1/recordings"))
-        .bearer_auth(&server.upload_token)
+    let request = client
+        .post(url)
+        .bearer_auth(token)
         .header("content-type", TAR)
         .body(reqwest::Body::wrap_stream(body))
         .send();
@@ -882,4 +901,147 @@ fn sim_params(seed: u64, minutes: f64) -> terrasense::simulate::SimParams {
         dense_gt: false,
         snr_db: 20.0,
     }
+}
+
+/// `terrasense serve` as a child process on `data` at a free port.
+struct ServeProcess {
+    child: std::process::Child,
+    url: String,
+}
+
+impl ServeProcess {
+    async fn start(data: &std::path::Path) -> Self {
+        // A port the OS just handed out; the child binds it a moment later.
+        let port = std::net::TcpListener::bind("127.0.0.1:0")
+            .unwrap()
+            .local_addr()
+            .unwrap()
+            .port();
+        let child = std::process::Command::new(env!("CARGO_BIN_EXE_terrasense"))
+            .args([
+                "serve",
+                "--workers",
+                "0",
+                "--bind",
+                &format!("127.0.0.1:{port}"),
+            ])
+            .arg("--data-dir")
+            .arg(data)
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .unwrap();
+        let url = format!("http://127.0.0.1:{port}");
+        let client = reqwest::Client::new();
+        for _ in 0..200 {
+            if let Ok(r) = client.get(format!("{url}/healthz")).send().await {
+                if r.status().is_success() {
+                    return Self { child, url };
+                }
+            }
+            tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+        }
+        panic!("serve did not come up on {url}");
+    }
+
+    /// SIGKILL: no shutdown, no cleanup.
+    fn kill_9(mut self) {
+        self.child.kill().unwrap();
+        self.child.wait().unwrap();
+    }
+}
+
+impl Drop for ServeProcess {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// Files under `dir`, relative to it.
+fn files_under(dir: &std::path::Path) -> Vec<String> {
+    let mut out = Vec::new();
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return out;
+    };
+    for entry in entries {
+        let path = entry.unwrap().path();
+        if path.is_dir() {
+            out.extend(
+                files_under(&path)
+                    .into_iter()
+                    .map(|f| format!("{}/{f}", path.file_name().unwrap().to_string_lossy())),
+            );
+        } else {
+            out.push(path.file_name().unwrap().to_string_lossy().into_owned());
+        }
+    }
+    out
+}
+
+/// Issue 16: `kill -9` of `serve` in the middle of an upload, then a restart: no row of the
+/// upload, its temp file swept, and the same upload goes in whole.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn serve_killed_mid_upload_restarts_clean() {
+    let data = tempfile::tempdir().unwrap();
+    let token = std::process::Command::new(env!("CARGO_BIN_EXE_terrasense"))
+        .args(["token", "create", "--scope", "upload,read", "--data-dir"])
+        .arg(data.path())
+        .output()
+        .unwrap();
+    assert!(token.status.success());
+    let token = String::from_utf8(token.stdout).unwrap().trim().to_string();
+    let archive = Bundle::valid().tar();
+    let client = reqwest::Client::new();
+
+    let first = ServeProcess::start(data.path()).await;
+    let (upload, sent_half) = upload_in_halves_to(
+        &client,
+        format!("{}/v1/recordings", first.url),
+        &token,
+        archive.clone(),
+        std::future::pending(),
+    );
+    sent_half.await.unwrap();
+    // Until the server has written the half to its temp file.
+    let tmp = data.path().join("blobs/tmp");
+    for _ in 0..100 {
+        if files_under(&tmp).iter().any(|f| !f.ends_with(".lock")) {
+            break;
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+    }
+    let left = files_under(&tmp);
+    assert!(
+        left.iter().any(|f| !f.ends_with(".lock")),
+        "no temp file to leave: {left:?}"
+    );
+    first.kill_9();
+    assert!(upload.await.unwrap().is_err(), "the killed server answered");
+
+    let second = ServeProcess::start(data.path()).await;
+    let listed: Value = client
+        .get(format!("{}/v1/recordings", second.url))
+        .bearer_auth(&token)
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(listed["items"], serde_json::json!([]), "{listed}");
+    // Only the new process's own (empty) temp folder and lock remain.
+    let after = files_under(&tmp);
+    assert!(
+        after.iter().all(|f| f.ends_with(".lock")) && after.len() == 1,
+        "before the kill {left:?}, after the restart {after:?}"
+    );
+    let response = client
+        .post(format!("{}/v1/recordings", second.url))
+        .bearer_auth(&token)
+        .header("content-type", TAR)
+        .body(archive)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(response.status().as_u16(), 201);
 }
