@@ -930,17 +930,21 @@ impl ServeProcess {
             .stderr(std::process::Stdio::null())
             .spawn()
             .unwrap();
-        let url = format!("http://127.0.0.1:{port}");
+        // Owned before the wait, so that a server that never comes up is still killed.
+        let server = Self {
+            child,
+            url: format!("http://127.0.0.1:{port}"),
+        };
         let client = reqwest::Client::new();
         for _ in 0..200 {
-            if let Ok(r) = client.get(format!("{url}/healthz")).send().await {
+            if let Ok(r) = client.get(format!("{}/healthz", server.url)).send().await {
                 if r.status().is_success() {
-                    return Self { child, url };
+                    return server;
                 }
             }
             tokio::time::sleep(std::time::Duration::from_millis(50)).await;
         }
-        panic!("serve did not come up on {url}");
+        panic!("serve did not come up on {}", server.url);
     }
 
     /// SIGKILL: no shutdown, no cleanup.
