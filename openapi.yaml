@@ -1060,9 +1060,9 @@ components:
             frame), batch_size 8, lr 1e-3, poly_power 0.9, seed, augment
             (with `exposure_stops` [-2.5, 0], `white_balance` 0.2, `noise` 0.03), class_weight_c
             1.02, frozen_blocks, `self_training` (`epochs` 3, `min_confidence` 0.9, `labels`
-            confident|map: off the path, each frame's own predictions at least that sure, or
-            the class of each pixel's world cell in the map fused from the recording's
-            predictions),
+            map|confident (map): off the path, the class of each pixel's world cell in the
+            map fused from the recording's predictions, or each frame's own predictions at
+            least `min_confidence` sure),
             `color_constancy` true: each recording's frames scaled per channel so that its
             ground's mean color matches the training recordings', in training and in every mask
             the model serves), `net` (`decoder_channels`, `skip_channels`),

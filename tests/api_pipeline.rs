@@ -15,8 +15,8 @@ use serde_json::{json, Value};
 use terrasense::simulate::gt::UNSEEN;
 use terrasense::simulate::{Condition, SimParams};
 
-/// Stage parameters small enough for a debug build on two cores (self-training from the
-/// map, which the default confident labels do not exercise through a job).
+/// Stage parameters small enough for a debug build on two cores (self-training from the map,
+/// the default, named so that the assertion on it cannot drift).
 fn tiny_pipeline(epochs: usize) -> Value {
     json!({
         "embedding": {

@@ -12,8 +12,8 @@ use terrasense::experiment::{prepare_drive, DriveSpec, PreparedDrive};
 use terrasense::preprocess::PreprocessParams;
 use terrasense::segmentation::{
     mask_png, train, weak_label_image, AugmentConfig, ClipClusters, Lineage, NoProgress,
-    SegNetConfig, SegSample, SegmentationConfig, SegmentationModel, SelfTraining, TrainConfig,
-    IGNORE,
+    PseudoLabels, SegNetConfig, SegSample, SegmentationConfig, SegmentationModel, SelfTraining,
+    TrainConfig, IGNORE,
 };
 use terrasense::simulate::gt::GroundTruth;
 use terrasense::vision::efficientnet::{weights_path, EfficientNetLite0};
@@ -156,7 +156,8 @@ fn a_short_training_on_weak_labels_beats_chance_and_reloads_identically() {
             self_training: SelfTraining {
                 epochs: 1,
                 min_confidence: 0.6,
-                ..SelfTraining::default()
+                // The frames here have no poses: each frame's own confident predictions.
+                labels: PseudoLabels::Confident,
             },
             ..TrainConfig::default()
         },

@@ -10,6 +10,7 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
+use crate::geometry::Trajectory;
 use crate::preprocess::{self, Artifacts, FrameFile, PreprocessParams, RecordingInput, Silent};
 use crate::recording::frames_index::parse_frames_csv;
 use crate::recording::Manifest;
@@ -112,6 +113,13 @@ pub struct PreparedDrive {
 }
 
 impl PreparedDrive {
+    /// The bundle's poses (`poses.tum`).
+    pub fn trajectory(&self) -> Result<Trajectory, ExperimentError> {
+        let path = bundle_input(&self.bundle_dir())?.poses_path;
+        let text = std::fs::read_to_string(&path).map_err(io(&path))?;
+        Trajectory::parse_tum(&text).map_err(|e| data(&path, e))
+    }
+
     pub fn bundle_dir(&self) -> PathBuf {
         self.dir.join("bundle")
     }

@@ -31,7 +31,7 @@ use rand_chacha::ChaCha8Rng;
 use tch::Device;
 
 use super::clustering::{ClusteringExperimentError, DriveData};
-use super::drives::{bundle_input, prepare_drive, DriveSpec, ExperimentError, PreparedDrive};
+use super::drives::{prepare_drive, DriveSpec, ExperimentError, PreparedDrive};
 use super::segmentation::{
     bev_image, drive_gains, pixel_matching, predict_drives, samples, score, visibility,
     FrameColors, LabelSource, Log,
@@ -994,12 +994,7 @@ fn fuse(
 }
 
 fn trajectory(drive: &PreparedDrive) -> Result<Trajectory> {
-    let path = bundle_input(&drive.bundle_dir())?.poses_path;
-    let text = std::fs::read_to_string(&path).map_err(|source| LadderError::Io {
-        path: path.clone(),
-        source,
-    })?;
-    Trajectory::parse_tum(&text).map_err(|source| LadderError::Poses { path, source })
+    Ok(drive.trajectory()?)
 }
 
 /// The model's masks of the training drive's frames, fused.

@@ -23,12 +23,13 @@ use super::drives::{
 use crate::evaluate::metrics::{
     hungarian_max, Matching, SegmentationAccumulator, SegmentationScores, WeakLabelScores,
 };
+use crate::mapping::self_training_labeller;
 use crate::preprocess::views::{recording_ground_color, GROUND_COLOR_FRAMES};
 use crate::preprocess::{Artifacts, PreprocessParams};
 use crate::segmentation::{
-    color_png, dense_labels, palette, train, weak_label_image, ClipClusters, EpochStats, Lineage,
-    Prediction, SegNetConfig, SegSample, SegmentationConfig, SegmentationError, SegmentationModel,
-    TrainConfig, TrainProgress, IGNORE,
+    color_png, dense_labels, palette, train_self_labelled, weak_label_image, ClipClusters,
+    EpochStats, Lineage, Prediction, SegNetConfig, SegSample, SegmentationConfig,
+    SegmentationError, SegmentationModel, TrainConfig, TrainProgress, IGNORE,
 };
 use crate::simulate::gt::GroundTruth;
 use crate::simulate::Condition;
@@ -267,6 +268,7 @@ pub(crate) fn samples(
         let artifacts = drive.artifacts()?;
         let gt = GroundTruth::load(&drive.gt_dir()).map_err(gt_err)?;
         let visible = visibility(&artifacts)?;
+        let trajectory = drive.trajectory()?;
         let clips = match source {
             LabelSource::Clips(method) => Some(clusters(drive, method)?),
             LabelSource::Dense => None,
@@ -277,7 +279,11 @@ pub(crate) fn samples(
                 labels: frame_labels(&artifacts, &gt, clips.as_ref(), frame, num_classes)?,
                 visible: visible.clone(),
                 recording,
-                pose: None,
+                pose: artifacts
+                    .frames
+                    .get(frame)
+                    .filter(|f| f.index == frame)
+                    .and_then(|f| trajectory.pose_at(f.timestamp)),
             });
         }
     }
@@ -472,6 +478,7 @@ fn short_name(source: &LabelSource) -> String {
 
 fn train_model(
     config: &SegExperimentConfig,
+    drives: &[PreparedDrive],
     samples: &[SegSample],
     source: &LabelSource,
     epochs: usize,
@@ -491,8 +498,28 @@ fn train_model(
             parent: init.map(|m| m.config.lineage.labels.clone()),
         },
     };
+    let bev = drives
+        .first()
+        .ok_or_else(|| ExperimentError::Other("no training drive".into()))?
+        .artifacts()?
+        .manifest
+        .bev;
+    let mut labeller = self_training_labeller(
+        &seg_config.train.self_training,
+        &bev,
+        seg_config.net.num_classes,
+    )
+    .map_err(|e| ExperimentError::Other(format!("self-training: {e}")))?;
     let started = Instant::now();
-    let model = train(samples, &seg_config, init, config.device, &Log(log)).map_err(seg_err)?;
+    let model = train_self_labelled(
+        samples,
+        &seg_config,
+        init,
+        config.device,
+        &Log(log),
+        labeller.as_mut(),
+    )
+    .map_err(seg_err)?;
     Ok((model, started.elapsed().as_secs_f64()))
 }
 
@@ -569,7 +596,15 @@ pub fn run(
             None => {
                 log(&format!("training on {} labels", source.name()));
                 let s = samples(&train_drives, source, k)?;
-                train_model(config, &s, source, config.train.epochs, None, log)?
+                train_model(
+                    config,
+                    &train_drives,
+                    &s,
+                    source,
+                    config.train.epochs,
+                    None,
+                    log,
+                )?
             }
         };
         let (weak, weak_on_training) = match source {
@@ -705,6 +740,7 @@ fn dusk_one(
     let s = samples(dusk_train, source, k)?;
     let (tuned, seconds) = train_model(
         config,
+        dusk_train,
         &s,
         source,
         config.finetune_epochs,

@@ -34,10 +34,12 @@ pub struct SelfTraining {
 #[serde(rename_all = "snake_case")]
 pub enum PseudoLabels {
     /// Each frame's own predictions where their max softmax reaches `min_confidence`.
-    #[default]
     Confident,
     /// The class of the world cell under each pixel in the map fused from all of the
     /// recording's predictions (confidence-weighted votes, as `build_map`); frames need poses.
+    /// The default: on the ladder's world 1305 it lifted the learned rung from 72.4 to 81.6
+    /// held-out mIoU (docs/results/ladder.md).
+    #[default]
     Map,
 }
 
