@@ -21,6 +21,7 @@ use serde::{Deserialize, Serialize};
 use sqlx::sqlite::{SqliteConnectOptions, SqlitePoolOptions};
 use sqlx::SqlitePool;
 
+use super::blobs::io_err as io;
 use super::db::{Db, StoreError};
 use super::DataDir;
 
@@ -40,13 +41,6 @@ pub struct BackupManifest {
     /// Files in all (database included) and their bytes.
     pub files: usize,
     pub bytes: u64,
-}
-
-fn io(path: &Path) -> impl FnOnce(std::io::Error) -> StoreError + '_ {
-    move |source| StoreError::Io {
-        path: path.display().to_string(),
-        source,
-    }
 }
 
 /// Refuses a destination that holds anything (a backup never overwrites).

@@ -96,7 +96,8 @@ fn own_tmp(tmp: &Path) -> Result<OwnedTmp, StoreError> {
 /// A SHA-256 digest as 64 lower-case hex characters.
 pub type BlobHash = String;
 
-fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> StoreError + '_ {
+/// The store's I/O error for `path`, as a `map_err` argument.
+pub(super) fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> StoreError + '_ {
     move |source| StoreError::Io {
         path: path.display().to_string(),
         source,

@@ -13,6 +13,7 @@ use std::time::{Duration, SystemTime};
 use serde::Serialize;
 
 use super::backup::referenced_paths;
+use super::blobs::io_err as io;
 use super::db::{Db, StoreError};
 use super::DataDir;
 
@@ -37,13 +38,6 @@ pub struct GcReport {
 const VERSION_ROOTS: [&str; 3] = ["models", "clusterings", "maps"];
 const ARTIFACTS: &str = "artifacts";
 const ARTIFACT_DEPTH: usize = 3;
-
-fn io(path: &Path) -> impl FnOnce(std::io::Error) -> StoreError + '_ {
-    move |source| StoreError::Io {
-        path: path.display().to_string(),
-        source,
-    }
-}
 
 /// The entries of a folder (none if it does not exist).
 fn entries(dir: &Path) -> Result<Vec<std::fs::DirEntry>, StoreError> {

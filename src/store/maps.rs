@@ -12,6 +12,7 @@ use std::sync::Arc;
 use serde::{Deserialize, Serialize};
 use serde_json::{json, Value};
 
+use super::blobs::io_err as io_error;
 use super::db::{Db, StoreError};
 use super::{page_fetch_limit, DataDir, SeqPage, Sequenced};
 use crate::cache::SharedLru;
@@ -100,13 +101,6 @@ macro_rules! select_map {
             $rest
         )
     };
-}
-
-fn io_error(path: &Path) -> impl FnOnce(std::io::Error) -> StoreError + '_ {
-    move |source| StoreError::Io {
-        path: path.display().to_string(),
-        source,
-    }
 }
 
 /// `maps/` under the data directory, and `maps/tmp/` for folders being written.

@@ -13,7 +13,7 @@ use std::path::Path;
 use sha2::{Digest, Sha256};
 use tokio::sync::Mutex;
 
-use super::blobs::{BlobHash, BlobStore};
+use super::blobs::{io_err, BlobHash, BlobStore};
 use super::db::{Db, StoreError};
 use super::{page_fetch_limit, SeqPage, Sequenced};
 use crate::recording::archive::ExtractedFile;
@@ -131,13 +131,6 @@ pub async fn files(db: &Db, id: &str) -> Result<Vec<RecordingFile>, StoreError> 
     .bind(id)
     .fetch_all(&db.reader)
     .await?)
-}
-
-fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> StoreError + '_ {
-    move |source| StoreError::Io {
-        path: path.display().to_string(),
-        source,
-    }
 }
 
 fn sha256_of_file(path: &Path) -> Result<BlobHash, StoreError> {
