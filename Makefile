@@ -15,7 +15,7 @@ CARGO ?= cargo
 
 setup: .venv/.terrasense-ready
 
-.venv/.terrasense-ready: scripts/requirements.txt scripts/convert_weights.py scripts/setup-venv.sh
+.venv/.terrasense-ready: scripts/requirements.txt scripts/requirements-test.txt scripts/convert_weights.py scripts/setup-venv.sh
 	bash scripts/setup-venv.sh
 
 build: setup
@@ -30,6 +30,7 @@ lint: setup
 
 test: setup lint
 	$(CARGO) test
+	bash scripts/schemathesis.sh target/debug/terrasense
 
 demo: release
 	bash scripts/demo.sh

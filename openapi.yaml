@@ -75,7 +75,7 @@ paths:
           description: The OpenAPI document.
           content:
             application/yaml:
-              schema: { type: string }
+              schema: { type: object, description: this document }
   /v1/recordings:
     post:
       summary: Upload a recording bundle (scope upload).
@@ -216,6 +216,7 @@ paths:
           description: The BEV image.
           content:
             image/png: {}
+        "400": { $ref: "#/components/responses/BadRequest" }
         "401": { $ref: "#/components/responses/Unauthorized" }
         "403": { $ref: "#/components/responses/Forbidden" }
         "404": { $ref: "#/components/responses/Problem" }
@@ -236,6 +237,7 @@ paths:
           description: The spectrogram image.
           content:
             image/png: {}
+        "400": { $ref: "#/components/responses/BadRequest" }
         "401": { $ref: "#/components/responses/Unauthorized" }
         "403": { $ref: "#/components/responses/Forbidden" }
         "404": { $ref: "#/components/responses/Problem" }
@@ -317,6 +319,7 @@ paths:
         "400": { $ref: "#/components/responses/Problem" }
         "401": { $ref: "#/components/responses/Unauthorized" }
         "403": { $ref: "#/components/responses/Forbidden" }
+        "415": { $ref: "#/components/responses/UnsupportedMediaType" }
         "422":
           description: Unknown kind (`unknown-job-kind`), bad params, or an unknown dataset.
           content:
@@ -486,6 +489,7 @@ paths:
           description: The YAML.
           content:
             application/yaml: {}
+        "400": { $ref: "#/components/responses/BadRequest" }
         "401": { $ref: "#/components/responses/Unauthorized" }
         "403": { $ref: "#/components/responses/Forbidden" }
         "404": { $ref: "#/components/responses/Problem" }
@@ -509,6 +513,7 @@ paths:
           description: The PGM, row 0 at the top.
           content:
             image/x-portable-graymap: {}
+        "400": { $ref: "#/components/responses/BadRequest" }
         "401": { $ref: "#/components/responses/Unauthorized" }
         "403": { $ref: "#/components/responses/Forbidden" }
         "404": { $ref: "#/components/responses/Problem" }
@@ -558,7 +563,8 @@ paths:
             No path exists, or an end lies on an impassable cell (`no-path`); an end lies off
             the map (`off-map`, `field` is `start` or `goal`); a cost key is not a class index
             of the map, a class name or `unknown`, or a cost is negative (`invalid-cost`,
-            `field` is `costs.<key>`).
+            `field` is `costs.<key>`); the map has more cells than the service plans on
+            (`map-too-large`, `field` is `map_id`; `--max-route-cells`, 25 million by default).
           content:
             application/problem+json:
               schema: { $ref: "#/components/schemas/Problem" }
@@ -581,6 +587,7 @@ paths:
                 properties:
                   items: { type: array, items: { $ref: "#/components/schemas/ModelVersion" } }
                   next: { type: [string, "null"] }
+        "400": { $ref: "#/components/responses/BadRequest" }
         "401": { $ref: "#/components/responses/Unauthorized" }
         "403": { $ref: "#/components/responses/Forbidden" }
   /v1/audio-models/{id}:
@@ -614,6 +621,7 @@ paths:
                 properties:
                   items: { type: array, items: { $ref: "#/components/schemas/Clustering" } }
                   next: { type: [string, "null"] }
+        "400": { $ref: "#/components/responses/BadRequest" }
         "401": { $ref: "#/components/responses/Unauthorized" }
         "403": { $ref: "#/components/responses/Forbidden" }
   /v1/clusterings/{id}:
@@ -661,6 +669,7 @@ paths:
                         How clearly the clip belongs to its cluster (k-means: the relative
                         margin between the nearest two centroids; mixture: the posterior).
                         Absent in clusterings made before it was recorded.
+        "400": { $ref: "#/components/responses/BadRequest" }
         "401": { $ref: "#/components/responses/Unauthorized" }
         "403": { $ref: "#/components/responses/Forbidden" }
         "404": { $ref: "#/components/responses/Problem" }
@@ -687,9 +696,11 @@ paths:
           content:
             application/json:
               schema: { $ref: "#/components/schemas/Clustering" }
+        "400": { $ref: "#/components/responses/BadRequest" }
         "401": { $ref: "#/components/responses/Unauthorized" }
         "403": { $ref: "#/components/responses/Forbidden" }
         "404": { $ref: "#/components/responses/Problem" }
+        "415": { $ref: "#/components/responses/UnsupportedMediaType" }
         "422": { $ref: "#/components/responses/Problem" }
   /v1/clusterings/{id}/scatter.png:
     parameters:
@@ -722,6 +733,7 @@ paths:
                 properties:
                   items: { type: array, items: { $ref: "#/components/schemas/ModelVersion" } }
                   next: { type: [string, "null"] }
+        "400": { $ref: "#/components/responses/BadRequest" }
         "401": { $ref: "#/components/responses/Unauthorized" }
         "403": { $ref: "#/components/responses/Forbidden" }
   /v1/segmentation-models/{id}:
@@ -793,6 +805,7 @@ paths:
         "403": { $ref: "#/components/responses/Forbidden" }
         "404": { $ref: "#/components/responses/Problem" }
         "413": { $ref: "#/components/responses/Problem" }
+        "415": { $ref: "#/components/responses/UnsupportedMediaType" }
         "422": { $ref: "#/components/responses/Problem" }
         "429": { $ref: "#/components/responses/RateLimited" }
 
@@ -878,6 +891,21 @@ components:
   responses:
     Problem:
       description: A problem document.
+      content:
+        application/problem+json:
+          schema: { $ref: "#/components/schemas/Problem" }
+    BadRequest:
+      description: >
+        A query string that does not parse or names an unknown parameter (`invalid-query`,
+        `field` names the parameter where known), or a body that is not the JSON it should be
+        (`malformed-json`).
+      content:
+        application/problem+json:
+          schema: { $ref: "#/components/schemas/Problem" }
+    UnsupportedMediaType:
+      description: >
+        The request body's `Content-Type` is not the one this operation reads
+        (`unsupported-media-type`).
       content:
         application/problem+json:
           schema: { $ref: "#/components/schemas/Problem" }

@@ -23,4 +23,12 @@ if [ ! -f "$stamp" ]; then
     "$venv/share/terrasense/efficientnet-lite0.safetensors"
   touch "$stamp"
 fi
+# Test tools on top, under their own stamp, so that adding one does not rebuild torch's venv.
+test_req="$here/scripts/requirements-test.txt"
+test_stamp="$venv/.terrasense-test-$(sha256sum "$test_req" | cut -c1-16)"
+if [ ! -f "$test_stamp" ]; then
+  echo "setup: installing the test tools of $test_req" >&2
+  "$venv/bin/pip" install --quiet --disable-pip-version-check -r "$test_req"
+  touch "$test_stamp"
+fi
 ln -sfn "$venv" "$here/.venv"

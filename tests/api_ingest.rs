@@ -808,51 +808,12 @@ async fn a_stalled_upload_times_out_with_408() {
     assert_eq!(server.snapshot().await, before);
 }
 
-/// A tmpfs of `megabytes` mounted on a fresh folder, unmounted (and the folder removed) on
-/// drop, after the server that owns the folder is gone.
-struct SmallDisk {
-    path: std::path::PathBuf,
-}
-
-impl SmallDisk {
-    /// The disk and its folder for a server; `Err` where this process may not mount (not
-    /// root, no CAP_SYS_ADMIN), with the reason.
-    fn mount(megabytes: u32) -> Result<(Self, tempfile::TempDir), String> {
-        let dir = tempfile::tempdir().unwrap();
-        let out = std::process::Command::new("mount")
-            .args(["-t", "tmpfs", "-o", &format!("size={megabytes}m"), "tmpfs"])
-            .arg(dir.path())
-            .output()
-            .map_err(|e| format!("cannot run mount: {e}"))?;
-        if !out.status.success() {
-            return Err(String::from_utf8_lossy(&out.stderr).trim().to_string());
-        }
-        let path = dir.path().to_path_buf();
-        Ok((Self { path }, dir))
-    }
-}
-
-impl Drop for SmallDisk {
-    fn drop(&mut self) {
-        let _ = std::process::Command::new("umount")
-            .arg(&self.path)
-            .status();
-        let _ = std::fs::remove_dir(&self.path);
-    }
-}
-
 /// Issue 16: a disk that fills during an upload gives a 507 problem, stores nothing of it,
 /// and the service goes on serving reads and, once space is free, uploads.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_full_disk_during_an_upload_is_a_507_and_stores_nothing() {
-    let (_disk, data_dir) = match SmallDisk::mount(12) {
-        Ok(mounted) => mounted,
-        // `make test` runs as root (CI does); elsewhere say why this test could not run.
-        Err(why) if std::env::var_os("TERRASENSE_REQUIRE_MOUNT").is_none() => {
-            eprintln!("SKIPPED: cannot mount a small tmpfs here ({why}); set TERRASENSE_REQUIRE_MOUNT to fail instead");
-            return;
-        }
-        Err(why) => panic!("cannot mount a small tmpfs: {why}"),
+    let Some((_disk, data_dir)) = SmallDisk::mount_or_skip(12) else {
+        return;
     };
     let small_sim = tempfile::tempdir().unwrap();
     let small = terrasense::simulate::simulate(&sim_params(2, 0.1), small_sim.path()).unwrap();
@@ -901,85 +862,6 @@ fn sim_params(seed: u64, minutes: f64) -> terrasense::simulate::SimParams {
         dense_gt: false,
         snr_db: 20.0,
     }
-}
-
-/// `terrasense serve` as a child process on `data` at a free port.
-struct ServeProcess {
-    child: std::process::Child,
-    url: String,
-}
-
-impl ServeProcess {
-    async fn start(data: &std::path::Path) -> Self {
-        // A port the OS just handed out; the child binds it a moment later.
-        let port = std::net::TcpListener::bind("127.0.0.1:0")
-            .unwrap()
-            .local_addr()
-            .unwrap()
-            .port();
-        let child = std::process::Command::new(env!("CARGO_BIN_EXE_terrasense"))
-            .args([
-                "serve",
-                "--workers",
-                "0",
-                "--bind",
-                &format!("127.0.0.1:{port}"),
-            ])
-            .arg("--data-dir")
-            .arg(data)
-            .stderr(std::process::Stdio::null())
-            .spawn()
-            .unwrap();
-        // Owned before the wait, so that a server that never comes up is still killed.
-        let server = Self {
-            child,
-            url: format!("http://127.0.0.1:{port}"),
-        };
-        let client = reqwest::Client::new();
-        for _ in 0..200 {
-            if let Ok(r) = client.get(format!("{}/healthz", server.url)).send().await {
-                if r.status().is_success() {
-                    return server;
-                }
-            }
-            tokio::time::sleep(std::time::Duration::from_millis(50)).await;
-        }
-        panic!("serve did not come up on {}", server.url);
-    }
-
-    /// SIGKILL: no shutdown, no cleanup.
-    fn kill_9(mut self) {
-        self.child.kill().unwrap();
-        self.child.wait().unwrap();
-    }
-}
-
-impl Drop for ServeProcess {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
-
-/// Files under `dir`, relative to it.
-fn files_under(dir: &std::path::Path) -> Vec<String> {
-    let mut out = Vec::new();
-    let Ok(entries) = std::fs::read_dir(dir) else {
-        return out;
-    };
-    for entry in entries {
-        let path = entry.unwrap().path();
-        if path.is_dir() {
-            out.extend(
-                files_under(&path)
-                    .into_iter()
-                    .map(|f| format!("{}/{f}", path.file_name().unwrap().to_string_lossy())),
-            );
-        } else {
-            out.push(path.file_name().unwrap().to_string_lossy().into_owned());
-        }
-    }
-    out
 }
 
 /// Issue 16: `kill -9` of `serve` in the middle of an upload, then a restart: no row of the

@@ -51,7 +51,7 @@ async fn server_with_map_and(
     let server = TestServer::start_with(configure).await;
     let data_dir = DataDir::new(server.data_dir.path());
     // A second handle on the server's database, as a separate worker process would have.
-    let (db, _) = data_dir.open().await.unwrap();
+    let (db, blobs) = data_dir.open().await.unwrap();
     let map = FusedMap {
         grid: grid(),
         num_classes: 3,
@@ -64,7 +64,9 @@ async fn server_with_map_and(
         job_id: Some("job-1".into()),
         metrics: json!({"accuracy": 0.93}),
     };
-    let row = save_map(&data_dir, &db, &map, lineage).await.unwrap();
+    let row = save_map(&data_dir, &db, &blobs.tmp_dir(), &map, lineage)
+        .await
+        .unwrap();
     (server, row)
 }
 
@@ -377,7 +379,7 @@ async fn route_latency_on_a_large_map() {
     use rand::{Rng, SeedableRng};
     let server = TestServer::start().await;
     let data_dir = DataDir::new(server.data_dir.path());
-    let (db, _) = data_dir.open().await.unwrap();
+    let (db, blobs) = data_dir.open().await.unwrap();
     let n = 2000;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
     let mut blocks: Vec<u8> = (0..100 * 100)
@@ -405,9 +407,15 @@ async fn route_latency_on_a_large_map() {
         params: MapParams::default(),
         stats: VoteStats::default(),
     };
-    let row = save_map(&data_dir, &db, &map, MapLineage::default())
-        .await
-        .unwrap();
+    let row = save_map(
+        &data_dir,
+        &db,
+        &blobs.tmp_dir(),
+        &map,
+        MapLineage::default(),
+    )
+    .await
+    .unwrap();
     let body = json!({"map_id": row.id, "start": [0.5, 0.5], "goal": [99.5, 99.5],
         "costs": {"0": 1.0, "1": 5.0, "2": null}});
     for attempt in 0..4 {
@@ -422,4 +430,25 @@ async fn route_latency_on_a_large_map() {
             answer["path"].as_array().map_or(0, Vec::len)
         );
     }
+}
+
+/// Issue 16: a map above `--max-route-cells` is refused before it is loaded, with a 422
+/// naming the map's size, the limit and what to do; one at the limit is planned.
+#[tokio::test]
+async fn routes_on_a_map_above_the_cell_limit_are_a_422() {
+    let (server, row) = server_with_map_and(|c| c.compute.max_route_cells = W * H - 1).await;
+    let response = route(&server, walled_costs(&row.id)).await;
+    assert_eq!(response.status(), 422);
+    let problem = problem(response).await;
+    assert_eq!(
+        problem["type"], "urn:terrasense:problem:map-too-large",
+        "{problem}"
+    );
+    let detail = problem["detail"].as_str().unwrap();
+    assert!(
+        detail.contains(&format!("{}", W * H)) && detail.contains("--max-route-cells"),
+        "{detail}"
+    );
+    let (server, row) = server_with_map_and(|c| c.compute.max_route_cells = W * H).await;
+    assert_eq!(route(&server, walled_costs(&row.id)).await.status(), 200);
 }

@@ -765,3 +765,43 @@ async fn spawned_children_run_on_other_workers_and_cancelling_a_parent_cancels_i
     shutdown.cancel();
     pool.join().await;
 }
+
+/// Issue 16: a parent whose worker died is claimed again and redoes its children, so the
+/// children of the dead attempt (one running under the dead lease, one queued) are cancelled
+/// in that claim and no worker takes them over as orphans.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_parent_claimed_again_cancels_the_children_of_its_dead_attempt() {
+    let f = fixture().await;
+    let store = f.queue.store();
+    let short = Duration::from_millis(1);
+    let parent = store
+        .enqueue(&NewJob::new("noop", json!({})))
+        .await
+        .unwrap();
+    let claimed = store.claim("dead-0", short).await.unwrap().unwrap();
+    assert_eq!(claimed.id, parent.id);
+    let mut child = NewJob::new("noop", json!({}));
+    child.parent_id = Some(parent.id.clone());
+    let running = store
+        .enqueue_claimed(&child, "dead-0", short)
+        .await
+        .unwrap();
+    let queued = store.enqueue(&child).await.unwrap();
+    tokio::time::sleep(Duration::from_millis(20)).await;
+
+    let again = store
+        .claim("live-0", Duration::from_secs(30))
+        .await
+        .unwrap()
+        .unwrap();
+    assert_eq!((again.id.as_str(), again.attempt), (parent.id.as_str(), 2));
+    for id in [&running.id, &queued.id] {
+        let job = store.get(id).await.unwrap();
+        assert_eq!(job.status, JobStatus::Cancelled, "{job:?}");
+    }
+    assert!(store
+        .claim("live-1", Duration::from_secs(30))
+        .await
+        .unwrap()
+        .is_none());
+}

@@ -44,7 +44,13 @@ pub struct ComputeLimits {
     pub token_requests_per_second: f64,
     /// ...and how many it may send at once after a quiet spell.
     pub token_burst: u32,
+    /// The largest map (cells) a route is planned on: the search holds about 18 bytes per
+    /// cell, so this bounds each planning request's memory (about 0.4 GB at the default).
+    pub max_route_cells: usize,
 }
+
+/// 25 million cells: a 250 m square at the default 5 cm map cells.
+pub const DEFAULT_MAX_ROUTE_CELLS: usize = 25_000_000;
 
 impl Default for ComputeLimits {
     /// One network pass per core; planning is lighter (one core, no large buffers). The rate
@@ -57,6 +63,7 @@ impl Default for ComputeLimits {
             planning_concurrency: 2 * cores,
             token_requests_per_second: 20.0,
             token_burst: 100,
+            max_route_cells: DEFAULT_MAX_ROUTE_CELLS,
         }
     }
 }
@@ -75,6 +82,7 @@ impl ComputeLimits {
             ("--max-inference-requests", self.inference_concurrency),
             ("--max-route-requests", self.planning_concurrency),
             ("--token-burst", self.token_burst as usize),
+            ("--max-route-cells", self.max_route_cells),
         ];
         if let Some((field, _)) = positive.iter().find(|(_, v)| *v == 0) {
             return Err(LimitsError::Zero { field });
@@ -128,6 +136,10 @@ impl std::fmt::Debug for ComputeGates {
 const SWEEP_PERIOD: Duration = Duration::from_secs(60);
 
 impl ComputeGates {
+    pub fn limits(&self) -> &ComputeLimits {
+        &self.limits
+    }
+
     pub fn new(limits: &ComputeLimits) -> Result<Self, LimitsError> {
         limits.validate()?;
         let rate = GovernorConfigBuilder::default()

@@ -119,6 +119,24 @@ fn cost_error(e: CostError) -> ApiError {
     )
 }
 
+/// Refuses to plan on a map above `max_cells` (`--max-route-cells`), before it is loaded.
+fn check_route_size(row: &MapRow, max_cells: usize) -> Result<(), ApiError> {
+    let cells = usize::try_from(row.width.saturating_mul(row.height)).unwrap_or(usize::MAX);
+    if cells <= max_cells {
+        return Ok(());
+    }
+    Err(ApiError::unprocessable(
+        "map-too-large",
+        format!(
+            "map {} has {} x {} = {cells} cells; routes are planned on at most {max_cells} \
+             (the service's --max-route-cells): build the map with coarser cells \
+             (map.resolution_m) or ask the operator to raise the limit",
+            row.id, row.width, row.height
+        ),
+        Location::field("map_id"),
+    ))
+}
+
 fn plan_error(e: PlanError) -> ApiError {
     let field = |end: &RouteEnd| Location::field(end.to_string());
     match &e {
@@ -129,8 +147,10 @@ fn plan_error(e: PlanError) -> ApiError {
             ApiError::unprocessable("no-path", e.to_string(), field(end))
         }
         PlanError::NoPath => ApiError::unprocessable("no-path", e.to_string(), Location::default()),
-        // Stored maps are far below the planner's limit; a map above it is ours to fix.
-        PlanError::TooLarge { .. } => ApiError::internal("map-too-large", e),
+        // Unreachable behind `check_route_size` unless the limit is raised past the planner's.
+        PlanError::TooLarge { .. } => {
+            ApiError::unprocessable("map-too-large", e.to_string(), Location::field("map_id"))
+        }
         // Only when the request was dropped: nobody reads this answer.
         PlanError::Cancelled { .. } => ApiError::Unavailable(e.to_string()),
     }
@@ -194,6 +214,7 @@ async fn create(
 ) -> Result<Response, ApiError> {
     let answer = answer(&query, &headers)?;
     let row = load_row(&state, &request.map_id).await?;
+    check_route_size(&row, state.compute_gates.limits().max_route_cells)?;
     let names = class_names(&state, &row).await?;
     let num_classes = usize::try_from(row.num_classes).unwrap_or(0);
     let costs = cost_table(

@@ -61,6 +61,13 @@ pub struct ServeArgs {
     /// How many such requests a token may send at once after a quiet spell.
     #[arg(long, default_value_t = 100, env = "TERRASENSE_TOKEN_BURST")]
     pub token_burst: u32,
+    /// The largest map, in cells, that routes are planned on; a larger one is a 422
+    /// `map-too-large` (the search holds about 18 bytes per cell).
+    #[arg(long, default_value_t = terrasense::api::limits::DEFAULT_MAX_ROUTE_CELLS,
+          env = "TERRASENSE_MAX_ROUTE_CELLS")]
+    pub max_route_cells: usize,
+    #[command(flatten)]
+    pub lease: super::worker::LeaseArgs,
 }
 
 /// Installs the tracing subscriber; `RUST_LOG` filters (default `info`).
@@ -82,6 +89,7 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
     }
     let mut config = ServeConfig::new(args.data_dir, args.bind);
     config.workers = args.workers;
+    config.queue.lease = args.lease.duration();
     config.device = args.device;
     config.ingest.max_upload_bytes = args.max_upload_bytes;
     if let Some(n) = args.max_inference_requests {
@@ -92,6 +100,7 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
     }
     config.compute.token_requests_per_second = args.token_rate;
     config.compute.token_burst = args.token_burst;
+    config.compute.max_route_cells = args.max_route_cells;
     config.auth = match args.auth {
         OnOff::On => AuthMode::On,
         OnOff::Off => AuthMode::Off,

@@ -25,11 +25,8 @@ pub struct WorkerArgs {
     /// Torch device of the handlers: auto, cpu or cuda.
     #[arg(long, default_value = "auto", env = "TERRASENSE_DEVICE")]
     pub device: DeviceChoice,
-    /// How long a claimed job stays this worker's without a heartbeat (heartbeats come every
-    /// third of it); after that another worker may take the job over.
-    #[arg(long, default_value_t = 30, env = "TERRASENSE_LEASE_SECONDS",
-          value_parser = clap::value_parser!(u64).range(1..))]
-    pub lease_seconds: u64,
+    #[command(flatten)]
+    pub lease: LeaseArgs,
     /// Log lines as text or as JSON objects.
     #[arg(
         long,
@@ -38,6 +35,23 @@ pub struct WorkerArgs {
         env = "TERRASENSE_LOG_FORMAT"
     )]
     pub log_format: LogFormat,
+}
+
+/// The job lease, shared by `worker` and `serve`'s in-process workers.
+#[derive(Debug, Clone, Copy, clap::Args)]
+pub struct LeaseArgs {
+    /// How long a claimed job stays this worker's without a heartbeat (heartbeats come every
+    /// third of it); after that another worker, or this service restarted after a crash, takes
+    /// the job over.
+    #[arg(long, default_value_t = 30, env = "TERRASENSE_LEASE_SECONDS",
+          value_parser = clap::value_parser!(u64).range(1..))]
+    pub lease_seconds: u64,
+}
+
+impl LeaseArgs {
+    pub fn duration(self) -> Duration {
+        Duration::from_secs(self.lease_seconds)
+    }
 }
 
 /// Learning jobs need the ImageNet weights: a worker without them refuses to start instead of
@@ -59,7 +73,7 @@ pub fn run(args: WorkerArgs) -> anyhow::Result<()> {
     require_weights()?;
     let device = args.device.resolve()?;
     let config = QueueConfig {
-        lease: Duration::from_secs(args.lease_seconds),
+        lease: args.lease.duration(),
         ..QueueConfig::default()
     };
     let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;

@@ -249,13 +249,15 @@ impl embedding::TrainProgress<embedding::EpochLoss> for EpochProgress<'_> {
     }
 }
 
-/// A new version folder `<root>/<id>` written through `write` into a temporary folder first.
+/// A new version folder `<root>/<id>` written through `write` into a folder of `tmp_parent`
+/// first (this process's temp folder of the blob store, swept once the process is gone).
 pub(super) fn write_version(
+    tmp_parent: &Path,
     root: &Path,
     id: &str,
     write: impl FnOnce(&Path) -> Result<(), JobError>,
 ) -> Result<PathBuf, JobError> {
-    let tmp = root.join(format!(".tmp-{id}"));
+    let tmp = tmp_parent.join(format!("version-{id}"));
     let _ = std::fs::remove_dir_all(&tmp);
     std::fs::create_dir_all(&tmp).map_err(|e| retry(format!("{}: {e}", tmp.display())))?;
     write(&tmp).inspect_err(|_| {
@@ -366,10 +368,16 @@ pub fn train_audio_job(env: &StageEnv, ctx: &JobContext) -> Result<serde_json::V
         "final_loss": final_loss,
         "train_seconds": started.elapsed().as_secs_f64(),
     });
-    let dir = write_version(&env.data_dir.models_dir(), &id, |tmp| {
-        trained.save(tmp).map_err(embedding_error)?;
-        std::fs::write(tmp.join("done"), b"").map_err(|e| retry(format!("{}: {e}", tmp.display())))
-    })?;
+    let dir = write_version(
+        &env.blobs.tmp_dir(),
+        &env.data_dir.models_dir(),
+        &id,
+        |tmp| {
+            trained.save(tmp).map_err(embedding_error)?;
+            std::fs::write(tmp.join("done"), b"")
+                .map_err(|e| retry(format!("{}: {e}", tmp.display())))
+        },
+    )?;
     let row = ctx
         .block_on(models::insert_model(
             &env.db,
@@ -623,9 +631,12 @@ pub fn cluster_job(env: &StageEnv, ctx: &JobContext) -> Result<serde_json::Value
             confidence: Some(f64::from(a.confidence)),
         })
         .collect();
-    let dir = write_version(&env.data_dir.clusterings_dir(), &id, |tmp| {
-        write_clustering_files(tmp, &model.id, &fit.model, &embeddings, &fit.assignments)
-    })?;
+    let dir = write_version(
+        &env.blobs.tmp_dir(),
+        &env.data_dir.clusterings_dir(),
+        &id,
+        |tmp| write_clustering_files(tmp, &model.id, &fit.model, &embeddings, &fit.assignments),
+    )?;
     let mut metrics = json!({
         "clips": assignments.len(),
         "cluster_sizes": fit.cluster_sizes(),

@@ -161,6 +161,7 @@ pub fn build_map_job(env: &StageEnv, ctx: &JobContext) -> Result<serde_json::Val
         .block_on(save_map(
             &env.data_dir,
             &env.db,
+            &env.blobs.tmp_dir(),
             &map,
             MapLineage {
                 dataset_id: ctx.dataset_id.clone(),

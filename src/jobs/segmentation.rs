@@ -143,10 +143,16 @@ fn save_version(
     metrics: serde_json::Value,
 ) -> Result<String, JobError> {
     let id = uuid::Uuid::new_v4().to_string();
-    let dir = write_version(&env.data_dir.models_dir(), &id, |tmp| {
-        model.save(tmp).map_err(segmentation_error)?;
-        std::fs::write(tmp.join("done"), b"").map_err(|e| retry(format!("{}: {e}", tmp.display())))
-    })?;
+    let dir = write_version(
+        &env.blobs.tmp_dir(),
+        &env.data_dir.models_dir(),
+        &id,
+        |tmp| {
+            model.save(tmp).map_err(segmentation_error)?;
+            std::fs::write(tmp.join("done"), b"")
+                .map_err(|e| retry(format!("{}: {e}", tmp.display())))
+        },
+    )?;
     let row = ctx
         .block_on(models::insert_model(
             &env.db,

@@ -171,6 +171,9 @@ pub(super) fn record_output(
     })
 }
 
+/// A stage's folder being written, in this process's own temp folder of the blob store (same
+/// file system, so it renames into place): a process killed mid-write leaves it to the sweep
+/// of the next store to open, never to a live process's (issue 16).
 pub(super) fn tmp_dir(
     env: &StageEnv,
     ctx: &JobContext,
@@ -178,9 +181,8 @@ pub(super) fn tmp_dir(
     recording_id: &str,
 ) -> PathBuf {
     let tmp = env
-        .data_dir
-        .artifacts_dir()
-        .join("tmp")
+        .blobs
+        .tmp_dir()
         .join(format!("{}-{stage}-{recording_id}", ctx.job_id));
     let _ = std::fs::remove_dir_all(&tmp);
     tmp
@@ -261,6 +263,7 @@ pub(super) fn stage_error(e: PreprocessError) -> JobError {
         | PreprocessError::Wav { .. }
         | PreprocessError::Poses { .. }
         | PreprocessError::Image { .. }
+        | PreprocessError::Encode { .. }
         | PreprocessError::Frame { .. } => JobError::Abort(e.to_string()),
     }
 }

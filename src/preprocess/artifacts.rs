@@ -140,10 +140,16 @@ pub(super) struct ArtifactWriter {
     root: PathBuf,
 }
 
+/// A failed write of an artifact image: an I/O error (a full disk) stays one, which a job
+/// may retry; anything else is an encoding error.
 fn image_error(path: &Path, e: image::ImageError) -> PreprocessError {
-    PreprocessError::Image {
-        path: path.display().to_string(),
-        message: e.to_string(),
+    let path = path.display().to_string();
+    match e {
+        image::ImageError::IoError(source) => PreprocessError::Io { path, source },
+        other => PreprocessError::Encode {
+            path,
+            message: other.to_string(),
+        },
     }
 }
 
@@ -214,7 +220,7 @@ impl ArtifactWriter {
         let pixels = visible.iter().map(|&v| if v { 255 } else { 0 }).collect();
         let path = self.root.join("visibility.png");
         let image = GrayImage::from_raw(width as u32, height as u32, pixels).ok_or_else(|| {
-            PreprocessError::Image {
+            PreprocessError::Encode {
                 path: path.display().to_string(),
                 message: "size mismatch".into(),
             }

@@ -112,6 +112,8 @@ pub enum PreprocessError {
     Poses { path: String, source: TumError },
     #[error("{path}: cannot decode image: {message}")]
     Image { path: String, message: String },
+    #[error("{path}: cannot encode image: {message}")]
+    Encode { path: String, message: String },
     #[error("frame {index}: {message}")]
     Frame { index: usize, message: String },
     #[error("cancelled")]

@@ -467,8 +467,12 @@ impl JobStore {
         .bind(now + ms(lease))
         .fetch_optional(&mut *tx)
         .await?;
+        let job = row.as_ref().map(JobRecord::from_row).transpose()?;
+        if let Some(job) = job.as_ref().filter(|j| j.attempt > 1) {
+            supersede_children(&mut tx, &job.id, now).await?;
+        }
         tx.commit().await?;
-        row.as_ref().map(JobRecord::from_row).transpose()
+        Ok(job)
     }
 
     /// Extends the lease; returns whether a cancel was requested.
@@ -665,6 +669,38 @@ async fn settle_expired(
              finished_at = ?1, updated_at = ?1
          WHERE status = 'running' AND lease_expires_at < ?1 AND attempt >= max_attempts",
     )
+    .bind(now)
+    .execute(&mut **tx)
+    .await?;
+    Ok(())
+}
+
+/// A job claimed again (its earlier attempt's worker died) redoes its children, so the
+/// unfinished children of that attempt are cancelled in the claim's own transaction: queued or
+/// expired ones at once, before any worker can take them over as orphans; running ones (on a
+/// live worker elsewhere) are asked to stop.
+async fn supersede_children(
+    tx: &mut Transaction<'static, Sqlite>,
+    parent_id: &str,
+    now: i64,
+) -> Result<(), JobStoreError> {
+    sqlx::query(
+        "UPDATE jobs SET status = 'cancelled', lease_owner = NULL, lease_expires_at = NULL,
+             cancel_requested = 1,
+             last_error = 'superseded: its parent job started again after its worker was lost',
+             finished_at = ?2, updated_at = ?2
+         WHERE parent_id = ?1
+           AND (status = 'queued' OR (status = 'running' AND lease_expires_at < ?2))",
+    )
+    .bind(parent_id)
+    .bind(now)
+    .execute(&mut **tx)
+    .await?;
+    sqlx::query(
+        "UPDATE jobs SET cancel_requested = 1, updated_at = ?2
+         WHERE parent_id = ?1 AND status = 'running'",
+    )
+    .bind(parent_id)
     .bind(now)
     .execute(&mut **tx)
     .await?;

@@ -103,16 +103,20 @@ macro_rules! select_map {
     };
 }
 
-/// `maps/` under the data directory, and `maps/tmp/` for folders being written.
+/// `maps/` under the data directory (`maps/tmp/` held folders being written before they moved
+/// into each process's own temp folder; `gc` still clears it).
 pub fn maps_dir(data_dir: &DataDir) -> PathBuf {
     data_dir.root().join("maps")
 }
 
-/// Writes the map's folder (into `maps/tmp/`, renamed into place when complete) and its row.
+/// Writes the map's folder (into `tmp_root`, renamed into place when complete) and its row.
+/// `tmp_root` is this process's temp folder of the blob store ([`super::BlobStore::tmp_dir`]):
+/// on the data directory's file system, and swept once the process is gone however it died.
 /// A failed insert removes the folder again.
 pub async fn save_map(
     data_dir: &DataDir,
     db: &Db,
+    tmp_root: &Path,
     map: &FusedMap,
     lineage: MapLineage,
 ) -> Result<MapRow, StoreError> {
@@ -127,11 +131,7 @@ pub async fn save_map(
         params: map.params,
         vote_stats: map.stats,
     };
-    let (grid, tmp_root, target) = (
-        map.grid.clone(),
-        maps_dir(data_dir).join("tmp"),
-        folder.clone(),
-    );
+    let (grid, tmp_root, target) = (map.grid.clone(), tmp_root.to_path_buf(), folder.clone());
     tokio::task::spawn_blocking(move || write_folder(&grid, &file, &tmp_root, &target))
         .await
         .map_err(|e| StoreError::Corrupt(format!("map writer panicked: {e}")))??;
@@ -327,13 +327,16 @@ mod tests {
     async fn saved_maps_read_back_with_their_lineage_and_raster() {
         let dir = tempfile::tempdir().unwrap();
         let data_dir = DataDir::new(dir.path());
-        let (db, _) = data_dir.open().await.unwrap();
+        let (db, blobs) = data_dir.open().await.unwrap();
+        let tmp = blobs.tmp_dir();
         let lineage = MapLineage {
             job_id: Some("job-1".into()),
             metrics: json!({"accuracy": 0.9}),
             ..MapLineage::default()
         };
-        let row = save_map(&data_dir, &db, &fused(), lineage).await.unwrap();
+        let row = save_map(&data_dir, &db, &tmp, &fused(), lineage)
+            .await
+            .unwrap();
         assert_eq!(row.fusion, "bayes");
         assert_eq!(row.job_id.as_deref(), Some("job-1"));
         assert_eq!(row.georef(), *fused().grid.georef());
@@ -346,10 +349,9 @@ mod tests {
         .unwrap();
         assert_eq!(file.num_classes, 3);
         // Nothing is left in the temp folder.
-        let tmp = maps_dir(&data_dir).join("tmp");
-        assert_eq!(std::fs::read_dir(tmp).unwrap().count(), 0);
+        assert_eq!(std::fs::read_dir(&tmp).unwrap().count(), 0);
 
-        let second = save_map(&data_dir, &db, &fused(), MapLineage::default())
+        let second = save_map(&data_dir, &db, &tmp, &fused(), MapLineage::default())
             .await
             .unwrap();
         let page = list(&db, 0, 1).await.unwrap();
@@ -365,13 +367,19 @@ mod tests {
     async fn the_cache_keeps_the_most_recent_maps() {
         let dir = tempfile::tempdir().unwrap();
         let data_dir = DataDir::new(dir.path());
-        let (db, _) = data_dir.open().await.unwrap();
+        let (db, blobs) = data_dir.open().await.unwrap();
         let mut rows = Vec::new();
         for _ in 0..3 {
             rows.push(
-                save_map(&data_dir, &db, &fused(), MapLineage::default())
-                    .await
-                    .unwrap(),
+                save_map(
+                    &data_dir,
+                    &db,
+                    &blobs.tmp_dir(),
+                    &fused(),
+                    MapLineage::default(),
+                )
+                .await
+                .unwrap(),
             );
         }
         let cache = MapCache::new(2);

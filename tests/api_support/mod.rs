@@ -530,3 +530,143 @@ pub async fn create_dataset(server: &TestServer, recording_ids: &[&str], k: usiz
     let body: serde_json::Value = response.json().await.unwrap();
     body["id"].as_str().unwrap().to_string()
 }
+
+/// `terrasense serve` as a child process on `data` at a free port.
+pub struct ServeProcess {
+    child: std::process::Child,
+    pub url: String,
+}
+
+impl ServeProcess {
+    pub async fn start(data: &std::path::Path) -> Self {
+        Self::start_with_args(data, &["--workers", "0"]).await
+    }
+
+    /// `serve` with `args` after the bind address and data directory.
+    pub async fn start_with_args(data: &std::path::Path, args: &[&str]) -> Self {
+        // A port the OS just handed out; the child binds it a moment later.
+        let port = std::net::TcpListener::bind("127.0.0.1:0")
+            .unwrap()
+            .local_addr()
+            .unwrap()
+            .port();
+        let child = std::process::Command::new(env!("CARGO_BIN_EXE_terrasense"))
+            .args(["serve", "--bind", &format!("127.0.0.1:{port}")])
+            .arg("--data-dir")
+            .arg(data)
+            .args(args)
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .unwrap();
+        // Owned before the wait, so that a server that never comes up is still killed.
+        let server = Self {
+            child,
+            url: format!("http://127.0.0.1:{port}"),
+        };
+        let client = reqwest::Client::new();
+        for _ in 0..200 {
+            if let Ok(r) = client.get(format!("{}/healthz", server.url)).send().await {
+                if r.status().is_success() {
+                    return server;
+                }
+            }
+            tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+        }
+        panic!("serve did not come up on {}", server.url);
+    }
+
+    /// SIGKILL: no shutdown, no cleanup.
+    pub fn kill_9(mut self) {
+        self.child.kill().unwrap();
+        self.child.wait().unwrap();
+    }
+}
+
+impl Drop for ServeProcess {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// Files under `dir`, relative to it.
+pub fn files_under(dir: &std::path::Path) -> Vec<String> {
+    let mut out = Vec::new();
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return out;
+    };
+    for entry in entries {
+        let path = entry.unwrap().path();
+        if path.is_dir() {
+            out.extend(
+                files_under(&path)
+                    .into_iter()
+                    .map(|f| format!("{}/{f}", path.file_name().unwrap().to_string_lossy())),
+            );
+        } else {
+            out.push(path.file_name().unwrap().to_string_lossy().into_owned());
+        }
+    }
+    out
+}
+
+/// A tmpfs of `megabytes` mounted on a fresh folder, unmounted (and the folder removed) on
+/// drop, after the server that owns the folder is gone.
+pub struct SmallDisk {
+    path: std::path::PathBuf,
+}
+
+impl SmallDisk {
+    /// The disk and its folder for a server; `Err` where this process may not mount (not
+    /// root, no CAP_SYS_ADMIN), with the reason.
+    pub fn mount(megabytes: u32) -> Result<(Self, tempfile::TempDir), String> {
+        let dir = tempfile::tempdir().unwrap();
+        let out = std::process::Command::new("mount")
+            .args(["-t", "tmpfs", "-o", &format!("size={megabytes}m"), "tmpfs"])
+            .arg(dir.path())
+            .output()
+            .map_err(|e| format!("cannot run mount: {e}"))?;
+        if !out.status.success() {
+            return Err(String::from_utf8_lossy(&out.stderr).trim().to_string());
+        }
+        let path = dir.path().to_path_buf();
+        Ok((Self { path }, dir))
+    }
+
+    /// [`Self::mount`], or `None` after saying why where this process may not mount and
+    /// `TERRASENSE_REQUIRE_MOUNT` is unset (`make test` runs as root, as CI does).
+    pub fn mount_or_skip(megabytes: u32) -> Option<(Self, tempfile::TempDir)> {
+        match Self::mount(megabytes) {
+            Ok(mounted) => Some(mounted),
+            Err(why) if std::env::var_os("TERRASENSE_REQUIRE_MOUNT").is_none() => {
+                eprintln!(
+                    "SKIPPED: cannot mount a small tmpfs here ({why}); \
+                     set TERRASENSE_REQUIRE_MOUNT to fail instead"
+                );
+                None
+            }
+            Err(why) => panic!("cannot mount a small tmpfs: {why}"),
+        }
+    }
+
+    /// Fills the disk with a file at `path` until at most `leave_bytes` stay free.
+    pub fn fill(&self, path: &Path, leave_bytes: u64) {
+        use std::io::Write as _;
+        let mut file = std::fs::File::create(path).unwrap();
+        let chunk = vec![0u8; 64 << 10];
+        while file.write_all(&chunk).is_ok() {}
+        let _ = file.flush();
+        let len = file.metadata().unwrap().len();
+        file.set_len(len.saturating_sub(leave_bytes)).unwrap();
+        file.sync_all().unwrap();
+    }
+}
+
+impl Drop for SmallDisk {
+    fn drop(&mut self) {
+        let _ = std::process::Command::new("umount")
+            .arg(&self.path)
+            .status();
+        let _ = std::fs::remove_dir(&self.path);
+    }
+}

@@ -1,0 +1,49 @@
+#!/usr/bin/env bash
+# Checks the live service against openapi.yaml with schemathesis (issue 16): no server error,
+# every status code and content type documented, every JSON body valid against its schema.
+# Part of `make test`: `bash scripts/schemathesis.sh target/debug/terrasense`.
+#
+# A fresh data directory with one simulated drive, a token of every scope, `--workers 0`
+# (jobs it enqueues stay queued). Left out: `POST /v1/recordings` (schemathesis cannot write
+# tar or zip bodies; tests/api_ingest.rs covers it) and `DELETE /v1/tokens/{id}` (it would
+# revoke the run's own token and turn the rest into 401s).
+set -euo pipefail
+bin="${1:?usage: schemathesis.sh TERRASENSE_BINARY}"
+here="$(cd "$(dirname "$0")/.." && pwd)"
+st="$here/.venv/bin/schemathesis"
+budget_s="${SCHEMATHESIS_SECONDS:-120}"
+[ -x "$st" ] || { echo "schemathesis: not in the venv ($st); run make setup" >&2; exit 1; }
+
+work="$(mktemp -d)"
+server=""
+cleanup() {
+  [ -n "$server" ] && kill "$server" 2>/dev/null && wait "$server" 2>/dev/null || true
+  rm -rf "$work"
+}
+trap cleanup EXIT
+
+"$bin" simulate --seed 3 --minutes 0.1 --out "$work/sim" >/dev/null
+token="$("$bin" token create --scope upload,read,admin --data-dir "$work/data" 2>/dev/null)"
+port="$(python3 -c 'import socket; s = socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')"
+url="http://127.0.0.1:$port"
+"$bin" serve --workers 0 --bind "127.0.0.1:$port" --data-dir "$work/data" >"$work/serve.log" 2>&1 &
+server=$!
+for _ in $(seq 100); do
+  curl -sf "$url/healthz" >/dev/null && break
+  sleep 0.1
+done
+curl -sf -o /dev/null -H "Authorization: Bearer $token" -H "Content-Type: application/x-tar" \
+  --data-binary "@$work/sim/bundle.tar" "$url/v1/recordings"
+
+echo "schemathesis: $url, $budget_s s budget"
+cd "$work" # its cache folder goes here, not into the checkout
+"$st" run "$here/openapi.yaml" --url "$url" -H "Authorization: Bearer $token" \
+  --checks not_a_server_error,status_code_conformance,content_type_conformance,response_schema_conformance \
+  --phases coverage,fuzzing --max-examples 20 --workers 2 --max-time "$budget_s" --seed 1 \
+  --exclude-name "POST /v1/recordings" --exclude-name "DELETE /v1/tokens/{id}" \
+  --no-color || {
+  status=$?
+  echo "schemathesis: failures above; the last lines of the server log:" >&2
+  tail -n 20 "$work/serve.log" >&2
+  exit "$status"
+}
