@@ -228,7 +228,7 @@ paths:
     get:
       summary: A clip's log-power spectrogram as a PNG (scope read).
       description: >
-        Time to the right, low frequencies at the bottom, colour-mapped over the clip's own range;
+        Time to the right, low frequencies at the bottom, color-mapped over the clip's own range;
         the default STFT (Hann, n_fft 1024, hop 512 at 44.1 kHz: 513 x 42 for a 0.5 s clip).
       parameters:
         - { name: clip_seconds, in: query, required: false, schema: { type: number, default: 0.5, minimum: 0.05, maximum: 10 } }
@@ -462,11 +462,11 @@ paths:
     parameters:
       - { name: id, in: path, required: true, schema: { type: string } }
     get:
-      summary: The map in colour for people, one pixel per cell (scope read).
-      description: A fixed colour per class index (docs/mapping.md), unknown cells grey (128).
+      summary: The map in color for people, one pixel per cell (scope read).
+      description: A fixed color per class index (docs/mapping.md), unknown cells grey (128).
       responses:
         "200":
-          description: The colour map.
+          description: The color map.
           content:
             image/png: {}
         "401": { $ref: "#/components/responses/Unauthorized" }
@@ -531,7 +531,7 @@ paths:
         path runs from the centre of the cell holding `start` to the centre of the cell holding
         `goal`, in world metres. `Accept: application/geo+json` answers a GeoJSON Feature
         (LineString in the local `world` frame, not WGS84; properties `length_m`, `cost`,
-        `frame`, `map_id`); `?render=png` answers the colour map with the route drawn
+        `frame`, `map_id`); `?render=png` answers the color map with the route drawn
         (magenta, white square at the start, black at the goal).
       parameters:
         - { name: render, in: query, required: false, schema: { type: string, enum: [png] } }
@@ -706,7 +706,7 @@ paths:
     parameters:
       - { name: id, in: path, required: true, schema: { type: string } }
     get:
-      summary: A 2-D PCA scatter of the clip embeddings coloured by cluster (scope read).
+      summary: A 2-D PCA scatter of the clip embeddings colored by cluster (scope read).
       responses:
         "200":
           description: PNG, 640 x 640.
@@ -759,7 +759,7 @@ paths:
         Any stored recording, also one outside the model's dataset, and any frame (no pose is
         needed). `format=classes` (default): 8-bit grey, W x H of the recording's BEV grid,
         each pixel the cluster index, 255 where the frame does not see the ground.
-        `format=color`: the classes' colours blended over the BEV image. `format=confidence`:
+        `format=color`: the classes' colors blended over the BEV image. `format=confidence`:
         8-bit grey max softmax (255 = 1.0), 0 where unseen.
       parameters:
         - { name: recording_id, in: query, required: true, schema: { type: string } }

@@ -161,9 +161,9 @@ for kind, costs in [("aware", req["costs"]), ("shortest", {"unknown": 1.0})]:
 PY
 cat <<TXT
    $out/day-bev-path.png          a day frame in bird's-eye view, the robot path tinted by clip
-   $out/day-mask.png              the same frame segmented (colour per cluster)
+   $out/day-mask.png              the same frame segmented (color per cluster)
    $out/dusk-mask.png             a held-out dusk frame segmented
-   $out/embedding-scatter.png     the audio embeddings (PCA) coloured by cluster
+   $out/embedding-scatter.png     the audio embeddings (PCA) colored by cluster
    $out/map.png                   the fused terrain map
    $out/map-route-aware.png       the terrain-aware route on the map
    $out/map-route-shortest.png    the shortest route on the map
