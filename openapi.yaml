@@ -399,7 +399,13 @@ paths:
           description: The event stream.
           content:
             text/event-stream:
-              schema: { type: string }
+              schema:
+                description: One event (the stream is a sequence of them).
+                type: object
+                required: [event, data]
+                properties:
+                  event: { const: job }
+                  data: { type: string, description: "the Job document, as JSON" }
         "401": { $ref: "#/components/responses/Unauthorized" }
         "403": { $ref: "#/components/responses/Forbidden" }
         "404": { $ref: "#/components/responses/Problem" }

@@ -3,8 +3,8 @@
 # every status code and content type documented, every JSON body valid against its schema.
 # Part of `make test`: `bash scripts/schemathesis.sh target/debug/terrasense`.
 #
-# A fresh data directory with one simulated drive, a token of every scope, `--workers 0`
-# (jobs it enqueues stay queued). Left out: `POST /v1/recordings` (schemathesis cannot write
+# A fresh data directory with one simulated drive, a dataset of it and a queued job, a token of
+# every scope, `--workers 0` (jobs it enqueues stay queued). Left out: `POST /v1/recordings` (schemathesis cannot write
 # tar or zip bodies; tests/api_ingest.rs covers it) and `DELETE /v1/tokens/{id}` (it would
 # revoke the run's own token and turn the rest into 401s).
 set -euo pipefail
@@ -32,12 +32,37 @@ for _ in $(seq 100); do
   curl -sf "$url/healthz" >/dev/null && break
   sleep 0.1
 done
-curl -sf -o /dev/null -H "Authorization: Bearer $token" -H "Content-Type: application/x-tar" \
-  --data-binary "@$work/sim/bundle.tar" "$url/v1/recordings"
+auth=(-H "Authorization: Bearer $token")
+json_id() { python3 -c 'import json, sys; print(json.load(sys.stdin)["id"])'; }
+recording="$(curl -sf "${auth[@]}" -H "Content-Type: application/x-tar" \
+  --data-binary "@$work/sim/bundle.tar" "$url/v1/recordings" | json_id)"
+dataset="$(curl -sf "${auth[@]}" -H "Content-Type: application/json" \
+  -d "{\"name\": \"schemathesis\", \"recording_ids\": [\"$recording\"], \"num_classes\": 3}" \
+  "$url/v1/datasets" | json_id)"
+job="$(curl -sf "${auth[@]}" -H "Content-Type: application/json" \
+  -d "{\"kind\": \"noop\", \"dataset_id\": \"$dataset\", \"params\": {}}" "$url/v1/jobs" | json_id)"
+# The reads of the recording, dataset and (queued) job get their real ids (else every one is a 404 and
+# their 200 bodies go unchecked); the rest keep generated ids.
+cat >"$work/schemathesis.toml" <<TOML
+# A queued job's event stream never ends: read its first event, then hang up.
+max-stream-events = 1
+
+[[operations]]
+include-name-regex = '^GET /v1/recordings/\{id\}'
+parameters = { "path.id" = "$recording" }
+
+[[operations]]
+include-name = "GET /v1/datasets/{id}"
+parameters = { "path.id" = "$dataset" }
+
+[[operations]]
+include-name = "GET /v1/jobs/{id}"
+parameters = { "path.id" = "$job" }
+TOML
 
 echo "schemathesis: $url, $budget_s s budget"
 cd "$work" # its cache folder goes here, not into the checkout
-"$st" run "$here/openapi.yaml" --url "$url" -H "Authorization: Bearer $token" \
+"$st" --config-file "$work/schemathesis.toml" run "$here/openapi.yaml" --url "$url" "${auth[@]}" \
   --checks not_a_server_error,status_code_conformance,content_type_conformance,response_schema_conformance \
   --phases coverage,fuzzing --max-examples 20 --workers 2 --max-time "$budget_s" --seed 1 \
   --exclude-name "POST /v1/recordings" --exclude-name "DELETE /v1/tokens/{id}" \
