@@ -111,19 +111,14 @@ impl Service {
         self.succeeds_after_restart(&id).await
     }
 
-    /// Starts the job and kills the service with SIGKILL once the job's handler is under way.
+    /// Starts the job and kills the service with SIGKILL as soon as the job is seen running.
     async fn kill_while_busy(&mut self, body: Value) -> String {
         let id = self.post_job(body).await;
+        // Killed the moment it is seen running (polled every 10 ms): the shortest kind, a
+        // release build's preprocessing on an idle machine, runs about 0.3 s.
         let seen = self
             .wait(&id, 300, |j| j["status"] == "running" || is_final(j))
             .await;
-        // Into the handler's work (a stage that loads a network first reports no progress
-        // for a second or two), and still running just before the kill.
-        tokio::time::sleep(Duration::from_millis(300)).await;
-        let seen = match seen["status"] == "running" {
-            true => self.get(&format!("/v1/jobs/{id}")).await,
-            false => seen,
-        };
         assert_eq!(
             seen["status"], "running",
             "ended before it could be killed: {seen}"
@@ -276,7 +271,22 @@ async fn serve_killed_during_each_job_kind_runs_it_again_to_success() {
                "segmentation": {"train": segmentation_train(), "net": segmentation_net()},
                "map": {"resolution_m": 0.1}}),
     );
-    let id = service.kill_while_busy(pipeline).await;
+    let id = service.post_job(pipeline).await;
+    // Killed once a stage job of it runs.
+    let deadline = Instant::now() + Duration::from_secs(300);
+    loop {
+        let children = service.get(&format!("/v1/jobs?parent_id={id}")).await;
+        let jobs = children["jobs"].as_array().unwrap();
+        if jobs.iter().any(|j| j["status"] == "running") {
+            break;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "no stage of the pipeline ran: {children}"
+        );
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    service.serve.take().unwrap().kill_9();
     // The dead attempt's stage jobs, read from the database while no service runs.
     let dead_children = unfinished_children(&service.data, &id).await;
     assert!(
