@@ -78,9 +78,12 @@ paths:
               schema: { type: object, description: this document }
   /v1/recordings:
     post:
-      summary: Upload a recording bundle (scope upload).
+      summary: Upload a recording bundle or a ROS 2 bag (scope upload).
       description: |
-        The body is a bundle archive (contract §2) streamed to disk while hashed. It is
+        The body is a bundle archive (contract §2), a ROS 2 bag as one MCAP file, or an
+        archived rosbag2 folder (docs/rosbag.md), streamed to disk while hashed. A bag is read
+        into the bundle it stands for (the query parameters choose its topics and frames) and
+        then treated as that bundle. It is
         unpacked safely (absolute paths, `..`, links and special files are rejected; entry
         count and unpacked size are capped), validated, and stored: every bundle file as a
         blob, the metadata in one transaction. A rejected upload leaves nothing behind.
@@ -89,6 +92,16 @@ paths:
         `clips` and `frames` count those kept: a frame is kept when its timestamp lies in
         [first pose, last pose]; a 0.5 s clip when its whole span [t_start, t_end) does
         (t_start >= first pose and t_end <= last pose). The others are counted in `skipped`.
+      parameters:
+        - { name: image_topic, in: query, schema: { type: string }, description: "Bags: the image topic (default: the only CompressedImage or Image topic)." }
+        - { name: camera_info_topic, in: query, schema: { type: string }, description: "Bags: the CameraInfo topic (default: the only one)." }
+        - { name: audio_topic, in: query, schema: { type: string }, description: "Bags: the AudioDataStamped or AudioData topic (default: the only one)." }
+        - { name: audio_info_topic, in: query, schema: { type: string }, description: "Bags: the AudioInfo topic (default: the only one)." }
+        - { name: world_frame, in: query, schema: { type: string }, description: "Bags: the world frame (default map, else odom)." }
+        - { name: base_frame, in: query, schema: { type: string }, description: "Bags: the robot frame (default base_link)." }
+        - { name: robot_id, in: query, schema: { type: string }, description: "Bags: the robot id (default the bag's file name)." }
+        - { name: footprint_radius_m, in: query, schema: { type: number }, description: "Bags: robot.footprint_radius_m." }
+        - { name: audio_contact_point, in: query, schema: { type: string }, description: "Bags: robot.audio_contact_point as x,y." }
       requestBody:
         required: true
         content:
@@ -98,6 +111,8 @@ paths:
             schema: { type: string, format: binary, description: a gzip-compressed tar }
           application/zip:
             schema: { type: string, format: binary }
+          application/x-mcap:
+            schema: { type: string, format: binary, description: one MCAP file of a rosbag2 bag }
       responses:
         "201":
           description: Stored and validated.
@@ -129,7 +144,7 @@ paths:
               schema: { $ref: "#/components/schemas/Problem" }
         "415":
           description: |
-            Content-Type is not one of the three archive types, or does not match the body's
+            Content-Type is not one of the three archive types or application/x-mcap, or does not match the body's
             magic bytes (`unsupported-media-type`).
           content:
             application/problem+json:
@@ -140,6 +155,11 @@ paths:
             manifest field, `line` for a JSON syntax error), `invalid-audio`,
             `invalid-frames-index`, `invalid-image`, `invalid-poses` (`line` of poses.tum),
             `invalid-text-file`, `time-spans-disjoint`, `no-bev`. `file` is the bundle file.
+            A bag that does not read: `bag-topic-ambiguous`, `bag-topic-missing`,
+            `bag-topic-not-found` (`field` is the query parameter), `bag-sample-format`,
+            `bag-audio`, `bag-camera-model`, `bag-image`, `bag-transforms`, `bag-corrupt`,
+            `bag-message-undecodable`, `bag-message-encoding`, `bag-parameter`,
+            `bag-no-mcap-file`; `detail` lists the candidates the bag has (docs/rosbag.md).
           content:
             application/problem+json:
               schema: { $ref: "#/components/schemas/Problem" }

@@ -14,7 +14,8 @@ use tokio::io::AsyncWriteExt;
 use super::auth::{Admin, Authorized, Read, Upload};
 use super::limits::Compute;
 use super::{ApiError, AppJson, AppQuery, BodyKind, Location, RouteSpec};
-use crate::recording::archive::{self, ArchiveError, ArchiveFormat, ExtractLimits};
+use crate::recording::archive::{self, ArchiveError, ArchiveFormat, ExtractLimits, ExtractedFile};
+use crate::recording::bag::{self, BagError, BagOptions, BagReport, MCAP_MAGIC};
 use crate::recording::bundle::{self, BundleError, ValidateOptions, ValidatedBundle};
 use crate::service::AppState;
 use crate::store::recordings::{
@@ -141,6 +142,22 @@ fn bundle_problem(error: BundleError) -> ApiError {
             },
             ArchiveError::Io { source, .. } => ApiError::io("ingest-io", source, &detail),
         },
+        BundleError::Bag(e) => match e {
+            BagError::Corrupt { .. } => invalid("bag-corrupt"),
+            BagError::Decode { .. } => invalid("bag-message-undecodable"),
+            BagError::NoTopic { .. } => invalid("bag-topic-missing"),
+            BagError::AmbiguousTopic { .. } => invalid("bag-topic-ambiguous"),
+            BagError::TopicNotFound { .. } => invalid("bag-topic-not-found"),
+            BagError::MessageEncoding { .. } => invalid("bag-message-encoding"),
+            BagError::SampleFormat { .. } => invalid("bag-sample-format"),
+            BagError::Audio(_) => invalid("bag-audio"),
+            BagError::Camera(_) => invalid("bag-camera-model"),
+            BagError::Image { .. } => invalid("bag-image"),
+            BagError::Transforms { .. } => invalid("bag-transforms"),
+            BagError::Parameter { .. } => invalid("bag-parameter"),
+            BagError::NoMcapFile { .. } => invalid("bag-no-mcap-file"),
+            BagError::Io { source, .. } => ApiError::io("ingest-io", source, &detail),
+        },
         BundleError::MissingFile { .. } => invalid("missing-file"),
         BundleError::Manifest { .. } => invalid("invalid-manifest"),
         BundleError::Audio { .. } => invalid("invalid-audio"),
@@ -218,36 +235,92 @@ async fn receive(state: &AppState, body: Body) -> Result<ReceivedUpload, ApiErro
     })
 }
 
-fn declared_format(headers: &HeaderMap) -> Result<ArchiveFormat, ApiError> {
+/// What a `POST /v1/recordings` body is: a bundle archive (or an archived rosbag2 folder), or
+/// one MCAP file.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum UploadFormat {
+    Archive(ArchiveFormat),
+    Mcap,
+}
+
+const MCAP_MEDIA_TYPE: &str = "application/x-mcap";
+const ACCEPTED: &str = "application/x-tar, application/gzip, application/zip or application/x-mcap";
+
+impl UploadFormat {
+    fn from_media_type(content_type: &str) -> Option<Self> {
+        let essence = content_type.split(';').next().unwrap_or("").trim();
+        if essence.eq_ignore_ascii_case(MCAP_MEDIA_TYPE) {
+            return Some(Self::Mcap);
+        }
+        ArchiveFormat::from_media_type(content_type).map(Self::Archive)
+    }
+
+    fn sniff(head: &[u8]) -> Option<Self> {
+        if head.starts_with(MCAP_MAGIC) {
+            return Some(Self::Mcap);
+        }
+        ArchiveFormat::sniff(head).map(Self::Archive)
+    }
+
+    fn as_str(self) -> &'static str {
+        match self {
+            Self::Archive(a) => a.as_str(),
+            Self::Mcap => "mcap",
+        }
+    }
+
+    /// What the body is, for errors: "a tar.gz archive", "an MCAP file".
+    fn describe(self) -> String {
+        match self {
+            Self::Archive(a) => format!("a {} archive", a.as_str()),
+            Self::Mcap => "an MCAP file".to_string(),
+        }
+    }
+
+    fn media_type(self) -> &'static str {
+        match self {
+            Self::Archive(a) => a.media_type(),
+            Self::Mcap => MCAP_MEDIA_TYPE,
+        }
+    }
+}
+
+fn declared_format(headers: &HeaderMap) -> Result<UploadFormat, ApiError> {
     let content_type = headers
         .get(header::CONTENT_TYPE)
         .and_then(|v| v.to_str().ok())
         .ok_or_else(|| ApiError::UnsupportedMediaType {
-            detail: "a Content-Type of application/x-tar, application/gzip or application/zip is required".into(),
+            detail: format!("a Content-Type of {ACCEPTED} is required"),
         })?;
-    ArchiveFormat::from_media_type(content_type).ok_or_else(|| ApiError::UnsupportedMediaType {
-        detail: format!(
-            "Content-Type {content_type:?} is not accepted; use application/x-tar, application/gzip or application/zip"
-        ),
+    UploadFormat::from_media_type(content_type).ok_or_else(|| ApiError::UnsupportedMediaType {
+        detail: format!("Content-Type {content_type:?} is not accepted; use {ACCEPTED}"),
     })
 }
 
 /// Compares the declared format with the body's magic bytes.
-fn check_magic(path: &std::path::Path, declared: ArchiveFormat) -> Result<(), ApiError> {
+fn check_magic(path: &std::path::Path, declared: UploadFormat) -> Result<(), ApiError> {
     use std::io::Read;
     let mut head = Vec::with_capacity(512);
     std::fs::File::open(path)
         .and_then(|f| f.take(512).read_to_end(&mut head))
         .map_err(|e| ApiError::internal("upload-read", e))?;
-    match ArchiveFormat::sniff(&head) {
+    match UploadFormat::sniff(&head) {
         Some(found) if found == declared => Ok(()),
         Some(found) => Err(ApiError::UnsupportedMediaType {
             detail: format!(
-                "Content-Type says {} but the body is a {} archive",
+                "Content-Type says {} but the body is {}",
                 declared.media_type(),
-                found.as_str()
+                found.describe()
             ),
         }),
+        // A cut or damaged bag is the contract's 422, like every other bad bag.
+        None if declared == UploadFormat::Mcap => Err(bundle_problem(
+            BagError::Corrupt {
+                file: "the body".into(),
+                detail: "no MCAP magic at its start".into(),
+            }
+            .into(),
+        )),
         None => Err(ApiError::bad_request(
             "archive-unreadable",
             format!(
@@ -259,43 +332,114 @@ fn check_magic(path: &std::path::Path, declared: ArchiveFormat) -> Result<(), Ap
     }
 }
 
-/// Unpacks and validates on a blocking thread; the temp dir goes with the result.
+/// The file name a `Content-Disposition: ...; filename="x.mcap"` header gives.
+fn disposition_file_name(headers: &HeaderMap) -> Option<String> {
+    let value = headers.get(header::CONTENT_DISPOSITION)?.to_str().ok()?;
+    value.split(';').find_map(|part| {
+        let (key, name) = part.trim().split_once('=')?;
+        let name = name.trim().trim_matches('"');
+        (key.trim().eq_ignore_ascii_case("filename") && !name.is_empty())
+            .then(|| name.rsplit('/').next().unwrap_or(name).to_string())
+    })
+}
+
+/// How a bag upload is read: the query's choices and the name a missing `robot_id` takes.
+struct BagUpload {
+    options: BagOptions,
+    file_name: Option<String>,
+}
+
+/// Unpacks (or reads the bag) and validates on a blocking thread; the temp dir goes with the
+/// result.
 fn unpack_and_validate(
-    archive_path: &std::path::Path,
-    format: ArchiveFormat,
+    upload_path: &std::path::Path,
+    format: UploadFormat,
+    bag_upload: &BagUpload,
     state: &AppState,
-) -> Result<(tempfile::TempDir, ValidatedBundle), ApiError> {
+) -> Result<(tempfile::TempDir, ValidatedBundle, Option<BagReport>), ApiError> {
     let tmp_dir = state.blobs.tmp_dir();
     let dest = tempfile::Builder::new()
         .prefix("unpack-")
         .tempdir_in(&tmp_dir)
         .map_err(|e| ApiError::io("upload-tmp", &e, &e))?;
-    let limits = ExtractLimits {
-        max_entries: state.ingest.max_entries,
-        max_unpacked_bytes: state.ingest.max_unpacked_bytes,
+    let from_bag = |mcap_files: &[std::path::PathBuf], bag_name: &str| {
+        let out = dest.path().join("from-bag");
+        std::fs::create_dir(&out).map_err(|e| ApiError::io("upload-tmp", &e, &e))?;
+        let report = bag::convert(mcap_files, bag_name, &bag_upload.options, &out)
+            .map_err(|e| bundle_problem(e.into()))?;
+        Ok::<_, ApiError>((out, report))
     };
-    let files = archive::extract(archive_path, format, dest.path(), limits)
-        .map_err(|e| bundle_problem(e.into()))?;
-    let (root, files) = bundle::locate_root(dest.path(), &files).map_err(bundle_problem)?;
+    let (root, files, report) = match format {
+        UploadFormat::Mcap => {
+            let name = bag::bag_name_of(bag_upload.file_name.as_deref().unwrap_or(""));
+            let (out, report) = from_bag(&[upload_path.to_path_buf()], &name)?;
+            (out, report.files.clone(), Some(report))
+        }
+        UploadFormat::Archive(archive_format) => {
+            let unpacked = dest.path().join("unpacked");
+            std::fs::create_dir(&unpacked).map_err(|e| ApiError::io("upload-tmp", &e, &e))?;
+            let limits = ExtractLimits {
+                max_entries: state.ingest.max_entries,
+                max_unpacked_bytes: state.ingest.max_unpacked_bytes,
+            };
+            let files = archive::extract(upload_path, archive_format, &unpacked, limits)
+                .map_err(|e| bundle_problem(e.into()))?;
+            match bundle::locate_root(&unpacked, &files) {
+                Ok((root, files)) => (root, files, None),
+                Err(missing) if !files.iter().any(|f| f.path.ends_with(".mcap")) => {
+                    return Err(bundle_problem(missing))
+                }
+                Err(_) => {
+                    let paths: Vec<String> = files.iter().map(|f| f.path.clone()).collect();
+                    let mcap_files = bag::mcap_files_in(&unpacked, &paths)
+                        .map_err(|e| bundle_problem(e.into()))?;
+                    let name = rosbag_folder_name(&files)
+                        .or_else(|| bag_upload.file_name.clone())
+                        .map_or_else(|| bag::bag_name_of(""), |n| bag::bag_name_of(&n));
+                    let (out, report) = from_bag(&mcap_files, &name)?;
+                    (out, report.files.clone(), Some(report))
+                }
+            }
+        }
+    };
     let options = ValidateOptions {
         max_image_side: state.ingest.max_image_side,
     };
     let validated = bundle::validate_bundle(&root, files, options).map_err(bundle_problem)?;
-    Ok((dest, validated))
+    Ok((dest, validated, report))
+}
+
+/// The rosbag2 folder's name when every file of the archive sits inside one folder.
+fn rosbag_folder_name(files: &[ExtractedFile]) -> Option<String> {
+    let (first, _) = files.first()?.path.split_once('/')?;
+    files
+        .iter()
+        .all(|f| f.path.split_once('/').is_some_and(|(top, _)| top == first))
+        .then(|| first.to_string())
 }
 
 fn new_recording(
     upload: &ReceivedUpload,
-    format: ArchiveFormat,
+    format: UploadFormat,
     bundle: &ValidatedBundle,
+    bag: Option<&BagReport>,
 ) -> Result<NewRecording, ApiError> {
     let json = |v: serde_json::Result<String>| v.map_err(|e| ApiError::internal("encode", e));
-    let summary = serde_json::json!({
+    let mut summary = serde_json::json!({
         "audio": bundle.audio,
         "spans": bundle.spans,
         "frames_total": bundle.frames.len(),
         "clip_seconds": bundle::SUMMARY_CLIP_SECONDS,
     });
+    if let Some(report) = bag {
+        summary["bag"] = serde_json::json!({
+            "image_topic": report.image_topic,
+            "audio_topic": report.audio_topic,
+            "world_frame": report.world_frame,
+            "base_frame": report.base_frame,
+            "poses": report.poses,
+        });
+    }
     Ok(NewRecording {
         archive_sha256: upload.sha256.clone(),
         archive_size: upload.size,
@@ -327,10 +471,15 @@ async fn blocking<T: Send + 'static>(
 async fn create(
     _: Authorized<Upload>,
     State(state): State<AppState>,
+    AppQuery(options): AppQuery<BagOptions>,
     headers: HeaderMap,
     body: Body,
 ) -> Result<(StatusCode, AppJson<RecordingView>), ApiError> {
     let format = declared_format(&headers)?;
+    let bag_upload = BagUpload {
+        options,
+        file_name: disposition_file_name(&headers),
+    };
     if let Some(length) = headers
         .get(header::CONTENT_LENGTH)
         .and_then(|v| v.to_str().ok())
@@ -354,13 +503,13 @@ async fn create(
     if let Some(existing) = store::find_by_archive(&state.db, &upload.sha256).await? {
         return Ok((StatusCode::OK, AppJson(RecordingView::from_row(existing)?)));
     }
-    let (unpacked, bundle) = blocking({
+    let (unpacked, bundle, bag) = blocking({
         let state = state.clone();
-        move || unpack_and_validate(&archive_path, format, &state)
+        move || unpack_and_validate(&archive_path, format, &bag_upload, &state)
     })
     .await?;
     let validated_s = started.elapsed().as_secs_f64() - received_s;
-    let new = new_recording(&upload, format, &bundle)?;
+    let new = new_recording(&upload, format, &bundle, bag.as_ref())?;
     let outcome = store::store(
         &state.db,
         &state.blobs,

@@ -35,6 +35,10 @@ pub struct BenchIngestArgs {
     /// Scratch folder (default: a temp dir, removed at the end).
     #[arg(long)]
     pub work_dir: Option<PathBuf>,
+    /// Also write the drive as a ROS 2 bag (MCAP) and upload it beside the bundle in every
+    /// run, then alone on a fresh server for its peak RSS.
+    #[arg(long)]
+    pub bag: bool,
 }
 
 const WIDTH: u32 = 640;
@@ -211,11 +215,21 @@ fn http(
     path: &str,
     body: Option<(&mut dyn Read, u64)>,
 ) -> anyhow::Result<(u16, String)> {
+    http_typed(port, method, path, body, "application/x-tar")
+}
+
+fn http_typed(
+    port: u16,
+    method: &str,
+    path: &str,
+    body: Option<(&mut dyn Read, u64)>,
+    content_type: &str,
+) -> anyhow::Result<(u16, String)> {
     let mut stream = TcpStream::connect(("127.0.0.1", port))?;
     let mut head = format!("{method} {path} HTTP/1.1\r\nHost: 127.0.0.1\r\nConnection: close\r\n");
     if let Some((_, length)) = &body {
         head.push_str(&format!(
-            "Content-Type: application/x-tar\r\nContent-Length: {length}\r\n"
+            "Content-Type: {content_type}\r\nContent-Length: {length}\r\n"
         ));
     }
     head.push_str("\r\n");
@@ -303,6 +317,43 @@ impl Drop for Server {
     }
 }
 
+const TAR: &str = "application/x-tar";
+const MCAP: &str = "application/x-mcap";
+
+/// Uploads `path`, checks the 201, deletes the recording again; returns MB/s.
+fn timed_upload(
+    port: u16,
+    path: &Path,
+    size: u64,
+    content_type: &str,
+    run: usize,
+    what: &str,
+) -> anyhow::Result<f64> {
+    let mut file = std::fs::File::open(path)?;
+    let t = Instant::now();
+    let (status, body) = http_typed(
+        port,
+        "POST",
+        "/v1/recordings",
+        Some((&mut file, size)),
+        content_type,
+    )?;
+    let seconds = t.elapsed().as_secs_f64();
+    anyhow::ensure!(status == 201, "{what} upload answered {status}: {body}");
+    let created: serde_json::Value = serde_json::from_str(&body)?;
+    let mb = size as f64 / 1e6;
+    println!(
+        "run {run} {what}: {status} in {seconds:.2} s = {:.1} MB/s (clips {}, frames {})",
+        mb / seconds,
+        created["clips"],
+        created["frames"]
+    );
+    let id = created["id"].as_str().context("no id")?;
+    let (status, body) = http(port, "DELETE", &format!("/v1/recordings/{id}"), None)?;
+    anyhow::ensure!(status == 204, "delete answered {status}: {body}");
+    Ok(mb / seconds)
+}
+
 fn median(mut values: Vec<f64>) -> f64 {
     values.sort_by(f64::total_cmp);
     values[values.len() / 2]
@@ -328,37 +379,79 @@ pub fn run(args: BenchIngestArgs) -> anyhow::Result<()> {
         t.elapsed().as_secs_f64()
     );
 
+    let bag = if args.bag {
+        let folder = work.join("bundle");
+        tar::Archive::new(std::fs::File::open(&bundle)?).unpack(&folder)?;
+        let path = work.join("bundle.mcap");
+        let t = Instant::now();
+        terrasense::recording::bag::export::write_bag(&folder, &path)?;
+        let size = std::fs::metadata(&path)?.len();
+        println!(
+            "bag: the same drive as one MCAP file, {:.1} MB (written in {:.1} s)",
+            size as f64 / 1e6,
+            t.elapsed().as_secs_f64()
+        );
+        Some((path, size))
+    } else {
+        None
+    };
+
     let data = work.join("data-ingest");
     let server = Server::start(&data, args.port)?;
     let idle_kib = vm_hwm_kib(server.pid())?;
     let mut rates = Vec::new();
+    let mut bag_rates = Vec::new();
     for run in 1..=args.runs {
-        let mut file = std::fs::File::open(&bundle)?;
-        let t = Instant::now();
-        let (status, body) = http(args.port, "POST", "/v1/recordings", Some((&mut file, size)))?;
-        let seconds = t.elapsed().as_secs_f64();
-        anyhow::ensure!(status == 201, "upload answered {status}: {body}");
-        let created: serde_json::Value = serde_json::from_str(&body)?;
-        println!(
-            "run {run}: {status} in {seconds:.2} s = {:.1} MB/s (clips {}, frames {})",
-            mb / seconds,
-            created["clips"],
-            created["frames"]
-        );
-        rates.push(mb / seconds);
-        let id = created["id"].as_str().context("no id")?;
-        let (status, body) = http(args.port, "DELETE", &format!("/v1/recordings/{id}"), None)?;
-        anyhow::ensure!(status == 204, "delete answered {status}: {body}");
+        // Alternate which goes first, so neither always meets a warmer cache.
+        let bag_first = run % 2 == 0;
+        if bag_first {
+            if let Some((path, size)) = &bag {
+                bag_rates.push(timed_upload(args.port, path, *size, MCAP, run, "bag")?);
+            }
+        }
+        rates.push(timed_upload(args.port, &bundle, size, TAR, run, "bundle")?);
+        if !bag_first {
+            if let Some((path, size)) = &bag {
+                bag_rates.push(timed_upload(args.port, path, *size, MCAP, run, "bag")?);
+            }
+        }
     }
     let ingest_kib = vm_hwm_kib(server.pid())?;
     drop(server);
     println!(
         "ingest: median {:.1} MB/s over {} runs; server peak RSS {:.0} MiB (idle {:.0} MiB)",
-        median(rates),
+        median(rates.clone()),
         args.runs,
         ingest_kib as f64 / 1024.0,
         idle_kib as f64 / 1024.0
     );
+    if let Some((path, bag_size)) = &bag {
+        // Seconds per drive, not MB/s: the two files differ in size.
+        let ratios: Vec<f64> = rates
+            .iter()
+            .zip(&bag_rates)
+            .map(|(bundle_rate, bag_rate)| {
+                (bag_rate * 1e6 / *bag_size as f64) / (bundle_rate * 1e6 / size as f64)
+            })
+            .collect();
+        println!(
+            "bag: median {:.1} MB/s; drives per second, bag / bundle in the same run: median {:.2} (runs: {})",
+            median(bag_rates.clone()),
+            median(ratios.clone()),
+            ratios.iter().map(|r| format!("{r:.2}")).collect::<Vec<_>>().join(", ")
+        );
+        let server = Server::start(&work.join("data-bag"), args.port)?;
+        let idle_kib = vm_hwm_kib(server.pid())?;
+        for run in 1..=args.runs {
+            timed_upload(args.port, path, *bag_size, MCAP, run, "bag alone")?;
+        }
+        println!(
+            "bag alone: server peak RSS {:.0} MiB (idle {:.0} MiB) after {} ingests",
+            vm_hwm_kib(server.pid())? as f64 / 1024.0,
+            idle_kib as f64 / 1024.0,
+            args.runs
+        );
+    }
 
     if args.big_mib > 0 {
         let data = work.join("data-big");

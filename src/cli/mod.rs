@@ -15,6 +15,7 @@ mod experiment;
 mod experiment_clustering;
 mod experiment_ladder;
 mod experiment_segmentation;
+mod import_bag;
 mod simulate;
 
 #[derive(Debug, Parser)]
@@ -38,6 +39,8 @@ pub enum Command {
     Experiment(experiment::ExperimentArgs),
     /// Writes a simulated drive: a recording bundle and its ground truth.
     Simulate(simulate::SimulateArgs),
+    /// Converts a ROS 2 bag (MCAP) into a recording bundle tar, as an upload of the bag would.
+    ImportBag(import_bag::ImportBagArgs),
     /// Timing entry points for the benchmark scripts.
     #[command(hide = true)]
     Bench(bench::BenchArgs),
@@ -74,6 +77,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         }
         Command::Evaluate(args) => evaluate::run(*args),
         Command::Simulate(args) => simulate::run(args),
+        Command::ImportBag(args) => import_bag::run(args),
         Command::Bench(args) => bench::run(args),
         Command::Serve(args) => serve::run(args),
         Command::Token(args) => token::run(args),

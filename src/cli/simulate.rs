@@ -11,6 +11,14 @@ pub enum ConditionArg {
     Dusk,
 }
 
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum FormatArg {
+    /// bundle/ and bundle.tar (`terrasense-recording/1`).
+    Bundle,
+    /// Also bundle.mcap: the drive as a ROS 2 bag with the contract's topics.
+    Mcap,
+}
+
 #[derive(Debug, clap::Args)]
 pub struct SimulateArgs {
     /// Seed of every random choice; the same seed and options give byte-identical output.
@@ -25,6 +33,9 @@ pub struct SimulateArgs {
     /// Output folder: bundle/, bundle.tar and gt/ are written inside it.
     #[arg(long)]
     pub out: PathBuf,
+    /// `mcap` also writes the drive as a ROS 2 bag, bundle.mcap (docs/rosbag.md).
+    #[arg(long, value_enum, default_value = "bundle")]
+    pub format: FormatArg,
     /// Also write the dense BEV class mask of every frame (gt/masks/).
     #[arg(long)]
     pub dense_gt: bool,
@@ -58,6 +69,12 @@ pub fn run(args: SimulateArgs) -> anyhow::Result<()> {
         summary.poses,
         started.elapsed().as_secs_f64()
     );
+    if args.format == FormatArg::Mcap {
+        let bag = args.out.join("bundle.mcap");
+        terrasense::recording::bag::export::write_bag(&args.out.join("bundle"), &bag)
+            .with_context(|| format!("writing {}", bag.display()))?;
+        eprintln!("wrote {}", bag.display());
+    }
     println!("{}", serde_json::to_string_pretty(&summary)?);
     if let Some(dir) = args.doc_images {
         terrasense::simulate::doc_images::write_all(&params, &args.out, &dir)

@@ -120,15 +120,29 @@ impl Trajectory {
         Self::new(poses)
     }
 
-    /// Writes TUM lines (no header), the inverse of [`Trajectory::parse_tum`].
+    /// Writes TUM lines (no header), the inverse of [`Trajectory::parse_tum`]: times and
+    /// positions to the microsecond and micrometre, quaternions to 9 decimals.
     pub fn to_tum(&self) -> String {
-        let mut out = String::with_capacity(self.poses.len() * 96);
+        self.to_tum_with_decimals(6)
+    }
+
+    /// [`Trajectory::to_tum`] with times and positions to `decimals` places.
+    pub fn to_tum_with_decimals(&self, decimals: usize) -> String {
+        let mut out = String::with_capacity(self.poses.len() * (72 + 4 * decimals));
         for p in &self.poses {
             let t = p.pose.translation.vector;
             let q = p.pose.rotation.quaternion();
             out.push_str(&format!(
-                "{:.6} {:.6} {:.6} {:.6} {:.9} {:.9} {:.9} {:.9}\n",
-                p.t, t.x, t.y, t.z, q.i, q.j, q.k, q.w
+                "{:.d$} {:.d$} {:.d$} {:.d$} {:.9} {:.9} {:.9} {:.9}\n",
+                p.t,
+                t.x,
+                t.y,
+                t.z,
+                q.i,
+                q.j,
+                q.k,
+                q.w,
+                d = decimals
             ));
         }
         out

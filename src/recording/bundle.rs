@@ -15,6 +15,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::archive::{ArchiveError, ExtractedFile};
+use super::bag::BagError;
 use super::clips::clip_spans;
 use super::frames_index::{parse_frames_csv, FrameRow, FramesIndexError};
 use super::manifest::{Manifest, ManifestError};
@@ -34,6 +35,9 @@ const MAX_TEXT_FILE_BYTES: u64 = 64 << 20;
 pub enum BundleError {
     #[error(transparent)]
     Archive(#[from] ArchiveError),
+    /// A ROS 2 bag that does not read into a bundle.
+    #[error(transparent)]
+    Bag(#[from] BagError),
     #[error("{file} is missing from the bundle")]
     MissingFile {
         file: String,
@@ -100,6 +104,18 @@ impl BundleError {
                 | ArchiveError::TooManyEntries { .. }
                 | ArchiveError::TarGuard(_)
                 | ArchiveError::Io { .. } => BundleLocation::default(),
+            },
+            Self::Bag(e) => match e {
+                BagError::Corrupt { file, .. } | BagError::Decode { file, .. } => {
+                    at(file, None, None)
+                }
+                BagError::Parameter { parameter, .. }
+                | BagError::AmbiguousTopic { parameter, .. }
+                | BagError::TopicNotFound { parameter, .. } => BundleLocation {
+                    field: Some(parameter.to_string()),
+                    ..BundleLocation::default()
+                },
+                _ => BundleLocation::default(),
             },
             Self::MissingFile {
                 file,

@@ -1,0 +1,473 @@
+//! The second pass: a bag's images, samples and poses written out as a bundle folder.
+
+use std::fs;
+use std::io::{BufWriter, Write};
+use std::path::Path;
+
+use crate::geometry::pose::Trajectory;
+use crate::recording::archive::ExtractedFile;
+use crate::recording::manifest::{
+    AudioRef, CameraSpec, FramesRef, Manifest, PosesRef, RigidTransform, RobotSpec, FORMAT,
+};
+
+use super::inventory::{AudioKind, ImageKind, Inventory, Selection};
+use super::msgs::{self, AudioData, AudioDataStamped, CameraInfo, CompressedImage, Image};
+use super::{BagError, BagFile, BagOptions, DEFAULT_BASE_FRAME};
+
+pub const MANIFEST: &str = "recording.json";
+pub const AUDIO: &str = "audio.wav";
+pub const FRAMES_INDEX: &str = "frames.csv";
+pub const POSES: &str = "poses.tum";
+
+/// What a conversion read and wrote.
+#[derive(Debug, Clone)]
+pub struct BagReport {
+    pub image_topic: String,
+    pub audio_topic: String,
+    pub world_frame: String,
+    pub base_frame: String,
+    pub frames: usize,
+    pub poses: usize,
+    pub audio_frames: u64,
+    /// Every file written, relative to the output folder.
+    pub files: Vec<ExtractedFile>,
+}
+
+/// The sample formats of `AudioInfo.sample_format`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum SampleFormat {
+    S16,
+    S24,
+    S32,
+    F32,
+}
+
+impl SampleFormat {
+    fn parse(text: &str) -> Result<Self, BagError> {
+        match text {
+            "S16LE" => Ok(Self::S16),
+            "S24LE" => Ok(Self::S24),
+            "S32LE" => Ok(Self::S32),
+            "F32LE" => Ok(Self::F32),
+            other => Err(BagError::SampleFormat {
+                found: other.to_string(),
+            }),
+        }
+    }
+
+    fn bytes(self) -> usize {
+        match self {
+            Self::S16 => 2,
+            Self::S24 => 3,
+            Self::S32 | Self::F32 => 4,
+        }
+    }
+
+    fn wav_spec(self, channels: u16, sample_rate: u32) -> hound::WavSpec {
+        let (bits_per_sample, sample_format) = match self {
+            Self::S16 => (16, hound::SampleFormat::Int),
+            Self::S24 => (24, hound::SampleFormat::Int),
+            Self::S32 => (32, hound::SampleFormat::Int),
+            Self::F32 => (32, hound::SampleFormat::Float),
+        };
+        hound::WavSpec {
+            channels,
+            sample_rate,
+            bits_per_sample,
+            sample_format,
+        }
+    }
+}
+
+/// The audio being written: the WAV and the first message's time.
+struct AudioSink {
+    writer: hound::WavWriter<BufWriter<fs::File>>,
+    format: SampleFormat,
+    frame_bytes: usize,
+    start_time: Option<f64>,
+    frames: u64,
+}
+
+impl AudioSink {
+    fn create(path: &Path, info: &msgs::AudioInfo) -> Result<Self, BagError> {
+        let format = SampleFormat::parse(&info.sample_format)?;
+        if info.channels == 0 || info.sample_rate == 0 {
+            return Err(BagError::Audio(format!(
+                "AudioInfo gives {} channels at {} Hz",
+                info.channels, info.sample_rate
+            )));
+        }
+        let spec = format.wav_spec(u16::from(info.channels), info.sample_rate);
+        let file = fs::File::create(path).map_err(|e| BagError::io(path, e))?;
+        let writer = hound::WavWriter::new(BufWriter::with_capacity(1 << 20, file), spec)
+            .map_err(|e| BagError::Audio(e.to_string()))?;
+        Ok(Self {
+            writer,
+            format,
+            frame_bytes: format.bytes() * usize::from(info.channels),
+            start_time: None,
+            frames: 0,
+        })
+    }
+
+    /// Appends one message's interleaved little-endian samples.
+    fn append(&mut self, time: f64, sequence: u32, data: &[u8]) -> Result<(), BagError> {
+        if !data.len().is_multiple_of(self.frame_bytes) {
+            return Err(BagError::Audio(format!(
+                "message {sequence} holds {} bytes, not a whole number of {}-byte sample frames",
+                data.len(),
+                self.frame_bytes
+            )));
+        }
+        self.start_time.get_or_insert(time);
+        let write_err = |e: hound::Error| BagError::Audio(e.to_string());
+        let w = &mut self.writer;
+        match self.format {
+            SampleFormat::S16 => {
+                for s in data.chunks_exact(2) {
+                    w.write_sample(i16::from_le_bytes([s[0], s[1]]))
+                        .map_err(write_err)?;
+                }
+            }
+            SampleFormat::S24 => {
+                for s in data.chunks_exact(3) {
+                    // Sign-extend by placing the 3 bytes high and shifting back.
+                    w.write_sample(i32::from_le_bytes([0, s[0], s[1], s[2]]) >> 8)
+                        .map_err(write_err)?;
+                }
+            }
+            SampleFormat::S32 => {
+                for s in data.chunks_exact(4) {
+                    w.write_sample(i32::from_le_bytes([s[0], s[1], s[2], s[3]]))
+                        .map_err(write_err)?;
+                }
+            }
+            SampleFormat::F32 => {
+                for s in data.chunks_exact(4) {
+                    w.write_sample(f32::from_le_bytes([s[0], s[1], s[2], s[3]]))
+                        .map_err(write_err)?;
+                }
+            }
+        }
+        self.frames += (data.len() / self.frame_bytes) as u64;
+        Ok(())
+    }
+
+    /// Finishes the WAV; returns the start time and sample frames.
+    fn finish(self) -> Result<(f64, u64), BagError> {
+        let start = self
+            .start_time
+            .ok_or_else(|| BagError::Audio("the audio topic has no messages".into()))?;
+        self.writer
+            .finalize()
+            .map_err(|e| BagError::Audio(e.to_string()))?;
+        Ok((start, self.frames))
+    }
+}
+
+/// One frame written: its stamp and file.
+struct FrameRow {
+    time: f64,
+    file: String,
+}
+
+/// Writes one image message as `frames/NNNNNN.jpg|png`.
+fn write_frame(
+    out: &Path,
+    index: usize,
+    kind: ImageKind,
+    data: &[u8],
+    topic: &str,
+    sequence: u32,
+) -> Result<FrameRow, BagError> {
+    let image_error = |detail: String| BagError::Image {
+        topic: topic.to_string(),
+        sequence,
+        detail,
+    };
+    let (time, file) = match kind {
+        ImageKind::Compressed => {
+            let image: CompressedImage =
+                msgs::decode(data).map_err(|e| image_error(e.to_string()))?;
+            let ext = if image.data.starts_with(&[0xff, 0xd8, 0xff]) {
+                "jpg"
+            } else if image.data.starts_with(b"\x89PNG\r\n\x1a\n") {
+                "png"
+            } else {
+                return Err(image_error(format!(
+                    "format {:?}: the data is neither JPEG nor PNG",
+                    image.format
+                )));
+            };
+            let file = format!("frames/{index:06}.{ext}");
+            let path = out.join(&file);
+            fs::write(&path, image.data).map_err(|e| BagError::io(&path, e))?;
+            (image.header.stamp.seconds(), file)
+        }
+        ImageKind::Raw => {
+            let image: Image = msgs::decode(data).map_err(|e| image_error(e.to_string()))?;
+            let file = format!("frames/{index:06}.png");
+            let path = out.join(&file);
+            write_raw_image(&image, &path).map_err(image_error)?;
+            (image.header.stamp.seconds(), file)
+        }
+    };
+    Ok(FrameRow { time, file })
+}
+
+/// Encodes a raw `Image` (rgb8, bgr8 or mono8, rows `step` bytes apart) as a PNG.
+fn write_raw_image(image: &Image, path: &Path) -> Result<(), String> {
+    let (w, h) = (image.width as usize, image.height as usize);
+    let channels = match image.encoding.as_str() {
+        "rgb8" | "bgr8" => 3,
+        "mono8" => 1,
+        other => return Err(format!("encoding {other:?} is not rgb8, bgr8 or mono8")),
+    };
+    let (row, step) = (w * channels, image.step as usize);
+    if step < row || image.data.len() < step * h.saturating_sub(1) + row {
+        return Err(format!(
+            "{} bytes with step {step} do not hold {w} x {h} {}",
+            image.data.len(),
+            image.encoding
+        ));
+    }
+    let mut pixels = Vec::with_capacity(row * h);
+    for r in 0..h {
+        pixels.extend_from_slice(&image.data[r * step..r * step + row]);
+    }
+    if image.encoding == "bgr8" {
+        pixels.chunks_exact_mut(3).for_each(|p| p.swap(0, 2));
+    }
+    let color = if channels == 3 {
+        image::ExtendedColorType::Rgb8
+    } else {
+        image::ExtendedColorType::L8
+    };
+    let file = fs::File::create(path).map_err(|e| format!("{}: {e}", path.display()))?;
+    let encoder = image::codecs::png::PngEncoder::new_with_quality(
+        BufWriter::new(file),
+        image::codecs::png::CompressionType::Fast,
+        image::codecs::png::FilterType::Adaptive,
+    );
+    image::ImageEncoder::write_image(encoder, &pixels, w as u32, h as u32, color)
+        .map_err(|e| format!("{}: {e}", path.display()))
+}
+
+/// The bundle's camera block from `CameraInfo` and the mounting from `/tf_static`.
+fn camera_spec(info: &CameraInfo, mount: RigidTransform) -> Result<CameraSpec, BagError> {
+    let distortion = match (info.distortion_model.as_str(), info.d.as_slice()) {
+        (_, []) => None,
+        ("plumb_bob" | "", &[k1, k2, p1, p2, k3]) => Some([k1, k2, p1, p2, k3]),
+        (model, d) => {
+            return Err(BagError::Camera(format!(
+            "distortion_model {model:?} with {} coefficients; plumb_bob with 5 (or none) is read",
+            d.len()
+        )))
+        }
+    };
+    Ok(CameraSpec {
+        width: info.width,
+        height: info.height,
+        fx: info.k[0],
+        fy: info.k[4],
+        cx: info.k[2],
+        cy: info.k[5],
+        distortion,
+        base_to_camera: mount,
+    })
+}
+
+/// `x,y` of `audio_contact_point`.
+fn parse_point(text: &str) -> Result<[f64; 2], BagError> {
+    let values: Vec<Option<f64>> = text
+        .split(',')
+        .map(|v| v.trim().parse::<f64>().ok().filter(|x| x.is_finite()))
+        .collect();
+    match values.as_slice() {
+        [Some(x), Some(y)] => Ok([*x, *y]),
+        _ => Err(BagError::Parameter {
+            parameter: "audio_contact_point",
+            detail: format!("{text:?} is not `x,y` in metres"),
+        }),
+    }
+}
+
+/// Writes the bundle of the selected topics into `out` (which must exist and be empty).
+pub fn write_bundle(
+    files: &[&BagFile],
+    inventory: &Inventory,
+    selection: &Selection,
+    bag_name: &str,
+    options: &BagOptions,
+    out: &Path,
+) -> Result<BagReport, BagError> {
+    let base = options
+        .base_frame
+        .clone()
+        .unwrap_or_else(|| DEFAULT_BASE_FRAME.to_string());
+    let world = options.world_frame.clone().unwrap_or_else(|| {
+        if inventory.tf.knows("map") {
+            "map"
+        } else {
+            "odom"
+        }
+        .to_string()
+    });
+    let poses = inventory
+        .tf
+        .poses(&world, &base)
+        .map_err(|error| BagError::Transforms {
+            what: "poses (/tf)",
+            error,
+        })?;
+    let pose_count = poses.len();
+    let trajectory = Trajectory::new(poses).map_err(|e| BagError::Transforms {
+        what: "poses (/tf)",
+        error: super::tf::TfError::TooFewPoses {
+            world: world.clone(),
+            base: base.clone(),
+            detail: e.to_string(),
+        },
+    })?;
+    let camera_frame = selection
+        .camera_info
+        .header
+        .frame_id
+        .trim_start_matches('/');
+    let mount = inventory
+        .tf
+        .static_transform(&base, camera_frame)
+        .map_err(|error| BagError::Transforms {
+            what: "camera mounting (/tf_static, base frame → CameraInfo.header.frame_id)",
+            error,
+        })?;
+    let q = mount.rotation.quaternion();
+    let camera = camera_spec(
+        &selection.camera_info,
+        RigidTransform {
+            translation: mount.translation.vector.into(),
+            rotation_xyzw: [q.i, q.j, q.k, q.w],
+        },
+    )?;
+    let robot = RobotSpec {
+        footprint_radius_m: options.footprint_radius_m,
+        audio_contact_point: options
+            .audio_contact_point
+            .as_deref()
+            .map(parse_point)
+            .transpose()?,
+    };
+
+    let frames_dir = out.join("frames");
+    fs::create_dir_all(&frames_dir).map_err(|e| BagError::io(&frames_dir, e))?;
+    let mut audio = AudioSink::create(&out.join(AUDIO), &selection.audio_info)?;
+    let mut rows = Vec::new();
+    for file in files {
+        for message in file.messages()? {
+            let message = message.map_err(|e| file.corrupt(e))?;
+            let topic = &message.channel.topic;
+            if *topic == selection.image_topic {
+                rows.push(write_frame(
+                    out,
+                    rows.len(),
+                    selection.image_kind,
+                    &message.data,
+                    topic,
+                    message.sequence,
+                )?);
+            } else if *topic == selection.audio_topic {
+                let decode_error = |error| BagError::Decode {
+                    file: file.name.clone(),
+                    topic: topic.clone(),
+                    schema: message
+                        .channel
+                        .schema
+                        .as_ref()
+                        .map_or_else(String::new, |s| s.name.clone()),
+                    sequence: message.sequence,
+                    error,
+                };
+                match selection.audio_kind {
+                    AudioKind::Stamped => {
+                        let m: AudioDataStamped =
+                            msgs::decode(&message.data).map_err(decode_error)?;
+                        audio.append(m.header.stamp.seconds(), message.sequence, m.audio.data)?;
+                    }
+                    AudioKind::Plain => {
+                        let m: AudioData = msgs::decode(&message.data).map_err(decode_error)?;
+                        let time = msgs::Time::from_nanos(message.log_time).seconds();
+                        audio.append(time, message.sequence, m.data)?;
+                    }
+                }
+            }
+        }
+    }
+    let (start_time, audio_frames) = audio.finish()?;
+    rows.sort_by(|a, b| a.time.total_cmp(&b.time));
+
+    let mut index = String::from("timestamp,file\n");
+    for row in &rows {
+        index.push_str(&format!("{:.9},{}\n", row.time, row.file));
+    }
+    write_text(out, FRAMES_INDEX, &index)?;
+    write_text(out, POSES, &trajectory.to_tum_with_decimals(9))?;
+    let manifest = Manifest {
+        format: FORMAT.to_string(),
+        robot_id: options
+            .robot_id
+            .clone()
+            .unwrap_or_else(|| bag_name.to_string()),
+        name: Some(format!("ROS 2 bag {bag_name}")),
+        audio: AudioRef {
+            file: AUDIO.to_string(),
+            start_time,
+        },
+        frames: FramesRef {
+            index: FRAMES_INDEX.to_string(),
+        },
+        poses: PosesRef {
+            file: POSES.to_string(),
+        },
+        camera,
+        robot,
+        bev: None,
+    };
+    let json = serde_json::to_string_pretty(&manifest).map_err(|e| BagError::Io {
+        path: MANIFEST.to_string(),
+        source: std::io::Error::other(e),
+    })?;
+    write_text(out, MANIFEST, &json)?;
+
+    let mut written: Vec<String> = [MANIFEST, AUDIO, FRAMES_INDEX, POSES]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+    written.extend(rows.iter().map(|r| r.file.clone()));
+    let files = written
+        .into_iter()
+        .map(|path| {
+            let full = out.join(&path);
+            let size = fs::metadata(&full)
+                .map_err(|e| BagError::io(&full, e))?
+                .len();
+            Ok(ExtractedFile { path, size })
+        })
+        .collect::<Result<Vec<_>, BagError>>()?;
+    Ok(BagReport {
+        image_topic: selection.image_topic.clone(),
+        audio_topic: selection.audio_topic.clone(),
+        world_frame: world,
+        base_frame: base,
+        frames: rows.len(),
+        poses: pose_count,
+        audio_frames,
+        files,
+    })
+}
+
+fn write_text(out: &Path, name: &str, text: &str) -> Result<(), BagError> {
+    let path = out.join(name);
+    let mut file = fs::File::create(&path).map_err(|e| BagError::io(&path, e))?;
+    file.write_all(text.as_bytes())
+        .map_err(|e| BagError::io(&path, e))
+}
