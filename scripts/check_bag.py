@@ -5,6 +5,7 @@ against their bundle: every message deserialises, counts and stamps match the bu
 back to the WAV's samples.
 
     check_bag.py BUNDLE          # = bag_from_bundle.py --self-check BUNDLE
+    check_bag.py --counts BAG    # deserialise every message of any bag, print {topic: count}
 """
 
 from __future__ import annotations
@@ -229,5 +230,15 @@ def self_check(bundle: Path) -> int:
     return 0
 
 
+def counts(bag: Path) -> int:
+    """Prints the message count per topic as JSON, every message deserialised on the way: how
+    the tests check that bags the project writes read in an independent reader."""
+    import json
+    print(json.dumps({topic: len(lst) for topic, lst in sorted(read(bag).items())}))
+    return 0
+
+
 if __name__ == '__main__':
+    if sys.argv[1] == '--counts':
+        sys.exit(counts(Path(sys.argv[2])))
     sys.exit(self_check(Path(sys.argv[1])))

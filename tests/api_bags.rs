@@ -168,9 +168,11 @@ async fn a_bag_and_its_bundle_give_the_same_recording() {
     .await;
     let (mcap, _) = drive.bag("default", &["--compression", "zstd"]);
     let from_bag = created(upload_mcap(&server, &mcap, "").await).await;
-    for key in ["frames", "clips", "skipped_frames", "skipped_clips"] {
+    for key in ["frames", "clips", "skipped", "bev"] {
         assert_eq!(from_bag[key], from_bundle[key], "{key}: {from_bag}");
     }
+    assert_eq!(from_bag["format"], "mcap");
+    assert_eq!(from_bag["summary"]["bag"]["world_frame"], "map");
     assert_eq!(from_bag["robot_id"], "obelix-07");
 
     // Poses: the bag's map → odom → base_link chain against the bundle's TUM.
@@ -473,4 +475,78 @@ fn a_simulated_drive_written_as_a_bag_reads_back_into_its_bundle() {
         std::fs::read(dir.join(file)).unwrap()
     };
     assert_eq!(first(out.path()), first(&drive.bundle));
+}
+
+#[tokio::test]
+async fn simulate_writes_a_bag_rosbags_reads_and_import_bag_makes_its_bundle() {
+    let dir = tempfile::tempdir().unwrap();
+    let exe = env!("CARGO_BIN_EXE_terrasense");
+    let sim = dir.path().join("sim");
+    let status = Command::new(exe)
+        .args([
+            "simulate",
+            "--seed",
+            "5",
+            "--minutes",
+            "0.5",
+            "--format",
+            "mcap",
+            "--out",
+        ])
+        .arg(&sim)
+        .output()
+        .unwrap();
+    assert!(
+        status.status.success(),
+        "{}",
+        String::from_utf8_lossy(&status.stderr)
+    );
+    let mcap = sim.join("bundle.mcap");
+
+    // An independent reader deserialises every message.
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("scripts/check_bag.py");
+    let read = Command::new(python())
+        .arg(&script)
+        .arg("--counts")
+        .arg(&mcap)
+        .output()
+        .unwrap();
+    assert!(
+        read.status.success(),
+        "{}",
+        String::from_utf8_lossy(&read.stderr)
+    );
+    let counts: serde_json::Value = serde_json::from_slice(&read.stdout).unwrap();
+    let rows = std::fs::read_to_string(sim.join("bundle/frames.csv"))
+        .unwrap()
+        .lines()
+        .count()
+        - 1;
+    assert_eq!(counts[bag::export::IMAGE_TOPIC], rows, "{counts}");
+
+    // import-bag gives a bundle tar the service takes, with the frames of the bag.
+    let tar = dir.path().join("imported.tar");
+    let import = Command::new(exe)
+        .arg("import-bag")
+        .arg(&mcap)
+        .arg("--out")
+        .arg(&tar)
+        .output()
+        .unwrap();
+    assert!(
+        import.status.success(),
+        "{}",
+        String::from_utf8_lossy(&import.stderr)
+    );
+    let server = TestServer::start().await;
+    let recording = created(
+        server
+            .upload(std::fs::read(&tar).unwrap(), "application/x-tar")
+            .await,
+    )
+    .await;
+    let kept =
+        recording["frames"].as_u64().unwrap() + recording["skipped"]["frames"].as_u64().unwrap();
+    assert_eq!(kept as usize, rows);
+    assert_eq!(recording["robot_id"], "bundle");
 }
