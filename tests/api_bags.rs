@@ -255,7 +255,7 @@ async fn every_image_audio_and_transform_variant_reads_into_the_same_counts() {
                 "odom-base",
                 "--camera-chain",
                 "--sample-format",
-                "S16LE",
+                "S24LE",
             ],
         ),
     ];
@@ -364,6 +364,46 @@ async fn bad_bags_are_422s_that_name_the_fault_and_store_nothing() {
 fn a_message_that_does_not_decode_and_a_chunk_crc_mismatch_are_named() {
     use std::collections::BTreeMap;
     let dir = tempfile::tempdir().unwrap();
+    use bag::msgs::{encode, Header, Time};
+    let header = || Header {
+        stamp: Time { sec: 1, nanosec: 0 },
+        frame_id: "camera_optical_frame".into(),
+    };
+    let others: Vec<Vec<u8>> = vec![
+        encode(&bag::msgs::CompressedImage {
+            header: header(),
+            format: "jpeg".into(),
+            data: &[0xff, 0xd8, 0xff, 0xd9],
+        })
+        .unwrap(),
+        encode(&bag::msgs::CameraInfo {
+            header: header(),
+            height: 4,
+            width: 4,
+            distortion_model: "plumb_bob".into(),
+            d: vec![0.0; 5],
+            k: [2.0, 0.0, 2.0, 0.0, 2.0, 2.0, 0.0, 0.0, 1.0],
+            r: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+            p: [0.0; 12],
+            binning_x: 0,
+            binning_y: 0,
+            roi: Default::default(),
+        })
+        .unwrap(),
+        encode(&bag::msgs::AudioDataStamped {
+            header: header(),
+            audio: bag::msgs::AudioData { data: &[0, 0] },
+        })
+        .unwrap(),
+        encode(&bag::msgs::AudioInfo {
+            channels: 1,
+            sample_rate: 8000,
+            sample_format: "S16LE".into(),
+            bitrate: 0,
+            coding_format: "wave".into(),
+        })
+        .unwrap(),
+    ];
     let write = |name: &str, tf_bytes: &[u8]| {
         let path = dir.path().join(name);
         // Uncompressed chunks, so the test can find and damage the message's bytes.
@@ -373,27 +413,37 @@ fn a_message_that_does_not_decode_and_a_chunk_crc_mismatch_are_named() {
                 std::fs::File::create(&path).unwrap(),
             ))
             .unwrap();
-        let schema = writer
-            .add_schema(
-                "tf2_msgs/msg/TFMessage",
-                "ros2msg",
-                b"geometry_msgs/TransformStamped[] transforms",
-            )
-            .unwrap();
-        let channel = writer
-            .add_channel(schema, "/tf", "cdr", &BTreeMap::new())
-            .unwrap();
-        writer
-            .write_to_known_channel(
-                &mcap::records::MessageHeader {
-                    channel_id: channel,
-                    sequence: 7,
-                    log_time: 1,
-                    publish_time: 1,
-                },
-                tf_bytes,
-            )
-            .unwrap();
+        // /tf first, then one valid message on each topic the reader needs.
+        let topics = [
+            ("/tf", "tf2_msgs/msg/TFMessage"),
+            (
+                "/camera/image_raw/compressed",
+                "sensor_msgs/msg/CompressedImage",
+            ),
+            ("/camera/camera_info", "sensor_msgs/msg/CameraInfo"),
+            (
+                "/audio/audio_stamped",
+                "audio_common_msgs/msg/AudioDataStamped",
+            ),
+            ("/audio/audio_info", "audio_common_msgs/msg/AudioInfo"),
+        ];
+        for (k, (topic, schema_name)) in topics.iter().enumerate() {
+            let schema = writer.add_schema(schema_name, "ros2msg", b"").unwrap();
+            let channel = writer
+                .add_channel(schema, topic, "cdr", &BTreeMap::new())
+                .unwrap();
+            writer
+                .write_to_known_channel(
+                    &mcap::records::MessageHeader {
+                        channel_id: channel,
+                        sequence: 7 + k as u32,
+                        log_time: 1 + k as u64,
+                        publish_time: 1 + k as u64,
+                    },
+                    if k == 0 { tf_bytes } else { &others[k - 1] },
+                )
+                .unwrap();
+        }
         writer.finish().unwrap();
         path
     };

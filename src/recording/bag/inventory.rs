@@ -1,10 +1,9 @@
-//! The first pass over a bag: which topics it has, and the small messages (transforms, camera
-//! model, audio format) that decide how the second pass reads the large ones.
+//! Which topics a bag has, from each file's summary section (or, for a file without one, a
+//! first pass over its messages), and which of them the conversion reads.
 
 use std::collections::BTreeMap;
 
-use super::msgs::{self, schema, AudioInfo, CameraInfo, TfMessage};
-use super::tf::TfTree;
+use super::msgs::schema;
 use super::{BagError, BagFile, BagOptions};
 
 /// One topic of the bag: its schema and message count.
@@ -31,15 +30,10 @@ pub enum AudioKind {
     Plain,
 }
 
-/// What the first pass learnt.
+/// The topics of a bag and the order of its files.
 #[derive(Debug, Default)]
 pub struct Inventory {
     pub topics: BTreeMap<String, TopicInfo>,
-    pub tf: TfTree,
-    /// The first `CameraInfo` of each topic.
-    pub camera_infos: BTreeMap<String, CameraInfo>,
-    /// The first `AudioInfo` of each topic.
-    pub audio_infos: BTreeMap<String, AudioInfo>,
     /// Each file's first log time, ns (files are read in this order).
     pub first_log_time_ns: Vec<Option<u64>>,
 }
@@ -49,72 +43,65 @@ pub struct Inventory {
 pub struct Selection {
     pub image_topic: String,
     pub image_kind: ImageKind,
-    pub camera_info: CameraInfo,
+    pub camera_info_topic: String,
     pub audio_topic: String,
     pub audio_kind: AudioKind,
-    pub audio_info: AudioInfo,
+    pub audio_info_topic: String,
 }
 
 pub const TF_TOPIC: &str = "/tf";
 pub const TF_STATIC_TOPIC: &str = "/tf_static";
 
 impl Inventory {
-    /// Reads every message of every file once; decodes only transforms, `CameraInfo` and
-    /// `AudioInfo`.
+    /// Reads each file's summary (channels and message counts, no message read); a file
+    /// without a usable summary is scanned message by message instead.
     pub fn scan(files: &[BagFile]) -> Result<Self, BagError> {
         let mut inventory = Self::default();
         for file in files {
-            let mut first = None;
-            for message in file.messages()? {
-                let message = message.map_err(|e| file.corrupt(e))?;
-                first.get_or_insert(message.log_time);
-                let topic = &message.channel.topic;
-                let schema_name = message
-                    .channel
-                    .schema
-                    .as_ref()
-                    .map_or("", |s| s.name.as_str());
-                let info = inventory
-                    .topics
-                    .entry(topic.clone())
-                    .or_insert_with(|| TopicInfo {
-                        schema: schema_name.to_string(),
-                        encoding: message.channel.message_encoding.clone(),
-                        messages: 0,
-                    });
-                info.messages += 1;
-                let decode_error = |error| BagError::Decode {
-                    file: file.name.clone(),
-                    topic: topic.clone(),
-                    schema: schema_name.to_string(),
-                    sequence: message.sequence,
-                    error,
-                };
-                match schema_name {
-                    schema::TF_MESSAGE if topic == TF_TOPIC || topic == TF_STATIC_TOPIC => {
-                        let tf: TfMessage = msgs::decode(&message.data).map_err(decode_error)?;
-                        inventory
-                            .tf
-                            .add(&tf.transforms, topic == TF_STATIC_TOPIC)
-                            .map_err(|error| BagError::Transforms {
-                                what: "reading the transforms",
-                                error,
-                            })?;
-                    }
-                    schema::CAMERA_INFO if !inventory.camera_infos.contains_key(topic) => {
-                        let info: CameraInfo = msgs::decode(&message.data).map_err(decode_error)?;
-                        inventory.camera_infos.insert(topic.clone(), info);
-                    }
-                    schema::AUDIO_INFO if !inventory.audio_infos.contains_key(topic) => {
-                        let info: AudioInfo = msgs::decode(&message.data).map_err(decode_error)?;
-                        inventory.audio_infos.insert(topic.clone(), info);
-                    }
-                    _ => {}
-                }
-            }
+            let first = match file.summary() {
+                Some(summary) => inventory.add_summary(&summary),
+                None => inventory.add_messages(file)?,
+            };
             inventory.first_log_time_ns.push(first);
         }
         Ok(inventory)
+    }
+
+    fn add_topic(&mut self, channel: &mcap::Channel, messages: u64) {
+        let info = self
+            .topics
+            .entry(channel.topic.clone())
+            .or_insert_with(|| TopicInfo {
+                schema: channel
+                    .schema
+                    .as_ref()
+                    .map_or_else(String::new, |s| s.name.clone()),
+                encoding: channel.message_encoding.clone(),
+                messages: 0,
+            });
+        info.messages += messages;
+    }
+
+    /// Topics with messages, by the summary's statistics; returns the first log time.
+    fn add_summary(&mut self, summary: &mcap::Summary) -> Option<u64> {
+        let stats = summary.stats.as_ref()?;
+        for (id, channel) in &summary.channels {
+            let messages = stats.channel_message_counts.get(id).copied().unwrap_or(0);
+            if messages > 0 {
+                self.add_topic(channel, messages);
+            }
+        }
+        (stats.message_count > 0).then_some(stats.message_start_time)
+    }
+
+    fn add_messages(&mut self, file: &BagFile) -> Result<Option<u64>, BagError> {
+        let mut first = None;
+        for message in file.messages()? {
+            let message = message.map_err(|e| file.corrupt(e))?;
+            first.get_or_insert(message.log_time);
+            self.add_topic(&message.channel, 1);
+        }
+        Ok(first)
     }
 
     /// Topics whose schema is one of `schemas`.
@@ -215,10 +202,10 @@ impl Inventory {
         Ok(Selection {
             image_topic,
             image_kind,
-            camera_info: self.camera_infos[&camera_info_topic].clone(),
+            camera_info_topic,
             audio_topic,
             audio_kind,
-            audio_info: self.audio_infos[&audio_info_topic].clone(),
+            audio_info_topic,
         })
     }
 }

@@ -2,9 +2,10 @@
 //!
 //! A bag becomes the same bundle folder a robot would upload — `recording.json`, `audio.wav`,
 //! `frames.csv` with its images, `poses.tum` — so validation, storage and every later stage
-//! are the bundle's own. Files are memory-mapped and read twice: a first pass learns the topics
-//! and the small messages (transforms, camera model, audio format), a second streams images
-//! and samples straight to disk, so memory stays flat whatever the bag's length.
+//! are the bundle's own. Files are memory-mapped and read once: the summary section names the
+//! topics, and one pass over the messages keeps the small ones (transforms, camera model,
+//! audio format) and streams images and samples straight to disk, so memory stays flat
+//! whatever the bag's length. (A file without a summary is scanned once more for its topics.)
 
 pub mod export;
 mod inventory;
@@ -143,6 +144,18 @@ impl BagFile {
             |n| n.to_string_lossy().into_owned(),
         );
         Ok(Self { name, map })
+    }
+
+    /// The summary section, when the file has one with statistics (rosbag2 and the `mcap`
+    /// writers write it); `None` also for a damaged one, which the message pass then reports.
+    fn summary(&self) -> Option<mcap::Summary> {
+        if !self.map.starts_with(MCAP_MAGIC) {
+            return None;
+        }
+        mcap::Summary::read(&self.map)
+            .ok()
+            .flatten()
+            .filter(|s| s.stats.is_some() && !s.channels.is_empty())
     }
 
     /// Every message in file order, chunks decompressed and their CRCs checked.

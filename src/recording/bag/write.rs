@@ -10,8 +10,9 @@ use crate::recording::manifest::{
     AudioRef, CameraSpec, FramesRef, Manifest, PosesRef, RigidTransform, RobotSpec, FORMAT,
 };
 
-use super::inventory::{AudioKind, ImageKind, Inventory, Selection};
+use super::inventory::{AudioKind, ImageKind, Inventory, Selection, TF_STATIC_TOPIC, TF_TOPIC};
 use super::msgs::{self, AudioData, AudioDataStamped, CameraInfo, CompressedImage, Image};
+use super::tf::TfTree;
 use super::{BagError, BagFile, BagOptions, DEFAULT_BASE_FRAME};
 
 pub const MANIFEST: &str = "recording.json";
@@ -63,33 +64,94 @@ impl SampleFormat {
         }
     }
 
-    fn wav_spec(self, channels: u16, sample_rate: u32) -> hound::WavSpec {
-        let (bits_per_sample, sample_format) = match self {
-            Self::S16 => (16, hound::SampleFormat::Int),
-            Self::S24 => (24, hound::SampleFormat::Int),
-            Self::S32 => (32, hound::SampleFormat::Int),
-            Self::F32 => (32, hound::SampleFormat::Float),
-        };
-        hound::WavSpec {
-            channels,
-            sample_rate,
-            bits_per_sample,
-            sample_format,
+    /// WAV's format tag: integer PCM or IEEE float.
+    fn wav_format_tag(self) -> u16 {
+        match self {
+            Self::F32 => 3,
+            _ => 1,
         }
     }
 }
 
-/// The audio being written: the WAV and the first message's time.
+/// The audio being written: a WAV whose data chunk is the messages' bytes as they come.
+///
+/// The sample formats of `AudioInfo` are WAV's own little-endian layouts, so the samples are
+/// copied, not converted: writing them one by one through `hound` made a 10-minute bag ingest
+/// slower than its bundle (docs/benchmarks.md). The 44-byte header is written first as a
+/// placeholder and filled in by [`AudioSink::finish`] once `AudioInfo` is known, wherever in
+/// the bag it lies; `check_wav` (hound) reads the result during validation like any bundle's.
 struct AudioSink {
-    writer: hound::WavWriter<BufWriter<fs::File>>,
-    format: SampleFormat,
-    frame_bytes: usize,
+    path: std::path::PathBuf,
+    file: BufWriter<fs::File>,
     start_time: Option<f64>,
-    frames: u64,
+    /// Each message's sequence number and length, checked against the format at the end.
+    messages: Vec<(u32, usize)>,
+    data_bytes: u64,
+}
+
+const WAV_HEADER_BYTES: usize = 44;
+
+/// The RIFF header of `data_bytes` of samples.
+fn wav_header(
+    format: SampleFormat,
+    channels: u16,
+    sample_rate: u32,
+    data_bytes: u32,
+) -> [u8; WAV_HEADER_BYTES] {
+    let bytes_per_sample = format.bytes() as u16;
+    let block_align = bytes_per_sample * channels;
+    let mut h = [0u8; WAV_HEADER_BYTES];
+    h[0..4].copy_from_slice(b"RIFF");
+    h[4..8].copy_from_slice(&data_bytes.saturating_add(36).to_le_bytes());
+    h[8..12].copy_from_slice(b"WAVE");
+    h[12..16].copy_from_slice(b"fmt ");
+    h[16..20].copy_from_slice(&16u32.to_le_bytes());
+    h[20..22].copy_from_slice(&format.wav_format_tag().to_le_bytes());
+    h[22..24].copy_from_slice(&channels.to_le_bytes());
+    h[24..28].copy_from_slice(&sample_rate.to_le_bytes());
+    h[28..32].copy_from_slice(&(sample_rate * u32::from(block_align)).to_le_bytes());
+    h[32..34].copy_from_slice(&block_align.to_le_bytes());
+    h[34..36].copy_from_slice(&(bytes_per_sample * 8).to_le_bytes());
+    h[36..40].copy_from_slice(b"data");
+    h[40..44].copy_from_slice(&data_bytes.to_le_bytes());
+    h
 }
 
 impl AudioSink {
-    fn create(path: &Path, info: &msgs::AudioInfo) -> Result<Self, BagError> {
+    fn create(path: &Path) -> Result<Self, BagError> {
+        let file = fs::File::create(path).map_err(|e| BagError::io(path, e))?;
+        let mut file = BufWriter::with_capacity(1 << 20, file);
+        file.write_all(&[0; WAV_HEADER_BYTES])
+            .map_err(|e| BagError::io(path, e))?;
+        Ok(Self {
+            path: path.to_path_buf(),
+            file,
+            start_time: None,
+            messages: Vec::new(),
+            data_bytes: 0,
+        })
+    }
+
+    /// Appends one message's interleaved little-endian samples.
+    fn append(&mut self, time: f64, sequence: u32, data: &[u8]) -> Result<(), BagError> {
+        self.start_time.get_or_insert(time);
+        self.file
+            .write_all(data)
+            .map_err(|e| BagError::io(&self.path, e))?;
+        self.messages.push((sequence, data.len()));
+        self.data_bytes += data.len() as u64;
+        if self.data_bytes > u64::from(u32::MAX) - 36 {
+            return Err(BagError::Audio(
+                "more than 4 GiB of audio does not fit a WAV file".into(),
+            ));
+        }
+        Ok(())
+    }
+
+    /// Checks the messages against `info` and writes the header; returns the start time and
+    /// the sample frames.
+    fn finish(mut self, info: &msgs::AudioInfo) -> Result<(f64, u64), BagError> {
+        use std::io::Seek;
         let format = SampleFormat::parse(&info.sample_format)?;
         if info.channels == 0 || info.sample_rate == 0 {
             return Err(BagError::Audio(format!(
@@ -97,71 +159,33 @@ impl AudioSink {
                 info.channels, info.sample_rate
             )));
         }
-        let spec = format.wav_spec(u16::from(info.channels), info.sample_rate);
-        let file = fs::File::create(path).map_err(|e| BagError::io(path, e))?;
-        let writer = hound::WavWriter::new(BufWriter::with_capacity(1 << 20, file), spec)
-            .map_err(|e| BagError::Audio(e.to_string()))?;
-        Ok(Self {
-            writer,
-            format,
-            frame_bytes: format.bytes() * usize::from(info.channels),
-            start_time: None,
-            frames: 0,
-        })
-    }
-
-    /// Appends one message's interleaved little-endian samples.
-    fn append(&mut self, time: f64, sequence: u32, data: &[u8]) -> Result<(), BagError> {
-        if !data.len().is_multiple_of(self.frame_bytes) {
+        let frame_bytes = format.bytes() * usize::from(info.channels);
+        if let Some((sequence, len)) = self
+            .messages
+            .iter()
+            .find(|(_, len)| !len.is_multiple_of(frame_bytes))
+        {
             return Err(BagError::Audio(format!(
-                "message {sequence} holds {} bytes, not a whole number of {}-byte sample frames",
-                data.len(),
-                self.frame_bytes
+                "message {sequence} holds {len} bytes, not a whole number of {frame_bytes}-byte sample frames ({} channels of {})",
+                info.channels, info.sample_format
             )));
         }
-        self.start_time.get_or_insert(time);
-        let write_err = |e: hound::Error| BagError::Audio(e.to_string());
-        let w = &mut self.writer;
-        match self.format {
-            SampleFormat::S16 => {
-                for s in data.chunks_exact(2) {
-                    w.write_sample(i16::from_le_bytes([s[0], s[1]]))
-                        .map_err(write_err)?;
-                }
-            }
-            SampleFormat::S24 => {
-                for s in data.chunks_exact(3) {
-                    // Sign-extend by placing the 3 bytes high and shifting back.
-                    w.write_sample(i32::from_le_bytes([0, s[0], s[1], s[2]]) >> 8)
-                        .map_err(write_err)?;
-                }
-            }
-            SampleFormat::S32 => {
-                for s in data.chunks_exact(4) {
-                    w.write_sample(i32::from_le_bytes([s[0], s[1], s[2], s[3]]))
-                        .map_err(write_err)?;
-                }
-            }
-            SampleFormat::F32 => {
-                for s in data.chunks_exact(4) {
-                    w.write_sample(f32::from_le_bytes([s[0], s[1], s[2], s[3]]))
-                        .map_err(write_err)?;
-                }
-            }
-        }
-        self.frames += (data.len() / self.frame_bytes) as u64;
-        Ok(())
-    }
-
-    /// Finishes the WAV; returns the start time and sample frames.
-    fn finish(self) -> Result<(f64, u64), BagError> {
         let start = self
             .start_time
             .ok_or_else(|| BagError::Audio("the audio topic has no messages".into()))?;
-        self.writer
-            .finalize()
-            .map_err(|e| BagError::Audio(e.to_string()))?;
-        Ok((start, self.frames))
+        let data_bytes = u32::try_from(self.data_bytes).unwrap_or(u32::MAX);
+        let header = wav_header(
+            format,
+            u16::from(info.channels),
+            info.sample_rate,
+            data_bytes,
+        );
+        let io = |e| BagError::io(&self.path, e);
+        self.file.flush().map_err(io)?;
+        let file = self.file.get_mut();
+        file.seek(std::io::SeekFrom::Start(0)).map_err(io)?;
+        file.write_all(&header).map_err(io)?;
+        Ok((start, self.data_bytes / frame_bytes as u64))
     }
 }
 
@@ -292,7 +316,16 @@ fn parse_point(text: &str) -> Result<[f64; 2], BagError> {
     }
 }
 
-/// Writes the bundle of the selected topics into `out` (which must exist and be empty).
+/// The small messages one pass keeps: transforms, the first camera model and audio format.
+#[derive(Default)]
+struct SmallMessages {
+    tf: TfTree,
+    camera_info: Option<CameraInfo>,
+    audio_info: Option<msgs::AudioInfo>,
+}
+
+/// Writes the bundle of the selected topics into `out` (which must exist and be empty), in one
+/// pass over the messages.
 pub fn write_bundle(
     files: &[&BagFile],
     inventory: &Inventory,
@@ -301,19 +334,97 @@ pub fn write_bundle(
     options: &BagOptions,
     out: &Path,
 ) -> Result<BagReport, BagError> {
+    let robot = RobotSpec {
+        footprint_radius_m: options.footprint_radius_m,
+        audio_contact_point: options
+            .audio_contact_point
+            .as_deref()
+            .map(parse_point)
+            .transpose()?,
+    };
+    let frames_dir = out.join("frames");
+    fs::create_dir_all(&frames_dir).map_err(|e| BagError::io(&frames_dir, e))?;
+    let mut audio = AudioSink::create(&out.join(AUDIO))?;
+    let mut small = SmallMessages::default();
+    let mut rows = Vec::new();
+    for file in files {
+        for message in file.messages()? {
+            let message = message.map_err(|e| file.corrupt(e))?;
+            let topic = message.channel.topic.as_str();
+            let schema_name = message
+                .channel
+                .schema
+                .as_ref()
+                .map_or("", |s| s.name.as_str());
+            let decode_error = |error| BagError::Decode {
+                file: file.name.clone(),
+                topic: topic.to_string(),
+                schema: schema_name.to_string(),
+                sequence: message.sequence,
+                error,
+            };
+            if topic == selection.image_topic {
+                rows.push(write_frame(
+                    out,
+                    rows.len(),
+                    selection.image_kind,
+                    &message.data,
+                    topic,
+                    message.sequence,
+                )?);
+            } else if topic == selection.audio_topic {
+                match selection.audio_kind {
+                    AudioKind::Stamped => {
+                        let m: AudioDataStamped =
+                            msgs::decode(&message.data).map_err(decode_error)?;
+                        audio.append(m.header.stamp.seconds(), message.sequence, m.audio.data)?;
+                    }
+                    AudioKind::Plain => {
+                        let m: AudioData = msgs::decode(&message.data).map_err(decode_error)?;
+                        let time = msgs::Time::from_nanos(message.log_time).seconds();
+                        audio.append(time, message.sequence, m.data)?;
+                    }
+                }
+            } else if (topic == TF_TOPIC || topic == TF_STATIC_TOPIC)
+                && schema_name == msgs::schema::TF_MESSAGE
+            {
+                let tf: msgs::TfMessage = msgs::decode(&message.data).map_err(decode_error)?;
+                small
+                    .tf
+                    .add(&tf.transforms, topic == TF_STATIC_TOPIC)
+                    .map_err(|error| BagError::Transforms {
+                        what: "reading the transforms",
+                        error,
+                    })?;
+            } else if topic == selection.camera_info_topic && small.camera_info.is_none() {
+                small.camera_info = Some(msgs::decode(&message.data).map_err(decode_error)?);
+            } else if topic == selection.audio_info_topic && small.audio_info.is_none() {
+                small.audio_info = Some(msgs::decode(&message.data).map_err(decode_error)?);
+            }
+        }
+    }
+    let no_message = |what: &'static str, topic: &str| BagError::NoTopic {
+        what,
+        schemas: format!("{topic} has no message"),
+        topics: inventory.topics.keys().cloned().collect(),
+    };
+    let camera_info = small
+        .camera_info
+        .ok_or_else(|| no_message("camera model", &selection.camera_info_topic))?;
+    let audio_info = small
+        .audio_info
+        .ok_or_else(|| no_message("audio format", &selection.audio_info_topic))?;
+    let (start_time, audio_frames) = audio.finish(&audio_info)?;
+
     let base = options
         .base_frame
         .clone()
         .unwrap_or_else(|| DEFAULT_BASE_FRAME.to_string());
-    let world = options.world_frame.clone().unwrap_or_else(|| {
-        if inventory.tf.knows("map") {
-            "map"
-        } else {
-            "odom"
-        }
-        .to_string()
-    });
-    let poses = inventory
+    let world = options
+        .world_frame
+        .clone()
+        .unwrap_or_else(|| if small.tf.knows("map") { "map" } else { "odom" }.to_string());
+    let poses = small
         .tf
         .poses(&world, &base)
         .map_err(|error| BagError::Transforms {
@@ -329,12 +440,8 @@ pub fn write_bundle(
             detail: e.to_string(),
         },
     })?;
-    let camera_frame = selection
-        .camera_info
-        .header
-        .frame_id
-        .trim_start_matches('/');
-    let mount = inventory
+    let camera_frame = camera_info.header.frame_id.trim_start_matches('/');
+    let mount = small
         .tf
         .static_transform(&base, camera_frame)
         .map_err(|error| BagError::Transforms {
@@ -343,66 +450,12 @@ pub fn write_bundle(
         })?;
     let q = mount.rotation.quaternion();
     let camera = camera_spec(
-        &selection.camera_info,
+        &camera_info,
         RigidTransform {
             translation: mount.translation.vector.into(),
             rotation_xyzw: [q.i, q.j, q.k, q.w],
         },
     )?;
-    let robot = RobotSpec {
-        footprint_radius_m: options.footprint_radius_m,
-        audio_contact_point: options
-            .audio_contact_point
-            .as_deref()
-            .map(parse_point)
-            .transpose()?,
-    };
-
-    let frames_dir = out.join("frames");
-    fs::create_dir_all(&frames_dir).map_err(|e| BagError::io(&frames_dir, e))?;
-    let mut audio = AudioSink::create(&out.join(AUDIO), &selection.audio_info)?;
-    let mut rows = Vec::new();
-    for file in files {
-        for message in file.messages()? {
-            let message = message.map_err(|e| file.corrupt(e))?;
-            let topic = &message.channel.topic;
-            if *topic == selection.image_topic {
-                rows.push(write_frame(
-                    out,
-                    rows.len(),
-                    selection.image_kind,
-                    &message.data,
-                    topic,
-                    message.sequence,
-                )?);
-            } else if *topic == selection.audio_topic {
-                let decode_error = |error| BagError::Decode {
-                    file: file.name.clone(),
-                    topic: topic.clone(),
-                    schema: message
-                        .channel
-                        .schema
-                        .as_ref()
-                        .map_or_else(String::new, |s| s.name.clone()),
-                    sequence: message.sequence,
-                    error,
-                };
-                match selection.audio_kind {
-                    AudioKind::Stamped => {
-                        let m: AudioDataStamped =
-                            msgs::decode(&message.data).map_err(decode_error)?;
-                        audio.append(m.header.stamp.seconds(), message.sequence, m.audio.data)?;
-                    }
-                    AudioKind::Plain => {
-                        let m: AudioData = msgs::decode(&message.data).map_err(decode_error)?;
-                        let time = msgs::Time::from_nanos(message.log_time).seconds();
-                        audio.append(time, message.sequence, m.data)?;
-                    }
-                }
-            }
-        }
-    }
-    let (start_time, audio_frames) = audio.finish()?;
     rows.sort_by(|a, b| a.time.total_cmp(&b.time));
 
     let mut index = String::from("timestamp,file\n");
