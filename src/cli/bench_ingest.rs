@@ -39,6 +39,9 @@ pub struct BenchIngestArgs {
     /// run, then alone on a fresh server for its peak RSS.
     #[arg(long)]
     pub bag: bool,
+    /// Chunk compression of that bag: none, zstd or lz4.
+    #[arg(long, default_value = "zstd")]
+    pub bag_compression: String,
 }
 
 const WIDTH: u32 = 640;
@@ -384,10 +387,17 @@ pub fn run(args: BenchIngestArgs) -> anyhow::Result<()> {
         tar::Archive::new(std::fs::File::open(&bundle)?).unpack(&folder)?;
         let path = work.join("bundle.mcap");
         let t = Instant::now();
-        terrasense::recording::bag::export::write_bag(&folder, &path)?;
+        let compression = match args.bag_compression.as_str() {
+            "none" => None,
+            "zstd" => Some(mcap::Compression::Zstd),
+            "lz4" => Some(mcap::Compression::Lz4),
+            other => bail!("--bag-compression {other:?}: use none, zstd or lz4"),
+        };
+        terrasense::recording::bag::export::write_bag_with(&folder, &path, compression)?;
         let size = std::fs::metadata(&path)?.len();
         println!(
-            "bag: the same drive as one MCAP file, {:.1} MB (written in {:.1} s)",
+            "bag: the same drive as one MCAP file with {} chunks, {:.1} MB (written in {:.1} s)",
+            args.bag_compression,
             size as f64 / 1e6,
             t.elapsed().as_secs_f64()
         );

@@ -193,6 +193,15 @@ impl<W: Write + Seek> BagWriter<W> {
 /// `map → odom` (identity) and `odom → base_link`, the camera mounting on `/tf_static`.
 /// Holds the drive's messages in memory to sort them: meant for simulated drives.
 pub fn write_bag(bundle: &Path, out: &Path) -> Result<(), ExportError> {
+    write_bag_with(bundle, out, Some(mcap::Compression::Zstd))
+}
+
+/// [`write_bag`] with a chunk compression of choice (`None`: uncompressed chunks).
+pub fn write_bag_with(
+    bundle: &Path,
+    out: &Path,
+    compression: Option<mcap::Compression>,
+) -> Result<(), ExportError> {
     let read = |name: &str| {
         std::fs::read(bundle.join(name)).map_err(|e| ExportError::Io {
             path: bundle.join(name).display().to_string(),
@@ -215,6 +224,7 @@ pub fn write_bag(bundle: &Path, out: &Path) -> Result<(), ExportError> {
     let mut bag = BagWriter {
         writer: mcap::WriteOptions::new()
             .profile("ros2")
+            .compression(compression)
             .create(BufWriter::new(file))?,
         channels: BTreeMap::new(),
         sequence: 0,
