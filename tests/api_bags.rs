@@ -600,3 +600,29 @@ async fn simulate_writes_a_bag_rosbags_reads_and_import_bag_makes_its_bundle() {
     assert_eq!(kept as usize, rows);
     assert_eq!(recording["robot_id"], "bundle");
 }
+
+#[tokio::test]
+async fn a_bag_with_more_frames_than_the_entry_cap_is_a_413_that_stores_nothing() {
+    let drive = simulate_drive();
+    let server = TestServer::start_with(|c| c.ingest.max_entries = 10).await;
+    let before = server.snapshot().await;
+    let (mcap, _) = drive.bag("many-frames", &[]);
+    let response = upload_mcap(&server, &mcap, "").await;
+    assert_eq!(response.status().as_u16(), 413);
+    let doc = problem(response).await;
+    assert!(
+        doc["type"]
+            .as_str()
+            .unwrap()
+            .ends_with("unpacked-too-large"),
+        "{doc}"
+    );
+    assert!(
+        doc["detail"]
+            .as_str()
+            .unwrap()
+            .contains("more than 10 frames"),
+        "{doc}"
+    );
+    assert_eq!(server.snapshot().await, before);
+}

@@ -156,6 +156,10 @@ fn bundle_problem(error: BundleError) -> ApiError {
             BagError::Transforms { .. } => invalid("bag-transforms"),
             BagError::Parameter { .. } => invalid("bag-parameter"),
             BagError::NoMcapFile { .. } => invalid("bag-no-mcap-file"),
+            BagError::TooManyFrames { .. } => ApiError::UnpackedTooLarge {
+                detail: detail.clone(),
+                location: location.clone(),
+            },
             BagError::Io { source, .. } => ApiError::io("ingest-io", source, &detail),
         },
         BundleError::MissingFile { .. } => invalid("missing-file"),
@@ -477,7 +481,10 @@ async fn create(
 ) -> Result<(StatusCode, AppJson<RecordingView>), ApiError> {
     let format = declared_format(&headers)?;
     let bag_upload = BagUpload {
-        options,
+        options: BagOptions {
+            max_frames: Some(state.ingest.max_entries),
+            ..options
+        },
         file_name: disposition_file_name(&headers),
     };
     if let Some(length) = headers

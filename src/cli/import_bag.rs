@@ -76,6 +76,7 @@ pub fn run(args: ImportBagArgs) -> anyhow::Result<()> {
         robot_id: args.robot_id,
         footprint_radius_m: args.footprint_radius_m,
         audio_contact_point: args.audio_contact_point,
+        max_frames: None,
     };
     let (files, name) = bag_files(&args.bag)?;
     let started = std::time::Instant::now();

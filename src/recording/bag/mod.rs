@@ -39,6 +39,10 @@ pub struct BagOptions {
     pub footprint_radius_m: Option<f64>,
     /// `x,y` in `base_link`.
     pub audio_contact_point: Option<String>,
+    /// The most frames a bag may hold (the service's archive entry cap); not a query
+    /// parameter.
+    #[serde(skip)]
+    pub max_frames: Option<usize>,
 }
 
 pub const DEFAULT_BASE_FRAME: &str = "base_link";
@@ -100,6 +104,8 @@ pub enum BagError {
         parameter: &'static str,
         detail: String,
     },
+    #[error("the image topic holds more than {max} frames")]
+    TooManyFrames { max: usize },
     #[error("the bag folder holds no .mcap file (files: {})", list(.files))]
     NoMcapFile { files: Vec<String> },
     #[error("I/O error on {path}: {source}")]

@@ -364,6 +364,9 @@ pub fn write_bundle(
                 error,
             };
             if topic == selection.image_topic {
+                if options.max_frames.is_some_and(|max| rows.len() >= max) {
+                    return Err(BagError::TooManyFrames { max: rows.len() });
+                }
                 rows.push(write_frame(
                     out,
                     rows.len(),
