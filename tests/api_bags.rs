@@ -343,6 +343,10 @@ async fn bad_bags_are_422s_that_name_the_fault_and_store_nothing() {
         let response = upload_mcap(&server, &path, "").await;
         assert_eq!(response.status().as_u16(), 422, "{name}");
         let doc = problem(response).await;
+        assert!(
+            doc["detail"].as_str().unwrap().contains("obelix-07.mcap"),
+            "{name}: the detail names the upload's file name: {doc}"
+        );
         let kind = doc["type"].as_str().unwrap();
         assert!(
             kind.ends_with("bag-corrupt") || kind.ends_with("bag-message-undecodable"),

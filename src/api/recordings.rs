@@ -301,8 +301,13 @@ fn declared_format(headers: &HeaderMap) -> Result<UploadFormat, ApiError> {
     })
 }
 
-/// Compares the declared format with the body's magic bytes.
-fn check_magic(path: &std::path::Path, declared: UploadFormat) -> Result<(), ApiError> {
+/// Compares the declared format with the body's magic bytes; `shown` names the body in a
+/// bag's problem.
+fn check_magic(
+    path: &std::path::Path,
+    declared: UploadFormat,
+    shown: String,
+) -> Result<(), ApiError> {
     use std::io::Read;
     let mut head = Vec::with_capacity(512);
     std::fs::File::open(path)
@@ -320,7 +325,7 @@ fn check_magic(path: &std::path::Path, declared: UploadFormat) -> Result<(), Api
         // A cut or damaged bag is the contract's 422, like every other bad bag.
         None if declared == UploadFormat::Mcap => Err(bundle_problem(
             BagError::Corrupt {
-                file: "the body".into(),
+                file: shown,
                 detail: "no MCAP magic at its start".into(),
             }
             .into(),
@@ -347,10 +352,22 @@ fn disposition_file_name(headers: &HeaderMap) -> Option<String> {
     })
 }
 
+/// How errors name a single MCAP upload sent without a `Content-Disposition` file name.
+const UPLOADED_MCAP: &str = "the uploaded MCAP file";
+
 /// How a bag upload is read: the query's choices and the name a missing `robot_id` takes.
 struct BagUpload {
     options: BagOptions,
     file_name: Option<String>,
+}
+
+impl BagUpload {
+    /// The name errors give a single MCAP upload.
+    fn shown_name(&self) -> String {
+        self.file_name
+            .clone()
+            .unwrap_or_else(|| UPLOADED_MCAP.to_string())
+    }
 }
 
 /// Unpacks (or reads the bag) and validates on a blocking thread; the temp dir goes with the
@@ -366,17 +383,18 @@ fn unpack_and_validate(
         .prefix("unpack-")
         .tempdir_in(&tmp_dir)
         .map_err(|e| ApiError::io("upload-tmp", &e, &e))?;
-    let from_bag = |mcap_files: &[std::path::PathBuf], bag_name: &str| {
+    let from_bag = |inputs: &[(std::path::PathBuf, String)], bag_name: &str| {
         let out = dest.path().join("from-bag");
         std::fs::create_dir(&out).map_err(|e| ApiError::io("upload-tmp", &e, &e))?;
-        let report = bag::convert(mcap_files, bag_name, &bag_upload.options, &out)
+        let report = bag::convert_named(inputs, bag_name, &bag_upload.options, &out)
             .map_err(|e| bundle_problem(e.into()))?;
         Ok::<_, ApiError>((out, report))
     };
     let (root, files, report) = match format {
         UploadFormat::Mcap => {
+            let shown = bag_upload.shown_name();
             let name = bag::bag_name_of(bag_upload.file_name.as_deref().unwrap_or(""));
-            let (out, report) = from_bag(&[upload_path.to_path_buf()], &name)?;
+            let (out, report) = from_bag(&[(upload_path.to_path_buf(), shown)], &name)?;
             (out, report.files.clone(), Some(report))
         }
         UploadFormat::Archive(archive_format) => {
@@ -395,8 +413,20 @@ fn unpack_and_validate(
                 }
                 Err(_) => {
                     let paths: Vec<String> = files.iter().map(|f| f.path.clone()).collect();
-                    let mcap_files = bag::mcap_files_in(&unpacked, &paths)
-                        .map_err(|e| bundle_problem(e.into()))?;
+                    // Errors name each file by its path inside the archive.
+                    let mcap_files: Vec<(std::path::PathBuf, String)> =
+                        bag::mcap_files_in(&unpacked, &paths)
+                            .map_err(|e| bundle_problem(e.into()))?
+                            .into_iter()
+                            .map(|p| {
+                                let shown = p
+                                    .strip_prefix(&unpacked)
+                                    .unwrap_or(&p)
+                                    .display()
+                                    .to_string();
+                                (p, shown)
+                            })
+                            .collect();
                     let name = rosbag_folder_name(&files)
                         .or_else(|| bag_upload.file_name.clone())
                         .map_or_else(|| bag::bag_name_of(""), |n| bag::bag_name_of(&n));
@@ -504,7 +534,8 @@ async fn create(
     let archive_path = upload.file.path().to_path_buf();
     blocking({
         let archive_path = archive_path.clone();
-        move || check_magic(&archive_path, format)
+        let shown = bag_upload.shown_name();
+        move || check_magic(&archive_path, format, shown)
     })
     .await?;
     if let Some(existing) = store::find_by_archive(&state.db, &upload.sha256).await? {

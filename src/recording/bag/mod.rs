@@ -140,16 +140,16 @@ pub struct BagFile {
 }
 
 impl BagFile {
-    pub fn open(path: &Path) -> Result<Self, BagError> {
+    /// Maps `path`; errors name the file `name` (an upload's temp file has no telling name).
+    pub fn open(path: &Path, name: &str) -> Result<Self, BagError> {
         let file = std::fs::File::open(path).map_err(|e| BagError::io(path, e))?;
         // SAFETY: the bag is a file this process owns (an upload's temp file or a CLI input
         // read once); nothing truncates it while mapped.
         let map = unsafe { memmap2::Mmap::map(&file) }.map_err(|e| BagError::io(path, e))?;
-        let name = path.file_name().map_or_else(
-            || path.display().to_string(),
-            |n| n.to_string_lossy().into_owned(),
-        );
-        Ok(Self { name, map })
+        Ok(Self {
+            name: name.to_string(),
+            map,
+        })
     }
 
     /// The summary section, when the file has one with statistics (rosbag2 and the `mcap`
@@ -198,16 +198,37 @@ pub fn mcap_files_in(root: &Path, files: &[String]) -> Result<Vec<PathBuf>, BagE
 }
 
 /// Reads the bag made of `paths` (one file, or the splits of a rosbag2 folder in any order)
-/// into a bundle folder at `out`; `bag_name` is the default robot id.
+/// into a bundle folder at `out`; `bag_name` is the default robot id. Errors name each file
+/// by its file name.
 pub fn convert(
     paths: &[PathBuf],
     bag_name: &str,
     options: &BagOptions,
     out: &Path,
 ) -> Result<BagReport, BagError> {
-    let files = paths
+    let named: Vec<(PathBuf, String)> = paths
         .iter()
-        .map(|p| BagFile::open(p))
+        .map(|p| {
+            let name = p.file_name().map_or_else(
+                || p.display().to_string(),
+                |n| n.to_string_lossy().into_owned(),
+            );
+            (p.clone(), name)
+        })
+        .collect();
+    convert_named(&named, bag_name, options, out)
+}
+
+/// [`convert`] with the name each file goes by in errors.
+pub fn convert_named(
+    inputs: &[(PathBuf, String)],
+    bag_name: &str,
+    options: &BagOptions,
+    out: &Path,
+) -> Result<BagReport, BagError> {
+    let files = inputs
+        .iter()
+        .map(|(path, name)| BagFile::open(path, name))
         .collect::<Result<Vec<_>, _>>()?;
     let inventory = Inventory::scan(&files)?;
     let selection = inventory.select(options)?;
