@@ -192,6 +192,171 @@ paths:
         "400": { $ref: "#/components/responses/Problem" }
         "401": { $ref: "#/components/responses/Unauthorized" }
         "403": { $ref: "#/components/responses/Forbidden" }
+  /v1/uploads:
+    options:
+      summary: tus discovery (no token needed).
+      description: The protocol version, the extensions and the largest upload this service takes.
+      security: []
+      responses:
+        "204":
+          description: What this server speaks.
+          headers:
+            Tus-Resumable: { schema: { type: string, const: "1.0.0" } }
+            Tus-Version: { schema: { type: string } }
+            Tus-Extension: { schema: { type: string }, description: "creation,termination,checksum" }
+            Tus-Checksum-Algorithm: { schema: { type: string }, description: sha256 }
+            Tus-Max-Size: { schema: { type: integer } }
+    post:
+      summary: Create a resumable upload, tus 1.0.0 creation (scope upload).
+      description: |
+        A bundle or bag sent in pieces that survives dropped links and restarts of the service
+        (docs/api.md, "Resumable uploads"). `Upload-Metadata` gives `content_type` (one of the
+        types `POST /v1/recordings` takes), optionally `query` (its query string, for a bag)
+        and `filename` (its Content-Disposition file name), each base64-encoded, and is checked
+        here, before any byte is sent. Then `PATCH` appends, `HEAD` tells the offset to resume
+        from, and the last byte ingests the body exactly as `POST /v1/recordings` would. An
+        upload idle for 24 h (`--upload-expiry-seconds`) expires with its partial body.
+      parameters:
+        - { $ref: "#/components/parameters/TusResumable" }
+        - { name: Upload-Length, in: header, required: true, schema: { type: integer, minimum: 1 }, description: The body's total length, bytes. }
+        - { name: Upload-Metadata, in: header, required: true, schema: { type: string }, description: "`content_type <base64>`, optionally `,query <base64>` and `,filename <base64>`." }
+      responses:
+        "201":
+          description: Created; `Location` is `/v1/uploads/{id}`.
+          headers:
+            Location: { schema: { type: string } }
+            Tus-Resumable: { schema: { type: string } }
+            Upload-Offset: { schema: { type: integer } }
+          content:
+            application/json:
+              schema: { $ref: "#/components/schemas/Upload" }
+        "400":
+          description: |
+            A header that does not parse (`invalid-header`, `field` names it), no `content_type`
+            in the metadata, `Upload-Defer-Length`, or a `query` `POST /v1/recordings` would
+            refuse (`invalid-query`).
+          content:
+            application/problem+json:
+              schema: { $ref: "#/components/schemas/Problem" }
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "403": { $ref: "#/components/responses/Forbidden" }
+        "412": { $ref: "#/components/responses/TusVersion" }
+        "413":
+          description: "`Upload-Length` exceeds `--max-upload-bytes` (`payload-too-large`)."
+          content:
+            application/problem+json:
+              schema: { $ref: "#/components/schemas/Problem" }
+        "415":
+          description: The metadata's `content_type` is not one `POST /v1/recordings` takes.
+          content:
+            application/problem+json:
+              schema: { $ref: "#/components/schemas/Problem" }
+        "500": { $ref: "#/components/responses/Problem" }
+        "507": { $ref: "#/components/responses/Problem" }
+  /v1/uploads/{id}:
+    parameters:
+      - { name: id, in: path, required: true, schema: { type: string } }
+    head:
+      summary: The offset to resume from, tus core (scope upload).
+      parameters:
+        - { $ref: "#/components/parameters/TusResumable" }
+      responses:
+        "200":
+          description: The durable offset and the length.
+          headers:
+            Upload-Offset: { schema: { type: integer } }
+            Upload-Length: { schema: { type: integer } }
+            Tus-Resumable: { schema: { type: string } }
+        "400": { description: "A header that does not parse (no body: HEAD)." }
+        "401": { description: "No or an unknown bearer token (no body: HEAD)." }
+        "403": { description: "The token lacks the upload scope (no body: HEAD)." }
+        "404": { description: "No such upload, or it expired or was terminated (no body: HEAD)." }
+        "412": { description: "No or another Tus-Resumable (no body: HEAD)." }
+        "500": { description: "An internal error (no body: HEAD)." }
+    patch:
+      summary: Append to an upload at Upload-Offset, tus core and checksum (scope upload).
+      description: |
+        Appends the body at `Upload-Offset`, which must be the upload's offset. Bytes that
+        arrive before a dropped connection are kept (resume from `HEAD`), unless the request
+        carried `Upload-Checksum: sha256 <base64>`, which they then fail. The last byte
+        ingests the body as `POST /v1/recordings` would before the 204; `GET` tells the
+        outcome.
+      parameters:
+        - { $ref: "#/components/parameters/TusResumable" }
+        - { name: Upload-Offset, in: header, required: true, schema: { type: integer, minimum: 0 } }
+        - { name: Upload-Checksum, in: header, required: false, schema: { type: string }, description: "`sha256 <base64 digest of this body>`." }
+      requestBody:
+        required: true
+        content:
+          application/offset+octet-stream:
+            schema: { type: string, format: binary }
+      responses:
+        "204":
+          description: Appended; `Upload-Offset` is the new offset.
+          headers:
+            Upload-Offset: { schema: { type: integer } }
+            Tus-Resumable: { schema: { type: string } }
+        "400":
+          description: |
+            A header that does not parse (`invalid-header`), a checksum algorithm other than
+            sha256 (`checksum-algorithm`), or the body broke off (`upload-interrupted`).
+          content:
+            application/problem+json:
+              schema: { $ref: "#/components/schemas/Problem" }
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "403": { $ref: "#/components/responses/Forbidden" }
+        "404": { $ref: "#/components/responses/Problem" }
+        "408": { $ref: "#/components/responses/Problem" }
+        "409":
+          description: |
+            `Upload-Offset` is not the upload's offset (`offset-mismatch`: HEAD and resume),
+            another PATCH of it is still being written (`upload-busy`), or it is complete
+            (`upload-complete`).
+          content:
+            application/problem+json:
+              schema: { $ref: "#/components/schemas/Problem" }
+        "412": { $ref: "#/components/responses/TusVersion" }
+        "413":
+          description: The body runs past `Upload-Length` (nothing of it is kept).
+          content:
+            application/problem+json:
+              schema: { $ref: "#/components/schemas/Problem" }
+        "415": { $ref: "#/components/responses/UnsupportedMediaType" }
+        "460":
+          description: The body does not match its `Upload-Checksum` (`checksum-mismatch`); nothing of it is kept.
+          content:
+            application/problem+json:
+              schema: { $ref: "#/components/schemas/Problem" }
+        "500": { $ref: "#/components/responses/Problem" }
+        "507": { $ref: "#/components/responses/Problem" }
+    delete:
+      summary: Terminate an upload, tus termination (scope upload).
+      description: The upload and its partial body are removed; a recording it stored stays.
+      parameters:
+        - { $ref: "#/components/parameters/TusResumable" }
+      responses:
+        "204": { description: Terminated. }
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "403": { $ref: "#/components/responses/Forbidden" }
+        "404": { $ref: "#/components/responses/Problem" }
+        "409":
+          description: The complete body is being ingested (`upload-ingesting`).
+          content:
+            application/problem+json:
+              schema: { $ref: "#/components/schemas/Problem" }
+        "412": { $ref: "#/components/responses/TusVersion" }
+        "500": { $ref: "#/components/responses/Problem" }
+    get:
+      summary: An upload's state and, once ingested, its outcome (scope upload).
+      responses:
+        "200":
+          description: Receiving (with the offset), stored (with the recording) or rejected (with the problem).
+          content:
+            application/json:
+              schema: { $ref: "#/components/schemas/Upload" }
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "403": { $ref: "#/components/responses/Forbidden" }
+        "404": { $ref: "#/components/responses/Problem" }
   /v1/recordings/{id}:
     parameters:
       - { name: id, in: path, required: true, schema: { type: string } }
@@ -914,7 +1079,20 @@ components:
       in: query
       description: the `next` of the previous page
       schema: { type: string }
+    TusResumable:
+      name: Tus-Resumable
+      in: header
+      required: true
+      description: The tus protocol version; 412 for any other.
+      schema: { type: string, enum: ["1.0.0"] }
   responses:
+    TusVersion:
+      description: No `Tus-Resumable` header, or another version than 1.0.0 (`tus-version`).
+      headers:
+        Tus-Version: { schema: { type: string } }
+      content:
+        application/problem+json:
+          schema: { $ref: "#/components/schemas/Problem" }
     Problem:
       description: A problem document.
       content:
@@ -999,6 +1177,17 @@ components:
         y_min_m: { type: number }
         y_max_m: { type: number }
         resolution_m: { type: number, exclusiveMinimum: 0 }
+    Upload:
+      type: object
+      required: [status, id, length, ingesting]
+      properties:
+        status: { type: string, enum: [receiving, stored, rejected] }
+        offset: { type: integer, description: "bytes received (status receiving)" }
+        recording: { $ref: "#/components/schemas/Recording" }
+        problem: { $ref: "#/components/schemas/Problem" }
+        id: { type: string }
+        length: { type: integer }
+        ingesting: { type: boolean, description: "the complete body is being ingested (status receiving)" }
     Recording:
       type: object
       required: [id, clips, frames, bev, skipped]

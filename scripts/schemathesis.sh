@@ -5,7 +5,8 @@
 #
 # A fresh data directory with one simulated drive, a dataset of it and a queued job, a token of
 # every scope, `--workers 0` (jobs it enqueues stay queued). Left out: `POST /v1/recordings` (schemathesis cannot write
-# tar or zip bodies; tests/api_ingest.rs covers it) and `DELETE /v1/tokens/{id}` (it would
+# tar or zip bodies; tests/api_ingest.rs covers it), `PATCH /v1/uploads/{id}` (nor
+# application/offset+octet-stream ones; tests/api_uploads.rs covers it) and `DELETE /v1/tokens/{id}` (it would
 # revoke the run's own token and turn the rest into 401s).
 set -euo pipefail
 bin="${1:?usage: schemathesis.sh TERRASENSE_BINARY}"
@@ -65,7 +66,8 @@ cd "$work" # its cache folder goes here, not into the checkout
 "$st" --config-file "$work/schemathesis.toml" run "$here/openapi.yaml" --url "$url" "${auth[@]}" \
   --checks not_a_server_error,status_code_conformance,content_type_conformance,response_schema_conformance \
   --phases coverage,fuzzing --max-examples 20 --workers 2 --max-time "$budget_s" --seed 1 \
-  --exclude-name "POST /v1/recordings" --exclude-name "DELETE /v1/tokens/{id}" \
+  --exclude-name "POST /v1/recordings" --exclude-name "PATCH /v1/uploads/{id}" \
+  --exclude-name "DELETE /v1/tokens/{id}" \
   --no-color || {
   status=$?
   echo "schemathesis: failures above; the last lines of the server log:" >&2

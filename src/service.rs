@@ -17,6 +17,7 @@ use crate::jobs::stages::StageEnv;
 use crate::jobs::worker::WorkerPool;
 use crate::jobs::{Queue, QueueConfig};
 use crate::store::maps::MapCache;
+use crate::store::uploads::UploadFiles;
 use crate::store::{BlobStore, DataDir, Db, StoreError};
 
 /// `--auth on|off`.
@@ -39,6 +40,8 @@ pub struct IngestLimits {
     pub max_image_side: u32,
     /// The longest pause between two chunks of an upload's body (408 after it).
     pub upload_body_timeout: Duration,
+    /// A resumable upload idle this long is swept with its partial body.
+    pub upload_expiry: Duration,
 }
 
 impl Default for IngestLimits {
@@ -49,6 +52,7 @@ impl Default for IngestLimits {
             max_entries: 200_000,
             max_image_side: 8192,
             upload_body_timeout: Duration::from_secs(60),
+            upload_expiry: Duration::from_secs(24 * 3600),
         }
     }
 }
@@ -135,6 +139,9 @@ pub struct AppState {
     /// Held while an ingest places blobs and commits, and while a delete removes them, so
     /// that a blob another recording is about to reference is never removed under it.
     pub blob_lock: Arc<tokio::sync::Mutex<()>>,
+    /// Partial bodies of resumable uploads, and the uploads a PATCH is writing now.
+    pub upload_files: UploadFiles,
+    pub uploads_in_flight: Arc<crate::api::uploads::InFlight>,
     /// Where stage outputs, model versions and clusterings live.
     pub data_dir: DataDir,
     /// The torch device of the jobs and of inference.
@@ -177,6 +184,8 @@ impl AppState {
             metrics,
             queue,
             blob_lock: Arc::new(tokio::sync::Mutex::new(())),
+            upload_files: UploadFiles::open(&data_dir.blobs_dir())?,
+            uploads_in_flight: Arc::default(),
             data_dir,
             device,
             map_cache: Arc::new(MapCache::default()),
@@ -257,11 +266,18 @@ impl BoundService {
             self.config.workers,
             CancellationToken::new(),
         );
+        let stop_sweeper = CancellationToken::new();
+        tokio::spawn(crate::api::uploads::resume_interrupted(self.state.clone()));
+        tokio::spawn(crate::api::uploads::sweep_periodically(
+            self.state.clone(),
+            stop_sweeper.clone(),
+        ));
         tracing::info!(addr = %self.local_addr()?, workers = self.config.workers, "serving");
         let served = axum::serve(self.listener, app)
             .with_graceful_shutdown(shutdown)
             .await
             .map_err(ServiceError::Serve);
+        stop_sweeper.cancel();
         tracing::info!("server stopped; in-flight requests finished; stopping workers");
         workers.shutdown();
         workers.join().await;

@@ -74,6 +74,12 @@ pub enum ApiError {
     UnpackedTooLarge { detail: String, location: Location },
     #[error("{detail}")]
     UnsupportedMediaType { detail: String },
+    /// A tus request of another protocol version (or none).
+    #[error("{detail}")]
+    PreconditionFailed { detail: String },
+    /// A tus PATCH whose body does not have its `Upload-Checksum`: nothing of it was kept.
+    #[error("the body does not match its Upload-Checksum; nothing of it was kept")]
+    ChecksumMismatch,
     /// Well-formed but invalid content: a bundle that breaks the contract, a dataset naming
     /// an unknown recording, a job of an unknown kind.
     #[error("{detail}")]
@@ -169,6 +175,12 @@ impl ApiError {
                 "unsupported-media-type",
                 "Unsupported media type",
             ),
+            Self::PreconditionFailed { .. } => (
+                StatusCode::PRECONDITION_FAILED,
+                "tus-version",
+                "Precondition failed",
+            ),
+            Self::ChecksumMismatch => (CHECKSUM_MISMATCH, "checksum-mismatch", "Checksum mismatch"),
             Self::Unprocessable { slug, .. } => (
                 StatusCode::UNPROCESSABLE_ENTITY,
                 slug,
@@ -211,6 +223,8 @@ impl ApiError {
             | Self::Conflict { .. }
             | Self::PayloadTooLarge { .. }
             | Self::UnsupportedMediaType { .. }
+            | Self::PreconditionFailed { .. }
+            | Self::ChecksumMismatch
             | Self::Timeout(_)
             | Self::TooManyRequests { .. }
             | Self::Unavailable(_)
@@ -248,6 +262,12 @@ impl ApiError {
         }
     }
 }
+
+/// tus's status for a body that fails its `Upload-Checksum`.
+pub const CHECKSUM_MISMATCH: StatusCode = match StatusCode::from_u16(460) {
+    Ok(code) => code,
+    Err(_) => panic!("460 is a valid status code"),
+};
 
 /// Whether an I/O error means the disk is full or over quota.
 pub fn is_storage_full(error: &std::io::Error) -> bool {

@@ -19,6 +19,7 @@ pub mod recordings;
 pub mod routes;
 pub mod segmentation;
 pub mod tokens;
+pub mod uploads;
 pub mod views;
 
 use std::convert::Infallible;
@@ -78,6 +79,7 @@ pub fn route_table() -> Vec<RouteSpec> {
     let tables: &[&[RouteSpec]] = &[
         meta::ROUTES,
         recordings::ROUTES,
+        uploads::ROUTES,
         datasets::ROUTES,
         jobs::ROUTES,
         views::ROUTES,

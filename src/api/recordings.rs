@@ -178,7 +178,11 @@ fn bundle_problem(error: BundleError) -> ApiError {
 }
 
 /// Why reading the body stopped: the body limit, the body timeout, or the client.
-fn body_error(error: axum::Error, limit_bytes: u64, timeout: std::time::Duration) -> ApiError {
+pub(super) fn body_error(
+    error: axum::Error,
+    limit_bytes: u64,
+    timeout: std::time::Duration,
+) -> ApiError {
     let inner = error.into_inner();
     let mut source: Option<&(dyn std::error::Error + 'static)> = Some(inner.as_ref());
     while let Some(e) = source {
@@ -197,10 +201,10 @@ fn body_error(error: axum::Error, limit_bytes: u64, timeout: std::time::Duration
 }
 
 /// The upload on disk: a temp file in the blob store's tmp dir, removed when dropped.
-struct ReceivedUpload {
-    file: tempfile::NamedTempFile,
-    sha256: String,
-    size: u64,
+pub struct ReceivedUpload {
+    pub file: tempfile::NamedTempFile,
+    pub sha256: String,
+    pub size: u64,
 }
 
 /// Streams the body to a temp file while hashing it; memory use is one chunk plus a buffer.
@@ -242,16 +246,17 @@ async fn receive(state: &AppState, body: Body) -> Result<ReceivedUpload, ApiErro
 /// What a `POST /v1/recordings` body is: a bundle archive (or an archived rosbag2 folder), or
 /// one MCAP file.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum UploadFormat {
+pub enum UploadFormat {
     Archive(ArchiveFormat),
     Mcap,
 }
 
 const MCAP_MEDIA_TYPE: &str = "application/x-mcap";
-const ACCEPTED: &str = "application/x-tar, application/gzip, application/zip or application/x-mcap";
+pub const ACCEPTED: &str =
+    "application/x-tar, application/gzip, application/zip or application/x-mcap";
 
 impl UploadFormat {
-    fn from_media_type(content_type: &str) -> Option<Self> {
+    pub fn from_media_type(content_type: &str) -> Option<Self> {
         let essence = content_type.split(';').next().unwrap_or("").trim();
         if essence.eq_ignore_ascii_case(MCAP_MEDIA_TYPE) {
             return Some(Self::Mcap);
@@ -510,11 +515,9 @@ async fn create(
     body: Body,
 ) -> Result<(StatusCode, AppJson<RecordingView>), ApiError> {
     let format = declared_format(&headers)?;
-    let bag_upload = BagUpload {
-        options: BagOptions {
-            max_frames: Some(state.ingest.max_entries),
-            ..options
-        },
+    let request = IngestRequest {
+        format,
+        options,
         file_name: disposition_file_name(&headers),
     };
     if let Some(length) = headers
@@ -531,6 +534,37 @@ async fn create(
     let started = std::time::Instant::now();
     let upload = receive(&state, body).await?;
     let received_s = started.elapsed().as_secs_f64();
+    tracing::debug!(received_s, bytes = upload.size, "upload received");
+    let (status, view) = ingest(&state, upload, request).await?;
+    Ok((status, AppJson(view)))
+}
+
+/// How a body is to be read, as `POST /v1/recordings` is told: its format, the bag options of
+/// its query, and its file name.
+#[derive(Debug, Clone)]
+pub struct IngestRequest {
+    pub format: UploadFormat,
+    pub options: BagOptions,
+    pub file_name: Option<String>,
+}
+
+/// Ingests a received body exactly as `POST /v1/recordings` does: checks its magic bytes,
+/// answers 200 with the stored recording for a body seen before, else unpacks (or reads the
+/// bag), validates and stores it (201).
+pub async fn ingest(
+    state: &AppState,
+    upload: ReceivedUpload,
+    request: IngestRequest,
+) -> Result<(StatusCode, RecordingView), ApiError> {
+    let started = std::time::Instant::now();
+    let format = request.format;
+    let bag_upload = BagUpload {
+        options: BagOptions {
+            max_frames: Some(state.ingest.max_entries),
+            ..request.options
+        },
+        file_name: request.file_name,
+    };
     let archive_path = upload.file.path().to_path_buf();
     blocking({
         let archive_path = archive_path.clone();
@@ -539,14 +573,14 @@ async fn create(
     })
     .await?;
     if let Some(existing) = store::find_by_archive(&state.db, &upload.sha256).await? {
-        return Ok((StatusCode::OK, AppJson(RecordingView::from_row(existing)?)));
+        return Ok((StatusCode::OK, RecordingView::from_row(existing)?));
     }
     let (unpacked, bundle, bag) = blocking({
         let state = state.clone();
         move || unpack_and_validate(&archive_path, format, &bag_upload, &state)
     })
     .await?;
-    let validated_s = started.elapsed().as_secs_f64() - received_s;
+    let validated_s = started.elapsed().as_secs_f64();
     let new = new_recording(&upload, format, &bundle, bag.as_ref())?;
     let outcome = store::store(
         &state.db,
@@ -567,14 +601,13 @@ async fn create(
                 clips = row.clips,
                 frames = row.frames,
                 bytes = row.archive_size,
-                received_s,
                 validated_s,
-                stored_s = started.elapsed().as_secs_f64() - received_s - validated_s,
+                stored_s = started.elapsed().as_secs_f64() - validated_s,
                 "recording stored"
             );
-            Ok((StatusCode::CREATED, AppJson(RecordingView::from_row(row)?)))
+            Ok((StatusCode::CREATED, RecordingView::from_row(row)?))
         }
-        StoreOutcome::Existing(row) => Ok((StatusCode::OK, AppJson(RecordingView::from_row(row)?))),
+        StoreOutcome::Existing(row) => Ok((StatusCode::OK, RecordingView::from_row(row)?)),
     }
 }
 

@@ -17,6 +17,7 @@ mod experiment_ladder;
 mod experiment_segmentation;
 mod import_bag;
 mod simulate;
+mod upload;
 
 #[derive(Debug, Parser)]
 #[command(
@@ -44,6 +45,8 @@ pub enum Command {
     /// Timing entry points for the benchmark scripts.
     #[command(hide = true)]
     Bench(bench::BenchArgs),
+    /// Uploads a bundle or bag resumably (tus), resuming by itself; prints the recording id.
+    Upload(upload::UploadArgs),
     /// Runs the HTTP service (with in-process job workers).
     Serve(serve::ServeArgs),
     /// Manages API bearer tokens.
@@ -79,6 +82,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Simulate(args) => simulate::run(args),
         Command::ImportBag(args) => import_bag::run(args),
         Command::Bench(args) => bench::run(args),
+        Command::Upload(args) => upload::run(args),
         Command::Serve(args) => serve::run(args),
         Command::Token(args) => token::run(args),
         Command::BenchIngest(args) => bench_ingest::run(args),

@@ -33,6 +33,9 @@ pub struct ServeArgs {
     /// Largest accepted upload body, bytes.
     #[arg(long, default_value_t = 4 << 30, env = "TERRASENSE_MAX_UPLOAD_BYTES")]
     pub max_upload_bytes: u64,
+    /// Seconds a resumable upload (`/v1/uploads`) may sit idle before it is swept.
+    #[arg(long, default_value_t = 24 * 3600, env = "TERRASENSE_UPLOAD_EXPIRY_SECONDS")]
+    pub upload_expiry_seconds: u64,
     /// Bearer-token auth; `off` only on a loopback bind address.
     #[arg(long, value_enum, default_value = "on", env = "TERRASENSE_AUTH")]
     pub auth: OnOff,
@@ -92,6 +95,7 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
     config.queue.lease = args.lease.duration();
     config.device = args.device;
     config.ingest.max_upload_bytes = args.max_upload_bytes;
+    config.ingest.upload_expiry = std::time::Duration::from_secs(args.upload_expiry_seconds.max(1));
     if let Some(n) = args.max_inference_requests {
         config.compute.inference_concurrency = n;
     }

@@ -12,6 +12,7 @@ pub mod maps;
 pub mod models;
 pub mod recordings;
 pub mod tokens;
+pub mod uploads;
 
 use std::path::{Path, PathBuf};
 
