@@ -649,6 +649,37 @@ paths:
         "401": { $ref: "#/components/responses/Unauthorized" }
         "403": { $ref: "#/components/responses/Forbidden" }
         "404": { $ref: "#/components/responses/Problem" }
+  /v1/maps/{id}/confidence.png:
+    parameters:
+      - { name: id, in: path, required: true, schema: { type: string } }
+    get:
+      summary: How sure the map is of each cell, 8-bit grey (scope read).
+      description: >
+        Same size and orientation as `classes.png`. A cell's value / 255 is the winning class's
+        share of its weighted votes (its posterior under Bayes fusion); 0 where unknown. Low
+        where frames disagree: boundaries blurred by pose noise, terrain the net is unsure of.
+      responses:
+        "200":
+          description: The confidence raster.
+          content:
+            image/png: {}
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "403": { $ref: "#/components/responses/Forbidden" }
+        "404": { $ref: "#/components/responses/Problem" }
+  /v1/maps/{id}/observations.png:
+    parameters:
+      - { name: id, in: path, required: true, schema: { type: string } }
+    get:
+      summary: How many BEV pixels voted for each cell, 16-bit grey (scope read).
+      description: Same size and orientation as `classes.png`; saturates at 65535; 0 where unknown.
+      responses:
+        "200":
+          description: The observation counts.
+          content:
+            image/png: {}
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "403": { $ref: "#/components/responses/Forbidden" }
+        "404": { $ref: "#/components/responses/Problem" }
   /v1/maps/{id}/color.png:
     parameters:
       - { name: id, in: path, required: true, schema: { type: string } }
@@ -1383,6 +1414,14 @@ components:
             name, and `"unknown"` for cells with no class (10.0 when left out); `null` is
             impassable.
           additionalProperties: { type: [number, "null"], minimum: 0 }
+        min_confidence:
+          type: number
+          minimum: 0
+          maximum: 1
+          description: >
+            Cells the map is less sure of than this (its `confidence.png`) are planned as
+            unknown, at the `"unknown"` cost (422 `map-without-confidence` for a map built
+            before maps kept the layer).
     Route:
       type: object
       required: [path, length_m, cost]

@@ -7,7 +7,7 @@ mod api_support;
 
 use api_support::{problem, TestServer};
 use serde_json::{json, Value};
-use terrasense::mapping::{FusedMap, MapParams, VoteStats};
+use terrasense::mapping::{CellEvidence, FusedMap, MapParams, VoteStats};
 use terrasense::planning::{
     path_cost, plan_route, Algorithm, ClassGrid, CostTable, GridGeoref, UNKNOWN_CLASS,
 };
@@ -53,6 +53,7 @@ async fn server_with_map_and(
     // A second handle on the server's database, as a separate worker process would have.
     let (db, blobs) = data_dir.open().await.unwrap();
     let map = FusedMap {
+        evidence: CellEvidence::certain(&grid()),
         grid: grid(),
         num_classes: 3,
         params: MapParams::default(),
@@ -401,8 +402,10 @@ async fn route_latency_on_a_large_map() {
         width: n,
         height: n,
     };
+    let grid = ClassGrid::new(georef, cells).unwrap();
     let map = FusedMap {
-        grid: ClassGrid::new(georef, cells).unwrap(),
+        evidence: CellEvidence::certain(&grid),
+        grid,
         num_classes: 3,
         params: MapParams::default(),
         stats: VoteStats::default(),
@@ -451,4 +454,74 @@ async fn routes_on_a_map_above_the_cell_limit_are_a_422() {
     );
     let (server, row) = server_with_map_and(|c| c.compute.max_route_cells = W * H).await;
     assert_eq!(route(&server, walled_costs(&row.id)).await.status(), 200);
+}
+
+/// The test map with the class-2 gap in the wall (its only passage) made doubtful.
+async fn server_with_doubtful_gap() -> (TestServer, MapRow) {
+    let server = TestServer::start().await;
+    let data_dir = DataDir::new(server.data_dir.path());
+    let (db, blobs) = data_dir.open().await.unwrap();
+    let grid = grid();
+    let mut evidence = CellEvidence::certain(&grid);
+    evidence.confidence[(H - 1) * W + 10] = 0.3;
+    evidence.observations[(H - 1) * W + 10] = 70_000;
+    let map = FusedMap {
+        evidence,
+        grid,
+        num_classes: 3,
+        params: MapParams::default(),
+        stats: VoteStats::default(),
+    };
+    let row = save_map(
+        &data_dir,
+        &db,
+        &blobs.tmp_dir(),
+        &map,
+        MapLineage::default(),
+    )
+    .await
+    .unwrap();
+    (server, row)
+}
+
+async fn layer(server: &TestServer, row: &MapRow, name: &str) -> image::DynamicImage {
+    let response = server.get(&format!("/v1/maps/{}/{name}", row.id)).await;
+    assert_eq!(response.status(), 200, "{name}");
+    image::load_from_memory(&response.bytes().await.unwrap()).unwrap()
+}
+
+#[tokio::test]
+async fn the_evidence_layers_read_back_and_doubtful_cells_plan_as_unknown() {
+    let (server, row) = server_with_doubtful_gap().await;
+    let confidence = layer(&server, &row, "confidence.png").await.into_luma8();
+    let gap = (10, (H - 1) as u32);
+    assert_eq!(confidence.get_pixel(gap.0, gap.1)[0], 77); // round(0.3 · 255)
+    assert_eq!(confidence.get_pixel(5, 5)[0], 255);
+    assert_eq!(confidence.get_pixel(0, 0)[0], 0); // unknown
+    let observations = layer(&server, &row, "observations.png").await.into_luma16();
+    assert_eq!(observations.get_pixel(gap.0, gap.1)[0], u16::MAX); // saturated
+    assert_eq!(observations.get_pixel(5, 5)[0], 1);
+
+    // Unknown ground impassable: through the gap without a threshold, no way with one.
+    let body = |min: Option<f64>| {
+        let mut b = json!({"map_id": row.id, "start": START, "goal": GOAL,
+                           "costs": {"1": null, "unknown": null}});
+        if let Some(min) = min {
+            b["min_confidence"] = json!(min);
+        }
+        b
+    };
+    assert_eq!(route(&server, body(None)).await.status(), 200);
+    assert_eq!(route(&server, body(Some(0.2))).await.status(), 200);
+    let refused = route(&server, body(Some(0.5))).await;
+    assert_eq!(refused.status(), 422);
+    let problem: Value = refused.json().await.unwrap();
+    assert!(
+        problem["type"].as_str().unwrap().ends_with("no-path"),
+        "{problem}"
+    );
+    let bad = route(&server, body(Some(1.5))).await;
+    assert_eq!(bad.status(), 422);
+    let problem: Value = bad.json().await.unwrap();
+    assert_eq!(problem["field"], "min_confidence");
 }

@@ -21,7 +21,7 @@ use crate::mapping::export::{color_image, nav2_pgm, nav2_yaml};
 use crate::mapping::Nav2Mode;
 use crate::planning::{ClassGrid, CostTable};
 use crate::service::AppState;
-use crate::store::maps::{self as store, MapRow, CLASSES_PNG};
+use crate::store::maps::{self as store, MapRow, CLASSES_PNG, CONFIDENCE_PNG, OBSERVATIONS_PNG};
 
 pub const ROUTES: &[RouteSpec] = &[
     RouteSpec {
@@ -44,6 +44,20 @@ pub const ROUTES: &[RouteSpec] = &[
         body: BodyKind::Small,
         compute: Compute::Light,
         handler: |f| on(f, classes_png),
+    },
+    RouteSpec {
+        method: Method::GET,
+        path: "/v1/maps/{id}/confidence.png",
+        body: BodyKind::Small,
+        compute: Compute::Light,
+        handler: |f| on(f, confidence_png),
+    },
+    RouteSpec {
+        method: Method::GET,
+        path: "/v1/maps/{id}/observations.png",
+        body: BodyKind::Small,
+        compute: Compute::Light,
+        handler: |f| on(f, observations_png),
     },
     RouteSpec {
         method: Method::GET,
@@ -184,14 +198,47 @@ async fn classes_png(
     State(state): State<AppState>,
     Path(id): Path<String>,
 ) -> Result<Response, ApiError> {
-    let row = load_row(&state, &id).await?;
-    let path = state.data_dir.root().join(&row.path).join(CLASSES_PNG);
-    let bytes = tokio::fs::read(&path).await.map_err(|source| {
-        ApiError::from(crate::store::StoreError::Io {
-            path: path.display().to_string(),
-            source,
-        })
-    })?;
+    stored_png(&state, &id, CLASSES_PNG).await
+}
+
+/// Per-cell confidence, 8-bit grey (value / 255), 0 where unknown.
+async fn confidence_png(
+    _: Authorized<Read>,
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Response, ApiError> {
+    stored_png(&state, &id, CONFIDENCE_PNG).await
+}
+
+/// Per-cell counts of the BEV pixels that voted, 16-bit grey.
+async fn observations_png(
+    _: Authorized<Read>,
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Response, ApiError> {
+    stored_png(&state, &id, OBSERVATIONS_PNG).await
+}
+
+/// One of the map folder's PNG layers as stored; a map stored before the evidence layers
+/// existed has none of them (404 naming the rebuild).
+async fn stored_png(state: &AppState, id: &str, name: &'static str) -> Result<Response, ApiError> {
+    let row = load_row(state, id).await?;
+    let path = state.data_dir.root().join(&row.path).join(name);
+    let bytes = match tokio::fs::read(&path).await {
+        Ok(bytes) => bytes,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound && name != CLASSES_PNG => {
+            return Err(ApiError::NotFound {
+                kind: "layer of this map (built before maps kept it; build the map again)",
+                id: format!("{id}/{name}"),
+            })
+        }
+        Err(source) => {
+            return Err(ApiError::from(crate::store::StoreError::Io {
+                path: path.display().to_string(),
+                source,
+            }))
+        }
+    };
     Ok(([(header::CONTENT_TYPE, "image/png")], bytes).into_response())
 }
 

@@ -21,12 +21,13 @@ use super::auth::{Authorized, Read};
 use super::limits::Compute;
 use super::maps::{load_grid, load_row, png_response};
 use super::{ApiError, AppJson, AppQuery, BodyKind, Location, RouteSpec};
+use crate::mapping::doubtful_as_unknown;
 use crate::mapping::export::{color_image, draw_route, route_feature};
 use crate::planning::{
     plan_route_until, Algorithm, ClassGrid, CostError, CostTable, PlanError, Route, RouteEnd,
 };
 use crate::service::AppState;
-use crate::store::maps::MapRow;
+use crate::store::maps::{load_confidence, MapRow};
 
 pub const ROUTES: &[RouteSpec] = &[RouteSpec {
     method: Method::POST,
@@ -48,6 +49,10 @@ pub struct RouteRequest {
     /// Cost per class index, class name or `"unknown"`; `null` is impassable.
     #[serde(default)]
     pub costs: BTreeMap<String, Option<f64>>,
+    /// Cells the map is less sure of than this (`confidence.png`, in [0, 1]) are planned as
+    /// unknown: priced at the `"unknown"` cost.
+    #[serde(default)]
+    pub min_confidence: Option<f64>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -222,7 +227,12 @@ async fn create(
         num_classes,
         &names,
     )?;
+    let min_confidence = checked_min_confidence(request.min_confidence)?;
     let grid = load_grid(&state, &row).await?;
+    let grid = match min_confidence {
+        Some(min) => doubtful_as_unknown_grid(&state, &row, grid, min).await?,
+        None => grid,
+    };
     let (start, goal) = (request.start, request.goal);
     // Dropped with this future (timeout, client gone): the search then stops on its own.
     let cancel = CancelOnDrop::default();
@@ -248,6 +258,46 @@ async fn create(
         }
         Answer::Png => render(grid, route).await,
     }
+}
+
+fn checked_min_confidence(value: Option<f64>) -> Result<Option<f32>, ApiError> {
+    match value {
+        Some(v) if !(v.is_finite() && (0.0..=1.0).contains(&v)) => Err(ApiError::unprocessable(
+            "invalid-parameter",
+            format!("min_confidence must be a number in [0, 1], got {v}"),
+            Location::field("min_confidence"),
+        )),
+        other => Ok(other.map(|v| v as f32)),
+    }
+}
+
+/// The map with its cells below `min_confidence` unknown, on a blocking thread (the
+/// confidence layer is read from the map's folder).
+async fn doubtful_as_unknown_grid(
+    state: &AppState,
+    row: &MapRow,
+    grid: Arc<ClassGrid>,
+    min_confidence: f32,
+) -> Result<Arc<ClassGrid>, ApiError> {
+    let (root, row) = (state.data_dir.root().to_path_buf(), row.clone());
+    tokio::task::spawn_blocking(move || {
+        let confidence = load_confidence(&root, &row)?.ok_or_else(|| {
+            ApiError::unprocessable(
+                "map-without-confidence",
+                format!(
+                    "map {} was built before maps kept a confidence layer; build it again to \
+                     plan with min_confidence",
+                    row.id
+                ),
+                Location::field("min_confidence"),
+            )
+        })?;
+        doubtful_as_unknown(&grid, &confidence, min_confidence)
+            .map(Arc::new)
+            .map_err(|e| ApiError::internal("map-confidence", e))
+    })
+    .await
+    .map_err(|e| ApiError::internal("confidence-join", e))?
 }
 
 async fn render(grid: Arc<ClassGrid>, route: Route) -> Result<Response, ApiError> {

@@ -107,6 +107,8 @@ pub enum MapError {
     BadNumClasses(usize),
     #[error("bev: {0}")]
     BadBev(String),
+    #[error("the confidence layer has {got} cells, the map {expected}")]
+    BadEvidence { expected: usize, got: usize },
     #[error("frame {frame}: the mask has {got} pixels, the BEV grid {expected}")]
     MaskSize {
         frame: usize,
@@ -185,13 +187,66 @@ pub struct VoteStats {
     pub max_votes_per_cell: u32,
 }
 
-/// The fused map: the class raster and how it was made.
+/// The fused map: the class raster, how sure it is of each cell, and how it was made.
 #[derive(Debug, Clone, PartialEq)]
 pub struct FusedMap {
     pub grid: ClassGrid,
+    pub evidence: CellEvidence,
     pub num_classes: usize,
     pub params: MapParams,
     pub stats: VoteStats,
+}
+
+/// How sure the map is of each cell, row-major like its raster.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CellEvidence {
+    /// The winning class's share of the cell's weighted votes (its posterior under Bayes
+    /// fusion), in (0, 1]; 0 where the cell is unknown. Low where frames disagree: class
+    /// boundaries that pose noise blurs, and terrain the net is unsure of.
+    pub confidence: Vec<f32>,
+    /// BEV pixels that voted for the cell, over all frames.
+    pub observations: Vec<u32>,
+}
+
+impl CellEvidence {
+    /// Full confidence and one observation in every known cell of `grid` (a map given, not
+    /// fused: the ground truth, a test's).
+    pub fn certain(grid: &ClassGrid) -> Self {
+        let known = |c: &u8| u32::from(*c != UNKNOWN_CLASS);
+        Self {
+            confidence: grid.cells().iter().map(|c| known(c) as f32).collect(),
+            observations: grid.cells().iter().map(known).collect(),
+        }
+    }
+}
+
+/// `grid` with every known cell whose confidence is below `min_confidence` made unknown, so
+/// that a planner prices doubtful ground as ground never seen; `confidence` is per cell,
+/// row-major (a [`CellEvidence`]'s, or one read back from a stored map).
+pub fn doubtful_as_unknown(
+    grid: &ClassGrid,
+    confidence: &[f32],
+    min_confidence: f32,
+) -> Result<ClassGrid, MapError> {
+    if confidence.len() != grid.cells().len() {
+        return Err(MapError::BadEvidence {
+            expected: grid.cells().len(),
+            got: confidence.len(),
+        });
+    }
+    let cells = grid
+        .cells()
+        .iter()
+        .zip(confidence)
+        .map(|(&class, &c)| {
+            if c < min_confidence {
+                UNKNOWN_CLASS
+            } else {
+                class
+            }
+        })
+        .collect();
+    Ok(ClassGrid::new(*grid.georef(), cells)?)
 }
 
 /// Per-cell accumulators of one tile: K values per cell (counts or log-probability sums),
@@ -383,6 +438,8 @@ impl MapBuilder {
         let (georef, min_ix, max_iy) = self.extent()?;
         let k = self.num_classes;
         let mut cells = vec![UNKNOWN_CLASS; georef.len()];
+        let mut confidence = vec![0.0f32; georef.len()];
+        let mut observations = vec![0u32; georef.len()];
         let mut known = Vec::new();
         for (&(tx, ty), tile) in &self.tiles {
             for local in 0..TILE_CELLS {
@@ -394,7 +451,11 @@ impl MapBuilder {
                 let iy = (ty << TILE_SHIFT) + (local / TILE_SIDE) as i64;
                 let col = (ix - min_ix) as usize;
                 let row = (max_iy - iy) as usize;
-                cells[row * georef.width + col] = winner(&tile.scores[local * k..(local + 1) * k]);
+                let scores = &tile.scores[local * k..(local + 1) * k];
+                let cell = row * georef.width + col;
+                cells[cell] = winner(scores);
+                confidence[cell] = winner_share(scores, self.params.fusion);
+                observations[cell] = count;
                 known.push(count);
             }
         }
@@ -402,6 +463,10 @@ impl MapBuilder {
         stats.frames_skipped = self.frames_skipped;
         Ok(FusedMap {
             grid: ClassGrid::new(georef, cells)?,
+            evidence: CellEvidence {
+                confidence,
+                observations,
+            },
             num_classes: k,
             params: self.params,
             stats,
@@ -464,6 +529,24 @@ fn winner(scores: &[f32]) -> u8 {
         }
     }
     best as u8
+}
+
+/// The winner's share of a cell's scores: of the (weighted) vote counts, or, for Bayes'
+/// log-probability sums, its posterior 1 / Σ exp(s_c − s_winner).
+fn winner_share(scores: &[f32], fusion: Fusion) -> f32 {
+    let best = scores[usize::from(winner(scores))];
+    match fusion {
+        Fusion::Bayes => 1.0 / scores.iter().map(|&s| (s - best).exp()).sum::<f32>(),
+        Fusion::Majority | Fusion::Confidence => {
+            let total: f32 = scores.iter().sum();
+            if total > 0.0 {
+                best / total
+            } else {
+                // Every vote weighed 0 (confidence 0 everywhere): seen, but no evidence.
+                0.0
+            }
+        }
+    }
 }
 
 fn vote_stats(frames: usize, votes: u64, known: &[u32]) -> VoteStats {
@@ -619,6 +702,19 @@ mod tests {
         let map = b.finish().unwrap();
         assert!(map.grid.cells().iter().all(|&c| c == 2));
         assert_eq!(map.stats.frames, 3);
+        // Every cell: two of the votes that fell on it of three for the winner.
+        let known = |i: &usize| map.grid.cells()[*i] != UNKNOWN_CLASS;
+        let cells: Vec<usize> = (0..map.grid.cells().len()).filter(known).collect();
+        assert!(!cells.is_empty());
+        for &i in &cells {
+            let votes = map.evidence.observations[i];
+            assert_eq!(votes % 3, 0, "each frame votes alike");
+            assert!((map.evidence.confidence[i] - 2.0 / 3.0).abs() < 1e-6);
+        }
+        let doubtful = doubtful_as_unknown(&map.grid, &map.evidence.confidence, 0.7).unwrap();
+        assert!(doubtful.cells().iter().all(|&c| c == UNKNOWN_CLASS));
+        let kept = doubtful_as_unknown(&map.grid, &map.evidence.confidence, 0.6).unwrap();
+        assert_eq!(kept, map.grid);
 
         let mut b = MapBuilder::new(params(Fusion::Majority), &g, 3).unwrap();
         for class in [2u8, 1] {
@@ -648,6 +744,15 @@ mod tests {
         let known = map.grid.cells().iter().filter(|&&c| c != 255).count();
         assert_eq!(known, 1);
         assert_eq!(map.stats.known_cells, 1);
+    }
+
+    #[test]
+    fn the_winner_share_is_the_vote_share_or_the_bayes_posterior() {
+        assert!((winner_share(&[1.0, 3.0], Fusion::Majority) - 0.75).abs() < 1e-6);
+        assert_eq!(winner_share(&[0.0, 0.0], Fusion::Confidence), 0.0);
+        // log p sums ln 0.2 and ln 0.8: the posterior of class 1 is 0.8.
+        let bayes = winner_share(&[0.2f32.ln(), 0.8f32.ln()], Fusion::Bayes);
+        assert!((bayes - 0.8).abs() < 1e-6);
     }
 
     #[test]

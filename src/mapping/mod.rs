@@ -14,4 +14,7 @@ pub mod fusion;
 
 pub use consensus::{self_training_labeller, MapConsensus};
 pub use export::Nav2Mode;
-pub use fusion::{FrameLabels, FusedMap, Fusion, MapBuilder, MapError, MapParams, VoteStats};
+pub use fusion::{
+    doubtful_as_unknown, CellEvidence, FrameLabels, FusedMap, Fusion, MapBuilder, MapError,
+    MapParams, VoteStats,
+};

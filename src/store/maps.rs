@@ -17,12 +17,16 @@ use super::db::{Db, StoreError};
 use super::{page_fetch_limit, DataDir, SeqPage, Sequenced};
 use crate::cache::SharedLru;
 use crate::mapping::export::classes_image;
-use crate::mapping::{FusedMap, MapParams, VoteStats};
+use crate::mapping::{CellEvidence, FusedMap, MapParams, VoteStats};
 use crate::planning::{ClassGrid, GridGeoref};
 
 /// Format tag of `map.json`.
 pub const MAP_FORMAT: &str = "terrasense-map/1";
 pub const CLASSES_PNG: &str = "classes.png";
+/// Per-cell confidence, 8-bit grey: round(255 × confidence), 0 where unknown.
+pub const CONFIDENCE_PNG: &str = "confidence.png";
+/// Per-cell observation counts, 16-bit grey (saturating at 65535).
+pub const OBSERVATIONS_PNG: &str = "observations.png";
 pub const MAP_JSON: &str = "map.json";
 /// Maps the [`MapCache`] of the service keeps decoded.
 pub const DEFAULT_CACHE_MAPS: usize = 4;
@@ -131,8 +135,9 @@ pub async fn save_map(
         params: map.params,
         vote_stats: map.stats,
     };
-    let (grid, tmp_root, target) = (map.grid.clone(), tmp_root.to_path_buf(), folder.clone());
-    tokio::task::spawn_blocking(move || write_folder(&grid, &file, &tmp_root, &target))
+    let (grid, evidence) = (map.grid.clone(), map.evidence.clone());
+    let (tmp_root, target) = (tmp_root.to_path_buf(), folder.clone());
+    tokio::task::spawn_blocking(move || write_folder(&grid, &evidence, &file, &tmp_root, &target))
         .await
         .map_err(|e| StoreError::Corrupt(format!("map writer panicked: {e}")))??;
     let metrics = metrics_json(map, &lineage.metrics);
@@ -190,9 +195,47 @@ async fn insert(
     Ok(())
 }
 
-/// Writes `classes.png` and `map.json` into a temp folder, then renames it to `target`.
+/// Encodes an image as PNG bytes.
+fn png_bytes(image: image::DynamicImage, what: &str) -> Result<Vec<u8>, StoreError> {
+    let mut png = Vec::new();
+    image
+        .write_to(&mut Cursor::new(&mut png), image::ImageFormat::Png)
+        .map_err(|e| StoreError::Corrupt(format!("cannot encode {what}: {e}")))?;
+    Ok(png)
+}
+
+/// A 16-bit grey image (observation counts).
+type Gray16Image = image::ImageBuffer<image::Luma<u16>, Vec<u16>>;
+
+/// The evidence layers as images the size of the raster.
+fn evidence_images(
+    grid: &ClassGrid,
+    evidence: &CellEvidence,
+) -> Result<(image::GrayImage, Gray16Image), StoreError> {
+    let g = grid.georef();
+    let (w, h) = (g.width as u32, g.height as u32);
+    let bad = || StoreError::Corrupt("the map's evidence layers do not match its raster".into());
+    let confidence = evidence
+        .confidence
+        .iter()
+        .map(|c| (c.clamp(0.0, 1.0) * 255.0).round() as u8)
+        .collect();
+    let observations = evidence
+        .observations
+        .iter()
+        .map(|&n| u16::try_from(n).unwrap_or(u16::MAX))
+        .collect();
+    Ok((
+        image::GrayImage::from_raw(w, h, confidence).ok_or_else(bad)?,
+        image::ImageBuffer::from_raw(w, h, observations).ok_or_else(bad)?,
+    ))
+}
+
+/// Writes `classes.png`, the evidence layers and `map.json` into a temp folder, then renames
+/// it to `target`.
 fn write_folder(
     grid: &ClassGrid,
+    evidence: &CellEvidence,
     file: &MapFile,
     tmp_root: &Path,
     target: &Path,
@@ -200,12 +243,17 @@ fn write_folder(
     let tmp = tmp_root.join(&file.id);
     std::fs::create_dir_all(&tmp).map_err(io_error(&tmp))?;
     let written = (|| {
-        let mut png = Vec::new();
-        classes_image(grid)
-            .write_to(&mut Cursor::new(&mut png), image::ImageFormat::Png)
-            .map_err(|e| StoreError::Corrupt(format!("cannot encode the map PNG: {e}")))?;
-        let png_path = tmp.join(CLASSES_PNG);
-        std::fs::write(&png_path, png).map_err(io_error(&png_path))?;
+        let (confidence, observations) = evidence_images(grid, evidence)?;
+        let layers = [
+            (CLASSES_PNG, classes_image(grid).into()),
+            (CONFIDENCE_PNG, confidence.into()),
+            (OBSERVATIONS_PNG, observations.into()),
+        ];
+        for (name, image) in layers {
+            let png_path = tmp.join(name);
+            let png = png_bytes(image, name)?;
+            std::fs::write(&png_path, png).map_err(io_error(&png_path))?;
+        }
         let json_path = tmp.join(MAP_JSON);
         let text = serde_json::to_vec_pretty(file)
             .map_err(|e| StoreError::Corrupt(format!("cannot encode map.json: {e}")))?;
@@ -268,6 +316,30 @@ pub fn load_grid(data_root: &Path, row: &MapRow) -> Result<ClassGrid, StoreError
     ClassGrid::new(georef, image.into_raw()).map_err(|e| corrupt(e.to_string()))
 }
 
+/// A stored map's per-cell confidence in [0, 1] (blocking); `None` for a map stored before
+/// maps kept it.
+pub fn load_confidence(data_root: &Path, row: &MapRow) -> Result<Option<Vec<f32>>, StoreError> {
+    let georef = row.georef();
+    let path = data_root.join(&row.path).join(CONFIDENCE_PNG);
+    if !path.is_file() {
+        return Ok(None);
+    }
+    let corrupt = |what: String| StoreError::Corrupt(format!("{}: {what}", path.display()));
+    let image = image::open(&path)
+        .map_err(|e| corrupt(e.to_string()))?
+        .into_luma8();
+    if (image.width() as usize, image.height() as usize) != (georef.width, georef.height) {
+        return Err(corrupt("is not the size of the map".into()));
+    }
+    Ok(Some(
+        image
+            .into_raw()
+            .into_iter()
+            .map(|v| f32::from(v) / 255.0)
+            .collect(),
+    ))
+}
+
 /// The few most recently used decoded maps, by id. Maps never change once stored, so an
 /// entry never goes stale.
 #[derive(Debug)]
@@ -312,8 +384,10 @@ mod tests {
             width: 3,
             height: 2,
         };
+        let grid = ClassGrid::new(georef, vec![0, 1, 255, 2, 2, 0]).unwrap();
         FusedMap {
-            grid: ClassGrid::new(georef, vec![0, 1, 255, 2, 2, 0]).unwrap(),
+            evidence: crate::mapping::CellEvidence::certain(&grid),
+            grid,
             num_classes: 3,
             params: MapParams {
                 fusion: Fusion::Bayes,
