@@ -49,26 +49,39 @@ async fn server_with_map_and(
     configure: impl FnOnce(&mut terrasense::service::ServeConfig),
 ) -> (TestServer, MapRow) {
     let server = TestServer::start_with(configure).await;
-    let data_dir = DataDir::new(server.data_dir.path());
-    // A second handle on the server's database, as a separate worker process would have.
-    let (db, blobs) = data_dir.open().await.unwrap();
-    let map = FusedMap {
-        evidence: CellEvidence::certain(&grid()),
-        grid: grid(),
-        num_classes: 3,
-        params: MapParams::default(),
-        stats: VoteStats::default(),
-    };
     let lineage = MapLineage {
         dataset_id: None,
         segmentation_model_id: Some("model-1".into()),
         job_id: Some("job-1".into()),
         metrics: json!({"accuracy": 0.93}),
     };
-    let row = save_map(&data_dir, &db, &blobs.tmp_dir(), &map, lineage)
-        .await
-        .unwrap();
+    let row = store(
+        &server,
+        given_map(grid(), CellEvidence::certain(&grid())),
+        lineage,
+    )
+    .await;
     (server, row)
+}
+
+fn given_map(grid: ClassGrid, evidence: CellEvidence) -> FusedMap {
+    FusedMap {
+        evidence,
+        grid,
+        num_classes: 3,
+        params: MapParams::default(),
+        stats: VoteStats::default(),
+    }
+}
+
+/// Stores `map` as the `build_map` job would, through a second handle on the server's
+/// database, as a separate worker process would have.
+async fn store(server: &TestServer, map: FusedMap, lineage: MapLineage) -> MapRow {
+    let data_dir = DataDir::new(server.data_dir.path());
+    let (db, blobs) = data_dir.open().await.unwrap();
+    save_map(&data_dir, &db, &blobs.tmp_dir(), &map, lineage)
+        .await
+        .unwrap()
 }
 
 async fn route(server: &TestServer, body: Value) -> reqwest::Response {
@@ -379,8 +392,6 @@ async fn a_token_past_its_budget_gets_429_with_retry_after() {
 async fn route_latency_on_a_large_map() {
     use rand::{Rng, SeedableRng};
     let server = TestServer::start().await;
-    let data_dir = DataDir::new(server.data_dir.path());
-    let (db, blobs) = data_dir.open().await.unwrap();
     let n = 2000;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
     let mut blocks: Vec<u8> = (0..100 * 100)
@@ -403,22 +414,12 @@ async fn route_latency_on_a_large_map() {
         height: n,
     };
     let grid = ClassGrid::new(georef, cells).unwrap();
-    let map = FusedMap {
-        evidence: CellEvidence::certain(&grid),
-        grid,
-        num_classes: 3,
-        params: MapParams::default(),
-        stats: VoteStats::default(),
-    };
-    let row = save_map(
-        &data_dir,
-        &db,
-        &blobs.tmp_dir(),
-        &map,
+    let row = store(
+        &server,
+        given_map(grid.clone(), CellEvidence::certain(&grid)),
         MapLineage::default(),
     )
-    .await
-    .unwrap();
+    .await;
     let body = json!({"map_id": row.id, "start": [0.5, 0.5], "goal": [99.5, 99.5],
         "costs": {"0": 1.0, "1": 5.0, "2": null}});
     for attempt in 0..4 {
@@ -459,28 +460,11 @@ async fn routes_on_a_map_above_the_cell_limit_are_a_422() {
 /// The test map with the class-2 gap in the wall (its only passage) made doubtful.
 async fn server_with_doubtful_gap() -> (TestServer, MapRow) {
     let server = TestServer::start().await;
-    let data_dir = DataDir::new(server.data_dir.path());
-    let (db, blobs) = data_dir.open().await.unwrap();
     let grid = grid();
     let mut evidence = CellEvidence::certain(&grid);
     evidence.confidence[(H - 1) * W + 10] = 0.3;
     evidence.observations[(H - 1) * W + 10] = 70_000;
-    let map = FusedMap {
-        evidence,
-        grid,
-        num_classes: 3,
-        params: MapParams::default(),
-        stats: VoteStats::default(),
-    };
-    let row = save_map(
-        &data_dir,
-        &db,
-        &blobs.tmp_dir(),
-        &map,
-        MapLineage::default(),
-    )
-    .await
-    .unwrap();
+    let row = store(&server, given_map(grid, evidence), MapLineage::default()).await;
     (server, row)
 }
 
