@@ -484,6 +484,14 @@ async fn every_v1_route_needs_a_token_and_a_scope() {
         if !route.path.starts_with("/v1/") {
             continue;
         }
+        // tus discovery: protocol facts only, asked before any token is at hand.
+        if route.method == reqwest::Method::OPTIONS && route.path == "/v1/uploads" {
+            let r = server
+                .client
+                .request(route.method.clone(), server.url(route.path));
+            assert_eq!(r.send().await.unwrap().status().as_u16(), 204);
+            continue;
+        }
         let path = route.path.replace("{id}", "x").replace("{index}", "0");
         for (token, expected) in [(None, 401), (Some(scopeless.as_str()), 403)] {
             let mut request = server

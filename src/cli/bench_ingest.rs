@@ -42,6 +42,10 @@ pub struct BenchIngestArgs {
     /// Chunk compression of that bag: none, zstd or lz4.
     #[arg(long, default_value = "zstd")]
     pub bag_compression: String,
+    /// Also upload the bundle resumably (`POST /v1/uploads`, `terrasense upload` with its
+    /// default 8 MiB checksummed chunks) in every run, beside the plain upload.
+    #[arg(long)]
+    pub tus: bool,
 }
 
 const WIDTH: u32 = 640;
@@ -357,6 +361,43 @@ fn timed_upload(
     Ok(mb / seconds)
 }
 
+/// The bundle through `terrasense upload`'s client; checks it was stored as a new recording,
+/// deletes it again; returns MB/s.
+fn timed_tus_upload(
+    port: u16,
+    path: &Path,
+    size: u64,
+    run: usize,
+    state_dir: &Path,
+) -> anyhow::Result<f64> {
+    let args = super::upload::UploadArgs {
+        file: path.to_path_buf(),
+        url: format!("http://127.0.0.1:{port}"),
+        token: None,
+        content_type: None,
+        query: String::new(),
+        chunk_bytes: 8 << 20,
+        retries: 0,
+        state_file: Some(state_dir.join(format!("run-{run}.url"))),
+    };
+    let t = Instant::now();
+    let outcome = super::upload::send(&args)?;
+    let seconds = t.elapsed().as_secs_f64();
+    anyhow::ensure!(outcome["status"] == "stored", "tus upload: {outcome}");
+    let recording = &outcome["recording"];
+    let mb = size as f64 / 1e6;
+    println!(
+        "run {run} bundle over tus: stored in {seconds:.2} s = {:.1} MB/s (clips {}, frames {})",
+        mb / seconds,
+        recording["clips"],
+        recording["frames"]
+    );
+    let id = recording["id"].as_str().context("no id")?;
+    let (status, body) = http(port, "DELETE", &format!("/v1/recordings/{id}"), None)?;
+    anyhow::ensure!(status == 204, "delete answered {status}: {body}");
+    Ok(mb / seconds)
+}
+
 fn median(mut values: Vec<f64>) -> f64 {
     values.sort_by(f64::total_cmp);
     values[values.len() / 2]
@@ -411,6 +452,7 @@ pub fn run(args: BenchIngestArgs) -> anyhow::Result<()> {
     let idle_kib = vm_hwm_kib(server.pid())?;
     let mut rates = Vec::new();
     let mut bag_rates = Vec::new();
+    let mut tus_rates = Vec::new();
     for run in 1..=args.runs {
         // Alternate which goes first, so neither always meets a warmer cache.
         let bag_first = run % 2 == 0;
@@ -418,8 +460,14 @@ pub fn run(args: BenchIngestArgs) -> anyhow::Result<()> {
             if let Some((path, size)) = &bag {
                 bag_rates.push(timed_upload(args.port, path, *size, MCAP, run, "bag")?);
             }
+            if args.tus {
+                tus_rates.push(timed_tus_upload(args.port, &bundle, size, run, &work)?);
+            }
         }
         rates.push(timed_upload(args.port, &bundle, size, TAR, run, "bundle")?);
+        if !bag_first && args.tus {
+            tus_rates.push(timed_tus_upload(args.port, &bundle, size, run, &work)?);
+        }
         if !bag_first {
             if let Some((path, size)) = &bag {
                 bag_rates.push(timed_upload(args.port, path, *size, MCAP, run, "bag")?);
@@ -435,6 +483,19 @@ pub fn run(args: BenchIngestArgs) -> anyhow::Result<()> {
         ingest_kib as f64 / 1024.0,
         idle_kib as f64 / 1024.0
     );
+    if args.tus {
+        let ratios: Vec<f64> = tus_rates.iter().zip(&rates).map(|(t, p)| t / p).collect();
+        println!(
+            "tus: median {:.1} MB/s; tus / plain POST in the same run: median {:.2} (runs: {})",
+            median(tus_rates.clone()),
+            median(ratios.clone()),
+            ratios
+                .iter()
+                .map(|r| format!("{r:.2}"))
+                .collect::<Vec<_>>()
+                .join(", ")
+        );
+    }
     if let Some((path, bag_size)) = &bag {
         // Seconds per drive, not MB/s: the two files differ in size.
         let ratios: Vec<f64> = rates

@@ -248,7 +248,9 @@ impl Progress {
     }
 }
 
-pub fn run(args: UploadArgs) -> anyhow::Result<()> {
+/// Uploads FILE and waits for its ingest; returns `GET /v1/uploads/{id}`'s final answer
+/// (stored or rejected).
+pub(super) fn send(args: &UploadArgs) -> anyhow::Result<serde_json::Value> {
     let file_name = args
         .file
         .file_name()
@@ -330,6 +332,11 @@ pub fn run(args: UploadArgs) -> anyhow::Result<()> {
     }
     let outcome = wait_for_outcome(&tus, &url)?;
     forget(state_file.as_deref());
+    Ok(outcome)
+}
+
+pub fn run(args: UploadArgs) -> anyhow::Result<()> {
+    let outcome = send(&args)?;
     match outcome["status"].as_str() {
         Some("stored") => {
             let id = outcome["recording"]["id"].as_str().unwrap_or_default();

@@ -441,7 +441,7 @@ impl JobStore {
     }
 
     /// Claims the next due job for `owner`: the highest priority, then the earliest `run_at`,
-    /// then the oldest; a running job whose lease expired counts as due. Expired jobs out of
+    /// then the oldest (insertion order breaks ties within a millisecond); a running job whose lease expired counts as due. Expired jobs out of
     /// attempts are failed, and expired jobs whose cancel was requested are cancelled, first.
     pub async fn claim(
         &self,
@@ -458,7 +458,7 @@ impl JobStore {
                  SELECT id FROM jobs
                  WHERE (status = 'queued' AND run_at <= ?2)
                     OR (status = 'running' AND lease_expires_at < ?2)
-                 ORDER BY priority DESC, run_at, created_at
+                 ORDER BY priority DESC, run_at, created_at, rowid
                  LIMIT 1)
              RETURNING *",
         )
