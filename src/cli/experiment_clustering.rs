@@ -41,6 +41,10 @@ pub struct ClusteringArgs {
     /// Added white-noise SNRs of the noise sweep, dB, comma separated.
     #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
     pub snr_db: Option<Vec<f64>>,
+    /// Shares of correct triplets for the "ratio of correct triplets" sweep (triplets from the
+    /// ground truth; SE-R), comma separated, e.g. 0.2,0.4,0.6,0.8,1.0.
+    #[arg(long, value_delimiter = ',')]
+    pub correct_ratios: Option<Vec<f64>>,
     /// Table I with image k-means and SE-R only (no AE, DEC, IDEC, DCEC, SE): a timing run.
     #[arg(long)]
     pub se_r_only: bool,
@@ -147,6 +151,9 @@ fn experiment(args: &ClusteringArgs) -> anyhow::Result<ClusteringExperiment> {
     }
     if let Some(f) = &args.triplet_fractions {
         exp.triplet_fractions = f.clone();
+    }
+    if let Some(r) = &args.correct_ratios {
+        exp.correct_ratios = r.clone();
     }
     if let Some(s) = &args.snr_db {
         exp.snr_db = s.clone();

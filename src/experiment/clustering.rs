@@ -112,6 +112,9 @@ pub struct ClusteringExperiment {
     pub triplet_fractions: Vec<f64>,
     /// Added white-noise SNRs of the noise sweep, dB.
     pub snr_db: Vec<f64>,
+    /// Shares of correct triplets of the "ratio of correct triplets" sweep (triplets from the
+    /// ground truth, SE-R only); empty skips it.
+    pub correct_ratios: Vec<f64>,
     /// Held-out drives labelled by the first seed's SE-R and DEC.
     pub label_drives: Vec<DriveSpec>,
     pub preprocess: PreprocessParams,
@@ -143,6 +146,7 @@ impl ClusteringExperiment {
             ablation: true,
             triplet_fractions: vec![0.1, 0.25, 0.5, 1.0],
             snr_db: vec![10.0, 0.0, -10.0],
+            correct_ratios: Vec::new(),
             label_drives: Vec::new(),
             preprocess: PreprocessParams::default(),
             device: Device::Cpu,
@@ -190,6 +194,13 @@ impl ClusteringExperiment {
         }
         if self.k < 2 {
             return bad("k", "must be at least 2");
+        }
+        if self
+            .correct_ratios
+            .iter()
+            .any(|r| !(r.is_finite() && (0.0..=1.0).contains(r)))
+        {
+            return bad("correct_ratios", "must be shares in [0, 1]");
         }
         Ok(())
     }
@@ -480,6 +491,8 @@ pub struct ClusteringReport {
     pub ablation: Vec<AblationRow>,
     pub triplet_sweep: Vec<SweepRow>,
     pub noise_sweep: Vec<SweepRow>,
+    /// SE-R on ground-truth triplets of which a given share is correct.
+    pub correct_ratio_sweep: Vec<(f64, Score)>,
     /// Scored clips per seed's drive, and the majority class's share (the accuracy of
     /// putting every clip in one cluster).
     pub drives: Vec<(u64, usize, f64)>,
@@ -988,6 +1001,26 @@ pub fn run(
     drop(labellers);
     checkpoint(&report);
 
+    for &ratio in &exp.correct_ratios {
+        let sweep = truth_triplets(&data.truth, triplets.len(), ratio, seed);
+        let (_, fit, _) = train_and_cluster(
+            exp,
+            &data.spectrograms,
+            EpochTriplets::Fixed(&sweep),
+            0.5,
+            seed,
+        )?;
+        let score = data.score(&fit.assignments, exp.k)?;
+        log(&format!(
+            "{:.0} % correct triplets: SE-R accuracy {:.3} NMI {:.3}",
+            ratio * 100.0,
+            score.accuracy,
+            score.nmi
+        ));
+        report.correct_ratio_sweep.push((ratio, score));
+        checkpoint(&report);
+    }
+
     if !exp.baselines {
         // A timing run: no SE to compare against in the sweeps.
         return Ok(report);
@@ -1043,6 +1076,59 @@ pub fn run(
         report.noise_sweep.push(SweepRow { x: snr, se, se_r });
     }
     Ok(report)
+}
+
+/// `count` triplets from the ground truth of which the share `ratio` (rounded) is correct: a
+/// positive of the anchor's class and a negative of another; the rest are wrong the other way
+/// round (a positive of another class, a negative of the anchor's). The paper's "ratio of
+/// correct triplets": how much SE-R leans on the vision side forming triplets right.
+pub fn truth_triplets(
+    truth: &[Option<usize>],
+    count: usize,
+    ratio: f64,
+    seed: u64,
+) -> Vec<Triplet> {
+    use rand::seq::{IndexedRandom, SliceRandom};
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5241_5449_4f00);
+    let mut by_class: std::collections::BTreeMap<usize, Vec<usize>> = Default::default();
+    for (slot, class) in truth.iter().enumerate() {
+        if let Some(c) = class {
+            by_class.entry(*c).or_default().push(slot);
+        }
+    }
+    let labelled: Vec<(usize, usize)> = by_class
+        .iter()
+        .flat_map(|(&c, slots)| slots.iter().map(move |&s| (s, c)))
+        .collect();
+    if by_class.len() < 2 {
+        return Vec::new();
+    }
+    let correct = (ratio * count as f64).round() as usize;
+    let mut out: Vec<Triplet> = (0..count)
+        .filter_map(|i| {
+            let &(anchor, class) = labelled.choose(&mut rng)?;
+            let same = by_class[&class].choose(&mut rng)?;
+            let other_class = loop {
+                let &(_, c) = labelled.choose(&mut rng)?;
+                if c != class {
+                    break c;
+                }
+            };
+            let other = by_class[&other_class].choose(&mut rng)?;
+            let (positive, negative) = if i < correct {
+                (*same, *other)
+            } else {
+                (*other, *same)
+            };
+            Some(Triplet {
+                anchor,
+                positive,
+                negative,
+            })
+        })
+        .collect();
+    out.shuffle(&mut rng);
+    out
 }
 
 fn mean_std(values: &[f64]) -> (f64, f64) {
@@ -1269,10 +1355,61 @@ impl ClusteringReport {
                 );
             }
         }
+        if !self.correct_ratio_sweep.is_empty() {
+            push(
+                &mut md,
+                &format!(
+                    "\n## Ratio of correct triplets (seed {}, SE-R)\n",
+                    exp.seeds[0]
+                ),
+            );
+            push(&mut md, "Triplets drawn from the ground truth instead of the camera, as many as Table I's per epoch, one fixed set: the given share correct (a positive of the anchor's class, a negative of another), the rest wrong the other way round (a positive of another class, a negative of the anchor's); `experiment::clustering::truth_triplets`. The paper: 93.3 % at 0.8, 32 % at 0.2.\n");
+            push(
+                &mut md,
+                "| share of correct triplets | SE-R accuracy (%) | SE-R NMI |",
+            );
+            push(&mut md, "| --- | --- | --- |");
+            for (ratio, score) in &self.correct_ratio_sweep {
+                push(
+                    &mut md,
+                    &format!(
+                        "| {ratio:.1} | {:.1} | {:.3} |",
+                        score.accuracy * 100.0,
+                        score.nmi
+                    ),
+                );
+            }
+        }
         push(&mut md, "\n## Assignments written\n");
         for path in &self.assignments_written {
             push(&mut md, &format!("- `{}`", path.display()));
         }
         md
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn truth_triplets_are_correct_in_the_share_asked_and_wrong_the_other_way_round() {
+        let truth: Vec<Option<usize>> = (0..60).map(|i| (i % 7 != 0).then_some(i % 3)).collect();
+        for ratio in [0.0, 0.2, 0.8, 1.0] {
+            let triplets = truth_triplets(&truth, 500, ratio, 4);
+            assert_eq!(triplets.len(), 500);
+            let class = |s: usize| truth[s].expect("only labelled slots are drawn");
+            let correct = triplets
+                .iter()
+                .filter(|t| class(t.positive) == class(t.anchor))
+                .count();
+            assert_eq!(correct, (ratio * 500.0).round() as usize);
+            for t in &triplets {
+                let (a, p, n) = (class(t.anchor), class(t.positive), class(t.negative));
+                // Exactly one of positive and negative shares the anchor's class.
+                assert!((p == a) != (n == a), "{t:?}");
+            }
+        }
+        assert!(truth_triplets(&[Some(1), Some(1), None], 10, 0.5, 0).is_empty());
     }
 }
