@@ -71,6 +71,10 @@ pub struct LadderArgs {
     /// Score every n-th kept frame of the held-out drive.
     #[arg(long, default_value_t = 2)]
     pub eval_stride: usize,
+    /// Run the map stage alone: the drive (no patch features), "3. true masks → map", "4. true
+    /// map" and the routes, no training and no held-out drives (minutes, not hours).
+    #[arg(long)]
+    pub maps_only: bool,
     /// `auto` (CUDA when available), `cpu` or `cuda`.
     #[arg(long, default_value = "auto", env = "TERRASENSE_DEVICE")]
     pub device: DeviceChoice,
@@ -128,6 +132,7 @@ pub fn run(args: LadderArgs) -> anyhow::Result<()> {
     config.route_pairs = args.route_pairs;
     config.unknown_cost = args.unknown_cost;
     config.eval_stride = args.eval_stride;
+    config.maps_only = args.maps_only;
     config.device = args.device.resolve()?;
     config.command = format!(
         "terrasense {}",

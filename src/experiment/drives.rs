@@ -120,6 +120,14 @@ impl PreparedDrive {
         Trajectory::parse_tum(&text).map_err(|e| data(&path, e))
     }
 
+    /// The simulator's true poses (`gt/poses_true.tum`): the ground truth of the SLAM stage,
+    /// for the ladder's rung that fuses by them.
+    pub fn true_trajectory(&self) -> Result<Trajectory, ExperimentError> {
+        let path = self.gt_dir().join("poses_true.tum");
+        let text = std::fs::read_to_string(&path).map_err(io(&path))?;
+        Trajectory::parse_tum(&text).map_err(|e| data(&path, e))
+    }
+
     pub fn bundle_dir(&self) -> PathBuf {
         self.dir.join("bundle")
     }
@@ -153,6 +161,27 @@ pub fn prepare_drive(
     params: &PreprocessParams,
     efficientnet: &mut dyn FnMut() -> Result<EfficientNetLite0, ExperimentError>,
 ) -> Result<PreparedDrive, ExperimentError> {
+    let drive = prepare_frames(work, spec, params)?;
+    if !drive
+        .features_dir()
+        .join(PatchFeatures::CLIPS_FILE)
+        .is_file()
+    {
+        let net = efficientnet()?;
+        let features = PatchFeatures::compute(&drive.artifacts()?, &net)?;
+        features.write(&drive.features_dir())?;
+    }
+    Ok(drive)
+}
+
+/// Simulates and preprocesses one drive under `work/drives/` without the patch features,
+/// which only the audio stage reads: what mapping needs (frames, poses, ground truth).
+/// [`prepare_drive`] on the same folder later adds the features.
+pub fn prepare_frames(
+    work: &Path,
+    spec: &DriveSpec,
+    params: &PreprocessParams,
+) -> Result<PreparedDrive, ExperimentError> {
     let drive = PreparedDrive {
         spec: spec.clone(),
         dir: work.join("drives").join(spec.name()),
@@ -168,15 +197,6 @@ pub fn prepare_drive(
         preprocess::preprocess(&input, params, &tmp, &Silent)?;
         let _ = std::fs::remove_dir_all(&artifacts);
         std::fs::rename(&tmp, &artifacts).map_err(io(&artifacts))?;
-    }
-    if !drive
-        .features_dir()
-        .join(PatchFeatures::CLIPS_FILE)
-        .is_file()
-    {
-        let net = efficientnet()?;
-        let features = PatchFeatures::compute(&drive.artifacts()?, &net)?;
-        features.write(&drive.features_dir())?;
     }
     Ok(drive)
 }

@@ -10,6 +10,8 @@
 //!    cluster;
 //! 3. **true masks**: the simulator's dense masks of the same frames, fused by the same builder
 //!    with the same (SLAM-noisy) poses;
+//!    3b. **true masks by true poses**: the same masks fused by the simulator's true poses, so
+//!    what the SLAM noise costs is a number of its own;
 //! 4. **true map**: the world raster itself;
 //!
 //! beside them the reference **shortest route** (every cell costs 1) on the learned map, and
@@ -31,7 +33,8 @@ use rand_chacha::ChaCha8Rng;
 use tch::Device;
 
 use super::clustering::{ClusteringExperimentError, DriveData};
-use super::drives::{prepare_drive, DriveSpec, ExperimentError, PreparedDrive};
+use super::drives::{prepare_drive, prepare_frames, DriveSpec, ExperimentError, PreparedDrive};
+use super::route_picture::{self, RouteAudit, RoutePicture, RouteRecord};
 use super::segmentation::{
     bev_image, drive_gains, pixel_matching, predict_drives, samples, score, visibility,
     FrameColors, LabelSource, Log,
@@ -127,6 +130,13 @@ pub enum LadderError {
     NoMask { path: PathBuf, frame: usize },
     #[error("class {0:?} has no ground-truth cost")]
     NoCost(String),
+    #[error("{}: {source}", path.display())]
+    Picture {
+        path: PathBuf,
+        source: image::ImageError,
+    },
+    #[error("{0} needs the held-out drives, which a maps-only run does not prepare")]
+    NoHeldOut(&'static str),
     #[error("parameter {field}: {message}")]
     Param {
         field: &'static str,
@@ -164,6 +174,9 @@ pub struct LadderConfig {
     pub device: Device,
     /// The command line, for the report.
     pub command: String,
+    /// Run the map stage alone: the drive, "3. true masks → map", "4. true map" and the
+    /// routes, no training (minutes instead of hours), and no held-out drives.
+    pub maps_only: bool,
 }
 
 impl LadderConfig {
@@ -185,6 +198,7 @@ impl LadderConfig {
             eval_stride: 2,
             device: Device::Cpu,
             command: String::new(),
+            maps_only: false,
         }
     }
 
@@ -198,7 +212,7 @@ impl LadderConfig {
         if self.seeds.is_empty() {
             return bad("seeds", "list at least one seed");
         }
-        if self.seeds.contains(&self.held_out_seed) {
+        if !self.maps_only && self.seeds.contains(&self.held_out_seed) {
             return bad("held_out_seed", "must not be one of the training seeds");
         }
         if !(2..=254).contains(&self.k) {
@@ -227,19 +241,34 @@ pub enum Rung {
     TrueClipClasses,
     DenseSupervised,
     TrueMasks,
+    TrueMasksTruePoses,
     TrueMap,
     Shortest,
 }
 
 impl Rung {
+    /// A file-name form of the rung.
+    pub fn slug(self) -> &'static str {
+        match self {
+            Rung::Learned => "1-learned",
+            Rung::TrueClipClasses => "2-true-clip-classes",
+            Rung::DenseSupervised => "dense-supervised",
+            Rung::TrueMasks => "3-true-masks",
+            Rung::TrueMasksTruePoses => "3b-true-masks-true-poses",
+            Rung::TrueMap => "4-true-map",
+            Rung::Shortest => "shortest",
+        }
+    }
+
     pub fn label(self) -> &'static str {
         match self {
             Rung::Learned => "1. learned (SE-R → k-means → segmentation → map)",
             Rung::TrueClipClasses => "2. true clip classes → segmentation → map",
             Rung::DenseSupervised => "dense-supervised segmentation (ceiling)",
             Rung::TrueMasks => "3. true masks → map",
+            Rung::TrueMasksTruePoses => "3b. true masks by true poses → map",
             Rung::TrueMap => "4. true map",
-            Rung::Shortest => "shortest route (learned map, every cell 1)",
+            Rung::Shortest => "shortest route (reference map, every cell 1)",
         }
     }
 }
@@ -287,10 +316,14 @@ pub struct RungScores {
     /// Routes that may cross ground the map does not know (at the unknown cost), scored
     /// against the optimum over the whole true map.
     pub routes: Option<RouteSummary>,
-    /// Routes kept to the ground the learned map knows (unknown cells impassable), scored
+    /// Routes kept to the ground the reference map knows (unknown cells impassable), scored
     /// against the optimum over the true map restricted to that ground: map quality alone,
     /// without the loss of ground no frame saw.
     pub routes_known: Option<RouteSummary>,
+    /// The picture of the worst of `routes_known` (module `route_picture`), when drawn.
+    pub worst_known_picture: Option<PathBuf>,
+    /// That route's and the optimum's moves on the truth, split by what the map misread.
+    pub worst_known_audit: Option<(RouteAudit, RouteAudit)>,
 }
 
 impl RungScores {
@@ -306,6 +339,8 @@ impl RungScores {
             map_by_fusion: Vec::new(),
             routes: None,
             routes_known: None,
+            worst_known_picture: None,
+            worst_known_audit: None,
         }
     }
 }
@@ -322,6 +357,8 @@ pub struct SeedResult {
     /// The class name each SE-R cluster was given (Hungarian on the training clips).
     pub cluster_names: Vec<Option<String>>,
     pub pairs: usize,
+    /// Start and goal of every pair, world metres.
+    pub route_ends: Vec<RoutePair>,
     pub min_separation_m: f64,
     pub rungs: Vec<RungScores>,
     /// (stage, seconds) in the order run.
@@ -337,7 +374,8 @@ impl SeedResult {
 #[derive(Debug, Clone, PartialEq)]
 pub struct LadderReport {
     pub classes: Vec<String>,
-    pub held_out: String,
+    /// The held-out day drive (`None` in a maps-only run).
+    pub held_out: Option<String>,
     /// The held-out drive at dusk, when scored.
     pub held_out_dusk: Option<String>,
     pub seeds: Vec<SeedResult>,
@@ -349,41 +387,57 @@ pub struct LadderReport {
 pub fn run(config: &LadderConfig, log: &dyn Fn(&str)) -> Result<LadderReport> {
     config.validate()?;
     let started = Instant::now();
-    log(&format!(
-        "preparing the held-out day drive (seed {})",
-        config.held_out_seed
-    ));
-    let held_out = HeldOut {
-        day: prepare(
-            config,
-            &DriveSpec::day(config.held_out_seed, config.minutes),
-        )?,
-        dusk: match config.held_out_dusk {
-            true => {
-                log("preparing the held-out drive at dusk");
-                Some(prepare(
-                    config,
-                    &DriveSpec::dusk(config.held_out_seed, config.minutes),
-                )?)
-            }
-            false => None,
-        },
+    let held_out = match config.maps_only {
+        true => None,
+        false => Some(prepare_held_out(config, log)?),
     };
     let mut report = LadderReport {
-        classes: Truth::load(&held_out.day.gt_dir())?.classes().to_vec(),
-        held_out: held_out.day.spec.name(),
-        held_out_dusk: held_out.dusk.as_ref().map(|d| d.spec.name()),
+        classes: match &held_out {
+            Some(h) => Truth::load(&h.day.gt_dir())?.classes().to_vec(),
+            // Filled from the first training drive's ground truth.
+            None => Vec::new(),
+        },
+        held_out: held_out.as_ref().map(|h| h.day.spec.name()),
+        held_out_dusk: held_out
+            .as_ref()
+            .and_then(|h| h.dusk.as_ref())
+            .map(|d| d.spec.name()),
         seeds: Vec::new(),
         seconds: 0.0,
     };
     for &seed in &config.seeds {
-        let result = run_seed(config, seed, &held_out, &report.classes, log)?;
+        let result = match &held_out {
+            Some(h) => run_seed(config, seed, h, &report.classes, log)?,
+            None => run_maps_seed(config, seed, &mut report.classes, log)?,
+        };
         report.seeds.push(result);
         report.seconds = started.elapsed().as_secs_f64();
         write_report(config, &report)?;
         log(&format!("seed {seed} done: wrote {}", config.out.display()));
     }
     Ok(report)
+}
+
+fn prepare_held_out(config: &LadderConfig, log: &dyn Fn(&str)) -> Result<HeldOut> {
+    log(&format!(
+        "preparing the held-out day drive (seed {})",
+        config.held_out_seed
+    ));
+    let day = prepare(
+        config,
+        &DriveSpec::day(config.held_out_seed, config.minutes),
+    )?;
+    let dusk = match config.held_out_dusk {
+        true => {
+            log("preparing the held-out drive at dusk");
+            Some(prepare(
+                config,
+                &DriveSpec::dusk(config.held_out_seed, config.minutes),
+            )?)
+        }
+        false => None,
+    };
+    Ok(HeldOut { day, dusk })
 }
 
 /// The drives masks are scored on: never trained on.
@@ -424,7 +478,8 @@ struct SeedData<'a> {
     config: &'a LadderConfig,
     drive: PreparedDrive,
     truth: Truth,
-    held_out: &'a HeldOut,
+    /// `None` in a maps-only run.
+    held_out: Option<&'a HeldOut>,
     classes: &'a [String],
     log: &'a dyn Fn(&str),
 }
@@ -446,7 +501,7 @@ fn run_seed(
         config,
         truth: Truth::load(&drive.gt_dir())?,
         drive,
-        held_out,
+        held_out: Some(held_out),
         classes,
         log,
     };
@@ -485,19 +540,13 @@ fn run_seed(
     }
 
     let identity = identity_matching(classes.len());
-    let (masks_map, masks_variants) = clock.time("true masks: map", || fuse_true_masks(&s))?;
-    let mut true_masks = RungScores::new(Rung::TrueMasks);
-    true_masks.map = Some(score_predicted_map(&s.truth, &masks_map.grid, &identity));
-    true_masks.map_by_fusion = masks_variants
-        .iter()
-        .map(|m| score_predicted_map(&s.truth, &m.grid, &identity))
-        .collect();
-    let mut true_map = RungScores::new(Rung::TrueMap);
-    true_map.map = Some(score_predicted_map(&s.truth, &s.truth.world, &identity));
+    let (mut true_masks, masks_map) = true_masks_rung(&s, &mut clock)?;
+    let (mut true_poses, true_poses_map) = true_poses_rung(&s, &mut clock)?;
+    let mut true_map = true_map_rung(&s);
 
     let (pairs, min_separation_m) = route_pairs(
         &learned_map,
-        &[&true_clip_map, &masks_map.grid],
+        &[&true_clip_map, &masks_map],
         &s.truth.world,
         config.route_pairs,
         seed,
@@ -507,20 +556,21 @@ fn run_seed(
         pairs.len()
     ));
     let mut shortest = RungScores::new(Rung::Shortest);
-    let (anywhere, known) = clock.time("routes", || {
+    clock.time("routes", || {
         score_routes(
             &s,
             &pairs,
-            [
-                (&mut learned, &learned_map, &naming),
-                (&mut true_clip, &true_clip_map, &true_naming),
-                (&mut true_masks, &masks_map.grid, &identity),
-                (&mut true_map, &s.truth.world, &identity),
+            (&learned_map, &naming),
+            &mut [
+                RouteMap::new(&mut learned, Some(&learned_map), &naming),
+                RouteMap::new(&mut true_clip, Some(&true_clip_map), &true_naming),
+                RouteMap::new(&mut true_masks, Some(&masks_map), &identity),
+                RouteMap::new(&mut true_poses, Some(&true_poses_map), &identity),
+                RouteMap::new(&mut true_map, None, &identity),
             ],
+            &mut shortest,
         )
     })?;
-    shortest.routes = Some(anywhere);
-    shortest.routes_known = Some(known);
 
     Ok(SeedResult {
         seed,
@@ -534,75 +584,300 @@ fn run_seed(
             .map(|c| c.and_then(|c| classes.get(c).cloned()))
             .collect(),
         pairs: pairs.len(),
+        route_ends: pairs,
         min_separation_m,
-        rungs: vec![learned, true_clip, dense, true_masks, true_map, shortest],
+        rungs: vec![
+            learned, true_clip, dense, true_masks, true_poses, true_map, shortest,
+        ],
         stages: clock.stages,
     })
 }
 
+/// The map stage alone (`LadderConfig::maps_only`): the drive's frames and ground truth (no
+/// patch features), "3. true masks → map", "4. true map" and the shortest route, pairs drawn
+/// among the cells the masks' map and the truth know, the masks' map the reference (the
+/// mapped area, the shortest route). No rung trains, so what the map stage itself loses on
+/// routes is measured in minutes.
+fn run_maps_seed(
+    config: &LadderConfig,
+    seed: u64,
+    classes: &mut Vec<String>,
+    log: &dyn Fn(&str),
+) -> Result<SeedResult> {
+    let mut clock = Stopwatch::default();
+    log(&format!("seed {seed}: preparing the drive (maps only)"));
+    let drive = clock.time("drive: simulation, preprocessing", || {
+        Ok(prepare_frames(
+            &config.work_dir,
+            &DriveSpec::day(seed, config.minutes),
+            &PreprocessParams::default(),
+        )?)
+    })?;
+    let truth = Truth::load(&drive.gt_dir())?;
+    if classes.is_empty() {
+        *classes = truth.classes().to_vec();
+    }
+    let s = SeedData {
+        config,
+        drive,
+        truth,
+        held_out: None,
+        classes,
+        log,
+    };
+    let identity = identity_matching(classes.len());
+    let (mut true_masks, masks_map) = true_masks_rung(&s, &mut clock)?;
+    let (mut true_poses, true_poses_map) = true_poses_rung(&s, &mut clock)?;
+    let mut true_map = true_map_rung(&s);
+    let (pairs, min_separation_m) =
+        route_pairs(&masks_map, &[], &s.truth.world, config.route_pairs, seed);
+    log(&format!(
+        "seed {seed}: {} route pairs at least {min_separation_m:.1} m apart",
+        pairs.len()
+    ));
+    let mut shortest = RungScores::new(Rung::Shortest);
+    clock.time("routes", || {
+        score_routes(
+            &s,
+            &pairs,
+            (&masks_map, &identity),
+            &mut [
+                RouteMap::new(&mut true_masks, Some(&masks_map), &identity),
+                RouteMap::new(&mut true_poses, Some(&true_poses_map), &identity),
+                RouteMap::new(&mut true_map, None, &identity),
+            ],
+            &mut shortest,
+        )
+    })?;
+    Ok(SeedResult {
+        seed,
+        drive: s.drive.spec.name(),
+        clips: 0,
+        triplets_per_epoch: 0,
+        weak_frames: 0,
+        cluster_names: Vec::new(),
+        pairs: pairs.len(),
+        route_ends: pairs,
+        min_separation_m,
+        rungs: vec![true_masks, true_poses, true_map, shortest],
+        stages: clock.stages,
+    })
+}
+
+/// "3. true masks → map": the simulator's dense masks of the drive's kept frames fused by the
+/// bundle's (SLAM-noisy) poses, scored on the world; returns the rung and its map.
+fn true_masks_rung(s: &SeedData, clock: &mut Stopwatch) -> Result<(RungScores, ClassGrid)> {
+    let poses = trajectory(&s.drive)?;
+    masks_by_poses_rung(s, clock, Rung::TrueMasks, &poses)
+}
+
+/// "3b. true masks by true poses → map": the same masks fused by the simulator's true poses,
+/// which leaves the SLAM noise out; returns the rung and its map.
+fn true_poses_rung(s: &SeedData, clock: &mut Stopwatch) -> Result<(RungScores, ClassGrid)> {
+    let poses = s.drive.true_trajectory()?;
+    masks_by_poses_rung(s, clock, Rung::TrueMasksTruePoses, &poses)
+}
+
+fn masks_by_poses_rung(
+    s: &SeedData,
+    clock: &mut Stopwatch,
+    rung: Rung,
+    poses: &Trajectory,
+) -> Result<(RungScores, ClassGrid)> {
+    let identity = identity_matching(s.classes.len());
+    let stage = format!("{}: map", rung.label());
+    let (masks_map, masks_variants) = clock.time(stage, || fuse_true_masks(s, poses))?;
+    let mut rung = RungScores::new(rung);
+    rung.map = Some(score_predicted_map(&s.truth, &masks_map.grid, &identity));
+    rung.map_by_fusion = masks_variants
+        .iter()
+        .map(|m| score_predicted_map(&s.truth, &m.grid, &identity))
+        .collect();
+    Ok((rung, masks_map.grid))
+}
+
+/// "4. true map": the world raster itself.
+fn true_map_rung(s: &SeedData) -> RungScores {
+    let mut rung = RungScores::new(Rung::TrueMap);
+    let identity = identity_matching(s.classes.len());
+    rung.map = Some(score_predicted_map(&s.truth, &s.truth.world, &identity));
+    rung
+}
+
+/// A rung's map for the routes: the scores to fill in, its raster (`None`: the true map, which
+/// within the mapped area knows that area only) and its clusters' names.
+struct RouteMap<'a> {
+    scores: &'a mut RungScores,
+    grid: Option<&'a ClassGrid>,
+    naming: &'a Matching,
+}
+
+impl<'a> RouteMap<'a> {
+    fn new(scores: &'a mut RungScores, grid: Option<&'a ClassGrid>, naming: &'a Matching) -> Self {
+        Self {
+            scores,
+            grid,
+            naming,
+        }
+    }
+}
+
 /// Plans the pairs on every rung's map with the ground-truth costs of its (named) classes and
-/// on the learned map with every cell 1, scores each route on the true map, and fills in each
-/// rung's routes, twice: crossing unknown ground at the unknown cost, and kept to the ground
-/// the learned map knows; returns the shortest route's two summaries.
+/// on the reference map (the learned one; the masks' in a maps-only run) with every cell 1,
+/// scores each route on the true map, and fills in each rung's routes twice: crossing unknown
+/// ground at the unknown cost, and kept to the ground the reference map knows ("the mapped
+/// area"); `shortest` gets the reference routes' two summaries. Draws each rung's worst route
+/// within the mapped area.
 fn score_routes(
     s: &SeedData,
     pairs: &[RoutePair],
-    maps: [(&mut RungScores, &ClassGrid, &Matching); 4],
-) -> Result<(RouteSummary, RouteSummary)> {
-    let [(l, lg, lm), (c, cg, cm), (t, tg, tm), (m, _, mm)] = maps;
-    let known_truth = restrict_to_known(&s.truth.world, lg)?;
+    reference: (&ClassGrid, &Matching),
+    maps: &mut [RouteMap],
+    shortest: &mut RungScores,
+) -> Result<()> {
+    let known_truth = restrict_to_known(&s.truth.world, reference.0)?;
     let anywhere = score_routes_on(
         s,
         pairs,
-        &mut [
-            (&mut *l, lg, lm),
-            (&mut *c, cg, cm),
-            (&mut *t, tg, tm),
-            (&mut *m, &s.truth.world, mm),
-        ],
+        reference.0,
+        maps,
         Some(s.config.unknown_cost),
         &s.truth.world,
     )?;
-    // Within the mapped area the true-map rung knows the truth of that area only.
-    let known = score_routes_on(
-        s,
-        pairs,
-        &mut [(l, lg, lm), (c, cg, cm), (t, tg, tm), (m, &known_truth, mm)],
-        None,
-        &known_truth,
-    )?;
-    Ok((anywhere, known))
+    let known = score_routes_on(s, pairs, reference.0, maps, None, &known_truth)?;
+    shortest.routes = Some(summarise(&scores_of(&anywhere), &scores_of(&anywhere)));
+    shortest.routes_known = Some(summarise(&scores_of(&known), &scores_of(&known)));
+    let mut reference_map = RouteMap::new(shortest, Some(reference.0), reference.1);
+    draw_worst(s, &mut reference_map, reference.0, &known, &known_truth)?;
+    Ok(())
 }
 
 /// One pass of [`score_routes`]: unknown cells cost `unknown` (`None`: impassable) on every
-/// map, routes are scored on `truth`; fills `routes` or `routes_known` accordingly.
+/// map, routes are scored on `truth`; fills `routes` or `routes_known` accordingly (drawing
+/// each rung's worst route for the latter) and returns the reference's routes.
 fn score_routes_on(
     s: &SeedData,
     pairs: &[RoutePair],
-    maps: &mut [(&mut RungScores, &ClassGrid, &Matching); 4],
+    reference: &ClassGrid,
+    maps: &mut [RouteMap],
     unknown: Option<f64>,
     truth: &ClassGrid,
-) -> Result<RouteSummary> {
+) -> Result<Vec<Option<PlannedRoute>>> {
     let truth_costs = class_costs(&identity_matching(s.classes.len()), s.classes, unknown)?;
     let mut unit = CostTable::default();
     unit.set(UNKNOWN_CLASS, unknown.map(|_| 1.0))?;
-    let reference = plan_all(maps[0].1, &unit, pairs, truth, &truth_costs)?;
-    for (rung, grid, matching) in maps.iter_mut() {
-        let costs = class_costs(matching, s.classes, unknown)?;
-        let summary = summarise(
-            &plan_all(grid, &costs, pairs, truth, &truth_costs)?,
-            &reference,
-        );
+    let shortest = plan_all(reference, &unit, pairs, truth, &truth_costs)?;
+    for map in maps.iter_mut() {
+        // Within the mapped area every map keeps to the reference's known cells, so a map
+        // fused by other poses (3b) knows no ground the truth there lacks.
+        let restricted = match unknown {
+            Some(_) => None,
+            None => map
+                .grid
+                .map(|g| restrict_to_known(g, reference))
+                .transpose()?,
+        };
+        let grid = restricted.as_ref().or(map.grid).unwrap_or(truth);
+        let costs = class_costs(map.naming, s.classes, unknown)?;
+        let planned = plan_all(grid, &costs, pairs, truth, &truth_costs)?;
+        let summary = summarise(&scores_of(&planned), &scores_of(&shortest));
         match unknown {
-            Some(_) => rung.routes = Some(summary),
-            None => rung.routes_known = Some(summary),
+            Some(_) => map.scores.routes = Some(summary),
+            None => {
+                map.scores.routes_known = Some(summary);
+                draw_worst(s, map, grid, &planned, truth)?;
+            }
         }
     }
-    Ok(summarise(&reference, &reference))
+    Ok(shortest)
 }
 
-/// The true map with every cell the learned map does not know (by the cell centre's world
-/// position) made unknown.
+/// Writes the picture of the rung's worst route within the mapped area (the highest ratio)
+/// beside the optimum on `truth`, into `<work dir>/ladder-routes/`, and names it in the rung's
+/// scores. A rung with no scored route gets none.
+fn draw_worst(
+    s: &SeedData,
+    map: &mut RouteMap,
+    grid: &ClassGrid,
+    planned: &[Option<PlannedRoute>],
+    truth: &ClassGrid,
+) -> Result<()> {
+    let worst = planned
+        .iter()
+        .flatten()
+        .filter_map(|p| Some((p, p.scores.ratio?)))
+        .max_by(|a, b| a.1.total_cmp(&b.1));
+    let Some((worst, ratio)) = worst else {
+        return Ok(());
+    };
+    let truth_costs = class_costs(&identity_matching(s.classes.len()), s.classes, None)?;
+    let (start, goal) = (worst.path[0], worst.path[worst.path.len() - 1]);
+    let Ok(optimum) = plan_route(truth, &truth_costs, start, goal, Algorithm::AStar) else {
+        return Ok(());
+    };
+    let picture = RoutePicture {
+        truth,
+        map: grid,
+        naming: map.naming,
+        classes: s.classes,
+        route: &worst.path,
+        optimum: &optimum.path,
+    };
+    let path = picture_path(s, map.scores.rung);
+    let written = picture
+        .write(&path)
+        .map_err(|source| LadderError::Picture {
+            path: path.clone(),
+            source,
+        })?;
+    map.scores.worst_known_picture = written.then_some(path.clone());
+    let audit = |p: &[[f64; 2]]| RouteAudit::of(p, truth, grid, map.naming, &truth_costs);
+    let record = RouteRecord {
+        rung: map.scores.rung.label(),
+        ratio,
+        route: &worst.path,
+        optimum: &optimum.path,
+        route_audit: audit(&worst.path),
+        optimum_audit: audit(&optimum.path),
+        map_georef: *grid.georef(),
+    };
+    map.scores.worst_known_audit = Some((record.route_audit, record.optimum_audit));
+    write_record(&path, &record, grid)
+}
+
+/// The worst route's record (`.json`) and the rung's map raster (`-map.png`) beside its
+/// picture, so the routes and the map can be studied cell by cell.
+fn write_record(picture: &Path, record: &RouteRecord, grid: &ClassGrid) -> Result<()> {
+    let io = |path: &Path| {
+        let path = path.to_path_buf();
+        move |source| LadderError::Io { path, source }
+    };
+    let json = picture.with_extension("json");
+    let text = serde_json::to_vec(record).map_err(|e| LadderError::Io {
+        path: json.clone(),
+        source: e.into(),
+    })?;
+    std::fs::write(&json, text).map_err(io(&json))?;
+    let raster = picture.with_extension("map.png");
+    crate::mapping::export::classes_image(grid)
+        .save(&raster)
+        .map_err(|source| LadderError::Picture {
+            path: raster.clone(),
+            source,
+        })
+}
+
+/// `<work dir>/ladder-routes/<drive>-<rung>-worst-within-mapped.png`.
+fn picture_path(s: &SeedData, rung: Rung) -> PathBuf {
+    s.config.work_dir.join("ladder-routes").join(format!(
+        "{}-{}-worst-within-mapped.png",
+        s.drive.spec.name(),
+        rung.slug()
+    ))
+}
+
+/// `truth` (or any map) with every cell the reference map does not know (by the cell centre's
+/// world position) made unknown.
 fn restrict_to_known(truth: &ClassGrid, learned: &ClassGrid) -> Result<ClassGrid> {
     let geo = *truth.georef();
     let cells = truth
@@ -894,9 +1169,10 @@ fn held_out_scores(
         let matching = pixel_matching(&eval, model.num_classes(), s.classes.len(), identity);
         Ok(score(&eval, &matching)?.0)
     };
+    let held_out = s.held_out.ok_or(LadderError::NoHeldOut("scoring masks"))?;
     Ok(HeldOutScores {
-        day: on(&s.held_out.day)?,
-        dusk: s.held_out.dusk.as_ref().map(on).transpose()?,
+        day: on(&held_out.day)?,
+        dusk: held_out.dusk.as_ref().map(on).transpose()?,
     })
 }
 
@@ -951,9 +1227,9 @@ fn fuse(
     s: &SeedData,
     artifacts: &Artifacts,
     k: usize,
+    trajectory: &Trajectory,
     masks: &mut dyn FnMut(&[usize]) -> Result<Vec<FrameMask>>,
 ) -> Result<(FusedMap, Vec<FusedMap>)> {
-    let trajectory = trajectory(&s.drive)?;
     let mut builder = MapBuilder::new(s.config.map, &artifacts.manifest.bev, k)?;
     let mut variants = MAP_VARIANTS
         .iter()
@@ -980,9 +1256,9 @@ fn fuse(
                 probabilities: mask.probabilities.as_deref(),
                 confidence: Some(&mask.confidence),
             };
-            builder.add_frame_at(&trajectory, t, labels)?;
+            builder.add_frame_at(trajectory, t, labels)?;
             for variant in &mut variants {
-                variant.add_frame_at(&trajectory, t, labels)?;
+                variant.add_frame_at(trajectory, t, labels)?;
             }
         }
     }
@@ -1027,11 +1303,13 @@ fn fuse_predictions(s: &SeedData, model: &SegmentationModel) -> Result<(FusedMap
             })
             .collect()
     };
-    fuse(s, &artifacts, model.num_classes(), &mut masks)
+    let trajectory = trajectory(&s.drive)?;
+    fuse(s, &artifacts, model.num_classes(), &trajectory, &mut masks)
 }
 
-/// The simulator's dense masks of the same frames, fused (one-hot probabilities for Bayes).
-fn fuse_true_masks(s: &SeedData) -> Result<(FusedMap, Vec<FusedMap>)> {
+/// The simulator's dense masks of the same frames, fused by `trajectory` (one-hot
+/// probabilities for Bayes).
+fn fuse_true_masks(s: &SeedData, trajectory: &Trajectory) -> Result<(FusedMap, Vec<FusedMap>)> {
     let artifacts = s.drive.artifacts()?;
     let k = s.classes.len();
     let bayes = s.config.map.fusion == Fusion::Bayes;
@@ -1055,7 +1333,7 @@ fn fuse_true_masks(s: &SeedData) -> Result<(FusedMap, Vec<FusedMap>)> {
             })
             .collect()
     };
-    fuse(s, &artifacts, k, &mut masks)
+    fuse(s, &artifacts, k, trajectory, &mut masks)
 }
 
 /// K × H × W probabilities, 1 for each pixel's class.
@@ -1147,23 +1425,41 @@ fn route_pairs(
     (pairs, min_separation)
 }
 
+/// A planned route (cell centres) and its scores on the true map.
+struct PlannedRoute {
+    path: Vec<[f64; 2]>,
+    scores: RouteScores,
+}
+
 /// Plans every pair on `grid` with `costs` and scores each route on the true map; `None` for a
-/// pair the map cannot take (an end off its raster), which the summary counts as failed.
+/// pair the map cannot take (an end off its raster or unknown), which the summary counts as
+/// failed.
 fn plan_all(
     grid: &ClassGrid,
     costs: &CostTable,
     pairs: &[RoutePair],
     truth: &ClassGrid,
     truth_costs: &CostTable,
-) -> Result<Vec<Option<RouteScores>>> {
+) -> Result<Vec<Option<PlannedRoute>>> {
     pairs
         .iter()
         .map(|&(start, goal)| {
             let Ok(route) = plan_route(grid, costs, start, goal, Algorithm::AStar) else {
                 return Ok(None);
             };
-            Ok(Some(score_route(&route.path, truth, truth_costs)?))
+            let scores = score_route(&route.path, truth, truth_costs)?;
+            Ok(Some(PlannedRoute {
+                path: route.path,
+                scores,
+            }))
         })
+        .collect()
+}
+
+fn scores_of(planned: &[Option<PlannedRoute>]) -> Vec<Option<RouteScores>> {
+    planned
+        .iter()
+        .map(|p| p.as_ref().map(|p| p.scores.clone()))
         .collect()
 }
 
@@ -1274,11 +1570,12 @@ const METRICS: [&Metric; 13] = [
     &ROUTE_KNOWN_WORST,
     &DEARER_KNOWN,
 ];
-const RUNGS: [Rung; 6] = [
+const RUNGS: [Rung; 7] = [
     Rung::Learned,
     Rung::TrueClipClasses,
     Rung::DenseSupervised,
     Rung::TrueMasks,
+    Rung::TrueMasksTruePoses,
     Rung::TrueMap,
     Rung::Shortest,
 ];
@@ -1456,6 +1753,24 @@ impl LadderReport {
                 ""
             }
         ));
+        let run: Vec<&str> = self.rungs_run().iter().map(|r| r.label()).collect();
+        let skipped: Vec<&str> = RUNGS
+            .iter()
+            .filter(|r| !self.rungs_run().contains(r))
+            .map(|r| r.label())
+            .collect();
+        line(&format!("Rungs run: {}.", run.join("; ")));
+        if !skipped.is_empty() {
+            line(&format!(
+                "Not run{}: {}.\n",
+                if config.maps_only {
+                    " (`--maps-only`)"
+                } else {
+                    ""
+                },
+                skipped.join("; ")
+            ));
+        }
         line(&self.configuration(config));
         line("## Summary: mean over seeds (worst seed)\n");
         line(&self.table(|metric, rung| metric.summary_cell(self, rung)));
@@ -1464,6 +1779,13 @@ impl LadderReport {
         if let Some(table) = self.color_constancy_table(&self.seeds.iter().collect::<Vec<_>>()) {
             line("\n## Color constancy: held-out mIoU as served and as recorded, mean over seeds (worst seed)\n");
             line(&table);
+        }
+        if config.maps_only {
+            line("\nThe targets of issue 11 are on the learned rung, which a maps-only run does not run.");
+            for s in &self.seeds {
+                line(&self.seed_section(s));
+            }
+            return md;
         }
         line("\n## Against the targets of issue 11 (mean over the seeds run)\n");
         line("| target | rung | measured | met |");
@@ -1497,6 +1819,24 @@ impl LadderReport {
             out.push_str(&text);
             out.push('\n');
         };
+        let Some(held_out) = &self.held_out else {
+            item(format!(
+                "Drives: day, {} min, seeds {:?}; the simulator draws the world and the drive \
+                 from one seed, so every seed is its own world. Maps only (`--maps-only`): no \
+                 training and no held-out drives; the rungs run are {}.",
+                config.minutes,
+                config.seeds,
+                self.rungs_run()
+                    .iter()
+                    .map(|r| format!("\"{}\"", r.label()))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            ));
+            item(self.map_item(config));
+            item(self.routes_item(config));
+            item(format!("Exact parameters: map `{:?}`.", config.map));
+            return out;
+        };
         item(format!(
             "Drives: day, {} min, training seeds {:?}; the simulator draws the world and the \
              drive from one seed, so every seed is its own world, and none of these was used \
@@ -1504,7 +1844,7 @@ impl LadderReport {
              scored there{}. Maps and routes: the training drive's own world.",
             config.minutes,
             config.seeds,
-            self.held_out,
+            held_out,
             config.held_out_seed,
             self.held_out_dusk
                 .as_ref()
@@ -1553,24 +1893,50 @@ impl LadderReport {
                 .map_or("none (whole frames)".to_string(), |c| format!("{c} × {c}")),
             config.eval_stride
         ));
+        item(self.map_item(config));
+        item(
+            "Naming: the learned map's clusters get class names by the Hungarian matching of \
+             the training drive's clips (`evaluate`), standing in for the person who names \
+             clusters."
+                .to_string(),
+        );
+        item(self.routes_item(config));
         item(format!(
+            "Exact parameters: embedding `{:?}`; segmentation `{:?}`; map `{:?}`.",
+            config.embedding, config.segmentation, config.map
+        ));
+        out
+    }
+
+    fn map_item(&self, config: &LadderConfig) -> String {
+        format!(
             "Map (as `build_map` with empty params): every kept frame of the training drive, \
              {} m cells, {} fusion, by the bundle's (SLAM-noisy) poses; the true-masks rung \
              fuses the simulator's dense masks of the same frames by the same poses. Accuracy \
              on the map's known cells; coverage: their area over the true map's.",
             config.map.resolution_m,
             config.map.fusion.as_str()
-        ));
-        item(format!(
-            "Naming: the learned map's clusters get class names by the Hungarian matching of \
-             the training drive's clips (`evaluate`), standing in for the person who names \
-             clusters. Routes: {} start/goal pairs per seed, drawn by a ChaCha RNG seeded by \
-             the drive's seed among the centres of cells known to the learned, true-clip and \
-             true-masks maps and the true map, at least a quarter of the known area's diagonal \
-             apart; A* on each rung's map with the demo's ground-truth costs ({}), unknown \
-             cells {} (the contract's default, as in the demo); each route's cost on the true map over the true optimum \
-             (`evaluate::metrics::score_route`). \"Dearer\": true cost above {} × the shortest \
-             route's, planned on the learned map with every cell 1.",
+        )
+    }
+
+    fn routes_item(&self, config: &LadderConfig) -> String {
+        let (maps, reference) = match config.maps_only {
+            true => ("the true-masks map and the true map", "the true-masks map"),
+            false => (
+                "the learned, true-clip and true-masks maps and the true map",
+                "the learned map",
+            ),
+        };
+        format!(
+            "Routes: {} start/goal pairs per seed, drawn by a ChaCha RNG seeded by the drive's \
+             seed among the centres of cells known to {maps}, at least a quarter of the known \
+             area's diagonal apart; A* on each rung's map with the demo's ground-truth costs \
+             ({}), unknown cells {} (the contract's default, as in the demo); each route's cost \
+             on the true map over the true optimum (`evaluate::metrics::score_route`). The \
+             reference map is {reference}: \"within the mapped area\" keeps every map's routes \
+             to its own known cells and scores them on the truth restricted to the cells \
+             {reference} knows, and the shortest route is planned on {reference} with every \
+             cell 1. \"Dearer\": true cost above {} × the shortest route's.",
             config.route_pairs,
             GROUND_TRUTH_COSTS
                 .iter()
@@ -1579,12 +1945,15 @@ impl LadderReport {
                 .join(", "),
             config.unknown_cost,
             DEARER_TOLERANCE
-        ));
-        item(format!(
-            "Exact parameters: embedding `{:?}`; segmentation `{:?}`; map `{:?}`.",
-            config.embedding, config.segmentation, config.map
-        ));
-        out
+        )
+    }
+
+    /// The rungs some seed has scores for, in the ladder's order.
+    fn rungs_run(&self) -> Vec<Rung> {
+        RUNGS
+            .into_iter()
+            .filter(|&r| self.seeds.iter().any(|s| s.rung(r).is_some()))
+            .collect()
     }
 
     /// A table with a row per rung and a column per metric.
@@ -1595,7 +1964,7 @@ impl LadderReport {
         }
         out.push_str("\n| --- |");
         out.push_str(&" --- |".repeat(METRICS.len()));
-        for rung in RUNGS {
+        for rung in self.rungs_run() {
             out.push_str(&format!("\n| {} |", rung.label()));
             for m in METRICS {
                 out.push_str(&format!(" {} |", cell(m, rung)));
@@ -1625,6 +1994,77 @@ impl LadderReport {
                 }
                 None => out.push_str(&" – |".repeat(self.classes.len() + 1)),
             }
+        }
+        out
+    }
+
+    /// A maps-only seed: the drive, the rungs run, the routes and the time per stage.
+    fn maps_seed_section(&self, s: &SeedResult) -> String {
+        let mut out = format!(
+            "\n## Seed {} (`{}`)\n\nMaps only; {} route pairs at least {:.1} m apart.\n\n",
+            s.seed, s.drive, s.pairs, s.min_separation_m
+        );
+        out.push_str(&self.table(|metric, rung| {
+            s.rung(rung)
+                .and_then(metric.get)
+                .map_or("–".into(), |v| metric.format(v))
+        }));
+        out.push_str(&self.route_details(s));
+        out.push_str("\n\nMap accuracy by fusion (%):\n\n");
+        out.push_str(&self.fusion_table(&[s]));
+        out.push_str(&stage_table(&s.stages));
+        out
+    }
+
+    /// Each pair's route cost / optimum within the mapped area per rung, the pairs that
+    /// failed, and the pictures of the worst routes.
+    fn route_details(&self, s: &SeedResult) -> String {
+        let rungs: Vec<&RungScores> = s
+            .rungs
+            .iter()
+            .filter(|r| r.routes_known.is_some())
+            .collect();
+        let mut out = String::from(
+            "\n\nWithin the mapped area, route cost / optimum per pair (start and goal in world \
+             metres; – where the rung planned no route or it left the mapped area):\n\n| pair | start | goal |",
+        );
+        for r in &rungs {
+            out.push_str(&format!(" {} |", r.rung.label()));
+        }
+        out.push_str("\n| --- | --- | --- |");
+        out.push_str(&" --- |".repeat(rungs.len()));
+        for (i, (a, b)) in s.route_ends.iter().enumerate() {
+            out.push_str(&format!(
+                "\n| {i} | ({:.2}, {:.2}) | ({:.2}, {:.2}) |",
+                a[0], a[1], b[0], b[1]
+            ));
+            for r in &rungs {
+                let ratio = r.routes_known.as_ref().and_then(|k| *k.ratios.get(i)?);
+                out.push_str(&ratio.map_or(" – |".into(), |v| format!(" {v:.3} |")));
+            }
+        }
+        let pictures: Vec<String> = rungs
+            .iter()
+            .filter_map(|r| {
+                let path = r.worst_known_picture.as_ref()?;
+                let audit = r
+                    .worst_known_audit
+                    .map_or(String::new(), |(route, optimum)| {
+                        format!(
+                            "; route: {}; optimum: {}",
+                            route.describe(),
+                            optimum.describe()
+                        )
+                    });
+                Some(format!("- {}: `{}`{audit}", r.rung.label(), path.display()))
+            })
+            .collect();
+        if !pictures.is_empty() {
+            out.push_str(&format!(
+                "\n\nThe worst route within the mapped area of each rung ({}):\n\n{}",
+                route_picture::legend(),
+                pictures.join("\n")
+            ));
         }
         out
     }
@@ -1705,6 +2145,9 @@ impl LadderReport {
     }
 
     fn seed_section(&self, s: &SeedResult) -> String {
+        if s.rung(Rung::Learned).is_none() {
+            return self.maps_seed_section(s);
+        }
         let mut out = format!(
             "\n## Seed {} (`{}`)\n\n{} clips, {} triplets per epoch, {} weakly labelled frames; \
              clusters named {}; {} route pairs at least {:.1} m apart.\n\n",
@@ -1741,6 +2184,7 @@ impl LadderReport {
                 failed.join("; ")
             ));
         }
+        out.push_str(&self.route_details(s));
         out.push_str("\n\nMap accuracy by fusion (%):\n\n");
         out.push_str(&self.fusion_table(&[s]));
         if let Some(table) = self.color_constancy_table(&[s]) {
@@ -1783,12 +2227,18 @@ impl LadderReport {
                 out.push_str(&self.confusion_table(seg));
             }
         }
-        out.push_str("\n\nWall time per stage:\n\n| stage | seconds |\n| --- | --- |");
-        for (stage, seconds) in &s.stages {
-            out.push_str(&format!("\n| {stage} | {seconds:.0} |"));
-        }
-        let total: f64 = s.stages.iter().map(|(_, t)| t).sum();
-        out.push_str(&format!("\n| total | {total:.0} |\n"));
+        out.push_str(&stage_table(&s.stages));
         out
     }
+}
+
+/// Wall time per stage, as a Markdown table after a heading line.
+fn stage_table(stages: &[(String, f64)]) -> String {
+    let mut out = String::from("\n\nWall time per stage:\n\n| stage | seconds |\n| --- | --- |");
+    for (stage, seconds) in stages {
+        out.push_str(&format!("\n| {stage} | {seconds:.0} |"));
+    }
+    let total: f64 = stages.iter().map(|(_, t)| t).sum();
+    out.push_str(&format!("\n| total | {total:.0} |\n"));
+    out
 }

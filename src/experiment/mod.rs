@@ -7,6 +7,7 @@
 pub mod clustering;
 pub mod drives;
 pub mod ladder;
+pub mod route_picture;
 pub mod segmentation;
 
 pub use drives::{
