@@ -12,6 +12,9 @@
 //!    with the same (SLAM-noisy) poses;
 //!    3b. **true masks by true poses**: the same masks fused by the simulator's true poses, so
 //!    what the SLAM noise costs is a number of its own;
+//!    3c. **true masks, wary routes** (a diagnostic, not the contract's planner): the rung-3 map
+//!    with every cell priced at the costliest class within [`WARY_RADIUS_CELLS`], so routes keep
+//!    off class boundaries that the pose noise may have drawn a cell off;
 //! 4. **true map**: the world raster itself;
 //!
 //! beside them the reference **shortest route** (every cell costs 1) on the learned map, and
@@ -90,6 +93,11 @@ pub const MAP_VARIANTS: [(Fusion, Option<f64>); 4] = [
 ];
 /// A terrain-aware route counts as dearer than the shortest route above this ratio (issue 11).
 pub const DEARER_TOLERANCE: f64 = 1.02;
+/// Rung 3c prices each cell at the costliest class within this many cells: the bundle's SLAM
+/// noise (about 2.5 cm a side, 3.6 cm in the plane) moves a pass's class boundaries by up to a
+/// 5 cm cell, and an optimal route that runs along a boundary pays the costlier class on every
+/// cell the map drew on the wrong side.
+pub const WARY_RADIUS_CELLS: usize = 1;
 /// Frames per prediction batch.
 const BATCH: usize = 8;
 
@@ -242,6 +250,7 @@ pub enum Rung {
     DenseSupervised,
     TrueMasks,
     TrueMasksTruePoses,
+    TrueMasksWary,
     TrueMap,
     Shortest,
 }
@@ -255,6 +264,7 @@ impl Rung {
             Rung::DenseSupervised => "dense-supervised",
             Rung::TrueMasks => "3-true-masks",
             Rung::TrueMasksTruePoses => "3b-true-masks-true-poses",
+            Rung::TrueMasksWary => "3c-true-masks-wary-routes",
             Rung::TrueMap => "4-true-map",
             Rung::Shortest => "shortest",
         }
@@ -267,6 +277,9 @@ impl Rung {
             Rung::DenseSupervised => "dense-supervised segmentation (ceiling)",
             Rung::TrueMasks => "3. true masks → map",
             Rung::TrueMasksTruePoses => "3b. true masks by true poses → map",
+            Rung::TrueMasksWary => {
+                "3c. true masks → map, wary routes (each cell at the costliest class within 1 cell; diagnostic)"
+            }
             Rung::TrueMap => "4. true map",
             Rung::Shortest => "shortest route (reference map, every cell 1)",
         }
@@ -542,6 +555,7 @@ fn run_seed(
     let identity = identity_matching(classes.len());
     let (mut true_masks, masks_map) = true_masks_rung(&s, &mut clock)?;
     let (mut true_poses, true_poses_map) = true_poses_rung(&s, &mut clock)?;
+    let (mut wary, wary_map) = wary_rung(&s, &masks_map)?;
     let mut true_map = true_map_rung(&s);
 
     let (pairs, min_separation_m) = route_pairs(
@@ -566,6 +580,7 @@ fn run_seed(
                 RouteMap::new(&mut true_clip, Some(&true_clip_map), &true_naming),
                 RouteMap::new(&mut true_masks, Some(&masks_map), &identity),
                 RouteMap::new(&mut true_poses, Some(&true_poses_map), &identity),
+                RouteMap::new(&mut wary, Some(&wary_map), &identity),
                 RouteMap::new(&mut true_map, None, &identity),
             ],
             &mut shortest,
@@ -587,7 +602,7 @@ fn run_seed(
         route_ends: pairs,
         min_separation_m,
         rungs: vec![
-            learned, true_clip, dense, true_masks, true_poses, true_map, shortest,
+            learned, true_clip, dense, true_masks, true_poses, wary, true_map, shortest,
         ],
         stages: clock.stages,
     })
@@ -628,6 +643,7 @@ fn run_maps_seed(
     let identity = identity_matching(classes.len());
     let (mut true_masks, masks_map) = true_masks_rung(&s, &mut clock)?;
     let (mut true_poses, true_poses_map) = true_poses_rung(&s, &mut clock)?;
+    let (mut wary, wary_map) = wary_rung(&s, &masks_map)?;
     let mut true_map = true_map_rung(&s);
     let (pairs, min_separation_m) =
         route_pairs(&masks_map, &[], &s.truth.world, config.route_pairs, seed);
@@ -644,6 +660,7 @@ fn run_maps_seed(
             &mut [
                 RouteMap::new(&mut true_masks, Some(&masks_map), &identity),
                 RouteMap::new(&mut true_poses, Some(&true_poses_map), &identity),
+                RouteMap::new(&mut wary, Some(&wary_map), &identity),
                 RouteMap::new(&mut true_map, None, &identity),
             ],
             &mut shortest,
@@ -659,7 +676,7 @@ fn run_maps_seed(
         pairs: pairs.len(),
         route_ends: pairs,
         min_separation_m,
-        rungs: vec![true_masks, true_poses, true_map, shortest],
+        rungs: vec![true_masks, true_poses, wary, true_map, shortest],
         stages: clock.stages,
     })
 }
@@ -694,6 +711,43 @@ fn masks_by_poses_rung(
         .map(|m| score_predicted_map(&s.truth, &m.grid, &identity))
         .collect();
     Ok((rung, masks_map.grid))
+}
+
+/// "3c": the true masks' map with each cell priced at the costliest class within
+/// [`WARY_RADIUS_CELLS`] (by the ground-truth costs); its map accuracy is not scored, since
+/// it is a pricing of the rung-3 map, not a map of its own.
+fn wary_rung(s: &SeedData, masks_map: &ClassGrid) -> Result<(RungScores, ClassGrid)> {
+    let costs = class_costs(&identity_matching(s.classes.len()), s.classes, None)?;
+    let grid = costliest_within(masks_map, &costs, WARY_RADIUS_CELLS)?;
+    Ok((RungScores::new(Rung::TrueMasksWary), grid))
+}
+
+/// Each known cell takes the costliest class (by `costs`) among the known cells within
+/// `radius` cells (a square window), its own class on ties; unknown cells stay unknown and
+/// price nothing, so the known area keeps its extent.
+fn costliest_within(grid: &ClassGrid, costs: &CostTable, radius: usize) -> Result<ClassGrid> {
+    let geo = *grid.georef();
+    let cells = grid.cells();
+    let price = |c: u8| match c {
+        UNKNOWN_CLASS => f64::NEG_INFINITY,
+        c => costs.cost(c).unwrap_or(f64::NEG_INFINITY),
+    };
+    let out = (0..cells.len())
+        .map(|i| {
+            let (row, col) = (i / geo.width, i % geo.width);
+            let own = cells[i];
+            if own == UNKNOWN_CLASS {
+                return own;
+            }
+            let rows = row.saturating_sub(radius)..(row + radius + 1).min(geo.height);
+            rows.flat_map(|r| {
+                let cols = col.saturating_sub(radius)..(col + radius + 1).min(geo.width);
+                cols.map(move |c| cells[r * geo.width + c])
+            })
+            .fold(own, |best, c| if price(c) > price(best) { c } else { best })
+        })
+        .collect();
+    Ok(ClassGrid::new(geo, out)?)
 }
 
 /// "4. true map": the world raster itself.
@@ -1570,12 +1624,13 @@ const METRICS: [&Metric; 13] = [
     &ROUTE_KNOWN_WORST,
     &DEARER_KNOWN,
 ];
-const RUNGS: [Rung; 7] = [
+const RUNGS: [Rung; 8] = [
     Rung::Learned,
     Rung::TrueClipClasses,
     Rung::DenseSupervised,
     Rung::TrueMasks,
     Rung::TrueMasksTruePoses,
+    Rung::TrueMasksWary,
     Rung::TrueMap,
     Rung::Shortest,
 ];
@@ -2241,4 +2296,29 @@ fn stage_table(stages: &[(String, f64)]) -> String {
     let total: f64 = stages.iter().map(|(_, t)| t).sum();
     out.push_str(&format!("\n| total | {total:.0} |\n"));
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::planning::GridGeoref;
+
+    #[test]
+    fn wary_pricing_widens_the_costlier_class_by_the_radius_and_keeps_unknown_cells() {
+        // One row: asphalt (0) ×3, grass (1) ×2, unknown, asphalt.
+        let georef = GridGeoref {
+            resolution: 0.05,
+            origin: [0.0, 0.0],
+            width: 7,
+            height: 1,
+        };
+        let grid = ClassGrid::new(georef, vec![0, 0, 0, 1, 1, UNKNOWN_CLASS, 0]).unwrap();
+        let mut costs = CostTable::default();
+        costs.set(0, Some(1.0)).unwrap();
+        costs.set(1, Some(5.0)).unwrap();
+        let wary = costliest_within(&grid, &costs, 1).unwrap();
+        assert_eq!(wary.cells(), &[0, 0, 1, 1, 1, UNKNOWN_CLASS, 0]);
+        let same = costliest_within(&grid, &costs, 0).unwrap();
+        assert_eq!(same.cells(), grid.cells());
+    }
 }
