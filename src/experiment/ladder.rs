@@ -1967,8 +1967,9 @@ impl LadderReport {
         format!(
             "Map (as `build_map` with empty params): every kept frame of the training drive, \
              {} m cells, {} fusion, by the bundle's (SLAM-noisy) poses; the true-masks rung \
-             fuses the simulator's dense masks of the same frames by the same poses. Accuracy \
-             on the map's known cells; coverage: their area over the true map's.",
+             fuses the simulator's dense masks of the same frames by the same poses, rung 3b by \
+             the simulator's true poses (`gt/poses_true.tum`). Accuracy on the map's known \
+             cells; coverage: their area over the true map's.",
             config.map.resolution_m,
             config.map.fusion.as_str()
         )
@@ -1989,9 +1990,11 @@ impl LadderReport {
              ({}), unknown cells {} (the contract's default, as in the demo); each route's cost \
              on the true map over the true optimum (`evaluate::metrics::score_route`). The \
              reference map is {reference}: \"within the mapped area\" keeps every map's routes \
-             to its own known cells and scores them on the truth restricted to the cells \
-             {reference} knows, and the shortest route is planned on {reference} with every \
-             cell 1. \"Dearer\": true cost above {} × the shortest route's.",
+             to the cells both it and {reference} know (unknown cells impassable) and scores \
+             them on the truth restricted to the cells {reference} knows, and the shortest \
+             route is planned on {reference} with every cell 1. Rung 3c plans on the \
+             true-masks map with each cell at the costliest class within {WARY_RADIUS_CELLS} \
+             cell(s). \"Dearer\": true cost above {} × the shortest route's.",
             config.route_pairs,
             GROUND_TRUTH_COSTS
                 .iter()
