@@ -1422,6 +1422,14 @@ components:
             Cells the map is less sure of than this (its `confidence.png`) are planned as
             unknown, at the `"unknown"` cost (422 `map-without-confidence` for a map built
             before maps kept the layer).
+        inflation_m:
+          type: number
+          minimum: 0
+          description: >
+            Each known cell is planned at the costliest passable class within this many metres
+            (a square window of whole cells, at most 10 cells), so the route keeps that margin
+            from dearer terrain; unknown and impassable cells do not spread. `cost` is then by
+            the inflated pricing. 422 `invalid-parameter` beyond 10 cells.
     Route:
       type: object
       required: [path, length_m, cost]

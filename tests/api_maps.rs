@@ -509,3 +509,31 @@ async fn the_evidence_layers_read_back_and_doubtful_cells_plan_as_unknown() {
     let problem: Value = bad.json().await.unwrap();
     assert_eq!(problem["field"], "min_confidence");
 }
+
+#[tokio::test]
+async fn inflation_prices_cells_near_dearer_terrain_and_never_closes_a_passage() {
+    let (server, row) = server_with_map().await;
+    let body = |inflation: Option<f64>| {
+        let mut b = json!({"map_id": row.id, "start": START, "goal": GOAL,
+                           "costs": {"1": null, "2": 5.0}});
+        if let Some(m) = inflation {
+            b["inflation_m"] = json!(m);
+        }
+        b
+    };
+    let cost_of = |response: reqwest::Response| async move {
+        assert_eq!(response.status(), 200);
+        let v: Value = response.json().await.unwrap();
+        v["cost"].as_f64().unwrap()
+    };
+    let plain = cost_of(route(&server, body(None)).await).await;
+    assert_eq!(cost_of(route(&server, body(Some(0.0))).await).await, plain);
+    // One cell: the gap's neighbours price as class 2 too, and the impassable wall does not
+    // spread into the gap, so the route still squeezes through, dearer.
+    let inflated = cost_of(route(&server, body(Some(RES))).await).await;
+    assert!(inflated > plain, "{inflated} vs {plain}");
+    let refused = route(&server, body(Some(100.0))).await;
+    assert_eq!(refused.status(), 422);
+    let problem: Value = refused.json().await.unwrap();
+    assert_eq!(problem["field"], "inflation_m");
+}

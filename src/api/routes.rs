@@ -24,7 +24,8 @@ use super::{ApiError, AppJson, AppQuery, BodyKind, Location, RouteSpec};
 use crate::mapping::doubtful_as_unknown;
 use crate::mapping::export::{color_image, draw_route, route_feature};
 use crate::planning::{
-    plan_route_until, Algorithm, ClassGrid, CostError, CostTable, PlanError, Route, RouteEnd,
+    costliest_within, plan_route_until, Algorithm, ClassGrid, CostError, CostTable, PlanError,
+    Route, RouteEnd,
 };
 use crate::service::AppState;
 use crate::store::maps::{load_confidence, MapRow};
@@ -53,7 +54,15 @@ pub struct RouteRequest {
     /// unknown: priced at the `"unknown"` cost.
     #[serde(default)]
     pub min_confidence: Option<f64>,
+    /// Each known cell is planned at the costliest passable class within this distance,
+    /// metres (a square window of whole cells, at most [`MAX_INFLATION_CELLS`]), so the route
+    /// keeps that margin from dearer terrain (nav2's inflation, for terrain).
+    #[serde(default)]
+    pub inflation_m: Option<f64>,
 }
+
+/// The widest inflation window's half side, cells: the work grows with its square.
+pub const MAX_INFLATION_CELLS: usize = 10;
 
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -233,6 +242,10 @@ async fn create(
         Some(min) => doubtful_as_unknown_grid(&state, &row, grid, min).await?,
         None => grid,
     };
+    let grid = match inflation_cells(request.inflation_m, row.resolution)? {
+        Some(radius) => inflated(grid, &costs, radius).await?,
+        None => grid,
+    };
     let (start, goal) = (request.start, request.goal);
     // Dropped with this future (timeout, client gone): the search then stops on its own.
     let cancel = CancelOnDrop::default();
@@ -269,6 +282,39 @@ fn checked_min_confidence(value: Option<f64>) -> Result<Option<f32>, ApiError> {
         )),
         other => Ok(other.map(|v| v as f32)),
     }
+}
+
+/// `inflation_m` in whole cells (rounded up); `None` for none.
+fn inflation_cells(inflation_m: Option<f64>, resolution_m: f64) -> Result<Option<usize>, ApiError> {
+    let Some(m) = inflation_m else {
+        return Ok(None);
+    };
+    let max_m = MAX_INFLATION_CELLS as f64 * resolution_m;
+    if !(m.is_finite() && m >= 0.0 && m <= max_m + 1e-9) {
+        return Err(ApiError::unprocessable(
+            "invalid-parameter",
+            format!(
+                "inflation_m must be a number in [0, {max_m}] m on this map \
+                 ({MAX_INFLATION_CELLS} cells of {resolution_m} m), got {m}"
+            ),
+            Location::field("inflation_m"),
+        ));
+    }
+    // A hair under a whole number of cells stays that number.
+    let cells = ((m / resolution_m) - 1e-9).ceil().max(0.0) as usize;
+    Ok((cells > 0).then_some(cells))
+}
+
+async fn inflated(
+    grid: Arc<ClassGrid>,
+    costs: &CostTable,
+    radius: usize,
+) -> Result<Arc<ClassGrid>, ApiError> {
+    let costs = costs.clone();
+    tokio::task::spawn_blocking(move || costliest_within(&grid, &costs, radius).map(Arc::new))
+        .await
+        .map_err(|e| ApiError::internal("inflation-join", e))?
+        .map_err(|e| ApiError::internal("inflation", e))
 }
 
 /// The map with its cells below `min_confidence` unknown, on a blocking thread (the

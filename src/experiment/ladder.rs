@@ -62,7 +62,8 @@ use crate::mapping::{
     self_training_labeller, FrameLabels, FusedMap, Fusion, MapBuilder, MapError, MapParams,
 };
 use crate::planning::{
-    plan_route, Algorithm, ClassGrid, CostError, CostTable, GridCell, UNKNOWN_CLASS,
+    costliest_within, plan_route, Algorithm, ClassGrid, CostError, CostTable, GridCell,
+    UNKNOWN_CLASS,
 };
 use crate::preprocess::{Artifacts, PreprocessParams};
 use crate::segmentation::{
@@ -720,34 +721,6 @@ fn wary_rung(s: &SeedData, masks_map: &ClassGrid) -> Result<(RungScores, ClassGr
     let costs = class_costs(&identity_matching(s.classes.len()), s.classes, None)?;
     let grid = costliest_within(masks_map, &costs, WARY_RADIUS_CELLS)?;
     Ok((RungScores::new(Rung::TrueMasksWary), grid))
-}
-
-/// Each known cell takes the costliest class (by `costs`) among the known cells within
-/// `radius` cells (a square window), its own class on ties; unknown cells stay unknown and
-/// price nothing, so the known area keeps its extent.
-fn costliest_within(grid: &ClassGrid, costs: &CostTable, radius: usize) -> Result<ClassGrid> {
-    let geo = *grid.georef();
-    let cells = grid.cells();
-    let price = |c: u8| match c {
-        UNKNOWN_CLASS => f64::NEG_INFINITY,
-        c => costs.cost(c).unwrap_or(f64::NEG_INFINITY),
-    };
-    let out = (0..cells.len())
-        .map(|i| {
-            let (row, col) = (i / geo.width, i % geo.width);
-            let own = cells[i];
-            if own == UNKNOWN_CLASS {
-                return own;
-            }
-            let rows = row.saturating_sub(radius)..(row + radius + 1).min(geo.height);
-            rows.flat_map(|r| {
-                let cols = col.saturating_sub(radius)..(col + radius + 1).min(geo.width);
-                cols.map(move |c| cells[r * geo.width + c])
-            })
-            .fold(own, |best, c| if price(c) > price(best) { c } else { best })
-        })
-        .collect();
-    Ok(ClassGrid::new(geo, out)?)
 }
 
 /// "4. true map": the world raster itself.
@@ -2299,29 +2272,4 @@ fn stage_table(stages: &[(String, f64)]) -> String {
     let total: f64 = stages.iter().map(|(_, t)| t).sum();
     out.push_str(&format!("\n| total | {total:.0} |\n"));
     out
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use crate::planning::GridGeoref;
-
-    #[test]
-    fn wary_pricing_widens_the_costlier_class_by_the_radius_and_keeps_unknown_cells() {
-        // One row: asphalt (0) ×3, grass (1) ×2, unknown, asphalt.
-        let georef = GridGeoref {
-            resolution: 0.05,
-            origin: [0.0, 0.0],
-            width: 7,
-            height: 1,
-        };
-        let grid = ClassGrid::new(georef, vec![0, 0, 0, 1, 1, UNKNOWN_CLASS, 0]).unwrap();
-        let mut costs = CostTable::default();
-        costs.set(0, Some(1.0)).unwrap();
-        costs.set(1, Some(5.0)).unwrap();
-        let wary = costliest_within(&grid, &costs, 1).unwrap();
-        assert_eq!(wary.cells(), &[0, 0, 1, 1, 1, UNKNOWN_CLASS, 0]);
-        let same = costliest_within(&grid, &costs, 0).unwrap();
-        assert_eq!(same.cells(), grid.cells());
-    }
 }

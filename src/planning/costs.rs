@@ -5,7 +5,7 @@
 //! and `null` makes a class impassable. Classes may also be addressed by the names given to
 //! the clustering (or, for the ground truth, the class names).
 
-use super::raster::UNKNOWN_CLASS;
+use super::raster::{ClassGrid, RasterError, UNKNOWN_CLASS};
 
 /// The cost of a class left out of a request (contract).
 pub const DEFAULT_CLASS_COST: f64 = 1.0;
@@ -130,9 +130,71 @@ fn resolve_key(key: &str, num_classes: usize, class_names: &[String]) -> Result<
     }
 }
 
+/// Each known cell takes the costliest passable class (by `costs`) among the known cells
+/// within `radius` cells (a square window), its own class on ties. Unknown and impassable
+/// cells stay as they are and do not spread: the known area keeps its extent, and a margin
+/// neither closes a passage nor opens a wall. Planned on, it keeps routes `radius` cells
+/// from dearer terrain, as nav2's inflation layer keeps them from obstacles: a map whose
+/// boundaries sit a cell off (pose noise in fusion) then costs a route a little length
+/// instead of a strip of dear ground (docs/results/ladder-maps-15min.md).
+pub fn costliest_within(
+    grid: &ClassGrid,
+    costs: &CostTable,
+    radius: usize,
+) -> Result<ClassGrid, RasterError> {
+    let geo = *grid.georef();
+    let cells = grid.cells();
+    let price = |c: u8| match c {
+        UNKNOWN_CLASS => f64::NEG_INFINITY,
+        c => costs.cost(c).unwrap_or(f64::NEG_INFINITY),
+    };
+    let out = (0..cells.len())
+        .map(|i| {
+            let (row, col) = (i / geo.width, i % geo.width);
+            let own = cells[i];
+            // Unknown and impassable cells stay what they are: a margin never opens a wall.
+            if price(own) == f64::NEG_INFINITY {
+                return own;
+            }
+            let rows = row.saturating_sub(radius)..(row + radius + 1).min(geo.height);
+            rows.flat_map(|r| {
+                let cols = col.saturating_sub(radius)..(col + radius + 1).min(geo.width);
+                cols.map(move |c| cells[r * geo.width + c])
+            })
+            .fold(own, |best, c| if price(c) > price(best) { c } else { best })
+        })
+        .collect();
+    ClassGrid::new(geo, out)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::planning::GridGeoref;
+
+    #[test]
+    fn wary_pricing_widens_the_costlier_class_by_the_radius_and_keeps_unknown_cells() {
+        // One row: asphalt (0) ×3, grass (1) ×2, unknown, asphalt.
+        let georef = GridGeoref {
+            resolution: 0.05,
+            origin: [0.0, 0.0],
+            width: 7,
+            height: 1,
+        };
+        let grid = ClassGrid::new(georef, vec![0, 0, 0, 1, 1, UNKNOWN_CLASS, 0]).unwrap();
+        let mut costs = CostTable::default();
+        costs.set(0, Some(1.0)).unwrap();
+        costs.set(1, Some(5.0)).unwrap();
+        let wary = costliest_within(&grid, &costs, 1).unwrap();
+        assert_eq!(wary.cells(), &[0, 0, 1, 1, 1, UNKNOWN_CLASS, 0]);
+        let same = costliest_within(&grid, &costs, 0).unwrap();
+        assert_eq!(same.cells(), grid.cells());
+        // An impassable class (2) neither spreads nor becomes passable beside grass.
+        costs.set(2, None).unwrap();
+        let walled = ClassGrid::new(georef, vec![0, 2, 1, 0, 0, 0, 0]).unwrap();
+        let wary = costliest_within(&walled, &costs, 1).unwrap();
+        assert_eq!(wary.cells(), &[0, 2, 1, 1, 0, 0, 0]);
+    }
 
     #[test]
     fn left_out_classes_take_the_contract_defaults() {
