@@ -546,3 +546,34 @@ async fn an_upload_whose_partial_body_is_gone_is_a_404_not_a_body_of_zeros() {
     assert_eq!(r.status().as_u16(), 404);
     assert_eq!(tus.offset(&path).await, None);
 }
+
+#[tokio::test]
+async fn a_chunked_last_patch_cut_after_its_last_byte_still_ingests() {
+    let server = TestServer::start().await;
+    let tus = Tus::of(&server);
+    let body = Bundle::valid().tar();
+    let path = tus.create(body.len(), TAR).await;
+    // One chunk holding every byte, then the connection closes before the final 0-chunk.
+    let mut socket = tokio::net::TcpStream::connect(server.addr).await.unwrap();
+    let head = format!(
+        "PATCH {path} HTTP/1.1\r\nhost: {}\r\nauthorization: Bearer {}\r\n\
+         tus-resumable: 1.0.0\r\ncontent-type: application/offset+octet-stream\r\n\
+         upload-offset: 0\r\ntransfer-encoding: chunked\r\n\r\n{:x}\r\n",
+        server.addr,
+        server.upload_token,
+        body.len()
+    );
+    socket.write_all(head.as_bytes()).await.unwrap();
+    socket.write_all(&body).await.unwrap();
+    socket.write_all(b"\r\n").await.unwrap();
+    socket.flush().await.unwrap();
+    tokio::time::sleep(Duration::from_millis(50)).await;
+    drop(socket);
+    for _ in 0..200 {
+        if tus.status(&path).await["status"] == "stored" {
+            return;
+        }
+        tokio::time::sleep(Duration::from_millis(25)).await;
+    }
+    panic!("never stored: {}", tus.status(&path).await);
+}

@@ -613,13 +613,16 @@ async fn append(
         },
         ..upload
     };
-    if let Some(cut) = appended.cut {
-        return Err(cut);
-    }
+    // The last byte ingests even when the body broke off after it (a chunked body whose
+    // end never came): the upload is complete, whatever the connection did.
     if upload.is_complete() {
         ingest_complete(&state, &upload).await?;
+        return Ok(upload);
     }
-    Ok(upload)
+    match appended.cut {
+        Some(cut) => Err(cut),
+        None => Ok(upload),
+    }
 }
 
 /// An upload whose body is missing or shorter than its offset (a data directory restored from
