@@ -722,8 +722,7 @@ async fn ingest_body(
         );
         tokio::task::spawn_blocking(move || link_into(&files, &id, &tmp))
             .await
-            .map_err(|e| ApiError::internal("blocking-task", e))?
-            .map_err(|e| ApiError::io("upload-read", &e, &e))?
+            .map_err(|e| ApiError::internal("blocking-task", e))??
     };
     recordings::ingest(state, received, request).await
 }
@@ -735,28 +734,19 @@ fn link_into(
     files: &UploadFiles,
     id: &UploadId,
     tmp_dir: &std::path::Path,
-) -> std::io::Result<ReceivedUpload> {
-    use std::io::Read;
+) -> Result<ReceivedUpload, ApiError> {
+    let io = |e: std::io::Error| ApiError::io("upload-read", &e, &e);
     let source = files.path_of(id);
     let link = tmp_dir.join(format!("upload-{id}"));
     let _ = std::fs::remove_file(&link);
-    std::fs::hard_link(&source, &link)?;
-    let temp_path = tempfile::TempPath::try_from_path(&link)?;
-    let mut file = std::fs::File::open(&link)?;
-    let mut hasher = Sha256::new();
-    let mut buf = vec![0u8; 1 << 20];
-    let mut size = 0u64;
-    loop {
-        let n = file.read(&mut buf)?;
-        if n == 0 {
-            break;
-        }
-        hasher.update(&buf[..n]);
-        size += n as u64;
-    }
+    std::fs::hard_link(&source, &link).map_err(io)?;
+    let temp_path = tempfile::TempPath::try_from_path(&link).map_err(io)?;
+    let sha256 = crate::store::recordings::sha256_of_file(&link)?;
+    let file = std::fs::File::open(&link).map_err(io)?;
+    let size = file.metadata().map_err(io)?.len();
     Ok(ReceivedUpload {
         file: tempfile::NamedTempFile::from_parts(file, temp_path),
-        sha256: hex::encode(hasher.finalize()),
+        sha256,
         size,
     })
 }

@@ -554,39 +554,37 @@ fn run_seed(
     }
 
     let identity = identity_matching(classes.len());
-    let (mut true_masks, masks_map) = true_masks_rung(&s, &mut clock)?;
-    let (mut true_poses, true_poses_map) = true_poses_rung(&s, &mut clock)?;
-    let (mut wary, wary_map) = wary_rung(&s, &masks_map)?;
-    let mut true_map = true_map_rung(&s);
-
+    let mut stage = MapStage::run(&s, &mut clock)?;
     let (pairs, min_separation_m) = route_pairs(
         &learned_map,
-        &[&true_clip_map, &masks_map],
+        &[&true_clip_map, &stage.masks_map],
         &s.truth.world,
         config.route_pairs,
         seed,
     );
-    log(&format!(
-        "seed {seed}: {} route pairs at least {min_separation_m:.1} m apart",
-        pairs.len()
-    ));
+    log_pairs(log, seed, &pairs, min_separation_m);
     let mut shortest = RungScores::new(Rung::Shortest);
     clock.time("routes", || {
+        let mut maps = vec![
+            RouteMap::new(&mut learned, Some(&learned_map), &naming),
+            RouteMap::new(&mut true_clip, Some(&true_clip_map), &true_naming),
+        ];
+        maps.extend(stage.route_maps(&identity));
         score_routes(
             &s,
             &pairs,
             (&learned_map, &naming),
-            &mut [
-                RouteMap::new(&mut learned, Some(&learned_map), &naming),
-                RouteMap::new(&mut true_clip, Some(&true_clip_map), &true_naming),
-                RouteMap::new(&mut true_masks, Some(&masks_map), &identity),
-                RouteMap::new(&mut true_poses, Some(&true_poses_map), &identity),
-                RouteMap::new(&mut wary, Some(&wary_map), &identity),
-                RouteMap::new(&mut true_map, None, &identity),
-            ],
+            &mut maps,
             &mut shortest,
         )
     })?;
+    let MapStage {
+        true_masks,
+        true_poses,
+        wary,
+        true_map,
+        ..
+    } = stage;
 
     Ok(SeedResult {
         seed,
@@ -642,31 +640,34 @@ fn run_maps_seed(
         log,
     };
     let identity = identity_matching(classes.len());
-    let (mut true_masks, masks_map) = true_masks_rung(&s, &mut clock)?;
-    let (mut true_poses, true_poses_map) = true_poses_rung(&s, &mut clock)?;
-    let (mut wary, wary_map) = wary_rung(&s, &masks_map)?;
-    let mut true_map = true_map_rung(&s);
-    let (pairs, min_separation_m) =
-        route_pairs(&masks_map, &[], &s.truth.world, config.route_pairs, seed);
-    log(&format!(
-        "seed {seed}: {} route pairs at least {min_separation_m:.1} m apart",
-        pairs.len()
-    ));
+    let mut stage = MapStage::run(&s, &mut clock)?;
+    let (pairs, min_separation_m) = route_pairs(
+        &stage.masks_map,
+        &[],
+        &s.truth.world,
+        config.route_pairs,
+        seed,
+    );
+    log_pairs(log, seed, &pairs, min_separation_m);
     let mut shortest = RungScores::new(Rung::Shortest);
+    let reference = stage.masks_map.clone();
     clock.time("routes", || {
+        let mut maps = stage.route_maps(&identity);
         score_routes(
             &s,
             &pairs,
-            (&masks_map, &identity),
-            &mut [
-                RouteMap::new(&mut true_masks, Some(&masks_map), &identity),
-                RouteMap::new(&mut true_poses, Some(&true_poses_map), &identity),
-                RouteMap::new(&mut wary, Some(&wary_map), &identity),
-                RouteMap::new(&mut true_map, None, &identity),
-            ],
+            (&reference, &identity),
+            &mut maps,
             &mut shortest,
         )
     })?;
+    let MapStage {
+        true_masks,
+        true_poses,
+        wary,
+        true_map,
+        ..
+    } = stage;
     Ok(SeedResult {
         seed,
         drive: s.drive.spec.name(),
@@ -680,6 +681,52 @@ fn run_maps_seed(
         rungs: vec![true_masks, true_poses, wary, true_map, shortest],
         stages: clock.stages,
     })
+}
+
+/// The rungs that fuse the simulator's true masks (3, 3b, 3c) and the true map (4), with
+/// the maps they plan on: the full ladder and a maps-only run share them.
+struct MapStage {
+    true_masks: RungScores,
+    masks_map: ClassGrid,
+    true_poses: RungScores,
+    true_poses_map: ClassGrid,
+    wary: RungScores,
+    wary_map: ClassGrid,
+    true_map: RungScores,
+}
+
+impl MapStage {
+    fn run(s: &SeedData, clock: &mut Stopwatch) -> Result<Self> {
+        let (true_masks, masks_map) = true_masks_rung(s, clock)?;
+        let (true_poses, true_poses_map) = true_poses_rung(s, clock)?;
+        let (wary, wary_map) = wary_rung(s, &masks_map)?;
+        Ok(Self {
+            true_masks,
+            masks_map,
+            true_poses,
+            true_poses_map,
+            wary,
+            wary_map,
+            true_map: true_map_rung(s),
+        })
+    }
+
+    /// The four rungs as route maps, in report order.
+    fn route_maps<'a>(&'a mut self, identity: &'a Matching) -> Vec<RouteMap<'a>> {
+        vec![
+            RouteMap::new(&mut self.true_masks, Some(&self.masks_map), identity),
+            RouteMap::new(&mut self.true_poses, Some(&self.true_poses_map), identity),
+            RouteMap::new(&mut self.wary, Some(&self.wary_map), identity),
+            RouteMap::new(&mut self.true_map, None, identity),
+        ]
+    }
+}
+
+fn log_pairs(log: &dyn Fn(&str), seed: u64, pairs: &[RoutePair], min_separation_m: f64) {
+    log(&format!(
+        "seed {seed}: {} route pairs at least {min_separation_m:.1} m apart",
+        pairs.len()
+    ));
 }
 
 /// "3. true masks → map": the simulator's dense masks of the drive's kept frames fused by the

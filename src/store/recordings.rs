@@ -133,7 +133,8 @@ pub async fn files(db: &Db, id: &str) -> Result<Vec<RecordingFile>, StoreError> 
     .await?)
 }
 
-fn sha256_of_file(path: &Path) -> Result<BlobHash, StoreError> {
+/// A file's SHA-256, read in 256 KiB pieces.
+pub fn sha256_of_file(path: &Path) -> Result<BlobHash, StoreError> {
     let mut file = std::fs::File::open(path).map_err(io_err(path))?;
     let mut hasher = Sha256::new();
     let mut buffer = vec![0u8; 256 * 1024];
