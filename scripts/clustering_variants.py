@@ -10,6 +10,9 @@ power, each dimension standardised), by:
 - k-means on the 16 leading principal components, whitened (each scaled to unit variance);
 - spectral clustering on the symmetric 10-nearest-neighbour graph (normalised Laplacian,
   k-means on the K leading eigenvectors, rows scaled to unit length);
+- self-tuning spectral clustering (Zelnik-Manor and Perona, NIPS 2004): the same, on the dense
+  affinity exp(-d²/(σᵢσⱼ)) of every pair, σᵢ the distance to the 7th nearest neighbour (no
+  graph to fall apart into components when clips are few);
 - Ward's agglomerative clustering;
 - speed-conditioned k-means: every cluster is a line in the representation, its centre moving
   linearly with the clip's speed (`speed_m_s` from odometry), fitted by alternating
@@ -86,6 +89,17 @@ def spectral(x, k, neighbours=10):
     return best_kmeans(u / np.linalg.norm(u, axis=1, keepdims=True), k, restarts=20)
 
 
+def spectral_self_tuning(x, k, scale_neighbour=7):
+    d = ((x[:, None] - x[None]) ** 2).sum(-1)
+    sigma = np.sqrt(np.sort(d, 1)[:, scale_neighbour])
+    w = np.exp(-d / (sigma[:, None] * sigma[None] + 1e-12))
+    np.fill_diagonal(w, 0)
+    deg = 1 / np.sqrt(w.sum(1) + 1e-12)
+    _, vecs = np.linalg.eigh(deg[:, None] * w * deg[None])
+    u = vecs[:, -k:]
+    return best_kmeans(u / np.linalg.norm(u, axis=1, keepdims=True), k, restarts=20)
+
+
 def ward(x, k):
     return fcluster(linkage(x, method="ward"), k, criterion="maxclust") - 1
 
@@ -129,6 +143,8 @@ def main():
         "k-means": lambda x, s: best_kmeans(x, K, restarts=20),
         "k-means, 16 whitened PCs": lambda x, s: best_kmeans(pca_whitened(x), K, restarts=20),
         "spectral, 10-NN graph": lambda x, s: spectral(x, K),
+        "self-tuning spectral, σ at 7th": lambda x, s: spectral_self_tuning(x, K),
+        "self-tuning spectral, σ at 15th": lambda x, s: spectral_self_tuning(x, K, 15),
         "Ward": lambda x, s: ward(x, K),
         "speed-conditioned k-means": lambda x, s: speed_kmeans(x, s, K),
     }

@@ -20,6 +20,7 @@ fn drive(seed: u64) -> SimParams {
         condition: Condition::Day,
         dense_gt: false,
         snr_db: 20.0,
+        campus: 0,
     }
 }
 

@@ -27,6 +27,7 @@ fn simulate_drive() -> Drive {
         condition: terrasense::simulate::Condition::Day,
         dense_gt: false,
         snr_db: 20.0,
+        campus: 0,
     };
     let summary = terrasense::simulate::simulate(&params, &dir.path().join("sim")).unwrap();
     Drive {

@@ -372,5 +372,6 @@ fn day(minutes: f64) -> SimParams {
         condition: Condition::Day,
         dense_gt: false,
         snr_db: 20.0,
+        campus: 0,
     }
 }

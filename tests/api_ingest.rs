@@ -861,6 +861,7 @@ fn sim_params(seed: u64, minutes: f64) -> terrasense::simulate::SimParams {
         condition: terrasense::simulate::Condition::Day,
         dense_gt: false,
         snr_db: 20.0,
+        campus: 0,
     }
 }
 

@@ -34,6 +34,7 @@ async fn training_and_clustering_as_jobs_beat_chance() {
             condition: Condition::Day,
             dense_gt: false,
             snr_db: 20.0,
+            campus: 0,
         },
     )
     .await;

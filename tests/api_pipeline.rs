@@ -93,6 +93,7 @@ async fn the_pipeline_runs_every_stage_and_its_results_are_served() {
             condition: Condition::Day,
             dense_gt: true,
             snr_db: 20.0,
+            campus: 0,
         },
     )
     .await;
@@ -318,6 +319,7 @@ async fn the_pipeline_runs_every_stage_and_its_results_are_served() {
             condition: Condition::Dusk,
             dense_gt: false,
             snr_db: 20.0,
+            campus: 0,
         },
     )
     .await;

@@ -24,6 +24,7 @@ fn params(seed: u64, minutes: f64, condition: Condition) -> SimParams {
         condition,
         dense_gt: true,
         snr_db: 15.0,
+        campus: 0,
     }
 }
 
@@ -69,6 +70,31 @@ fn same_seed_gives_byte_identical_output_and_another_seed_does_not() {
     );
 }
 
+#[test]
+fn another_campus_keeps_the_world_and_drive_but_changes_the_look_and_sound() {
+    let home = params(7, 0.1, Condition::Day);
+    let (a, _) = run(&home);
+    let (b, _) = run(&SimParams { campus: 3, ..home });
+    let (ta, tb) = (tree(a.path()), tree(b.path()));
+    assert_eq!(ta.keys().collect::<Vec<_>>(), tb.keys().collect::<Vec<_>>());
+    // The same world, path, poses and labels: only the terrain's look and sound differ.
+    for same in [
+        "bundle/poses.tum",
+        "bundle/frames.csv",
+        "gt/clips.csv",
+        "gt/world.png",
+    ] {
+        assert!(ta[Path::new(same)] == tb[Path::new(same)], "{same} differs");
+    }
+    for differs in ["bundle/audio.wav", "bundle/frames/000005.jpg"] {
+        assert!(
+            ta[Path::new(differs)] != tb[Path::new(differs)],
+            "{differs} is the same"
+        );
+    }
+    let meta: serde_json::Value = serde_json::from_slice(&tb[Path::new("gt/meta.json")]).unwrap();
+    assert_eq!(meta["campus"], 3);
+}
 #[test]
 fn the_bundle_follows_the_contract() {
     let (dir, summary) = run(&params(3, 0.1, Condition::Day));
@@ -350,6 +376,7 @@ fn invalid_parameters_are_rejected_with_the_field() {
         (
             SimParams {
                 snr_db: f64::INFINITY,
+                campus: 0,
                 ..params(1, 0.1, Condition::Day)
             },
             "snr_db",

@@ -97,6 +97,9 @@ pub struct ClusteringArgs {
     #[arg(long, value_delimiter = ',', value_parser = parse_drive)]
     pub label_drives: Vec<DriveSpec>,
     /// Torch device: auto, cpu or cuda.
+    /// The campus of the drives (the simulator's `--campus`; 0, the default, is home).
+    #[arg(long, default_value_t = 0)]
+    pub campus: u64,
     #[arg(long, default_value = "cpu")]
     pub device: DeviceChoice,
 }
@@ -170,6 +173,7 @@ fn experiment(args: &ClusteringArgs) -> anyhow::Result<ClusteringExperiment> {
         exp.positive_min_gap_s = g;
     }
     exp.mixture_audio = args.gaussian_mixture;
+    exp.campus = args.campus;
     if let Some(m) = args.triplet_mechanism {
         exp.mechanism = m;
     }

@@ -75,6 +75,9 @@ pub struct LadderArgs {
     /// map" and the routes, no training and no held-out drives (minutes, not hours).
     #[arg(long)]
     pub maps_only: bool,
+    /// The campus of every drive (the simulator's `--campus`; 0, the default, is home).
+    #[arg(long, default_value_t = 0)]
+    pub campus: u64,
     /// `auto` (CUDA when available), `cpu` or `cuda`.
     #[arg(long, default_value = "auto", env = "TERRASENSE_DEVICE")]
     pub device: DeviceChoice,
@@ -133,6 +136,7 @@ pub fn run(args: LadderArgs) -> anyhow::Result<()> {
     config.unknown_cost = args.unknown_cost;
     config.eval_stride = args.eval_stride;
     config.maps_only = args.maps_only;
+    config.campus = args.campus;
     config.device = args.device.resolve()?;
     config.command = format!(
         "terrasense {}",

@@ -42,6 +42,10 @@ pub struct SimulateArgs {
     /// Wheel sound over background and disturbances, dB.
     #[arg(long, default_value_t = 20.0)]
     pub snr_db: f64,
+    /// The look and sound of the terrain: 0 is the home campus, any other number draws
+    /// another (colours, tile and sett sizes, pitches, levels; docs/simulator.md).
+    #[arg(long, default_value_t = 0)]
+    pub campus: u64,
     /// Also write the figures of docs/simulator.md into this folder.
     #[arg(long)]
     pub doc_images: Option<PathBuf>,
@@ -57,6 +61,7 @@ pub fn run(args: SimulateArgs) -> anyhow::Result<()> {
         },
         dense_gt: args.dense_gt,
         snr_db: args.snr_db,
+        campus: args.campus,
     };
     let started = std::time::Instant::now();
     let summary = simulate(&params, &args.out)

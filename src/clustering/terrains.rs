@@ -4,6 +4,7 @@
 use serde::{Deserialize, Serialize};
 
 use super::mixture::{fit_mixture, MixtureModel, MixtureParams};
+use super::spectral::{fit_spectral, SpectralModel, SpectralParams};
 
 use super::kmeans::cluster_sizes;
 use super::scatter::nearest_centroid;
@@ -17,6 +18,8 @@ use super::{fit_kmeans, ClusteringError, KMeansParams};
 pub enum TerrainClustering {
     GaussianMixture(MixtureParams),
     KMeans(KMeansParams),
+    /// Self-tuning spectral clustering ([`super::spectral`]).
+    Spectral(SpectralParams),
 }
 
 /// k-means restarts for the audio embeddings. With linfa's 10 the kept run's inertia was up
@@ -38,6 +41,7 @@ impl TerrainClustering {
         match self {
             Self::GaussianMixture(p) => p.k,
             Self::KMeans(p) => p.k,
+            Self::Spectral(p) => p.k,
         }
     }
 
@@ -45,6 +49,7 @@ impl TerrainClustering {
         match self {
             Self::GaussianMixture(_) => "gaussian_mixture",
             Self::KMeans(_) => "kmeans",
+            Self::Spectral(_) => "spectral",
         }
     }
 }
@@ -58,6 +63,8 @@ pub enum TerrainModel {
     KMeans {
         centroids: Vec<Vec<f32>>,
     },
+    /// Spectral clustering: the vote of the nearest clustered clips.
+    Spectral(SpectralModel),
 }
 
 impl TerrainModel {
@@ -65,6 +72,7 @@ impl TerrainModel {
         match self {
             Self::GaussianMixture(m) => m.k(),
             Self::KMeans { centroids } => centroids.len(),
+            Self::Spectral(m) => m.k,
         }
     }
 
@@ -85,12 +93,18 @@ impl TerrainModel {
                     nearest_centroid(centroids, e).ok_or(ClusteringError::Empty)
                 })
                 .collect(),
+            Self::Spectral(m) => Ok(m
+                .assign_with_confidence(embeddings)?
+                .into_iter()
+                .map(|a| a.cluster)
+                .collect()),
         }
     }
 
     /// The cluster of each embedding and how clearly it belongs there, in [0, 1]: for k-means
     /// the relative margin (d₂ − d₁) / (d₂ + d₁) between the distances to the nearest and the
-    /// second-nearest centroid, for a mixture the chosen component's posterior.
+    /// second-nearest centroid, for a mixture the chosen component's posterior, for spectral
+    /// clustering the winning share of the nearest clustered clips' vote.
     pub fn assign_with_confidence(
         &self,
         embeddings: &[Vec<f32>],
@@ -115,14 +129,17 @@ impl TerrainModel {
                     })
                     .collect())
             }
+            Self::Spectral(m) => m.assign_with_confidence(embeddings),
         }
     }
 
-    /// A representative point of each cluster in embedding space.
+    /// A representative point of each cluster in embedding space (for spectral clustering
+    /// the mean of its clustered clips, which need not be the nearest point to them).
     pub fn centroids(&self) -> Vec<Vec<f32>> {
         match self {
             Self::GaussianMixture(m) => m.centroids(),
             Self::KMeans { centroids } => centroids.clone(),
+            Self::Spectral(m) => m.centroids(),
         }
     }
 }
@@ -203,8 +220,8 @@ pub struct TerrainFit {
     /// Cluster of each embedding, in `[0, k)`.
     pub assignments: Vec<usize>,
     pub model: TerrainModel,
-    /// The method's own measure of fit: the k-means inertia or the mixture's mean
-    /// log-likelihood.
+    /// The method's own measure of fit: the k-means inertia, the mixture's mean
+    /// log-likelihood or the spectral eigengap.
     pub fit_measure: (&'static str, f64),
 }
 
@@ -237,6 +254,14 @@ pub fn cluster_terrains(
                     centroids: fit.centroids,
                 },
                 fit_measure: ("inertia", fit.inertia),
+            })
+        }
+        TerrainClustering::Spectral(p) => {
+            let fit = fit_spectral(embeddings, p)?;
+            Ok(TerrainFit {
+                assignments: fit.assignments,
+                model: TerrainModel::Spectral(fit.model),
+                fit_measure: ("eigengap", fit.eigengap),
             })
         }
     }

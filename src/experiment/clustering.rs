@@ -25,7 +25,7 @@ use super::drives::{
 use crate::audio::Spectrogram;
 use crate::clustering::{
     cluster_terrains, fit_kmeans, ClusteringError, KMeansFit, KMeansParams, MixtureParams,
-    TerrainClustering, TerrainFit, TerrainModel, AUDIO_KMEANS_RUNS,
+    SpectralParams, TerrainClustering, TerrainFit, TerrainModel, AUDIO_KMEANS_RUNS,
 };
 use crate::embedding::triplets::{
     correct_share, unit_rows, ClipTime, PositiveGap, TripletError, TripletFormer, TripletMechanism,
@@ -117,6 +117,8 @@ pub struct ClusteringExperiment {
     pub correct_ratios: Vec<f64>,
     /// Held-out drives labelled by the first seed's SE-R and DEC.
     pub label_drives: Vec<DriveSpec>,
+    /// The campus of the training drives (`simulate::campus`; 0 is home).
+    pub campus: u64,
     pub preprocess: PreprocessParams,
     pub device: Device,
 }
@@ -148,6 +150,7 @@ impl ClusteringExperiment {
             snr_db: vec![10.0, 0.0, -10.0],
             correct_ratios: Vec::new(),
             label_drives: Vec::new(),
+            campus: 0,
             preprocess: PreprocessParams::default(),
             device: Device::Cpu,
         }
@@ -503,7 +506,8 @@ pub struct ClusteringReport {
 const IMAGE_KMEANS: &str = "image k-means";
 const SE_R_KMEANS_10: &str = "SE-R, k-means with 10 restarts";
 const SE_R_MIXTURE: &str = "SE-R, Gaussian mixture";
-pub const METHODS: [&str; 9] = [
+const SE_R_SPECTRAL: &str = "SE-R, self-tuning spectral";
+pub const METHODS: [&str; 10] = [
     IMAGE_KMEANS,
     "AE",
     "DEC",
@@ -513,6 +517,7 @@ pub const METHODS: [&str; 9] = [
     "SE-R",
     SE_R_KMEANS_10,
     SE_R_MIXTURE,
+    SE_R_SPECTRAL,
 ];
 
 fn log(message: &str) {
@@ -820,7 +825,8 @@ fn table_one(
 }
 
 /// The SE-R embedding clustered the other ways: k-means with linfa's 10 restarts (the earlier
-/// default) and the Gaussian mixture, side by side with the default on the same embedding.
+/// default), the Gaussian mixture and self-tuning spectral clustering, side by side with the
+/// default on the same embedding.
 fn other_clusterings(
     exp: &ClusteringExperiment,
     data: &DriveData,
@@ -842,6 +848,13 @@ fn other_clusterings(
                 k: exp.k,
                 seed,
                 ..MixtureParams::default()
+            }),
+        ),
+        (
+            SE_R_SPECTRAL,
+            TerrainClustering::Spectral(SpectralParams {
+                seed,
+                ..SpectralParams::with_k(exp.k)
             }),
         ),
     ];
@@ -954,7 +967,10 @@ pub fn run(
     let mut report = ClusteringReport::default();
     let mut first: Option<FirstSeed> = None;
     for &seed in &exp.seeds {
-        let data = prepare(exp, &DriveSpec::day(seed, exp.minutes))?;
+        let data = prepare(
+            exp,
+            &DriveSpec::day(seed, exp.minutes).on_campus(exp.campus),
+        )?;
         let scored = data.scored();
         let mut counts = vec![0usize; exp.k.max(1)];
         for &s in &scored {
@@ -1171,8 +1187,8 @@ impl ClusteringReport {
         );
         push(&mut md, &format!("Written by `{command}` in {:.0} min on this 2-core machine (CPU, 1 torch thread).\n", total_s / 60.0));
         push(&mut md, &format!(
-            "Configuration: day drives of {} min, seeds {:?} (world, drive and training; one drive per seed; none of them used while tuning), {} epochs, {} triplets per epoch (one per scored clip × {}, mechanism {}), {}, positives at least {} s and {} m/s from their anchors, patch features {}, K = {}, net input {:?}, channels {:?}, embedding {} ({}), triplet margin {}, spectrum augmentation {:?}; DEC/IDEC/DCEC fine-tuning at most {} iterations.\n",
-            exp.minutes, exp.seeds, exp.epochs,
+            "Configuration: day drives of {} min on the {}, seeds {:?} (world, drive and training; one drive per seed; none of them used while tuning), {} epochs, {} triplets per epoch (one per scored clip × {}, mechanism {}), {}, positives at least {} s and {} m/s from their anchors, patch features {}, K = {}, net input {:?}, channels {:?}, embedding {} ({}), triplet margin {}, spectrum augmentation {:?}; DEC/IDEC/DCEC fine-tuning at most {} iterations.\n",
+            exp.minutes, super::drives::campus_words(exp.campus), exp.seeds, exp.epochs,
             self.triplets_per_epoch.iter().map(|c| c.to_string()).collect::<Vec<_>>().join("/"),
             exp.triplets_per_clip,
             exp.mechanism.name(),

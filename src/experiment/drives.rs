@@ -60,6 +60,8 @@ pub struct DriveSpec {
     pub snr_db: f64,
     /// Dense ground-truth masks for every frame (segmentation scoring needs them).
     pub dense_gt: bool,
+    /// The look and sound of the terrain (`simulate::campus`); 0 is the home campus.
+    pub campus: u64,
 }
 
 impl DriveSpec {
@@ -71,7 +73,13 @@ impl DriveSpec {
             condition: Condition::Day,
             snr_db: 20.0,
             dense_gt: true,
+            campus: 0,
         }
+    }
+
+    /// The same drive on another campus.
+    pub fn on_campus(self, campus: u64) -> Self {
+        Self { campus, ..self }
     }
 
     /// The same world and drive as [`DriveSpec::day`] of `seed`, in dusk light.
@@ -82,12 +90,17 @@ impl DriveSpec {
         }
     }
 
-    /// The folder name: every field that changes the data.
+    /// The folder name: every field that changes the data (the home campus unnamed, as
+    /// before campuses existed).
     pub fn name(&self) -> String {
         format!(
-            "{}-s{}-{}min-snr{}{}",
+            "{}-s{}{}-{}min-snr{}{}",
             self.condition.name(),
             self.seed,
+            match self.campus {
+                0 => String::new(),
+                c => format!("-c{c}"),
+            },
             self.minutes,
             self.snr_db,
             if self.dense_gt { "-dense" } else { "" }
@@ -101,7 +114,16 @@ impl DriveSpec {
             condition: self.condition,
             dense_gt: self.dense_gt,
             snr_db: self.snr_db,
+            campus: self.campus,
         }
+    }
+}
+
+/// The campus of a report's drives, in words.
+pub fn campus_words(campus: u64) -> String {
+    match campus {
+        0 => "home campus".into(),
+        c => format!("campus {c} (`simulate::campus`: its own colours, sizes and sounds)"),
     }
 }
 

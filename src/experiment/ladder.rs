@@ -36,7 +36,9 @@ use rand_chacha::ChaCha8Rng;
 use tch::Device;
 
 use super::clustering::{ClusteringExperimentError, DriveData};
-use super::drives::{prepare_drive, prepare_frames, DriveSpec, ExperimentError, PreparedDrive};
+use super::drives::{
+    campus_words, prepare_drive, prepare_frames, DriveSpec, ExperimentError, PreparedDrive,
+};
 use super::route_picture::{self, RouteAudit, RoutePicture, RouteRecord};
 use super::segmentation::{
     bev_image, drive_gains, pixel_matching, predict_drives, samples, score, visibility,
@@ -186,6 +188,8 @@ pub struct LadderConfig {
     /// Run the map stage alone: the drive, "3. true masks → map", "4. true map" and the
     /// routes, no training (minutes instead of hours), and no held-out drives.
     pub maps_only: bool,
+    /// The campus of every drive (`simulate::campus`; 0 is home).
+    pub campus: u64,
 }
 
 impl LadderConfig {
@@ -208,6 +212,7 @@ impl LadderConfig {
             device: Device::Cpu,
             command: String::new(),
             maps_only: false,
+            campus: 0,
         }
     }
 
@@ -439,14 +444,14 @@ fn prepare_held_out(config: &LadderConfig, log: &dyn Fn(&str)) -> Result<HeldOut
     ));
     let day = prepare(
         config,
-        &DriveSpec::day(config.held_out_seed, config.minutes),
+        &DriveSpec::day(config.held_out_seed, config.minutes).on_campus(config.campus),
     )?;
     let dusk = match config.held_out_dusk {
         true => {
             log("preparing the held-out drive at dusk");
             Some(prepare(
                 config,
-                &DriveSpec::dusk(config.held_out_seed, config.minutes),
+                &DriveSpec::dusk(config.held_out_seed, config.minutes).on_campus(config.campus),
             )?)
         }
         false => None,
@@ -508,7 +513,10 @@ fn run_seed(
     let mut clock = Stopwatch::default();
     log(&format!("seed {seed}: preparing the training drive"));
     let drive = clock.time("drive: simulation, preprocessing, patch features", || {
-        prepare(config, &DriveSpec::day(seed, config.minutes))
+        prepare(
+            config,
+            &DriveSpec::day(seed, config.minutes).on_campus(config.campus),
+        )
     })?;
     let data = DriveData::load(drive.clone())?;
     let s = SeedData {
@@ -623,7 +631,7 @@ fn run_maps_seed(
     let drive = clock.time("drive: simulation, preprocessing", || {
         Ok(prepare_frames(
             &config.work_dir,
-            &DriveSpec::day(seed, config.minutes),
+            &DriveSpec::day(seed, config.minutes).on_campus(config.campus),
             &PreprocessParams::default(),
         )?)
     })?;
@@ -1896,11 +1904,12 @@ impl LadderReport {
         };
         let Some(held_out) = &self.held_out else {
             item(format!(
-                "Drives: day, {} min, seeds {:?}; the simulator draws the world and the drive \
-                 from one seed, so every seed is its own world. Maps only (`--maps-only`): no \
+                "Drives: day, {} min, seeds {:?}, {}; the simulator draws the world and the \
+                 drive from one seed, so every seed is its own world. Maps only (`--maps-only`): no \
                  training and no held-out drives; the rungs run are {}.",
                 config.minutes,
                 config.seeds,
+                campus_words(config.campus),
                 self.rungs_run()
                     .iter()
                     .map(|r| format!("\"{}\"", r.label()))
@@ -1913,12 +1922,13 @@ impl LadderReport {
             return out;
         };
         item(format!(
-            "Drives: day, {} min, training seeds {:?}; the simulator draws the world and the \
-             drive from one seed, so every seed is its own world, and none of these was used \
+            "Drives: day, {} min, training seeds {:?}, {}; the simulator draws the world and \
+             the drive from one seed, so every seed is its own world, and none of these was used \
              while tuning. Held-out day drive `{}` (seed {}, never trained on): the masks are \
              scored there{}. Maps and routes: the training drive's own world.",
             config.minutes,
             config.seeds,
+            campus_words(config.campus),
             held_out,
             config.held_out_seed,
             self.held_out_dusk

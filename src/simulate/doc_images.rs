@@ -76,7 +76,13 @@ pub fn write_all(params: &SimParams, out_dir: &Path, dir: &Path) -> Result<(), S
     let spectra: Vec<(TerrainClass, Vec<f32>, usize)> = TerrainClass::ALL
         .iter()
         .map(|&class| {
-            let (db, frames) = stft_db(&class_sample(class, 0.6, 3.0, params.seed));
+            let (db, frames) = stft_db(&class_sample(
+                class,
+                0.6,
+                3.0,
+                params.seed,
+                &super::campus::Campus::new(params.campus),
+            ));
             (class, db, frames)
         })
         .collect();
@@ -139,7 +145,7 @@ pub fn class_views(params: &SimParams) -> Result<Vec<(TerrainClass, RgbImage)>, 
                     &setup,
                     &state,
                     params.condition,
-                    super::render::Shading::Textured,
+                    super::render::Shading::Textured(super::campus::Campus::new(params.campus)),
                     attempt,
                 );
                 out.push((class, img));

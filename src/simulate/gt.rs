@@ -35,6 +35,10 @@ pub struct GtMeta {
     pub minutes: f64,
     pub condition: String,
     pub snr_db: f64,
+    /// The campus drawn ([`super::campus::Campus::new`]); files written before campuses
+    /// existed are of the home campus.
+    #[serde(default)]
+    pub campus: u64,
     pub classes: Vec<String>,
     pub clip_seconds: f64,
     pub bev: BevGrid,

@@ -7,11 +7,12 @@
 //!
 //! ```no_run
 //! use terrasense::simulate::{simulate, Condition, SimParams};
-//! let params = SimParams { seed: 1, minutes: 0.2, condition: Condition::Day, dense_gt: true, snr_db: 20.0 };
+//! let params = SimParams { seed: 1, minutes: 0.2, condition: Condition::Day, dense_gt: true, snr_db: 20.0, campus: 0 };
 //! let summary = simulate(&params, std::path::Path::new("/tmp/sim")).unwrap();
 //! println!("{} frames, {} clips", summary.frames, summary.clips);
 //! ```
 
+pub mod campus;
 pub mod doc_images;
 pub mod drive;
 pub mod gt;
@@ -96,6 +97,8 @@ pub struct SimParams {
     pub dense_gt: bool,
     /// Power of the wheel sound over the power of background and disturbances, dB.
     pub snr_db: f64,
+    /// The look and sound of the terrain ([`campus::Campus::new`]); 0 is the home campus.
+    pub campus: u64,
 }
 
 /// Longest drive accepted: 2 hours.
@@ -302,6 +305,7 @@ pub fn simulate(params: &SimParams, out_dir: &Path) -> Result<SimSummary, SimErr
     // Frames and audio are independent: render on the pool while the audio is synthesised.
     let setup = render::RenderSetup::new(&camera);
     let fields = render::fields_for(&world);
+    let campus = campus::Campus::new(params.campus);
     let (frames_result, samples) = rayon::join(
         || {
             times.par_iter().enumerate().try_for_each(|(k, &t)| {
@@ -313,7 +317,7 @@ pub fn simulate(params: &SimParams, out_dir: &Path) -> Result<SimSummary, SimErr
                     &setup,
                     &state,
                     params.condition,
-                    render::Shading::Textured,
+                    render::Shading::Textured(campus),
                     salt,
                 );
                 let path = bundle_dir.join(frame_file(k));
@@ -324,17 +328,7 @@ pub fn simulate(params: &SimParams, out_dir: &Path) -> Result<SimSummary, SimErr
                 write_file(&path, &jpeg)
             })
         },
-        || {
-            sound::synthesize(
-                &world,
-                &drive,
-                params.seed,
-                t0,
-                n_samples,
-                contact_point,
-                params.snr_db,
-            )
-        },
+        || sound::synthesize(&world, &drive, params, t0, n_samples, contact_point),
     );
     frames_result?;
     write_wav(&bundle_dir.join("audio.wav"), &samples)?;
@@ -473,6 +467,7 @@ fn write_ground_truth(
             minutes: params.minutes,
             condition: params.condition.name().to_string(),
             snr_db: params.snr_db,
+            campus: params.campus,
             classes: TerrainClass::ALL
                 .iter()
                 .map(|c| c.name().to_string())

@@ -7,6 +7,7 @@
 use image::RgbImage;
 use nalgebra::Point3;
 
+use super::campus::Campus;
 use super::drive::PlanarState;
 use super::rng::mix64;
 use super::texture::{albedo, flat_color, GroundFields};
@@ -14,10 +15,11 @@ use super::world::WorldMap;
 use super::{Condition, TerrainClass};
 use crate::geometry::camera::CameraModel;
 
-/// How ground is shaded: the textured look, or one flat color per class (geometry checks).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+/// How ground is shaded: the textured look of a campus, or one flat color per class
+/// (geometry checks).
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Shading {
-    Textured,
+    Textured(Campus),
     FlatClass,
 }
 
@@ -211,12 +213,12 @@ pub fn render_frame(
         let (bx, by) = (g[0] as f64, g[1] as f64);
         let (wx, wy) = (state.x + c * bx - s * by, state.y + s * bx + c * by);
         let class = TerrainClass::from_index(world.class_at(wx, wy)).unwrap_or(TerrainClass::Grass);
-        match shading {
+        match &shading {
             Shading::FlatClass => flat_color(class),
-            Shading::Textured => {
+            Shading::Textured(campus) => {
                 let (xf, yf) = (wx as f32, wy as f32);
                 let slow = fields.sample(xf, yf);
-                let a = albedo(class, xf, yf, setup.footprint_m[i], &slow);
+                let a = albedo(class, xf, yf, setup.footprint_m[i], &slow, campus);
                 let light = 1.0 + look.shadow * (slow.light - 1.0);
                 let k = light * setup.vignette[i];
                 [
@@ -228,7 +230,7 @@ pub fn render_frame(
         }
     };
     let srgb = Srgb::new();
-    let noise_scale = if shading == Shading::Textured {
+    let noise_scale = if matches!(shading, Shading::Textured(_)) {
         255.0 * look.noise_sigma
     } else {
         0.0
@@ -241,7 +243,7 @@ pub fn render_frame(
         }
     };
     let mut img = RgbImage::new(w as u32, h as u32);
-    if shading == Shading::Textured && look.exposure_s > 0.01 {
+    if matches!(shading, Shading::Textured(_)) && look.exposure_s > 0.01 {
         // Blur needs the whole linear frame first.
         let linear: Vec<[f32; 3]> = (0..w * h).map(shade).collect();
         let blurred = motion_blur(setup, &linear, state, look.exposure_s);

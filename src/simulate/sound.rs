@@ -9,10 +9,11 @@
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
+use super::campus::Campus;
 use super::drive::Drive;
 use super::rng;
 use super::world::WorldMap;
-use super::TerrainClass;
+use super::{SimParams, TerrainClass};
 
 pub const SAMPLE_RATE_HZ: u32 = 44_100;
 /// Control-rate block: class weights, speed and filters are updated once per block.
@@ -132,10 +133,12 @@ pub struct TerrainSynth {
     // Motor.
     motor_phase: f32,
     motor_speed: f32,
+    campus: Campus,
 }
 
 impl TerrainSynth {
-    pub fn new(seed: u64) -> Self {
+    pub fn new(seed: u64, campus: &Campus) -> Self {
+        let p = |class| campus.pitch_of(class);
         let mut s = Self {
             rng: rng::stream(seed, "sound.terrain", 0),
             asphalt_low: Biquad::default(),
@@ -144,20 +147,25 @@ impl TerrainSynth {
             swish_low: Biquad::default(),
             swish_env: 0.0,
             cobble_roll: Biquad::default(),
-            cobble_modes: [Mode::new(700.0, 0.008), Mode::new(2200.0, 0.004)],
-            tile_mode: Mode::new(140.0, 0.012),
-            tile_click: Mode::new(1400.0, 0.002),
+            cobble_modes: [
+                Mode::new(700.0 * p(TerrainClass::Cobblestone), 0.008),
+                Mode::new(2200.0 * p(TerrainClass::Cobblestone), 0.004),
+            ],
+            tile_mode: Mode::new(140.0 * p(TerrainClass::ParkingLot), 0.012),
+            tile_click: Mode::new(1400.0 * p(TerrainClass::ParkingLot), 0.002),
             gravel_band: Biquad::default(),
             gravel_click_hp: Biquad::default(),
             gravel_env: 0.0,
             cobble_travel_m: 0.0,
-            cobble_next_m: 0.1,
+            cobble_next_m: campus.sett_m[1],
             tile_travel_m: 0.0,
-            tile_next_m: 0.2,
+            tile_next_m: campus.tile_m,
             motor_phase: 0.0,
             motor_speed: 0.5,
+            campus: *campus,
         };
-        s.gravel_click_hp.set(Kind::High, 1800.0, 0.7);
+        s.gravel_click_hp
+            .set(Kind::High, 1800.0 * p(TerrainClass::Gravel), 0.7);
         s
     }
 
@@ -171,17 +179,26 @@ impl TerrainSynth {
         let v = speed.max(0.05);
         // Spectra move up with speed: contact excitation scales with the rate of surface features.
         let k = 0.6 + 0.6 * v;
-        self.asphalt_low.set(Kind::Low, 260.0 * k, 0.7);
-        self.asphalt_mid.set(Kind::Band, 900.0 * k, 0.8);
-        self.swish.set(Kind::Band, 3800.0 * k, 0.6);
-        self.swish_low.set(Kind::Low, 180.0 * k, 0.7);
-        self.cobble_roll.set(Kind::Band, 650.0 * k, 1.0);
-        self.gravel_band.set(Kind::Band, 2600.0 * k, 0.7);
+        let c = self.campus;
+        let kc = |class| k * c.pitch_of(class);
+        self.asphalt_low
+            .set(Kind::Low, 260.0 * kc(TerrainClass::Asphalt), 0.7);
+        self.asphalt_mid
+            .set(Kind::Band, 900.0 * kc(TerrainClass::Asphalt), 0.8);
+        self.swish
+            .set(Kind::Band, 3800.0 * kc(TerrainClass::Grass), 0.6);
+        self.swish_low
+            .set(Kind::Low, 180.0 * kc(TerrainClass::Grass), 0.7);
+        self.cobble_roll
+            .set(Kind::Band, 650.0 * kc(TerrainClass::Cobblestone), 1.0);
+        self.gravel_band
+            .set(Kind::Band, 2600.0 * kc(TerrainClass::Gravel), 0.7);
         let level = v.powf(0.8);
-        let [w_asphalt, w_grass, w_cobble, w_tile, w_gravel] = *weights;
-        let w_swish = w_grass + 0.9 * w_tile;
+        let [w_asphalt, w_grass, w_cobble, w_tile, w_gravel] =
+            std::array::from_fn(|i| weights[i] * c.level[i]);
+        let w_swish = w_grass + c.paver_swish * w_tile;
         let dx = v / FS;
-        let gravel_rate = 450.0 * v / FS;
+        let gravel_rate = c.pebbles_per_m * v / FS;
         for o in out.iter_mut() {
             let n = white(&mut self.rng);
             let mut y = 0.0;
@@ -204,9 +221,10 @@ impl TerrainSynth {
                 let mut hit = 0.0;
                 if self.cobble_travel_m >= self.cobble_next_m {
                     self.cobble_travel_m = 0.0;
-                    self.cobble_next_m = 0.10 * (0.8 + 0.4 * self.rng.random::<f32>());
+                    self.cobble_next_m = c.sett_m[1] * (0.8 + 0.4 * self.rng.random::<f32>());
                     hit = 0.12 * v.powf(0.7) * (0.7 + 0.6 * self.rng.random::<f32>());
-                    let f0 = 550.0 + 300.0 * self.rng.random::<f32>();
+                    let f0 = (550.0 + 300.0 * self.rng.random::<f32>())
+                        * c.pitch_of(TerrainClass::Cobblestone);
                     self.cobble_modes[0].retune(f0, 0.008);
                     self.cobble_modes[1].retune(f0 * 3.1, 0.004);
                 }
@@ -218,7 +236,7 @@ impl TerrainSynth {
                 let mut hit = 0.0;
                 if self.tile_travel_m >= self.tile_next_m {
                     self.tile_travel_m = 0.0;
-                    self.tile_next_m = 0.20 * (0.95 + 0.1 * self.rng.random::<f32>());
+                    self.tile_next_m = c.tile_m * (0.95 + 0.1 * self.rng.random::<f32>());
                     hit = 0.006 * v.powf(0.7) * (0.7 + 0.6 * self.rng.random::<f32>());
                 }
                 // Soft: the grass in the joints damps the tile edges.
@@ -389,17 +407,18 @@ fn add_voices(span: &mut [f32], rng: &mut ChaCha8Rng) {
 }
 
 /// The recording's samples (16-bit mono) for `n_samples` from `t_start`, the terrain taken
-/// under `contact_point` (in `base_link`) of the drive, noise mixed at `snr_db`.
+/// under `contact_point` (in `base_link`) of the drive, sounding as on the campus of `params`,
+/// noise mixed at its SNR.
 pub fn synthesize(
     world: &WorldMap,
     drive: &Drive,
-    seed: u64,
+    params: &SimParams,
     t_start: f64,
     n_samples: usize,
     contact_point: [f64; 2],
-    snr_db: f64,
 ) -> Vec<i16> {
-    let mut synth = TerrainSynth::new(seed);
+    let seed = params.seed;
+    let mut synth = TerrainSynth::new(seed, &Campus::new(params.campus));
     let mut signal = vec![0.0f32; n_samples];
     let mut weights = [0.0f32; TerrainClass::COUNT];
     let fade = 1.0 - (-(BLOCK as f32) / (CLASS_FADE_S * FS)).exp();
@@ -415,7 +434,7 @@ pub fn synthesize(
         synth.process_block(block, state.speed as f32, &weights);
     }
     let noise = noise_track(seed, n_samples);
-    mix(&signal, &noise, snr_db)
+    mix(&signal, &noise, params.snr_db)
 }
 
 /// Scales the noise to `snr_db` below the signal's power, adds, and normalises to 16 bit.
@@ -437,9 +456,16 @@ fn mix(signal: &[f32], noise: &[f32], snr_db: f64) -> Vec<i16> {
         .collect()
 }
 
-/// `seconds` of one class at a constant speed, without noise: for figures and tests.
-pub fn class_sample(class: TerrainClass, speed: f32, seconds: f32, seed: u64) -> Vec<f32> {
-    let mut synth = TerrainSynth::new(seed);
+/// `seconds` of one class of `campus` at a constant speed, without noise: for figures and
+/// tests.
+pub fn class_sample(
+    class: TerrainClass,
+    speed: f32,
+    seconds: f32,
+    seed: u64,
+    campus: &Campus,
+) -> Vec<f32> {
+    let mut synth = TerrainSynth::new(seed, campus);
     let mut out = vec![0.0f32; (seconds * FS) as usize];
     let mut weights = [0.0f32; TerrainClass::COUNT];
     weights[class as usize] = 1.0;
@@ -462,7 +488,7 @@ mod tests {
 
     #[test]
     fn classes_differ_and_grass_is_close_to_parking_lot() {
-        let s = |c| high_share(&class_sample(c, 0.6, 2.0, 1));
+        let s = |c| high_share(&class_sample(c, 0.6, 2.0, 1, &Campus::HOME));
         let (asphalt, grass, cobble, tile, gravel) = (
             s(TerrainClass::Asphalt),
             s(TerrainClass::Grass),
@@ -478,7 +504,7 @@ mod tests {
     #[test]
     fn louder_when_faster() {
         let rms = |v| {
-            let x = class_sample(TerrainClass::Cobblestone, v, 2.0, 3);
+            let x = class_sample(TerrainClass::Cobblestone, v, 2.0, 3, &Campus::HOME);
             (x.iter().map(|&s| s * s).sum::<f32>() / x.len() as f32).sqrt()
         };
         assert!(rms(1.0) > 1.3 * rms(0.2));

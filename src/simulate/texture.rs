@@ -3,6 +3,7 @@
 //! paper found them hardest to tell apart by eye. Every noise band fades out once a pixel's
 //! ground footprint exceeds its wavelength, so that far, grazing ground blurs instead of aliasing.
 
+use super::campus::Campus;
 use super::rng::{hash2, hash2_unit};
 use super::TerrainClass;
 
@@ -191,16 +192,25 @@ impl GroundFields {
     }
 }
 
-/// Linear-RGB albedo of the ground of `class` at world point (x, y), for a pixel whose ground
-/// footprint is `footprint_m`, with the point's slow fields.
-pub fn albedo(class: TerrainClass, x: f32, y: f32, footprint_m: f32, slow: &Slow) -> [f32; 3] {
-    match class {
+/// Linear-RGB albedo of the ground of `class` on `campus` at world point (x, y), for a pixel
+/// whose ground footprint is `footprint_m`, with the point's slow fields.
+pub fn albedo(
+    class: TerrainClass,
+    x: f32,
+    y: f32,
+    footprint_m: f32,
+    slow: &Slow,
+    campus: &Campus,
+) -> [f32; 3] {
+    let c = match class {
         TerrainClass::Asphalt => asphalt(x, y, footprint_m, slow),
         TerrainClass::Gravel => gravel(x, y, footprint_m, slow.wear),
         TerrainClass::Grass => grass(x, y, footprint_m, slow),
-        TerrainClass::Cobblestone => cobblestone(x, y, footprint_m, slow.wear),
-        TerrainClass::ParkingLot => parking_lot(x, y, footprint_m, slow),
-    }
+        TerrainClass::Cobblestone => cobblestone(x, y, footprint_m, slow.wear, campus.sett_m),
+        TerrainClass::ParkingLot => parking_lot(x, y, footprint_m, slow, campus.tile_m),
+    };
+    let tint = campus.tint[class as usize];
+    [c[0] * tint[0], c[1] * tint[1], c[2] * tint[2]]
 }
 
 fn asphalt(x: f32, y: f32, f: f32, slow: &Slow) -> [f32; 3] {
@@ -282,7 +292,7 @@ fn bond(x: f32, y: f32, w: f32, h: f32) -> ((i32, i32), (f32, f32)) {
     ((col as i32, row as i32), (shifted - col, y / h - row))
 }
 
-fn cobblestone(x: f32, y: f32, f: f32, wear: f32) -> [f32; 3] {
+fn cobblestone(x: f32, y: f32, f: f32, wear: f32, sett_m: [f32; 2]) -> [f32; 3] {
     let grey = [0.11, 0.105, 0.10];
     let brown = [0.13, 0.10, 0.075];
     let w = resolved(0.05, f);
@@ -295,12 +305,13 @@ fn cobblestone(x: f32, y: f32, f: f32, wear: f32) -> [f32; 3] {
         );
         return scale3(far, (1.0 + 0.35 * wear).max(0.05));
     }
-    // Setts of about 11 x 10 cm in running bond, their outlines wobbling by a few millimetres.
+    // Setts (at home about 11 x 10 cm) in running bond, their outlines wobbling by a few
+    // millimetres.
     let (wx, wy) = (
         x + 0.008 * (value_noise(x * 25.0, y * 25.0, 55) - 0.5),
         y + 0.008 * (value_noise(x * 25.0, y * 25.0, 56) - 0.5),
     );
-    let ((ix, iy), (u, v)) = bond(wx, wy, 0.11, 0.10);
+    let ((ix, iy), (u, v)) = bond(wx, wy, sett_m[0], sett_m[1]);
     let stone = hash2_unit(ix, iy, 51);
     let tint = hash2_unit(ix, iy, 52);
     let mut c = scale3(lerp3(grey, brown, tint), 0.65 + 0.7 * stone);
@@ -320,10 +331,10 @@ fn cobblestone(x: f32, y: f32, f: f32, wear: f32) -> [f32; 3] {
     scale3(c, (1.0 + 0.35 * wear + grain).max(0.05))
 }
 
-fn parking_lot(x: f32, y: f32, f: f32, slow: &Slow) -> [f32; 3] {
+fn parking_lot(x: f32, y: f32, f: f32, slow: &Slow, tile_m: f32) -> [f32; 3] {
     let wear = slow.wear;
-    // Grass pavers: 20 cm concrete tiles with grass in 3 cm joints.
-    let ((ix, iy), (u, v)) = bond(x, y, 0.20, 0.20);
+    // Grass pavers: concrete tiles (20 cm at home) with grass in the joints.
+    let ((ix, iy), (u, v)) = bond(x, y, tile_m, tile_m);
     let tile = hash2_unit(ix, iy, 61);
     let concrete = [0.20, 0.195, 0.18];
     let mut c = scale3(concrete, 0.8 + 0.3 * tile);
@@ -364,7 +375,7 @@ mod tests {
         for i in 0..n {
             for j in 0..n {
                 let (x, y) = (i as f32 * 0.013 + 3.1, j as f32 * 0.017 - 7.2);
-                let c = albedo(class, x, y, 0.003, &slow_at(x, y));
+                let c = albedo(class, x, y, 0.003, &slow_at(x, y), &Campus::HOME);
                 sum += 0.2126 * c[0] + 0.7152 * c[1] + 0.0722 * c[2];
             }
         }
