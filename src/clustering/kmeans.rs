@@ -107,6 +107,27 @@ pub(super) fn check_restarts(
     Ok(())
 }
 
+/// The embeddings' common dimension: rows of one non-zero length, every value finite.
+pub(super) fn check_rows(embeddings: &[Vec<f32>]) -> Result<usize, ClusteringError> {
+    let dim = embeddings.first().ok_or(ClusteringError::Empty)?.len();
+    if dim == 0 {
+        return Err(ClusteringError::ZeroDimensions);
+    }
+    for (row, e) in embeddings.iter().enumerate() {
+        if e.len() != dim {
+            return Err(ClusteringError::RaggedEmbedding {
+                row,
+                expected: dim,
+                found: e.len(),
+            });
+        }
+        if let Some(d) = e.iter().position(|v| !v.is_finite()) {
+            return Err(ClusteringError::NonFinite { row, dim: d });
+        }
+    }
+    Ok(dim)
+}
+
 /// Number of assignments in each of `k` clusters.
 pub fn cluster_sizes(assignments: &[usize], k: usize) -> Vec<usize> {
     let mut sizes = vec![0; k];

@@ -32,22 +32,9 @@ const QUERY_BLOCK: usize = 128;
 impl NeighbourIndex {
     /// Builds the index; all embeddings must have the same, non-zero dimension and be finite.
     pub fn new(embeddings: &[Vec<f32>]) -> Result<Self, ClusteringError> {
-        let dim = embeddings.first().ok_or(ClusteringError::Empty)?.len();
-        if dim == 0 {
-            return Err(ClusteringError::ZeroDimensions);
-        }
+        let dim = super::kmeans::check_rows(embeddings)?;
         let mut flat = Vec::with_capacity(embeddings.len() * dim);
-        for (row, e) in embeddings.iter().enumerate() {
-            if e.len() != dim {
-                return Err(ClusteringError::RaggedEmbedding {
-                    row,
-                    expected: dim,
-                    found: e.len(),
-                });
-            }
-            if let Some(d) = e.iter().position(|v| !v.is_finite()) {
-                return Err(ClusteringError::NonFinite { row, dim: d });
-            }
+        for e in embeddings {
             flat.extend_from_slice(e);
         }
         let data = Array2::from_shape_vec((embeddings.len(), dim), flat)

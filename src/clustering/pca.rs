@@ -18,22 +18,7 @@ pub struct Pca {
 impl Pca {
     /// Fits the `components` leading axes (at most the embeddings' dimension).
     pub fn fit(rows: &[Vec<f32>], components: usize) -> Result<Self, ClusteringError> {
-        let dim = rows.first().ok_or(ClusteringError::Empty)?.len();
-        if dim == 0 {
-            return Err(ClusteringError::ZeroDimensions);
-        }
-        for (row, r) in rows.iter().enumerate() {
-            if r.len() != dim {
-                return Err(ClusteringError::RaggedEmbedding {
-                    row,
-                    expected: dim,
-                    found: r.len(),
-                });
-            }
-            if let Some(d) = r.iter().position(|v| !v.is_finite()) {
-                return Err(ClusteringError::NonFinite { row, dim: d });
-            }
-        }
+        let dim = super::kmeans::check_rows(rows)?;
         let n = rows.len() as f64;
         let mut mean = vec![0.0f64; dim];
         for r in rows {

@@ -19,7 +19,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use tch::{Kind, Tensor};
 
-use super::kmeans::{check_restarts, fit_kmeans, ClusteringError, KMeansParams};
+use super::kmeans::{check_restarts, check_rows, fit_kmeans, ClusteringError, KMeansParams};
 use super::terrains::Assignment;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -146,26 +146,6 @@ pub fn fit_spectral(
         model,
         eigengap,
     })
-}
-
-fn check_rows(embeddings: &[Vec<f32>]) -> Result<usize, ClusteringError> {
-    let dim = embeddings.first().ok_or(ClusteringError::Empty)?.len();
-    if dim == 0 {
-        return Err(ClusteringError::ZeroDimensions);
-    }
-    for (row, e) in embeddings.iter().enumerate() {
-        if e.len() != dim {
-            return Err(ClusteringError::RaggedEmbedding {
-                row,
-                expected: dim,
-                found: e.len(),
-            });
-        }
-        if let Some(d) = e.iter().position(|v| !v.is_finite()) {
-            return Err(ClusteringError::NonFinite { row, dim: d });
-        }
-    }
-    Ok(dim)
 }
 
 /// The labels of the members by every scale, then by their consensus (one scale: its own
