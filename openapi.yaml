@@ -1326,9 +1326,11 @@ components:
             from [1/S, S], `gain_db` G: its level moved by up to ±G dB; 1 and 0 turn it off))),
             `patch_batch_size`;
             result `audio_model_id`. `cluster`: `audio_model_id` (the dataset's newest when
-            absent), `num_classes` (the dataset's K), `method` (kmeans|gaussian_mixture),
+            absent), `num_classes` (the dataset's K), `method` (kmeans|gaussian_mixture|spectral),
             `kmeans` (`n_runs` 100, `max_iter`, `seed`), `mixture` (`components` 16 principal
-            components, `n_runs` 10, `seed`);
+            components, `n_runs` 10, `seed`), `spectral` (`scale_neighbours` [5, 7, 10, 15, 20,
+            30], `max_points` 3000, `vote_neighbours` 7, `n_runs` 20, `seed`: self-tuning
+            spectral clustering at each scale and their consensus);
             result `clustering_id`. `train_segmentation`: `clustering_id` (the dataset's newest),
             `train` (epochs 10, `frames_per_epoch` 400 (frames drawn per epoch; null: every
             frame), batch_size 8, lr 1e-3, poly_power 0.9, seed, augment

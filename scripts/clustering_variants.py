@@ -13,6 +13,9 @@ power, each dimension standardised), by:
 - self-tuning spectral clustering (Zelnik-Manor and Perona, NIPS 2004): the same, on the dense
   affinity exp(-d²/(σᵢσⱼ)) of every pair, σᵢ the distance to the 7th nearest neighbour (no
   graph to fall apart into components when clips are few);
+- the consensus of self-tuning spectral clusterings at σ from the 5th, 7th, 10th, 15th, 20th and
+  30th neighbour: the share of scales that put two clips together is the affinity clustered
+  the same way (`clustering::spectral`, the `cluster` job's `"method": "spectral"`);
 - Ward's agglomerative clustering;
 - speed-conditioned k-means: every cluster is a line in the representation, its centre moving
   linearly with the clip's speed (`speed_m_s` from odometry), fitted by alternating
@@ -89,15 +92,25 @@ def spectral(x, k, neighbours=10):
     return best_kmeans(u / np.linalg.norm(u, axis=1, keepdims=True), k, restarts=20)
 
 
-def spectral_self_tuning(x, k, scale_neighbour=7):
-    d = ((x[:, None] - x[None]) ** 2).sum(-1)
-    sigma = np.sqrt(np.sort(d, 1)[:, scale_neighbour])
-    w = np.exp(-d / (sigma[:, None] * sigma[None] + 1e-12))
-    np.fill_diagonal(w, 0)
+def cluster_affinity(w, k):
     deg = 1 / np.sqrt(w.sum(1) + 1e-12)
     _, vecs = np.linalg.eigh(deg[:, None] * w * deg[None])
     u = vecs[:, -k:]
     return best_kmeans(u / np.linalg.norm(u, axis=1, keepdims=True), k, restarts=20)
+
+
+def spectral_self_tuning(x, k, scale_neighbour=7, d=None):
+    d = ((x[:, None] - x[None]) ** 2).sum(-1) if d is None else d
+    sigma = np.sqrt(np.sort(d, 1)[:, scale_neighbour])
+    w = np.exp(-d / (sigma[:, None] * sigma[None] + 1e-12))
+    np.fill_diagonal(w, 0)
+    return cluster_affinity(w, k)
+
+
+def spectral_consensus(x, k, scales=(5, 7, 10, 15, 20, 30)):
+    d = ((x[:, None] - x[None]) ** 2).sum(-1)
+    labellings = [spectral_self_tuning(x, k, s, d) for s in scales]
+    return cluster_affinity(np.mean([l[:, None] == l[None] for l in labellings], 0), k)
 
 
 def ward(x, k):
@@ -145,6 +158,7 @@ def main():
         "spectral, 10-NN graph": lambda x, s: spectral(x, K),
         "self-tuning spectral, σ at 7th": lambda x, s: spectral_self_tuning(x, K),
         "self-tuning spectral, σ at 15th": lambda x, s: spectral_self_tuning(x, K, 15),
+        "consensus of self-tuning spectral, σ at 5th–30th": lambda x, s: spectral_consensus(x, K),
         "Ward": lambda x, s: ward(x, K),
         "speed-conditioned k-means": lambda x, s: speed_kmeans(x, s, K),
     }

@@ -200,6 +200,31 @@ async fn training_and_clustering_as_jobs_beat_chance() {
     assert!(rows
         .iter()
         .all(|r| posterior.contains(&r["confidence"].as_f64().unwrap())));
+    // Spectral clustering: every clip assigned, its eigengap recorded, and a confidence that
+    // is the share of the clustered clips' vote.
+    let job = post_job(
+        &server,
+        json!({"kind": "cluster", "dataset_id": dataset_id,
+               "params": {"method": "spectral", "spectral": {"scale_neighbours": [5, 10]}}}),
+    )
+    .await;
+    let spectral = wait_for_job(&server, &job).await;
+    assert_eq!(spectral["status"], "succeeded", "{spectral}");
+    let metrics = &spectral["result"]["metrics"];
+    assert_eq!(metrics["clustering"]["method"], "spectral", "{metrics}");
+    assert!(metrics["eigengap"].is_f64(), "{metrics}");
+    let spectral_id = spectral["result"]["clustering_id"].as_str().unwrap();
+    let rows: Vec<Value> = server
+        .get(&format!("/v1/clusterings/{spectral_id}/assignments"))
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(rows.len(), gt.clips.len());
+    assert!(rows.iter().all(|r| {
+        let c = r["confidence"].as_f64().unwrap();
+        (r["cluster"].as_u64().unwrap() as usize) < k && c > 0.0 && c <= 1.0 + 1e-6
+    }));
     // A label share outside (0, 1] fails the segmentation job, naming the field.
     let job = post_job(
         &server,

@@ -18,8 +18,8 @@ use super::stages::{
 use crate::audio::Spectrogram;
 use crate::clustering::scatter::{pca_2d, scatter_image};
 use crate::clustering::{
-    cluster_terrains, most_confident, KMeansParams, MixtureParams, TerrainClustering, TerrainModel,
-    AUDIO_KMEANS_RUNS,
+    cluster_terrains, most_confident, KMeansParams, MixtureParams, SpectralParams,
+    TerrainClustering, TerrainModel, AUDIO_KMEANS_RUNS,
 };
 use crate::embedding::triplets::{ClipTime, TripletMechanism, TripletParams};
 use crate::embedding::{self, EmbeddingConfig, EmbeddingError, EpochLoss, TrainedEmbedding};
@@ -406,13 +406,15 @@ struct ClusterRequest {
     audio_model_id: Option<String>,
     /// The dataset's K when absent.
     num_classes: Option<usize>,
-    /// `kmeans` (the default) or `gaussian_mixture`.
+    /// `kmeans` (the default), `gaussian_mixture` or `spectral`.
     #[serde(default)]
     method: ClusterMethod,
     #[serde(default)]
     kmeans: KMeansSettings,
     #[serde(default)]
     mixture: MixtureSettings,
+    #[serde(default)]
+    spectral: SpectralSettings,
 }
 
 #[derive(Debug, Clone, Copy, Default, Deserialize)]
@@ -421,6 +423,31 @@ enum ClusterMethod {
     #[default]
     Kmeans,
     GaussianMixture,
+    Spectral,
+}
+
+/// [`SpectralParams`] but K, which is the job's.
+#[derive(Debug, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+struct SpectralSettings {
+    scale_neighbours: Vec<usize>,
+    max_points: usize,
+    vote_neighbours: usize,
+    n_runs: usize,
+    seed: u64,
+}
+
+impl Default for SpectralSettings {
+    fn default() -> Self {
+        let d = SpectralParams::default();
+        Self {
+            scale_neighbours: d.scale_neighbours,
+            max_points: d.max_points,
+            vote_neighbours: d.vote_neighbours,
+            n_runs: d.n_runs,
+            seed: d.seed,
+        }
+    }
 }
 
 #[derive(Debug, Deserialize)]
@@ -451,6 +478,14 @@ impl ClusterRequest {
                 n_runs: self.mixture.n_runs,
                 seed: self.mixture.seed,
                 ..MixtureParams::default()
+            }),
+            ClusterMethod::Spectral => TerrainClustering::Spectral(SpectralParams {
+                k,
+                scale_neighbours: self.spectral.scale_neighbours.clone(),
+                max_points: self.spectral.max_points,
+                vote_neighbours: self.spectral.vote_neighbours,
+                n_runs: self.spectral.n_runs,
+                seed: self.spectral.seed,
             }),
             ClusterMethod::Kmeans => TerrainClustering::KMeans(KMeansParams {
                 k,
