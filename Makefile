@@ -11,9 +11,13 @@ export OMP_NUM_THREADS ?= 1
 
 CARGO ?= cargo
 
-.PHONY: setup build release test lint demo bench clean-venv
+.PHONY: setup chromium build release test lint demo bench screenshots clean-venv
 
-setup: .venv/.terrasense-ready
+setup: .venv/.terrasense-ready chromium
+
+# Debian's chromium, for the dashboard's browser test; checked at every setup, installed once.
+chromium:
+	@bash scripts/install-chromium.sh
 
 .venv/.terrasense-ready: scripts/requirements.txt scripts/requirements-test.txt scripts/convert_weights.py scripts/setup-venv.sh
 	bash scripts/setup-venv.sh
@@ -34,6 +38,10 @@ test: setup lint
 
 demo: release
 	bash scripts/demo.sh
+
+# Refreshes docs/img/dashboard-*.png from the browser test's run.
+screenshots: setup
+	TERRASENSE_SCREENSHOTS=$(CURDIR)/docs/img $(CARGO) test --test dashboard_browser
 
 # BENCH="stft preprocess" selects some; see scripts/bench.sh.
 bench: release

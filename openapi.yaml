@@ -76,6 +76,36 @@ paths:
           content:
             application/yaml:
               schema: { type: object, description: this document }
+  /:
+    get:
+      summary: The dashboard's page (docs/dashboard.md); its `#/...` fragment chooses the view.
+      description: |
+        The service's own web pages, compiled into the binary. They need no token; the `/v1`
+        calls they make carry the tab's token when the service asks for one (`GET /v1/auth`).
+      security: []
+      responses:
+        "200":
+          description: The page.
+          content:
+            text/html:
+              schema: { type: string }
+  /dashboard/{file}:
+    get:
+      summary: One of the dashboard's embedded files (its scripts and style sheet).
+      security: []
+      parameters:
+        - { name: file, in: path, required: true, schema: { type: string }, description: "a file name such as app.js or style.css" }
+      responses:
+        "200":
+          description: The file.
+          content:
+            text/html:
+              schema: { type: string }
+            text/css:
+              schema: { type: string }
+            text/javascript:
+              schema: { type: string }
+        "404": { $ref: "#/components/responses/Problem" }
   /v1/recordings:
     post:
       summary: Upload a recording bundle or a ROS 2 bag (scope upload).
@@ -623,13 +653,29 @@ paths:
       summary: A fused terrain map's georeference and lineage (scope read).
       description: >
         nav2 style: `origin` is the world position of the lower-left corner of the lower-left
-        cell; `resolution` is the cell side in metres.
+        cell; `resolution` is the cell side in metres. `classes` is the legend of
+        `color.png`: each class's color and the name its clustering gave it.
       responses:
         "200":
           description: The map.
           content:
             application/json:
-              schema: { $ref: "#/components/schemas/Map" }
+              schema:
+                allOf:
+                  - { $ref: "#/components/schemas/Map" }
+                  - type: object
+                    required: [classes, unknown_color]
+                    properties:
+                      classes:
+                        type: array
+                        items:
+                          type: object
+                          required: [index, name, color]
+                          properties:
+                            index: { type: integer, minimum: 0 }
+                            name: { type: [string, "null"] }
+                            color: { type: string, pattern: "^#[0-9a-f]{6}$" }
+                      unknown_color: { type: string, pattern: "^#[0-9a-f]{6}$" }
         "401": { $ref: "#/components/responses/Unauthorized" }
         "403": { $ref: "#/components/responses/Forbidden" }
         "404": { $ref: "#/components/responses/Problem" }
@@ -1095,6 +1141,32 @@ paths:
         "401": { $ref: "#/components/responses/Unauthorized" }
         "403": { $ref: "#/components/responses/Forbidden" }
         "404": { $ref: "#/components/responses/Problem" }
+  /v1/auth:
+    get:
+      summary: Whether the service asks for a token, and what the presented one may do (no token needed).
+      description: |
+        For clients such as the dashboard: ask for a token before the first call fails, and
+        hide what the token's scopes do not allow. An invalid token is reported here, not
+        refused.
+      security: []
+      responses:
+        "200":
+          description: The auth mode and the token's standing.
+          content:
+            application/json:
+              schema:
+                type: object
+                required: [auth, token, scopes]
+                properties:
+                  auth: { type: string, enum: ["on", "off"] }
+                  token:
+                    type: string
+                    enum: [valid, invalid, absent, ignored]
+                    description: "`invalid`: unknown, revoked or expired; `ignored`: auth is off."
+                  scopes:
+                    type: array
+                    description: The token's scopes; every scope when auth is off; none without a valid token.
+                    items: { type: string, enum: [upload, read, admin] }
 components:
   securitySchemes:
     bearer:

@@ -8,30 +8,12 @@ mod api_support;
 use std::time::Duration;
 
 use api_support::{
-    create_dataset, post_admin, post_job, problem, upload_simulated, wait_for_job_within,
-    TestServer,
+    create_dataset, post_admin, post_job, problem, tiny_pipeline, upload_simulated,
+    wait_for_job_within, TestServer,
 };
 use serde_json::{json, Value};
 use terrasense::simulate::gt::UNSEEN;
 use terrasense::simulate::{Condition, SimParams};
-
-/// Stage parameters small enough for a debug build on two cores (self-training from the map,
-/// the default, named so that the assertion on it cannot drift).
-fn tiny_pipeline(epochs: usize) -> Value {
-    json!({
-        "embedding": {
-            "net": {"channels": [4, 8, 8], "embedding_dim": 8},
-            "train": {"epochs": epochs, "batch_size": 16, "seed": 1}
-        },
-        "triplets": {"seed": 2},
-        "segmentation": {
-            "train": {"epochs": 1, "batch_size": 4, "frozen_blocks": 12, "seed": 3,
-                      "self_training": {"epochs": 1, "labels": "map"}},
-            "net": {"decoder_channels": 16, "skip_channels": 8}
-        },
-        "map": {"resolution_m": 0.1}
-    })
-}
 
 async fn post_as(server: &TestServer, token: &str, path: &str, body: Value) -> reqwest::Response {
     server

@@ -492,6 +492,10 @@ async fn every_v1_route_needs_a_token_and_a_scope() {
             assert_eq!(r.send().await.unwrap().status().as_u16(), 204);
             continue;
         }
+        // What the presented token may do: asked before a page has a token.
+        if route.path == "/v1/auth" {
+            continue;
+        }
         let path = route.path.replace("{id}", "x").replace("{index}", "0");
         for (token, expected) in [(None, 401), (Some(scopeless.as_str()), 403)] {
             let mut request = server
@@ -510,6 +514,76 @@ async fn every_v1_route_needs_a_token_and_a_scope() {
         checked += 1;
     }
     assert!(checked > 20, "only {checked} routes checked");
+}
+
+/// `GET /v1/auth` needs no token and tells a page whether it must ask for one and what the one
+/// it has may do; an invalid token is reported, not refused.
+#[tokio::test]
+async fn the_auth_route_tells_a_page_what_its_token_may_do() {
+    let server = TestServer::start().await;
+    let ask = |token: Option<&str>| {
+        let mut request = server.client.get(server.url("/v1/auth"));
+        if let Some(token) = token {
+            request = request.bearer_auth(token);
+        }
+        async move {
+            let response = request.send().await.unwrap();
+            assert_eq!(response.status().as_u16(), 200);
+            response.json::<serde_json::Value>().await.unwrap()
+        }
+    };
+    assert_eq!(
+        ask(None).await,
+        serde_json::json!({"auth": "on", "token": "absent", "scopes": []})
+    );
+    assert_eq!(
+        ask(Some("nope")).await,
+        serde_json::json!({"auth": "on", "token": "invalid", "scopes": []})
+    );
+    assert_eq!(
+        ask(Some(&server.read_token)).await,
+        serde_json::json!({"auth": "on", "token": "valid", "scopes": ["read"]})
+    );
+    let open = TestServer::start_with(|c| c.auth = terrasense::service::AuthMode::Off).await;
+    let answer: serde_json::Value = open.get("/v1/auth").await.json().await.unwrap();
+    assert_eq!(
+        answer,
+        serde_json::json!({"auth": "off", "token": "ignored", "scopes": ["upload", "read", "admin"]})
+    );
+}
+
+/// The dashboard's files need no token (a page must load before it can ask for one), carry
+/// their media types and a Content-Security-Policy, and nothing but the embedded files is
+/// served under `/dashboard/`.
+#[tokio::test]
+async fn the_dashboard_is_served_without_a_token() {
+    let server = TestServer::start().await;
+    for (path, media_type) in [
+        ("/", "text/html; charset=utf-8"),
+        ("/dashboard/index.html", "text/html; charset=utf-8"),
+        ("/dashboard/app.js", "text/javascript; charset=utf-8"),
+        ("/dashboard/style.css", "text/css; charset=utf-8"),
+    ] {
+        let response = server.client.get(server.url(path)).send().await.unwrap();
+        assert_eq!(response.status().as_u16(), 200, "{path}");
+        assert_eq!(response.headers()["content-type"], media_type, "{path}");
+        let csp = response.headers()["content-security-policy"]
+            .to_str()
+            .unwrap();
+        assert!(csp.contains("default-src 'self'"), "{path}: {csp}");
+        assert_eq!(response.headers()["x-content-type-options"], "nosniff");
+    }
+    let page = server.client.get(server.url("/")).send().await.unwrap();
+    assert!(page.text().await.unwrap().contains("/dashboard/app.js"));
+    for path in [
+        "/dashboard/nope.js",
+        "/dashboard/..%2FCargo.toml",
+        "/dashboard/",
+    ] {
+        let response = server.client.get(server.url(path)).send().await.unwrap();
+        assert_eq!(response.status().as_u16(), 404, "{path}");
+        problem(response).await;
+    }
 }
 
 /// A worker or a serving process with workers that cannot find the ImageNet weights refuses to

@@ -17,7 +17,7 @@ use super::limits::Compute;
 use super::recordings::{Page, PageQuery};
 use super::routes::{class_names, cost_table};
 use super::{ApiError, AppJson, AppQuery, BodyKind, Location, RouteSpec};
-use crate::mapping::export::{color_image, nav2_pgm, nav2_yaml};
+use crate::mapping::export::{class_color, color_image, nav2_pgm, nav2_yaml, UNKNOWN_COLOR};
 use crate::mapping::Nav2Mode;
 use crate::planning::{ClassGrid, CostTable};
 use crate::service::AppState;
@@ -119,6 +119,41 @@ impl From<MapRow> for MapView {
     }
 }
 
+/// `GET /v1/maps/{id}`: the metadata and the legend of `color.png` (the classes' colors and
+/// names), so that a picture of the map can be read without knowing the palette.
+#[derive(Debug, Serialize)]
+pub struct MapDetail {
+    #[serde(flatten)]
+    pub map: MapView,
+    pub classes: Vec<ClassLegend>,
+    /// `#rrggbb` of cells with no class.
+    pub unknown_color: String,
+}
+
+#[derive(Debug, Serialize)]
+pub struct ClassLegend {
+    pub index: u8,
+    /// The clustering's name for the class, when a person gave one.
+    pub name: Option<String>,
+    /// `#rrggbb` in `color.png`.
+    pub color: String,
+}
+
+fn hex_color([r, g, b]: [u8; 3]) -> String {
+    format!("#{r:02x}{g:02x}{b:02x}")
+}
+
+fn legend(num_classes: i64, names: &[Option<String>]) -> Vec<ClassLegend> {
+    // The class raster is 8-bit with 255 for unknown, so a map has at most 255 classes.
+    (0..num_classes.clamp(0, 255) as u8)
+        .map(|index| ClassLegend {
+            index,
+            name: names.get(usize::from(index)).cloned().flatten(),
+            color: hex_color(class_color(index)),
+        })
+        .collect()
+}
+
 /// `?mode=&image=` of `nav2.yaml`.
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -188,8 +223,14 @@ async fn get(
     _: Authorized<Read>,
     State(state): State<AppState>,
     Path(id): Path<String>,
-) -> Result<AppJson<MapView>, ApiError> {
-    Ok(AppJson(load_row(&state, &id).await?.into()))
+) -> Result<AppJson<MapDetail>, ApiError> {
+    let row = load_row(&state, &id).await?;
+    let names = class_names(&state, &row).await?;
+    Ok(AppJson(MapDetail {
+        classes: legend(row.num_classes, &names),
+        unknown_color: hex_color(UNKNOWN_COLOR),
+        map: row.into(),
+    }))
 }
 
 /// The stored PNG as it is: it is the contract's raster already.
@@ -366,6 +407,18 @@ mod tests {
         assert!(parse_costs("").unwrap().is_empty());
         assert_eq!(parse_costs("0").unwrap_err().status(), 422);
         assert_eq!(parse_costs("0:cheap").unwrap_err().status(), 422);
+    }
+
+    #[test]
+    fn the_legend_names_each_class_in_its_palette_color() {
+        let names = vec![Some("grass".to_string()), None];
+        let classes = legend(3, &names);
+        assert_eq!(classes.len(), 3);
+        assert_eq!(classes[0].name.as_deref(), Some("grass"));
+        assert_eq!(classes[1].name, None);
+        assert_eq!(classes[2].name, None);
+        assert_eq!(classes[0].color, "#1f77b4");
+        assert_eq!(hex_color(UNKNOWN_COLOR), "#808080");
     }
 
     #[test]

@@ -6,6 +6,7 @@
 //! [`route_table`]; its paths and methods must also appear in `openapi.yaml`.
 
 pub mod auth;
+pub mod dashboard;
 pub mod datasets;
 pub mod error;
 pub mod jobs;
@@ -78,6 +79,7 @@ pub struct RouteSpec {
 pub fn route_table() -> Vec<RouteSpec> {
     let tables: &[&[RouteSpec]] = &[
         meta::ROUTES,
+        dashboard::ROUTES,
         recordings::ROUTES,
         uploads::ROUTES,
         datasets::ROUTES,

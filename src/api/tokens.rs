@@ -1,18 +1,23 @@
 //! `/v1/tokens` (admin): create, list and revoke API tokens, as `terrasense token` does on the
 //! host. A token's secret is in the creation answer only; lists show ids, scopes and dates.
 //! Revoked and expired tokens are a 401 at once: every request looks its token up.
+//!
+//! `GET /v1/auth` needs no token: it tells a client (the dashboard) whether the service asks
+//! for one and what the presented one may do, so that a page can ask for a token before its
+//! first call fails and hide what the token's scopes do not allow.
 
 use axum::extract::{Path, State};
-use axum::http::{Method, StatusCode};
+use axum::http::{HeaderMap, Method, StatusCode};
 use axum::routing::on;
 use serde::{Deserialize, Serialize};
 
-use super::auth::{Admin, Authorized};
+use super::auth::{bearer_of, Admin, Authorized};
 use super::limits::Compute;
 use super::{ApiError, AppJson, BodyKind, Location, RouteSpec};
-use crate::service::AppState;
+use crate::service::{AppState, AuthMode};
 use crate::store::tokens::{
-    create_token_expiring, list_tokens, revoke_token, Scope, TokenInfo, MAX_EXPIRES_IN_DAYS,
+    create_token_expiring, list_tokens, lookup_token, revoke_token, Scope, TokenInfo,
+    MAX_EXPIRES_IN_DAYS,
 };
 
 pub const ROUTES: &[RouteSpec] = &[
@@ -37,7 +42,58 @@ pub const ROUTES: &[RouteSpec] = &[
         compute: Compute::Light,
         handler: |f| on(f, revoke),
     },
+    RouteSpec {
+        method: Method::GET,
+        path: "/v1/auth",
+        body: BodyKind::Small,
+        compute: Compute::Light,
+        handler: |f| on(f, whoami),
+    },
 ];
+
+/// `GET /v1/auth`: the service's auth mode and the presented token's standing.
+#[derive(Debug, Serialize)]
+struct AuthView {
+    /// `on` or `off` (`--auth`).
+    auth: &'static str,
+    /// `valid`, `invalid` (unknown, revoked or expired), `absent`, or `ignored` (auth is off).
+    token: &'static str,
+    /// What calls are allowed: the token's scopes, every scope when auth is off.
+    scopes: Vec<&'static str>,
+}
+
+async fn whoami(
+    State(state): State<AppState>,
+    headers: HeaderMap,
+) -> Result<AppJson<AuthView>, ApiError> {
+    let names = |scopes: &[Scope]| scopes.iter().map(|s| s.as_str()).collect();
+    let presented = bearer_of(&headers);
+    let view = match (state.auth, presented) {
+        (AuthMode::Off, presented) => AuthView {
+            auth: "off",
+            token: if presented.is_some() {
+                "ignored"
+            } else {
+                "absent"
+            },
+            scopes: names(&Scope::ALL),
+        },
+        (AuthMode::On, None) => AuthView {
+            auth: "on",
+            token: "absent",
+            scopes: Vec::new(),
+        },
+        (AuthMode::On, Some(secret)) => {
+            let scopes = lookup_token(&state.db, secret).await?;
+            AuthView {
+                auth: "on",
+                token: if scopes.is_some() { "valid" } else { "invalid" },
+                scopes: scopes.as_deref().map(names).unwrap_or_default(),
+            }
+        }
+    };
+    Ok(AppJson(view))
+}
 
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]

@@ -453,6 +453,24 @@ pub async fn wait_for_job_within(server: &TestServer, id: &str, seconds: u64) ->
     panic!("job {id} did not finish: {job}");
 }
 
+/// Stage parameters small enough for a debug build on two cores (self-training from the map,
+/// the default, named so that the assertion on it cannot drift).
+pub fn tiny_pipeline(epochs: usize) -> serde_json::Value {
+    serde_json::json!({
+        "embedding": {
+            "net": {"channels": [4, 8, 8], "embedding_dim": 8},
+            "train": {"epochs": epochs, "batch_size": 16, "seed": 1}
+        },
+        "triplets": {"seed": 2},
+        "segmentation": {
+            "train": {"epochs": 1, "batch_size": 4, "frozen_blocks": 12, "seed": 3,
+                      "self_training": {"epochs": 1, "labels": "map"}},
+            "net": {"decoder_channels": 16, "skip_channels": 8}
+        },
+        "map": {"resolution_m": 0.1}
+    })
+}
+
 /// Enqueues a job as admin; asserts the 202 and returns its id.
 pub async fn post_job(server: &TestServer, body: serde_json::Value) -> String {
     let response = server

@@ -1,0 +1,204 @@
+"""The dashboard in a real headless Chromium (issue 13), driven by Playwright.
+
+Run by tests/dashboard_browser.rs against a live server that holds a simulated drive and a
+dataset of it; the arguments name them. Checks, in order:
+
+- the page asks for a token (auth is on), refuses a wrong one in words, takes the right one;
+- the fleet page lists the recording; a file chosen in the upload box is uploaded with a
+  progress bar and then listed;
+- the jobs page's form starts a pipeline on the dataset; its page shows the progress moving
+  (over the job's event stream), then its stages and `succeeded`;
+- two clicks on the map draw a route whose cost is the one `POST /v1/routes` gives for the
+  same ends and costs;
+- no page logs a console error or throws.
+
+Screenshots of every page go to --screenshots (docs/img/ when refreshed by hand). Uses the
+system's Chromium (Debian's `chromium`); never downloads a browser.
+"""
+
+import argparse
+import json
+import sys
+import time
+import urllib.request
+from pathlib import Path
+
+from playwright.sync_api import sync_playwright
+
+VIEWPORT = {"width": 1360, "height": 900}
+
+
+def parse_args():
+    p = argparse.ArgumentParser()
+    p.add_argument("--url", required=True)
+    p.add_argument("--token", required=True)
+    p.add_argument("--recording", required=True)
+    p.add_argument("--dataset", required=True)
+    p.add_argument("--params", required=True, help="the pipeline's parameters, JSON")
+    p.add_argument("--upload", required=True, help="a bundle archive to upload through the page")
+    p.add_argument("--chromium", required=True)
+    p.add_argument("--screenshots", required=True)
+    p.add_argument("--job-timeout", type=float, default=600.0)
+    return p.parse_args()
+
+
+def post_json(url, token, path, body):
+    request = urllib.request.Request(
+        url + path,
+        data=json.dumps(body).encode(),
+        headers={"Authorization": f"Bearer {token}", "Content-Type": "application/json"},
+        method="POST",
+    )
+    with urllib.request.urlopen(request, timeout=60) as response:
+        return json.load(response)
+
+
+class Console:
+    """Every console error and uncaught exception of every page."""
+
+    def __init__(self):
+        self.errors = []
+
+    def watch(self, page, name):
+        page.on("console", lambda m: m.type == "error" and self.errors.append(f"{name}: console: {m.text} ({m.location})"))
+        page.on("pageerror", lambda e: self.errors.append(f"{name}: uncaught: {e}"))
+
+
+def step(message):
+    print(f"[{time.strftime('%H:%M:%S')}] {message}", flush=True)
+
+
+def sign_in(page, token):
+    # A wrong token first: the dialog must say so in words, then take the right one.
+    page.wait_for_selector("#token-dialog[open]")
+    page.fill("#token-input", "not-a-token")
+    page.click("#token-form button[type=submit]")
+    page.wait_for_selector("#token-error:not([hidden])")
+    refused = page.inner_text("#token-error")
+    assert "did not accept" in refused, refused
+    page.fill("#token-input", token)
+    page.click("#token-form button[type=submit]")
+    page.wait_for_selector("#token-dialog:not([open])", state="attached")
+
+
+def check_fleet(page, args, shots):
+    page.wait_for_selector(f"tr[data-recording='{args.recording}']")
+    row = page.inner_text(f"tr[data-recording='{args.recording}']")
+    assert "sim" in row or row.strip(), row
+    step("fleet lists the recording")
+    # Upload through the page: the same code path a drop takes, with its progress bar.
+    page.set_input_files("input[type=file]", args.upload)
+    page.wait_for_selector(".progress.ok", timeout=60_000)
+    status = page.inner_text(".dropzone ~ p.hint")
+    assert "Stored" in status, status
+    page.wait_for_function("document.querySelectorAll('tr[data-recording]').length >= 2")
+    step(f"upload stored: {status}")
+    page.screenshot(path=str(shots / "dashboard-fleet.png"), full_page=True)
+
+
+def start_pipeline(page, args, shots):
+    page.goto(f"{args.url}/#/jobs?dataset={args.dataset}")
+    page.wait_for_selector("#start-job")
+    assert page.input_value("#start-job select[name=dataset_id]") == args.dataset
+    page.select_option("#start-job select[name=kind]", "pipeline")
+    page.fill("#start-job textarea[name=params]", json.dumps(json.loads(args.params), indent=2))
+    page.screenshot(path=str(shots / "dashboard-jobs.png"), full_page=True)
+    page.click("#start-job button[type=submit]")
+    page.wait_for_url("**/#/jobs/*")
+    job = page.url.rsplit("/", 1)[-1]
+    step(f"started pipeline {job} from the form")
+    return job
+
+
+def check_job(page, args, shots, job):
+    page.wait_for_selector("#job-progress")
+    seen = set()
+    shot_taken = False
+    deadline = time.time() + args.job_timeout
+    while time.time() < deadline:
+        status = page.inner_text("#job-detail .badge")
+        seen.add(page.get_attribute("#job-progress", "aria-valuenow"))
+        if status == "running" and len(seen) >= 2 and not shot_taken and page.query_selector("#stages"):
+            page.screenshot(path=str(shots / "dashboard-job-running.png"), full_page=True)
+            shot_taken = True
+        if status in ("succeeded", "failed", "cancelled"):
+            break
+        time.sleep(0.25)
+    assert status == "succeeded", f"pipeline ended {status}: {page.inner_text('#job-detail')}"
+    assert len(seen - {"0", "100"}) >= 1, f"no progress between 0 and 100 was shown: {sorted(seen)}"
+    step(f"job page showed progress {sorted(seen, key=int)} and succeeded")
+    page.wait_for_selector("#stages tbody tr")
+    page.wait_for_selector("#open-map")
+    assert page.query_selector_all("#stages .badge.succeeded"), "no succeeded stage listed"
+    page.screenshot(path=str(shots / "dashboard-job.png"), full_page=True)
+    if not shot_taken:
+        step("warning: the pipeline ran too fast for a screenshot while running")
+
+
+def check_map(page, args, shots):
+    page.click("#open-map")
+    page.wait_for_selector("#map-canvas")
+    map_id = page.url.rsplit("/", 1)[-1]
+    box = page.locator("#map-canvas").bounding_box()
+    # Two clicks a fair way apart inside the map: the route between them always exists
+    # (unknown cells cost 10, none is impassable by default).
+    page.mouse.click(box["x"] + box["width"] * 0.2, box["y"] + box["height"] * 0.25)
+    page.mouse.click(box["x"] + box["width"] * 0.8, box["y"] + box["height"] * 0.7)
+    page.wait_for_selector("#route-cost")
+    route = page.locator("#route")
+    start = json.loads(route.get_attribute("data-start"))
+    goal = json.loads(route.get_attribute("data-goal"))
+    costs = {}
+    for el in page.query_selector_all("#legend input[data-cost-key]"):
+        value = el.input_value()
+        costs[el.get_attribute("data-cost-key")] = None if value == "" else float(value)
+    shown = float(page.get_attribute("#route-cost", "data-cost"))
+    expected = post_json(args.url, args.token, "/v1/routes", {"map_id": map_id, "start": start, "goal": goal, "costs": costs})
+    assert abs(shown - expected["cost"]) <= 1e-9 * max(1.0, expected["cost"]), (shown, expected["cost"])
+    # The shortest route, priced by the page at the same costs, is never cheaper: the terrain
+    # route is optimal (and the page's pricing follows the contract's rule).
+    shortest = float(page.get_attribute("#shortest-cost", "data-cost"))
+    assert shortest >= shown - 1e-9, (shortest, shown)
+    assert float(page.get_attribute("#shortest-length", "data-length")) <= float(page.get_attribute("#route-length", "data-length")) + 1e-9
+    step(f"map route cost {shown:.3f} matches POST /v1/routes; the shortest route costs {shortest:.3f}")
+    page.check("#confidence-toggle")
+    page.screenshot(path=str(shots / "dashboard-map-confidence.png"), full_page=True)
+    page.uncheck("#confidence-toggle")
+    page.screenshot(path=str(shots / "dashboard-map.png"), full_page=True)
+    page.goto(f"{args.url}/#/maps")
+    page.wait_for_selector("tr.clickable")
+    page.screenshot(path=str(shots / "dashboard-maps.png"), full_page=True)
+
+
+def main():
+    args = parse_args()
+    shots = Path(args.screenshots)
+    shots.mkdir(parents=True, exist_ok=True)
+    console = Console()
+    started = time.time()
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=args.chromium, args=["--no-sandbox", "--headless=new"])
+        try:
+            context = browser.new_context(viewport=VIEWPORT, device_scale_factor=1)
+            page = context.new_page()
+            page.set_default_timeout(30_000)
+            console.watch(page, "dashboard")
+            page.goto(args.url + "/")
+            sign_in(page, args.token)
+            step("signed in")
+            check_fleet(page, args, shots)
+            job = start_pipeline(page, args, shots)
+            check_job(page, args, shots, job)
+            check_map(page, args, shots)
+        finally:
+            browser.close()
+    assert not console.errors, "console errors:\n" + "\n".join(console.errors)
+    step(f"browser checks passed in {time.time() - started:.1f} s")
+
+
+if __name__ == "__main__":
+    try:
+        main()
+    except AssertionError as e:
+        print(f"FAILED: {e}", file=sys.stderr)
+        sys.exit(1)
