@@ -413,6 +413,72 @@ paths:
           content:
             application/problem+json:
               schema: { $ref: "#/components/schemas/Problem" }
+  /v1/recordings/{id}/frames:
+    parameters:
+      - { name: id, in: path, required: true, schema: { type: string } }
+    get:
+      summary: Every camera frame's index and timestamp, in index order (scope read).
+      description: >
+        Frames outside the trajectory's time span are listed too (their BEV views are a 422
+        `frame-skipped`). A time scrubber's source: a drive has a few thousand frames.
+      responses:
+        "200":
+          description: The frames.
+          content:
+            application/json:
+              schema:
+                type: object
+                required: [items]
+                properties:
+                  items:
+                    type: array
+                    items:
+                      type: object
+                      required: [index, timestamp]
+                      properties:
+                        index: { type: integer, minimum: 0, description: the frame's 0-based row in frames.csv }
+                        timestamp: { type: number, description: the middle of its exposure, seconds }
+        "400": { $ref: "#/components/responses/BadRequest" }
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "403": { $ref: "#/components/responses/Forbidden" }
+        "404": { $ref: "#/components/responses/Problem" }
+  /v1/recordings/{id}/frames/{index}/image:
+    parameters:
+      - { name: id, in: path, required: true, schema: { type: string } }
+      - { name: index, in: path, required: true, description: The frame's 0-based row in frames.csv., schema: { type: integer, minimum: 0 } }
+    get:
+      summary: A camera frame as uploaded, JPEG or PNG (scope read).
+      responses:
+        "200":
+          description: The camera image.
+          content:
+            image/jpeg: {}
+            image/png: {}
+        "400": { $ref: "#/components/responses/BadRequest" }
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "403": { $ref: "#/components/responses/Forbidden" }
+        "404": { $ref: "#/components/responses/Problem" }
+  /v1/recordings/{id}/clips/{index}/audio.wav:
+    parameters:
+      - { name: id, in: path, required: true, schema: { type: string } }
+      - { name: index, in: path, required: true, description: The clip's 0-based index by the contract's clip rule., schema: { type: integer, minimum: 0 } }
+    get:
+      summary: A clip's sound as a WAV file (scope read).
+      description: >
+        The mono mix the method hears (the mean of the channels), 16-bit PCM at the
+        recording's sample rate, `clip_seconds` long.
+      parameters:
+        - { name: clip_seconds, in: query, required: false, schema: { type: number, default: 0.5, minimum: 0.05, maximum: 10 } }
+      responses:
+        "200":
+          description: The clip's audio.
+          content:
+            audio/wav: {}
+        "400": { $ref: "#/components/responses/BadRequest" }
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "403": { $ref: "#/components/responses/Forbidden" }
+        "404": { $ref: "#/components/responses/Problem" }
+        "422": { $ref: "#/components/responses/Problem" }
   /v1/recordings/{id}/frames/{index}/bev.png:
     parameters:
       - { name: id, in: path, required: true, schema: { type: string } }
@@ -1358,6 +1424,10 @@ components:
         job_id: { type: [string, "null"] }
         num_classes: { type: integer }
         names: { type: array, items: { type: [string, "null"] } }
+        colors:
+          type: array
+          description: "`#rrggbb` of each cluster, the colors of its maps' `color.png`"
+          items: { type: string, pattern: "^#[0-9a-f]{6}$" }
         cluster_sizes: { type: array, items: { type: integer } }
         metrics: { type: object }
         created_at: { type: string, format: date-time }

@@ -7,11 +7,17 @@ import { errorBox, fill, h } from "./ui.js";
 import * as fleet from "./fleet.js";
 import * as jobs from "./jobs.js";
 import * as map from "./map.js";
+import * as recording from "./recording.js";
+import * as clustering from "./clustering.js";
+import * as models from "./models.js";
 
 const views = {
   fleet: fleet.render,
   jobs: jobs.render,
   maps: map.render,
+  recordings: recording.render,
+  clusterings: clustering.render,
+  models: models.render,
 };
 
 async function authorise() {

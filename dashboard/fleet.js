@@ -89,7 +89,7 @@ function recordingRow(r, selected) {
     { dataset: { recording: r.id } },
     h("td", {}, box),
     h("td", { class: "nowrap" }, r.robot_id),
-    h("td", { title: r.id }, r.name || h("span", { class: "muted mono" }, shortId(r.id))),
+    h("td", { title: r.id }, h("a", { href: `#/recordings/${encodeURIComponent(r.id)}` }, r.name || shortId(r.id))),
     h("td", { class: "nowrap" }, fmtClock(start)),
     h("td", { class: "num" }, fmtSeconds(seconds)),
     h("td", { class: "num" }, r.frames),

@@ -57,7 +57,8 @@ export async function render(main, { id, query, signal }) {
   await list.first();
   // The list refreshes itself; the first load above already ran.
   setTimeout(() => every(LIST_REFRESH_MS, signal, () => list.reload().catch(showError)), LIST_REFRESH_MS);
-  if (id) await jobDetail(side, id, signal);
+  // The detail's live state reaches the list at once, not at its next refresh.
+  if (id) await jobDetail(side, id, signal, () => list.reload().catch(showError));
   else if (can("admin")) side.append(await startForm(query.get("dataset"), signal));
 }
 
@@ -75,7 +76,7 @@ function jobRow(job, selectedId) {
   );
 }
 
-async function jobDetail(side, id, signal) {
+async function jobDetail(side, id, signal, onStatus) {
   const panel = h("section", { class: "panel", id: "job-detail" });
   side.append(panel);
   let job = await getJson(`/v1/jobs/${encodeURIComponent(id)}`, { signal });
@@ -94,8 +95,10 @@ async function jobDetail(side, id, signal) {
       `/v1/jobs/${encodeURIComponent(id)}/events`,
       (name, data) => {
         if (name !== "job") return;
+        const before = job.status;
         Object.assign(job, JSON.parse(data));
         redraw();
+        if (job.status !== before) onStatus();
         if (Date.now() - lastStages > 1000 || FINAL.has(job.status)) {
           lastStages = Date.now();
           refreshStages();
@@ -106,6 +109,7 @@ async function jobDetail(side, id, signal) {
     // The stream ends after the final state: read the whole job (result, times) once more.
     job = await getJson(`/v1/jobs/${encodeURIComponent(id)}`, { signal });
     redraw();
+    onStatus();
     await refreshStages();
   } catch (error) {
     if (error?.name !== "AbortError") panel.append(errorBox(error));
@@ -156,17 +160,27 @@ function doing(job) {
   return message && message !== job.stage ? (message.startsWith(job.stage) ? [message] : [job.stage, message]) : [job.stage];
 }
 
+/** The dashboard page of each kind of id a job's result names. */
+const RESULT_PAGES = {
+  audio_model_id: (id) => `#/models/${encodeURIComponent(id)}?kind=audio`,
+  clustering_id: (id) => `#/clusterings/${encodeURIComponent(id)}`,
+  segmentation_model_id: (id) => `#/models/${encodeURIComponent(id)}?kind=segmentation`,
+  map_id: (id) => `#/maps/${encodeURIComponent(id)}`,
+};
+
 /** Links to what a finished job made. */
 function resultLinks(result) {
   if (!result) return null;
   const links = [];
-  if (result.map_id) links.push(h("a", { class: "button", href: `#/maps/${encodeURIComponent(result.map_id)}`, id: "open-map" }, "Open the map →"));
+  if (result.clustering_id) links.push(h("a", { class: "button", href: `#/clusterings/${encodeURIComponent(result.clustering_id)}`, id: "open-clustering" }, "Name the clusters"));
+  if (result.segmentation_model_id) links.push(h("a", { class: "button", href: `#/models/${encodeURIComponent(result.segmentation_model_id)}?kind=segmentation`, id: "open-model" }, "Training curves"));
+  if (result.map_id) links.push(h("a", { class: "button", href: `#/maps/${encodeURIComponent(result.map_id)}`, id: "open-map" }, "Open the map"));
   const ids = ["audio_model_id", "clustering_id", "segmentation_model_id", "map_id"].filter((k) => result[k]);
   return h(
     "div",
     {},
     h("h3", {}, "Result"),
-    ids.length ? h("dl", { class: "kv" }, ids.map((k) => [h("dt", {}, k.replace(/_id$/, "").replace(/_/g, " ")), h("dd", { class: "mono" }, shortId(result[k]))])) : h("pre", { class: "json" }, JSON.stringify(result, null, 2)),
+    ids.length ? h("dl", { class: "kv" }, ids.map((k) => [h("dt", {}, k.replace(/_id$/, "").replace(/_/g, " ")), h("dd", { class: "mono" }, RESULT_PAGES[k] ? h("a", { href: RESULT_PAGES[k](result[k]) }, shortId(result[k])) : shortId(result[k]))])) : h("pre", { class: "json" }, JSON.stringify(result, null, 2)),
     links.length ? h("div", { class: "actions" }, links) : null,
   );
 }

@@ -7,7 +7,7 @@
 // metres square. The canvas draws each cell as `scale` × `scale` pixels.
 
 import { api, blobUrl, download, getJson, saveBlob, sendJson } from "./api.js";
-import { errorBox, fill, fmtTime, h, pager, shortId } from "./ui.js";
+import { errorBox, fill, fmtTime, greyChannel, h, pagedRows, shortId } from "./ui.js";
 
 const ROUTE_COLOR = "#ff00ff";
 const SHORTEST_COLOR = "#111827";
@@ -16,30 +16,23 @@ const CANVAS_TARGET = 900;
 
 export async function render(main, { id, signal }) {
   if (id) return renderMap(main, id, signal);
-  const tbody = h("tbody");
   const messages = h("div");
-  const list = pager(
-    (cursor) => getJson(`/v1/maps?limit=20${cursor ? `&cursor=${encodeURIComponent(cursor)}` : ""}`, { signal }),
-    (items) =>
-      fill(
-        tbody,
-        items.length
-          ? items.map((m) =>
-              h(
-                "tr",
-                { class: "clickable", onclick: () => (location.hash = `#/maps/${encodeURIComponent(m.id)}`) },
-                h("td", {}, h("a", { href: `#/maps/${encodeURIComponent(m.id)}` }, shortId(m.id))),
-                h("td", { class: "num" }, `${m.width} × ${m.height}`),
-                h("td", { class: "num" }, `${m.resolution} m`),
-                h("td", { class: "num" }, m.num_classes),
-                h("td", {}, m.fusion),
-                h("td", {}, fmtTime(m.created_at)),
-              ),
-            )
-          : h("tr", {}, h("td", { colspan: 6, class: "empty" }, "No maps yet: a pipeline's last stage builds one.")),
+  const { tbody, list } = pagedRows((url) => getJson(url, { signal }), "/v1/maps", {
+    columns: 6,
+    empty: "No maps yet: a pipeline's last stage builds one.",
+    onError: (error) => messages.replaceChildren(errorBox(error)),
+    row: (m) =>
+      h(
+        "tr",
+        { class: "clickable", onclick: () => (location.hash = `#/maps/${encodeURIComponent(m.id)}`) },
+        h("td", {}, h("a", { href: `#/maps/${encodeURIComponent(m.id)}` }, shortId(m.id))),
+        h("td", { class: "num" }, `${m.width} × ${m.height}`),
+        h("td", { class: "num" }, `${m.resolution} m`),
+        h("td", { class: "num" }, m.num_classes),
+        h("td", {}, m.fusion),
+        h("td", {}, fmtTime(m.created_at)),
       ),
-    (error) => messages.replaceChildren(errorBox(error)),
-  );
+  });
   fill(
     main,
     h("div", { class: "page-head" }, h("h1", {}, "Maps"), h("span", { class: "muted" }, "Terrain maps fused from the predicted masks of whole drives.")),
@@ -66,17 +59,6 @@ export function geometry(map, scale) {
     toWorld: (px, py) => [ox + (px / scale) * r, oy + (map.height - py / scale) * r],
     toCanvas: (x, y) => [((x - ox) / r) * scale, (map.height - (y - oy) / r) * scale],
   };
-}
-
-/** The contract's raster as one class index a cell (255: unknown), row 0 at the top. */
-function classRaster(image) {
-  const canvas = new OffscreenCanvas(image.width, image.height);
-  const ctx = canvas.getContext("2d");
-  ctx.drawImage(image, 0, 0);
-  const { data } = ctx.getImageData(0, 0, image.width, image.height);
-  const cells = new Uint8Array(image.width * image.height);
-  for (let i = 0; i < cells.length; i += 1) cells[i] = data[4 * i];
-  return cells;
 }
 
 /** The share of the map's cells in each class. */
@@ -114,16 +96,11 @@ function share(fraction) {
 
 /** Dark where the map is unsure: alpha grows as the winner's vote share falls. */
 function confidenceShade(image) {
+  const confidence = greyChannel(image);
+  const shade = new ImageData(image.width, image.height);
+  for (let i = 0; i < confidence.length; i += 1) shade.data[4 * i + 3] = Math.round((1 - confidence[i] / 255) * 0.8 * 255);
   const canvas = new OffscreenCanvas(image.width, image.height);
-  const ctx = canvas.getContext("2d");
-  ctx.drawImage(image, 0, 0);
-  const data = ctx.getImageData(0, 0, image.width, image.height);
-  for (let i = 0; i < data.data.length; i += 4) {
-    const confidence = data.data[i] / 255;
-    data.data[i] = data.data[i + 1] = data.data[i + 2] = 0;
-    data.data[i + 3] = Math.round((1 - confidence) * 0.8 * 255);
-  }
-  ctx.putImageData(data, 0, 0);
+  canvas.getContext("2d").putImageData(shade, 0, 0);
   return canvas;
 }
 
@@ -138,7 +115,7 @@ async function renderMap(main, id, signal) {
     .catch(() => null);
   const classes = await blobUrl(`${path}/classes.png`, { signal })
     .then(loadImage)
-    .then(classRaster);
+    .then(greyChannel);
   const shares = classShares(classes);
   const scale = Math.max(1, Math.floor(CANVAS_TARGET / Math.max(map.width, map.height)));
   const geo = geometry(map, scale);

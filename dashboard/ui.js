@@ -115,6 +115,31 @@ export function pager(load, show, onError = console.warn) {
   return { el, first: () => go(0), reload: () => go(index) };
 }
 
+/**
+ * A table body over a paginated `/v1` list at `path` (`?limit=&cursor=`), one row per item by
+ * `row(item)`, `empty` in a cell across `columns` when there is none: `{ tbody, list }`.
+ */
+export function pagedRows(getPage, path, { row, empty, columns, onError, limit = 20 }) {
+  const tbody = h("tbody");
+  const list = pager(
+    (cursor) => getPage(`${path}${path.includes("?") ? "&" : "?"}limit=${limit}${cursor ? `&cursor=${encodeURIComponent(cursor)}` : ""}`),
+    (items) => fill(tbody, items.length ? items.map(row) : h("tr", {}, h("td", { colspan: columns, class: "empty" }, empty))),
+    onError,
+  );
+  return { tbody, list };
+}
+
+/** The first channel of every pixel of a grey PNG (class indices, confidences), row by row. */
+export function greyChannel(image) {
+  const canvas = new OffscreenCanvas(image.width, image.height);
+  const ctx = canvas.getContext("2d", { willReadFrequently: true });
+  ctx.drawImage(image, 0, 0);
+  const { data } = ctx.getImageData(0, 0, image.width, image.height);
+  const out = new Uint8Array(image.width * image.height);
+  for (let i = 0; i < out.length; i += 1) out[i] = data[4 * i];
+  return out;
+}
+
 /** Runs `fn` now and every `ms` until `signal` aborts; a failing run does not stop it. */
 export function every(ms, signal, fn) {
   let timer = null;

@@ -124,6 +124,76 @@ async fn upload_round_trip_and_repeated_upload() {
     assert!(rest["next"].is_null());
 }
 
+/// What the dashboard's recording page reads: every frame's time, a frame as uploaded, and a
+/// clip's sound as a WAV of the same samples.
+#[tokio::test]
+async fn frames_and_clip_sounds_are_served_as_uploaded() {
+    let server = TestServer::start().await;
+    let bundle = Bundle::valid();
+    let response = server.upload(bundle.tar(), "application/x-tar").await;
+    assert_eq!(response.status().as_u16(), 201);
+    let id = response.json::<Value>().await.unwrap()["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+
+    let frames: Value = server
+        .get(&format!("/v1/recordings/{id}/frames"))
+        .await
+        .json()
+        .await
+        .unwrap();
+    let items = frames["items"].as_array().unwrap();
+    assert_eq!(items.len(), FRAME_COUNT, "{frames}");
+    assert_eq!(items[2]["index"], 2);
+    assert!((items[2]["timestamp"].as_f64().unwrap() - (AUDIO_START + 1.25)).abs() < 1e-9);
+
+    let image = server
+        .get(&format!("/v1/recordings/{id}/frames/2/image"))
+        .await;
+    assert_eq!(image.status().as_u16(), 200);
+    assert_eq!(image.headers()["content-type"], "image/png");
+    assert_eq!(
+        image.bytes().await.unwrap().as_ref(),
+        bundle.files["frames/000002.png"].as_slice()
+    );
+
+    let wav = server
+        .get(&format!("/v1/recordings/{id}/clips/1/audio.wav"))
+        .await;
+    assert_eq!(wav.status().as_u16(), 200);
+    assert_eq!(wav.headers()["content-type"], "audio/wav");
+    let clip =
+        terrasense::audio::decode_wav(std::io::Cursor::new(wav.bytes().await.unwrap())).unwrap();
+    let whole =
+        terrasense::audio::decode_wav(std::io::Cursor::new(bundle.files["audio.wav"].clone()))
+            .unwrap();
+    let half_second = SAMPLE_RATE as usize / 2;
+    assert_eq!(
+        (clip.sample_rate, clip.samples.len()),
+        (SAMPLE_RATE, half_second)
+    );
+    for (got, want) in clip.samples.iter().zip(&whole.samples[half_second..]) {
+        assert!((got - want).abs() < 1e-4, "{got} vs {want}");
+    }
+
+    for path in [
+        format!("/v1/recordings/{id}/frames/99/image"),
+        format!("/v1/recordings/{id}/clips/99/audio.wav"),
+        "/v1/recordings/nope/frames".to_string(),
+    ] {
+        let response = server.get(&path).await;
+        assert_eq!(response.status().as_u16(), 404, "{path}");
+        problem(response).await;
+    }
+    let bad = server
+        .get(&format!(
+            "/v1/recordings/{id}/clips/0/audio.wav?clip_seconds=99"
+        ))
+        .await;
+    assert_eq!(bad.status().as_u16(), 422);
+}
+
 #[tokio::test]
 async fn a_bundle_without_bev_gets_a_derived_grid() {
     let server = TestServer::start().await;

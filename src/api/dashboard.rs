@@ -66,6 +66,9 @@ const ASSETS: &[Asset] = &[
     asset!("fleet.js", JS),
     asset!("jobs.js", JS),
     asset!("map.js", JS),
+    asset!("recording.js", JS),
+    asset!("clustering.js", JS),
+    asset!("models.js", JS),
 ];
 
 /// The pages load scripts, styles and images only from this service, and images (fetched

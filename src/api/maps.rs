@@ -143,14 +143,26 @@ fn hex_color([r, g, b]: [u8; 3]) -> String {
     format!("#{r:02x}{g:02x}{b:02x}")
 }
 
+/// Class indices 0..K: the class raster is 8-bit with 255 for unknown, so at most 255.
+fn class_indices(num_classes: i64) -> std::ops::Range<u8> {
+    0..num_classes.clamp(0, 255) as u8
+}
+
 fn legend(num_classes: i64, names: &[Option<String>]) -> Vec<ClassLegend> {
-    // The class raster is 8-bit with 255 for unknown, so a map has at most 255 classes.
-    (0..num_classes.clamp(0, 255) as u8)
+    class_indices(num_classes)
         .map(|index| ClassLegend {
             index,
             name: names.get(usize::from(index)).cloned().flatten(),
             color: hex_color(class_color(index)),
         })
+        .collect()
+}
+
+/// `#rrggbb` of classes 0..K in `color.png`, so that every picture of a clustering's classes
+/// (maps, the dashboard's strips and masks) gives a class one color.
+pub(super) fn class_colors(num_classes: i64) -> Vec<String> {
+    class_indices(num_classes)
+        .map(|c| hex_color(class_color(c)))
         .collect()
 }
 

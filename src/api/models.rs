@@ -188,6 +188,8 @@ struct ClusteringView {
     job_id: Option<String>,
     num_classes: i64,
     names: Vec<Option<String>>,
+    /// `#rrggbb` of each cluster, as in maps and the dashboard.
+    colors: Vec<String>,
     cluster_sizes: Vec<u64>,
     metrics: serde_json::Value,
     created_at: String,
@@ -197,6 +199,7 @@ async fn clustering_view(state: &AppState, row: ClusteringRow) -> Result<Cluster
     let cluster_sizes = store::cluster_sizes(&state.db, &row).await?;
     Ok(ClusteringView {
         names: row.names(),
+        colors: super::maps::class_colors(row.num_classes),
         metrics: json_or_null(&row.metrics_json),
         id: row.id,
         dataset_id: row.dataset_id,

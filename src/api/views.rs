@@ -1,6 +1,7 @@
-//! Pictures of a stored recording for people: a frame's bird's-eye view (optionally with the
-//! robot path colored by clip) and a clip's spectrogram, as PNG. The drawing is in
-//! [`crate::preprocess::views`]; this module fetches the recording and maps errors.
+//! A stored recording for people: its frames' timestamps, a frame's camera image as uploaded
+//! and its bird's-eye view (optionally with the robot path colored by clip), a clip's
+//! spectrogram as PNG and its sound as WAV. The drawing is in [`crate::preprocess::views`];
+//! this module fetches the recording and maps errors.
 
 use std::io::Cursor;
 
@@ -9,11 +10,12 @@ use axum::http::{header, Method};
 use axum::response::{IntoResponse, Response};
 use axum::routing::on;
 use image::RgbImage;
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
 use super::auth::{Authorized, Read};
 use super::limits::Compute;
-use super::{ApiError, AppQuery, BodyKind, Location, RouteSpec};
+use super::{ApiError, AppJson, AppQuery, BodyKind, Location, RouteSpec};
+use crate::audio::wav::encode_mono_pcm16;
 use crate::audio::StftParams;
 use crate::preprocess::views::{self, ViewError};
 use crate::preprocess::RecordingInput;
@@ -21,6 +23,27 @@ use crate::service::AppState;
 use crate::store::recordings;
 
 pub const ROUTES: &[RouteSpec] = &[
+    RouteSpec {
+        method: Method::GET,
+        path: "/v1/recordings/{id}/frames",
+        body: BodyKind::Small,
+        compute: Compute::Light,
+        handler: |f| on(f, frame_list),
+    },
+    RouteSpec {
+        method: Method::GET,
+        path: "/v1/recordings/{id}/frames/{index}/image",
+        body: BodyKind::Small,
+        compute: Compute::Light,
+        handler: |f| on(f, frame_image),
+    },
+    RouteSpec {
+        method: Method::GET,
+        path: "/v1/recordings/{id}/clips/{index}/audio.wav",
+        body: BodyKind::Small,
+        compute: Compute::Light,
+        handler: |f| on(f, clip_wav),
+    },
     RouteSpec {
         method: Method::GET,
         path: "/v1/recordings/{id}/frames/{index}/bev.png",
@@ -93,12 +116,20 @@ async fn frame_bev(
     };
     let clip_seconds = clip_seconds(query.clip_seconds)?;
     let input = load(&state, &id).await?;
-    let image =
-        tokio::task::spawn_blocking(move || views::frame_bev(&input, index, clip_seconds, overlay))
-            .await
-            .map_err(|e| ApiError::internal("view-join", e))?
-            .map_err(view_error)?;
+    let image = off_runtime(move || {
+        views::frame_bev(&input, index, clip_seconds, overlay).map_err(view_error)
+    })
+    .await?;
     png(&image)
+}
+
+/// Runs a view's file reading and drawing on a blocking thread.
+async fn off_runtime<T: Send + 'static>(
+    view: impl FnOnce() -> Result<T, ApiError> + Send + 'static,
+) -> Result<T, ApiError> {
+    tokio::task::spawn_blocking(view)
+        .await
+        .map_err(|e| ApiError::internal("view-join", e))?
 }
 
 async fn clip_spectrogram(
@@ -107,16 +138,98 @@ async fn clip_spectrogram(
     Path((id, index)): Path<(String, usize)>,
     AppQuery(query): AppQuery<SpectrogramQuery>,
 ) -> Result<Response, ApiError> {
-    let clip_seconds = clip_seconds(query.clip_seconds)?;
-    let input = load(&state, &id).await?;
-    let image = tokio::task::spawn_blocking(move || {
+    let (input, clip_seconds) = load_clip(&state, &id, &query).await?;
+    let image = off_runtime(move || {
         views::clip_spectrogram(&input, index, clip_seconds, &StftParams::default())
             .map(|s| views::spectrogram_image(&s))
+            .map_err(view_error)
     })
-    .await
-    .map_err(|e| ApiError::internal("view-join", e))?
-    .map_err(view_error)?;
+    .await?;
     png(&image)
+}
+
+/// The recording of a clip's view and the clip length asked for.
+async fn load_clip(
+    state: &AppState,
+    id: &str,
+    query: &SpectrogramQuery,
+) -> Result<(RecordingInput, f64), ApiError> {
+    let clip_seconds = clip_seconds(query.clip_seconds)?;
+    Ok((load(state, id).await?, clip_seconds))
+}
+
+/// One camera frame: its index (the frames index's row) and timestamp.
+#[derive(Debug, Serialize)]
+struct FrameView {
+    index: usize,
+    timestamp: f64,
+}
+
+#[derive(Debug, Serialize)]
+struct FrameList {
+    items: Vec<FrameView>,
+}
+
+/// Every frame of the recording in index order, those outside the trajectory's span too (a
+/// time scrubber needs each frame's time; a drive has a few thousand).
+async fn frame_list(
+    _: Authorized<Read>,
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<AppJson<FrameList>, ApiError> {
+    let input = load(&state, &id).await?;
+    let items = input
+        .frames
+        .iter()
+        .map(|f| FrameView {
+            index: f.index,
+            timestamp: f.timestamp,
+        })
+        .collect();
+    Ok(AppJson(FrameList { items }))
+}
+
+/// The camera image as uploaded (JPEG or PNG, by its magic bytes).
+async fn frame_image(
+    _: Authorized<Read>,
+    State(state): State<AppState>,
+    Path((id, index)): Path<(String, usize)>,
+) -> Result<Response, ApiError> {
+    let input = load(&state, &id).await?;
+    let frame = input.frames.get(index).ok_or_else(|| ApiError::NotFound {
+        kind: "frame",
+        id: index.to_string(),
+    })?;
+    let bytes = tokio::fs::read(&frame.path).await.map_err(|source| {
+        ApiError::from(crate::store::StoreError::Io {
+            path: frame.path.display().to_string(),
+            source,
+        })
+    })?;
+    // Validation decoded every frame as JPEG or PNG at upload.
+    let media_type = if bytes.starts_with(b"\x89PNG") {
+        "image/png"
+    } else {
+        "image/jpeg"
+    };
+    Ok(([(header::CONTENT_TYPE, media_type)], bytes).into_response())
+}
+
+/// The clip's sound, the mono mix the method hears, as 16-bit PCM WAV at the recording's rate.
+async fn clip_wav(
+    _: Authorized<Read>,
+    State(state): State<AppState>,
+    Path((id, index)): Path<(String, usize)>,
+    AppQuery(query): AppQuery<SpectrogramQuery>,
+) -> Result<Response, ApiError> {
+    let (input, clip_seconds) = load_clip(&state, &id, &query).await?;
+    let bytes = off_runtime(move || {
+        let clip = views::clip_audio(&input, index, clip_seconds).map_err(view_error)?;
+        encode_mono_pcm16(clip.sample_rate, &clip.samples)
+            .map_err(|e| ApiError::internal("wav-encode", e))
+    })
+    .await?;
+    Ok(([(header::CONTENT_TYPE, "audio/wav")], bytes).into_response())
 }
 
 fn view_error(e: ViewError) -> ApiError {

@@ -119,6 +119,23 @@ fn collect(samples: impl Iterator<Item = hound::Result<f32>>) -> Result<Vec<f32>
     Ok(out)
 }
 
+/// Mono samples in [-1, 1] as a 16-bit PCM WAV file, the form every browser and player reads.
+pub fn encode_mono_pcm16(sample_rate: u32, samples: &[f32]) -> Result<Vec<u8>, hound::Error> {
+    let spec = hound::WavSpec {
+        channels: 1,
+        sample_rate,
+        bits_per_sample: 16,
+        sample_format: SampleFormat::Int,
+    };
+    let mut bytes = std::io::Cursor::new(Vec::with_capacity(44 + 2 * samples.len()));
+    let mut writer = hound::WavWriter::new(&mut bytes, spec)?;
+    for &s in samples {
+        writer.write_sample((s.clamp(-1.0, 1.0) * f32::from(i16::MAX)).round() as i16)?;
+    }
+    writer.finalize()?;
+    Ok(bytes.into_inner())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -149,6 +166,19 @@ mod tests {
             sample_rate: 8_000,
             bits_per_sample: bits,
             sample_format,
+        }
+    }
+
+    #[test]
+    fn a_clip_encoded_as_pcm16_decodes_to_its_samples() {
+        let samples = [0.0, 0.5, -0.5, 1.0, -1.0, 2.0];
+        let bytes = encode_mono_pcm16(8_000, &samples).unwrap();
+        let decoded = decode_wav(Cursor::new(bytes)).unwrap();
+        assert_eq!((decoded.sample_rate, decoded.channels), (8_000, 1));
+        // Out-of-range samples are clipped; the rest keep 16 bits.
+        let expected = [0.0, 0.5, -0.5, 1.0, -1.0, 1.0];
+        for (got, want) in decoded.samples.iter().zip(expected) {
+            assert!((got - want).abs() < 1e-4, "{got} vs {want}");
         }
     }
 

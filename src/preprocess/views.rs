@@ -180,6 +180,19 @@ pub fn clip_spectrogram(
     clip_seconds: f64,
     stft: &StftParams,
 ) -> Result<Spectrogram, ViewError> {
+    let clip = clip_audio(input, clip_index, clip_seconds)?;
+    let stft = Stft::new(stft, clip.sample_rate)
+        .map_err(|e| PreprocessError::Params(ParamsError::Stft(e)))?;
+    Ok(stft.log_power(&clip.samples))
+}
+
+/// One clip's sound: its samples as the mono mix the method hears, read from the WAV without
+/// decoding the rest.
+pub fn clip_audio(
+    input: &RecordingInput,
+    clip_index: usize,
+    clip_seconds: f64,
+) -> Result<ClipAudio, ViewError> {
     let mut reader = wav_reader(input)?;
     let spec = reader.spec();
     let spans = clip_spans(
@@ -203,10 +216,18 @@ pub fn clip_spectrogram(
             message: e.to_string(),
         })
     })?;
-    let mono = read_mono(&mut reader, Some(span.num_samples)).map_err(wav_error)?;
-    let stft = Stft::new(stft, spec.sample_rate)
-        .map_err(|e| PreprocessError::Params(ParamsError::Stft(e)))?;
-    Ok(stft.log_power(&mono))
+    let samples = read_mono(&mut reader, Some(span.num_samples)).map_err(wav_error)?;
+    Ok(ClipAudio {
+        sample_rate: spec.sample_rate,
+        samples,
+    })
+}
+
+/// A clip's mono samples in [-1, 1].
+#[derive(Debug, Clone, PartialEq)]
+pub struct ClipAudio {
+    pub sample_rate: u32,
+    pub samples: Vec<f32>,
 }
 
 /// A spectrogram as a picture: time to the right, low frequencies at the bottom, a

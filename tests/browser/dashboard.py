@@ -8,8 +8,13 @@ dataset of it; the arguments name them. Checks, in order:
   progress bar and then listed;
 - the jobs page's form starts a pipeline on the dataset; its page shows the progress moving
   (over the job's event stream), then its stages and `succeeded`;
+- the model page draws the segmentation model's training curves and names its lineage;
+- the clustering page plays a clip and saves a cluster name, which the map's legend then shows;
 - two clicks on the map draw a route whose cost is the one `POST /v1/routes` gives for the
   same ends and costs;
+- the recording page shows the camera frame, the bird's-eye view with the mask, the
+  spectrogram and the clip clusters at the scrubber's time, follows the scrubber, and plays the
+  clip's sound;
 - no page logs a console error or throws.
 
 Screenshots of every page go to --screenshots (docs/img/ when refreshed by hand). Uses the
@@ -26,6 +31,8 @@ from pathlib import Path
 from playwright.sync_api import sync_playwright
 
 VIEWPORT = {"width": 1360, "height": 900}
+# Expressions go to the page as functions: a string the page evaluates would break its
+# Content-Security-Policy (no 'unsafe-eval'), as it should.
 
 
 def parse_args():
@@ -91,7 +98,7 @@ def check_fleet(page, args, shots):
     page.wait_for_selector(".progress.ok", timeout=60_000)
     status = page.inner_text(".dropzone ~ p.hint")
     assert "Stored" in status, status
-    page.wait_for_function("document.querySelectorAll('tr[data-recording]').length >= 2")
+    page.wait_for_function("() => document.querySelectorAll('tr[data-recording]').length >= 2")
     step(f"upload stored: {status}")
     page.screenshot(path=str(shots / "dashboard-fleet.png"), full_page=True)
 
@@ -135,7 +142,44 @@ def check_job(page, args, shots, job):
         step("warning: the pipeline ran too fast for a screenshot while running")
 
 
-def check_map(page, args, shots):
+def get_json(url, token, path):
+    request = urllib.request.Request(url + path, headers={"Authorization": f"Bearer {token}"})
+    with urllib.request.urlopen(request, timeout=60) as response:
+        return json.load(response)
+
+
+def check_clustering(page, args, shots, job):
+    page.goto(f"{args.url}/#/jobs/{job}")
+    page.click("#open-clustering")
+    page.wait_for_selector(".cluster .clip-play")
+    clustering = page.url.rsplit("/", 1)[-1]
+    page.click(".cluster .clip-play")
+    page.wait_for_function("() => document.getElementById('cluster-audio').currentTime > 0", timeout=10_000)
+    page.wait_for_selector(".clip.playing")
+    page.fill(".cluster[data-cluster='0'] input", "grass")
+    page.click("#save-names")
+    page.wait_for_selector("#names-status .notice")
+    names = get_json(args.url, args.token, f"/v1/clusterings/{clustering}")["names"]
+    assert names[0] == "grass", names
+    step(f"clustering page played a clip and saved the name of cluster 0: {names}")
+    page.wait_for_function("() => document.getElementById('scatter').naturalWidth > 0")
+    page.evaluate("document.getElementById('cluster-audio').pause()")
+    page.screenshot(path=str(shots / "dashboard-clustering.png"), full_page=True)
+
+
+def check_model(page, args, shots, job):
+    page.goto(f"{args.url}/#/jobs/{job}")
+    page.click("#open-model")
+    page.wait_for_selector("#curves .plot svg path.series")
+    series = [f.get_attribute("data-series") for f in page.query_selector_all("#curves .plot")]
+    assert "loss" in series, series
+    page.wait_for_selector("a[href^='#/clusterings/']")
+    step(f"model page plots {series}")
+    page.screenshot(path=str(shots / "dashboard-model.png"), full_page=True)
+
+
+def check_map(page, args, shots, job):
+    page.goto(f"{args.url}/#/jobs/{job}")
     page.click("#open-map")
     page.wait_for_selector("#map-canvas")
     map_id = page.url.rsplit("/", 1)[-1]
@@ -145,6 +189,8 @@ def check_map(page, args, shots):
     page.mouse.click(box["x"] + box["width"] * 0.2, box["y"] + box["height"] * 0.25)
     page.mouse.click(box["x"] + box["width"] * 0.8, box["y"] + box["height"] * 0.7)
     page.wait_for_selector("#route-cost")
+    legend = page.inner_text("#legend")
+    assert "grass" in legend, f"the map's legend lacks the cluster's name: {legend}"
     route = page.locator("#route")
     start = json.loads(route.get_attribute("data-start"))
     goal = json.loads(route.get_attribute("data-goal"))
@@ -170,6 +216,40 @@ def check_map(page, args, shots):
     page.screenshot(path=str(shots / "dashboard-maps.png"), full_page=True)
 
 
+def loaded(page, selector):
+    """An <img> whose picture arrived and decoded."""
+    page.wait_for_function(f"() => {{ const i = document.querySelector({json.dumps(selector)}); return i && i.complete && i.naturalWidth > 0; }}")
+
+
+def check_recording(page, args, shots):
+    page.goto(f"{args.url}/#/fleet")
+    page.click(f"tr[data-recording='{args.recording}'] a")
+    page.wait_for_url(f"**/#/recordings/{args.recording}")
+    loaded(page, "#camera")
+    loaded(page, "#spectrogram")
+    page.wait_for_function("() => document.getElementById('bev').width > 0")
+    page.wait_for_function("() => document.getElementById('clip-audio').readyState >= 1")
+    duration = page.evaluate("document.getElementById('clip-audio').duration")
+    assert abs(duration - 0.5) < 0.01, f"the clip's sound lasts {duration} s"
+    assert page.query_selector_all(".strip-legend .chip"), "no cluster legend on the strip"
+    first = page.inner_text("#clock")
+    # Scrub to three quarters of the drive: the frame and the clip follow.
+    page.evaluate("""() => {
+        const s = document.getElementById('scrubber');
+        s.value = Number(s.min) + 0.75 * (Number(s.max) - Number(s.min));
+        s.dispatchEvent(new Event('input'));
+    }""")
+    page.wait_for_function(f"() => document.getElementById('clock').innerText !== {json.dumps(first)}")
+    page.wait_for_function("() => document.querySelector('.view-panel .hint').innerText.match(/frame [1-9]/)")
+    loaded(page, "#camera")
+    page.wait_for_function("() => document.getElementById('clip-audio').readyState >= 1")
+    page.click("#play-drive")
+    page.wait_for_function("() => document.getElementById('clip-audio').currentTime > 0", timeout=10_000)
+    page.click("#play-drive")
+    step(f"recording page followed the scrubber and played a clip ({page.inner_text('#clock')})")
+    page.screenshot(path=str(shots / "dashboard-recording.png"), full_page=True)
+
+
 def main():
     args = parse_args()
     shots = Path(args.screenshots)
@@ -177,7 +257,7 @@ def main():
     console = Console()
     started = time.time()
     with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=args.chromium, args=["--no-sandbox", "--headless=new"])
+        browser = p.chromium.launch(executable_path=args.chromium, args=["--no-sandbox", "--headless=new", "--autoplay-policy=no-user-gesture-required"])
         try:
             context = browser.new_context(viewport=VIEWPORT, device_scale_factor=1)
             page = context.new_page()
@@ -189,7 +269,10 @@ def main():
             check_fleet(page, args, shots)
             job = start_pipeline(page, args, shots)
             check_job(page, args, shots, job)
-            check_map(page, args, shots)
+            check_model(page, args, shots, job)
+            check_clustering(page, args, shots, job)
+            check_map(page, args, shots, job)
+            check_recording(page, args, shots)
         finally:
             browser.close()
     assert not console.errors, "console errors:\n" + "\n".join(console.errors)
