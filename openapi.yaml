@@ -742,6 +742,11 @@ paths:
                             name: { type: [string, "null"] }
                             color: { type: string, pattern: "^#[0-9a-f]{6}$" }
                       unknown_color: { type: string, pattern: "^#[0-9a-f]{6}$" }
+                      clustering_id: { type: [string, "null"], description: the clustering whose classes these are }
+                      costs:
+                        type: [object, "null"]
+                        description: "the traversal costs set for that clustering's clusters (`PUT /v1/clusterings/{id}/costs`), `null` until set"
+                        additionalProperties: { type: [number, "null"] }
         "401": { $ref: "#/components/responses/Unauthorized" }
         "403": { $ref: "#/components/responses/Forbidden" }
         "404": { $ref: "#/components/responses/Problem" }
@@ -1027,6 +1032,40 @@ paths:
       responses:
         "200":
           description: The clustering with its new names.
+          content:
+            application/json:
+              schema: { $ref: "#/components/schemas/Clustering" }
+        "400": { $ref: "#/components/responses/BadRequest" }
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "403": { $ref: "#/components/responses/Forbidden" }
+        "404": { $ref: "#/components/responses/Problem" }
+        "415": { $ref: "#/components/responses/UnsupportedMediaType" }
+        "422": { $ref: "#/components/responses/Problem" }
+  /v1/clusterings/{id}/costs:
+    parameters:
+      - { name: id, in: path, required: true, schema: { type: string } }
+    put:
+      summary: Sets the clusters' traversal costs (scope admin), the human step beside names.
+      description: >
+        `costs` as in `POST /v1/routes` (a cluster index, a cluster name or `unknown`; `null`
+        is impassable), stored keyed by index and returned as the clustering's `costs`.
+        Clients (the dashboard's map page) start their route costs from them; a route request
+        that names no cost still gets the contract's defaults. A later call replaces them.
+      requestBody:
+        required: true
+        content:
+          application/json:
+            schema:
+              type: object
+              required: [costs]
+              additionalProperties: false
+              properties:
+                costs:
+                  type: object
+                  additionalProperties: { type: [number, "null"], minimum: 0 }
+      responses:
+        "200":
+          description: The clustering with its new costs.
           content:
             application/json:
               schema: { $ref: "#/components/schemas/Clustering" }
@@ -1428,6 +1467,10 @@ components:
           type: array
           description: "`#rrggbb` of each cluster, the colors of its maps' `color.png`"
           items: { type: string, pattern: "^#[0-9a-f]{6}$" }
+        costs:
+          type: [object, "null"]
+          description: "Traversal costs a person set (`PUT /v1/clusterings/{id}/costs`), keyed by cluster index and `unknown`; `null` until set"
+          additionalProperties: { type: [number, "null"] }
         cluster_sizes: { type: array, items: { type: integer } }
         metrics: { type: object }
         created_at: { type: string, format: date-time }

@@ -1,7 +1,7 @@
 // Clustering: the human step of the method. The embedding scatter, and per cluster its color,
-// size, a few of its clips to hear (with their spectrograms) and a name that a person gives it
-// (`PUT /v1/clusterings/{id}/names`); names then label the maps' legends and address classes
-// in route costs.
+// size, a few of its clips to hear (with their spectrograms), and the name and traversal cost
+// that a person gives it (`PUT /v1/clusterings/{id}/names` and `.../costs`); names then label
+// the maps' legends, and costs are where the map page's route costs start.
 
 import { blobUrl, can, getJson, sendJson } from "./api.js";
 import { errorBox, fill, fmtTime, h, pagedRows, shortId } from "./ui.js";
@@ -69,14 +69,23 @@ async function renderClustering(main, id, signal) {
   player.addEventListener("ended", () => document.querySelectorAll(".clip.playing").forEach((el) => el.classList.remove("playing")));
 
   const nameInputs = clustering.names.map((name, k) => h("input", { type: "text", value: name || "", placeholder: `cluster ${k}`, maxlength: 100, dataset: { cluster: k }, "aria-label": `name of cluster ${k}`, disabled: !can("admin") }));
+  // A cost per cluster and for unknown ground: the one set, else the contract's default.
+  const costInput = (key, fallback) => {
+    const set = clustering.costs && key in clustering.costs ? clustering.costs[key] : fallback;
+    return h("input", { type: "number", min: 0, step: "any", class: "cost", value: set === null ? "" : set, title: "cost per metre; empty is impassable", "aria-label": `cost of ${key}`, dataset: { costKey: key }, disabled: !can("admin") });
+  };
+  const costInputs = clustering.names.map((_, k) => costInput(String(k), 1));
+  const unknownCost = costInput("unknown", 10);
   const saved = h("div", { id: "names-status" });
-  const save = h("button", { type: "button", class: "primary", id: "save-names", hidden: !can("admin") }, "Save names");
+  const save = h("button", { type: "button", class: "primary", id: "save-names", hidden: !can("admin") }, "Save names and costs");
   save.addEventListener("click", async () => {
     const names = nameInputs.map((input) => input.value.trim() || null);
+    const costs = Object.fromEntries([...costInputs, unknownCost].map((input) => [input.dataset.costKey, input.value === "" ? null : Number(input.value)]));
     try {
       const answer = await sendJson("PUT", `${path}/names`, { names });
       answer.names.forEach((n, k) => (nameInputs[k].value = n || ""));
-      saved.replaceChildren(h("p", { class: "notice" }, "Names saved: maps of this clustering show them in their legends, and routes take them as cost keys."));
+      await sendJson("PUT", `${path}/costs`, { costs });
+      saved.replaceChildren(h("p", { class: "notice" }, "Saved: maps of this clustering show the names in their legends and start their route costs from these."));
     } catch (error) {
       saved.replaceChildren(errorBox(error));
     }
@@ -90,7 +99,7 @@ async function renderClustering(main, id, signal) {
     return h(
       "section",
       { class: "panel cluster", dataset: { cluster: k } },
-      h("div", { class: "cluster-head" }, h("span", { class: "swatch big", style: { background: clustering.colors[k] } }), nameInputs[k], h("span", { class: "muted nowrap" }, `${clustering.cluster_sizes[k]} clips`)),
+      h("div", { class: "cluster-head" }, h("span", { class: "swatch big", style: { background: clustering.colors[k] } }), nameInputs[k], h("label", { class: "inline muted" }, "cost", costInputs[k]), h("span", { class: "muted nowrap" }, `${clustering.cluster_sizes[k]} clips`)),
       clips.length
         ? h(
             "div",
@@ -113,7 +122,7 @@ async function renderClustering(main, id, signal) {
     h(
       "div",
       { class: "grid" },
-      h("div", {}, clusterCards, h("div", { class: "actions" }, save), saved, player),
+      h("div", {}, clusterCards, h("section", { class: "panel cluster-head" }, h("span", { class: "swatch big unknown" }), h("span", { class: "grow" }, "Ground no frame saw (unknown)"), h("label", { class: "inline muted" }, "cost", unknownCost)), h("div", { class: "actions" }, save), saved, player),
       h("section", { class: "panel" }, h("h2", {}, "Embeddings"), scatter, h("p", { class: "hint" }, "Each clip's audio embedding on its first two principal components, colored by cluster. Listen to a cluster's clips, then name it for the terrain it is.")),
     ),
   );

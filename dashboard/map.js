@@ -123,7 +123,10 @@ async function renderMap(main, id, signal) {
   const state = { start: null, goal: null, routes: null, shade: false };
 
   const costInputs = new Map();
-  const costInput = (key, value) => {
+  // Where the clustering's costs are set, they are the starting point; else the contract's.
+  const costInput = (key, fallback) => {
+    const set = map.costs && key in map.costs ? map.costs[key] : fallback;
+    const value = set === null ? "" : set;
     const input = h("input", { type: "number", min: 0, step: "any", value, "aria-label": `cost of ${key}`, dataset: { costKey: key } });
     input.addEventListener("change", () => plan());
     costInputs.set(key, input);

@@ -537,3 +537,84 @@ async fn inflation_prices_cells_near_dearer_terrain_and_never_closes_a_passage()
     let problem: Value = refused.json().await.unwrap();
     assert_eq!(problem["field"], "inflation_m");
 }
+
+/// The human step's costs (issue 13): `PUT /v1/clusterings/{id}/costs` checks them as a route
+/// request would, keys them by cluster index, and the map of that clustering's model serves
+/// them with its legend, where the dashboard starts its route costs.
+#[tokio::test]
+async fn cluster_costs_are_stored_by_index_and_served_with_the_map() {
+    use terrasense::store::models::{
+        insert_clustering, insert_model, set_names, ModelKind, NewClustering, NewModel,
+    };
+    let (server, map) = server_with_map().await;
+    let clustering = insert_clustering(
+        &server.db,
+        &NewClustering {
+            id: "clustering-1".into(),
+            dataset_id: None,
+            audio_model_id: None,
+            job_id: None,
+            num_classes: 3,
+            path: "clusterings/clustering-1".into(),
+            metrics_json: "{}".into(),
+            assignments: Vec::new(),
+        },
+    )
+    .await
+    .unwrap();
+    let names = [Some("grass".to_string()), None, None];
+    set_names(&server.db, &clustering.id, &names).await.unwrap();
+    insert_model(
+        &server.db,
+        &NewModel {
+            id: "model-1".into(),
+            kind: ModelKind::Segmentation,
+            dataset_id: None,
+            job_id: None,
+            parent_id: None,
+            clustering_id: Some(clustering.id.clone()),
+            path: "models/model-1".into(),
+            config_json: "{}".into(),
+            metrics_json: "{}".into(),
+        },
+    )
+    .await
+    .unwrap();
+    let put = |costs: Value| {
+        server
+            .client
+            .put(server.url("/v1/clusterings/clustering-1/costs"))
+            .bearer_auth(&server.admin_token)
+            .json(&json!({ "costs": costs }))
+            .send()
+    };
+    let stored: Value = put(json!({"grass": 4.0, "2": null, "unknown": 12.0}))
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(
+        stored["costs"],
+        json!({"0": 4.0, "2": null, "unknown": 12.0}),
+        "{stored}"
+    );
+    let detail: Value = server
+        .get(&format!("/v1/maps/{}", map.id))
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(detail["clustering_id"], "clustering-1");
+    assert_eq!(detail["costs"], stored["costs"]);
+    assert_eq!(detail["classes"][0]["name"], "grass");
+    for bad in [
+        json!({"7": 1.0}),
+        json!({"0": -1.0}),
+        json!({"gravel": 1.0}),
+    ] {
+        let response = put(bad.clone()).await.unwrap();
+        assert_eq!(response.status().as_u16(), 422, "{bad}");
+        problem(response).await;
+    }
+}

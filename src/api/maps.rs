@@ -15,7 +15,7 @@ use serde::{Deserialize, Serialize};
 use super::auth::{Authorized, Read};
 use super::limits::Compute;
 use super::recordings::{Page, PageQuery};
-use super::routes::{class_names, cost_table};
+use super::routes::{class_names, cost_table, map_clustering};
 use super::{ApiError, AppJson, AppQuery, BodyKind, Location, RouteSpec};
 use crate::mapping::export::{class_color, color_image, nav2_pgm, nav2_yaml, UNKNOWN_COLOR};
 use crate::mapping::Nav2Mode;
@@ -128,6 +128,9 @@ pub struct MapDetail {
     pub classes: Vec<ClassLegend>,
     /// `#rrggbb` of cells with no class.
     pub unknown_color: String,
+    /// The clustering whose classes these are, and the traversal costs a person set for them.
+    pub clustering_id: Option<String>,
+    pub costs: Option<crate::store::models::ClusterCosts>,
 }
 
 #[derive(Debug, Serialize)]
@@ -237,10 +240,13 @@ async fn get(
     Path(id): Path<String>,
 ) -> Result<AppJson<MapDetail>, ApiError> {
     let row = load_row(&state, &id).await?;
-    let names = class_names(&state, &row).await?;
+    let clustering = map_clustering(&state, &row).await?;
+    let names = clustering.as_ref().map(|c| c.names()).unwrap_or_default();
     Ok(AppJson(MapDetail {
         classes: legend(row.num_classes, &names),
         unknown_color: hex_color(UNKNOWN_COLOR),
+        costs: clustering.as_ref().and_then(|c| c.costs()),
+        clustering_id: clustering.map(|c| c.id),
         map: row.into(),
     }))
 }

@@ -12,7 +12,9 @@ use super::limits::Compute;
 use super::recordings::{Page, PageQuery};
 use super::{ApiError, AppJson, AppQuery, BodyKind, Location, RouteSpec};
 use crate::service::AppState;
-use crate::store::models::{self as store, AssignmentRow, ClusteringRow, ModelKind, ModelRow};
+use crate::store::models::{
+    self as store, AssignmentRow, ClusterCosts, ClusteringRow, ModelKind, ModelRow,
+};
 
 pub const ROUTES: &[RouteSpec] = &[
     RouteSpec {
@@ -56,6 +58,13 @@ pub const ROUTES: &[RouteSpec] = &[
         body: BodyKind::Small,
         compute: Compute::Light,
         handler: |f| on(f, set_names),
+    },
+    RouteSpec {
+        method: Method::PUT,
+        path: "/v1/clusterings/{id}/costs",
+        body: BodyKind::Small,
+        compute: Compute::Light,
+        handler: |f| on(f, set_costs),
     },
     RouteSpec {
         method: Method::GET,
@@ -190,6 +199,8 @@ struct ClusteringView {
     names: Vec<Option<String>>,
     /// `#rrggbb` of each cluster, as in maps and the dashboard.
     colors: Vec<String>,
+    /// Traversal costs a person set (`PUT .../costs`), `null` until then.
+    costs: Option<ClusterCosts>,
     cluster_sizes: Vec<u64>,
     metrics: serde_json::Value,
     created_at: String,
@@ -200,6 +211,7 @@ async fn clustering_view(state: &AppState, row: ClusteringRow) -> Result<Cluster
     Ok(ClusteringView {
         names: row.names(),
         colors: super::maps::class_colors(row.num_classes),
+        costs: row.costs(),
         metrics: json_or_null(&row.metrics_json),
         id: row.id,
         dataset_id: row.dataset_id,
@@ -322,6 +334,19 @@ fn check_names(names: &[Option<String>], k: usize) -> Result<Vec<Option<String>>
     Ok(out)
 }
 
+/// The view of a clustering just updated; a 404 when it vanished in between.
+async fn updated(
+    state: &AppState,
+    id: String,
+    row: Option<ClusteringRow>,
+) -> Result<AppJson<ClusteringView>, ApiError> {
+    let row = row.ok_or(ApiError::NotFound {
+        kind: "clustering",
+        id,
+    })?;
+    Ok(AppJson(clustering_view(state, row).await?))
+}
+
 async fn set_names(
     _: Authorized<Admin>,
     State(state): State<AppState>,
@@ -330,13 +355,53 @@ async fn set_names(
 ) -> Result<AppJson<ClusteringView>, ApiError> {
     let row = clustering_row(&state, &id).await?;
     let names = check_names(&request.names, row.num_classes.max(0) as usize)?;
-    let row = store::set_names(&state.db, &id, &names)
-        .await?
-        .ok_or(ApiError::NotFound {
-            kind: "clustering",
-            id,
-        })?;
-    Ok(AppJson(clustering_view(&state, row).await?))
+    let row = store::set_names(&state.db, &id, &names).await?;
+    updated(&state, id, row).await
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct CostsRequest {
+    /// As `POST /v1/routes`'s `costs`: cluster index, cluster name or `unknown` → cost.
+    costs: std::collections::BTreeMap<String, Option<f64>>,
+}
+
+/// Checks costs as a route request would, and keys them by cluster index (names change; the
+/// index does not).
+fn check_costs(request: &CostsRequest, row: &ClusteringRow) -> Result<ClusterCosts, ApiError> {
+    let names = row.names();
+    let k = row.num_classes.max(0) as usize;
+    super::routes::cost_table(
+        request
+            .costs
+            .iter()
+            .map(|(key, cost)| (key.as_str(), *cost)),
+        k,
+        &names,
+    )?;
+    let index_of = |key: &str| -> String {
+        names
+            .iter()
+            .position(|n| n.as_deref() == Some(key))
+            .map_or_else(|| key.to_string(), |i| i.to_string())
+    };
+    Ok(request
+        .costs
+        .iter()
+        .map(|(key, cost)| (index_of(key), *cost))
+        .collect())
+}
+
+async fn set_costs(
+    _: Authorized<Admin>,
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+    AppJson(request): AppJson<CostsRequest>,
+) -> Result<AppJson<ClusteringView>, ApiError> {
+    let row = clustering_row(&state, &id).await?;
+    let costs = check_costs(&request, &row)?;
+    let row = store::set_costs(&state.db, &id, &costs).await?;
+    updated(&state, id, row).await
 }
 
 async fn scatter(

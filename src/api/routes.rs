@@ -82,20 +82,28 @@ pub struct RouteView {
 /// The names given to a map's classes (index = class), `None` where a class has none: the
 /// names of the clustering that labelled the map's segmentation model.
 pub async fn class_names(state: &AppState, map: &MapRow) -> Result<Vec<Option<String>>, ApiError> {
-    use crate::store::models::{get_clustering, get_model, ModelKind};
-    let Some(model_id) = &map.segmentation_model_id else {
-        return Ok(Vec::new());
-    };
-    let Some(model) = get_model(&state.db, ModelKind::Segmentation, model_id).await? else {
-        return Ok(Vec::new());
-    };
-    let Some(clustering_id) = &model.clustering_id else {
-        return Ok(Vec::new());
-    };
-    Ok(get_clustering(&state.db, clustering_id)
+    Ok(map_clustering(state, map)
         .await?
         .map(|c| c.names())
         .unwrap_or_default())
+}
+
+/// The clustering whose classes a map shows: the one that labelled its segmentation model.
+pub async fn map_clustering(
+    state: &AppState,
+    map: &MapRow,
+) -> Result<Option<crate::store::models::ClusteringRow>, ApiError> {
+    use crate::store::models::{get_clustering, get_model, ModelKind};
+    let Some(model_id) = &map.segmentation_model_id else {
+        return Ok(None);
+    };
+    let Some(model) = get_model(&state.db, ModelKind::Segmentation, model_id).await? else {
+        return Ok(None);
+    };
+    let Some(clustering_id) = &model.clustering_id else {
+        return Ok(None);
+    };
+    Ok(get_clustering(&state.db, clustering_id).await?)
 }
 
 /// Builds the cost table of a request: `entries` are (key, cost) pairs, a key being a class

@@ -151,7 +151,12 @@ pub struct ClusteringRow {
     pub path: String,
     pub metrics_json: String,
     pub created_at: String,
+    /// The traversal costs a person set (`POST /v1/routes`'s cost object), when set.
+    pub costs_json: Option<String>,
 }
+
+/// Traversal costs by cluster index (as text) or `unknown`; `None` is impassable.
+pub type ClusterCosts = std::collections::BTreeMap<String, Option<f64>>;
 
 impl Sequenced for ClusteringRow {
     fn seq(&self) -> i64 {
@@ -164,6 +169,11 @@ impl ClusteringRow {
     pub fn names(&self) -> Vec<Option<String>> {
         serde_json::from_str(&self.names_json)
             .unwrap_or_else(|_| vec![None; self.num_classes.max(0) as usize])
+    }
+
+    /// The costs a person set, if any (a row that does not parse counts as none).
+    pub fn costs(&self) -> Option<ClusterCosts> {
+        serde_json::from_str(self.costs_json.as_deref()?).ok()
     }
 }
 
@@ -264,9 +274,21 @@ pub async fn set_names(
     id: &str,
     names: &[Option<String>],
 ) -> Result<Option<ClusteringRow>, StoreError> {
-    let text = serde_json::to_string(names).map_err(|e| StoreError::Corrupt(e.to_string()))?;
+    let sql = "UPDATE clusterings SET names_json = ? WHERE id = ?";
+    update_clustering(db, id, sql, names).await
+}
+
+/// Runs `sql`, an update of one JSON column, with `value` as JSON and `id`; the updated row,
+/// or `None` when there is no such clustering.
+async fn update_clustering(
+    db: &Db,
+    id: &str,
+    sql: &'static str,
+    value: &(impl Serialize + ?Sized),
+) -> Result<Option<ClusteringRow>, StoreError> {
+    let text = serde_json::to_string(value).map_err(|e| StoreError::Corrupt(e.to_string()))?;
     let mut tx = db.begin_write().await?;
-    let done = sqlx::query("UPDATE clusterings SET names_json = ? WHERE id = ?")
+    let done = sqlx::query(sql)
         .bind(&text)
         .bind(id)
         .execute(&mut *tx)
@@ -276,6 +298,17 @@ pub async fn set_names(
         return Ok(None);
     }
     get_clustering(db, id).await
+}
+
+/// Stores the traversal costs of a clustering's clusters; `None` when there is no such
+/// clustering.
+pub async fn set_costs(
+    db: &Db,
+    id: &str,
+    costs: &ClusterCosts,
+) -> Result<Option<ClusteringRow>, StoreError> {
+    let sql = "UPDATE clusterings SET costs_json = ? WHERE id = ?";
+    update_clustering(db, id, sql, costs).await
 }
 
 /// Every assignment of a clustering in dataset order of recordings, then clip order; or of

@@ -9,7 +9,8 @@ dataset of it; the arguments name them. Checks, in order:
 - the jobs page's form starts a pipeline on the dataset; its page shows the progress moving
   (over the job's event stream), then its stages and `succeeded`;
 - the model page draws the segmentation model's training curves and names its lineage;
-- the clustering page plays a clip and saves a cluster name, which the map's legend then shows;
+- the clustering page plays a clip and saves a cluster's name and cost, which the map's legend
+  then shows and starts its route costs from;
 - two clicks on the map draw a route whose cost is the one `POST /v1/routes` gives for the
   same ends and costs;
 - the recording page shows the camera frame, the bird's-eye view with the mask, the
@@ -156,12 +157,14 @@ def check_clustering(page, args, shots, job):
     page.click(".cluster .clip-play")
     page.wait_for_function("() => document.getElementById('cluster-audio').currentTime > 0", timeout=10_000)
     page.wait_for_selector(".clip.playing")
-    page.fill(".cluster[data-cluster='0'] input", "grass")
+    page.fill(".cluster[data-cluster='0'] input[type=text]", "grass")
+    page.fill(".cluster[data-cluster='0'] input.cost", "4")
     page.click("#save-names")
     page.wait_for_selector("#names-status .notice")
-    names = get_json(args.url, args.token, f"/v1/clusterings/{clustering}")["names"]
-    assert names[0] == "grass", names
-    step(f"clustering page played a clip and saved the name of cluster 0: {names}")
+    stored = get_json(args.url, args.token, f"/v1/clusterings/{clustering}")
+    assert stored["names"][0] == "grass", stored
+    assert stored["costs"]["0"] == 4.0 and stored["costs"]["unknown"] == 10.0, stored
+    step(f"clustering page played a clip and saved cluster 0's name and cost: {stored['names']}, {stored['costs']}")
     page.wait_for_function("() => document.getElementById('scatter').naturalWidth > 0")
     page.evaluate("document.getElementById('cluster-audio').pause()")
     page.screenshot(path=str(shots / "dashboard-clustering.png"), full_page=True)
@@ -191,6 +194,7 @@ def check_map(page, args, shots, job):
     page.wait_for_selector("#route-cost")
     legend = page.inner_text("#legend")
     assert "grass" in legend, f"the map's legend lacks the cluster's name: {legend}"
+    assert page.input_value("#legend input[data-cost-key='0']") == "4", "the map did not start from the clustering's costs"
     route = page.locator("#route")
     start = json.loads(route.get_attribute("data-start"))
     goal = json.loads(route.get_attribute("data-goal"))
