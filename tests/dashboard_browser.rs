@@ -2,7 +2,8 @@
 //! a dataset of it, and headless Chromium (Debian's `chromium`, driven by Python's Playwright
 //! from the project's venv) that signs in, reads the fleet, uploads a bundle, starts a tiny
 //! pipeline from the jobs page and watches its progress move, and plans a route on its map by
-//! two clicks whose cost matches `POST /v1/routes`; no page may log a console error
+//! two clicks whose cost matches `POST /v1/routes`, plays clips on the recording and clustering
+//! pages, and shows an upload-only token its 403 in words; no page may log a console error
 //! (tests/browser/dashboard.py).
 //!
 //! `make setup` installs both (scripts/setup-venv.sh). Screenshots of every page go to

@@ -16,7 +16,8 @@ dataset of it; the arguments name them. Checks, in order:
 - the recording page shows the camera frame, the bird's-eye view with the mask, the
   spectrogram and the clip clusters at the scrubber's time, follows the scrubber, and plays the
   clip's sound;
-- no page logs a console error or throws.
+- a token without the `read` scope sees the 403 in words, and the pages hide what it may not do;
+- no page logs a console error or throws (the 403 page's own failed request aside).
 
 Screenshots of every page go to --screenshots (docs/img/ when refreshed by hand). Uses the
 system's Chromium (Debian's `chromium`); never downloads a browser.
@@ -254,6 +255,31 @@ def check_recording(page, args, shots):
     page.screenshot(path=str(shots / "dashboard-recording.png"), full_page=True)
 
 
+def check_forbidden(browser, args):
+    """A robot's upload-only token: the fleet says in words that it may not read, keeps the
+    upload box, and offers no dataset form."""
+    token = post_json(args.url, args.token, "/v1/tokens", {"scopes": ["upload"]})["token"]
+    context = browser.new_context(viewport=VIEWPORT)
+    page = context.new_page()
+    page.set_default_timeout(30_000)
+    errors = Console()
+    errors.watch(page, "forbidden")
+    page.goto(args.url + "/")
+    page.wait_for_selector("#token-dialog[open]")
+    page.fill("#token-input", token)
+    page.click("#token-form button[type=submit]")
+    page.wait_for_selector("p.error")
+    said = page.inner_text("p.error")
+    assert "HTTP 403" in said and "read" in said, said
+    assert page.query_selector("#dropzone"), "the upload box is hidden from an upload token"
+    assert not page.query_selector("#make-dataset"), "the dataset form is shown without admin"
+    # The refused request itself is the only console error allowed here.
+    unexpected = [e for e in errors.errors if "403" not in e]
+    assert not unexpected, unexpected
+    context.close()
+    step(f"an upload-only token is told: {said}")
+
+
 def main():
     args = parse_args()
     shots = Path(args.screenshots)
@@ -261,7 +287,7 @@ def main():
     console = Console()
     started = time.time()
     with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=args.chromium, args=["--no-sandbox", "--headless=new", "--autoplay-policy=no-user-gesture-required"])
+        browser = p.chromium.launch(executable_path=args.chromium, args=["--no-sandbox", "--headless=new", "--autoplay-policy=no-user-gesture-required", "--disable-dev-shm-usage"])
         try:
             context = browser.new_context(viewport=VIEWPORT, device_scale_factor=1)
             page = context.new_page()
@@ -277,6 +303,7 @@ def main():
             check_clustering(page, args, shots, job)
             check_map(page, args, shots, job)
             check_recording(page, args, shots)
+            check_forbidden(browser, args)
         finally:
             browser.close()
     assert not console.errors, "console errors:\n" + "\n".join(console.errors)
