@@ -442,6 +442,36 @@ paths:
         "401": { $ref: "#/components/responses/Unauthorized" }
         "403": { $ref: "#/components/responses/Forbidden" }
         "404": { $ref: "#/components/responses/Problem" }
+  /v1/recordings/{id}/trajectory:
+    parameters:
+      - { name: id, in: path, required: true, schema: { type: string } }
+    get:
+      summary: The robot's path in world, for drawing it on a map (scope read).
+      description: >
+        `base_link`'s position at the trajectory's poses (`t`, `x`, `y`, metres in `world`),
+        evenly thinned to at most 2000 poses, the first and the last always kept.
+      responses:
+        "200":
+          description: The path.
+          content:
+            application/json:
+              schema:
+                type: object
+                required: [items]
+                properties:
+                  items:
+                    type: array
+                    items:
+                      type: object
+                      required: [t, x, y]
+                      properties:
+                        t: { type: number }
+                        x: { type: number }
+                        y: { type: number }
+        "400": { $ref: "#/components/responses/BadRequest" }
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "403": { $ref: "#/components/responses/Forbidden" }
+        "404": { $ref: "#/components/responses/Problem" }
   /v1/recordings/{id}/frames/{index}/image:
     parameters:
       - { name: id, in: path, required: true, schema: { type: string } }

@@ -146,6 +146,9 @@ async function renderMap(main, id, signal) {
   const shortestCosts = () => Object.fromEntries([...costInputs.keys()].map((k) => [k, 1]));
 
   const routeInfo = h("div", { id: "route-info" }, h("p", { class: "hint" }, "Click the start, then the goal."));
+  const drives = await trajectories(map, signal);
+  const drivesBox = h("input", { type: "checkbox", id: "trajectory-toggle", checked: drives.length > 0, disabled: !drives.length });
+  drivesBox.addEventListener("change", () => draw());
   const shadeBox = h("input", { type: "checkbox", id: "confidence-toggle", disabled: !confidence });
   shadeBox.addEventListener("change", () => {
     state.shade = shadeBox.checked;
@@ -160,11 +163,11 @@ async function renderMap(main, id, signal) {
     ctx.imageSmoothingEnabled = false;
     ctx.drawImage(picture, 0, 0, canvas.width, canvas.height);
     if (state.shade && confidence) ctx.drawImage(confidence, 0, 0, canvas.width, canvas.height);
-    const line = (route, color, dash) => {
+    const line = (route, color, dash, width = 3) => {
       if (!route) return;
       ctx.save();
       ctx.strokeStyle = color;
-      ctx.lineWidth = 3 * px;
+      ctx.lineWidth = width * px;
       ctx.lineJoin = ctx.lineCap = "round";
       ctx.setLineDash(dash.map((d) => d * px));
       ctx.beginPath();
@@ -172,6 +175,12 @@ async function renderMap(main, id, signal) {
       ctx.stroke();
       ctx.restore();
     };
+    if (drivesBox.checked) {
+      for (const path of drives) {
+        line({ path }, "rgba(17, 24, 39, 0.55)", [], 3.5);
+        line({ path }, "rgba(255, 255, 255, 0.9)", [], 1.5);
+      }
+    }
     line(state.routes?.shortest, SHORTEST_COLOR, [6, 5]);
     line(state.routes?.terrain, ROUTE_COLOR, []);
     const marker = (point, fill) => {
@@ -241,7 +250,7 @@ async function renderMap(main, id, signal) {
       h(
         "div",
         {},
-        h("section", { class: "panel" }, h("h2", {}, "Legend and costs"), legend, h("p", { class: "hint" }, "Cost per metre of each terrain; empty is impassable."), h("div", { class: "toggles" }, h("label", {}, shadeBox, confidence ? "Shade cells the map is unsure of" : "No confidence layer (map built before it existed)"))),
+        h("section", { class: "panel" }, h("h2", {}, "Legend and costs"), legend, h("p", { class: "hint" }, "Cost per metre of each terrain; empty is impassable."), h("div", { class: "toggles" }, h("label", {}, shadeBox, confidence ? "Shade cells the map is unsure of" : "No confidence layer (map built before it existed)"), h("label", {}, drivesBox, drives.length ? `The drives' trajectories (${drives.length})` : "No drive of this map's dataset to draw"))),
         h("section", { class: "panel" }, h("h2", {}, "Route"), routeInfo),
         h("section", { class: "panel" }, h("h2", {}, "Downloads"), downloads),
       ),
@@ -249,6 +258,19 @@ async function renderMap(main, id, signal) {
   );
   draw();
   addEventListener("resize", draw, { signal });
+}
+
+/** The paths of the drives the map was fused from (its dataset's recordings), as [x, y] lists. */
+async function trajectories(map, signal) {
+  if (!map.dataset_id) return [];
+  try {
+    const dataset = await getJson(`/v1/datasets/${encodeURIComponent(map.dataset_id)}`, { signal });
+    const paths = await Promise.all(dataset.recording_ids.map((id) => getJson(`/v1/recordings/${encodeURIComponent(id)}/trajectory`, { signal })));
+    return paths.map((p) => p.items.map((q) => [q.x, q.y]));
+  } catch (error) {
+    if (error?.name === "AbortError") throw error;
+    return [];
+  }
 }
 
 function routeTable(state, terrain, shortest) {

@@ -177,6 +177,18 @@ async fn frames_and_clip_sounds_are_served_as_uploaded() {
         assert!((got - want).abs() < 1e-4, "{got} vs {want}");
     }
 
+    // poses.tum: 23 poses, x = 0.05·k, y = 0.
+    let path: Value = server
+        .get(&format!("/v1/recordings/{id}/trajectory"))
+        .await
+        .json()
+        .await
+        .unwrap();
+    let points = path["items"].as_array().unwrap();
+    assert_eq!(points.len(), 23, "{path}");
+    assert!((points[22]["x"].as_f64().unwrap() - 1.1).abs() < 1e-9);
+    assert_eq!(points[22]["y"], 0.0);
+
     for path in [
         format!("/v1/recordings/{id}/frames/99/image"),
         format!("/v1/recordings/{id}/clips/99/audio.wav"),

@@ -32,6 +32,13 @@ pub const ROUTES: &[RouteSpec] = &[
     },
     RouteSpec {
         method: Method::GET,
+        path: "/v1/recordings/{id}/trajectory",
+        body: BodyKind::Small,
+        compute: Compute::Light,
+        handler: |f| on(f, trajectory),
+    },
+    RouteSpec {
+        method: Method::GET,
         path: "/v1/recordings/{id}/frames/{index}/image",
         body: BodyKind::Small,
         compute: Compute::Light,
@@ -187,6 +194,39 @@ async fn frame_list(
         })
         .collect();
     Ok(AppJson(FrameList { items }))
+}
+
+/// Poses of a trajectory answered at most: enough to draw an hour's drive on a map.
+const MAX_TRAJECTORY_POINTS: usize = 2000;
+
+#[derive(Debug, Serialize)]
+struct PathPoint {
+    t: f64,
+    x: f64,
+    y: f64,
+}
+
+#[derive(Debug, Serialize)]
+struct PathList {
+    items: Vec<PathPoint>,
+}
+
+/// The robot's path in `world` (`base_link`'s x, y), evenly thinned to at most
+/// [`MAX_TRAJECTORY_POINTS`] poses with both ends kept.
+async fn trajectory(
+    _: Authorized<Read>,
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<AppJson<PathList>, ApiError> {
+    let input = load(&state, &id).await?;
+    let path =
+        off_runtime(move || views::robot_path(&input, MAX_TRAJECTORY_POINTS).map_err(view_error))
+            .await?;
+    let items = path
+        .into_iter()
+        .map(|[t, x, y]| PathPoint { t, x, y })
+        .collect();
+    Ok(AppJson(PathList { items }))
 }
 
 /// The camera image as uploaded (JPEG or PNG, by its magic bytes).

@@ -50,6 +50,25 @@ fn wav_reader(
     Ok(reader)
 }
 
+/// The robot's path in `world`: (t, x, y) of `base_link` at most `max_points` poses of the
+/// trajectory, evenly spread and always with both ends, for drawing it on a map.
+pub fn robot_path(input: &RecordingInput, max_points: usize) -> Result<Vec<[f64; 3]>, ViewError> {
+    let trajectory = load_trajectory(input)?;
+    let poses = trajectory.poses();
+    let step = poses.len().div_ceil(max_points.max(2) - 1).max(1);
+    let mut path: Vec<[f64; 3]> = poses
+        .iter()
+        .step_by(step)
+        .map(|p| [p.t, p.pose.translation.x, p.pose.translation.y])
+        .collect();
+    if let Some(last) = poses.last() {
+        if (poses.len() - 1) % step != 0 {
+            path.push([last.t, last.pose.translation.x, last.pose.translation.y]);
+        }
+    }
+    Ok(path)
+}
+
 /// A frame warped into its recording's BEV grid, with the cells it sees; needs no pose, so
 /// it works for frames outside the trajectory's span too.
 pub fn warp_frame(input: &RecordingInput, frame_index: usize) -> Result<BevImage, ViewError> {

@@ -11,6 +11,7 @@ dataset of it; the arguments name them. Checks, in order:
 - the model page draws the segmentation model's training curves and names its lineage;
 - the clustering page plays a clip and saves a cluster's name and cost, which the map's legend
   then shows and starts its route costs from;
+- the map draws its drive's trajectory;
 - two clicks on the map draw a route whose cost is the one `POST /v1/routes` gives for the
   same ends and costs;
 - the recording page shows the camera frame, the bird's-eye view with the mask, the
@@ -212,6 +213,7 @@ def check_map(page, args, shots, job):
     assert shortest >= shown - 1e-9, (shortest, shown)
     assert float(page.get_attribute("#shortest-length", "data-length")) <= float(page.get_attribute("#route-length", "data-length")) + 1e-9
     step(f"map route cost {shown:.3f} matches POST /v1/routes; the shortest route costs {shortest:.3f}")
+    assert page.is_checked("#trajectory-toggle"), "the drive's trajectory is not drawn"
     page.check("#confidence-toggle")
     page.screenshot(path=str(shots / "dashboard-map-confidence.png"), full_page=True)
     page.uncheck("#confidence-toggle")
