@@ -76,6 +76,36 @@ paths:
           content:
             application/yaml:
               schema: { type: object, description: this document }
+  /:
+    get:
+      summary: The dashboard's page (docs/dashboard.md); its `#/...` fragment chooses the view.
+      description: |
+        The service's own web pages, compiled into the binary. They need no token; the `/v1`
+        calls they make carry the tab's token when the service asks for one (`GET /v1/auth`).
+      security: []
+      responses:
+        "200":
+          description: The page.
+          content:
+            text/html:
+              schema: { type: string }
+  /dashboard/{file}:
+    get:
+      summary: One of the dashboard's embedded files (its scripts and style sheet).
+      security: []
+      parameters:
+        - { name: file, in: path, required: true, schema: { type: string }, description: "a file name such as app.js or style.css" }
+      responses:
+        "200":
+          description: The file.
+          content:
+            text/html:
+              schema: { type: string }
+            text/css:
+              schema: { type: string }
+            text/javascript:
+              schema: { type: string }
+        "404": { $ref: "#/components/responses/Problem" }
   /v1/recordings:
     post:
       summary: Upload a recording bundle or a ROS 2 bag (scope upload).
@@ -383,6 +413,102 @@ paths:
           content:
             application/problem+json:
               schema: { $ref: "#/components/schemas/Problem" }
+  /v1/recordings/{id}/frames:
+    parameters:
+      - { name: id, in: path, required: true, schema: { type: string } }
+    get:
+      summary: Every camera frame's index and timestamp, in index order (scope read).
+      description: >
+        Frames outside the trajectory's time span are listed too (their BEV views are a 422
+        `frame-skipped`). A time scrubber's source: a drive has a few thousand frames.
+      responses:
+        "200":
+          description: The frames.
+          content:
+            application/json:
+              schema:
+                type: object
+                required: [items]
+                properties:
+                  items:
+                    type: array
+                    items:
+                      type: object
+                      required: [index, timestamp]
+                      properties:
+                        index: { type: integer, minimum: 0, description: the frame's 0-based row in frames.csv }
+                        timestamp: { type: number, description: the middle of its exposure, seconds }
+        "400": { $ref: "#/components/responses/BadRequest" }
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "403": { $ref: "#/components/responses/Forbidden" }
+        "404": { $ref: "#/components/responses/Problem" }
+  /v1/recordings/{id}/trajectory:
+    parameters:
+      - { name: id, in: path, required: true, schema: { type: string } }
+    get:
+      summary: The robot's path in world, for drawing it on a map (scope read).
+      description: >
+        `base_link`'s position at the trajectory's poses (`t`, `x`, `y`, metres in `world`),
+        evenly thinned to at most 2000 poses, the first and the last always kept.
+      responses:
+        "200":
+          description: The path.
+          content:
+            application/json:
+              schema:
+                type: object
+                required: [items]
+                properties:
+                  items:
+                    type: array
+                    items:
+                      type: object
+                      required: [t, x, y]
+                      properties:
+                        t: { type: number }
+                        x: { type: number }
+                        y: { type: number }
+        "400": { $ref: "#/components/responses/BadRequest" }
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "403": { $ref: "#/components/responses/Forbidden" }
+        "404": { $ref: "#/components/responses/Problem" }
+  /v1/recordings/{id}/frames/{index}/image:
+    parameters:
+      - { name: id, in: path, required: true, schema: { type: string } }
+      - { name: index, in: path, required: true, description: The frame's 0-based row in frames.csv., schema: { type: integer, minimum: 0 } }
+    get:
+      summary: A camera frame as uploaded, JPEG or PNG (scope read).
+      responses:
+        "200":
+          description: The camera image.
+          content:
+            image/jpeg: {}
+            image/png: {}
+        "400": { $ref: "#/components/responses/BadRequest" }
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "403": { $ref: "#/components/responses/Forbidden" }
+        "404": { $ref: "#/components/responses/Problem" }
+  /v1/recordings/{id}/clips/{index}/audio.wav:
+    parameters:
+      - { name: id, in: path, required: true, schema: { type: string } }
+      - { name: index, in: path, required: true, description: The clip's 0-based index by the contract's clip rule., schema: { type: integer, minimum: 0 } }
+    get:
+      summary: A clip's sound as a WAV file (scope read).
+      description: >
+        The mono mix the method hears (the mean of the channels), 16-bit PCM at the
+        recording's sample rate, `clip_seconds` long.
+      parameters:
+        - { name: clip_seconds, in: query, required: false, schema: { type: number, default: 0.5, minimum: 0.05, maximum: 10 } }
+      responses:
+        "200":
+          description: The clip's audio.
+          content:
+            audio/wav: {}
+        "400": { $ref: "#/components/responses/BadRequest" }
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "403": { $ref: "#/components/responses/Forbidden" }
+        "404": { $ref: "#/components/responses/Problem" }
+        "422": { $ref: "#/components/responses/Problem" }
   /v1/recordings/{id}/frames/{index}/bev.png:
     parameters:
       - { name: id, in: path, required: true, schema: { type: string } }
@@ -623,13 +749,34 @@ paths:
       summary: A fused terrain map's georeference and lineage (scope read).
       description: >
         nav2 style: `origin` is the world position of the lower-left corner of the lower-left
-        cell; `resolution` is the cell side in metres.
+        cell; `resolution` is the cell side in metres. `classes` is the legend of
+        `color.png`: each class's color and the name its clustering gave it.
       responses:
         "200":
           description: The map.
           content:
             application/json:
-              schema: { $ref: "#/components/schemas/Map" }
+              schema:
+                allOf:
+                  - { $ref: "#/components/schemas/Map" }
+                  - type: object
+                    required: [classes, unknown_color]
+                    properties:
+                      classes:
+                        type: array
+                        items:
+                          type: object
+                          required: [index, name, color]
+                          properties:
+                            index: { type: integer, minimum: 0 }
+                            name: { type: [string, "null"] }
+                            color: { type: string, pattern: "^#[0-9a-f]{6}$" }
+                      unknown_color: { type: string, pattern: "^#[0-9a-f]{6}$" }
+                      clustering_id: { type: [string, "null"], description: the clustering whose classes these are }
+                      costs:
+                        type: [object, "null"]
+                        description: "the traversal costs set for that clustering's clusters (`PUT /v1/clusterings/{id}/costs`), `null` until set"
+                        additionalProperties: { type: [number, "null"] }
         "401": { $ref: "#/components/responses/Unauthorized" }
         "403": { $ref: "#/components/responses/Forbidden" }
         "404": { $ref: "#/components/responses/Problem" }
@@ -924,6 +1071,40 @@ paths:
         "404": { $ref: "#/components/responses/Problem" }
         "415": { $ref: "#/components/responses/UnsupportedMediaType" }
         "422": { $ref: "#/components/responses/Problem" }
+  /v1/clusterings/{id}/costs:
+    parameters:
+      - { name: id, in: path, required: true, schema: { type: string } }
+    put:
+      summary: Sets the clusters' traversal costs (scope admin), the human step beside names.
+      description: >
+        `costs` as in `POST /v1/routes` (a cluster index, a cluster name or `unknown`; `null`
+        is impassable), stored keyed by index and returned as the clustering's `costs`.
+        Clients (the dashboard's map page) start their route costs from them; a route request
+        that names no cost still gets the contract's defaults. A later call replaces them.
+      requestBody:
+        required: true
+        content:
+          application/json:
+            schema:
+              type: object
+              required: [costs]
+              additionalProperties: false
+              properties:
+                costs:
+                  type: object
+                  additionalProperties: { type: [number, "null"], minimum: 0 }
+      responses:
+        "200":
+          description: The clustering with its new costs.
+          content:
+            application/json:
+              schema: { $ref: "#/components/schemas/Clustering" }
+        "400": { $ref: "#/components/responses/BadRequest" }
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "403": { $ref: "#/components/responses/Forbidden" }
+        "404": { $ref: "#/components/responses/Problem" }
+        "415": { $ref: "#/components/responses/UnsupportedMediaType" }
+        "422": { $ref: "#/components/responses/Problem" }
   /v1/clusterings/{id}/scatter.png:
     parameters:
       - { name: id, in: path, required: true, schema: { type: string } }
@@ -1095,6 +1276,32 @@ paths:
         "401": { $ref: "#/components/responses/Unauthorized" }
         "403": { $ref: "#/components/responses/Forbidden" }
         "404": { $ref: "#/components/responses/Problem" }
+  /v1/auth:
+    get:
+      summary: Whether the service asks for a token, and what the presented one may do (no token needed).
+      description: |
+        For clients such as the dashboard: ask for a token before the first call fails, and
+        hide what the token's scopes do not allow. An invalid token is reported here, not
+        refused.
+      security: []
+      responses:
+        "200":
+          description: The auth mode and the token's standing.
+          content:
+            application/json:
+              schema:
+                type: object
+                required: [auth, token, scopes]
+                properties:
+                  auth: { type: string, enum: ["on", "off"] }
+                  token:
+                    type: string
+                    enum: [valid, invalid, absent, ignored]
+                    description: "`invalid`: unknown, revoked or expired; `ignored`: auth is off."
+                  scopes:
+                    type: array
+                    description: The token's scopes; every scope when auth is off; none without a valid token.
+                    items: { type: string, enum: [upload, read, admin] }
 components:
   securitySchemes:
     bearer:
@@ -1286,6 +1493,14 @@ components:
         job_id: { type: [string, "null"] }
         num_classes: { type: integer }
         names: { type: array, items: { type: [string, "null"] } }
+        colors:
+          type: array
+          description: "`#rrggbb` of each cluster, the colors of its maps' `color.png`"
+          items: { type: string, pattern: "^#[0-9a-f]{6}$" }
+        costs:
+          type: [object, "null"]
+          description: "Traversal costs a person set (`PUT /v1/clusterings/{id}/costs`), keyed by cluster index and `unknown`; `null` until set"
+          additionalProperties: { type: [number, "null"] }
         cluster_sizes: { type: array, items: { type: integer } }
         metrics: { type: object }
         created_at: { type: string, format: date-time }

@@ -50,6 +50,25 @@ fn wav_reader(
     Ok(reader)
 }
 
+/// The robot's path in `world`: (t, x, y) of `base_link` at most `max_points` poses of the
+/// trajectory, evenly spread and always with both ends, for drawing it on a map.
+pub fn robot_path(input: &RecordingInput, max_points: usize) -> Result<Vec<[f64; 3]>, ViewError> {
+    let trajectory = load_trajectory(input)?;
+    let poses = trajectory.poses();
+    let step = poses.len().div_ceil(max_points.max(2) - 1).max(1);
+    let mut path: Vec<[f64; 3]> = poses
+        .iter()
+        .step_by(step)
+        .map(|p| [p.t, p.pose.translation.x, p.pose.translation.y])
+        .collect();
+    if let Some(last) = poses.last() {
+        if (poses.len() - 1) % step != 0 {
+            path.push([last.t, last.pose.translation.x, last.pose.translation.y]);
+        }
+    }
+    Ok(path)
+}
+
 /// A frame warped into its recording's BEV grid, with the cells it sees; needs no pose, so
 /// it works for frames outside the trajectory's span too.
 pub fn warp_frame(input: &RecordingInput, frame_index: usize) -> Result<BevImage, ViewError> {
@@ -180,6 +199,19 @@ pub fn clip_spectrogram(
     clip_seconds: f64,
     stft: &StftParams,
 ) -> Result<Spectrogram, ViewError> {
+    let clip = clip_audio(input, clip_index, clip_seconds)?;
+    let stft = Stft::new(stft, clip.sample_rate)
+        .map_err(|e| PreprocessError::Params(ParamsError::Stft(e)))?;
+    Ok(stft.log_power(&clip.samples))
+}
+
+/// One clip's sound: its samples as the mono mix the method hears, read from the WAV without
+/// decoding the rest.
+pub fn clip_audio(
+    input: &RecordingInput,
+    clip_index: usize,
+    clip_seconds: f64,
+) -> Result<ClipAudio, ViewError> {
     let mut reader = wav_reader(input)?;
     let spec = reader.spec();
     let spans = clip_spans(
@@ -203,10 +235,18 @@ pub fn clip_spectrogram(
             message: e.to_string(),
         })
     })?;
-    let mono = read_mono(&mut reader, Some(span.num_samples)).map_err(wav_error)?;
-    let stft = Stft::new(stft, spec.sample_rate)
-        .map_err(|e| PreprocessError::Params(ParamsError::Stft(e)))?;
-    Ok(stft.log_power(&mono))
+    let samples = read_mono(&mut reader, Some(span.num_samples)).map_err(wav_error)?;
+    Ok(ClipAudio {
+        sample_rate: spec.sample_rate,
+        samples,
+    })
+}
+
+/// A clip's mono samples in [-1, 1].
+#[derive(Debug, Clone, PartialEq)]
+pub struct ClipAudio {
+    pub sample_rate: u32,
+    pub samples: Vec<f32>,
 }
 
 /// A spectrogram as a picture: time to the right, low frequencies at the bottom, a
