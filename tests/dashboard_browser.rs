@@ -73,6 +73,7 @@ async fn the_dashboard_works_in_a_real_browser() {
             condition: Condition::Day,
             dense_gt: false,
             snr_db: 20.0,
+            campus: 0,
         },
     )
     .await;
