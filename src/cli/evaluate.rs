@@ -255,6 +255,20 @@ struct Service {
 #[error("{0}")]
 struct FetchError(String);
 
+/// 429s waited out per request before it fails.
+const MAX_RATE_LIMIT_WAITS: usize = 60;
+
+/// The wait a 429 asks for: its `Retry-After` in seconds, 1 s when absent or unreadable.
+fn retry_after(response: &reqwest::blocking::Response) -> std::time::Duration {
+    let seconds = response
+        .headers()
+        .get(reqwest::header::RETRY_AFTER)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.trim().parse::<u64>().ok())
+        .unwrap_or(1);
+    std::time::Duration::from_secs(seconds.clamp(1, 60))
+}
+
 impl Service {
     fn new(url: &str, token: Option<&str>) -> anyhow::Result<Self> {
         let client = reqwest::blocking::Client::builder()
@@ -267,28 +281,38 @@ impl Service {
         })
     }
 
-    /// GET a path; `Ok(None)` on 404, an error naming the path and status otherwise.
+    /// GET a path; `Ok(None)` on 404, an error naming the path and status otherwise. A 429 of
+    /// the service's per-token rate limit is waited out as its `Retry-After` says (a recording
+    /// scored frame by frame asks for masks faster than the default budget allows).
     fn get(&self, path: &str) -> Result<Option<bytes::Bytes>, FetchError> {
         let url = format!("{}{path}", self.base);
-        let mut request = self.client.get(&url);
-        if let Some(token) = &self.token {
-            request = request.bearer_auth(token);
+        let mut waits = 0;
+        loop {
+            let mut request = self.client.get(&url);
+            if let Some(token) = &self.token {
+                request = request.bearer_auth(token);
+            }
+            let response = request
+                .send()
+                .map_err(|e| FetchError(format!("GET {url}: {e}")))?;
+            let status = response.status();
+            if status == reqwest::StatusCode::NOT_FOUND {
+                return Ok(None);
+            }
+            if status == reqwest::StatusCode::TOO_MANY_REQUESTS && waits < MAX_RATE_LIMIT_WAITS {
+                waits += 1;
+                std::thread::sleep(retry_after(&response));
+                continue;
+            }
+            let body = response
+                .bytes()
+                .map_err(|e| FetchError(format!("GET {url}: {e}")))?;
+            if !status.is_success() {
+                let detail = String::from_utf8_lossy(&body[..body.len().min(500)]).into_owned();
+                return Err(FetchError(format!("GET {url}: {status}: {detail}")));
+            }
+            return Ok(Some(body));
         }
-        let response = request
-            .send()
-            .map_err(|e| FetchError(format!("GET {url}: {e}")))?;
-        let status = response.status();
-        if status == reqwest::StatusCode::NOT_FOUND {
-            return Ok(None);
-        }
-        let body = response
-            .bytes()
-            .map_err(|e| FetchError(format!("GET {url}: {e}")))?;
-        if !status.is_success() {
-            let detail = String::from_utf8_lossy(&body[..body.len().min(500)]).into_owned();
-            return Err(FetchError(format!("GET {url}: {status}: {detail}")));
-        }
-        Ok(Some(body))
     }
 
     fn get_bytes(&self, path: &str) -> anyhow::Result<Option<bytes::Bytes>> {
