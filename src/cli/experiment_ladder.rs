@@ -3,6 +3,7 @@
 
 use std::path::PathBuf;
 
+use terrasense::clustering::ClusteringMethod;
 use terrasense::device::DeviceChoice;
 use terrasense::experiment::ladder::{self, LadderConfig, Rung};
 use terrasense::segmentation::PseudoLabels;
@@ -40,6 +41,10 @@ pub struct LadderArgs {
     /// (default: the pipeline's).
     #[arg(long, value_parser = parse_pseudo_labels)]
     pub self_training_labels: Option<PseudoLabels>,
+    /// How the audio embeddings are clustered: `kmeans`, `gaussian_mixture` or `spectral`,
+    /// each with the `cluster` job's defaults (default: the pipeline's).
+    #[arg(long)]
+    pub clustering: Option<ClusteringMethod>,
     /// Share of each audio cluster's clips, most confident first, that label the path
     /// (default: the pipeline's; 1 labels with every clip).
     #[arg(long)]
@@ -104,6 +109,9 @@ pub fn run(args: LadderArgs) -> anyhow::Result<()> {
     }
     if let Some(labels) = args.self_training_labels {
         config.segmentation.self_training.labels = labels;
+    }
+    if let Some(method) = args.clustering {
+        config.clustering = method;
     }
     if let Some(share) = args.label_share {
         anyhow::ensure!(

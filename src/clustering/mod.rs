@@ -21,6 +21,6 @@ pub use mixture::{fit_mixture, MixtureFit, MixtureModel, MixtureParams};
 pub use nearest::{Neighbour, NeighbourIndex};
 pub use spectral::{fit_spectral, SpectralFit, SpectralModel, SpectralParams};
 pub use terrains::{
-    cluster_terrains, most_confident, Assignment, TerrainClustering, TerrainFit, TerrainModel,
-    AUDIO_KMEANS_RUNS, LABEL_SHARE,
+    cluster_terrains, most_confident, Assignment, ClusteringMethod, TerrainClustering, TerrainFit,
+    TerrainModel, AUDIO_KMEANS_RUNS, LABEL_SHARE,
 };

@@ -111,10 +111,10 @@ pub fn fit_spectral(
     params.check()?;
     let dim = check_rows(embeddings)?;
     let n = embeddings.len();
-    if n <= params.largest_scale() || n < params.k {
+    if n < params.k.max(2) {
         return Err(ClusteringError::TooFewSamples {
             samples: n,
-            k: params.k.max(params.largest_scale() + 1),
+            k: params.k.max(2),
         });
     }
     let members: Vec<Vec<f32>> = if n > params.max_points {
@@ -125,7 +125,8 @@ pub fn fit_spectral(
     } else {
         embeddings.to_vec()
     };
-    let (labels, eigengap) = consensus_labels(&members, dim, params)?;
+    let scales = usable_scales(&params.scale_neighbours, members.len());
+    let (labels, eigengap) = consensus_labels(&members, dim, &scales, params)?;
     let model = SpectralModel {
         k: params.k,
         vote_neighbours: params.vote_neighbours,
@@ -148,12 +149,22 @@ pub fn fit_spectral(
     })
 }
 
+/// The scales, each at most the m − 1 other clips there are to measure it by, once each: a
+/// recording with few clips is clustered at the scales it has.
+fn usable_scales(scales: &[usize], m: usize) -> Vec<usize> {
+    let mut usable: Vec<usize> = scales.iter().map(|&s| s.min(m - 1)).collect();
+    usable.sort_unstable();
+    usable.dedup();
+    usable
+}
+
 /// The labels of the members by every scale, then by their consensus (one scale: its own
 /// labels), and the eigengap of the last affinity clustered. In f64 on the CPU (LAPACK's syevd
 /// through libtorch).
 fn consensus_labels(
     members: &[Vec<f32>],
     dim: usize,
+    scales: &[usize],
     params: &SpectralParams,
 ) -> Result<(Vec<usize>, f64), ClusteringError> {
     let m = members.len() as i64;
@@ -165,9 +176,9 @@ fn consensus_labels(
     let d2 = (sq.unsqueeze(1) + sq.unsqueeze(0) - x.matmul(&x.tr()) * 2.0).clamp_min(0.0);
     // Column 0 of each sorted row is the clip itself.
     let (sorted, _) = d2.sort(1, false);
-    let mut by_scale = Vec::with_capacity(params.scale_neighbours.len());
+    let mut by_scale = Vec::with_capacity(scales.len());
     let mut gap = 0.0;
-    for &s in &params.scale_neighbours {
+    for &s in scales {
         let sigma = sorted.select(1, s as i64).sqrt().clamp_min(1e-12);
         let mut w = (-(&d2) / sigma.unsqueeze(1).matmul(&sigma.unsqueeze(0))).exp();
         let _ = w.fill_diagonal_(0.0, false);
@@ -382,11 +393,21 @@ mod tests {
     }
 
     #[test]
+    fn a_recording_with_fewer_clips_than_the_largest_scale_is_clustered() {
+        let rows: Vec<Vec<f32>> = (0..12)
+            .map(|i| vec![if i < 6 { 0.0 } else { 5.0 }, i as f32 * 0.01])
+            .collect();
+        let fit = fit_spectral(&rows, &SpectralParams::with_k(2)).unwrap();
+        let truth: Vec<usize> = (0..12).map(|i| usize::from(i >= 6)).collect();
+        assert_eq!(agreement(&fit.assignments, &truth), 1.0);
+    }
+
+    #[test]
     fn bad_input_is_named() {
-        let p = SpectralParams::with_k(2);
+        let p = SpectralParams::with_k(3);
         assert!(matches!(
-            fit_spectral(&vec![vec![0.0, 1.0]; 5], &p),
-            Err(ClusteringError::TooFewSamples { .. })
+            fit_spectral(&vec![vec![0.0, 1.0]; 2], &p),
+            Err(ClusteringError::TooFewSamples { samples: 2, k: 3 })
         ));
         let mut rows = vec![vec![0.0f32, 1.0]; 20];
         rows[3] = vec![0.0];

@@ -28,13 +28,41 @@ pub enum TerrainClustering {
 /// a second.
 pub const AUDIO_KMEANS_RUNS: usize = 100;
 
+/// The clustering methods, by name (`kmeans`, `gaussian_mixture`, `spectral`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ClusteringMethod {
+    #[default]
+    Kmeans,
+    GaussianMixture,
+    Spectral,
+}
+
+impl std::str::FromStr for ClusteringMethod {
+    type Err = String;
+
+    fn from_str(name: &str) -> Result<Self, String> {
+        serde_json::from_value(serde_json::Value::String(name.to_string()))
+            .map_err(|_| format!("`kmeans`, `gaussian_mixture` or `spectral`, not `{name}`"))
+    }
+}
+
 impl TerrainClustering {
     /// The default method's default parameters for `k` terrains.
     pub fn with_k(k: usize) -> Self {
-        Self::KMeans(KMeansParams {
-            n_runs: AUDIO_KMEANS_RUNS,
-            ..KMeansParams::with_k(k)
-        })
+        Self::with_method(ClusteringMethod::default(), k)
+    }
+
+    /// `method`'s default parameters for `k` terrains.
+    pub fn with_method(method: ClusteringMethod, k: usize) -> Self {
+        match method {
+            ClusteringMethod::Kmeans => Self::KMeans(KMeansParams {
+                n_runs: AUDIO_KMEANS_RUNS,
+                ..KMeansParams::with_k(k)
+            }),
+            ClusteringMethod::GaussianMixture => Self::GaussianMixture(MixtureParams::with_k(k)),
+            ClusteringMethod::Spectral => Self::Spectral(SpectralParams::with_k(k)),
+        }
     }
 
     pub fn k(&self) -> usize {

@@ -24,8 +24,9 @@ use super::drives::{
 };
 use crate::audio::Spectrogram;
 use crate::clustering::{
-    cluster_terrains, fit_kmeans, ClusteringError, KMeansFit, KMeansParams, MixtureParams,
-    SpectralParams, TerrainClustering, TerrainFit, TerrainModel, AUDIO_KMEANS_RUNS,
+    cluster_terrains, fit_kmeans, most_confident, ClusteringError, KMeansFit, KMeansParams,
+    MixtureParams, SpectralParams, TerrainClustering, TerrainFit, TerrainModel, AUDIO_KMEANS_RUNS,
+    LABEL_SHARE,
 };
 use crate::embedding::triplets::{
     correct_share, unit_rows, ClipTime, PositiveGap, TripletError, TripletFormer, TripletMechanism,
@@ -359,7 +360,28 @@ impl DriveData {
     }
 
     fn score(&self, assignments: &[usize], k: usize) -> Result<Score> {
-        let scored = self.scored();
+        self.score_slots(assignments, &self.scored(), k)
+    }
+
+    /// The score of the clips that would label the path (see [`MethodRun::labelling`]).
+    fn labelling_score(
+        &self,
+        model: &TerrainModel,
+        embeddings: &[Vec<f32>],
+        k: usize,
+    ) -> Result<Score> {
+        let assigned = model.assign_with_confidence(embeddings)?;
+        let confident = most_confident(&assigned, k, LABEL_SHARE);
+        let clusters: Vec<usize> = assigned.iter().map(|a| a.cluster).collect();
+        let kept: Vec<usize> = self
+            .scored()
+            .into_iter()
+            .filter(|&s| confident[s])
+            .collect();
+        self.score_slots(&clusters, &kept, k)
+    }
+
+    fn score_slots(&self, assignments: &[usize], scored: &[usize], k: usize) -> Result<Score> {
         if scored.is_empty() {
             return Err(ClusteringExperimentError::NothingToScore {
                 path: self.drive.dir.clone(),
@@ -468,6 +490,9 @@ pub struct MethodRun {
     pub score: Score,
     /// DEC, IDEC, DCEC: their own hard assignment (argmax of Q).
     pub own_head: Option<Score>,
+    /// SE and SE-R: the clips that would label the path, each cluster's [`LABEL_SHARE`] most
+    /// confident (`most_confident`), scored alone: what segmentation learns from.
+    pub labelling: Option<Score>,
     /// Training (pretraining + fine-tuning) wall time, seconds.
     pub train_s: f64,
 }
@@ -676,6 +701,7 @@ fn deep_clustering_runs(
             seed,
             score,
             own_head: Some(own_head),
+            labelling: None,
             train_s: pretrain_s + tune_s,
         });
     }
@@ -708,6 +734,7 @@ fn autoencoder_runs(
         seed,
         score: data.score(&ae_fit.assignments, exp.k)?,
         own_head: None,
+        labelling: None,
         train_s: ae_s,
     });
     log(&format!(
@@ -758,6 +785,7 @@ fn table_one(
         seed,
         score: data.score(&image, exp.k)?,
         own_head: None,
+        labelling: None,
         train_s: start.elapsed().as_secs_f64(),
     });
 
@@ -790,15 +818,16 @@ fn table_one(
             seed,
         )?;
         let score = data.score(&fit.assignments, exp.k)?;
+        let embeddings = model.embed(&data.spectrograms)?;
+        let labelling = data.labelling_score(&fit.model, &embeddings, exp.k)?;
         log(&format!(
-            "seed {seed} {name}: accuracy {:.3} NMI {:.3} ({train_s:.0} s for {} epochs of {count} triplets)",
-            score.accuracy, score.nmi, exp.epochs
+            "seed {seed} {name}: accuracy {:.3} NMI {:.3}, labelling clips {:.3} ({train_s:.0} s for {} epochs of {count} triplets)",
+            score.accuracy, score.nmi, labelling.accuracy, exp.epochs
         ));
         if name == "SE-R" {
             report
                 .assignments_written
                 .push(data.write("se-r", &fit.assignments)?);
-            let embeddings = model.embed(&data.spectrograms)?;
             data.write_embeddings("se-r", &embeddings)?;
             runs.extend(other_clusterings(exp, data, &embeddings, seed, train_s)?);
             labellers.push(Labeller {
@@ -813,6 +842,7 @@ fn table_one(
             seed,
             score,
             own_head: None,
+            labelling: Some(labelling),
             train_s,
         });
     }
@@ -863,15 +893,17 @@ fn other_clusterings(
         .map(|(method, params)| {
             let fit = cluster_on(embeddings, &params)?;
             let score = data.score(&fit.assignments, exp.k)?;
+            let labelling = data.labelling_score(&fit.model, embeddings, exp.k)?;
             log(&format!(
-                "seed {seed} {method}: accuracy {:.3} NMI {:.3}",
-                score.accuracy, score.nmi
+                "seed {seed} {method}: accuracy {:.3} NMI {:.3}, labelling clips {:.3}",
+                score.accuracy, score.nmi, labelling.accuracy
             ));
             Ok(MethodRun {
                 method,
                 seed,
                 score,
                 own_head: None,
+                labelling: Some(labelling),
                 train_s,
             })
         })
@@ -1220,8 +1252,8 @@ impl ClusteringReport {
             &mut md,
             "\n## Table I: accuracy and NMI per method (mean ± std over seeds)\n",
         );
-        push(&mut md, "| method | accuracy (%) | NMI | own head accuracy (%) | own head NMI | training time (s, mean; DEC/IDEC include the shared AE pretraining) |");
-        push(&mut md, "| --- | --- | --- | --- | --- | --- |");
+        push(&mut md, &format!("| method | accuracy (%) | NMI | own head accuracy (%) | own head NMI | accuracy of the labelling clips, the {LABEL_SHARE} most confident per cluster (%) | training time (s, mean; DEC/IDEC include the shared AE pretraining) |"));
+        push(&mut md, "| --- | --- | --- | --- | --- | --- | --- |");
         for method in METHODS {
             let runs: Vec<&MethodRun> = self.runs.iter().filter(|r| r.method == method).collect();
             if runs.is_empty() {
@@ -1238,11 +1270,20 @@ impl ClusteringReport {
                     pm3(&heads.iter().map(|s| s.nmi).collect::<Vec<_>>()),
                 )
             };
+            let labelling: Vec<f64> = runs
+                .iter()
+                .filter_map(|r| r.labelling.map(|s| s.accuracy))
+                .collect();
+            let labelling = if labelling.is_empty() {
+                "–".to_string()
+            } else {
+                pm(&labelling, 100.0)
+            };
             let time = mean_std(&runs.iter().map(|r| r.train_s).collect::<Vec<_>>()).0;
             push(
                 &mut md,
                 &format!(
-                    "| {method} | {} | {} | {ha} | {hn} | {time:.0} |",
+                    "| {method} | {} | {} | {ha} | {hn} | {labelling} | {time:.0} |",
                     pm(&acc, 100.0),
                     pm3(&nmi)
                 ),

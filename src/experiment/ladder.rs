@@ -45,7 +45,7 @@ use super::segmentation::{
     FrameColors, LabelSource, Log,
 };
 use crate::clustering::{
-    cluster_terrains, most_confident, ClusteringError, TerrainClustering, AUDIO_KMEANS_RUNS,
+    cluster_terrains, most_confident, ClusteringError, ClusteringMethod, TerrainClustering,
     LABEL_SHARE,
 };
 use crate::embedding::triplets::{TripletError, TripletParams};
@@ -174,6 +174,8 @@ pub struct LadderConfig {
     /// The dataset's number of terrain classes (K of the audio k-means and the network).
     pub k: usize,
     pub embedding: EmbeddingConfig,
+    /// How the audio embeddings are clustered (with that method's default parameters).
+    pub clustering: ClusteringMethod,
     /// Share of each cluster's clips, most confident first, whose clusters label the path.
     pub label_share: f64,
     pub segmentation: seg::TrainConfig,
@@ -203,6 +205,7 @@ impl LadderConfig {
             held_out_dusk: true,
             k: 5,
             embedding: EmbeddingConfig::default(),
+            clustering: ClusteringMethod::default(),
             label_share: LABEL_SHARE,
             segmentation: seg::TrainConfig::default(),
             map: MapParams::default(),
@@ -1026,10 +1029,35 @@ fn cluster(
     data: &DriveData,
 ) -> Result<(Vec<usize>, Vec<bool>)> {
     let embeddings = model.embed(&data.spectrograms)?;
-    let fit = cluster_terrains(&embeddings, &TerrainClustering::with_k(config.k))?;
+    let fit = cluster_terrains(
+        &embeddings,
+        &TerrainClustering::with_method(config.clustering, config.k),
+    )?;
     let scored = fit.model.assign_with_confidence(&embeddings)?;
     let confident = most_confident(&scored, config.k, config.label_share);
     Ok((fit.assignments, confident))
+}
+
+/// The clustering as the report states it.
+fn clustering_words(method: ClusteringMethod) -> String {
+    let default = if method == ClusteringMethod::default() {
+        "the `cluster` job's default, "
+    } else {
+        ""
+    };
+    match TerrainClustering::with_method(method, 2) {
+        TerrainClustering::KMeans(p) => {
+            format!("{default}k-means (k-means++, {} restarts)", p.n_runs)
+        }
+        TerrainClustering::GaussianMixture(p) => format!(
+            "{default}a Gaussian mixture on {} principal components ({} restarts)",
+            p.components, p.n_runs
+        ),
+        TerrainClustering::Spectral(p) => format!(
+            "{default}self-tuning spectral clustering, the consensus of the scales {:?}",
+            p.scale_neighbours
+        ),
+    }
 }
 
 /// The clusters of the drive's kept clips in the contract's assignment form, which
@@ -1942,7 +1970,7 @@ impl LadderReport {
             "Audio (as `train_audio` with empty params): SE-R, {} epochs, β = {}, margin {}, \
              batch {}, net input {:?}, channels {:?}, embedding {}; triplets {:?}, one per clip \
              with a patch per epoch{}, positives at least {} s from their anchors; K = {}. \
-             Clusters: k-means as `cluster` with empty params (k-means++, {} restarts).",
+             Clusters: {}.",
             e.train.epochs,
             e.train.beta,
             e.train.margin,
@@ -1958,7 +1986,7 @@ impl LadderReport {
             },
             defaults.positive_min_gap_s,
             config.k,
-            AUDIO_KMEANS_RUNS
+            clustering_words(config.clustering)
         ));
         item(format!(
             "Segmentation (as `train_segmentation` with empty params, weak samples as it forms \

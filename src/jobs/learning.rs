@@ -18,8 +18,8 @@ use super::stages::{
 use crate::audio::Spectrogram;
 use crate::clustering::scatter::{pca_2d, scatter_image};
 use crate::clustering::{
-    cluster_terrains, most_confident, KMeansParams, MixtureParams, SpectralParams,
-    TerrainClustering, TerrainModel, AUDIO_KMEANS_RUNS,
+    cluster_terrains, most_confident, ClusteringMethod, KMeansParams, MixtureParams,
+    SpectralParams, TerrainClustering, TerrainModel, AUDIO_KMEANS_RUNS,
 };
 use crate::embedding::triplets::{ClipTime, TripletMechanism, TripletParams};
 use crate::embedding::{self, EmbeddingConfig, EmbeddingError, EpochLoss, TrainedEmbedding};
@@ -408,22 +408,13 @@ struct ClusterRequest {
     num_classes: Option<usize>,
     /// `kmeans` (the default), `gaussian_mixture` or `spectral`.
     #[serde(default)]
-    method: ClusterMethod,
+    method: ClusteringMethod,
     #[serde(default)]
     kmeans: KMeansSettings,
     #[serde(default)]
     mixture: MixtureSettings,
     #[serde(default)]
     spectral: SpectralSettings,
-}
-
-#[derive(Debug, Clone, Copy, Default, Deserialize)]
-#[serde(rename_all = "snake_case")]
-enum ClusterMethod {
-    #[default]
-    Kmeans,
-    GaussianMixture,
-    Spectral,
 }
 
 /// [`SpectralParams`] but K, which is the job's.
@@ -472,14 +463,16 @@ impl Default for MixtureSettings {
 impl ClusterRequest {
     fn clustering(&self, k: usize) -> TerrainClustering {
         match self.method {
-            ClusterMethod::GaussianMixture => TerrainClustering::GaussianMixture(MixtureParams {
-                k,
-                components: self.mixture.components,
-                n_runs: self.mixture.n_runs,
-                seed: self.mixture.seed,
-                ..MixtureParams::default()
-            }),
-            ClusterMethod::Spectral => TerrainClustering::Spectral(SpectralParams {
+            ClusteringMethod::GaussianMixture => {
+                TerrainClustering::GaussianMixture(MixtureParams {
+                    k,
+                    components: self.mixture.components,
+                    n_runs: self.mixture.n_runs,
+                    seed: self.mixture.seed,
+                    ..MixtureParams::default()
+                })
+            }
+            ClusteringMethod::Spectral => TerrainClustering::Spectral(SpectralParams {
                 k,
                 scale_neighbours: self.spectral.scale_neighbours.clone(),
                 max_points: self.spectral.max_points,
@@ -487,7 +480,7 @@ impl ClusterRequest {
                 n_runs: self.spectral.n_runs,
                 seed: self.spectral.seed,
             }),
-            ClusterMethod::Kmeans => TerrainClustering::KMeans(KMeansParams {
+            ClusteringMethod::Kmeans => TerrainClustering::KMeans(KMeansParams {
                 k,
                 n_runs: self.kmeans.n_runs,
                 max_iter: self.kmeans.max_iter,
