@@ -29,11 +29,13 @@ pub struct SpectrumAugment {
 }
 
 impl Default for SpectrumAugment {
-    /// Half the spectral ratio and half the level range of a robot driven at 0.2–1 m/s
-    /// (docs/embedding.md, "Spectra at random speeds").
+    /// The spectral ratio between 0.2 and 0.8 m/s (so a clip driven slowly is also seen at
+    /// cruising speed's scale, and the other way round) and half the level range of a robot
+    /// driven at 0.2–1 m/s (docs/embedding.md, "Spectra at random speeds"). 1.25, half the
+    /// ratio, left a slow stretch of one terrain a cluster of its own on some worlds.
     fn default() -> Self {
         Self {
-            frequency_scale: 1.25,
+            frequency_scale: 1.5,
             gain_db: 6.0,
         }
     }
