@@ -553,6 +553,30 @@ paths:
         "403": { $ref: "#/components/responses/Forbidden" }
         "404": { $ref: "#/components/responses/Problem" }
         "422": { $ref: "#/components/responses/Problem" }
+  /v1/recordings/{id}/clips/{index}/patch.png:
+    parameters:
+      - { name: id, in: path, required: true, schema: { type: string } }
+      - { name: index, in: path, required: true, description: The clip's 0-based index by the contract's clip rule., schema: { type: integer, minimum: 0 } }
+    get:
+      summary: A clip's terrain patch, the ground under the wheel, as an RGB PNG (scope read).
+      description: >
+        The 1 m square of ground under the clip's contact point, cut from the bird's-eye view
+        of the frame that saw it best before the wheel got there (fully visible, nearest the
+        camera): the patch preprocessing cuts, computed from the recording's files. A clip
+        outside the trajectory, or whose ground no earlier frame saw whole, has none (422
+        `no-patch`); `GET /v1/clusterings/{id}/points` says which have one.
+      parameters:
+        - { name: clip_seconds, in: query, required: false, schema: { type: number, default: 0.5, minimum: 0.05, maximum: 10 } }
+      responses:
+        "200":
+          description: The patch, one pixel per BEV cell.
+          content:
+            image/png: {}
+        "400": { $ref: "#/components/responses/BadRequest" }
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "403": { $ref: "#/components/responses/Forbidden" }
+        "404": { $ref: "#/components/responses/Problem" }
+        "422": { $ref: "#/components/responses/Problem" }
   /v1/datasets:
     post:
       summary: Create a dataset (scope admin).
@@ -1119,6 +1143,48 @@ paths:
         "401": { $ref: "#/components/responses/Unauthorized" }
         "403": { $ref: "#/components/responses/Forbidden" }
         "404": { $ref: "#/components/responses/Problem" }
+  /v1/clusterings/{id}/points:
+    parameters:
+      - { name: id, in: path, required: true, schema: { type: string } }
+    get:
+      summary: The embedding scatter as data, for an interactive plot (scope read).
+      description: >
+        Each clip's audio embedding on the first two principal components of the clustering's
+        embeddings (the projection `scatter.png` draws), with its recording, clip index and
+        cluster, in the order of `.../assignments`. At most `limit` points: more clips are
+        thinned evenly (`total` counts them all). `patch` says whether
+        `GET /v1/recordings/{id}/clips/{index}/patch.png?clip_seconds=` has a patch for the
+        clip; `clip_seconds` is the clip length of the clustering's dataset.
+      parameters:
+        - { name: limit, in: query, required: false, schema: { type: integer, minimum: 1, maximum: 20000, default: 5000 } }
+      responses:
+        "200":
+          description: The points.
+          content:
+            application/json:
+              schema:
+                type: object
+                required: [clustering_id, total, clip_seconds, items]
+                properties:
+                  clustering_id: { type: string }
+                  total: { type: integer, minimum: 0 }
+                  clip_seconds: { type: number }
+                  items:
+                    type: array
+                    items:
+                      type: object
+                      required: [recording_id, clip_index, cluster, x, y, patch]
+                      properties:
+                        recording_id: { type: string }
+                        clip_index: { type: integer, minimum: 0 }
+                        cluster: { type: integer, minimum: 0 }
+                        x: { type: number, description: first principal component }
+                        y: { type: number, description: second principal component }
+                        patch: { type: boolean }
+        "400": { $ref: "#/components/responses/BadRequest" }
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "403": { $ref: "#/components/responses/Forbidden" }
+        "404": { $ref: "#/components/responses/Problem" }
   /v1/segmentation-models:
     get:
       summary: Segmentation model versions, oldest first (scope read).
@@ -1162,7 +1228,8 @@ paths:
         Any stored recording, also one outside the model's dataset, and any frame (no pose is
         needed). `format=classes` (default): 8-bit grey, W x H of the recording's BEV grid,
         each pixel the cluster index, 255 where the frame does not see the ground.
-        `format=color`: the classes' colors blended over the BEV image. `format=confidence`:
+        `format=color`: the classes' colors (the maps' palette, `colors` of the clustering)
+        blended over the BEV image. `format=confidence`:
         8-bit grey max softmax (255 = 1.0), 0 where unseen.
       parameters:
         - { name: recording_id, in: query, required: true, schema: { type: string } }
@@ -1450,6 +1517,26 @@ components:
           type: object
           description: the audio's format (`audio`), the time spans of audio, frames and poses (`spans`), `frames_total`, `clip_seconds`
         created_at: { type: string, format: date-time }
+        class_shares:
+          description: >
+            Its clips by cluster in the newest clustering that assigned them (listings and
+            `GET`); absent until one did.
+          type: object
+          required: [clustering_id, clips, classes]
+          properties:
+            clustering_id: { type: string }
+            clips: { type: integer, minimum: 0 }
+            classes:
+              type: array
+              items:
+                type: object
+                required: [cluster, name, color, clips, share]
+                properties:
+                  cluster: { type: integer, minimum: 0 }
+                  name: { type: [string, "null"] }
+                  color: { type: string, description: "#rrggbb, as in maps" }
+                  clips: { type: integer, minimum: 0 }
+                  share: { type: number, minimum: 0, maximum: 1 }
     CreateDataset:
       type: object
       required: [name, recording_ids]

@@ -29,7 +29,7 @@ export async function render(main, { signal }) {
   const tbody = h("tbody");
   const recordings = pager(
     (cursor) => getJson(`/v1/recordings?limit=${PAGE}${cursor ? `&cursor=${encodeURIComponent(cursor)}` : ""}`, { signal }),
-    (items) => fill(tbody, items.length ? items.map((r) => recordingRow(r, selected)) : h("tr", {}, h("td", { colspan: 9, class: "empty" }, "No recordings yet: drop a bundle on the upload box."))),
+    (items) => fill(tbody, items.length ? items.map((r) => recordingRow(r, selected)) : h("tr", {}, h("td", { colspan: 10, class: "empty" }, "No recordings yet: drop a bundle on the upload box."))),
     showError,
   );
   const datasetsBody = h("tbody");
@@ -56,7 +56,7 @@ export async function render(main, { signal }) {
           h(
             "table",
             {},
-            h("thead", {}, h("tr", {}, h("th", {}, ""), h("th", {}, "Robot"), h("th", {}, "Name"), h("th", {}, "Start"), h("th", { class: "num" }, "Duration"), h("th", { class: "num" }, "Frames"), h("th", { class: "num" }, "Clips"), h("th", { class: "num" }, "Skipped"), h("th", { class: "num" }, "Size"))),
+            h("thead", {}, h("tr", {}, h("th", {}, ""), h("th", {}, "Robot"), h("th", {}, "Name"), h("th", {}, "Start"), h("th", { class: "num" }, "Duration"), h("th", { class: "num" }, "Frames"), h("th", { class: "num" }, "Clips"), h("th", {}, "Classes"), h("th", { class: "num" }, "Skipped"), h("th", { class: "num" }, "Size"))),
             tbody,
           ),
           recordings.el,
@@ -94,8 +94,26 @@ function recordingRow(r, selected) {
     h("td", { class: "num" }, fmtSeconds(seconds)),
     h("td", { class: "num" }, r.frames),
     h("td", { class: "num" }, r.clips),
+    h("td", {}, classShares(r.class_shares)),
     h("td", { class: "num muted" }, skipped),
     h("td", { class: "num muted" }, fmtBytes(r.size_bytes)),
+  );
+}
+
+/**
+ * The recording's clips by cluster (of the newest clustering that assigned them) as a stacked
+ * bar in the clusters' colors, linking that clustering; a dash before one did.
+ */
+function classShares(shares) {
+  if (!shares || !shares.clips) return h("span", { class: "muted", title: "no clustering has assigned this recording's clips yet" }, "–");
+  const label = (c) => `${c.name || `cluster ${c.cluster}`}: ${c.clips} clips (${Math.round(100 * c.share)} %)`;
+  const parts = shares.classes.filter((c) => c.clips > 0);
+  const top = parts.reduce((a, b) => (b.clips > a.clips ? b : a));
+  return h(
+    "a",
+    { class: "shares-cell", href: `#/clusterings/${encodeURIComponent(shares.clustering_id)}`, title: parts.map(label).join("\n"), "aria-label": `class shares: ${parts.map(label).join("; ")}`, dataset: { clustering: shares.clustering_id } },
+    h("span", { class: "shares" }, parts.map((c) => h("span", { dataset: { cluster: c.cluster }, style: { width: `${100 * c.share}%`, background: c.color } }))),
+    h("span", { class: "muted nowrap" }, `${Math.round(100 * top.share)} % ${top.name || `cluster ${top.cluster}`}`),
   );
 }
 

@@ -15,7 +15,7 @@ mod api_support;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
-use api_support::{create_dataset, tiny_pipeline, upload_simulated, Bundle, TestServer};
+use api_support::{create_dataset, problem, tiny_pipeline, upload_simulated, Bundle, TestServer};
 use terrasense::simulate::{Condition, SimParams};
 use terrasense::store::tokens::{create_token, Scope};
 
@@ -105,8 +105,88 @@ async fn the_dashboard_works_in_a_real_browser() {
         .expect("the browser checks did not finish within 10 minutes")
         .unwrap();
     assert!(status.success(), "the browser checks failed: {status}");
+    check_scatter_routes(&server, &drive.recording_id).await;
     eprintln!(
         "dashboard browser test: {:.1} s",
         started.elapsed().as_secs_f64()
     );
+}
+
+/// The routes behind the scatter, the galleries and the class shares, once the pipeline ran:
+/// a point's `patch` flag is what the patch route answers, the recording's class shares count
+/// its assignments, and bad input gets problem documents.
+async fn check_scatter_routes(server: &TestServer, recording_id: &str) {
+    let json = |r: reqwest::Response| async move {
+        assert_eq!(r.status().as_u16(), 200);
+        r.json::<serde_json::Value>().await.unwrap()
+    };
+    let clusterings = json(server.get("/v1/clusterings").await).await;
+    let clustering = clusterings["items"][0]["id"].as_str().unwrap().to_string();
+    let points = json(
+        server
+            .get(&format!("/v1/clusterings/{clustering}/points"))
+            .await,
+    )
+    .await;
+    let items = points["items"].as_array().unwrap();
+    assert_eq!(points["total"].as_u64(), Some(items.len() as u64));
+    for point in items.iter().filter(|p| p["recording_id"] == recording_id) {
+        let path = format!(
+            "/v1/recordings/{recording_id}/clips/{}/patch.png?clip_seconds={}",
+            point["clip_index"], points["clip_seconds"]
+        );
+        let response = server.get(&path).await;
+        if point["patch"] == true {
+            assert_eq!(response.status().as_u16(), 200, "{path}");
+            let bytes = response.bytes().await.unwrap();
+            assert!(bytes.starts_with(b"\x89PNG"), "{path}");
+        } else {
+            assert_eq!(problem(response).await["status"], 422, "{path}");
+        }
+    }
+    let thinned = json(
+        server
+            .get(&format!("/v1/clusterings/{clustering}/points?limit=3"))
+            .await,
+    )
+    .await;
+    // Every `step`-th clip, from the first.
+    let step = items.len().div_ceil(3);
+    let thinned = thinned["items"].as_array().unwrap();
+    assert_eq!(thinned.len(), items.len().div_ceil(step));
+    assert!(thinned
+        .iter()
+        .zip(items.iter().step_by(step))
+        .all(|(a, b)| a == b));
+
+    let recording = json(server.get(&format!("/v1/recordings/{recording_id}")).await).await;
+    let shares = &recording["class_shares"];
+    assert_eq!(shares["clustering_id"], clustering.as_str(), "{recording}");
+    let assigned = items
+        .iter()
+        .filter(|p| p["recording_id"] == recording_id)
+        .count();
+    assert_eq!(shares["clips"].as_u64(), Some(assigned as u64), "{shares}");
+
+    for (path, status) in [
+        (format!("/v1/clusterings/{clustering}/points?limit=0"), 400),
+        (
+            format!("/v1/clusterings/{clustering}/points?limit=20001"),
+            400,
+        ),
+        (format!("/v1/clusterings/{clustering}/points?page=2"), 400),
+        ("/v1/clusterings/nope/points".to_string(), 404),
+        (
+            format!("/v1/recordings/{recording_id}/clips/100000/patch.png"),
+            404,
+        ),
+        (
+            format!("/v1/recordings/{recording_id}/clips/0/patch.png?clip_seconds=60"),
+            422,
+        ),
+        ("/v1/recordings/nope/clips/0/patch.png".to_string(), 404),
+    ] {
+        let body = problem(server.get(&path).await).await;
+        assert_eq!(body["status"], status, "{path}: {body}");
+    }
 }

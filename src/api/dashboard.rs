@@ -68,6 +68,7 @@ const ASSETS: &[Asset] = &[
     asset!("map.js", JS),
     asset!("recording.js", JS),
     asset!("clustering.js", JS),
+    asset!("scatter.js", JS),
     asset!("models.js", JS),
 ];
 

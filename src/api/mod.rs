@@ -18,6 +18,7 @@ pub mod metrics;
 pub mod models;
 pub mod recordings;
 pub mod routes;
+pub mod scatter;
 pub mod segmentation;
 pub mod tokens;
 pub mod uploads;
@@ -86,6 +87,7 @@ pub fn route_table() -> Vec<RouteSpec> {
         jobs::ROUTES,
         views::ROUTES,
         models::ROUTES,
+        scatter::ROUTES,
         segmentation::ROUTES,
         maps::ROUTES,
         routes::ROUTES,

@@ -1,6 +1,8 @@
 //! `/v1/audio-models` and `/v1/clusterings`: the versions the acoustic learning stages made,
 //! the contract's clip assignments, cluster names, and an embedding scatter for people.
 
+use std::collections::HashMap;
+
 use axum::extract::{Path, State};
 use axum::http::{header, Method};
 use axum::response::{IntoResponse, Response};
@@ -221,6 +223,63 @@ async fn clustering_view(state: &AppState, row: ClusteringRow) -> Result<Cluster
         cluster_sizes,
         created_at: row.created_at,
     })
+}
+
+/// A recording's clips by cluster, in the newest clustering that assigned them.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct ClassShares {
+    pub clustering_id: String,
+    /// The recording's clips in that clustering.
+    pub clips: u64,
+    /// Every cluster, in index order, with its name, color and clips of the recording.
+    pub classes: Vec<ClassShare>,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct ClassShare {
+    pub cluster: usize,
+    pub name: Option<String>,
+    pub color: String,
+    pub clips: u64,
+    /// `clips` over the recording's clips in the clustering.
+    pub share: f64,
+}
+
+/// The class shares of each of `recording_ids` that was clustered.
+pub async fn class_shares(
+    state: &AppState,
+    recording_ids: &[String],
+) -> Result<HashMap<String, ClassShares>, ApiError> {
+    let counts = store::newest_cluster_counts(&state.db, recording_ids).await?;
+    Ok(counts
+        .into_iter()
+        .map(|(recording_id, (row, counts))| (recording_id, shares_of(&row, &counts)))
+        .collect())
+}
+
+fn shares_of(row: &ClusteringRow, counts: &[u64]) -> ClassShares {
+    let clips: u64 = counts.iter().sum();
+    let (names, colors) = (row.names(), super::maps::class_colors(row.num_classes));
+    let classes = counts
+        .iter()
+        .enumerate()
+        .map(|(cluster, &n)| ClassShare {
+            cluster,
+            name: names.get(cluster).cloned().flatten(),
+            color: colors.get(cluster).cloned().unwrap_or_default(),
+            clips: n,
+            share: if clips == 0 {
+                0.0
+            } else {
+                n as f64 / clips as f64
+            },
+        })
+        .collect();
+    ClassShares {
+        clustering_id: row.id.clone(),
+        clips,
+        classes,
+    }
 }
 
 async fn clustering_row(state: &AppState, id: &str) -> Result<ClusteringRow, ApiError> {

@@ -72,6 +72,10 @@ pub struct RecordingView {
     /// Audio format and the time spans of audio, frames and poses.
     pub summary: serde_json::Value,
     pub created_at: String,
+    /// Its clips' shares of the clusters of the newest clustering that assigned them (in
+    /// listings and `GET`); absent before one did.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub class_shares: Option<super::models::ClassShares>,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -104,6 +108,7 @@ impl RecordingView {
             size_bytes: row.archive_size,
             format: row.archive_format,
             created_at: row.created_at,
+            class_shares: None,
         })
     }
 }
@@ -673,11 +678,12 @@ async fn list(
 ) -> Result<AppJson<Page<RecordingView>>, ApiError> {
     let (after, limit) = query.bounds()?;
     let page = Page::from_store(store::list(&state.db, after, limit).await?);
-    let items = page
+    let mut items = page
         .items
         .into_iter()
         .map(RecordingView::from_row)
-        .collect::<Result<_, _>>()?;
+        .collect::<Result<Vec<_>, _>>()?;
+    with_class_shares(&state, &mut items).await?;
     Ok(AppJson(Page {
         items,
         next: page.next,
@@ -695,7 +701,20 @@ async fn get(
             kind: "recording",
             id,
         })?;
-    Ok(AppJson(RecordingView::from_row(row)?))
+    let mut view = [RecordingView::from_row(row)?];
+    with_class_shares(&state, &mut view).await?;
+    let [view] = view;
+    Ok(AppJson(view))
+}
+
+/// Adds the views' class shares, in one query for all of them.
+async fn with_class_shares(state: &AppState, views: &mut [RecordingView]) -> Result<(), ApiError> {
+    let ids: Vec<String> = views.iter().map(|v| v.id.clone()).collect();
+    let mut shares = super::models::class_shares(state, &ids).await?;
+    for view in views {
+        view.class_shares = shares.remove(&view.id);
+    }
+    Ok(())
 }
 
 async fn delete(

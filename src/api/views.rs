@@ -1,6 +1,6 @@
 //! A stored recording for people: its frames' timestamps, a frame's camera image as uploaded
 //! and its bird's-eye view (optionally with the robot path colored by clip), a clip's
-//! spectrogram as PNG and its sound as WAV. The drawing is in [`crate::preprocess::views`];
+//! spectrogram as PNG, its terrain patch and its sound as WAV. The drawing is in [`crate::preprocess::views`];
 //! this module fetches the recording and maps errors.
 
 use std::io::Cursor;
@@ -17,8 +17,8 @@ use super::limits::Compute;
 use super::{ApiError, AppJson, AppQuery, BodyKind, Location, RouteSpec};
 use crate::audio::wav::encode_mono_pcm16;
 use crate::audio::StftParams;
-use crate::preprocess::views::{self, ViewError};
-use crate::preprocess::RecordingInput;
+use crate::preprocess::views::{self, PatchFinder, ViewError};
+use crate::preprocess::{PreprocessParams, RecordingInput};
 use crate::service::AppState;
 use crate::store::recordings;
 
@@ -64,6 +64,13 @@ pub const ROUTES: &[RouteSpec] = &[
         body: BodyKind::Small,
         compute: Compute::Light,
         handler: |f| on(f, clip_spectrogram),
+    },
+    RouteSpec {
+        method: Method::GET,
+        path: "/v1/recordings/{id}/clips/{index}/patch.png",
+        body: BodyKind::Small,
+        compute: Compute::Light,
+        handler: |f| on(f, clip_patch),
     },
 ];
 
@@ -131,7 +138,7 @@ async fn frame_bev(
 }
 
 /// Runs a view's file reading and drawing on a blocking thread.
-async fn off_runtime<T: Send + 'static>(
+pub(super) async fn off_runtime<T: Send + 'static>(
     view: impl FnOnce() -> Result<T, ApiError> + Send + 'static,
 ) -> Result<T, ApiError> {
     tokio::task::spawn_blocking(view)
@@ -145,13 +152,41 @@ async fn clip_spectrogram(
     Path((id, index)): Path<(String, usize)>,
     AppQuery(query): AppQuery<SpectrogramQuery>,
 ) -> Result<Response, ApiError> {
-    let (input, clip_seconds) = load_clip(&state, &id, &query).await?;
-    let image = off_runtime(move || {
-        views::clip_spectrogram(&input, index, clip_seconds, &StftParams::default())
+    clip_png(&state, &id, index, &query, |input, index, clip_seconds| {
+        views::clip_spectrogram(input, index, clip_seconds, &StftParams::default())
             .map(|s| views::spectrogram_image(&s))
-            .map_err(view_error)
     })
-    .await?;
+    .await
+}
+
+/// The clip's terrain patch: the square of ground under its contact point (1 m, as
+/// preprocessing cuts it by default) from the frame that saw it best before the wheel got there.
+async fn clip_patch(
+    _: Authorized<Read>,
+    State(state): State<AppState>,
+    Path((id, index)): Path<(String, usize)>,
+    AppQuery(query): AppQuery<SpectrogramQuery>,
+) -> Result<Response, ApiError> {
+    clip_png(&state, &id, index, &query, |input, index, clip_seconds| {
+        PatchFinder::new(input, clip_seconds)?.patch(
+            input,
+            index,
+            PreprocessParams::default().patch_side_m,
+        )
+    })
+    .await
+}
+
+/// A picture of a clip, drawn by `draw(recording, clip index, clip length)` off the runtime.
+async fn clip_png(
+    state: &AppState,
+    id: &str,
+    index: usize,
+    query: &SpectrogramQuery,
+    draw: impl FnOnce(&RecordingInput, usize, f64) -> Result<RgbImage, ViewError> + Send + 'static,
+) -> Result<Response, ApiError> {
+    let (input, clip_seconds) = load_clip(state, id, query).await?;
+    let image = off_runtime(move || draw(&input, index, clip_seconds).map_err(view_error)).await?;
     png(&image)
 }
 
@@ -272,7 +307,7 @@ async fn clip_wav(
     Ok(([(header::CONTENT_TYPE, "audio/wav")], bytes).into_response())
 }
 
-fn view_error(e: ViewError) -> ApiError {
+pub(super) fn view_error(e: ViewError) -> ApiError {
     match e {
         ViewError::NoSuchFrame { index, .. } => ApiError::NotFound {
             kind: "frame",
@@ -284,6 +319,9 @@ fn view_error(e: ViewError) -> ApiError {
         },
         ViewError::FrameSkipped(_) => {
             ApiError::unprocessable("frame-skipped", e.to_string(), Location::default())
+        }
+        ViewError::NoPatch(_) => {
+            ApiError::unprocessable("no-patch", e.to_string(), Location::default())
         }
         // The recording was validated at upload; failing to read it now is ours.
         ViewError::Preprocess(inner) => ApiError::internal("view-read", inner),

@@ -1,20 +1,21 @@
-//! Pictures for people: a frame's bird's-eye view with the robot path colored by clip, and a
-//! clip's spectrogram. Computed on demand from the recording's files (cheap: one frame, one
-//! clip), so they work before or without a preprocessing job.
+//! Pictures for people: a frame's bird's-eye view with the robot path colored by clip, a
+//! clip's spectrogram and its terrain patch. Computed on demand from the recording's files
+//! (cheap: one frame, one clip), so they work before or without a preprocessing job.
 
 use image::{Rgb, RgbImage};
 
 use super::{
-    contact_samples, decode_frame, io_error, ParamsError, PreprocessError, RecordingInput,
+    contact_in_world, contact_samples, decode_frame, io_error, ParamsError, PreprocessError,
+    RecordingInput,
 };
 use crate::audio::{
     wav::{check_spec, read_mono},
     Spectrogram, Stft, StftParams,
 };
 use crate::geometry::path::{rasterise_path, ClipTimeline, NO_CLIP};
-use crate::geometry::Trajectory;
-use crate::recording::clip_spans;
-use crate::vision::{BevImage, BevWarp, GroundColor};
+use crate::geometry::{Pose, Trajectory};
+use crate::recording::{clip_spans, ClipSpan};
+use crate::vision::{choose_patch, BevImage, BevWarp, GroundColor, PatchWindow, VisibilityIndex};
 
 #[derive(Debug, thiserror::Error)]
 pub enum ViewError {
@@ -24,6 +25,8 @@ pub enum ViewError {
     FrameSkipped(usize),
     #[error("clip {index} does not exist (the recording has {count})")]
     NoSuchClip { index: usize, count: usize },
+    #[error("no frame saw the ground of clip {0} whole before the wheel reached it")]
+    NoPatch(usize),
     #[error(transparent)]
     Preprocess(#[from] PreprocessError),
 }
@@ -294,4 +297,114 @@ pub fn clip_color(clip: u32) -> [u8; 3] {
         _ => (1.0, 0.0, x),
     };
     [(r * 255.0) as u8, (g * 255.0) as u8, (b * 255.0) as u8]
+}
+
+/// What choosing clips' terrain patches needs of a recording, computed once for all of them:
+/// the same choice as preprocessing's ([`choose_patch`] over the frames in the trajectory's
+/// span), so the patch shown is the one the method learns from.
+pub struct PatchFinder {
+    trajectory: Trajectory,
+    spans: Vec<ClipSpan>,
+    /// The frames inside the trajectory's span: their indices, and (timestamp, pose).
+    frame_indices: Vec<usize>,
+    poses: Vec<(f64, Pose)>,
+    warp: BevWarp,
+    visibility: VisibilityIndex,
+}
+
+impl PatchFinder {
+    pub fn new(input: &RecordingInput, clip_seconds: f64) -> Result<Self, ViewError> {
+        let trajectory = load_trajectory(input)?;
+        let reader = wav_reader(input)?;
+        let spans = clip_spans(
+            input.manifest.audio.start_time,
+            reader.spec().sample_rate,
+            reader.duration() as usize,
+            clip_seconds,
+        );
+        let (frame_indices, poses) = input
+            .frames
+            .iter()
+            .filter(|f| trajectory.covers(f.timestamp))
+            .filter_map(|f| Some((f.index, (f.timestamp, trajectory.pose_at(f.timestamp)?))))
+            .unzip();
+        let warp = BevWarp::new(&input.bev, &input.manifest.camera_model());
+        let visibility = VisibilityIndex::new(&warp.visibility(), warp.width(), warp.height());
+        Ok(Self {
+            trajectory,
+            spans,
+            frame_indices,
+            poses,
+            warp,
+            visibility,
+        })
+    }
+
+    pub fn clip_count(&self) -> usize {
+        self.spans.len()
+    }
+
+    /// Where clip `clip_index`'s patch of `side_m` metres is cut (`frame` is the recording's
+    /// frame index); `None` when the clip lies outside the trajectory or no frame before it
+    /// saw its ground whole.
+    pub fn window(
+        &self,
+        input: &RecordingInput,
+        clip_index: usize,
+        side_m: f64,
+    ) -> Result<Option<PatchWindow>, ViewError> {
+        let span = self.spans.get(clip_index).ok_or(ViewError::NoSuchClip {
+            index: clip_index,
+            count: self.spans.len(),
+        })?;
+        let (t0, t1) = (self.trajectory.start_time(), self.trajectory.end_time());
+        if !span.within(t0, t1) {
+            return Ok(None);
+        }
+        let contact = input.manifest.robot.audio_contact_point();
+        let Some([x, y]) = contact_in_world(&self.trajectory, span.t_mid(), contact) else {
+            return Ok(None);
+        };
+        let camera = input.manifest.camera_model();
+        let camera_xy = (
+            camera.base_to_camera.translation.x,
+            camera.base_to_camera.translation.y,
+        );
+        let window = choose_patch(
+            &input.bev,
+            &self.visibility,
+            camera_xy,
+            &self.poses,
+            (x, y),
+            span.t_mid(),
+            side_m,
+        );
+        Ok(window.map(|w| PatchWindow {
+            frame: self.frame_indices[w.frame],
+            ..w
+        }))
+    }
+
+    /// The pixels of clip `clip_index`'s patch: its frame warped to the BEV, cropped.
+    pub fn patch(
+        &self,
+        input: &RecordingInput,
+        clip_index: usize,
+        side_m: f64,
+    ) -> Result<RgbImage, ViewError> {
+        let w = self
+            .window(input, clip_index, side_m)?
+            .ok_or(ViewError::NoPatch(clip_index))?;
+        let camera = &input.manifest.camera;
+        let image = decode_frame(&input.frames[w.frame].path, camera.width, camera.height)?;
+        let bev = self.warp.warp(&image).map_err(|e| PreprocessError::Frame {
+            index: w.frame,
+            message: e.to_string(),
+        })?;
+        let side = w.side_cells as u32;
+        Ok(
+            image::imageops::crop_imm(&bev.rgb, w.col0 as u32, w.row0 as u32, side, side)
+                .to_image(),
+        )
+    }
 }

@@ -114,21 +114,11 @@ impl SegmentationModel {
     }
 }
 
-/// Distinct colors for cluster indices (cycling after ten).
+/// The clusters' colors: the maps' palette (cycling after twelve), so that a mask, a map and
+/// the dashboard color a cluster alike.
 pub fn palette(cluster: u8) -> [u8; 3] {
-    const COLORS: [[u8; 3]; 10] = [
-        [230, 25, 75],
-        [60, 180, 75],
-        [255, 225, 25],
-        [0, 130, 200],
-        [245, 130, 48],
-        [145, 30, 180],
-        [70, 240, 240],
-        [240, 50, 230],
-        [210, 245, 60],
-        [128, 128, 128],
-    ];
-    COLORS[cluster as usize % COLORS.len()]
+    use crate::mapping::export::PALETTE;
+    PALETTE[cluster as usize % PALETTE.len()]
 }
 
 /// The contract's mask PNG: 8-bit grey, W × H, cluster index per pixel, 255 unseen.

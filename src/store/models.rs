@@ -348,3 +348,170 @@ pub async fn cluster_sizes(db: &Db, clustering: &ClusteringRow) -> Result<Vec<u6
     }
     Ok(sizes)
 }
+
+/// The file in a clustering's folder holding its clips' embeddings: little-endian f32 rows,
+/// one per assignment in the order of [`assignments`] (the cluster job writes both so).
+pub const EMBEDDINGS_FILE: &str = "embeddings.f32";
+
+/// Reads `rows` equal rows of embeddings from `path`; a file that does not split into them is
+/// corrupt.
+pub fn read_embeddings(path: &std::path::Path, rows: usize) -> Result<Vec<Vec<f32>>, StoreError> {
+    let bytes = std::fs::read(path).map_err(|source| StoreError::Io {
+        path: path.display().to_string(),
+        source,
+    })?;
+    let values = bytes.len() / 4;
+    if rows == 0 || bytes.len() % 4 != 0 || values % rows != 0 || values == 0 {
+        return Err(StoreError::Corrupt(format!(
+            "{}: {} bytes do not hold {rows} rows of f32",
+            path.display(),
+            bytes.len()
+        )));
+    }
+    let floats: Vec<f32> = bytes
+        .chunks_exact(4)
+        .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+        .collect();
+    Ok(floats
+        .chunks_exact(values / rows)
+        .map(<[f32]>::to_vec)
+        .collect())
+}
+
+/// Of each recording, the newest clustering that assigned its clips and how many fell into
+/// each of its clusters (by index); recordings never clustered are absent.
+pub async fn newest_cluster_counts(
+    db: &Db,
+    recording_ids: &[String],
+) -> Result<std::collections::HashMap<String, (ClusteringRow, Vec<u64>)>, StoreError> {
+    let ids =
+        serde_json::to_string(recording_ids).map_err(|e| StoreError::Corrupt(e.to_string()))?;
+    // Each (recording, clustering) pair is a seek on the assignments' primary key, which has
+    // no index by recording alone; CROSS JOIN keeps that order.
+    let rows: Vec<(String, String, i64, i64)> = sqlx::query_as(
+        "WITH newest AS (SELECT r.value AS recording_id, MAX(c.seq) AS seq \
+             FROM json_each(?) r CROSS JOIN clusterings c WHERE EXISTS (SELECT 1 FROM \
+             cluster_assignments a WHERE a.clustering_id = c.id AND a.recording_id = r.value) \
+             GROUP BY r.value) \
+         SELECT n.recording_id, c.id, a.cluster, COUNT(*) FROM newest n \
+         CROSS JOIN clusterings c CROSS JOIN cluster_assignments a \
+         WHERE c.seq = n.seq AND a.clustering_id = c.id AND a.recording_id = n.recording_id \
+         GROUP BY n.recording_id, c.id, a.cluster",
+    )
+    .bind(ids)
+    .fetch_all(&db.reader)
+    .await?;
+    let mut clusterings: std::collections::HashMap<String, ClusteringRow> = Default::default();
+    let mut out: std::collections::HashMap<String, (ClusteringRow, Vec<u64>)> = Default::default();
+    for (recording_id, clustering_id, cluster, count) in rows {
+        if !clusterings.contains_key(&clustering_id) {
+            let Some(row) = get_clustering(db, &clustering_id).await? else {
+                continue;
+            };
+            clusterings.insert(clustering_id.clone(), row);
+        }
+        let row = &clusterings[&clustering_id];
+        let (_, counts) = out
+            .entry(recording_id)
+            .or_insert_with(|| (row.clone(), vec![0; row.num_classes.max(0) as usize]));
+        if let Some(c) = usize::try_from(cluster)
+            .ok()
+            .and_then(|c| counts.get_mut(c))
+        {
+            *c = count as u64;
+        }
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    async fn recording(db: &Db, id: &str) {
+        sqlx::query(
+            "INSERT INTO recordings (id, archive_sha256, archive_size, archive_format, robot_id, \
+             manifest_json, bev_json, bev_source, clips, frames, skipped_clips, skipped_frames, \
+             summary_json) VALUES (?, ?, 1, 'tar', 'r', '{}', '{}', 'manifest', 4, 4, 0, 0, '{}')",
+        )
+        .bind(id)
+        .bind(format!("sha-{id}"))
+        .execute(&db.writer)
+        .await
+        .unwrap();
+    }
+
+    fn clustering(id: &str, k: u32, clips: &[(&str, i64)]) -> NewClustering {
+        NewClustering {
+            id: id.into(),
+            dataset_id: None,
+            audio_model_id: None,
+            job_id: None,
+            num_classes: k,
+            path: format!("clusterings/{id}"),
+            metrics_json: "{}".into(),
+            assignments: clips
+                .iter()
+                .enumerate()
+                .map(|(i, &(recording, cluster))| AssignmentRow {
+                    recording_id: recording.into(),
+                    clip_index: i as i64,
+                    t_start: i as f64,
+                    t_end: i as f64 + 0.5,
+                    cluster,
+                    confidence: None,
+                })
+                .collect(),
+        }
+    }
+
+    #[tokio::test]
+    async fn cluster_counts_come_from_each_recordings_newest_clustering() {
+        let dir = tempfile::tempdir().unwrap();
+        let db = Db::open(&dir.path().join("t.db")).await.unwrap();
+        for id in ["a", "b", "c"] {
+            recording(&db, id).await;
+        }
+        let old = clustering("old", 2, &[("a", 0), ("a", 0), ("b", 1)]);
+        insert_clustering(&db, &old).await.unwrap();
+        let new = clustering("new", 3, &[("a", 2), ("a", 1), ("a", 2)]);
+        insert_clustering(&db, &new).await.unwrap();
+        let ids = ["a", "b", "c"].map(String::from);
+        let counts = newest_cluster_counts(&db, &ids).await.unwrap();
+        let of = |id: &str| counts.get(id).map(|(row, n)| (row.id.as_str(), n.clone()));
+        assert_eq!(of("a"), Some(("new", vec![0, 1, 2])));
+        assert_eq!(of("b"), Some(("old", vec![0, 1])));
+        assert_eq!(of("c"), None);
+    }
+
+    #[test]
+    fn embeddings_split_into_their_rows_or_are_corrupt() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join(EMBEDDINGS_FILE);
+        let values: Vec<u8> = [1.0f32, 2.0, 3.0, 4.0, 5.0, 6.0]
+            .iter()
+            .flat_map(|v| v.to_le_bytes())
+            .collect();
+        std::fs::write(&path, &values).unwrap();
+        let rows = read_embeddings(&path, 3).unwrap();
+        assert_eq!(rows, vec![vec![1.0, 2.0], vec![3.0, 4.0], vec![5.0, 6.0]]);
+        assert!(matches!(
+            read_embeddings(&path, 4),
+            Err(StoreError::Corrupt(_))
+        ));
+        assert!(matches!(
+            read_embeddings(&path, 0),
+            Err(StoreError::Corrupt(_))
+        ));
+        std::fs::write(&path, &values[..5]).unwrap();
+        assert!(matches!(
+            read_embeddings(&path, 1),
+            Err(StoreError::Corrupt(_))
+        ));
+        let missing = dir.path().join("none");
+        assert!(matches!(
+            read_embeddings(&missing, 1),
+            Err(StoreError::Io { .. })
+        ));
+    }
+}

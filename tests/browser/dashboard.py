@@ -10,7 +10,10 @@ dataset of it; the arguments name them. Checks, in order:
   (over the job's event stream), then its stages and `succeeded`;
 - the model page draws the segmentation model's training curves and names its lineage;
 - the clustering page plays a clip and saves a cluster's name and cost, which the map's legend
-  then shows and starts its route costs from;
+  then shows and starts its route costs from; a dot of its embedding scatter, hovered, names
+  its clip and, clicked, shows that clip's terrain patch and spectrogram and plays it; each
+  cluster's gallery of terrain patches loads;
+- the fleet page shows the clustered recording's class shares in the clusters' colors and names;
 - the map draws its drive's trajectory;
 - two clicks on the map draw a route whose cost is the one `POST /v1/routes` gives for the
   same ends and costs;
@@ -18,14 +21,18 @@ dataset of it; the arguments name them. Checks, in order:
   spectrogram and the clip clusters at the scrubber's time, follows the scrubber, and plays the
   clip's sound;
 - a token without the `read` scope sees the 403 in words, and the pages hide what it may not do;
-- no page logs a console error or throws (the 403 page's own failed request aside).
+- no page logs a console error or throws (the 403 page's own failed request aside);
+- with 100 more recordings uploaded, the fleet page loads (its first page of rows drawn) in
+  under a second; the figure is printed.
 
 Screenshots of every page go to --screenshots (docs/img/ when refreshed by hand). Uses the
 system's Chromium (Debian's `chromium`); never downloads a browser.
 """
 
 import argparse
+import io
 import json
+import tarfile
 import sys
 import time
 import urllib.request
@@ -103,7 +110,6 @@ def check_fleet(page, args, shots):
     assert "Stored" in status, status
     page.wait_for_function("() => document.querySelectorAll('tr[data-recording]').length >= 2")
     step(f"upload stored: {status}")
-    page.screenshot(path=str(shots / "dashboard-fleet.png"), full_page=True)
 
 
 def start_pipeline(page, args, shots):
@@ -167,9 +173,114 @@ def check_clustering(page, args, shots, job):
     assert stored["names"][0] == "grass", stored
     assert stored["costs"]["0"] == 4.0 and stored["costs"]["unknown"] == 10.0, stored
     step(f"clustering page played a clip and saved cluster 0's name and cost: {stored['names']}, {stored['costs']}")
-    page.wait_for_function("() => document.getElementById('scatter').naturalWidth > 0")
-    page.evaluate("document.getElementById('cluster-audio').pause()")
+    check_scatter(page, args, clustering)
+    check_gallery(page)
+    page.evaluate("() => document.querySelectorAll('audio').forEach((a) => a.pause())")
     page.screenshot(path=str(shots / "dashboard-clustering.png"), full_page=True)
+    return clustering
+
+
+def check_scatter(page, args, clustering):
+    """Hover a dot that has a patch: the tooltip names its clip; click it: its patch and
+    spectrogram load and its sound plays."""
+    points = get_json(args.url, args.token, f"/v1/clusterings/{clustering}/points")
+    assert points["items"], points
+    target = next((p for p in points["items"] if p["patch"]), None)
+    assert target, "no clip of the clustering has a terrain patch"
+    canvas = page.locator("#scatter-canvas")
+    canvas.scroll_into_view_if_needed()
+    page.wait_for_function("() => document.getElementById('scatter-canvas').dataset.sx")
+    box = canvas.bounding_box()
+    d = page.evaluate("() => ({ ...document.getElementById('scatter-canvas').dataset })")
+    x = box["x"] + float(d["x0"]) + float(d["sx"]) * target["x"]
+    y = box["y"] + float(d["y0"]) + float(d["sy"]) * target["y"]
+    page.mouse.move(x, y)
+    page.wait_for_selector("#scatter-tip:not([hidden])")
+    tip = page.evaluate("() => ({ ...document.getElementById('scatter-tip').dataset })")
+    assert tip == {"recording": target["recording_id"], "clip": str(target["clip_index"])}, (tip, target)
+    page.mouse.click(x, y)
+    page.wait_for_selector(f"#point-detail[data-clip='{target['clip_index']}']")
+    loaded(page, "#point-patch")
+    loaded(page, "#point-spectrogram")
+    page.wait_for_function("() => document.getElementById('point-audio').currentTime > 0", timeout=10_000)
+    side = page.evaluate("() => document.getElementById('point-patch').naturalWidth")
+    step(f"scatter: clip {target['clip_index']} hovered and clicked; its {side} px patch shown and its sound played ({len(points['items'])} points)")
+
+
+def check_gallery(page):
+    """Every cluster with patches has a gallery; its first patch loads once in view."""
+    galleries = page.query_selector_all(".cluster .gallery")
+    assert galleries, "no cluster shows a gallery of patches"
+    first = page.locator(".cluster .gallery img.patch").first
+    first.scroll_into_view_if_needed()
+    page.wait_for_function("() => [...document.querySelectorAll('.gallery img.patch')].some((i) => i.complete && i.naturalWidth > 0)")
+    shown = page.evaluate("() => [...document.querySelectorAll('.gallery img.patch')].filter((i) => i.naturalWidth > 0).length")
+    total = len(page.query_selector_all(".gallery img.patch"))
+    step(f"galleries: {len(galleries)} clusters, {shown} of {total} patches loaded so far (lazily)")
+
+
+def check_fleet_shares(page, args, shots, clustering):
+    """The clustered drive shows its clips' shares of the clusters, by name."""
+    page.goto(f"{args.url}/#/fleet")
+    cell = f"tr[data-recording='{args.recording}'] .shares-cell"
+    page.wait_for_selector(cell)
+    assert page.get_attribute(cell, "data-clustering") == clustering
+    title = page.get_attribute(cell, "title")
+    assert "grass" in title, f"the shares do not name cluster 0: {title}"
+    parts = page.query_selector_all(f"{cell} .shares > span")
+    widths = sum(float(p.evaluate("(e) => parseFloat(e.style.width)")) for p in parts)
+    assert parts and abs(widths - 100) < 0.5, f"the shares' bar is {widths} % wide"
+    step(f"fleet shows the drive's class shares: {title.splitlines()}")
+    page.screenshot(path=str(shots / "dashboard-fleet.png"), full_page=True)
+
+
+def bundle_variant(bundle, k):
+    """The tar bundle with its manifest's robot id changed: another recording (another hash)."""
+    source = tarfile.open(fileobj=io.BytesIO(bundle))
+    out = io.BytesIO()
+    with tarfile.open(fileobj=out, mode="w") as tar:
+        for member in source.getmembers():
+            data = source.extractfile(member).read() if member.isfile() else None
+            if member.name.endswith("recording.json"):
+                manifest = json.loads(data)
+                manifest["robot_id"] = f"fleet-load-{k:03d}"
+                data = json.dumps(manifest).encode()
+                member.size = len(data)
+            tar.addfile(member, io.BytesIO(data) if data is not None else None)
+    return out.getvalue()
+
+
+def measure_fleet(page, args, extra=100, loads=5):
+    """Uploads `extra` small recordings, then loads the fleet page `loads` times: from the
+    navigation's start to its first page of rows drawn. Under a second, each time."""
+    bundle = Path(args.upload).read_bytes()
+    for k in range(extra):
+        request = urllib.request.Request(
+            args.url + "/v1/recordings",
+            data=bundle_variant(bundle, k),
+            headers={"Authorization": f"Bearer {args.token}", "Content-Type": "application/x-tar"},
+            method="POST",
+        )
+        with urllib.request.urlopen(request, timeout=60) as response:
+            assert response.status == 201, response.status
+    total = 0
+    cursor = ""
+    while True:
+        page_of = get_json(args.url, args.token, f"/v1/recordings?limit=500{cursor}")
+        total += len(page_of["items"])
+        if not page_of.get("next"):
+            break
+        cursor = f"&cursor={page_of['next']}"
+    times = []
+    for _ in range(loads):
+        page.goto(f"{args.url}/#/fleet")
+        page.reload()
+        page.wait_for_function("() => document.querySelectorAll('#recordings tr[data-recording]').length >= 20 && document.querySelector('#datasets tbody tr')", polling="raf")
+        times.append(page.evaluate("() => performance.now()"))
+    assert not page.is_disabled("#recordings .pager button:last-child"), "no next page with 100+ recordings"
+    times.sort()
+    step(f"fleet page with {total} recordings: first page drawn {times[len(times) // 2]:.0f} ms after navigation (median of {loads}; {times[0]:.0f}-{times[-1]:.0f} ms)")
+    assert times[-1] < 1000, f"the fleet page took {times[-1]:.0f} ms to load"
 
 
 def check_model(page, args, shots, job):
@@ -302,10 +413,12 @@ def main():
             job = start_pipeline(page, args, shots)
             check_job(page, args, shots, job)
             check_model(page, args, shots, job)
-            check_clustering(page, args, shots, job)
+            clustering = check_clustering(page, args, shots, job)
+            check_fleet_shares(page, args, shots, clustering)
             check_map(page, args, shots, job)
             check_recording(page, args, shots)
             check_forbidden(browser, args)
+            measure_fleet(page, args)
         finally:
             browser.close()
     assert not console.errors, "console errors:\n" + "\n".join(console.errors)
