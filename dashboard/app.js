@@ -4,20 +4,16 @@
 
 import { askToken, forgetToken, onAuthChange, session, token } from "./api.js";
 import { errorBox, fill, h } from "./ui.js";
-import * as fleet from "./fleet.js";
-import * as jobs from "./jobs.js";
-import * as map from "./map.js";
-import * as recording from "./recording.js";
-import * as clustering from "./clustering.js";
-import * as models from "./models.js";
 
+// Each page's module loads when first shown: the first page waits for its own code only (the
+// fleet page with 100 recordings must load in under a second).
 const views = {
-  fleet: fleet.render,
-  jobs: jobs.render,
-  maps: map.render,
-  recordings: recording.render,
-  clusterings: clustering.render,
-  models: models.render,
+  fleet: () => import("./fleet.js"),
+  jobs: () => import("./jobs.js"),
+  maps: () => import("./map.js"),
+  recordings: () => import("./recording.js"),
+  clusterings: () => import("./clustering.js"),
+  models: () => import("./models.js"),
 };
 
 async function authorise() {
@@ -69,7 +65,9 @@ async function route() {
   }
   document.title = `terrasense · ${name}`;
   try {
-    await views[name](main, { id, query, signal });
+    const view = await views[name]();
+    if (signal.aborted) return;
+    await view.render(main, { id, query, signal });
   } catch (error) {
     if (error?.name === "AbortError" || signal.aborted) return;
     console.warn(error);
@@ -83,6 +81,9 @@ async function start() {
     location.reload();
   });
   onAuthChange(showAuth);
+  // Fetch the first page's code while the token is checked.
+  const { name } = parseRoute();
+  if (name) views[name]().catch(() => {});
   try {
     await authorise();
   } catch (error) {

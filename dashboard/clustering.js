@@ -53,6 +53,8 @@ async function renderClustering(main, id, signal) {
   // The points carry the dataset's clip length; without them, ask the dataset.
   const clipSeconds = points.clip_seconds ?? (await datasetClipSeconds(clustering.dataset_id, signal)) ?? 0.5;
   const names = clustering.names.map((n, k) => n || `cluster ${k}`);
+  // The scatter's legend; saving names renames it (the tooltips read `names`).
+  const legend = names.map((n) => h("span", {}, n));
   const clipPath = (row, what) => `/v1/recordings/${encodeURIComponent(row.recording_id)}/clips/${row.clip_index}/${what}?clip_seconds=${clipSeconds}`;
 
   const player = h("audio", { id: "cluster-audio", preload: "auto" });
@@ -95,6 +97,7 @@ async function renderClustering(main, id, signal) {
       answer.names.forEach((n, k) => {
         nameInputs[k].value = n || "";
         names[k] = n || `cluster ${k}`;
+        legend[k].textContent = names[k];
       });
       await sendJson("PUT", `${path}/costs`, { costs });
       saved.replaceChildren(h("p", { class: "notice" }, "Saved: maps of this clustering show the names in their legends and start their route costs from these."));
@@ -162,7 +165,7 @@ async function renderClustering(main, id, signal) {
       png,
       ".",
     ),
-    h("div", { class: "strip-legend" }, names.map((n, k) => h("span", { class: "chip" }, h("span", { class: "swatch", style: { background: clustering.colors[k] } }), n))),
+    h("div", { class: "strip-legend" }, names.map((_, k) => h("span", { class: "chip" }, h("span", { class: "swatch", style: { background: clustering.colors[k] } }), legend[k]))),
     detail.el,
   );
 

@@ -75,9 +75,12 @@ export function scatterPlot(points, { colors, names, onSelect }) {
       const p = points[i];
       tip.replaceChildren(h("b", {}, label(p)), h("span", { class: "muted" }, p.patch ? " · click to see and hear it" : " · click to hear it (no patch)"));
       Object.assign(tip.dataset, { recording: p.recording_id, clip: p.clip_index });
+      // Beside the dot, on the side with more room, so that it stays over the plot.
       const [px, py] = state.screen[i];
-      tip.style.left = `${px + 10}px`;
-      tip.style.top = `${py - 30}px`;
+      const left = px < canvas.clientWidth / 2;
+      tip.style.left = left ? `${px + 10}px` : "";
+      tip.style.right = left ? "" : `${canvas.clientWidth - px + 10}px`;
+      tip.style.top = `${Math.max(0, py - 30)}px`;
     }
     draw();
   });

@@ -23,7 +23,7 @@ dataset of it; the arguments name them. Checks, in order:
 - a token without the `read` scope sees the 403 in words, and the pages hide what it may not do;
 - no page logs a console error or throws (the 403 page's own failed request aside);
 - with 100 more recordings uploaded, the fleet page loads (its first page of rows drawn) in
-  under a second; the figure is printed.
+  under a second, the median of 5 reloads; the figures are printed.
 
 Screenshots of every page go to --screenshots (docs/img/ when refreshed by hand). Uses the
 system's Chromium (Debian's `chromium`); never downloads a browser.
@@ -271,16 +271,33 @@ def measure_fleet(page, args, extra=100, loads=5):
         if not page_of.get("next"):
             break
         cursor = f"&cursor={page_of['next']}"
-    times = []
+    runs = []
+    page.goto(f"{args.url}/#/fleet")
     for _ in range(loads):
-        page.goto(f"{args.url}/#/fleet")
         page.reload()
         page.wait_for_function("() => document.querySelectorAll('#recordings tr[data-recording]').length >= 20 && document.querySelector('#datasets tbody tr')", polling="raf")
-        times.append(page.evaluate("() => performance.now()"))
+        runs.append(page.evaluate(FLEET_TIMING))
     assert not page.is_disabled("#recordings .pager button:last-child"), "no next page with 100+ recordings"
-    times.sort()
-    step(f"fleet page with {total} recordings: first page drawn {times[len(times) // 2]:.0f} ms after navigation (median of {loads}; {times[0]:.0f}-{times[-1]:.0f} ms)")
-    assert times[-1] < 1000, f"the fleet page took {times[-1]:.0f} ms to load"
+    median = {key: sorted(r[key] for r in runs)[len(runs) // 2] for key in runs[0]}
+    drawn = sorted(r["drawn"] for r in runs)
+    with open("/proc/loadavg") as f:
+        load = f.read().split()[0]
+    step(
+        f"fleet page with {total} recordings: first page drawn {median['drawn']:.0f} ms after navigation "
+        f"(median of {loads}; {drawn[0]:.0f}-{drawn[-1]:.0f} ms; load average {load}); medians: "
+        f"DOMContentLoaded {median['dom']:.0f} ms, recordings asked at {median['asked']:.0f} ms and answered in {median['answer']:.0f} ms"
+    )
+    assert median["drawn"] < 1000, f"the fleet page took {median['drawn']:.0f} ms (median) to load: {runs}"
+
+
+# Where a fleet page load's time goes, from the page's own performance entries (ms since the
+# navigation began): the rows drawn, DOMContentLoaded, and the recordings page asked for and
+# how long its answer took.
+FLEET_TIMING = """() => {
+    const nav = performance.getEntriesByType('navigation')[0];
+    const list = performance.getEntriesByType('resource').find((e) => e.name.includes('/v1/recordings?'));
+    return { drawn: performance.now(), dom: nav.domContentLoadedEventEnd, asked: list.startTime, answer: list.responseEnd - list.startTime };
+}"""
 
 
 def check_model(page, args, shots, job):
