@@ -45,7 +45,7 @@ export async function render(main, { signal }) {
     messages,
     h(
       "div",
-      { class: "grid" },
+      { class: "grid fleet-grid" },
       h(
         "div",
         {},
@@ -54,10 +54,14 @@ export async function render(main, { signal }) {
           { class: "panel", id: "recordings" },
           h("h2", {}, "Recordings"),
           h(
+            "div",
+            { class: "table-scroll" },
+            h(
             "table",
             {},
-            h("thead", {}, h("tr", {}, h("th", {}, ""), h("th", {}, "Robot"), h("th", {}, "Name"), h("th", {}, "Start"), h("th", { class: "num" }, "Duration"), h("th", { class: "num" }, "Frames"), h("th", { class: "num" }, "Clips"), h("th", {}, "Classes"), h("th", { class: "num" }, "Skipped"), h("th", { class: "num" }, "Size"))),
+            h("thead", {}, h("tr", {}, h("th", {}, ""), h("th", {}, "Robot"), h("th", {}, "Name"), h("th", {}, "Start"), h("th", { class: "num" }, "Duration"), h("th", { class: "num" }, "Frames"), h("th", { class: "num" }, "Clips"), h("th", {}, "Classes"), h("th", { class: "num", title: "clips / frames outside the trajectory" }, "Skipped"), h("th", { class: "num" }, "Size"))),
             tbody,
+            ),
           ),
           recordings.el,
         ),
@@ -83,19 +87,20 @@ function recordingRow(r, selected) {
   const { start, seconds } = span(r);
   const box = h("input", { type: "checkbox", "aria-label": `select ${r.id}`, checked: selected.has(r.id) });
   box.addEventListener("change", () => (box.checked ? selected.add(r.id) : selected.delete(r.id)));
-  const skipped = r.skipped.clips || r.skipped.frames ? `${r.skipped.clips} clips, ${r.skipped.frames} frames` : "none";
+  // Clips / frames outside the trajectory, short so that the row fits beside the upload box.
+  const skipped = r.skipped.clips || r.skipped.frames ? `${r.skipped.clips} / ${r.skipped.frames}` : "none";
   return h(
     "tr",
     { dataset: { recording: r.id } },
     h("td", {}, box),
     h("td", { class: "nowrap" }, r.robot_id),
     h("td", { title: r.id }, h("a", { href: `#/recordings/${encodeURIComponent(r.id)}` }, r.name || shortId(r.id))),
-    h("td", { class: "nowrap" }, fmtClock(start)),
+    h("td", { class: "start" }, fmtClock(start)),
     h("td", { class: "num" }, fmtSeconds(seconds)),
     h("td", { class: "num" }, r.frames),
     h("td", { class: "num" }, r.clips),
     h("td", {}, classShares(r.class_shares)),
-    h("td", { class: "num muted" }, skipped),
+    h("td", { class: "num muted", title: `${r.skipped.clips} clips and ${r.skipped.frames} frames outside the trajectory` }, skipped),
     h("td", { class: "num muted" }, fmtBytes(r.size_bytes)),
   );
 }
