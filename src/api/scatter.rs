@@ -82,6 +82,11 @@ async fn points(
     AppQuery(query): AppQuery<PointsQuery>,
 ) -> Result<AppJson<Points>, ApiError> {
     let limit = query.limit()?;
+    Ok(AppJson(clustering_points(&state, id, limit).await?))
+}
+
+/// The points of clustering `id`, at most `limit` of them.
+async fn clustering_points(state: &AppState, id: String, limit: usize) -> Result<Points, ApiError> {
     let row = store::get_clustering(&state.db, &id)
         .await?
         .ok_or_else(|| ApiError::NotFound {
@@ -89,36 +94,41 @@ async fn points(
             id: id.clone(),
         })?;
     let rows = store::assignments(&state.db, &id, None).await?;
-    let clip_seconds = clip_seconds(&state, &row).await?;
+    let clip_seconds = clip_seconds(state, &row).await?;
     let total = rows.len();
     let chosen = thin(total, limit);
-    let inputs = recording_inputs(&state, chosen.iter().map(|&i| &rows[i])).await?;
+    let inputs = recording_inputs(state, chosen.iter().map(|&i| &rows[i])).await?;
     let path = state.data_dir.root().join(&row.path).join(EMBEDDINGS_FILE);
     let items = super::views::off_runtime(move || {
         let xy = project(&path, rows.len())?;
         let mut patches = PatchLookup::new(&inputs, clip_seconds);
         chosen
             .into_iter()
-            .map(|i| {
-                let (a, [x, y]) = (&rows[i], xy[i]);
-                Ok(Point {
-                    patch: patches.has_patch(a)?,
-                    recording_id: a.recording_id.clone(),
-                    clip_index: a.clip_index,
-                    cluster: a.cluster,
-                    x,
-                    y,
-                })
-            })
+            .map(|i| point(&rows[i], xy[i], &mut patches))
             .collect::<Result<Vec<_>, ApiError>>()
     })
     .await?;
-    Ok(AppJson(Points {
+    Ok(Points {
         clustering_id: id,
         total,
         clip_seconds,
         items,
-    }))
+    })
+}
+
+fn point(
+    a: &AssignmentRow,
+    [x, y]: [f64; 2],
+    patches: &mut PatchLookup<'_>,
+) -> Result<Point, ApiError> {
+    Ok(Point {
+        patch: patches.has_patch(a)?,
+        recording_id: a.recording_id.clone(),
+        clip_index: a.clip_index,
+        cluster: a.cluster,
+        x,
+        y,
+    })
 }
 
 /// The `rows` stored embeddings on their first two principal components, one per row.
