@@ -77,7 +77,8 @@ def pca_whitened(x, dims=16):
     return x @ vt[:dims].T / (s[:dims] / np.sqrt(len(x)))
 
 
-def spectral(x, k, neighbours=10):
+def knn_affinity(x, neighbours=10):
+    """Symmetric k-nearest-neighbour graph, Gaussian weights with local scales."""
     d = ((x[:, None] - x[None]) ** 2).sum(-1)
     np.fill_diagonal(d, np.inf)
     nearest = np.argsort(d, 1)[:, :neighbours]
@@ -85,7 +86,11 @@ def spectral(x, k, neighbours=10):
     w = np.zeros_like(d)
     for i, row in enumerate(nearest):
         w[i, row] = np.exp(-d[i, row] / (sigma[i] * sigma[row]))
-    w = np.maximum(w, w.T)
+    return np.maximum(w, w.T)
+
+
+def spectral(x, k, neighbours=10):
+    w = knn_affinity(x, neighbours)
     deg = 1 / np.sqrt(w.sum(1) + 1e-12)
     _, vecs = np.linalg.eigh(deg[:, None] * w * deg[None])
     u = vecs[:, -k:]

@@ -21,6 +21,7 @@ fn drive(seed: u64) -> SimParams {
         dense_gt: false,
         snr_db: 20.0,
         campus: 0,
+        terrains: 5,
     }
 }
 

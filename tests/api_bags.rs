@@ -28,6 +28,7 @@ fn simulate_drive() -> Drive {
         dense_gt: false,
         snr_db: 20.0,
         campus: 0,
+        terrains: 5,
     };
     let summary = terrasense::simulate::simulate(&params, &dir.path().join("sim")).unwrap();
     Drive {

@@ -373,5 +373,6 @@ fn day(minutes: f64) -> SimParams {
         dense_gt: false,
         snr_db: 20.0,
         campus: 0,
+        terrains: 5,
     }
 }

@@ -944,6 +944,7 @@ fn sim_params(seed: u64, minutes: f64) -> terrasense::simulate::SimParams {
         dense_gt: false,
         snr_db: 20.0,
         campus: 0,
+        terrains: 5,
     }
 }
 

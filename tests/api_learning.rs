@@ -35,6 +35,7 @@ async fn training_and_clustering_as_jobs_beat_chance() {
             dense_gt: false,
             snr_db: 20.0,
             campus: 0,
+            terrains: 5,
         },
     )
     .await;

@@ -76,6 +76,7 @@ async fn the_pipeline_runs_every_stage_and_its_results_are_served() {
             dense_gt: true,
             snr_db: 20.0,
             campus: 0,
+            terrains: 5,
         },
     )
     .await;
@@ -302,6 +303,7 @@ async fn the_pipeline_runs_every_stage_and_its_results_are_served() {
             dense_gt: false,
             snr_db: 20.0,
             campus: 0,
+            terrains: 5,
         },
     )
     .await;

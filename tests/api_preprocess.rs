@@ -19,6 +19,7 @@ async fn a_simulated_drive_uploads_preprocesses_and_renders() {
         dense_gt: false,
         snr_db: 20.0,
         campus: 0,
+        terrains: 5,
     };
     let summary = simulate(&params, sim_dir.path()).unwrap();
     let gt = GroundTruth::load(&summary.gt_dir).unwrap();

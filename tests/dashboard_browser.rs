@@ -74,6 +74,7 @@ async fn the_dashboard_works_in_a_real_browser() {
             dense_gt: false,
             snr_db: 20.0,
             campus: 0,
+            terrains: 5,
         },
     )
     .await;

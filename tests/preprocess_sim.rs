@@ -117,6 +117,7 @@ fn clip_patches_sit_on_ground_of_the_clip_class() {
         dense_gt: true,
         snr_db: 20.0,
         campus: 0,
+        terrains: 5,
     };
     let summary = simulate::simulate(&params, dir.path()).unwrap();
     let input = input_from_bundle(&summary.bundle_dir);

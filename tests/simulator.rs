@@ -25,6 +25,7 @@ fn params(seed: u64, minutes: f64, condition: Condition) -> SimParams {
         dense_gt: true,
         snr_db: 15.0,
         campus: 0,
+        terrains: 5,
     }
 }
 

@@ -96,10 +96,13 @@ pub struct ClusteringArgs {
     /// (e.g. dusk:7:5,day:8:5).
     #[arg(long, value_delimiter = ',', value_parser = parse_drive)]
     pub label_drives: Vec<DriveSpec>,
-    /// Torch device: auto, cpu or cuda.
     /// The campus of the drives (the simulator's `--campus`; 0, the default, is home).
     #[arg(long, default_value_t = 0)]
     pub campus: u64,
+    /// Terrain classes in the drives' worlds, 3 to 5 (the simulator's `--terrains`).
+    #[arg(long, default_value_t = 5)]
+    pub terrains: usize,
+    /// Torch device: auto, cpu or cuda.
     #[arg(long, default_value = "cpu")]
     pub device: DeviceChoice,
 }
@@ -174,6 +177,9 @@ fn experiment(args: &ClusteringArgs) -> anyhow::Result<ClusteringExperiment> {
     }
     exp.mixture_audio = args.gaussian_mixture;
     exp.campus = args.campus;
+    exp.terrains = args.terrains;
+    // Table I clusters at the true number of terrains, as the pipeline at a dataset's K.
+    exp.k = args.terrains;
     if let Some(m) = args.triplet_mechanism {
         exp.mechanism = m;
     }

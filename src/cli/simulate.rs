@@ -46,6 +46,10 @@ pub struct SimulateArgs {
     /// another (colours, tile and sett sizes, pitches, levels; docs/simulator.md).
     #[arg(long, default_value_t = 0)]
     pub campus: u64,
+    /// Terrain classes in the world, 3 to 5: 4 paves the parking lots with asphalt, 3 also
+    /// the gravel with cobblestone (docs/simulator.md).
+    #[arg(long, default_value_t = 5)]
+    pub terrains: usize,
     /// Also write the figures of docs/simulator.md into this folder.
     #[arg(long)]
     pub doc_images: Option<PathBuf>,
@@ -62,6 +66,7 @@ pub fn run(args: SimulateArgs) -> anyhow::Result<()> {
         dense_gt: args.dense_gt,
         snr_db: args.snr_db,
         campus: args.campus,
+        terrains: args.terrains,
     };
     let started = std::time::Instant::now();
     let summary = simulate(&params, &args.out)

@@ -6,8 +6,10 @@
 //! restarts, or a Gaussian mixture on principal components ([`mixture`]) or self-tuning
 //! spectral clustering ([`spectral`]), behind one fitted model that also assigns new clips
 //! ([`terrains`]).
+//! K itself can be chosen from the embeddings ([`k_choice`]).
 //! Triplet forming also needs exact nearest neighbours in embedding space ([`nearest`]).
 
+pub mod k_choice;
 pub mod kmeans;
 pub mod mixture;
 pub mod nearest;

@@ -23,6 +23,7 @@ use super::drives::{
     prepare_drive, write_assignments, ClipAssignment, DriveSpec, ExperimentError, PreparedDrive,
 };
 use crate::audio::Spectrogram;
+use crate::clustering::k_choice::{self, choose_k, KChoice, KCriterion, K_RANGE};
 use crate::clustering::{
     cluster_terrains, fit_kmeans, most_confident, ClusteringError, KMeansFit, KMeansParams,
     MixtureParams, SpectralParams, TerrainClustering, TerrainFit, TerrainModel, AUDIO_KMEANS_RUNS,
@@ -120,6 +121,8 @@ pub struct ClusteringExperiment {
     pub label_drives: Vec<DriveSpec>,
     /// The campus of the training drives (`simulate::campus`; 0 is home).
     pub campus: u64,
+    /// Terrain classes in their worlds (`SimParams::terrains`).
+    pub terrains: usize,
     pub preprocess: PreprocessParams,
     pub device: Device,
 }
@@ -152,6 +155,7 @@ impl ClusteringExperiment {
             correct_ratios: Vec::new(),
             label_drives: Vec::new(),
             campus: 0,
+            terrains: 5,
             preprocess: PreprocessParams::default(),
             device: Device::Cpu,
         }
@@ -526,6 +530,18 @@ pub struct ClusteringReport {
     pub drives: Vec<(u64, usize, f64)>,
     pub assignments_written: Vec<PathBuf>,
     pub triplets_per_epoch: Vec<usize>,
+    /// K chosen from each seed's SE-R embeddings by each criterion, beside the drive's true
+    /// number of terrains.
+    pub k_choices: Vec<KChoiceRow>,
+}
+
+/// Automatic K on one drive (issue 17).
+#[derive(Debug, Clone, PartialEq)]
+pub struct KChoiceRow {
+    pub seed: u64,
+    /// Classes among the drive's scored clips.
+    pub true_k: usize,
+    pub choices: Vec<KChoice>,
 }
 
 const IMAGE_KMEANS: &str = "image k-means";
@@ -829,6 +845,9 @@ fn table_one(
                 .assignments_written
                 .push(data.write("se-r", &fit.assignments)?);
             data.write_embeddings("se-r", &embeddings)?;
+            report
+                .k_choices
+                .push(k_choice_row(data, &embeddings, seed)?);
             runs.extend(other_clusterings(exp, data, &embeddings, seed, train_s)?);
             labellers.push(Labeller {
                 method: "SE-R",
@@ -852,6 +871,31 @@ fn table_one(
             .push(data.drive.assignments_path("dec"));
     }
     Ok((runs, labellers, triplets, former))
+}
+
+/// K chosen from the scored clips' embeddings by every criterion.
+fn k_choice_row(data: &DriveData, embeddings: &[Vec<f32>], seed: u64) -> Result<KChoiceRow> {
+    let scored = data.scored();
+    let rows: Vec<Vec<f32>> = scored.iter().map(|&s| embeddings[s].clone()).collect();
+    let classes: std::collections::BTreeSet<usize> =
+        scored.iter().filter_map(|&s| data.truth[s]).collect();
+    let choices = KCriterion::ALL
+        .into_iter()
+        .map(|criterion| choose_k(&rows, K_RANGE, criterion, seed))
+        .collect::<std::result::Result<Vec<_>, _>>()?;
+    for choice in &choices {
+        log(&format!(
+            "seed {seed} automatic K by {}: {} ({} terrains on the drive)",
+            choice.criterion.name(),
+            choice.chosen,
+            classes.len()
+        ));
+    }
+    Ok(KChoiceRow {
+        seed,
+        true_k: classes.len(),
+        choices,
+    })
 }
 
 /// The SE-R embedding clustered the other ways: k-means with linfa's 10 restarts (the earlier
@@ -1001,7 +1045,9 @@ pub fn run(
     for &seed in &exp.seeds {
         let data = prepare(
             exp,
-            &DriveSpec::day(seed, exp.minutes).on_campus(exp.campus),
+            &DriveSpec::day(seed, exp.minutes)
+                .on_campus(exp.campus)
+                .with_terrains(exp.terrains),
         )?;
         let scored = data.scored();
         let mut counts = vec![0usize; exp.k.max(1)];
@@ -1219,8 +1265,8 @@ impl ClusteringReport {
         );
         push(&mut md, &format!("Written by `{command}` in {:.0} min on this 2-core machine (CPU, 1 torch thread).\n", total_s / 60.0));
         push(&mut md, &format!(
-            "Configuration: day drives of {} min on the {}, seeds {:?} (world, drive and training; one drive per seed; none of them used while tuning), {} epochs, {} triplets per epoch (one per scored clip × {}, mechanism {}), {}, positives at least {} s and {} m/s from their anchors, patch features {}, K = {}, net input {:?}, channels {:?}, embedding {} ({}), triplet margin {}, spectrum augmentation {:?}; DEC/IDEC/DCEC fine-tuning at most {} iterations.\n",
-            exp.minutes, super::drives::campus_words(exp.campus), exp.seeds, exp.epochs,
+            "Configuration: day drives of {} min on the {} ({} terrains), seeds {:?} (world, drive and training; one drive per seed; none of them used while tuning), {} epochs, {} triplets per epoch (one per scored clip × {}, mechanism {}), {}, positives at least {} s and {} m/s from their anchors, patch features {}, K = {}, net input {:?}, channels {:?}, embedding {} ({}), triplet margin {}, spectrum augmentation {:?}; DEC/IDEC/DCEC fine-tuning at most {} iterations.\n",
+            exp.minutes, super::drives::campus_words(exp.campus), exp.terrains, exp.seeds, exp.epochs,
             self.triplets_per_epoch.iter().map(|c| c.to_string()).collect::<Vec<_>>().join("/"),
             exp.triplets_per_clip,
             exp.mechanism.name(),
@@ -1433,6 +1479,43 @@ impl ClusteringReport {
                         "| {ratio:.1} | {:.1} | {:.3} |",
                         score.accuracy * 100.0,
                         score.nmi
+                    ),
+                );
+            }
+        }
+        if !self.k_choices.is_empty() {
+            push(&mut md, "\n## Automatic K (SE-R embeddings)\n");
+            push(&mut md, &format!("K chosen from each drive's SE-R embeddings of its scored clips, K = {}..={}, by the criteria of `clustering::k_choice`: the largest mean silhouette of k-means, and the largest K whose prediction strength (the weakest cluster's, over {} random halvings) is at least {}. Neither sees the classes; Table I above clusters at the K given.\n", K_RANGE.start(), K_RANGE.end(), k_choice::HALVINGS, k_choice::PREDICTION_STRENGTH_THRESHOLD));
+            push(&mut md, "| seed | true K | K by silhouette | K by prediction strength | silhouette at K = 2.. | prediction strength at K = 2.. |");
+            push(&mut md, "| --- | --- | --- | --- | --- | --- |");
+            for row in &self.k_choices {
+                let chosen = |c: &KChoice| {
+                    if c.chosen == row.true_k {
+                        format!("**{}**", c.chosen)
+                    } else {
+                        c.chosen.to_string()
+                    }
+                };
+                let curve = |c: &KChoice| {
+                    c.curve
+                        .iter()
+                        .map(|s| format!("{:.2}", s.score))
+                        .collect::<Vec<_>>()
+                        .join(" ")
+                };
+                let [silhouette, strength] = &row.choices[..] else {
+                    continue;
+                };
+                push(
+                    &mut md,
+                    &format!(
+                        "| {} | {} | {} | {} | {} | {} |",
+                        row.seed,
+                        row.true_k,
+                        chosen(silhouette),
+                        chosen(strength),
+                        curve(silhouette),
+                        curve(strength)
                     ),
                 );
             }

@@ -62,6 +62,8 @@ pub struct DriveSpec {
     pub dense_gt: bool,
     /// The look and sound of the terrain (`simulate::campus`); 0 is the home campus.
     pub campus: u64,
+    /// Terrain classes in the world (`SimParams::terrains`), 5 unless asked.
+    pub terrains: usize,
 }
 
 impl DriveSpec {
@@ -74,12 +76,18 @@ impl DriveSpec {
             snr_db: 20.0,
             dense_gt: true,
             campus: 0,
+            terrains: 5,
         }
     }
 
     /// The same drive on another campus.
     pub fn on_campus(self, campus: u64) -> Self {
         Self { campus, ..self }
+    }
+
+    /// The same layout with `terrains` classes.
+    pub fn with_terrains(self, terrains: usize) -> Self {
+        Self { terrains, ..self }
     }
 
     /// The same world and drive as [`DriveSpec::day`] of `seed`, in dusk light.
@@ -90,16 +98,20 @@ impl DriveSpec {
         }
     }
 
-    /// The folder name: every field that changes the data (the home campus unnamed, as
-    /// before campuses existed).
+    /// The folder name: every field that changes the data (the home campus and five terrains
+    /// unnamed, as before either could change).
     pub fn name(&self) -> String {
         format!(
-            "{}-s{}{}-{}min-snr{}{}",
+            "{}-s{}{}{}-{}min-snr{}{}",
             self.condition.name(),
             self.seed,
             match self.campus {
                 0 => String::new(),
                 c => format!("-c{c}"),
+            },
+            match self.terrains {
+                5 => String::new(),
+                t => format!("-t{t}"),
             },
             self.minutes,
             self.snr_db,
@@ -115,6 +127,7 @@ impl DriveSpec {
             dense_gt: self.dense_gt,
             snr_db: self.snr_db,
             campus: self.campus,
+            terrains: self.terrains,
         }
     }
 }

@@ -112,7 +112,7 @@ fn half_size(img: &RgbImage) -> RgbImage {
 /// One frame per class, from a spot of the run's world where at least 80% of the BEV grid
 /// the camera sees is that class.
 pub fn class_views(params: &SimParams) -> Result<Vec<(TerrainClass, RgbImage)>, SimError> {
-    let world = super::world::generate(params.seed);
+    let world = super::world::generate(params.seed).keep_terrains(params.terrains);
     let manifest = super::example_manifest(0.0);
     let camera = manifest.camera_model();
     let setup = super::render::RenderSetup::new(&camera);

@@ -164,9 +164,16 @@ fn next_waypoint(
     heading: f64,
     time_per_class: &[f64; TerrainClass::COUNT],
 ) -> (f64, f64) {
+    // Only the classes the world has: a world of fewer terrains has no waypoints of the others.
+    let present: Vec<usize> = (0..TerrainClass::COUNT)
+        .filter(|&c| !candidates_by_class[c].is_empty())
+        .collect();
     let total: f64 = time_per_class.iter().sum::<f64>().max(1e-9);
-    let deficit = time_per_class.map(|t| 1.0 / TerrainClass::COUNT as f64 - t / total);
-    let neediest = (0..TerrainClass::COUNT)
+    let share = 1.0 / present.len().max(1) as f64;
+    let deficit = time_per_class.map(|t| share - t / total);
+    let neediest = present
+        .iter()
+        .copied()
         .max_by(|&a, &b| deficit[a].total_cmp(&deficit[b]))
         .unwrap_or(0);
     let mut best: Option<((f64, f64), f64)> = None;

@@ -39,10 +39,18 @@ pub struct GtMeta {
     /// existed are of the home campus.
     #[serde(default)]
     pub campus: u64,
+    /// Terrain classes in the world ([`super::SimParams::terrains`]); 5 in files written
+    /// before the count could change.
+    #[serde(default = "five_terrains")]
+    pub terrains: usize,
     pub classes: Vec<String>,
     pub clip_seconds: f64,
     pub bev: BevGrid,
     pub dense_gt: bool,
+}
+
+fn five_terrains() -> usize {
+    TerrainClass::COUNT
 }
 
 /// `gt/world.json`: the raster's georeference.

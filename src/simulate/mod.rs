@@ -7,7 +7,7 @@
 //!
 //! ```no_run
 //! use terrasense::simulate::{simulate, Condition, SimParams};
-//! let params = SimParams { seed: 1, minutes: 0.2, condition: Condition::Day, dense_gt: true, snr_db: 20.0, campus: 0 };
+//! let params = SimParams { seed: 1, minutes: 0.2, condition: Condition::Day, dense_gt: true, snr_db: 20.0, campus: 0, terrains: 5 };
 //! let summary = simulate(&params, std::path::Path::new("/tmp/sim")).unwrap();
 //! println!("{} frames, {} clips", summary.frames, summary.clips);
 //! ```
@@ -99,6 +99,9 @@ pub struct SimParams {
     pub snr_db: f64,
     /// The look and sound of the terrain ([`campus::Campus::new`]); 0 is the home campus.
     pub campus: u64,
+    /// How many terrain classes the world has, 3 to 5 ([`world::WorldMap::keep_terrains`]):
+    /// fewer merge parking lots into asphalt, then gravel into cobblestone.
+    pub terrains: usize,
 }
 
 /// Longest drive accepted: 2 hours.
@@ -125,6 +128,17 @@ impl SimParams {
             return Err(SimError::Param {
                 field: "minutes",
                 message: "the drive must last at least 0.5 s".into(),
+            });
+        }
+        if !world::TERRAIN_COUNTS.contains(&self.terrains) {
+            return Err(SimError::Param {
+                field: "terrains",
+                message: format!(
+                    "must be in {}..={}, found {}",
+                    world::TERRAIN_COUNTS.start(),
+                    world::TERRAIN_COUNTS.end(),
+                    self.terrains
+                ),
             });
         }
         if !(self.snr_db.is_finite() && (-40.0..=80.0).contains(&self.snr_db)) {
@@ -286,7 +300,7 @@ pub fn simulate(params: &SimParams, out_dir: &Path) -> Result<SimSummary, SimErr
     let camera = manifest.camera_model();
     let contact_point = manifest.robot.audio_contact_point();
 
-    let world = world::generate(params.seed);
+    let world = world::generate(params.seed).keep_terrains(params.terrains);
     let drive = drive::simulate_drive(
         &world,
         params.seed,
@@ -468,6 +482,7 @@ fn write_ground_truth(
             condition: params.condition.name().to_string(),
             snr_db: params.snr_db,
             campus: params.campus,
+            terrains: params.terrains,
             classes: TerrainClass::ALL
                 .iter()
                 .map(|c| c.name().to_string())

@@ -82,6 +82,21 @@ impl WorldMap {
             && y <= y_max - margin_m
     }
 
+    /// The world with `count` terrain classes (3 to 5, [`TERRAIN_COUNTS`]): below 5 parking
+    /// lots become asphalt (paved lots), below 4 gravel becomes cobblestone (paved paths), so
+    /// the layout, the drive's reasons to turn and every other class stay as they were.
+    pub fn keep_terrains(mut self, count: usize) -> Self {
+        let merged = |class: u8| match TerrainClass::from_index(class) {
+            Some(TerrainClass::ParkingLot) if count < 5 => TerrainClass::Asphalt as u8,
+            Some(TerrainClass::Gravel) if count < 4 => TerrainClass::Cobblestone as u8,
+            _ => class,
+        };
+        for cell in &mut self.cells {
+            *cell = merged(*cell);
+        }
+        self
+    }
+
     /// Share of cells per class.
     pub fn class_shares(&self) -> [f64; TerrainClass::COUNT] {
         let mut counts = [0usize; TerrainClass::COUNT];
@@ -254,6 +269,9 @@ enum BlockUse {
     GravelYard,
     LawnWithPaths,
 }
+
+/// How many terrain classes a world may have ([`WorldMap::keep_terrains`]).
+pub const TERRAIN_COUNTS: std::ops::RangeInclusive<usize> = 3..=5;
 
 /// Lays out the campus for a seed.
 pub fn generate(seed: u64) -> WorldMap {
@@ -532,6 +550,36 @@ mod tests {
         assert!((y - (world.origin[1] + 0.025)).abs() < 1e-9);
         assert_eq!(world.cell_of(x, y), Some((world.height - 1, 0)));
         assert_eq!(world.cell_of(-1000.0, 0.0), None);
+    }
+
+    #[test]
+    fn fewer_terrains_merge_lots_into_asphalt_then_gravel_into_cobblestone() {
+        let five = generate(3);
+        let present = |w: &WorldMap| {
+            let shares = w.class_shares();
+            (0..TerrainClass::COUNT)
+                .filter(|&k| shares[k] > 0.0)
+                .count()
+        };
+        assert_eq!(present(&five), 5);
+        let four = five.clone().keep_terrains(4);
+        assert_eq!(present(&four), 4);
+        assert_eq!(four.class_shares()[TerrainClass::ParkingLot as usize], 0.0);
+        let three = five.clone().keep_terrains(3);
+        assert_eq!(present(&three), 3);
+        let (s5, s3) = (five.class_shares(), three.class_shares());
+        let asphalt = TerrainClass::Asphalt as usize;
+        let cobble = TerrainClass::Cobblestone as usize;
+        let (lot, gravel) = (
+            TerrainClass::ParkingLot as usize,
+            TerrainClass::Gravel as usize,
+        );
+        assert!((s3[asphalt] - (s5[asphalt] + s5[lot])).abs() < 1e-9);
+        assert!((s3[cobble] - (s5[cobble] + s5[gravel])).abs() < 1e-9);
+        assert_eq!(
+            s3[TerrainClass::Grass as usize],
+            s5[TerrainClass::Grass as usize]
+        );
     }
 
     #[test]
