@@ -560,13 +560,15 @@ paths:
     get:
       summary: A clip's terrain patch, the ground under the wheel, as an RGB PNG (scope read).
       description: >
-        The 1 m square of ground under the clip's contact point, cut from the bird's-eye view
+        The square of ground under the clip's contact point (`patch_side_m`, 1 m by default,
+        as preprocessing cuts it), cut from the bird's-eye view
         of the frame that saw it best before the wheel got there (fully visible, nearest the
         camera): the patch preprocessing cuts, computed from the recording's files. A clip
         outside the trajectory, or whose ground no earlier frame saw whole, has none (422
         `no-patch`); `GET /v1/clusterings/{id}/points` says which have one.
       parameters:
         - { name: clip_seconds, in: query, required: false, schema: { type: number, default: 0.5, minimum: 0.05, maximum: 10 } }
+        - { name: patch_side_m, in: query, required: false, description: "Side of the square, metres (`GET /v1/clusterings/{id}/points` gives the clustering's).", schema: { type: number, default: 1, minimum: 0.1, maximum: 5 } }
       responses:
         "200":
           description: The patch, one pixel per BEV cell.
@@ -1153,8 +1155,9 @@ paths:
         embeddings (the projection `scatter.png` draws), with its recording, clip index and
         cluster, in the order of `.../assignments`. At most `limit` points: more clips are
         thinned evenly (`total` counts them all). `patch` says whether
-        `GET /v1/recordings/{id}/clips/{index}/patch.png?clip_seconds=` has a patch for the
-        clip; `clip_seconds` is the clip length of the clustering's dataset.
+        `GET /v1/recordings/{id}/clips/{index}/patch.png?clip_seconds=&patch_side_m=` has a
+        patch for the clip; `clip_seconds` is the clip length of the clustering's dataset and
+        `patch_side_m` the patch side its audio model was prepared with.
       parameters:
         - { name: limit, in: query, required: false, schema: { type: integer, minimum: 1, maximum: 20000, default: 5000 } }
       responses:
@@ -1164,11 +1167,12 @@ paths:
             application/json:
               schema:
                 type: object
-                required: [clustering_id, total, clip_seconds, items]
+                required: [clustering_id, total, clip_seconds, patch_side_m, items]
                 properties:
                   clustering_id: { type: string }
                   total: { type: integer, minimum: 0 }
                   clip_seconds: { type: number }
+                  patch_side_m: { type: number }
                   items:
                     type: array
                     items:

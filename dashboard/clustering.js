@@ -52,10 +52,11 @@ async function renderClustering(main, id, signal) {
   const [clustering, rows, points] = await Promise.all([getJson(path, { signal }), getJson(`${path}/assignments`, { signal }), getJson(`${path}/points`, { signal }).catch((error) => ({ error }))]);
   // The points carry the dataset's clip length; without them, ask the dataset.
   const clipSeconds = points.clip_seconds ?? (await datasetClipSeconds(clustering.dataset_id, signal)) ?? 0.5;
+  const patchSide = points.patch_side_m ?? 1;
   const names = clustering.names.map((n, k) => n || `cluster ${k}`);
   // The scatter's legend; saving names renames it (the tooltips read `names`).
   const legend = names.map((n) => h("span", {}, n));
-  const clipPath = (row, what) => `/v1/recordings/${encodeURIComponent(row.recording_id)}/clips/${row.clip_index}/${what}?clip_seconds=${clipSeconds}`;
+  const clipPath = (row, what) => `/v1/recordings/${encodeURIComponent(row.recording_id)}/clips/${row.clip_index}/${what}?clip_seconds=${clipSeconds}${what === "patch.png" ? `&patch_side_m=${patchSide}` : ""}`;
 
   const player = h("audio", { id: "cluster-audio", preload: "auto" });
   let playerUrl = null;

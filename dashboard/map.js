@@ -135,7 +135,7 @@ async function renderMap(main, id, signal) {
   const legend = h(
     "ul",
     { class: "legend", id: "legend" },
-    map.classes.map((c) => h("li", {}, h("span", { class: "swatch", style: { background: c.color } }), h("span", { class: "name" }, c.name || `class ${c.index}`), share(shares.get(c.index)), costInput(String(c.index), 1))),
+    map.classes.map((c) => h("li", {}, h("span", { class: "swatch", style: { background: c.color } }), h("span", { class: "name" }, c.name || `cluster ${c.index}`), share(shares.get(c.index)), costInput(String(c.index), 1))),
     h("li", {}, h("span", { class: "swatch", style: { background: map.unknown_color } }), h("span", { class: "name" }, "unknown"), share(shares.get(255)), costInput("unknown", 10)),
   );
   const costs = () => {

@@ -67,22 +67,43 @@ function rgb(hex) {
 /**
  * The bird's-eye view with the robot path, and over it the predicted mask in the clusters'
  * colors (those of the map), each pixel's opacity scaled by the model's confidence when asked.
+ * The view is drawn as soon as it arrives and the mask laid over it when the model has
+ * predicted it (inference takes longer than a PNG), so the panel is never blank meanwhile.
+ * `data-frame` and `data-mask` on the canvas say what it shows.
  */
 function bevView() {
   const canvas = h("canvas", { id: "bev", class: "view", "aria-label": "the bird's-eye view with the robot path and the predicted mask" });
+  const status = h("span", { class: "muted" });
   let layers = null; // { bev, classes, confidence }
   let wanted = 0;
   const view = {
     el: canvas,
+    status,
     opacity: 0.55,
     weighByConfidence: false,
     colors: [],
-    async show(bevPath, maskPath, confidencePath) {
+    async show(frameIndex, bevPath, maskPath, confidencePath) {
       const ticket = ++wanted;
-      const [bev, classes, confidence] = await Promise.all([bitmap(bevPath), bitmap(maskPath), bitmap(confidencePath)]);
+      const bev = await bitmap(bevPath);
       if (ticket !== wanted) return;
-      layers = { bev, classes: classes && greyChannel(classes), confidence: confidence && greyChannel(confidence) };
+      layers = { bev, classes: null, confidence: null };
+      canvas.dataset.frame = frameIndex;
+      canvas.dataset.mask = maskPath ? "loading" : "none";
+      status.textContent = maskPath ? " The model is predicting the mask…" : "";
       view.draw();
+      if (!maskPath) return;
+      try {
+        const [classes, confidence] = await Promise.all([bitmap(maskPath), bitmap(confidencePath)]);
+        if (ticket !== wanted) return;
+        layers = { bev, classes: greyChannel(classes), confidence: confidence && greyChannel(confidence) };
+        canvas.dataset.mask = "drawn";
+        status.textContent = "";
+        view.draw();
+      } catch (error) {
+        if (ticket !== wanted) return;
+        canvas.dataset.mask = "failed";
+        status.textContent = ` No mask: ${error.message}`;
+      }
     },
     draw() {
       if (!layers?.bev) return;
@@ -210,7 +231,7 @@ export async function render(main, { id, signal }) {
   function showBev(frame) {
     const masks = `/v1/segmentation-models/${encodeURIComponent(modelSelect.value)}/masks?recording_id=${encodeURIComponent(id)}&frame_index=${frame.index}`;
     bev.weighByConfidence = byConfidence.checked;
-    return bev.show(`${base}/frames/${frame.index}/bev.png?overlay=path&clip_seconds=${clipSeconds}`, modelSelect.value ? masks : null, modelSelect.value && byConfidence.checked ? `${masks}&format=confidence` : null);
+    return bev.show(frame.index, `${base}/frames/${frame.index}/bev.png?overlay=path&clip_seconds=${clipSeconds}`, modelSelect.value ? masks : null, modelSelect.value && byConfidence.checked ? `${masks}&format=confidence` : null);
   }
 
   async function loadAudio(clip) {
@@ -287,7 +308,7 @@ export async function render(main, { id, signal }) {
       "div",
       { class: "views" },
       panel("Camera", camera.el, h("p", { class: "hint" }, frameInfo)),
-      panel("Bird's-eye view", bev.el, h("p", { class: "hint" }, "Forward is up. The robot path is tinted by clip; over the ground the chosen model's mask, in the clusters' colors.")),
+      panel("Bird's-eye view", bev.el, h("p", { class: "hint" }, "Forward is up. The robot path is tinted by clip; over the ground the chosen model's mask, in the clusters' colors.", bev.status)),
       panel("Under the wheel", spectrogram.el, audio, h("p", { class: "hint" }, clipInfo)),
     ),
   );

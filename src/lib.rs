@@ -16,6 +16,7 @@ pub mod experiment;
 pub mod geometry;
 pub mod jobs;
 pub mod mapping;
+pub mod palette;
 pub mod planning;
 pub mod preprocess;
 pub mod recording;

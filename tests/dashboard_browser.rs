@@ -91,7 +91,7 @@ async fn the_dashboard_works_in_a_real_browser() {
         .args(["--token", &token])
         .args(["--recording", &drive.recording_id])
         .args(["--dataset", &dataset_id])
-        .args(["--params", &tiny_pipeline(2).to_string()])
+        .args(["--params", &browser_pipeline().to_string()])
         .arg("--upload")
         .arg(&upload)
         .arg("--chromium")
@@ -116,6 +116,23 @@ async fn the_dashboard_works_in_a_real_browser() {
 /// The routes behind the scatter, the galleries and the class shares, once the pipeline ran:
 /// a point's `patch` flag is what the patch route answers, the recording's class shares count
 /// its assignments, and bad input gets problem documents.
+/// Patches of this side, not preprocessing's default 1 m: the clustering page must show the
+/// patches the audio model learnt from.
+const PATCH_SIDE_M: f64 = 0.8;
+
+/// The tiny pipeline the page starts, with its own patch side.
+fn browser_pipeline() -> serde_json::Value {
+    let mut params = tiny_pipeline(2);
+    params["preprocess"] = serde_json::json!({ "patch_side_m": PATCH_SIDE_M });
+    params
+}
+
+/// Width and height of a PNG (its IHDR).
+fn png_size(bytes: &[u8]) -> (u32, u32) {
+    let be = |at: usize| u32::from_be_bytes(bytes[at..at + 4].try_into().unwrap());
+    (be(16), be(20))
+}
+
 async fn check_scatter_routes(server: &TestServer, recording_id: &str) {
     let json = |r: reqwest::Response| async move {
         assert_eq!(r.status().as_u16(), 200);
@@ -131,20 +148,51 @@ async fn check_scatter_routes(server: &TestServer, recording_id: &str) {
     .await;
     let items = points["items"].as_array().unwrap();
     assert_eq!(points["total"].as_u64(), Some(items.len() as u64));
+    assert_eq!(
+        points["patch_side_m"].as_f64(),
+        Some(PATCH_SIDE_M),
+        "{points}"
+    );
+    let mut sides = std::collections::BTreeSet::new();
     for point in items.iter().filter(|p| p["recording_id"] == recording_id) {
         let path = format!(
-            "/v1/recordings/{recording_id}/clips/{}/patch.png?clip_seconds={}",
-            point["clip_index"], points["clip_seconds"]
+            "/v1/recordings/{recording_id}/clips/{}/patch.png?clip_seconds={}&patch_side_m={}",
+            point["clip_index"], points["clip_seconds"], points["patch_side_m"]
         );
         let response = server.get(&path).await;
         if point["patch"] == true {
             assert_eq!(response.status().as_u16(), 200, "{path}");
             let bytes = response.bytes().await.unwrap();
             assert!(bytes.starts_with(b"\x89PNG"), "{path}");
+            sides.insert(png_size(&bytes));
         } else {
             assert_eq!(problem(response).await["status"], 422, "{path}");
         }
     }
+    // One patch size, and a smaller side cuts a smaller patch: the side asked for is the one
+    // cut (a smaller square inside a visible one is visible).
+    let [(width, height)] = sides.into_iter().collect::<Vec<_>>()[..] else {
+        panic!("no patch, or patches of several sizes");
+    };
+    assert_eq!(width, height);
+    let with_patch = items
+        .iter()
+        .find(|p| p["recording_id"] == recording_id && p["patch"] == true)
+        .unwrap();
+    let half_side = server
+        .get(&format!(
+            "/v1/recordings/{recording_id}/clips/{}/patch.png?clip_seconds={}&patch_side_m={}",
+            with_patch["clip_index"],
+            points["clip_seconds"],
+            PATCH_SIDE_M / 2.0
+        ))
+        .await;
+    assert_eq!(half_side.status().as_u16(), 200);
+    let half_width = png_size(&half_side.bytes().await.unwrap()).0;
+    assert!(
+        half_width.abs_diff(width / 2) <= 1,
+        "{width} px at {PATCH_SIDE_M} m, {half_width} px at half of it"
+    );
     let thinned = json(
         server
             .get(&format!("/v1/clusterings/{clustering}/points?limit=3"))
@@ -186,6 +234,10 @@ async fn check_scatter_routes(server: &TestServer, recording_id: &str) {
             422,
         ),
         ("/v1/recordings/nope/clips/0/patch.png".to_string(), 404),
+        (
+            format!("/v1/recordings/{recording_id}/clips/0/patch.png?patch_side_m=9"),
+            422,
+        ),
     ] {
         let body = problem(server.get(&path).await).await;
         assert_eq!(body["status"], status, "{path}: {body}");

@@ -17,7 +17,9 @@ use crate::clustering::scatter::pca_2d;
 use crate::preprocess::views::PatchFinder;
 use crate::preprocess::{PreprocessParams, RecordingInput};
 use crate::service::AppState;
-use crate::store::models::{self as store, AssignmentRow, ClusteringRow, EMBEDDINGS_FILE};
+use crate::store::models::{
+    self as store, AssignmentRow, ClusteringRow, ModelKind, EMBEDDINGS_FILE,
+};
 use crate::store::{datasets, recordings};
 
 pub const ROUTES: &[RouteSpec] = &[RouteSpec {
@@ -72,6 +74,9 @@ struct Points {
     total: usize,
     /// The clip length of the clustering's dataset: the `clip_seconds` of its clips' views.
     clip_seconds: f64,
+    /// The side of the patches its audio model's triplets were drawn from: the
+    /// `patch_side_m` of `patch.png`.
+    patch_side_m: f64,
     items: Vec<Point>,
 }
 
@@ -95,13 +100,14 @@ async fn clustering_points(state: &AppState, id: String, limit: usize) -> Result
         })?;
     let rows = store::assignments(&state.db, &id, None).await?;
     let clip_seconds = clip_seconds(state, &row).await?;
+    let patch_side_m = patch_side_m(state, &row).await?;
     let total = rows.len();
     let chosen = thin(total, limit);
     let inputs = recording_inputs(state, chosen.iter().map(|&i| &rows[i])).await?;
     let path = state.data_dir.root().join(&row.path).join(EMBEDDINGS_FILE);
     let items = super::views::off_runtime(move || {
         let xy = project(&path, rows.len())?;
-        let mut patches = PatchLookup::new(&inputs, clip_seconds);
+        let mut patches = PatchLookup::new(&inputs, clip_seconds, patch_side_m);
         chosen
             .into_iter()
             .map(|i| point(&rows[i], xy[i], &mut patches))
@@ -112,6 +118,7 @@ async fn clustering_points(state: &AppState, id: String, limit: usize) -> Result
         clustering_id: id,
         total,
         clip_seconds,
+        patch_side_m,
         items,
     })
 }
@@ -164,6 +171,24 @@ async fn clip_seconds(state: &AppState, row: &ClusteringRow) -> Result<f64, ApiE
         .map_or(0.5, |d| d.row.clip_seconds))
 }
 
+/// The patch side the clustering's audio model was prepared with (its `config_json`'s
+/// preprocessing); preprocessing's default when the clustering names no audio model.
+async fn patch_side_m(state: &AppState, row: &ClusteringRow) -> Result<f64, ApiError> {
+    let default = PreprocessParams::default().patch_side_m;
+    let Some(model_id) = &row.audio_model_id else {
+        return Ok(default);
+    };
+    let Some(model) = store::get_model(&state.db, ModelKind::Audio, model_id).await? else {
+        return Ok(default);
+    };
+    let config: serde_json::Value = serde_json::from_str(&model.config_json)
+        .map_err(|e| ApiError::internal("audio-model-config", e))?;
+    Ok(config
+        .pointer("/preprocess/patch_side_m")
+        .and_then(serde_json::Value::as_f64)
+        .unwrap_or(default))
+}
+
 /// The stored files of each recording the rows name (once each); a recording gone since has
 /// none, and so no patches.
 async fn recording_inputs<'a>(
@@ -185,14 +210,20 @@ async fn recording_inputs<'a>(
 struct PatchLookup<'a> {
     inputs: &'a HashMap<String, Option<RecordingInput>>,
     clip_seconds: f64,
+    side_m: f64,
     finders: HashMap<String, PatchFinder>,
 }
 
 impl<'a> PatchLookup<'a> {
-    fn new(inputs: &'a HashMap<String, Option<RecordingInput>>, clip_seconds: f64) -> Self {
+    fn new(
+        inputs: &'a HashMap<String, Option<RecordingInput>>,
+        clip_seconds: f64,
+        side_m: f64,
+    ) -> Self {
         Self {
             inputs,
             clip_seconds,
+            side_m,
             finders: HashMap::new(),
         }
     }
@@ -213,9 +244,8 @@ impl<'a> PatchLookup<'a> {
         if index >= finder.clip_count() {
             return Ok(false);
         }
-        let side_m = PreprocessParams::default().patch_side_m;
         Ok(finder
-            .window(input, index, side_m)
+            .window(input, index, self.side_m)
             .map_err(super::views::view_error)?
             .is_some())
     }

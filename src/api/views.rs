@@ -159,21 +159,51 @@ async fn clip_spectrogram(
     .await
 }
 
-/// The clip's terrain patch: the square of ground under its contact point (1 m, as
-/// preprocessing cuts it by default) from the frame that saw it best before the wheel got there.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PatchQuery {
+    clip_seconds: Option<f64>,
+    /// Side of the square, metres; preprocessing's default (1 m) when absent.
+    patch_side_m: Option<f64>,
+}
+
+/// A patch side asked for: preprocessing's own bounds.
+fn patch_side_m(value: Option<f64>) -> Result<f64, ApiError> {
+    let params = PreprocessParams {
+        patch_side_m: value.unwrap_or(PreprocessParams::default().patch_side_m),
+        ..PreprocessParams::default()
+    };
+    params.validate().map_err(|e| {
+        ApiError::unprocessable(
+            "invalid-parameter",
+            e.to_string(),
+            Location::field("patch_side_m"),
+        )
+    })?;
+    Ok(params.patch_side_m)
+}
+
+/// The clip's terrain patch: the square of ground under its contact point (`patch_side_m`, as
+/// preprocessing cuts it) from the frame that saw it best before the wheel got there.
 async fn clip_patch(
     _: Authorized<Read>,
     State(state): State<AppState>,
     Path((id, index)): Path<(String, usize)>,
-    AppQuery(query): AppQuery<SpectrogramQuery>,
+    AppQuery(query): AppQuery<PatchQuery>,
 ) -> Result<Response, ApiError> {
-    clip_png(&state, &id, index, &query, |input, index, clip_seconds| {
-        PatchFinder::new(input, clip_seconds)?.patch(
-            input,
-            index,
-            PreprocessParams::default().patch_side_m,
-        )
-    })
+    let side_m = patch_side_m(query.patch_side_m)?;
+    let clip = SpectrogramQuery {
+        clip_seconds: query.clip_seconds,
+    };
+    clip_png(
+        &state,
+        &id,
+        index,
+        &clip,
+        move |input, index, clip_seconds| {
+            PatchFinder::new(input, clip_seconds)?.patch(input, index, side_m)
+        },
+    )
     .await
 }
 

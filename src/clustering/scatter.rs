@@ -30,23 +30,7 @@ pub fn pca_2d(rows: &[Vec<f32>]) -> Vec<[f64; 2]> {
         .collect()
 }
 
-/// A fixed palette for cluster indices (repeats after its length), shared by pictures.
-pub const PALETTE: [[u8; 3]; 10] = [
-    [31, 119, 180],
-    [255, 127, 14],
-    [44, 160, 44],
-    [214, 39, 40],
-    [148, 103, 189],
-    [140, 86, 75],
-    [227, 119, 194],
-    [127, 127, 127],
-    [188, 189, 34],
-    [23, 190, 207],
-];
-
-pub fn cluster_color(cluster: usize) -> [u8; 3] {
-    PALETTE[cluster % PALETTE.len()]
-}
+pub use crate::palette::cluster_color;
 
 /// A `side × side` scatter of 2-D points colored by cluster on white, with a margin.
 pub fn scatter_image(points: &[[f64; 2]], clusters: &[usize], side: u32) -> RgbImage {

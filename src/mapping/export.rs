@@ -13,22 +13,7 @@ use crate::planning::{ClassGrid, CostTable, GridCell, GridGeoref, Route, UNKNOWN
 
 /// Color of cells with no class.
 pub const UNKNOWN_COLOR: [u8; 3] = [128, 128, 128];
-/// Colors of classes 0, 1, ... (repeating past the end); none is grey, magenta or white, the
-/// colors of unknown cells and of routes.
-pub const PALETTE: [[u8; 3]; 12] = [
-    [31, 119, 180],
-    [255, 127, 14],
-    [44, 160, 44],
-    [214, 39, 40],
-    [148, 103, 189],
-    [140, 86, 75],
-    [188, 189, 34],
-    [23, 190, 207],
-    [255, 187, 120],
-    [152, 223, 138],
-    [174, 199, 232],
-    [96, 64, 0],
-];
+pub use crate::palette::PALETTE;
 /// The route's line, and its start and goal markers.
 pub const ROUTE_COLOR: [u8; 3] = [255, 0, 255];
 pub const START_COLOR: [u8; 3] = [255, 255, 255];

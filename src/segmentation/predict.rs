@@ -117,8 +117,7 @@ impl SegmentationModel {
 /// The clusters' colors: the maps' palette (cycling after twelve), so that a mask, a map and
 /// the dashboard color a cluster alike.
 pub fn palette(cluster: u8) -> [u8; 3] {
-    use crate::mapping::export::PALETTE;
-    PALETTE[cluster as usize % PALETTE.len()]
+    crate::palette::cluster_color(cluster as usize)
 }
 
 /// The contract's mask PNG: 8-bit grey, W × H, cluster index per pixel, 255 unseen.

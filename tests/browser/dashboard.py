@@ -358,13 +358,28 @@ def loaded(page, selector):
     page.wait_for_function(f"() => {{ const i = document.querySelector({json.dumps(selector)}); return i && i.complete && i.naturalWidth > 0; }}")
 
 
+def bev_with_mask(page):
+    """The bird's-eye view of the frame the camera panel names, with the model's mask over it
+    (a debug build predicts slowly: up to a minute)."""
+    page.wait_for_function(
+        """() => {
+            const bev = document.getElementById('bev');
+            const hint = document.querySelector('.view-panel .hint').innerText;
+            return ['drawn', 'failed'].includes(bev.dataset.mask) && hint.startsWith(`frame ${bev.dataset.frame} `);
+        }""",
+        timeout=60_000,
+    )
+    state = page.evaluate("document.getElementById('bev').dataset.mask")
+    assert state == "drawn", page.inner_text("#bev + .hint")
+
+
 def check_recording(page, args, shots):
     page.goto(f"{args.url}/#/fleet")
     page.click(f"tr[data-recording='{args.recording}'] a")
     page.wait_for_url(f"**/#/recordings/{args.recording}")
     loaded(page, "#camera")
     loaded(page, "#spectrogram")
-    page.wait_for_function("() => document.getElementById('bev').width > 0")
+    bev_with_mask(page)
     page.wait_for_function("() => document.getElementById('clip-audio').readyState >= 1")
     duration = page.evaluate("document.getElementById('clip-audio').duration")
     assert abs(duration - 0.5) < 0.01, f"the clip's sound lasts {duration} s"
@@ -379,6 +394,7 @@ def check_recording(page, args, shots):
     page.wait_for_function(f"() => document.getElementById('clock').innerText !== {json.dumps(first)}")
     page.wait_for_function("() => document.querySelector('.view-panel .hint').innerText.match(/frame [1-9]/)")
     loaded(page, "#camera")
+    bev_with_mask(page)
     page.wait_for_function("() => document.getElementById('clip-audio').readyState >= 1")
     page.click("#play-drive")
     page.wait_for_function("() => document.getElementById('clip-audio').currentTime > 0", timeout=10_000)
