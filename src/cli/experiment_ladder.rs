@@ -36,6 +36,10 @@ pub struct LadderArgs {
     /// Self-training epochs after the segmentation epochs (default: the pipeline's).
     #[arg(long)]
     pub self_training_epochs: Option<usize>,
+    /// Seed of segmentation training (initialisation, batch order, augmentation), for the
+    /// spread between trainings on the same labels (default: the pipeline's).
+    #[arg(long)]
+    pub seg_seed: Option<u64>,
     /// Where self-training's labels off the path come from: `confident` (each frame's own
     /// confident predictions) or `map` (the map fused from all of the drive's predictions)
     /// (default: the pipeline's).
@@ -106,6 +110,9 @@ pub fn run(args: LadderArgs) -> anyhow::Result<()> {
     }
     if let Some(e) = args.self_training_epochs {
         config.segmentation.self_training.epochs = e;
+    }
+    if let Some(seed) = args.seg_seed {
+        config.segmentation.seed = seed;
     }
     if let Some(labels) = args.self_training_labels {
         config.segmentation.self_training.labels = labels;
