@@ -1548,7 +1548,17 @@ components:
       properties:
         name: { type: string, minLength: 1, maxLength: 200 }
         recording_ids: { type: array, items: { type: string }, minItems: 1, uniqueItems: true }
-        num_classes: { type: integer, minimum: 2, maximum: 64, default: 5 }
+        num_classes:
+          description: 'The terrains'' K, or "auto": chosen from the audio embeddings when the dataset is clustered (issue 17).'
+          default: 5
+          oneOf:
+            - { type: integer, minimum: 2, maximum: 64 }
+            - { type: string, enum: [auto] }
+        k_criterion:
+          description: 'With "num_classes": "auto", how K is chosen over K = 2..10 (clustering::k_choice).'
+          type: string
+          enum: [silhouette, prediction_strength]
+          default: silhouette
         clip_seconds: { type: number, minimum: 0.05, maximum: 10.0, default: 0.5 }
     Dataset:
       type: object
@@ -1557,7 +1567,11 @@ components:
         id: { type: string }
         name: { type: string }
         recording_ids: { type: array, items: { type: string } }
-        num_classes: { type: integer }
+        num_classes:
+          oneOf:
+            - { type: integer }
+            - { type: string, enum: [auto] }
+        k_criterion: { type: string, enum: [silhouette, prediction_strength], description: 'Only when num_classes is "auto".' }
         clip_seconds: { type: number }
         created_at: { type: string, format: date-time }
     ModelVersion:

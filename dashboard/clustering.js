@@ -6,6 +6,7 @@
 // costs start.
 
 import { blobUrl, can, download, getJson, sendJson } from "./api.js";
+import { linePlot } from "./plot.js";
 import { scatterPlot } from "./scatter.js";
 import { errorBox, fill, fmtTime, h, pagedRows, shortId } from "./ui.js";
 
@@ -77,7 +78,7 @@ async function renderClustering(main, id, signal) {
   };
   player.addEventListener("ended", () => document.querySelectorAll(".clip.playing").forEach((el) => el.classList.remove("playing")));
 
-  const detail = pointDetail({ clipPath, names, colors: clustering.colors, signal, onPlay: () => player.pause() });
+  const detail = pointDetail({ clipPath, names, colors: clustering.colors, signal, onPlay: () => player.pause(), patchSide });
   const plot = points.items?.length ? scatterPlot(points.items, { colors: clustering.colors, names, onSelect: detail.show }) : null;
 
   const nameInputs = clustering.names.map((name, k) => h("input", { type: "text", value: name || "", placeholder: `cluster ${k}`, maxlength: 100, dataset: { cluster: k }, "aria-label": `name of cluster ${k}`, disabled: !can("admin") }));
@@ -177,8 +178,24 @@ async function renderClustering(main, id, signal) {
       "div",
       { class: "grid wide-side" },
       h("div", {}, clusterCards, h("section", { class: "panel cluster-head" }, h("span", { class: "swatch big unknown" }), h("span", { class: "grow" }, "Ground no frame saw (unknown)"), h("label", { class: "inline muted" }, "cost", unknownCost)), h("div", { class: "actions" }, save), saved, player),
-      h("div", {}, scatterPanel),
+      h("div", {}, scatterPanel, kChoicePanel(clustering.metrics?.k_choice)),
     ),
+  );
+}
+
+/** How K was chosen from the data, when it was: the criterion's curve with the K it chose. */
+function kChoicePanel(choice) {
+  if (!choice?.curve?.length) return null;
+  const words = { silhouette: "the largest mean silhouette", prediction_strength: "the largest K whose prediction strength is at least 0.8" };
+  return h(
+    "section",
+    { class: "panel", id: "k-choice" },
+    h("h2", {}, `K = ${choice.chosen}, chosen from the sounds`),
+    linePlot(
+      choice.curve.map((s) => [s.k, s.score]),
+      { series: choice.criterion, x: "K", mark: choice.chosen },
+    ),
+    h("p", { class: "hint" }, `K was left to the data: the clustering took ${words[choice.criterion] || choice.criterion} over K = ${choice.curve[0].k}..${choice.curve.at(-1).k}, on the clips' audio embeddings.`),
   );
 }
 
@@ -186,14 +203,14 @@ async function renderClustering(main, id, signal) {
  * The selected clip: its terrain patch, its spectrogram and a player that plays it at once.
  * `show(point)` loads a clip; an answer for an earlier one never replaces a later one's.
  */
-function pointDetail({ clipPath, names, colors, signal, onPlay }) {
+function pointDetail({ clipPath, names, colors, signal, onPlay, patchSide }) {
   const patch = h("img", { id: "point-patch", class: "view patch-view", alt: "the clip's terrain patch" });
   const spectrogram = h("img", { id: "point-spectrogram", class: "view", alt: "the clip's spectrogram" });
   const audio = h("audio", { id: "point-audio", controls: true, preload: "auto" });
   const title = h("h3", {}, "A clip");
   const note = h("p", { class: "hint" }, "Click a dot (or a patch in a cluster's gallery) to see its ground and hear it.");
   const links = h("p", { class: "hint" });
-  const patchFigure = h("figure", {}, patch, h("figcaption", { class: "muted" }, "ground under the wheel (1 m)"));
+  const patchFigure = h("figure", {}, patch, h("figcaption", { class: "muted" }, `ground under the wheel (${patchSide} m)`));
   const views = h("div", { class: "point-views", hidden: true }, patchFigure, h("figure", {}, spectrogram, h("figcaption", { class: "muted" }, "spectrogram")));
   const el = h("div", { id: "point-detail", class: "point-detail" }, title, note, views, audio, links);
   const urls = [];

@@ -3,7 +3,8 @@
 // training curves drawn as plots.
 
 import { getJson } from "./api.js";
-import { errorBox, fill, fmtSeconds, fmtTime, h, pagedRows, shortId } from "./ui.js";
+import { linePlot } from "./plot.js";
+import { errorBox, fill, fmtNumber, fmtSeconds, fmtTime, h, pagedRows, shortId } from "./ui.js";
 
 const KINDS = {
   audio: { path: "/v1/audio-models", title: "Audio embedding models" },
@@ -42,12 +43,6 @@ function modelHref(kind, id) {
   return `#/models/${encodeURIComponent(id)}?kind=${kind}`;
 }
 
-function fmtNumber(value) {
-  if (typeof value !== "number") return "–";
-  if (Math.abs(value) >= 10_000) return new Intl.NumberFormat(undefined, { notation: "compact", maximumSignificantDigits: 3 }).format(value);
-  if (Number.isInteger(value)) return value.toLocaleString();
-  return value.toPrecision(4);
-}
 
 async function renderModel(main, kind, id, signal) {
   const spec = KINDS[kind] || KINDS.segmentation;
@@ -62,7 +57,7 @@ async function renderModel(main, kind, id, signal) {
     h(
       "div",
       { class: "grid" },
-      h("section", { class: "panel", id: "curves" }, h("h2", {}, "Training"), series.length ? h("div", { class: "plots" }, series.map((k) => plot(k, epochs))) : h("p", { class: "muted" }, "This version recorded no training curve.")),
+      h("section", { class: "panel", id: "curves" }, h("h2", {}, "Training"), series.length ? h("div", { class: "plots" }, series.map((k) => linePlot(epochs.filter((e) => typeof e[k] === "number").map((e) => [e.epoch, e[k]]), { series: k, x: "epoch" }))) : h("p", { class: "muted" }, "This version recorded no training curve.")),
       h(
         "div",
         {},
@@ -86,43 +81,3 @@ async function renderModel(main, kind, id, signal) {
   );
 }
 
-const SVG = "http://www.w3.org/2000/svg";
-
-function svg(tag, attrs, ...children) {
-  const el = document.createElementNS(SVG, tag);
-  for (const [k, v] of Object.entries(attrs)) el.setAttribute(k, String(v));
-  el.append(...children);
-  return el;
-}
-
-/** A line plot of one series over the epochs, with its range on the axis. */
-function plot(key, epochs) {
-  const points = epochs.filter((e) => typeof e[key] === "number").map((e) => [e.epoch, e[key]]);
-  const [w, h0, pad] = [320, 150, 44];
-  const xs = points.map((p) => p[0]);
-  const ys = points.map((p) => p[1]);
-  const [x0, x1] = [Math.min(...xs), Math.max(...xs)];
-  let [y0, y1] = [Math.min(...ys), Math.max(...ys)];
-  if (y0 === y1) [y0, y1] = [y0 - 1, y1 + 1];
-  const px = (x) => pad + (x1 === x0 ? 0.5 : (x - x0) / (x1 - x0)) * (w - pad - 10);
-  const py = (y) => 10 + (1 - (y - y0) / (y1 - y0)) * (h0 - pad - 10);
-  const line = points.map(([x, y], i) => `${i ? "L" : "M"}${px(x).toFixed(1)},${py(y).toFixed(1)}`).join(" ");
-  const text = (x, y, s, anchor = "start") => svg("text", { x, y, "text-anchor": anchor, class: "axis" }, s);
-  return h(
-    "figure",
-    { class: "plot", dataset: { series: key } },
-    svg(
-      "svg",
-      { viewBox: `0 0 ${w} ${h0}`, role: "img", "aria-label": `${key} by epoch` },
-      svg("line", { x1: pad, y1: h0 - pad, x2: w - 10, y2: h0 - pad, class: "frame" }),
-      svg("line", { x1: pad, y1: 10, x2: pad, y2: h0 - pad, class: "frame" }),
-      svg("path", { d: line, class: "series" }),
-      ...points.map(([x, y]) => svg("circle", { cx: px(x), cy: py(y), r: 3, class: "dot" }, svg("title", {}, `epoch ${x}: ${y}`))),
-      text(pad - 4, 14, fmtNumber(y1), "end"),
-      text(pad - 4, h0 - pad, fmtNumber(y0), "end"),
-      text(pad, h0 - pad + 14, `epoch ${x0}`),
-      text(w - 10, h0 - pad + 14, `${x1}`, "end"),
-    ),
-    h("figcaption", {}, key.replace(/_/g, " ")),
-  );
-}

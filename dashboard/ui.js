@@ -74,6 +74,14 @@ export function fmtBytes(bytes) {
   return `${bytes.toFixed(i ? 1 : 0)} ${units[i]}`;
 }
 
+/** A number for people: compact above 10 000, four significant digits otherwise. */
+export function fmtNumber(value) {
+  if (typeof value !== "number") return "–";
+  if (Math.abs(value) >= 10_000) return new Intl.NumberFormat(undefined, { notation: "compact", maximumSignificantDigits: 3 }).format(value);
+  if (Number.isInteger(value)) return value.toLocaleString();
+  return value.toPrecision(4);
+}
+
 export function shortId(id) {
   return id ? String(id).slice(0, 8) : "–";
 }

@@ -23,6 +23,67 @@ fn tiny_training() -> Value {
     })
 }
 
+/// `cluster` with `"num_classes": "auto"`: K chosen from the embeddings by each criterion, the
+/// curve stored with the clustering, and the clustering at the K chosen; bad values fail the
+/// job in words.
+async fn check_automatic_k(server: &TestServer, dataset_id: &str) {
+    for criterion in ["silhouette", "prediction_strength"] {
+        let job = post_job(
+            server,
+            json!({"kind": "cluster", "dataset_id": dataset_id,
+                   "params": {"num_classes": "auto", "k_criterion": criterion}}),
+        )
+        .await;
+        let done = wait_for_job(server, &job).await;
+        assert_eq!(done["status"], "succeeded", "{done}");
+        let id = done["result"]["clustering_id"].as_str().unwrap();
+        let clustering: Value = server
+            .get(&format!("/v1/clusterings/{id}"))
+            .await
+            .json()
+            .await
+            .unwrap();
+        let choice = &clustering["metrics"]["k_choice"];
+        assert_eq!(choice["criterion"], criterion, "{clustering}");
+        let ks: Vec<u64> = choice["curve"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|s| s["k"].as_u64().unwrap())
+            .collect();
+        assert_eq!(ks, (2..=10).collect::<Vec<_>>(), "{choice}");
+        assert!(choice["curve"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .all(|s| s["score"].as_f64().is_some_and(f64::is_finite)));
+        assert_eq!(clustering["num_classes"], choice["chosen"], "{clustering}");
+        let sizes = clustering["cluster_sizes"].as_array().unwrap();
+        assert_eq!(Some(sizes.len() as u64), choice["chosen"].as_u64());
+    }
+    for (params, words) in [
+        (json!({"num_classes": "lots"}), "num_classes"),
+        (
+            json!({"num_classes": "auto", "k_criterion": "gap"}),
+            "k_criterion",
+        ),
+        (
+            json!({"num_classes": 3, "k_criterion": "silhouette"}),
+            "k_criterion",
+        ),
+    ] {
+        let job = post_job(
+            server,
+            json!({"kind": "cluster", "dataset_id": dataset_id, "params": params}),
+        )
+        .await;
+        let done = wait_for_job(server, &job).await;
+        assert_eq!(done["status"], "failed", "{done}");
+        let error = done["error"].to_string();
+        assert!(error.contains(words), "{params}: {error}");
+    }
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn training_and_clustering_as_jobs_beat_chance() {
     let server = TestServer::start_with(|c| c.workers = 1).await;
@@ -89,6 +150,8 @@ async fn training_and_clustering_as_jobs_beat_chance() {
         .as_str()
         .unwrap()
         .to_string();
+
+    check_automatic_k(&server, &dataset_id).await;
 
     let rows: Vec<Value> = server
         .get(&format!("/v1/clusterings/{clustering_id}/assignments"))

@@ -197,6 +197,50 @@ async fn datasets_are_validated_and_hold_their_recordings() {
         .unwrap();
     assert_eq!(response.status().as_u16(), 422);
     assert_eq!(problem(response).await["field"], "clip_seconds");
+    // K left to the data: "auto" and a known criterion, the criterion only with "auto".
+    for (body, field) in [
+        (json!({"num_classes": "many"}), "num_classes"),
+        (json!({"num_classes": -3}), "num_classes"),
+        (
+            json!({"num_classes": "auto", "k_criterion": "gap"}),
+            "k_criterion",
+        ),
+        (
+            json!({"num_classes": 4, "k_criterion": "silhouette"}),
+            "k_criterion",
+        ),
+        (json!({"k_criterion": "silhouette"}), "k_criterion"),
+    ] {
+        let mut request = json!({"name": "d", "recording_ids": [id]});
+        request
+            .as_object_mut()
+            .unwrap()
+            .extend(body.as_object().unwrap().clone());
+        let response = post(request.clone()).await.unwrap();
+        assert_eq!(response.status().as_u16(), 422, "{request}");
+        let body = problem(response).await;
+        assert_eq!(body["field"], field, "{request}: {body}");
+    }
+    for (criterion, stored) in [
+        (None, "silhouette"),
+        (Some("prediction_strength"), "prediction_strength"),
+    ] {
+        let mut request = json!({"name": "auto", "recording_ids": [id], "num_classes": "auto"});
+        if let Some(c) = criterion {
+            request["k_criterion"] = json!(c);
+        }
+        let response = post(request).await.unwrap();
+        assert_eq!(response.status().as_u16(), 201);
+        let created: Value = response.json().await.unwrap();
+        let dataset: Value = server
+            .get(&format!("/v1/datasets/{}", created["id"].as_str().unwrap()))
+            .await
+            .json()
+            .await
+            .unwrap();
+        assert_eq!(dataset["num_classes"], "auto", "{dataset}");
+        assert_eq!(dataset["k_criterion"], stored, "{dataset}");
+    }
 
     let response = post(json!({"name": "field day", "recording_ids": [id]}))
         .await
@@ -214,9 +258,10 @@ async fn datasets_are_validated_and_hold_their_recordings() {
         .unwrap();
     assert_eq!(dataset["recording_ids"], json!([id]));
     assert_eq!(dataset["num_classes"], 5);
+    assert!(dataset.get("k_criterion").is_none(), "{dataset}");
     assert_eq!(dataset["clip_seconds"], 0.5);
     let list: Value = server.get("/v1/datasets").await.json().await.unwrap();
-    assert_eq!(list["items"][0]["id"], dataset_id);
+    assert_eq!(list["items"][2]["id"], dataset_id, "{list}");
 
     // A recording in use cannot be deleted.
     let delete = server

@@ -139,7 +139,9 @@ async fn check_scatter_routes(server: &TestServer, recording_id: &str) {
         r.json::<serde_json::Value>().await.unwrap()
     };
     let clusterings = json(server.get("/v1/clusterings").await).await;
-    let clustering = clusterings["items"][0]["id"].as_str().unwrap().to_string();
+    // The newest (oldest first): the one the drive's class shares come from.
+    let items = clusterings["items"].as_array().unwrap();
+    let clustering = items[items.len() - 1]["id"].as_str().unwrap().to_string();
     let points = json(
         server
             .get(&format!("/v1/clusterings/{clustering}/points"))

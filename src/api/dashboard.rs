@@ -70,6 +70,7 @@ const ASSETS: &[Asset] = &[
     asset!("clustering.js", JS),
     asset!("scatter.js", JS),
     asset!("models.js", JS),
+    asset!("plot.js", JS),
 ];
 
 /// The pages load scripts, styles and images only from this service, and images (fetched

@@ -10,6 +10,7 @@ use super::auth::{Admin, Authorized, Read};
 use super::limits::Compute;
 use super::recordings::{Page, PageQuery};
 use super::{ApiError, AppJson, AppQuery, BodyKind, Location, RouteSpec};
+use crate::clustering::k_choice::KCriterion;
 use crate::service::AppState;
 use crate::store::datasets::{self as store, CreateOutcome, Dataset, NewDataset};
 
@@ -47,12 +48,25 @@ pub const CLIP_SECONDS_RANGE: std::ops::RangeInclusive<f64> = 0.05..=10.0;
 const MAX_NAME_CHARS: usize = 200;
 const MAX_RECORDINGS: usize = 10_000;
 
+/// The word that leaves K to the data.
+const AUTO: &str = "auto";
+
+/// `num_classes`: a K, or `"auto"` (chosen from the audio embeddings, issue 17).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum NumClasses {
+    Count(i64),
+    Word(String),
+}
+
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct CreateDataset {
     pub name: String,
     pub recording_ids: Vec<String>,
-    pub num_classes: Option<u32>,
+    pub num_classes: Option<NumClasses>,
+    /// With `"num_classes": "auto"`: `silhouette` (the default) or `prediction_strength`.
+    pub k_criterion: Option<String>,
     pub clip_seconds: Option<f64>,
 }
 
@@ -61,18 +75,26 @@ pub struct DatasetView {
     pub id: String,
     pub name: String,
     pub recording_ids: Vec<String>,
-    pub num_classes: i64,
+    pub num_classes: NumClasses,
+    /// How K is chosen when `num_classes` is `"auto"`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub k_criterion: Option<String>,
     pub clip_seconds: f64,
     pub created_at: String,
 }
 
 impl From<Dataset> for DatasetView {
     fn from(d: Dataset) -> Self {
+        let num_classes = match d.row.k_criterion {
+            None => NumClasses::Count(d.row.num_classes),
+            Some(_) => NumClasses::Word(AUTO.into()),
+        };
         Self {
             id: d.row.id,
             name: d.row.name,
             recording_ids: d.recording_ids,
-            num_classes: d.row.num_classes,
+            num_classes,
+            k_criterion: d.row.k_criterion,
             clip_seconds: d.row.clip_seconds,
             created_at: d.row.created_at,
         }
@@ -106,17 +128,7 @@ fn check(request: CreateDataset) -> Result<NewDataset, ApiError> {
             ));
         }
     }
-    let num_classes = request.num_classes.unwrap_or(DEFAULT_NUM_CLASSES);
-    if !NUM_CLASSES_RANGE.contains(&num_classes) {
-        return Err(invalid(
-            "num_classes",
-            format!(
-                "num_classes must be in {}..={}, found {num_classes}",
-                NUM_CLASSES_RANGE.start(),
-                NUM_CLASSES_RANGE.end()
-            ),
-        ));
-    }
+    let (num_classes, k_criterion) = classes(request.num_classes, request.k_criterion)?;
     let clip_seconds = request.clip_seconds.unwrap_or(DEFAULT_CLIP_SECONDS);
     if !CLIP_SECONDS_RANGE.contains(&clip_seconds) {
         return Err(invalid(
@@ -133,7 +145,54 @@ fn check(request: CreateDataset) -> Result<NewDataset, ApiError> {
         recording_ids: request.recording_ids,
         num_classes,
         clip_seconds,
+        k_criterion,
     })
+}
+
+/// The stored K and criterion of `num_classes` and `k_criterion`: a K in range, or `"auto"`
+/// with a known criterion (the visual clusters that form triplets then keep the default K).
+fn classes(
+    num_classes: Option<NumClasses>,
+    k_criterion: Option<String>,
+) -> Result<(u32, Option<KCriterion>), ApiError> {
+    let range_error = |found: &dyn std::fmt::Display| {
+        invalid(
+            "num_classes",
+            format!(
+                "num_classes must be in {}..={} or \"{AUTO}\", found {found}",
+                NUM_CLASSES_RANGE.start(),
+                NUM_CLASSES_RANGE.end()
+            ),
+        )
+    };
+    match num_classes {
+        Some(NumClasses::Word(word)) if word == AUTO => {
+            let criterion = match k_criterion {
+                None => KCriterion::Silhouette,
+                Some(name) => name
+                    .parse()
+                    .map_err(|e: String| invalid("k_criterion", e))?,
+            };
+            Ok((DEFAULT_NUM_CLASSES, Some(criterion)))
+        }
+        Some(NumClasses::Word(word)) => Err(range_error(&format!("{word:?}"))),
+        given => {
+            if k_criterion.is_some() {
+                return Err(invalid(
+                    "k_criterion",
+                    format!("k_criterion goes with \"num_classes\": \"{AUTO}\""),
+                ));
+            }
+            let k = match given {
+                Some(NumClasses::Count(k)) => k,
+                _ => i64::from(DEFAULT_NUM_CLASSES),
+            };
+            match u32::try_from(k) {
+                Ok(k) if NUM_CLASSES_RANGE.contains(&k) => Ok((k, None)),
+                _ => Err(range_error(&k)),
+            }
+        }
+    }
 }
 
 #[derive(Debug, Serialize)]

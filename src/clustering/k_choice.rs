@@ -53,6 +53,27 @@ impl KCriterion {
             KCriterion::PredictionStrength => "prediction strength",
         }
     }
+
+    /// The name in JSON and in the store.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            KCriterion::Silhouette => "silhouette",
+            KCriterion::PredictionStrength => "prediction_strength",
+        }
+    }
+}
+
+impl std::str::FromStr for KCriterion {
+    type Err = String;
+
+    fn from_str(text: &str) -> Result<Self, Self::Err> {
+        Self::ALL
+            .into_iter()
+            .find(|c| c.as_str() == text)
+            .ok_or_else(|| {
+                format!("unknown K criterion {text:?}: silhouette or prediction_strength")
+            })
+    }
 }
 
 /// The criterion at one K.

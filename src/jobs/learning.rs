@@ -16,6 +16,7 @@ use super::stages::{
     StageEnv, StageOutput,
 };
 use crate::audio::Spectrogram;
+use crate::clustering::k_choice::{choose_k, KCriterion, K_RANGE};
 use crate::clustering::scatter::{pca_2d, scatter_image};
 use crate::clustering::{
     cluster_terrains, most_confident, ClusteringMethod, KMeansParams, MixtureParams,
@@ -24,6 +25,7 @@ use crate::clustering::{
 use crate::embedding::triplets::{ClipTime, TripletMechanism, TripletParams};
 use crate::embedding::{self, EmbeddingConfig, EmbeddingError, EpochLoss, TrainedEmbedding};
 use crate::preprocess::{Artifacts, PreprocessParams};
+use crate::store::datasets::DatasetClasses;
 use crate::store::models::{self, AssignmentRow, ModelKind, NewClustering, NewModel};
 
 pub const TRAIN_AUDIO: &str = "train_audio";
@@ -214,8 +216,8 @@ fn read_features(dir: &Path) -> Result<HashMap<usize, Vec<f32>>, JobError> {
         .collect())
 }
 
-/// The dataset's K, for a job on a dataset.
-fn dataset_classes(env: &StageEnv, ctx: &JobContext) -> Result<Option<usize>, JobError> {
+/// The dataset's K (given, or a criterion to choose it by), for a job on a dataset.
+fn dataset_classes(env: &StageEnv, ctx: &JobContext) -> Result<Option<DatasetClasses>, JobError> {
     let Some(id) = &ctx.dataset_id else {
         return Ok(None);
     };
@@ -223,7 +225,7 @@ fn dataset_classes(env: &StageEnv, ctx: &JobContext) -> Result<Option<usize>, Jo
         .block_on(crate::store::datasets::get(&env.db, id))
         .map_err(retry)?
         .ok_or_else(|| abort(format!("no dataset {id}")))?;
-    Ok(Some(dataset.row.num_classes as usize))
+    Ok(Some(dataset.row.classes().map_err(abort)?))
 }
 
 /// Per-epoch progress of training, mapped into the job's progress after the data stage.
@@ -287,8 +289,11 @@ pub fn train_audio_job(env: &StageEnv, ctx: &JobContext) -> Result<serde_json::V
             "invalid params: patch_batch_size must be between 1 and 512",
         ));
     }
+    // The visual clusters that form triplets: the dataset's K, or its visual K when the
+    // terrains' K is chosen after training.
     let k = dataset_classes(env, ctx)?
-        .ok_or_else(|| abort("train_audio runs on a dataset: give dataset_id"))?;
+        .ok_or_else(|| abort("train_audio runs on a dataset: give dataset_id"))?
+        .visual_k();
     let (recording_ids, preprocess) = resolve_recordings(env, ctx, None, request.preprocess)?;
 
     // Data: 30% of the progress, training the rest.
@@ -404,8 +409,10 @@ pub fn train_audio_job(env: &StageEnv, ctx: &JobContext) -> Result<serde_json::V
 struct ClusterRequest {
     /// The newest audio model of the job's dataset when absent.
     audio_model_id: Option<String>,
-    /// The dataset's K when absent.
-    num_classes: Option<usize>,
+    /// A K, or `"auto"` to choose it from the embeddings; the dataset's when absent.
+    num_classes: Option<ClusterK>,
+    /// With `"auto"`: `silhouette` (the default) or `prediction_strength`.
+    k_criterion: Option<String>,
     /// `kmeans` (the default), `gaussian_mixture` or `spectral`.
     #[serde(default)]
     method: ClusteringMethod,
@@ -415,6 +422,21 @@ struct ClusterRequest {
     mixture: MixtureSettings,
     #[serde(default)]
     spectral: SpectralSettings,
+}
+
+/// `num_classes` of `cluster`.
+#[derive(Debug, Deserialize)]
+#[serde(untagged)]
+enum ClusterK {
+    Count(usize),
+    Word(String),
+}
+
+/// The K a `cluster` job fits: given, or chosen from the embeddings.
+#[derive(Debug, Clone, Copy)]
+enum TerrainK {
+    Given(usize),
+    Chosen(KCriterion),
 }
 
 /// [`SpectralParams`] but K, which is the job's.
@@ -461,6 +483,34 @@ impl Default for MixtureSettings {
 }
 
 impl ClusterRequest {
+    /// K as the request gives it, else as the job's dataset does.
+    fn classes(&self, env: &StageEnv, ctx: &JobContext) -> Result<TerrainK, JobError> {
+        let chosen = |name: Option<&String>| -> Result<TerrainK, JobError> {
+            match name {
+                None => Ok(TerrainK::Chosen(KCriterion::Silhouette)),
+                Some(n) => n
+                    .parse()
+                    .map(TerrainK::Chosen)
+                    .map_err(|e: String| abort(format!("invalid params: k_criterion: {e}"))),
+            }
+        };
+        match &self.num_classes {
+            Some(ClusterK::Word(w)) if w == "auto" => chosen(self.k_criterion.as_ref()),
+            Some(ClusterK::Word(w)) => Err(abort(format!(
+                "invalid params: num_classes must be a number or \"auto\", found {w:?}"
+            ))),
+            Some(ClusterK::Count(_)) | None if self.k_criterion.is_some() => Err(abort(
+                "invalid params: k_criterion goes with \"num_classes\": \"auto\"",
+            )),
+            Some(ClusterK::Count(k)) => Ok(TerrainK::Given(*k)),
+            None => match dataset_classes(env, ctx)? {
+                Some(DatasetClasses::Given(k)) => Ok(TerrainK::Given(k)),
+                Some(DatasetClasses::Chosen { criterion, .. }) => Ok(TerrainK::Chosen(criterion)),
+                None => Err(abort("cluster needs num_classes or a dataset_id")),
+            },
+        }
+    }
+
     fn clustering(&self, k: usize) -> TerrainClustering {
         match self.method {
             ClusteringMethod::GaussianMixture => {
@@ -598,13 +648,8 @@ struct CentroidsFile {
 
 pub fn cluster_job(env: &StageEnv, ctx: &JobContext) -> Result<serde_json::Value, JobError> {
     let request: ClusterRequest = ctx.params()?;
-    let k = match request.num_classes {
-        Some(k) => k,
-        None => dataset_classes(env, ctx)?
-            .ok_or_else(|| abort("cluster needs num_classes or a dataset_id"))?,
-    };
-    let params = request.clustering(k);
-    let model_id = match request.audio_model_id {
+    let classes = request.classes(env, ctx)?;
+    let model_id = match request.audio_model_id.clone() {
         Some(id) => id,
         None => newest_of_dataset(ctx, "audio model", TRAIN_AUDIO, |d| async move {
             models::newest_model_id(&env.db, ModelKind::Audio, &d).await
@@ -619,11 +664,13 @@ pub fn cluster_job(env: &StageEnv, ctx: &JobContext) -> Result<serde_json::Value
         &model.config.preprocess,
         (0.0, 0.4),
     )?;
-    if data.spectrograms.len() < k {
-        return Err(abort(format!(
-            "{} clips cannot form {k} clusters",
-            data.spectrograms.len()
-        )));
+    if let TerrainK::Given(k) = classes {
+        if data.spectrograms.len() < k {
+            return Err(abort(format!(
+                "{} clips cannot form {k} clusters",
+                data.spectrograms.len()
+            )));
+        }
     }
     ctx.checkpoint()?;
     ctx.progress(
@@ -636,6 +683,15 @@ pub fn cluster_job(env: &StageEnv, ctx: &JobContext) -> Result<serde_json::Value
         .embed(&data.spectrograms)
         .map_err(embedding_error)?;
     ctx.checkpoint()?;
+    let (k, k_choice) = match classes {
+        TerrainK::Given(k) => (k, None),
+        TerrainK::Chosen(criterion) => {
+            ctx.progress(0.5, CLUSTER, &format!("choosing K by {}", criterion.name()));
+            let choice = choose_k(&embeddings, K_RANGE, criterion, 0).map_err(abort)?;
+            (choice.chosen, Some(choice))
+        }
+    };
+    let params = request.clustering(k);
     ctx.progress(0.6, CLUSTER, &format!("{}, k = {k}", params.name()));
     let fit = cluster_terrains(&embeddings, &params).map_err(abort)?;
     ctx.checkpoint()?;
@@ -671,6 +727,9 @@ pub fn cluster_job(env: &StageEnv, ctx: &JobContext) -> Result<serde_json::Value
         "clustering": params,
     });
     metrics[fit.fit_measure.0] = json!(fit.fit_measure.1);
+    if let Some(choice) = &k_choice {
+        metrics["k_choice"] = json!(choice);
+    }
     let row = ctx
         .block_on(models::insert_clustering(
             &env.db,

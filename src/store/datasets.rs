@@ -3,6 +3,7 @@
 
 use super::db::{Db, StoreError};
 use super::{page_fetch_limit, SeqPage, Sequenced};
+use crate::clustering::k_choice::KCriterion;
 
 #[derive(Debug, Clone, PartialEq, sqlx::FromRow)]
 pub struct DatasetRow {
@@ -12,6 +13,47 @@ pub struct DatasetRow {
     pub num_classes: i64,
     pub clip_seconds: f64,
     pub created_at: String,
+    /// How K is chosen when the dataset leaves it to the data (`KCriterion`'s name); `None`
+    /// when `num_classes` is the terrains' K.
+    pub k_criterion: Option<String>,
+}
+
+impl DatasetRow {
+    /// The terrain classes the dataset asks for.
+    pub fn classes(&self) -> Result<DatasetClasses, StoreError> {
+        let k = usize::try_from(self.num_classes)
+            .map_err(|_| StoreError::Corrupt(format!("dataset {}: num_classes", self.id)))?;
+        match &self.k_criterion {
+            None => Ok(DatasetClasses::Given(k)),
+            Some(name) => Ok(DatasetClasses::Chosen {
+                criterion: name.parse().map_err(|e| {
+                    StoreError::Corrupt(format!("dataset {}: k_criterion: {e}", self.id))
+                })?,
+                visual_k: k,
+            }),
+        }
+    }
+}
+
+/// A dataset's K: given, or chosen from the audio embeddings by a criterion (the visual
+/// clusters that form triplets then keep `visual_k`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum DatasetClasses {
+    Given(usize),
+    Chosen {
+        criterion: KCriterion,
+        visual_k: usize,
+    },
+}
+
+impl DatasetClasses {
+    /// The K of the visual clusters that form triplets.
+    pub fn visual_k(self) -> usize {
+        match self {
+            DatasetClasses::Given(k) => k,
+            DatasetClasses::Chosen { visual_k, .. } => visual_k,
+        }
+    }
 }
 
 impl Sequenced for DatasetRow {
@@ -37,8 +79,10 @@ impl Sequenced for Dataset {
 pub struct NewDataset {
     pub name: String,
     pub recording_ids: Vec<String>,
+    /// The terrains' K, or with `k_criterion` the visual clusters' K.
     pub num_classes: u32,
     pub clip_seconds: f64,
+    pub k_criterion: Option<KCriterion>,
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -55,7 +99,7 @@ pub enum CreateOutcome {
 macro_rules! select_dataset {
     ($rest:literal) => {
         concat!(
-            "SELECT seq, id, name, num_classes, clip_seconds, created_at FROM datasets ",
+            "SELECT seq, id, name, num_classes, clip_seconds, created_at, k_criterion FROM datasets ",
             $rest
         )
     };
@@ -88,13 +132,16 @@ pub async fn create(db: &Db, new: &NewDataset) -> Result<CreateOutcome, StoreErr
             });
         }
     }
-    sqlx::query("INSERT INTO datasets (id, name, num_classes, clip_seconds) VALUES (?, ?, ?, ?)")
-        .bind(&id)
-        .bind(&new.name)
-        .bind(i64::from(new.num_classes))
-        .bind(new.clip_seconds)
-        .execute(&mut *tx)
-        .await?;
+    sqlx::query(
+        "INSERT INTO datasets (id, name, num_classes, clip_seconds, k_criterion) VALUES (?, ?, ?, ?, ?)",
+    )
+    .bind(&id)
+    .bind(&new.name)
+    .bind(i64::from(new.num_classes))
+    .bind(new.clip_seconds)
+    .bind(new.k_criterion.map(KCriterion::as_str))
+    .execute(&mut *tx)
+    .await?;
     for (position, recording_id) in new.recording_ids.iter().enumerate() {
         sqlx::query(
             "INSERT INTO dataset_recordings (dataset_id, recording_id, position) VALUES (?, ?, ?)",

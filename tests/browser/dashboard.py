@@ -159,6 +159,31 @@ def get_json(url, token, path):
         return json.load(response)
 
 
+def check_k_choice(page, args, shots):
+    """A `cluster` job that leaves K to the data, on the page's dataset: its clustering page
+    plots the criterion's curve and marks the K it chose, which is the clustering's."""
+    job = post_json(args.url, args.token, "/v1/jobs", {"kind": "cluster", "dataset_id": args.dataset, "params": {"num_classes": "auto"}})["id"]
+    deadline = time.time() + args.job_timeout
+    while (done := get_json(args.url, args.token, f"/v1/jobs/{job}"))["status"] in ("queued", "running"):
+        assert time.time() < deadline, done
+        time.sleep(0.2)
+    assert done["status"] == "succeeded", done
+    clustering = done["result"]["clustering_id"]
+    stored = get_json(args.url, args.token, f"/v1/clusterings/{clustering}")
+    choice = stored["metrics"]["k_choice"]
+    assert choice["chosen"] == stored["num_classes"], stored
+    page.goto(f"{args.url}/#/clusterings/{clustering}")
+    page.wait_for_selector("#k-choice svg")
+    heading = page.inner_text("#k-choice h2")
+    assert heading.startswith(f"K = {stored['num_classes']},"), heading
+    dots = page.query_selector_all("#k-choice circle.dot")
+    assert len(dots) == len(choice["curve"]), (len(dots), choice)
+    marked = page.text_content("#k-choice circle.mark title")
+    assert marked.startswith(f"K {choice['chosen']}:"), marked
+    page.locator("#k-choice").screenshot(path=str(shots / "dashboard-k-choice.png"))
+    step(f"clustering with K left to the data: the page plots the {choice['criterion']} curve over K = 2..{choice['curve'][-1]['k']} and marks K = {choice['chosen']}")
+
+
 def check_clustering(page, args, shots, job):
     page.goto(f"{args.url}/#/jobs/{job}")
     page.click("#open-clustering")
@@ -450,6 +475,7 @@ def main():
             check_model(page, args, shots, job)
             clustering = check_clustering(page, args, shots, job)
             check_fleet_shares(page, args, shots, clustering)
+            check_k_choice(page, args, shots)
             check_map(page, args, shots, job)
             check_recording(page, args, shots)
             check_forbidden(browser, args)
