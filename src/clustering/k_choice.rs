@@ -25,6 +25,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use super::kmeans::{check_rows, fit_kmeans, KMeansParams};
+use super::scatter::nearest_centroid;
 use super::ClusteringError;
 
 /// The K a choice considers by default.
@@ -155,16 +156,10 @@ fn kmeans(rows: &[Vec<f32>], k: usize, seed: u64) -> Result<Vec<Vec<f32>>, Clust
     Ok(fit_kmeans(rows, &params)?.centroids)
 }
 
-/// Each row's nearest centroid (squared Euclidean).
+/// Each row's nearest centroid.
 fn assign(rows: &[Vec<f32>], centroids: &[Vec<f32>]) -> Vec<usize> {
-    let sq_dist =
-        |a: &[f32], b: &[f32]| -> f32 { a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum() };
     rows.iter()
-        .map(|r| {
-            (0..centroids.len())
-                .min_by(|&a, &b| sq_dist(r, &centroids[a]).total_cmp(&sq_dist(r, &centroids[b])))
-                .unwrap_or(0)
-        })
+        .map(|r| nearest_centroid(centroids, r).unwrap_or(0))
         .collect()
 }
 
