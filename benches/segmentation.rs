@@ -93,6 +93,7 @@ fn bench_training(
         class_weights: Vec::new(),
         lineage: Lineage::default(),
         color_reference: None,
+        class_colors: None,
     };
     let model = train(&samples, &config, None, Device::Cpu, &NoProgress)?;
     let per_frame: Vec<f64> = model

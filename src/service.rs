@@ -150,7 +150,7 @@ pub struct AppState {
     pub map_cache: Arc<MapCache>,
     /// Segmentation networks loaded for masks, shared across requests.
     pub seg_models: Arc<crate::api::segmentation::SegModelCache>,
-    pub ground_colors: Arc<crate::api::segmentation::GroundColorCache>,
+    pub recording_gains: Arc<crate::api::segmentation::RecordingGainsCache>,
     /// The compute classes' concurrency limits and the per-token rate budget.
     pub compute_gates: Arc<crate::api::ComputeGates>,
 }
@@ -190,7 +190,7 @@ impl AppState {
             device,
             map_cache: Arc::new(MapCache::default()),
             seg_models: Arc::default(),
-            ground_colors: Arc::default(),
+            recording_gains: Arc::default(),
             compute_gates: Arc::new(
                 crate::api::ComputeGates::new(&config.compute)
                     .map_err(|e| ServiceError::Config(e.to_string()))?,

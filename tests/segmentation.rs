@@ -17,7 +17,7 @@ use terrasense::segmentation::{
 };
 use terrasense::simulate::gt::GroundTruth;
 use terrasense::vision::efficientnet::{weights_path, EfficientNetLite0};
-use terrasense::vision::{ColorGains, GroundColor, LinearRgb};
+use terrasense::vision::{BevImage, ColorGains, GroundColor, LinearRgb};
 
 fn drive(seed: u64) -> PreparedDrive {
     let work = std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join("segmentation");
@@ -167,6 +167,7 @@ fn a_short_training_on_weak_labels_beats_chance_and_reloads_identically() {
             parent: None,
         },
         color_reference: None,
+        class_colors: None,
     };
     let train_samples: Vec<SegSample> = train_data.iter().map(|(s, _)| s.clone()).collect();
     let started = std::time::Instant::now();
@@ -245,6 +246,29 @@ fn a_short_training_on_weak_labels_beats_chance_and_reloads_identically() {
     for (g, d) in gains.gains().iter().zip(dimming) {
         assert!((g * d - 1.0).abs() < 0.05, "gain {g} for dimming {d}");
     }
+    // Class by class (what the service serves): each class's training color against its
+    // color in the dim frames' predictions, so the estimate does not lean on the mix.
+    let classes_seen = model
+        .config
+        .class_colors
+        .as_ref()
+        .expect("color constancy keeps the classes' colors")
+        .iter()
+        .filter(|c| c.is_some())
+        .count();
+    assert!(classes_seen >= 2, "{:?}", model.config.class_colors);
+    let dusk_sample: Vec<BevImage> = dusk
+        .iter()
+        .zip(&test_data)
+        .map(|(image, (s, _))| BevImage {
+            rgb: image.clone(),
+            visible: s.visible.to_vec(),
+        })
+        .collect();
+    let served_gains = model.recording_gains(&dusk_sample).unwrap();
+    for (g, d) in served_gains.gains().iter().zip(dimming) {
+        assert!((g * d - 1.0).abs() < 0.15, "class gain {g} for dimming {d}");
+    }
     let agreement = |scale: ColorGains| {
         let (mut same, mut seen) = (0usize, 0usize);
         for (image, (s, _)) in dusk.iter().zip(&test_data).take(6) {
@@ -301,6 +325,7 @@ fn a_short_training_on_weak_labels_beats_chance_and_reloads_identically() {
     )
     .unwrap();
     assert_eq!(tuned.config.color_reference, model.config.color_reference);
+    assert_eq!(tuned.config.class_colors, model.config.class_colors);
     let (tuned_acc, _) = accuracy(&tuned, &test_data[..4]);
     let (base_acc, _) = accuracy(&model, &test_data[..4]);
     assert!(

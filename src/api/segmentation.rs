@@ -19,14 +19,16 @@ use super::{ApiError, AppJson, AppQuery, BodyKind, Location, RouteSpec};
 use crate::cache::SharedLru;
 use crate::geometry::BevGrid;
 use crate::preprocess::views::{
-    recording_ground_color, warp_frame, ViewError, GROUND_COLOR_FRAMES,
+    recording_ground_sample, warp_frame, ViewError, GROUND_COLOR_FRAMES,
 };
 use crate::recording::manifest::CameraSpec;
-use crate::segmentation::{color_png, confidence_png, mask_png, Prediction, SegmentationModel};
+use crate::segmentation::{
+    color_png, confidence_png, mask_png, Prediction, SegmentationError, SegmentationModel,
+};
 use crate::service::AppState;
 use crate::store::models::{ModelKind, ModelRow};
 use crate::store::recordings;
-use crate::vision::{BevImage, BevWarp, ColorGains, GroundColor};
+use crate::vision::{BevImage, BevWarp, ColorGains};
 
 pub const ROUTES: &[RouteSpec] = &[
     RouteSpec {
@@ -72,18 +74,28 @@ impl Default for SegModelCache {
     }
 }
 
-/// Recordings' ground colors (color constancy) held in memory: measuring one warps 64 frames.
-const CACHED_GROUND_COLORS: usize = 64;
+/// Gains (color constancy) held in memory: measuring one warps and predicts 64 frames.
+const CACHED_RECORDING_GAINS: usize = 256;
 
-/// The ground color of each recording a mask was asked for, by recording id. A stored
-/// recording never changes, so an entry never goes stale.
+/// The color-constancy gains of each (model, recording) pair a mask was asked for: measuring
+/// them predicts the recording's ground sample. A stored model and recording never change,
+/// so an entry never goes stale.
 #[derive(Debug)]
-pub struct GroundColorCache(SharedLru<GroundColor>);
+pub struct RecordingGainsCache(SharedLru<ColorGains>);
 
-impl Default for GroundColorCache {
+impl Default for RecordingGainsCache {
     fn default() -> Self {
-        Self(SharedLru::new(CACHED_GROUND_COLORS))
+        Self(SharedLru::new(CACHED_RECORDING_GAINS))
     }
+}
+
+/// Why a mask's gains could not be measured.
+#[derive(Debug, thiserror::Error)]
+enum GainsError {
+    #[error(transparent)]
+    View(#[from] ViewError),
+    #[error(transparent)]
+    Model(SegmentationError),
 }
 
 /// The version's network, from the cache or loaded from its folder on the blocking pool.
@@ -195,8 +207,8 @@ async fn masks(
         })?;
     let frame_index = query.frame_index;
     let model = loaded_model(&state, &row).await?;
-    let colors = Arc::clone(&state.ground_colors);
-    let recording_id = query.recording_id.clone();
+    let cache = Arc::clone(&state.recording_gains);
+    let key = format!("{}/{}", row.id, query.recording_id);
     let handle = Arc::clone(&model);
     let (bev, gains) = tokio::task::spawn_blocking(move || {
         let bev = warp_frame(&input, frame_index)?;
@@ -204,20 +216,22 @@ async fn masks(
         if !lock().uses_color_constancy() {
             return Ok((bev, ColorGains::IDENTITY));
         }
-        // Measured without the model's lock: other masks of this model need not wait for it.
-        let color = colors.0.get_or_try_load(&recording_id, || {
-            recording_ground_color(&input, GROUND_COLOR_FRAMES)
+        let gains = cache.0.get_or_try_load(&key, || {
+            // Warped without the model's lock: other masks of this model need not wait.
+            let sample = recording_ground_sample(&input, GROUND_COLOR_FRAMES)?;
+            lock().recording_gains(&sample).map_err(GainsError::Model)
         })?;
-        Ok((bev, lock().color_gains(&color)))
+        Ok((bev, gains))
     })
     .await
     .map_err(|e| ApiError::internal("warp-join", e))?
     .map_err(|e| match e {
-        ViewError::NoSuchFrame { index, .. } => ApiError::NotFound {
+        GainsError::View(ViewError::NoSuchFrame { index, .. }) => ApiError::NotFound {
             kind: "frame",
             id: index.to_string(),
         },
-        other => ApiError::internal("frame-read", other),
+        GainsError::View(other) => ApiError::internal("frame-read", other),
+        GainsError::Model(e) => ApiError::internal("color-gains", e),
     })?;
     predict_png(model, bev, gains, format).await
 }

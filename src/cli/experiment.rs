@@ -1,6 +1,8 @@
 //! `terrasense experiment …`: the paper's tables reproduced on simulated drives.
 
-use super::{experiment_clustering, experiment_ladder, experiment_segmentation};
+use super::{
+    experiment_clustering, experiment_ladder, experiment_seed_spread, experiment_segmentation,
+};
 
 #[derive(Debug, clap::Args)]
 pub struct ExperimentArgs {
@@ -17,6 +19,9 @@ pub enum Which {
     /// The ladder: every stage in turn replaced by its ground truth, so each stage's loss is a
     /// number (issue 11).
     Ladder(experiment_ladder::LadderArgs),
+    /// One segmentation training configuration under several segmentation seeds: mean,
+    /// spread and worst seed of its held-out mIoU.
+    SegSeeds(experiment_seed_spread::SeedSpreadArgs),
 }
 
 pub fn run(args: ExperimentArgs) -> anyhow::Result<()> {
@@ -24,5 +29,6 @@ pub fn run(args: ExperimentArgs) -> anyhow::Result<()> {
         Which::Clustering(args) => experiment_clustering::run(args),
         Which::Segmentation(args) => experiment_segmentation::run(args),
         Which::Ladder(args) => experiment_ladder::run(args),
+        Which::SegSeeds(args) => experiment_seed_spread::run(args),
     }
 }

@@ -40,6 +40,13 @@ pub struct LadderArgs {
     /// spread between trainings on the same labels (default: the pipeline's).
     #[arg(long)]
     pub seg_seed: Option<u64>,
+    /// Serve the moving average of the segmentation weights with this decay per step
+    /// (default: the pipeline's).
+    #[arg(long, conflicts_with = "no_ema")]
+    pub ema_decay: Option<f64>,
+    /// Serve the last iterate of segmentation training, not the weight average.
+    #[arg(long)]
+    pub no_ema: bool,
     /// Where self-training's labels off the path come from: `confident` (each frame's own
     /// confident predictions) or `map` (the map fused from all of the drive's predictions)
     /// (default: the pipeline's).
@@ -113,6 +120,12 @@ pub fn run(args: LadderArgs) -> anyhow::Result<()> {
     }
     if let Some(seed) = args.seg_seed {
         config.segmentation.seed = seed;
+    }
+    if let Some(decay) = args.ema_decay {
+        config.segmentation.ema_decay = Some(decay);
+    }
+    if args.no_ema {
+        config.segmentation.ema_decay = None;
     }
     if let Some(labels) = args.self_training_labels {
         config.segmentation.self_training.labels = labels;

@@ -14,6 +14,7 @@ mod evaluate;
 mod experiment;
 mod experiment_clustering;
 mod experiment_ladder;
+mod experiment_seed_spread;
 mod experiment_segmentation;
 mod import_bag;
 mod simulate;

@@ -1246,6 +1246,7 @@ fn train_segmentation(
             parent: None,
         },
         color_reference: None,
+        class_colors: None,
     };
     let bev = s.drive.artifacts()?.manifest.bev;
     let mut labeller =

@@ -2,12 +2,14 @@
 //! ground truth. They call the library directly (no service), cache every drive's
 //! simulation, preprocessing and patch features under a work folder, and write Markdown
 //! results under `docs/results/`. `ladder` runs the whole method with each stage in turn
-//! replaced by its ground truth (issue 11).
+//! replaced by its ground truth (issue 11); `seed_spread` puts a mean and a worst seed on one
+//! segmentation training configuration.
 
 pub mod clustering;
 pub mod drives;
 pub mod ladder;
 pub mod route_picture;
+pub mod seed_spread;
 pub mod segmentation;
 
 pub use drives::{

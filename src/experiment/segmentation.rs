@@ -24,7 +24,7 @@ use crate::evaluate::metrics::{
     hungarian_max, Matching, SegmentationAccumulator, SegmentationScores, WeakLabelScores,
 };
 use crate::mapping::self_training_labeller;
-use crate::preprocess::views::{recording_ground_color, GROUND_COLOR_FRAMES};
+use crate::preprocess::views::{recording_ground_sample, GROUND_COLOR_FRAMES};
 use crate::preprocess::{Artifacts, PreprocessParams};
 use crate::segmentation::{
     color_png, dense_labels, palette, train_self_labelled, weak_label_image, ClipClusters,
@@ -34,7 +34,7 @@ use crate::segmentation::{
 use crate::simulate::gt::GroundTruth;
 use crate::simulate::Condition;
 use crate::vision::efficientnet::{weights_path, EfficientNetLite0};
-use crate::vision::ColorGains;
+use crate::vision::{BevImage, ColorGains, GroundColor};
 
 /// Label methods the clustering experiment writes, in the order of the table.
 pub const AUDIO_METHODS: [&str; 2] = ["se-r", "dec"];
@@ -194,7 +194,7 @@ fn copy_assignments(other: &Path, drive: &PreparedDrive) -> Result<(), Experimen
 }
 
 /// `assignments/ground-truth.json` from `gt/clips.csv`.
-fn write_ground_truth_assignments(drive: &PreparedDrive) -> Result<(), ExperimentError> {
+pub(crate) fn write_ground_truth_assignments(drive: &PreparedDrive) -> Result<(), ExperimentError> {
     if drive.assignments_path(GROUND_TRUTH_METHOD).is_file() {
         return Ok(());
     }
@@ -308,19 +308,39 @@ pub(crate) fn drive_gains(
     if !model.uses_color_constancy() {
         return Ok(ColorGains::IDENTITY);
     }
-    let dir = drive.bundle_dir();
-    let color = recording_ground_color(&bundle_input(&dir)?, GROUND_COLOR_FRAMES)
-        .map_err(|e| ExperimentError::Other(format!("{}: {e}", dir.display())))?;
+    model
+        .recording_gains(&ground_sample(drive)?)
+        .map_err(seg_err)
+}
+
+/// The gray-world gains alone (the drive's mean ground color; what the service served before
+/// class colors), for comparison.
+pub(crate) fn gray_world_gains(
+    model: &SegmentationModel,
+    drive: &PreparedDrive,
+) -> Result<ColorGains, ExperimentError> {
+    let mut color = GroundColor::default();
+    for bev in ground_sample(drive)? {
+        color.add(&bev.rgb, &bev.visible);
+    }
     Ok(model.color_gains(&color))
 }
 
+fn ground_sample(drive: &PreparedDrive) -> Result<Vec<BevImage>, ExperimentError> {
+    let dir = drive.bundle_dir();
+    recording_ground_sample(&bundle_input(&dir)?, GROUND_COLOR_FRAMES)
+        .map_err(|e| ExperimentError::Other(format!("{}: {e}", dir.display())))
+}
+
 /// How frames reach a model when it is scored.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub(crate) enum FrameColors {
     /// Scaled by the model's color constancy per drive, as the service serves masks.
     AsServed,
     /// As recorded (what the model sees without color constancy).
     AsRecorded,
+    /// Scaled by these gains (every drive alike).
+    Given(ColorGains),
 }
 
 pub(crate) fn predict_drives(
@@ -348,6 +368,7 @@ pub(crate) fn predict_drives(
         let gains = match colors {
             FrameColors::AsServed => drive_gains(model, drive)?,
             FrameColors::AsRecorded => ColorGains::IDENTITY,
+            FrameColors::Given(gains) => gains,
         };
         for group in kept_frames(&artifacts, stride).chunks(8) {
             let images = group
@@ -493,6 +514,7 @@ fn train_model(
         },
         class_weights: Vec::new(),
         color_reference: None,
+        class_colors: None,
         lineage: Lineage {
             labels: source.name(),
             parent: init.map(|m| m.config.lineage.labels.clone()),

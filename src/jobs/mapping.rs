@@ -10,7 +10,7 @@ use super::registry::JobError;
 use super::stages::{resolve_recordings, retry, StageEnv};
 use crate::geometry::Trajectory;
 use crate::mapping::{FrameLabels, Fusion, MapBuilder, MapParams};
-use crate::preprocess::views::{recording_ground_color, warp_frame, GROUND_COLOR_FRAMES};
+use crate::preprocess::views::{recording_ground_sample, warp_frame, GROUND_COLOR_FRAMES};
 use crate::preprocess::{PreprocessParams, RecordingInput};
 use crate::segmentation::SegmentationModel;
 use crate::store::maps::{save_map, MapLineage};
@@ -42,8 +42,8 @@ fn recording_gains(
     if !model.uses_color_constancy() {
         return Ok(ColorGains::IDENTITY);
     }
-    let color = recording_ground_color(input, GROUND_COLOR_FRAMES).map_err(abort)?;
-    Ok(model.color_gains(&color))
+    let sample = recording_ground_sample(input, GROUND_COLOR_FRAMES).map_err(abort)?;
+    model.recording_gains(&sample).map_err(abort)
 }
 
 /// A recording's poses (the TUM trajectory of its bundle).

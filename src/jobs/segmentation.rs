@@ -331,6 +331,7 @@ pub fn train_segmentation_job(
             parent: None,
         },
         color_reference: None,
+        class_colors: None,
     };
     let bev = bev.ok_or_else(|| abort("the dataset has no recording"))?;
     let mut labeller =

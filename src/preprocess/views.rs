@@ -96,26 +96,38 @@ pub fn warp_frame(input: &RecordingInput, frame_index: usize) -> Result<BevImage
 /// for a stable mean (the ground of 64 frames is over a million pixels) and cheap to warp.
 pub const GROUND_COLOR_FRAMES: usize = 64;
 
+/// Up to `max_frames` evenly spaced frames of a recording warped into its BEV grid: the
+/// ground its color constancy is measured on ([`crate::vision::color`]).
+pub fn recording_ground_sample(
+    input: &RecordingInput,
+    max_frames: usize,
+) -> Result<Vec<BevImage>, ViewError> {
+    let n = input.frames.len();
+    let take = max_frames.min(n);
+    let camera = input.manifest.camera_model();
+    let warp = BevWarp::new(&input.bev, &camera);
+    (0..take)
+        .map(|k| {
+            let index = k * n / take;
+            let image = decode_frame(&input.frames[index].path, camera.width, camera.height)?;
+            warp.warp(&image).map_err(|e| {
+                ViewError::Preprocess(PreprocessError::Frame {
+                    index,
+                    message: e.to_string(),
+                })
+            })
+        })
+        .collect()
+}
+
 /// The mean color of the ground a recording sees, over up to `max_frames` evenly spaced
-/// frames (color constancy, [`crate::vision::color`]).
+/// frames (gray-world color constancy, [`crate::vision::color`]).
 pub fn recording_ground_color(
     input: &RecordingInput,
     max_frames: usize,
 ) -> Result<GroundColor, ViewError> {
-    let n = input.frames.len();
-    let take = max_frames.min(n);
     let mut color = GroundColor::default();
-    let camera = input.manifest.camera_model();
-    let warp = BevWarp::new(&input.bev, &camera);
-    for k in 0..take {
-        let index = k * n / take;
-        let image = decode_frame(&input.frames[index].path, camera.width, camera.height)?;
-        let bev = warp.warp(&image).map_err(|e| {
-            ViewError::Preprocess(PreprocessError::Frame {
-                index,
-                message: e.to_string(),
-            })
-        })?;
+    for bev in recording_ground_sample(input, max_frames)? {
         color.add(&bev.rgb, &bev.visible);
     }
     Ok(color)

@@ -11,6 +11,7 @@
 //! inference and the mask, color and confidence PNGs.
 
 pub mod augment;
+mod averaging;
 pub mod labels;
 pub mod loss;
 pub mod model;
@@ -31,8 +32,9 @@ pub use model::{SegNet, SegNetConfig};
 pub use predict::{color_png, confidence_png, mask_png, palette, Prediction};
 pub use self_training::{ConfidentPredictions, PseudoLabeller, PseudoLabels, SelfTraining};
 pub use train::{
-    train, train_self_labelled, EpochStats, Lineage, NoProgress, SegSample, SegmentationConfig,
-    SegmentationModel, TrainConfig, TrainProgress, TrainingCurve,
+    train, train_self_labelled, train_self_labelled_and_last_iterate, EpochStats, Lineage,
+    NoProgress, SegSample, SegmentationConfig, SegmentationModel, TrainConfig, TrainProgress,
+    TrainingCurve,
 };
 
 #[derive(Debug, thiserror::Error)]

@@ -6,7 +6,8 @@
 //! from the training labels' histogram; augmentation per sample per epoch. The decoder's
 //! initial weights come from `tch::manual_seed`, the encoder's from the ImageNet weights (or
 //! the `init` model when fine-tuning), the batch order and augmentations from a seeded ChaCha
-//! RNG, so a CPU run is reproducible. Samples stay u8 until their batch is built.
+//! RNG, so a CPU run is reproducible. Samples stay u8 until their batch is built. With
+//! `ema_decay` the model served is the moving average of its weights ([`super::averaging`]).
 
 use std::borrow::Cow;
 use std::collections::HashMap;
@@ -23,14 +24,16 @@ use serde::{Deserialize, Serialize};
 use tch::{nn, nn::OptimizerConfig, Device, Kind, Tensor};
 
 use super::augment::{AugmentConfig, Augmenter};
+use super::averaging::WeightAverage;
 use super::labels::{class_histogram, class_weights, WEIGHT_C};
 use super::loss::weighted_cross_entropy;
 use super::model::{SegNet, SegNetConfig, ENCODER};
 use super::self_training::{ConfidentPredictions, PseudoLabeller, PseudoLabels, SelfTraining};
 use super::SegmentationError;
 use crate::geometry::Pose;
-use crate::vision::color::{ColorGains, GroundColor, LinearRgb};
+use crate::vision::color::{ClassColors, ColorGains, GroundColor, LinearRgb};
 use crate::vision::efficientnet::weights_path;
+use crate::vision::BevImage;
 
 pub const WEIGHTS_FILE: &str = "weights.safetensors";
 pub const CONFIG_FILE: &str = "config.json";
@@ -87,6 +90,11 @@ pub struct TrainConfig {
     /// so that its ground's mean color matches the training set's, in training and wherever
     /// the model predicts. Off: frames are used as recorded.
     pub color_constancy: bool,
+    /// Serve the exponential moving average of the weights over the steps, with this decay
+    /// per step ([`super::averaging`]; [`DEFAULT_EMA_DECAY`]), instead of the last iterate.
+    /// The average is read out of the run and never steers it (self-training labels with the
+    /// live weights). `None`: the last iterate.
+    pub ema_decay: Option<f64>,
 }
 
 impl Default for TrainConfig {
@@ -105,6 +113,7 @@ impl Default for TrainConfig {
             imagenet_weights: None,
             self_training: SelfTraining::default(),
             color_constancy: true,
+            ema_decay: Some(DEFAULT_EMA_DECAY),
         }
     }
 }
@@ -148,6 +157,11 @@ impl TrainConfig {
                 ),
             );
         }
+        if let Some(decay) = self.ema_decay {
+            if !(0.0..1.0).contains(&decay) {
+                return bad("train.ema_decay", format!("must be in [0, 1), got {decay}"));
+            }
+        }
         if self.frozen_blocks > 16 {
             return bad(
                 "train.frozen_blocks",
@@ -183,6 +197,11 @@ pub struct SegmentationConfig {
     /// color constancy existed).
     #[serde(default)]
     pub color_reference: Option<LinearRgb>,
+    /// The mean linear color of each class's labelled training pixels (after the training
+    /// gains), for color constancy class by class ([`SegmentationModel::class_color_gains`]);
+    /// `None` where `color_reference` is, and for models saved before it existed.
+    #[serde(default)]
+    pub class_colors: Option<Vec<Option<LinearRgb>>>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -351,6 +370,12 @@ fn batch_tensors(
     Ok((xs, ys, labelled))
 }
 
+/// The weight average's decay per step by default: a horizon of about 200 steps, the last
+/// third of a default run (13 epochs of 50 batches). On two world pairs and three
+/// segmentation seeds each it scored at least the last iterate in 11 of 12 held-out
+/// comparisons (docs/results/seg-seeds.md).
+pub const DEFAULT_EMA_DECAY: f64 = 0.995;
+
 /// Frames per epoch unless configured ([`TrainConfig::frames_per_epoch`]).
 pub const DEFAULT_FRAMES_PER_EPOCH: usize = 400;
 
@@ -367,9 +392,18 @@ struct Trainer {
     total_steps: f64,
     total_epochs: usize,
     curve: TrainingCurve<EpochStats>,
+    average: Option<WeightAverage>,
 }
 
 impl Trainer {
+    /// Puts the weight average (if kept) into the net, or the live weights back.
+    fn swap_average(&mut self) -> Result<(), SegmentationError> {
+        match &mut self.average {
+            Some(average) => Ok(average.swap()?),
+            None => Ok(()),
+        }
+    }
+
     /// Epochs `epochs` of the run on `samples` with `labels` (one label image per sample),
     /// each pixel's loss weighted by its class's weight in `class_w`.
     fn run(
@@ -409,6 +443,9 @@ impl Trainer {
                 self.optimiser.zero_grad();
                 loss.f_backward()?;
                 self.optimiser.step();
+                if let Some(average) = &mut self.average {
+                    average.update()?;
+                }
                 loss_sum += loss.f_double_value(&[])?;
                 labelled_sum += labelled;
                 self.step += 1;
@@ -428,6 +465,14 @@ impl Trainer {
         Ok(())
     }
 }
+
+/// Pixels predicted less surely than this do not count towards a class's color.
+pub const CLASS_GAINS_MIN_CONFIDENCE: f32 = 0.5;
+
+/// Rounds of class-by-class gains from the gray-world gains ([`SegmentationModel::recording_gains`]):
+/// the first corrects most of a wrong light, the second what the first round's predictions
+/// got wrong under it.
+pub const CLASS_GAIN_ROUNDS: usize = 2;
 
 /// Frames predicted per batch when pseudo-labelling.
 const PSEUDO_LABEL_BATCH: usize = 8;
@@ -494,6 +539,16 @@ fn training_reference(samples: &[SegSample]) -> Option<LinearRgb> {
     all.mean()
 }
 
+/// The mean color of each class's labelled pixels over the training frames as the net sees
+/// them.
+fn class_colors(frames: &Frames, labels: &[&[u8]], k: usize) -> Vec<Option<LinearRgb>> {
+    let mut colors = ClassColors::new(k);
+    for (i, labels) in labels.iter().enumerate() {
+        colors.add(&frames.image(i), labels);
+    }
+    colors.means()
+}
+
 /// Each sample's gains toward `reference` (identity without one).
 fn sample_gains(samples: &[SegSample], reference: Option<LinearRgb>) -> Vec<ColorGains> {
     let Some(reference) = reference else {
@@ -548,6 +603,33 @@ pub fn train_self_labelled(
     progress: &dyn TrainProgress<EpochStats>,
     labeller: &mut dyn PseudoLabeller,
 ) -> Result<SegmentationModel, SegmentationError> {
+    let run = train_run(samples, config, init, device, progress, labeller, false)?;
+    Ok(run.0)
+}
+
+/// [`train_self_labelled`], and with `ema_decay` also the run's last iterate: the average
+/// and the last iterate of one run differ by the averaging alone (the experiments compare
+/// them; the average never steers the run).
+pub fn train_self_labelled_and_last_iterate(
+    samples: &[SegSample],
+    config: &SegmentationConfig,
+    init: Option<&SegmentationModel>,
+    device: Device,
+    progress: &dyn TrainProgress<EpochStats>,
+    labeller: &mut dyn PseudoLabeller,
+) -> Result<(SegmentationModel, Option<SegmentationModel>), SegmentationError> {
+    train_run(samples, config, init, device, progress, labeller, true)
+}
+
+fn train_run(
+    samples: &[SegSample],
+    config: &SegmentationConfig,
+    init: Option<&SegmentationModel>,
+    device: Device,
+    progress: &dyn TrainProgress<EpochStats>,
+    labeller: &mut dyn PseudoLabeller,
+    keep_last_iterate: bool,
+) -> Result<(SegmentationModel, Option<SegmentationModel>), SegmentationError> {
     config.net.validate()?;
     config.train.validate()?;
     check_samples(samples)?;
@@ -603,12 +685,18 @@ pub fn train_self_labelled(
         total_steps: (total_epochs * frames_per_epoch.div_ceil(tc.batch_size)) as f64,
         total_epochs,
         curve: TrainingCurve::default(),
+        average: tc.ema_decay.map(|decay| WeightAverage::new(&vs, decay)),
     };
     let given: Vec<&[u8]> = samples.iter().map(|s| s.labels.as_slice()).collect();
     trainer.run(&net, &frames, &given, &class_w, 0..tc.epochs, progress)?;
     let mut config = config.clone();
     config.class_weights = weights;
     config.color_reference = color_reference;
+    config.class_colors = match init {
+        Some(model) => model.config.class_colors.clone(),
+        None if color_reference.is_some() => Some(class_colors(&frames, &given, k)),
+        None => None,
+    };
     let mut model = SegmentationModel {
         vs,
         net,
@@ -629,8 +717,16 @@ pub fn train_self_labelled(
             progress,
         )?;
     }
+    let mut last_iterate = match keep_last_iterate && trainer.average.is_some() {
+        true => Some(model.duplicate()?),
+        false => None,
+    };
+    trainer.swap_average()?;
     model.curve = trainer.curve;
-    Ok(model)
+    if let Some(last) = &mut last_iterate {
+        last.curve = model.curve.clone();
+    }
+    Ok((model, last_iterate))
 }
 
 fn write_json<T: Serialize>(path: PathBuf, value: &T) -> Result<(), SegmentationError> {
@@ -679,6 +775,7 @@ impl SegmentationModel {
                 class_weights: vec![1.0; net.num_classes as usize],
                 lineage: Lineage::default(),
                 color_reference: None,
+                class_colors: None,
             },
             curve: TrainingCurve::default(),
             metrics: None,
@@ -701,6 +798,83 @@ impl SegmentationModel {
             (Some(reference), Some(mean)) => ColorGains::toward(reference, mean),
             _ => ColorGains::IDENTITY,
         }
+    }
+
+    /// The gains for a recording whose ground `sample` shows (BEV frames spread over it, as
+    /// recorded): the gray-world gains of their mean color ([`Self::color_gains`]), refined
+    /// class by class ([`Self::class_color_gains`], [`CLASS_GAIN_ROUNDS`] times) when the model
+    /// has class colors. Identity for a model without color constancy.
+    pub fn recording_gains(&self, sample: &[BevImage]) -> Result<ColorGains, SegmentationError> {
+        if !self.uses_color_constancy() {
+            return Ok(ColorGains::IDENTITY);
+        }
+        let mut color = GroundColor::default();
+        for bev in sample {
+            color.add(&bev.rgb, &bev.visible);
+        }
+        let frames: Vec<(&RgbImage, &[bool])> =
+            sample.iter().map(|b| (&b.rgb, &b.visible[..])).collect();
+        let mut gains = self.color_gains(&color);
+        if self.config.class_colors.is_some() {
+            for _ in 0..CLASS_GAIN_ROUNDS {
+                gains = self.class_color_gains(&frames, gains)?;
+            }
+        }
+        Ok(gains)
+    }
+
+    /// `gains` refined class by class: the frames (a recording's, as recorded) are predicted
+    /// with `gains` applied, and the gains that move each predicted class's color (over
+    /// pixels predicted with at least [`CLASS_GAINS_MIN_CONFIDENCE`]) to its training color
+    /// are returned ([`ColorGains::toward_classes`]). The drive's mean color moves with the mix
+    /// of terrains it sees as well as with the light; a class's color moves with the light
+    /// only. `gains` unchanged for a model without class colors or when no pixel is sure.
+    pub fn class_color_gains(
+        &self,
+        frames: &[(&RgbImage, &[bool])],
+        gains: ColorGains,
+    ) -> Result<ColorGains, SegmentationError> {
+        let Some(reference) = &self.config.class_colors else {
+            return Ok(gains);
+        };
+        let mut seen = ClassColors::new(self.num_classes());
+        for chunk in frames.chunks(PSEUDO_LABEL_BATCH) {
+            let scaled: Vec<RgbImage> = chunk.iter().map(|(im, _)| gains.applied(im)).collect();
+            let inputs: Vec<(&RgbImage, &[bool])> = scaled
+                .iter()
+                .zip(chunk)
+                .map(|(im, (_, v))| (im, *v))
+                .collect();
+            for ((image, _), p) in chunk.iter().zip(self.predict_batch(&inputs)?) {
+                let sure: Vec<u8> = p
+                    .classes
+                    .iter()
+                    .zip(&p.confidence)
+                    .map(|(&c, &q)| {
+                        if q >= CLASS_GAINS_MIN_CONFIDENCE {
+                            c
+                        } else {
+                            super::IGNORE
+                        }
+                    })
+                    .collect();
+                seen.add(image, &sure);
+            }
+        }
+        Ok(ColorGains::toward_classes(reference, &seen).unwrap_or(gains))
+    }
+
+    /// A copy with its own weights.
+    fn duplicate(&self) -> Result<SegmentationModel, SegmentationError> {
+        let (mut vs, net) = seeded_net(&self.config.net, self.config.train.seed, self.vs.device());
+        tch::no_grad(|| vs.copy(&self.vs))?;
+        Ok(SegmentationModel {
+            vs,
+            net,
+            config: self.config.clone(),
+            curve: self.curve.clone(),
+            metrics: self.metrics.clone(),
+        })
     }
 
     /// Whether predictions need the recording's ground color ([`Self::color_gains`]).
@@ -800,6 +974,7 @@ mod tests {
             class_weights: Vec::new(),
             lineage: Lineage::default(),
             color_reference: None,
+            class_colors: None,
         }
     }
 
@@ -834,6 +1009,40 @@ mod tests {
             vec![5 * per_frame; 2]
         );
         assert_eq!(labelled_per_epoch(&samples, None), vec![5 * per_frame; 2]);
+    }
+
+    /// The decoder's output weights after training with `ema_decay`.
+    fn trained_weights(samples: &[SegSample], ema_decay: Option<f64>) -> Tensor {
+        let mut config = config(None);
+        config.train.ema_decay = ema_decay;
+        let model = train(samples, &config, None, Device::Cpu, &NoProgress).unwrap();
+        let mut variables: Vec<_> = model.vs.variables().into_iter().collect();
+        variables.sort_by(|a, b| a.0.cmp(&b.0));
+        Tensor::cat(
+            &variables
+                .iter()
+                .filter(|(name, _)| name.starts_with("decoder"))
+                .map(|(_, t)| t.flatten(0, -1))
+                .collect::<Vec<_>>(),
+            0,
+        )
+    }
+
+    #[test]
+    fn weight_averaging_serves_the_average_and_a_zero_decay_the_last_iterate() {
+        let samples = frames(4, 32);
+        let last = trained_weights(&samples, None);
+        assert!(trained_weights(&samples, Some(0.0)).equal(&last));
+        let averaged = trained_weights(&samples, Some(0.9));
+        assert!(!averaged.allclose(&last, 1e-6, 1e-6, false));
+        assert!(averaged.isfinite().all().int64_value(&[]) == 1);
+        let err = TrainConfig {
+            ema_decay: Some(1.0),
+            ..TrainConfig::default()
+        }
+        .validate()
+        .unwrap_err();
+        assert!(err.to_string().contains("train.ema_decay"), "{err}");
     }
 
     #[test]

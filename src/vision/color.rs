@@ -80,6 +80,39 @@ impl GroundColor {
     }
 }
 
+/// The mean linear color of each class's pixels, labelled or predicted. The ratio of one
+/// class's color under two lights is the ratio of the lights whatever else the drives see, so
+/// gains fitted class by class ([`ColorGains::toward_classes`]) do not move with the mix of
+/// terrains the way a whole drive's mean does.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ClassColors(Vec<GroundColor>);
+
+impl ClassColors {
+    pub fn new(num_classes: usize) -> Self {
+        Self(vec![GroundColor::default(); num_classes])
+    }
+
+    /// Adds each pixel of `image` to the class `classes` gives it (row-major; a value past
+    /// the class count, such as the ignore label, is skipped).
+    pub fn add(&mut self, image: &RgbImage, classes: &[u8]) {
+        let table: [f32; 256] = std::array::from_fn(|v| u8_to_linear(v as u8));
+        for (p, &class) in image.pixels().zip(classes) {
+            let Some(color) = self.0.get_mut(class as usize) else {
+                continue;
+            };
+            for (sum, &v) in color.sum.iter_mut().zip(&p.0) {
+                *sum += table[v as usize] as f64;
+            }
+            color.pixels += 1;
+        }
+    }
+
+    /// Each class's mean (`None` for a class with no pixel or a black channel).
+    pub fn means(&self) -> Vec<Option<LinearRgb>> {
+        self.0.iter().map(GroundColor::mean).collect()
+    }
+}
+
 /// A mean color in linear light, [0, 1] per channel.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct LinearRgb(pub [f32; 3]);
@@ -96,6 +129,30 @@ impl ColorGains {
         Self(std::array::from_fn(|c| {
             (reference.0[c] / recording.0[c]).clamp(1.0 / MAX_GAIN, MAX_GAIN)
         }))
+    }
+
+    /// The gains that move the classes seen in `recording` to their colors in `reference`:
+    /// per channel the geometric mean of the classes' ratios, each class weighted by its pixels
+    /// in `recording`. `None` when no class has a color in both.
+    pub fn toward_classes(
+        reference: &[Option<LinearRgb>],
+        recording: &ClassColors,
+    ) -> Option<Self> {
+        let mut log_sum = [0f64; 3];
+        let mut weight = 0f64;
+        for (reference, seen) in reference.iter().zip(&recording.0) {
+            let (Some(r), Some(m)) = (reference, seen.mean()) else {
+                continue;
+            };
+            let w = seen.pixels as f64;
+            for (c, sum) in log_sum.iter_mut().enumerate() {
+                *sum += w * (r.0[c] as f64 / m.0[c] as f64).ln();
+            }
+            weight += w;
+        }
+        (weight > 0.0).then(|| {
+            Self(log_sum.map(|s| ((s / weight).exp() as f32).clamp(1.0 / MAX_GAIN, MAX_GAIN)))
+        })
     }
 
     pub fn gains(&self) -> [f32; 3] {
@@ -190,6 +247,45 @@ mod tests {
             .unwrap();
         // 8-bit quantisation of the dim frame loses up to a few levels.
         assert!(worst <= 4, "worst channel error {worst}");
+    }
+
+    #[test]
+    fn class_gains_undo_the_light_whatever_the_mix_of_classes() {
+        // Two classes, dark and bright; the day drive sees mostly the dark one, the dusk drive
+        // (a third of the light, bluer) mostly the bright one.
+        let drive = |dark_share: f32, light: [f32; 3]| {
+            let image = RgbImage::from_fn(10, 10, |x, _| {
+                let base = if (x as f32) < 10.0 * dark_share {
+                    [0.05f32, 0.06, 0.04]
+                } else {
+                    [0.5, 0.45, 0.3]
+                };
+                Rgb(std::array::from_fn(|c| linear_to_u8(base[c] * light[c])))
+            });
+            let classes: Vec<u8> = (0..100)
+                .map(|i| u8::from((i % 10) as f32 >= 10.0 * dark_share))
+                .collect();
+            (image, classes)
+        };
+        let (day, day_classes) = drive(0.8, [1.0; 3]);
+        let (dusk, dusk_classes) = drive(0.2, [0.3, 0.33, 0.4]);
+        let mut reference = ClassColors::new(2);
+        reference.add(&day, &day_classes);
+        let mut seen = ClassColors::new(3);
+        seen.add(&dusk, &dusk_classes);
+        let gains = ColorGains::toward_classes(&reference.means(), &seen).unwrap();
+        for (g, light) in gains.gains().iter().zip([0.3f32, 0.33, 0.4]) {
+            assert!((g * light - 1.0).abs() < 0.05, "gain {g} for light {light}");
+        }
+        // A whole-drive mean reads the change of mix as a change of light.
+        let mean = |im: &RgbImage| {
+            let mut c = GroundColor::default();
+            c.add(im, &[true; 100]);
+            c.mean().unwrap()
+        };
+        let gray_world = ColorGains::toward(mean(&day), mean(&dusk));
+        assert!((gray_world.gains()[0] * 0.3 - 1.0).abs() > 0.3);
+        assert_eq!(ColorGains::toward_classes(&[None, None], &seen), None);
     }
 
     #[test]

@@ -8,5 +8,5 @@ pub mod efficientnet;
 pub mod patches;
 
 pub use bev_warp::{BevImage, BevWarp, WarpError};
-pub use color::{ColorGains, GroundColor, LinearRgb};
+pub use color::{ClassColors, ColorGains, GroundColor, LinearRgb};
 pub use patches::{choose_patch, PatchWindow, VisibilityIndex};

@@ -1,0 +1,450 @@
+//! The seed spread of segmentation training: one training configuration run under several
+//! segmentation seeds (decoder initialisation, batch order, augmentations) on the same drive
+//! and labels, each model scored on a held-out world's day and dusk drives as served (color
+//! constancy class by class), with gray-world gains alone, and as recorded. On short drives a
+//! single training says little (issue 11: two seeds 10 points apart with dense supervision);
+//! this puts a mean, a spread and a worst seed on a configuration, so two configurations
+//! compare by more than one draw each.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use serde::Serialize;
+use tch::Device;
+
+use super::drives::{prepare_drive, DriveSpec, ExperimentError, PreparedDrive};
+use super::segmentation::{
+    drive_gains, gray_world_gains, pixel_matching, predict_drives, samples, score,
+    write_ground_truth_assignments, FrameColors, LabelSource, Log, GROUND_TRUTH_METHOD,
+};
+use crate::evaluate::metrics::SegmentationScores;
+use crate::evaluate::Truth;
+use crate::mapping::self_training_labeller;
+use crate::preprocess::PreprocessParams;
+use crate::segmentation::{
+    train_self_labelled_and_last_iterate, Lineage, SegNetConfig, SegmentationConfig,
+    SegmentationModel, TrainConfig, IGNORE,
+};
+use crate::vision::efficientnet::{weights_path, EfficientNetLite0};
+
+/// Which labels the models train on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize)]
+pub enum SpreadLabels {
+    /// Every kept frame's dense ground-truth mask (the ladder's ceiling).
+    Dense,
+    /// The path cells labelled by each clip's true class (the ladder's rung 2).
+    TrueClips,
+}
+
+#[derive(Debug, Clone)]
+pub struct SeedSpreadConfig {
+    pub work_dir: PathBuf,
+    pub out: PathBuf,
+    pub minutes: f64,
+    /// The training drive's world.
+    pub seed: u64,
+    /// The world of the held-out day and dusk drives.
+    pub held_out_seed: u64,
+    pub labels: SpreadLabels,
+    pub seg_seeds: Vec<u64>,
+    /// The `train_segmentation` job's settings (its seed is replaced by each of `seg_seeds`).
+    pub train: TrainConfig,
+    pub eval_stride: usize,
+    pub device: Device,
+    pub command: String,
+}
+
+/// Which weights of a run a row scores.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+pub enum Weights {
+    LastIterate,
+    /// The moving average (`ema_decay`).
+    Average,
+}
+
+impl Weights {
+    fn words(self) -> &'static str {
+        match self {
+            Weights::LastIterate => "last iterate",
+            Weights::Average => "weight average",
+        }
+    }
+}
+
+/// The weights a trained model serves.
+fn served_weights(model: &SegmentationModel) -> Weights {
+    match model.config.train.ema_decay {
+        Some(_) => Weights::Average,
+        None => Weights::LastIterate,
+    }
+}
+
+/// One model's held-out scores: as served (color constancy class by class), with the
+/// gray-world gains alone, and as recorded.
+#[derive(Debug, Clone, Serialize)]
+pub struct RowScores {
+    pub day: SegmentationScores,
+    pub day_gray_world: SegmentationScores,
+    pub day_as_recorded: SegmentationScores,
+    pub dusk: SegmentationScores,
+    pub dusk_gray_world: SegmentationScores,
+    pub dusk_as_recorded: SegmentationScores,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct SeedRow {
+    pub seg_seed: u64,
+    pub weights: Weights,
+    pub scores: RowScores,
+    /// The gains served per channel, day and dusk.
+    pub served_gains: [[f32; 3]; 2],
+    pub gray_world_gains: [[f32; 3]; 2],
+    pub train_seconds: f64,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct SeedSpreadReport {
+    pub classes: Vec<String>,
+    pub rows: Vec<SeedRow>,
+    pub seconds: f64,
+}
+
+pub fn run(
+    config: &SeedSpreadConfig,
+    log: &dyn Fn(&str),
+) -> Result<SeedSpreadReport, ExperimentError> {
+    if config.seg_seeds.is_empty() {
+        return Err(ExperimentError::Other("no --seg-seeds given".into()));
+    }
+    config
+        .train
+        .validate()
+        .map_err(|e| ExperimentError::Other(e.to_string()))?;
+    let started = Instant::now();
+    let prepare = |spec: DriveSpec| -> Result<PreparedDrive, ExperimentError> {
+        log(&format!("preparing {}", spec.name()));
+        let device = config.device;
+        prepare_drive(
+            &config.work_dir,
+            &spec,
+            &PreprocessParams::default(),
+            &mut || Ok(EfficientNetLite0::load(weights_path(), device)?),
+        )
+    };
+    let training = prepare(DriveSpec::day(config.seed, config.minutes))?;
+    let day = prepare(DriveSpec::day(config.held_out_seed, config.minutes))?;
+    let dusk = prepare(DriveSpec::dusk(config.held_out_seed, config.minutes))?;
+    let classes = Truth::load(&day.gt_dir())
+        .map_err(|e| ExperimentError::Other(e.to_string()))?
+        .classes()
+        .to_vec();
+    let train_samples = training_samples(&training, config.labels, classes.len())?;
+    log(&format!("{} training frames", train_samples.len()));
+    let mut report = SeedSpreadReport {
+        classes,
+        rows: Vec::new(),
+        seconds: 0.0,
+    };
+    for &seg_seed in &config.seg_seeds {
+        log(&format!("segmentation seed {seg_seed}"));
+        let clock = Instant::now();
+        let (served, last_iterate) = train(
+            config,
+            &training,
+            &train_samples,
+            report.classes.len(),
+            seg_seed,
+            log,
+        )?;
+        let train_seconds = clock.elapsed().as_secs_f64();
+        let models = [
+            last_iterate.as_ref().map(|m| (Weights::LastIterate, m)),
+            Some((served_weights(&served), &served)),
+        ];
+        for (weights, model) in models.into_iter().flatten() {
+            let row = score_model(config, model, &day, &dusk, report.classes.len())?;
+            report.rows.push(SeedRow {
+                seg_seed,
+                weights,
+                train_seconds,
+                ..row
+            });
+        }
+        report.seconds = started.elapsed().as_secs_f64();
+        write(config, &report)?;
+        log(&format!(
+            "seed {seg_seed}: day {:.1}, wrote {}",
+            100.0 * report.rows.last().map_or(0.0, |r| r.scores.day.miou),
+            config.out.display()
+        ));
+    }
+    Ok(report)
+}
+
+/// `model` on the held-out drives under every way of coloring their frames.
+fn score_model(
+    config: &SeedSpreadConfig,
+    model: &SegmentationModel,
+    day: &PreparedDrive,
+    dusk: &PreparedDrive,
+    num_classes: usize,
+) -> Result<SeedRow, ExperimentError> {
+    // Dense supervision trains class i on class i; clip labels are matched like clusters.
+    let identity = config.labels == SpreadLabels::Dense;
+    let on = |drive: &PreparedDrive, colors| -> Result<SegmentationScores, ExperimentError> {
+        let eval = predict_drives(
+            model,
+            std::slice::from_ref(drive),
+            None,
+            config.eval_stride,
+            colors,
+        )?;
+        let matching = pixel_matching(&eval, model.num_classes(), num_classes, identity);
+        Ok(score(&eval, &matching)?.0)
+    };
+    let gray_world = [
+        gray_world_gains(model, day)?,
+        gray_world_gains(model, dusk)?,
+    ];
+    Ok(SeedRow {
+        seg_seed: model.config.train.seed,
+        weights: Weights::LastIterate,
+        scores: RowScores {
+            day: on(day, FrameColors::AsServed)?,
+            day_as_recorded: on(day, FrameColors::AsRecorded)?,
+            day_gray_world: on(day, FrameColors::Given(gray_world[0]))?,
+            dusk: on(dusk, FrameColors::AsServed)?,
+            dusk_as_recorded: on(dusk, FrameColors::AsRecorded)?,
+            dusk_gray_world: on(dusk, FrameColors::Given(gray_world[1]))?,
+        },
+        served_gains: [
+            drive_gains(model, day)?.gains(),
+            drive_gains(model, dusk)?.gains(),
+        ],
+        gray_world_gains: gray_world.map(|g| g.gains()),
+        train_seconds: 0.0,
+    })
+}
+
+fn training_samples(
+    drive: &PreparedDrive,
+    labels: SpreadLabels,
+    num_classes: usize,
+) -> Result<Vec<crate::segmentation::SegSample>, ExperimentError> {
+    let source = match labels {
+        SpreadLabels::Dense => LabelSource::Dense,
+        SpreadLabels::TrueClips => {
+            write_ground_truth_assignments(drive)?;
+            LabelSource::Clips(GROUND_TRUTH_METHOD.into())
+        }
+    };
+    let mut out = samples(std::slice::from_ref(drive), &source, num_classes)?;
+    // As the job forms its samples: frames with no labelled pixel teach nothing.
+    out.retain(|s| s.labels.iter().any(|&l| l != IGNORE));
+    Ok(out)
+}
+
+fn train(
+    config: &SeedSpreadConfig,
+    drive: &PreparedDrive,
+    samples: &[crate::segmentation::SegSample],
+    num_classes: usize,
+    seg_seed: u64,
+    log: &dyn Fn(&str),
+) -> Result<(SegmentationModel, Option<SegmentationModel>), ExperimentError> {
+    let seg_config = SegmentationConfig {
+        net: SegNetConfig {
+            num_classes: num_classes as i64,
+            ..SegNetConfig::default()
+        },
+        train: TrainConfig {
+            seed: seg_seed,
+            ..config.train.clone()
+        },
+        class_weights: Vec::new(),
+        lineage: Lineage {
+            labels: format!("{:?}", config.labels),
+            parent: None,
+        },
+        color_reference: None,
+        class_colors: None,
+    };
+    let bev = drive.artifacts()?.manifest.bev;
+    let mut labeller = self_training_labeller(
+        &seg_config.train.self_training,
+        &bev,
+        seg_config.net.num_classes,
+    )
+    .map_err(|e| ExperimentError::Other(format!("self-training: {e}")))?;
+    train_self_labelled_and_last_iterate(
+        samples,
+        &seg_config,
+        None,
+        config.device,
+        &Log(log),
+        labeller.as_mut(),
+    )
+    .map_err(|e| ExperimentError::Other(e.to_string()))
+}
+
+fn pct(v: f64) -> String {
+    format!("{:.1}", 100.0 * v)
+}
+
+/// Mean, sample standard deviation, worst and best of `values`.
+fn spread(values: &[f64]) -> [f64; 4] {
+    let n = values.len() as f64;
+    let mean = values.iter().sum::<f64>() / n;
+    let var = match values.len() {
+        0 | 1 => 0.0,
+        _ => values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (n - 1.0),
+    };
+    let worst = values.iter().copied().fold(f64::INFINITY, f64::min);
+    let best = values.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    [mean, var.sqrt(), worst, best]
+}
+
+/// A column of the report: which of a row's scores it shows.
+type Column = fn(&RowScores) -> &SegmentationScores;
+
+impl SeedSpreadReport {
+    pub fn markdown(&self, config: &SeedSpreadConfig) -> String {
+        let columns: [(&str, Column); 6] = [
+            ("day, as served", |r| &r.day),
+            ("day, gray world", |r| &r.day_gray_world),
+            ("day, as recorded", |r| &r.day_as_recorded),
+            ("dusk, as served", |r| &r.dusk),
+            ("dusk, gray world", |r| &r.dusk_gray_world),
+            ("dusk, as recorded", |r| &r.dusk_as_recorded),
+        ];
+        let mut md = format!(
+            "# Segmentation seed spread: {} labels, world {} → held-out world {}\n\n\
+             Written by `{}` (`src/experiment/seed_spread.rs`) in {:.1} min on {:?}.\n\n\
+             Training drive `{}`; held-out `{}` and `{}` (never trained on), every {}-th kept \
+             frame scored. Training settings (the segmentation seed replaced per row): \
+             `{:?}`.\n\n",
+            match config.labels {
+                SpreadLabels::Dense => "dense ground-truth",
+                SpreadLabels::TrueClips => "true clip-class",
+            },
+            config.seed,
+            config.held_out_seed,
+            config.command,
+            self.seconds / 60.0,
+            config.device,
+            DriveSpec::day(config.seed, config.minutes).name(),
+            DriveSpec::day(config.held_out_seed, config.minutes).name(),
+            DriveSpec::dusk(config.held_out_seed, config.minutes).name(),
+            config.eval_stride,
+            config.train,
+        );
+        md.push_str("## Held-out mIoU (%) per segmentation seed\n\n| seed | weights |");
+        for (name, _) in &columns {
+            md.push_str(&format!(" {name} |"));
+        }
+        md.push_str(" training (s) |\n");
+        md.push_str(&"| --- ".repeat(columns.len() + 3));
+        md.push_str("|\n");
+        for row in &self.rows {
+            md.push_str(&format!("| {} | {} |", row.seg_seed, row.weights.words()));
+            for (_, get) in &columns {
+                md.push_str(&format!(" {} |", pct(get(&row.scores).miou)));
+            }
+            md.push_str(&format!(" {:.0} |\n", row.train_seconds));
+        }
+        md.push_str(
+            "\n## Over the seeds\n\n| weights | held-out mIoU (%) | mean | sd | worst | best |\n\
+             | --- | --- | --- | --- | --- | --- |\n",
+        );
+        for weights in [Weights::LastIterate, Weights::Average] {
+            let rows: Vec<&SeedRow> = self.rows.iter().filter(|r| r.weights == weights).collect();
+            if rows.is_empty() {
+                continue;
+            }
+            for (name, get) in &columns {
+                let values: Vec<f64> = rows.iter().map(|r| get(&r.scores).miou).collect();
+                let [mean, sd, worst, best] = spread(&values);
+                md.push_str(&format!(
+                    "| {} | {name} | {} | {} | {} | {} |\n",
+                    weights.words(),
+                    pct(mean),
+                    pct(sd),
+                    pct(worst),
+                    pct(best)
+                ));
+            }
+        }
+        md.push_str(
+            "\n## Color gains per channel (R, G, B): as served (class by class) / gray world\n\n\
+             | seed | weights | day | dusk |\n| --- | --- | --- | --- |\n",
+        );
+        let g = |g: [f32; 3]| format!("{:.2} {:.2} {:.2}", g[0], g[1], g[2]);
+        for row in &self.rows {
+            md.push_str(&format!(
+                "| {} | {} | {} / {} | {} / {} |\n",
+                row.seg_seed,
+                row.weights.words(),
+                g(row.served_gains[0]),
+                g(row.gray_world_gains[0]),
+                g(row.served_gains[1]),
+                g(row.gray_world_gains[1])
+            ));
+        }
+        md.push_str(
+            "\n## Held-out day IoU per class (%), as served: mean over the seeds (worst)\n\n\
+             | weights |",
+        );
+        for class in &self.classes {
+            md.push_str(&format!(" {class} |"));
+        }
+        md.push('\n');
+        md.push_str(&"| --- ".repeat(self.classes.len() + 1));
+        md.push_str("|\n");
+        for weights in [Weights::LastIterate, Weights::Average] {
+            let rows: Vec<&SeedRow> = self.rows.iter().filter(|r| r.weights == weights).collect();
+            if rows.is_empty() {
+                continue;
+            }
+            md.push_str(&format!("| {} |", weights.words()));
+            for c in 0..self.classes.len() {
+                let values: Vec<f64> = rows
+                    .iter()
+                    .filter_map(|r| r.scores.day.per_class_iou.get(c).copied().flatten())
+                    .collect();
+                match values.is_empty() {
+                    true => md.push_str(" – |"),
+                    false => {
+                        let [mean, _, worst, _] = spread(&values);
+                        md.push_str(&format!(" {} ({}) |", pct(mean), pct(worst)));
+                    }
+                }
+            }
+            md.push('\n');
+        }
+        md
+    }
+}
+
+fn write(config: &SeedSpreadConfig, report: &SeedSpreadReport) -> Result<(), ExperimentError> {
+    let io = |e: std::io::Error| ExperimentError::Other(format!("{}: {e}", config.out.display()));
+    if let Some(dir) = config.out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).map_err(io)?;
+    }
+    std::fs::write(&config.out, report.markdown(config)).map_err(io)?;
+    let json =
+        serde_json::to_string_pretty(report).map_err(|e| ExperimentError::Other(e.to_string()))?;
+    std::fs::write(config.out.with_extension("json"), json).map_err(io)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::spread;
+
+    #[test]
+    fn spread_is_mean_sample_sd_worst_best() {
+        let [mean, sd, worst, best] = spread(&[1.0, 2.0, 3.0, 6.0]);
+        assert_eq!((mean, worst, best), (3.0, 1.0, 6.0));
+        assert!((sd - (14.0f64 / 3.0).sqrt()).abs() < 1e-12);
+        assert_eq!(spread(&[0.5])[1], 0.0);
+    }
+}
