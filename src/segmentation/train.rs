@@ -549,18 +549,42 @@ fn class_colors(frames: &Frames, labels: &[&[u8]], k: usize) -> Vec<Option<Linea
     colors.means()
 }
 
-/// Each sample's gains toward `reference` (identity without one).
-fn sample_gains(samples: &[SegSample], reference: Option<LinearRgb>) -> Vec<ColorGains> {
+/// The mean color of each class's labelled pixels over `samples` as recorded.
+fn recorded_class_colors<'a>(
+    samples: impl IntoIterator<Item = &'a SegSample>,
+    k: usize,
+) -> ClassColors {
+    let mut colors = ClassColors::new(k);
+    for s in samples {
+        colors.add(&s.image, &s.labels);
+    }
+    colors
+}
+
+/// Each sample's gains: its recording's classes' colors (over its labelled pixels) toward
+/// `class_reference` where both know a class, else its recording's ground color toward
+/// `reference` (gray world); identity without a reference. One recording trained alone is
+/// its own reference: gains of exactly 1.
+fn sample_gains(
+    samples: &[SegSample],
+    reference: Option<LinearRgb>,
+    class_reference: Option<&[Option<LinearRgb>]>,
+    k: usize,
+) -> Vec<ColorGains> {
     let Some(reference) = reference else {
         return vec![ColorGains::IDENTITY; samples.len()];
     };
     let per_recording: HashMap<usize, ColorGains> = recording_colors(samples)
         .into_iter()
         .map(|(r, color)| {
-            let gains = color.mean().map_or(ColorGains::IDENTITY, |mean| {
+            let gray_world = color.mean().map_or(ColorGains::IDENTITY, |mean| {
                 ColorGains::toward(reference, mean)
             });
-            (r, gains)
+            let by_class = class_reference.and_then(|classes| {
+                let seen = recorded_class_colors(samples.iter().filter(|s| s.recording == r), k);
+                ColorGains::toward_classes(classes, &seen)
+            });
+            (r, by_class.unwrap_or(gray_world))
         })
         .collect();
     samples
@@ -665,9 +689,16 @@ fn train_run(
         None if tc.color_constancy => training_reference(samples),
         None => None,
     };
+    // The classes' colors recordings are scaled toward: the parent's when fine-tuning, else
+    // those of all training frames as recorded.
+    let class_reference = match init {
+        Some(model) => model.config.class_colors.clone(),
+        None if color_reference.is_some() => Some(recorded_class_colors(samples, k).means()),
+        None => None,
+    };
     let frames = Frames {
         samples,
-        gains: sample_gains(samples, color_reference),
+        gains: sample_gains(samples, color_reference, class_reference.as_deref(), k),
     };
     let total_epochs = tc.epochs + tc.self_training.epochs;
     let frames_per_epoch = tc
@@ -938,6 +969,7 @@ impl SegmentationModel {
 mod tests {
     use super::*;
     use crate::segmentation::augment::AugmentConfig;
+    use crate::segmentation::IGNORE;
 
     /// `n` frames of `side` × `side` pixels, every pixel seen and labelled (class by column).
     fn frames(n: usize, side: u32) -> Vec<SegSample> {
@@ -1043,6 +1075,36 @@ mod tests {
         .validate()
         .unwrap_err();
         assert!(err.to_string().contains("train.ema_decay"), "{err}");
+    }
+
+    #[test]
+    fn training_gains_are_one_alone_and_undo_the_light_class_by_class() {
+        let day = frames(4, 16);
+        let reference = training_reference(&day).unwrap();
+        let classes = recorded_class_colors(&day, 2).means();
+        let alone = sample_gains(&day, Some(reference), Some(&classes), 2);
+        assert!(alone.iter().all(ColorGains::is_identity), "{alone:?}");
+        // Fine-tuning on a dimmer recording that labels only class 1: that class's color
+        // against its training color gives the light.
+        let dimming = [0.5f32, 0.4, 0.3];
+        let dim = ColorGains::toward(LinearRgb(dimming), LinearRgb([1.0; 3]));
+        let dusk: Vec<SegSample> = day
+            .iter()
+            .map(|s| SegSample {
+                image: dim.applied(&s.image),
+                labels: s
+                    .labels
+                    .iter()
+                    .map(|&l| if l == 1 { 1 } else { IGNORE })
+                    .collect(),
+                recording: 1,
+                ..s.clone()
+            })
+            .collect();
+        let gains = sample_gains(&dusk, Some(reference), Some(&classes), 2)[0];
+        for (g, d) in gains.gains().iter().zip(dimming) {
+            assert!((g * d - 1.0).abs() < 0.05, "gain {g} for dimming {d}");
+        }
     }
 
     #[test]
