@@ -469,6 +469,13 @@ impl Trainer {
 /// Pixels predicted less surely than this do not count towards a class's color.
 pub const CLASS_GAINS_MIN_CONFIDENCE: f32 = 0.5;
 
+/// How far class-by-class gains may move from the gray-world gains, per channel either way.
+/// A precaution, not a measured need: they lean on the model's predictions, and a poor model
+/// (one that calls most of a drive one class) would read its own errors as light. On the 12
+/// models of docs/results/seg-seeds.md the correction stayed within 0.78–1.11 × gray world,
+/// so the bound never bound there.
+pub const MAX_CLASS_CORRECTION: f32 = 1.5;
+
 /// Rounds of class-by-class gains from the gray-world gains ([`SegmentationModel::recording_gains`]):
 /// the first corrects most of a wrong light, the second what the first round's predictions
 /// got wrong under it.
@@ -584,6 +591,7 @@ fn sample_gains(
                 let seen = recorded_class_colors(samples.iter().filter(|s| s.recording == r), k);
                 ColorGains::toward_classes(classes, &seen)
             });
+            let by_class = by_class.map(|g| g.within(gray_world, MAX_CLASS_CORRECTION));
             (r, by_class.unwrap_or(gray_world))
         })
         .collect();
@@ -833,8 +841,9 @@ impl SegmentationModel {
 
     /// The gains for a recording whose ground `sample` shows (BEV frames spread over it, as
     /// recorded): the gray-world gains of their mean color ([`Self::color_gains`]), refined
-    /// class by class ([`Self::class_color_gains`], [`CLASS_GAIN_ROUNDS`] times) when the model
-    /// has class colors. Identity for a model without color constancy.
+    /// class by class ([`Self::class_color_gains`], [`CLASS_GAIN_ROUNDS`] times, each kept
+    /// within [`MAX_CLASS_CORRECTION`] of gray world) when the model has class colors.
+    /// Identity for a model without color constancy.
     pub fn recording_gains(&self, sample: &[BevImage]) -> Result<ColorGains, SegmentationError> {
         if !self.uses_color_constancy() {
             return Ok(ColorGains::IDENTITY);
@@ -845,10 +854,13 @@ impl SegmentationModel {
         }
         let frames: Vec<(&RgbImage, &[bool])> =
             sample.iter().map(|b| (&b.rgb, &b.visible[..])).collect();
-        let mut gains = self.color_gains(&color);
+        let gray_world = self.color_gains(&color);
+        let mut gains = gray_world;
         if self.config.class_colors.is_some() {
             for _ in 0..CLASS_GAIN_ROUNDS {
-                gains = self.class_color_gains(&frames, gains)?;
+                gains = self
+                    .class_color_gains(&frames, gains)?
+                    .within(gray_world, MAX_CLASS_CORRECTION);
             }
         }
         Ok(gains)

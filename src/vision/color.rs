@@ -155,6 +155,13 @@ impl ColorGains {
         })
     }
 
+    /// These gains kept within `factor` of `center` either way, channel by channel.
+    pub fn within(self, center: ColorGains, factor: f32) -> Self {
+        Self(std::array::from_fn(|c| {
+            self.0[c].clamp(center.0[c] / factor, center.0[c] * factor)
+        }))
+    }
+
     pub fn gains(&self) -> [f32; 3] {
         self.0
     }
@@ -286,6 +293,13 @@ mod tests {
         let gray_world = ColorGains::toward(mean(&day), mean(&dusk));
         assert!((gray_world.gains()[0] * 0.3 - 1.0).abs() > 0.3);
         assert_eq!(ColorGains::toward_classes(&[None, None], &seen), None);
+    }
+
+    #[test]
+    fn within_keeps_each_channel_near_its_center() {
+        let center = ColorGains([1.0, 2.0, 4.0]);
+        let kept = ColorGains([0.2, 2.5, 9.0]).within(center, 1.5);
+        assert_eq!(kept.gains(), [1.0 / 1.5, 2.5, 6.0]);
     }
 
     #[test]

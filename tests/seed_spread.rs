@@ -1,0 +1,98 @@
+//! `experiment seg-seeds` on a tiny drive: one row per seed and served weights, the last
+//! iterate and the weight average of one run told apart, every score a fraction, and the
+//! report written. Needs the ImageNet weights (`make setup`); fails without them.
+
+use tch::Device;
+use terrasense::experiment::seed_spread::{self, SeedSpreadConfig, SpreadLabels, Weights};
+use terrasense::segmentation::TrainConfig;
+use terrasense::vision::efficientnet::weights_path;
+
+#[test]
+fn seed_spread_scores_both_weights_of_every_seed_and_writes_its_report() {
+    assert!(
+        weights_path().is_file(),
+        "no ImageNet weights at {}: `make setup` installs them",
+        weights_path().display()
+    );
+    tch::set_num_threads(1);
+    let out = tempfile::tempdir().unwrap();
+    let mut train = TrainConfig {
+        epochs: 1,
+        ..TrainConfig::default()
+    };
+    train.self_training.epochs = 0;
+    let config = SeedSpreadConfig {
+        work_dir: std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join("seed-spread"),
+        out: out.path().join("seg-seeds.md"),
+        minutes: 0.5,
+        seed: 211,
+        held_out_seed: 212,
+        labels: SpreadLabels::TrueClips,
+        seg_seeds: vec![0, 1],
+        train,
+        eval_stride: 4,
+        device: Device::Cpu,
+        command: "test".into(),
+    };
+    let report = seed_spread::run(&config, &|line| eprintln!("{line}")).unwrap();
+
+    let weights: Vec<(u64, Weights)> = report
+        .rows
+        .iter()
+        .map(|r| (r.seg_seed, r.weights))
+        .collect();
+    assert_eq!(
+        weights,
+        [
+            (0, Weights::LastIterate),
+            (0, Weights::Average),
+            (1, Weights::LastIterate),
+            (1, Weights::Average)
+        ]
+    );
+    for row in &report.rows {
+        let s = &row.scores;
+        for scores in [
+            &s.day,
+            &s.day_gray_world,
+            &s.day_as_recorded,
+            &s.dusk,
+            &s.dusk_gray_world,
+            &s.dusk_as_recorded,
+        ] {
+            assert!((0.0..=1.0).contains(&scores.miou), "{row:?}");
+            assert!(scores.masks > 0);
+        }
+        // The held-out day and dusk drives are one world and path under two lights, so the
+        // ratio of their gains is the simulator's ratio of the lights (day 3.0 / 3.0 / 2.9
+        // over dusk 1.05 / 0.78 / 0.70, src/simulate/render.rs), whatever the training
+        // drive's own light.
+        let [day, dusk] = row.served_gains;
+        for (c, light) in [3.0 / 1.05, 3.0 / 0.78, 2.9 / 0.70].into_iter().enumerate() {
+            let ratio = dusk[c] / day[c];
+            assert!(
+                (ratio / light - 1.0).abs() < 0.1,
+                "{row:?}: channel {c} {ratio} for {light}"
+            );
+        }
+    }
+    // The two models of one run differ (the average is not the last iterate), and the
+    // seeds are different runs.
+    assert_ne!(
+        report.rows[0].scores.day.confusion,
+        report.rows[1].scores.day.confusion
+    );
+    assert_ne!(
+        report.rows[0].scores.day.confusion,
+        report.rows[2].scores.day.confusion
+    );
+    let md = std::fs::read_to_string(&config.out).unwrap();
+    for section in [
+        "## Held-out mIoU (%) per segmentation seed",
+        "## Over the seeds",
+        "## Color gains per channel",
+    ] {
+        assert!(md.contains(section), "{section} missing:\n{md}");
+    }
+    assert!(config.out.with_extension("json").is_file());
+}
