@@ -35,6 +35,8 @@ pub enum ClusteringError {
     NonFinite { row: usize, dim: usize },
     #[error("{samples} embeddings cannot form k = {k} clusters")]
     TooFewSamples { samples: usize, k: usize },
+    #[error("{patches} patch slots for {embeddings} embeddings")]
+    PatchCount { embeddings: usize, patches: usize },
     #[error("k-means failed: {0}")]
     Fit(String),
 }

@@ -6,11 +6,14 @@
 //! restarts, or a Gaussian mixture on principal components ([`mixture`]) or self-tuning
 //! spectral clustering ([`spectral`]), behind one fitted model that also assigns new clips
 //! ([`terrains`]).
+//! The audio k-means runs at K + 1 and merges the two clusters whose terrain patches look the
+//! same ([`look`]).
 //! K itself can be chosen from the embeddings ([`k_choice`]).
 //! Triplet forming also needs exact nearest neighbours in embedding space ([`nearest`]).
 
 pub mod k_choice;
 pub mod kmeans;
+pub mod look;
 pub mod mixture;
 pub mod nearest;
 pub mod pca;
@@ -23,6 +26,6 @@ pub use mixture::{fit_mixture, MixtureFit, MixtureModel, MixtureParams};
 pub use nearest::{Neighbour, NeighbourIndex};
 pub use spectral::{fit_spectral, SpectralFit, SpectralModel, SpectralParams};
 pub use terrains::{
-    cluster_terrains, most_confident, Assignment, ClusteringMethod, TerrainClustering, TerrainFit,
-    TerrainModel, AUDIO_KMEANS_RUNS, LABEL_SHARE,
+    cluster_terrains, cluster_terrains_by_look, most_confident, Assignment, ClusteringMethod,
+    TerrainClustering, TerrainFit, TerrainModel, AUDIO_KMEANS_RUNS, LABEL_SHARE,
 };

@@ -7,6 +7,7 @@ use super::mixture::{fit_mixture, MixtureModel, MixtureParams};
 use super::spectral::{fit_spectral, SpectralModel, SpectralParams};
 
 use super::kmeans::cluster_sizes;
+use super::look::fit_kmeans_merged_by_look;
 use super::scatter::nearest_centroid;
 use super::{fit_kmeans, ClusteringError, KMeansParams};
 
@@ -87,9 +88,13 @@ impl TerrainClustering {
 #[serde(tag = "method", rename_all = "snake_case")]
 pub enum TerrainModel {
     GaussianMixture(MixtureModel),
-    /// k-means: the nearest centroid.
+    /// k-means: the nearest centroid's cluster.
     KMeans {
         centroids: Vec<Vec<f32>>,
+        /// The cluster of each centroid where two were merged by look ([`super::look`]);
+        /// absent, centroid `i` is cluster `i` (and in clusterings stored before merging).
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        cluster_of: Option<Vec<usize>>,
     },
     /// Spectral clustering: the vote of the nearest clustered clips.
     Spectral(SpectralModel),
@@ -99,7 +104,13 @@ impl TerrainModel {
     pub fn k(&self) -> usize {
         match self {
             Self::GaussianMixture(m) => m.k(),
-            Self::KMeans { centroids } => centroids.len(),
+            Self::KMeans {
+                centroids,
+                cluster_of,
+            } => cluster_of
+                .as_ref()
+                .and_then(|c| c.iter().max())
+                .map_or(centroids.len(), |&top| top + 1),
             Self::Spectral(m) => m.k,
         }
     }
@@ -108,7 +119,10 @@ impl TerrainModel {
     pub fn assign_all(&self, embeddings: &[Vec<f32>]) -> Result<Vec<usize>, ClusteringError> {
         match self {
             Self::GaussianMixture(m) => m.assign_all(embeddings),
-            Self::KMeans { centroids } => embeddings
+            Self::KMeans {
+                centroids,
+                cluster_of,
+            } => embeddings
                 .iter()
                 .map(|e| {
                     if centroids.first().is_some_and(|c| c.len() != e.len()) {
@@ -118,7 +132,8 @@ impl TerrainModel {
                             found: e.len(),
                         });
                     }
-                    nearest_centroid(centroids, e).ok_or(ClusteringError::Empty)
+                    let nearest = nearest_centroid(centroids, e).ok_or(ClusteringError::Empty)?;
+                    Ok(terrain_of_centroid(cluster_of.as_deref(), nearest))
                 })
                 .collect(),
             Self::Spectral(m) => Ok(m
@@ -146,14 +161,18 @@ impl TerrainModel {
                     confidence: p as f32,
                 })
                 .collect()),
-            Self::KMeans { centroids } => {
+            Self::KMeans {
+                centroids,
+                cluster_of,
+            } => {
                 let clusters = self.assign_all(embeddings)?;
+                let of = |c: usize| terrain_of_centroid(cluster_of.as_deref(), c);
                 Ok(embeddings
                     .iter()
                     .zip(clusters)
                     .map(|(e, cluster)| Assignment {
                         cluster,
-                        confidence: centroid_margin(centroids, e, cluster),
+                        confidence: centroid_margin(centroids, e, |c| of(c) == cluster),
                     })
                     .collect())
             }
@@ -166,7 +185,14 @@ impl TerrainModel {
     pub fn centroids(&self) -> Vec<Vec<f32>> {
         match self {
             Self::GaussianMixture(m) => m.centroids(),
-            Self::KMeans { centroids } => centroids.clone(),
+            Self::KMeans {
+                centroids,
+                cluster_of: None,
+            } => centroids.clone(),
+            Self::KMeans {
+                centroids,
+                cluster_of: Some(of),
+            } => merged_centroids(centroids, of, self.k()),
             Self::Spectral(m) => m.centroids(),
         }
     }
@@ -180,9 +206,37 @@ pub struct Assignment {
     pub confidence: f32,
 }
 
-/// (d₂ − d₁) / (d₂ + d₁) for the distance d₁ to `centroids[nearest]` and d₂ to the next one;
-/// 1 with a single centroid, 0 where the two are equally near.
-fn centroid_margin(centroids: &[Vec<f32>], x: &[f32], nearest: usize) -> f32 {
+/// The cluster of k-means centroid `c`: its own index unless clusters were merged.
+fn terrain_of_centroid(cluster_of: Option<&[usize]>, c: usize) -> usize {
+    cluster_of.and_then(|m| m.get(c).copied()).unwrap_or(c)
+}
+
+/// Each merged cluster's representative point: the mean of its centroids.
+fn merged_centroids(centroids: &[Vec<f32>], cluster_of: &[usize], k: usize) -> Vec<Vec<f32>> {
+    (0..k)
+        .map(|cluster| {
+            let members: Vec<&Vec<f32>> = centroids
+                .iter()
+                .zip(cluster_of)
+                .filter(|&(_, &c)| c == cluster)
+                .map(|(centroid, _)| centroid)
+                .collect();
+            let dim = centroids.first().map_or(0, Vec::len);
+            let mut mean = vec![0.0f32; dim];
+            for m in &members {
+                for (a, b) in mean.iter_mut().zip(m.iter()) {
+                    *a += b / members.len() as f32;
+                }
+            }
+            mean
+        })
+        .collect()
+}
+
+/// (d₂ − d₁) / (d₂ + d₁) for the distance d₁ to the nearest centroid of the clip's cluster
+/// (`ours` tells its centroids) and d₂ to the nearest of another cluster; 1 with a single
+/// cluster, 0 where the two are equally near.
+fn centroid_margin(centroids: &[Vec<f32>], x: &[f32], ours: impl Fn(usize) -> bool) -> f32 {
     let dist = |c: &[f32]| {
         c.iter()
             .zip(x)
@@ -190,13 +244,15 @@ fn centroid_margin(centroids: &[Vec<f32>], x: &[f32], nearest: usize) -> f32 {
             .sum::<f32>()
             .sqrt()
     };
-    let d1 = dist(&centroids[nearest]);
-    let d2 = centroids
-        .iter()
-        .enumerate()
-        .filter(|&(i, _)| i != nearest)
-        .map(|(_, c)| dist(c))
-        .fold(f32::INFINITY, f32::min);
+    let nearest = |mine: bool| {
+        centroids
+            .iter()
+            .enumerate()
+            .filter(|&(i, _)| ours(i) == mine)
+            .map(|(_, c)| dist(c))
+            .fold(f32::INFINITY, f32::min)
+    };
+    let (d1, d2) = (nearest(true), nearest(false));
     if !d2.is_finite() {
         return 1.0;
     }
@@ -260,6 +316,30 @@ impl TerrainFit {
     }
 }
 
+/// Clusters the embeddings (rows) into terrains as the `cluster` job does by default: k-means
+/// at K + 1 with the two clusters whose `patches` (one slot per embedding, `None` where the
+/// camera saw no patch) look the same merged ([`super::look`]); other methods, and k-means
+/// where no two clusters have patches, as [`cluster_terrains`].
+pub fn cluster_terrains_by_look(
+    embeddings: &[Vec<f32>],
+    patches: &[Option<Vec<f32>>],
+    params: &TerrainClustering,
+) -> Result<TerrainFit, ClusteringError> {
+    if let TerrainClustering::KMeans(p) = params {
+        if let Some(fit) = fit_kmeans_merged_by_look(embeddings, patches, p)? {
+            return Ok(TerrainFit {
+                assignments: fit.assignments,
+                model: TerrainModel::KMeans {
+                    centroids: fit.centroids,
+                    cluster_of: Some(fit.cluster_of),
+                },
+                fit_measure: ("inertia", fit.inertia),
+            });
+        }
+    }
+    cluster_terrains(embeddings, params)
+}
+
 /// Clusters the embeddings (rows) into terrains.
 pub fn cluster_terrains(
     embeddings: &[Vec<f32>],
@@ -280,6 +360,7 @@ pub fn cluster_terrains(
                 assignments: fit.assignments,
                 model: TerrainModel::KMeans {
                     centroids: fit.centroids,
+                    cluster_of: None,
                 },
                 fit_measure: ("inertia", fit.inertia),
             })
@@ -309,18 +390,47 @@ mod tests {
     #[test]
     fn the_margin_is_zero_between_two_centroids_and_grows_towards_one() {
         let centroids = vec![vec![0.0, 0.0], vec![4.0, 0.0]];
-        assert_eq!(centroid_margin(&centroids, &[2.0, 0.0], 0), 0.0);
+        let first = |c: usize| c == 0;
+        assert_eq!(centroid_margin(&centroids, &[2.0, 0.0], first), 0.0);
         // d1 = 1, d2 = 3: (3 - 1) / (3 + 1).
-        assert!((centroid_margin(&centroids, &[1.0, 0.0], 0) - 0.5).abs() < 1e-6);
-        assert_eq!(centroid_margin(&centroids, &[0.0, 0.0], 0), 1.0);
-        assert_eq!(centroid_margin(&centroids[..1], &[3.0, 0.0], 0), 1.0);
-        let model = TerrainModel::KMeans { centroids };
+        assert!((centroid_margin(&centroids, &[1.0, 0.0], first) - 0.5).abs() < 1e-6);
+        assert_eq!(centroid_margin(&centroids, &[0.0, 0.0], first), 1.0);
+        assert_eq!(centroid_margin(&centroids[..1], &[3.0, 0.0], first), 1.0);
+        let model = TerrainModel::KMeans {
+            centroids,
+            cluster_of: None,
+        };
         let assigned = model
             .assign_with_confidence(&[vec![3.0, 0.0], vec![1.9, 0.0]])
             .unwrap();
         assert_eq!(assigned[0].cluster, 1);
         assert_eq!(assigned[1].cluster, 0);
         assert!(assigned[0].confidence > assigned[1].confidence);
+    }
+
+    /// Centroids 0 and 2 are one terrain: a clip between them is sure of it, and the margin is
+    /// taken to the other terrain's centroid.
+    #[test]
+    fn a_merged_model_assigns_by_its_centroids_clusters() {
+        let model = TerrainModel::KMeans {
+            centroids: vec![vec![0.0, 0.0], vec![10.0, 0.0], vec![2.0, 0.0]],
+            cluster_of: Some(vec![0, 1, 0]),
+        };
+        assert_eq!(model.k(), 2);
+        let clips = [vec![1.0, 0.0], vec![2.5, 0.0], vec![9.0, 0.0]];
+        assert_eq!(model.assign_all(&clips).unwrap(), [0, 0, 1]);
+        let sure = model.assign_with_confidence(&clips).unwrap();
+        // d1 = 1 (either of its centroids), d2 = 9: (9 - 1) / (9 + 1).
+        assert!((sure[0].confidence - 0.8).abs() < 1e-6, "{sure:?}");
+        assert_eq!(model.centroids(), [vec![1.0, 0.0], vec![10.0, 0.0]]);
+        // Stored before merging: no `cluster_of`, each centroid its own cluster.
+        let old: TerrainModel =
+            serde_json::from_str(r#"{"method":"k_means","centroids":[[0.0],[1.0]]}"#).unwrap();
+        assert_eq!(old.k(), 2);
+        assert_eq!(
+            serde_json::to_value(&old).unwrap(),
+            serde_json::json!({"method": "k_means", "centroids": [[0.0], [1.0]]})
+        );
     }
 
     #[test]

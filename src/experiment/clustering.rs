@@ -24,10 +24,11 @@ use super::drives::{
 };
 use crate::audio::Spectrogram;
 use crate::clustering::k_choice::{self, choose_k, KChoice, KCriterion, K_RANGE};
+use crate::clustering::look::MERGE_BY_LOOK;
 use crate::clustering::{
-    cluster_terrains, fit_kmeans, most_confident, ClusteringError, KMeansFit, KMeansParams,
-    MixtureParams, SpectralParams, TerrainClustering, TerrainFit, TerrainModel, AUDIO_KMEANS_RUNS,
-    LABEL_SHARE,
+    cluster_terrains, cluster_terrains_by_look, fit_kmeans, most_confident, ClusteringError,
+    KMeansFit, KMeansParams, MixtureParams, SpectralParams, TerrainClustering, TerrainFit,
+    TerrainModel, AUDIO_KMEANS_RUNS, LABEL_SHARE,
 };
 use crate::embedding::triplets::{
     correct_share, unit_rows, ClipTime, PositiveGap, TripletError, TripletFormer, TripletMechanism,
@@ -545,10 +546,12 @@ pub struct KChoiceRow {
 }
 
 const IMAGE_KMEANS: &str = "image k-means";
+const SE_R_KMEANS_AT_K: &str = "SE-R, k-means at K (no merging by look)";
+const SE_R_MERGED_BY_LOOK: &str = "SE-R, k-means at K + 1 merged by look";
 const SE_R_KMEANS_10: &str = "SE-R, k-means with 10 restarts";
 const SE_R_MIXTURE: &str = "SE-R, Gaussian mixture";
 const SE_R_SPECTRAL: &str = "SE-R, self-tuning spectral";
-pub const METHODS: [&str; 10] = [
+pub const METHODS: [&str; 12] = [
     IMAGE_KMEANS,
     "AE",
     "DEC",
@@ -556,6 +559,8 @@ pub const METHODS: [&str; 10] = [
     "DCEC",
     "SE",
     "SE-R",
+    SE_R_KMEANS_AT_K,
+    SE_R_MERGED_BY_LOOK,
     SE_R_KMEANS_10,
     SE_R_MIXTURE,
     SE_R_SPECTRAL,
@@ -570,8 +575,26 @@ fn kmeans_on(embeddings: &[Vec<f32>], params: &KMeansParams) -> Result<KMeansFit
     Ok(fit_kmeans(embeddings, params)?)
 }
 
-fn cluster_on(embeddings: &[Vec<f32>], params: &TerrainClustering) -> Result<TerrainFit> {
-    Ok(cluster_terrains(embeddings, params)?)
+/// The embeddings clustered as the `cluster` job clusters them by default: k-means merged by
+/// the look of the clips' patches ([`MERGE_BY_LOOK`]).
+fn cluster_on(
+    data: &DriveData,
+    embeddings: &[Vec<f32>],
+    params: &TerrainClustering,
+) -> Result<TerrainFit> {
+    cluster_looking(data, embeddings, params, Look::default())
+}
+
+fn cluster_looking(
+    data: &DriveData,
+    embeddings: &[Vec<f32>],
+    params: &TerrainClustering,
+    look: Look,
+) -> Result<TerrainFit> {
+    Ok(match look {
+        Look::Merges => cluster_terrains_by_look(embeddings, &data.visual, params)?,
+        Look::Ignored => cluster_terrains(embeddings, params)?,
+    })
 }
 
 /// A method's model kept to label the held-out drives: embedding and its clustering.
@@ -601,9 +624,11 @@ fn schedule<'a>(
     }
 }
 
-/// Trains, embeds and clusters: the k-means fit on all slots and the training time.
+/// Trains, embeds and clusters (as the `cluster` job does): the clustering of all slots and
+/// the training time.
 fn train_and_cluster(
     exp: &ClusteringExperiment,
+    data: &DriveData,
     spectrograms: &[Spectrogram],
     triplets: EpochTriplets<'_>,
     beta: f64,
@@ -618,7 +643,11 @@ fn train_and_cluster(
         &NoProgress,
     )?;
     let train_s = start.elapsed().as_secs_f64();
-    let fit = cluster_on(&model.embed(spectrograms)?, &exp.audio_clustering(seed))?;
+    let fit = cluster_on(
+        data,
+        &model.embed(spectrograms)?,
+        &exp.audio_clustering(seed),
+    )?;
     Ok((model, fit, train_s))
 }
 
@@ -686,6 +715,7 @@ fn deep_clustering_runs(
         let tune_s = tune_start.elapsed().as_secs_f64();
         let own_head = data.score(&tuned.assignments, exp.k)?;
         let fit = cluster_on(
+            data,
             &tuned.embedding.embed(&data.spectrograms)?,
             &exp.audio_clustering(seed),
         )?;
@@ -735,6 +765,7 @@ fn autoencoder_runs(
     let mut runs = Vec::new();
     let (ae, ae_fit, ae_s) = train_and_cluster(
         exp,
+        data,
         &data.spectrograms,
         EpochTriplets::Fixed(&[]),
         0.0,
@@ -828,6 +859,7 @@ fn table_one(
     for &(name, beta) in methods {
         let (model, fit, train_s) = train_and_cluster(
             exp,
+            data,
             &data.spectrograms,
             schedule(exp, &former, &triplets, seed),
             beta,
@@ -898,6 +930,36 @@ fn k_choice_row(data: &DriveData, embeddings: &[Vec<f32>], seed: u64) -> Result<
     })
 }
 
+/// Whether the clusters' look merges two of them.
+#[derive(Clone, Copy, PartialEq)]
+enum Look {
+    /// k-means at K + 1, the two that look the same merged.
+    Merges,
+    /// k-means at K: the `cluster` job before the seventeenth session.
+    Ignored,
+}
+
+impl Default for Look {
+    /// As the `cluster` job does by default.
+    fn default() -> Self {
+        if MERGE_BY_LOOK {
+            Self::Merges
+        } else {
+            Self::Ignored
+        }
+    }
+}
+
+impl Look {
+    /// The other choice: the row beside the default.
+    fn other(self) -> Self {
+        match self {
+            Self::Merges => Self::Ignored,
+            Self::Ignored => Self::Merges,
+        }
+    }
+}
+
 /// The SE-R embedding clustered the other ways: k-means with linfa's 10 restarts (the earlier
 /// default), the Gaussian mixture and self-tuning spectral clustering, side by side with the
 /// default on the same embedding.
@@ -910,11 +972,21 @@ fn other_clusterings(
 ) -> Result<Vec<MethodRun>> {
     let alternatives = [
         (
+            if Look::default() == Look::Merges {
+                SE_R_KMEANS_AT_K
+            } else {
+                SE_R_MERGED_BY_LOOK
+            },
+            exp.audio_clustering(seed),
+            Look::default().other(),
+        ),
+        (
             SE_R_KMEANS_10,
             TerrainClustering::KMeans(KMeansParams {
                 n_runs: 10,
                 ..exp.kmeans(seed)
             }),
+            Look::default(),
         ),
         (
             SE_R_MIXTURE,
@@ -923,6 +995,7 @@ fn other_clusterings(
                 seed,
                 ..MixtureParams::default()
             }),
+            Look::default(),
         ),
         (
             SE_R_SPECTRAL,
@@ -930,12 +1003,13 @@ fn other_clusterings(
                 seed,
                 ..SpectralParams::with_k(exp.k)
             }),
+            Look::default(),
         ),
     ];
     alternatives
         .into_iter()
-        .map(|(method, params)| {
-            let fit = cluster_on(embeddings, &params)?;
+        .map(|(method, params, look)| {
+            let fit = cluster_looking(data, embeddings, &params, look)?;
             let score = data.score(&fit.assignments, exp.k)?;
             let labelling = data.labelling_score(&fit.model, embeddings, exp.k)?;
             log(&format!(
@@ -979,6 +1053,7 @@ fn ablation(
             let triplets = former.form(count, seed)?;
             let (_, fit, _) = train_and_cluster(
                 exp,
+                data,
                 &data.spectrograms,
                 schedule(exp, &former, &triplets, seed),
                 0.5,
@@ -1009,8 +1084,8 @@ fn se_pair(
     triplets: EpochTriplets<'_>,
     seed: u64,
 ) -> Result<(Score, Score)> {
-    let (_, se, _) = train_and_cluster(exp, spectrograms, triplets, 1.0, seed)?;
-    let (_, se_r, _) = train_and_cluster(exp, spectrograms, triplets, 0.5, seed)?;
+    let (_, se, _) = train_and_cluster(exp, data, spectrograms, triplets, 1.0, seed)?;
+    let (_, se_r, _) = train_and_cluster(exp, data, spectrograms, triplets, 0.5, seed)?;
     Ok((
         data.score(&se.assignments, exp.k)?,
         data.score(&se_r.assignments, exp.k)?,
@@ -1099,6 +1174,7 @@ pub fn run(
         let sweep = truth_triplets(&data.truth, triplets.len(), ratio, seed);
         let (_, fit, _) = train_and_cluster(
             exp,
+            &data,
             &data.spectrograms,
             EpochTriplets::Fixed(&sweep),
             0.5,
@@ -1280,7 +1356,12 @@ impl ClusteringReport {
         let audio_clustering = if exp.mixture_audio {
             "Gaussian mixture (full covariances on principal components, restarts from k-means starts)".to_string()
         } else {
-            format!("k-means (k-means++, {AUDIO_KMEANS_RUNS} restarts; image k-means 10)")
+            let merge = if MERGE_BY_LOOK {
+                format!(" at K + 1 with the two clusters whose patches look the same merged, as the `cluster` job does (row \"{SE_R_KMEANS_AT_K}\": the job before the seventeenth session)")
+            } else {
+                format!(" at K, as the `cluster` job does (row \"{SE_R_MERGED_BY_LOOK}\": merged by look, `kmeans.merge_by_look`)")
+            };
+            format!("k-means (k-means++, {AUDIO_KMEANS_RUNS} restarts; image k-means 10){merge}")
         };
         push(&mut md, &format!("Scoring: Hungarian accuracy and NMI over the clips the ground truth gives a class that also have a spectrogram and a terrain patch (the same clips for every method). Every method's embedding is clustered by the same {audio_clustering}; for DEC, IDEC and DCEC their own argmax-q assignment is shown too.\n"));
         push(

@@ -44,9 +44,10 @@ use super::segmentation::{
     bev_image, drive_gains, pixel_matching, predict_drives, samples, score, visibility,
     FrameColors, LabelSource, Log,
 };
+use crate::clustering::look::MERGE_BY_LOOK;
 use crate::clustering::{
-    cluster_terrains, most_confident, ClusteringError, ClusteringMethod, TerrainClustering,
-    LABEL_SHARE,
+    cluster_terrains, cluster_terrains_by_look, most_confident, ClusteringError, ClusteringMethod,
+    TerrainClustering, LABEL_SHARE,
 };
 use crate::embedding::triplets::{TripletError, TripletParams};
 use crate::embedding::{
@@ -1029,10 +1030,12 @@ fn cluster(
     data: &DriveData,
 ) -> Result<(Vec<usize>, Vec<bool>)> {
     let embeddings = model.embed(&data.spectrograms)?;
-    let fit = cluster_terrains(
-        &embeddings,
-        &TerrainClustering::with_method(config.clustering, config.k),
-    )?;
+    let params = TerrainClustering::with_method(config.clustering, config.k);
+    let fit = if MERGE_BY_LOOK {
+        cluster_terrains_by_look(&embeddings, &data.visual, &params)?
+    } else {
+        cluster_terrains(&embeddings, &params)?
+    };
     let scored = fit.model.assign_with_confidence(&embeddings)?;
     let confident = most_confident(&scored, config.k, config.label_share);
     Ok((fit.assignments, confident))
@@ -1046,6 +1049,11 @@ fn clustering_words(method: ClusteringMethod) -> String {
         ""
     };
     match TerrainClustering::with_method(method, 2) {
+        TerrainClustering::KMeans(p) if MERGE_BY_LOOK => format!(
+            "{default}k-means (k-means++, {} restarts) at K + 1, the two clusters whose patches \
+             look the same merged",
+            p.n_runs
+        ),
         TerrainClustering::KMeans(p) => {
             format!("{default}k-means (k-means++, {} restarts)", p.n_runs)
         }

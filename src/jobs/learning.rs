@@ -18,10 +18,11 @@ use super::stages::{
 use crate::audio::roughness::{clips_roughness, cluster_roughness, ClusterRoughness};
 use crate::audio::{decode_wav, Spectrogram};
 use crate::clustering::k_choice::{choose_k, KCriterion, K_RANGE};
+use crate::clustering::look::MERGE_BY_LOOK;
 use crate::clustering::scatter::{pca_2d, scatter_image};
 use crate::clustering::{
-    cluster_terrains, most_confident, ClusteringMethod, KMeansParams, MixtureParams,
-    SpectralParams, TerrainClustering, TerrainModel, AUDIO_KMEANS_RUNS,
+    cluster_terrains, cluster_terrains_by_look, most_confident, ClusteringMethod, KMeansParams,
+    MixtureParams, SpectralParams, TerrainClustering, TerrainModel, AUDIO_KMEANS_RUNS,
 };
 use crate::embedding::triplets::{ClipTime, TripletMechanism, TripletParams};
 use crate::embedding::{self, EmbeddingConfig, EmbeddingError, EpochLoss, TrainedEmbedding};
@@ -512,6 +513,11 @@ impl ClusterRequest {
         }
     }
 
+    /// Whether k-means runs at K + 1 and merges the two clusters that look the same.
+    fn merges_by_look(&self) -> bool {
+        self.method == ClusteringMethod::Kmeans && self.kmeans.merge_by_look
+    }
+
     fn clustering(&self, k: usize) -> TerrainClustering {
         match self.method {
             ClusteringMethod::GaussianMixture => {
@@ -548,6 +554,9 @@ struct KMeansSettings {
     n_runs: usize,
     max_iter: u64,
     seed: u64,
+    /// k-means at K + 1, the two clusters whose terrain patches look the same merged
+    /// (`clustering::look`; the default); false for k-means at K.
+    merge_by_look: bool,
 }
 
 impl Default for KMeansSettings {
@@ -557,6 +566,7 @@ impl Default for KMeansSettings {
             n_runs: AUDIO_KMEANS_RUNS,
             max_iter: d.max_iter,
             seed: d.seed,
+            merge_by_look: MERGE_BY_LOOK,
         }
     }
 }
@@ -611,11 +621,14 @@ where
 
 /// The kept clips of `recording_ids` with their spectrograms, preprocessed as `params` (made
 /// when missing).
+/// The recordings' kept clips, with their patch features when `with_patches` (computed where
+/// `train_audio` has not left them).
 fn recordings_clips(
     env: &StageEnv,
     ctx: &JobContext,
     recording_ids: &[String],
     params: &PreprocessParams,
+    with_patches: bool,
     (offset, scale): (f64, f64),
 ) -> Result<DatasetClips, JobError> {
     let mut data = DatasetClips {
@@ -623,16 +636,25 @@ fn recordings_clips(
         spectrograms: Vec::new(),
         visual: Vec::new(),
     };
+    let mut efficientnet = None;
     for (i, recording_id) in recording_ids.iter().enumerate() {
         let n = recording_ids.len() as f64;
-        let pre = preprocess_recording(
-            env,
-            ctx,
-            recording_id,
-            params,
-            (offset + scale * i as f64 / n, scale / n),
-        )?;
-        add_recording(env, &pre, None, &mut data)?;
+        let progress = (offset + scale * i as f64 / n, scale / n);
+        if with_patches {
+            let (pre, features) = ensure_patch_features(
+                env,
+                ctx,
+                recording_id,
+                params,
+                default_patch_batch(),
+                &mut efficientnet,
+                progress,
+            )?;
+            add_recording(env, &pre, Some(&features), &mut data)?;
+        } else {
+            let pre = preprocess_recording(env, ctx, recording_id, params, progress)?;
+            add_recording(env, &pre, None, &mut data)?;
+        }
     }
     Ok(data)
 }
@@ -663,6 +685,7 @@ pub fn cluster_job(env: &StageEnv, ctx: &JobContext) -> Result<serde_json::Value
         ctx,
         &recording_ids,
         &model.config.preprocess,
+        request.merges_by_look(),
         (0.0, 0.4),
     )?;
     if let TerrainK::Given(k) = classes {
@@ -694,7 +717,12 @@ pub fn cluster_job(env: &StageEnv, ctx: &JobContext) -> Result<serde_json::Value
     };
     let params = request.clustering(k);
     ctx.progress(0.6, CLUSTER, &format!("{}, k = {k}", params.name()));
-    let fit = cluster_terrains(&embeddings, &params).map_err(abort)?;
+    let fit = if request.merges_by_look() {
+        cluster_terrains_by_look(&embeddings, &data.visual, &params)
+    } else {
+        cluster_terrains(&embeddings, &params)
+    }
+    .map_err(abort)?;
     ctx.checkpoint()?;
 
     let confidences = fit
@@ -855,6 +883,7 @@ impl ClusterAssigner {
         let model = load_audio_model(env, ctx, &file.audio_model_id)?;
         let terrains = file.model.unwrap_or(TerrainModel::KMeans {
             centroids: file.centroids,
+            cluster_of: None,
         });
         Ok(Self {
             clustering_id: row.id,
