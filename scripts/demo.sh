@@ -13,6 +13,8 @@ port="${DEMO_PORT:-8080}"
 minutes="${DEMO_MINUTES:-3}"
 audio_epochs="${DEMO_AUDIO_EPOCHS:-100}"
 seg_epochs="${DEMO_SEG_EPOCHS:-3}"
+# Parameters of the pipeline's `cluster` stage, e.g. '{"kmeans":{"merge_by_look":false}}'.
+cluster_params="${DEMO_CLUSTER_PARAMS:-{\}}"
 url="http://127.0.0.1:$port"
 py=.venv/bin/python
 started=$(date +%s)
@@ -57,7 +59,7 @@ day="$(json 'd["id"]' <"$out/recording-day.json")"
 dusk="$(json 'd["id"]' <"$out/recording-dusk.json")"
 
 dataset="$(post /v1/datasets "{\"name\":\"demo day\",\"recording_ids\":[\"$day\"],\"num_classes\":5}" | json 'd["id"]')"
-params="{\"embedding\":{\"train\":{\"epochs\":$audio_epochs}},\"segmentation\":{\"train\":{\"epochs\":$seg_epochs}}}"
+params="{\"embedding\":{\"train\":{\"epochs\":$audio_epochs}},\"cluster\":$cluster_params,\"segmentation\":{\"train\":{\"epochs\":$seg_epochs}}}"
 echo "== POST /v1/jobs pipeline on dataset $dataset (audio epochs $audio_epochs, segmentation epochs $seg_epochs)"
 job="$(post /v1/jobs "{\"kind\":\"pipeline\",\"dataset_id\":\"$dataset\",\"params\":$params}" | json 'd["id"]')"
 while :; do
