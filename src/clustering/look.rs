@@ -30,11 +30,26 @@ pub fn patch_mixing(
     a: usize,
     b: usize,
 ) -> Option<f64> {
-    let members: Vec<(bool, Vec<f32>)> = patches
+    unit_mixing(&unit_patches(patches), clusters, a, b)
+}
+
+/// Every patch scaled to unit length once, so that each pair's cosines are dot products.
+fn unit_patches(patches: &[Option<Vec<f32>>]) -> Vec<Option<Vec<f32>>> {
+    patches.iter().map(|p| p.as_deref().map(unit)).collect()
+}
+
+/// [`patch_mixing`] of patches already of unit length.
+fn unit_mixing(
+    patches: &[Option<Vec<f32>>],
+    clusters: &[usize],
+    a: usize,
+    b: usize,
+) -> Option<f64> {
+    let members: Vec<(bool, &[f32])> = patches
         .iter()
         .zip(clusters)
         .filter(|&(_, &c)| c == a || c == b)
-        .filter_map(|(p, &c)| p.as_ref().map(|p| (c == b, unit(p))))
+        .filter_map(|(p, &c)| p.as_deref().map(|p| (c == b, p)))
         .collect();
     let in_b = members.iter().filter(|(is_b, _)| *is_b).count();
     if in_b == 0 || in_b == members.len() {
@@ -67,10 +82,11 @@ pub fn least_separable_pair(
     clusters: &[usize],
     k: usize,
 ) -> Option<(usize, usize, f64)> {
+    let unit = unit_patches(patches);
     let mut best: Option<(usize, usize, f64)> = None;
     for a in 0..k {
         for b in a + 1..k {
-            if let Some(m) = patch_mixing(patches, clusters, a, b) {
+            if let Some(m) = unit_mixing(&unit, clusters, a, b) {
                 if best.is_none_or(|(_, _, top)| m > top) {
                     best = Some((a, b, m));
                 }
