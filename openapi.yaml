@@ -1662,8 +1662,8 @@ components:
             `patch_batch_size`;
             result `audio_model_id`. `cluster`: `audio_model_id` (the dataset's newest when
             absent), `num_classes` (the dataset's K), `method` (kmeans|gaussian_mixture|spectral),
-            `kmeans` (`n_runs` 100, `max_iter`, `seed`, `merge_by_look` true: k-means at K + 1,
-            the two clusters whose terrain patches look the same merged), `mixture` (`components` 16 principal
+            `kmeans` (`n_runs` 100, `max_iter`, `seed`, `merge_by_look` true: k-means at K + 1 to
+            K + 3, the clusters whose terrain patches look the same merged back to K), `mixture` (`components` 16 principal
             components, `n_runs` 10, `seed`), `spectral` (`scale_neighbours` [5, 7, 10, 15, 20,
             30], `max_points` 3000, `vote_neighbours` 7, `n_runs` 20, `seed`: self-tuning
             spectral clustering at each scale and their consensus);

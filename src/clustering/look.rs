@@ -1,23 +1,37 @@
-//! Audio clusters merged by the look of their ground: k-means at K + 1, then the two clusters
-//! whose terrain patches the camera cannot tell apart joined into one.
+//! Audio clusters merged by the look of their ground: k-means with a few clusters more than
+//! there are terrains, then the clusters whose terrain patches the camera cannot tell apart
+//! joined until K are left.
 //!
 //! Why: on short drives k-means at K would rather cut one terrain in two by the robot's speed (a
 //! slow stretch sounds quieter and duller) and merge two small terrains than keep every terrain
-//! whole; the two solutions are close in inertia. One cluster more gives k-means room for the
-//! speed cut and the small terrains both; the cut is then undone by the paper's own premise read
-//! backwards: clips whose ground looks the same are one terrain. "Looks the same" is measured
-//! locally, as how mixed the two clusters' patches are among each other's nearest neighbours, so
-//! that two terrains whose patches are alike on average (asphalt and gravel, both grey) but
-//! apart up close still count as two (docs/embedding.md measures it).
+//! whole; the two solutions are close in inertia. Clusters beyond K give k-means room for the
+//! speed cuts and the small terrains both; the cuts are then undone by the paper's own premise
+//! read backwards: clips whose ground looks the same are one terrain. "Looks the same" is
+//! measured locally, as how mixed two clusters' patches are among each other's nearest
+//! neighbours, so that two terrains whose patches are alike on average (asphalt and gravel, both
+//! grey) but apart up close still count as two. How many clusters beyond K is read from the
+//! merges themselves: when there were fewer cuts than extra clusters, the last merges must join
+//! terrains the camera tells apart, and their mixing says so (docs/embedding.md measures it).
 
-use super::kmeans::cluster_sizes;
-use super::{fit_kmeans, ClusteringError, KMeansParams};
+use super::{fit_kmeans, ClusteringError, KMeansFit, KMeansParams};
 
 /// Whether the `cluster` job's k-means merges by look by default (`kmeans.merge_by_look`).
 pub const MERGE_BY_LOOK: bool = true;
 
 /// Nearest patches each patch is compared with when two clusters' mixing is measured.
 pub const LOOK_NEIGHBOURS: usize = 10;
+
+/// The most patches of one cluster that its mixing with another is measured on.
+pub const MAX_MIXING_PATCHES: usize = 500;
+
+/// The most clusters beyond K that k-means is given for cuts of one terrain (K + 1 up to
+/// K + this are each fitted and merged back).
+pub const MAX_EXTRA_CLUSTERS: usize = 3;
+
+/// The least patch mixing of a merge that joins parts of one terrain. Parts of one terrain
+/// cut by speed mixed 0.14–0.5 on the drives of docs/results/clustering-merge-by-look.md; a
+/// merge forced to join two terrains, 0.05–0.10.
+pub const MIN_MERGE_MIXING: f64 = 0.15;
 
 /// How mixed the patches of clusters `a` and `b` are: for each clip of either with a patch, the
 /// share of its [`LOOK_NEIGHBOURS`] nearest patches (by cosine, among the two clusters' clips)
@@ -45,16 +59,17 @@ fn unit_mixing(
     a: usize,
     b: usize,
 ) -> Option<f64> {
-    let members: Vec<(bool, &[f32])> = patches
-        .iter()
-        .zip(clusters)
-        .filter(|&(_, &c)| c == a || c == b)
-        .filter_map(|(p, &c)| p.as_deref().map(|p| (c == b, p)))
-        .collect();
-    let in_b = members.iter().filter(|(is_b, _)| *is_b).count();
-    if in_b == 0 || in_b == members.len() {
+    let of_a = sampled_patches(patches, clusters, a);
+    let of_b = sampled_patches(patches, clusters, b);
+    if of_a.is_empty() || of_b.is_empty() {
         return None;
     }
+    let in_b = of_b.len();
+    let members: Vec<(bool, &[f32])> = of_a
+        .into_iter()
+        .map(|p| (false, p))
+        .chain(of_b.into_iter().map(|p| (true, p)))
+        .collect();
     let neighbours = LOOK_NEIGHBOURS.min(members.len() - 1);
     let mut cross = [0.0f64; 2];
     for (i, (is_b, p)) in members.iter().enumerate() {
@@ -76,17 +91,47 @@ fn unit_mixing(
     Some(0.5 * (cross[0] / in_a as f64 + cross[1] / in_b as f64))
 }
 
+/// The patches of `cluster`'s clips, at most [`MAX_MIXING_PATCHES`] of them evenly spread over
+/// the clips: mixing is a mean over the clips, and all pairs of a whole fleet's clips would cost
+/// quadratic time for no better a mean.
+fn sampled_patches<'p>(
+    patches: &'p [Option<Vec<f32>>],
+    clusters: &[usize],
+    cluster: usize,
+) -> Vec<&'p [f32]> {
+    let all: Vec<&[f32]> = patches
+        .iter()
+        .zip(clusters)
+        .filter(|&(_, &c)| c == cluster)
+        .filter_map(|(p, _)| p.as_deref())
+        .collect();
+    if all.len() <= MAX_MIXING_PATCHES {
+        return all;
+    }
+    (0..MAX_MIXING_PATCHES)
+        .map(|i| all[i * all.len() / MAX_MIXING_PATCHES])
+        .collect()
+}
+
 /// The two clusters (`a < b`) whose patches mix most, and their mixing.
 pub fn least_separable_pair(
     patches: &[Option<Vec<f32>>],
     clusters: &[usize],
     k: usize,
 ) -> Option<(usize, usize, f64)> {
-    let unit = unit_patches(patches);
+    least_separable_unit_pair(&unit_patches(patches), clusters, k)
+}
+
+/// [`least_separable_pair`] of patches already of unit length.
+fn least_separable_unit_pair(
+    unit: &[Option<Vec<f32>>],
+    clusters: &[usize],
+    k: usize,
+) -> Option<(usize, usize, f64)> {
     let mut best: Option<(usize, usize, f64)> = None;
     for a in 0..k {
         for b in a + 1..k {
-            if let Some(m) = unit_mixing(&unit, clusters, a, b) {
+            if let Some(m) = unit_mixing(unit, clusters, a, b) {
                 if best.is_none_or(|(_, _, top)| m > top) {
                     best = Some((a, b, m));
                 }
@@ -101,19 +146,33 @@ pub fn least_separable_pair(
 pub struct MergedKMeansFit {
     /// Terrain cluster of each embedding, in `[0, k)`.
     pub assignments: Vec<usize>,
-    /// The K + 1 centroids k-means found.
+    /// The K + extra centroids k-means found.
     pub centroids: Vec<Vec<f32>>,
-    /// The terrain cluster of each centroid: two share one.
+    /// The terrain cluster of each centroid: merged ones share one.
     pub cluster_of: Vec<usize>,
-    /// The k-means inertia at K + 1.
+    /// The k-means inertia at K + extra.
     pub inertia: f64,
-    /// The merged pair's patch mixing.
-    pub mixing: f64,
+    /// The patch mixing of each merge, in the order they were made.
+    pub mixings: Vec<f64>,
 }
 
-/// k-means at `params.k + 1` on `embeddings`, the pair of clusters whose `patches` (one per
-/// embedding, `None` where the camera saw no patch) mix most merged into one. `None` when no two
-/// clusters both have patches; the caller then keeps plain k-means.
+impl MergedKMeansFit {
+    /// Clusters k-means was given beyond K.
+    pub fn extra_clusters(&self) -> usize {
+        self.mixings.len()
+    }
+
+    /// Whether every merge joined clusters the camera could not tell apart.
+    fn every_merge_confirmed(&self) -> bool {
+        self.mixings.iter().all(|&m| m >= MIN_MERGE_MIXING)
+    }
+}
+
+/// k-means at `params.k + extra` for every `extra` up to [`MAX_EXTRA_CLUSTERS`], each merged
+/// back to K by look ([`merge_down_by_look`]); the fit with the most extra clusters whose every
+/// merge mixes at least [`MIN_MERGE_MIXING`] is kept, else the one at K + 1. `patches` holds
+/// one slot per embedding (`None` where the camera saw no patch). `None` when no two clusters
+/// both have patches; the caller then keeps plain k-means.
 pub fn fit_kmeans_merged_by_look(
     embeddings: &[Vec<f32>],
     patches: &[Option<Vec<f32>>],
@@ -125,36 +184,60 @@ pub fn fit_kmeans_merged_by_look(
             patches: patches.len(),
         });
     }
-    let over = KMeansParams {
-        k: params.k + 1,
-        ..params.clone()
-    };
-    let fit = fit_kmeans(embeddings, &over)?;
-    let Some((a, b, mixing)) = least_separable_pair(patches, &fit.assignments, over.k) else {
-        return Ok(None);
-    };
-    // Centroid b joins a; the ones after b move down one.
-    let cluster_of: Vec<usize> = (0..over.k)
-        .map(|c| match c {
+    let unit = unit_patches(patches);
+    let mut merged = Vec::new();
+    for extra in 1..=MAX_EXTRA_CLUSTERS {
+        let over = KMeansParams {
+            k: params.k + extra,
+            ..params.clone()
+        };
+        if over.k > embeddings.len() {
+            break;
+        }
+        let fit = fit_kmeans(embeddings, &over)?;
+        merged.extend(merge_down_by_look(fit, &unit, params.k));
+    }
+    Ok(kept_fit(merged))
+}
+
+/// Of fits with ever more extra clusters, the last whose every merge is confirmed by look,
+/// else the first.
+fn kept_fit(fits: Vec<MergedKMeansFit>) -> Option<MergedKMeansFit> {
+    let confirmed = fits
+        .iter()
+        .rposition(MergedKMeansFit::every_merge_confirmed);
+    fits.into_iter().nth(confirmed.unwrap_or(0))
+}
+
+/// `fit`'s clusters merged, the pair that mixes most first, until `k` are left. `None` when a
+/// merge finds no two clusters that both have patches.
+fn merge_down_by_look(
+    fit: KMeansFit,
+    unit: &[Option<Vec<f32>>],
+    k: usize,
+) -> Option<MergedKMeansFit> {
+    let mut cluster_of: Vec<usize> = (0..fit.centroids.len()).collect();
+    let mut assignments = fit.assignments;
+    let mut mixings = Vec::new();
+    for clusters in (k + 1..=fit.centroids.len()).rev() {
+        let (a, b, mixing) = least_separable_unit_pair(unit, &assignments, clusters)?;
+        // Cluster b joins a; the ones after b move down one.
+        let joined = |c: usize| match c {
             c if c == b => a,
             c if c > b => c - 1,
             c => c,
-        })
-        .collect();
-    let assignments = fit.assignments.iter().map(|&c| cluster_of[c]).collect();
-    Ok(Some(MergedKMeansFit {
+        };
+        cluster_of.iter_mut().for_each(|c| *c = joined(*c));
+        assignments.iter_mut().for_each(|c| *c = joined(*c));
+        mixings.push(mixing);
+    }
+    Some(MergedKMeansFit {
         assignments,
         centroids: fit.centroids,
         cluster_of,
         inertia: fit.inertia,
-        mixing,
-    }))
-}
-
-impl MergedKMeansFit {
-    pub fn cluster_sizes(&self, k: usize) -> Vec<usize> {
-        cluster_sizes(&self.assignments, k)
-    }
+        mixings,
+    })
 }
 
 fn unit(v: &[f32]) -> Vec<f32> {
@@ -172,6 +255,7 @@ fn dot(a: &[f32], b: &[f32]) -> f32 {
 
 #[cfg(test)]
 mod tests {
+    use super::super::kmeans::cluster_sizes;
     use super::*;
 
     /// A patch of look `look` with a little per-clip variation.
@@ -230,14 +314,19 @@ mod tests {
         let fit = fit_kmeans_merged_by_look(&embeddings, &patches, &params)
             .unwrap()
             .unwrap();
-        assert_eq!(fit.centroids.len(), 3);
-        let mut sizes = fit.cluster_sizes(2);
+        assert_eq!(fit.centroids.len(), 2 + fit.extra_clusters());
+        assert_eq!(fit.cluster_of.len(), fit.centroids.len());
+        let mut sizes = cluster_sizes(&fit.assignments, 2);
         sizes.sort_unstable();
         assert_eq!(sizes, [20, 40]);
         let (x, y, z) = (fit.assignments[0], fit.assignments[1], fit.assignments[2]);
         assert_eq!(x, y);
         assert_ne!(x, z);
-        assert!(fit.mixing > 0.3);
+        assert!(
+            fit.mixings.iter().all(|&m| m >= MIN_MERGE_MIXING),
+            "{:?}",
+            fit.mixings
+        );
         assert_eq!(
             fit_kmeans_merged_by_look(&embeddings, &patches[1..], &params),
             Err(ClusteringError::PatchCount {
@@ -245,5 +334,93 @@ mod tests {
                 patches: 59
             })
         );
+    }
+
+    /// One terrain cut in three by speed: K + 1 cannot undo it, K + 2 can.
+    #[test]
+    fn a_terrain_cut_in_three_is_made_whole() {
+        let mut embeddings = Vec::new();
+        let mut patches = Vec::new();
+        for i in 0..20 {
+            let j = 0.01 * i as f32;
+            for (x, y, look) in [
+                (0.0, 0.0, 0),
+                (4.0, 0.0, 0),
+                (8.0, 0.0, 0),
+                (0.0, 6.0, 1),
+                (0.0, 12.0, 2),
+            ] {
+                embeddings.push(vec![x + j, y]);
+                patches.push(patch(look, i + x as usize));
+            }
+        }
+        let params = KMeansParams {
+            n_runs: 10,
+            ..KMeansParams::with_k(3)
+        };
+        let fit = fit_kmeans_merged_by_look(&embeddings, &patches, &params)
+            .unwrap()
+            .unwrap();
+        assert!(fit.extra_clusters() >= 2, "{:?}", fit.mixings);
+        let terrain = |group: usize| fit.assignments[group];
+        assert_eq!(terrain(0), terrain(1));
+        assert_eq!(terrain(0), terrain(2));
+        assert_ne!(terrain(0), terrain(3));
+        assert_ne!(terrain(3), terrain(4));
+        assert_ne!(terrain(0), terrain(4));
+    }
+
+    #[test]
+    fn large_clusters_are_measured_on_an_even_sample() {
+        let (mut patches, mut clusters) = (Vec::new(), Vec::new());
+        for i in 0..1200 {
+            patches.extend([patch(0, i), patch(0, i + 2), patch(1, i)]);
+            clusters.extend([0, 1, 2]);
+        }
+        assert_eq!(
+            sampled_patches(&patches, &clusters, 0).len(),
+            MAX_MIXING_PATCHES
+        );
+        let same = patch_mixing(&patches, &clusters, 0, 1).unwrap();
+        let apart = patch_mixing(&patches, &clusters, 0, 2).unwrap();
+        assert!(same > 0.3 && apart < 0.05, "{same} {apart}");
+    }
+
+    fn merged_with(mixings: &[f64]) -> MergedKMeansFit {
+        MergedKMeansFit {
+            assignments: vec![0],
+            centroids: vec![vec![0.0]; 1 + mixings.len()],
+            cluster_of: vec![0; 1 + mixings.len()],
+            inertia: 0.0,
+            mixings: mixings.to_vec(),
+        }
+    }
+
+    #[test]
+    fn the_most_extra_clusters_whose_merges_all_look_alike_are_kept() {
+        let extra = |fits: Vec<MergedKMeansFit>| kept_fit(fits).map(|f| f.extra_clusters());
+        assert_eq!(
+            extra(vec![
+                merged_with(&[0.4]),
+                merged_with(&[0.4, 0.3]),
+                merged_with(&[0.4, 0.3, 0.06])
+            ]),
+            Some(2)
+        );
+        // A later fit may be kept past an earlier one whose merges were not all confirmed.
+        assert_eq!(
+            extra(vec![
+                merged_with(&[0.4]),
+                merged_with(&[0.4, 0.1]),
+                merged_with(&[0.4, 0.3, 0.2])
+            ]),
+            Some(3)
+        );
+        // None confirmed: K + 1.
+        assert_eq!(
+            extra(vec![merged_with(&[0.05]), merged_with(&[0.3, 0.05])]),
+            Some(1)
+        );
+        assert_eq!(extra(Vec::new()), None);
     }
 }

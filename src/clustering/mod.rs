@@ -6,8 +6,8 @@
 //! restarts, or a Gaussian mixture on principal components ([`mixture`]) or self-tuning
 //! spectral clustering ([`spectral`]), behind one fitted model that also assigns new clips
 //! ([`terrains`]).
-//! The audio k-means runs at K + 1 and merges the two clusters whose terrain patches look the
-//! same ([`look`]).
+//! The audio k-means runs with up to three clusters more than K and merges back the clusters
+//! whose terrain patches look the same ([`look`]).
 //! K itself can be chosen from the embeddings ([`k_choice`]).
 //! Triplet forming also needs exact nearest neighbours in embedding space ([`nearest`]).
 

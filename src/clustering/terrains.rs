@@ -317,8 +317,8 @@ impl TerrainFit {
 }
 
 /// Clusters the embeddings (rows) into terrains as the `cluster` job does by default: k-means
-/// at K + 1 with the two clusters whose `patches` (one slot per embedding, `None` where the
-/// camera saw no patch) look the same merged ([`super::look`]); other methods, and k-means
+/// beyond K with the clusters whose `patches` (one slot per embedding, `None` where the camera
+/// saw no patch) look the same merged back to K ([`super::look`]); other methods, and k-means
 /// where no two clusters have patches, as [`cluster_terrains`].
 pub fn cluster_terrains_by_look(
     embeddings: &[Vec<f32>],

@@ -24,7 +24,7 @@ use super::drives::{
 };
 use crate::audio::Spectrogram;
 use crate::clustering::k_choice::{self, choose_k, KChoice, KCriterion, K_RANGE};
-use crate::clustering::look::MERGE_BY_LOOK;
+use crate::clustering::look::{MERGE_BY_LOOK, MIN_MERGE_MIXING};
 use crate::clustering::{
     cluster_terrains, cluster_terrains_by_look, fit_kmeans, most_confident, ClusteringError,
     KMeansFit, KMeansParams, MixtureParams, SpectralParams, TerrainClustering, TerrainFit,
@@ -547,7 +547,7 @@ pub struct KChoiceRow {
 
 const IMAGE_KMEANS: &str = "image k-means";
 const SE_R_KMEANS_AT_K: &str = "SE-R, k-means at K (no merging by look)";
-const SE_R_MERGED_BY_LOOK: &str = "SE-R, k-means at K + 1 merged by look";
+const SE_R_MERGED_BY_LOOK: &str = "SE-R, k-means beyond K merged by look";
 const SE_R_KMEANS_10: &str = "SE-R, k-means with 10 restarts";
 const SE_R_MIXTURE: &str = "SE-R, Gaussian mixture";
 const SE_R_SPECTRAL: &str = "SE-R, self-tuning spectral";
@@ -933,7 +933,7 @@ fn k_choice_row(data: &DriveData, embeddings: &[Vec<f32>], seed: u64) -> Result<
 /// Whether the clusters' look merges two of them.
 #[derive(Clone, Copy, PartialEq)]
 enum Look {
-    /// k-means at K + 1, the two that look the same merged.
+    /// k-means at K + 1 to K + 3, merged back to K by look (`clustering::look`).
     Merges,
     /// k-means at K: the `cluster` job before the seventeenth session.
     Ignored,
@@ -1357,7 +1357,7 @@ impl ClusteringReport {
             "Gaussian mixture (full covariances on principal components, restarts from k-means starts)".to_string()
         } else {
             let merge = if MERGE_BY_LOOK {
-                format!(" at K + 1 with the two clusters whose patches look the same merged, as the `cluster` job does (row \"{SE_R_KMEANS_AT_K}\": the job before the seventeenth session)")
+                format!(" at K + 1 to K + 3 merged back to K by look (the clusters whose patches mix most joined, the most extra clusters whose every merge mixes at least {MIN_MERGE_MIXING} kept), as the `cluster` job does (row \"{SE_R_KMEANS_AT_K}\": the job before the seventeenth session)")
             } else {
                 format!(" at K, as the `cluster` job does (row \"{SE_R_MERGED_BY_LOOK}\": merged by look, `kmeans.merge_by_look`)")
             };

@@ -1050,8 +1050,8 @@ fn clustering_words(method: ClusteringMethod) -> String {
     };
     match TerrainClustering::with_method(method, 2) {
         TerrainClustering::KMeans(p) if MERGE_BY_LOOK => format!(
-            "{default}k-means (k-means++, {} restarts) at K + 1, the two clusters whose patches \
-             look the same merged",
+            "{default}k-means (k-means++, {} restarts) at K + 1 to K + 3, merged back to K by \
+             the look of the clusters' patches",
             p.n_runs
         ),
         TerrainClustering::KMeans(p) => {

@@ -513,7 +513,7 @@ impl ClusterRequest {
         }
     }
 
-    /// Whether k-means runs at K + 1 and merges the two clusters that look the same.
+    /// Whether k-means runs beyond K and merges back the clusters that look the same.
     fn merges_by_look(&self) -> bool {
         self.method == ClusteringMethod::Kmeans && self.kmeans.merge_by_look
     }
@@ -554,8 +554,8 @@ struct KMeansSettings {
     n_runs: usize,
     max_iter: u64,
     seed: u64,
-    /// k-means at K + 1, the two clusters whose terrain patches look the same merged
-    /// (`clustering::look`; the default); false for k-means at K.
+    /// k-means at K + 1 to K + 3, the clusters whose terrain patches look the same merged back
+    /// to K (`clustering::look`; the default); false for k-means at K.
     merge_by_look: bool,
 }
 
