@@ -1658,7 +1658,9 @@ components:
             `embedding` (`net`: `l2_normalize` true, input, channels, embedding_dim; `train`:
             epochs 100, batch_size, beta 0.5 (1 = SE), margin 1, seed, optimiser, `augment`
             (`frequency_scale` S: each training view's spectrum scaled in frequency by a factor
-            from [1/S, S], `gain_db` G: its level moved by up to ±G dB; 1 and 0 turn it off))),
+            from [1/S, S], `gain_db` G: its level moved by up to ±G dB; 1 and 0 turn it off),
+            `reconstruct` anchors|all (anchors: SE-R's decoder reconstructs each triplet's
+            anchor, every clip with a patch once an epoch; all: positives and negatives too))),
             `patch_batch_size`;
             result `audio_model_id`. `cluster`: `audio_model_id` (the dataset's newest when
             absent), `num_classes` (the dataset's K), `method` (kmeans|gaussian_mixture|spectral),

@@ -20,40 +20,13 @@ py=.venv/bin/python
 started=$(date +%s)
 mkdir -p "$out"
 
-json() { "$py" -c "import json,sys; d=json.load(sys.stdin); print($1)"; }
-post() { curl -fsS -X POST -H 'content-type: application/json' -d "$2" "$url$1"; }
+. scripts/service-lib.sh
+start_service "$port"
 
-# A server left by an earlier demo is stopped first; its data folder is started afresh.
-if [ -f "$out/serve.pid" ] && kill -0 "$(cat "$out/serve.pid")" 2>/dev/null; then
-  kill "$(cat "$out/serve.pid")"; sleep 1
-fi
-rm -rf "$out/data"
-echo "== starting terrasense serve on $url (auth off: loopback only; log in $out/serve.log)"
-nohup "$bin" serve --data-dir "$out/data" --bind "127.0.0.1:$port" --auth off --workers 1 >"$out/serve.log" 2>&1 &
-echo $! >"$out/serve.pid"
-for _ in $(seq 100); do curl -fsS "$url/readyz" >/dev/null 2>&1 && break; sleep 0.2; done
-curl -fsS "$url/readyz" >/dev/null || { echo "the service did not start; see $out/serve.log"; exit 1; }
-
-simulate() { # name condition seed
-  echo "== simulating a ${minutes}-minute $2 drive (seed $3) into $out/sim-$1"
-  "$bin" simulate --seed "$3" --minutes "$minutes" --condition "$2" --out "$out/sim-$1" --dense-gt >"$out/sim-$1.json"
-  "$py" - "$out/sim-$1.json" <<'PY'
-import json, sys
-s = json.load(open(sys.argv[1]))
-names = ["asphalt", "grass", "cobblestone", "parking lot", "gravel"]
-shares = ", ".join(f"{n} {100*v:.0f}%" for n, v in zip(names, s["class_time_share"]))
-print(f"   {s['frames']} frames, {s['clips']} clips; time on terrain: {shares}")
-PY
-}
-upload() { # name
-  curl -fsS -X POST -H 'content-type: application/x-tar' --data-binary @"$out/sim-$1/bundle.tar" \
-    "$url/v1/recordings" >"$out/recording-$1.json"
-  json '"   POST /v1/recordings: "+d["id"]+", "+str(d["clips"])+" clips, "+str(d["frames"])+" frames"' <"$out/recording-$1.json"
-}
-simulate day day 7
+simulate day day 7 "$minutes"
 upload day
 # Dusk over another world: new terrain layout and the low light of the paper's dusk data.
-simulate dusk dusk 8
+simulate dusk dusk 8 "$minutes"
 upload dusk
 day="$(json 'd["id"]' <"$out/recording-day.json")"
 dusk="$(json 'd["id"]' <"$out/recording-dusk.json")"
@@ -62,18 +35,7 @@ dataset="$(post /v1/datasets "{\"name\":\"demo day\",\"recording_ids\":[\"$day\"
 params="{\"embedding\":{\"train\":{\"epochs\":$audio_epochs}},\"cluster\":$cluster_params,\"segmentation\":{\"train\":{\"epochs\":$seg_epochs}}}"
 echo "== POST /v1/jobs pipeline on dataset $dataset (audio epochs $audio_epochs, segmentation epochs $seg_epochs)"
 job="$(post /v1/jobs "{\"kind\":\"pipeline\",\"dataset_id\":\"$dataset\",\"params\":$params}" | json 'd["id"]')"
-while :; do
-  curl -fsS "$url/v1/jobs/$job" >"$out/pipeline.json"
-  status="$(json 'd["status"]' <"$out/pipeline.json")"
-  printf '\r   %-9s %3.0f%%  %-60.60s' "$status" "$(json 'd["progress"]*100' <"$out/pipeline.json")" "$(json 'd["message"] or ""' <"$out/pipeline.json")"
-  case "$status" in succeeded|failed|cancelled) break ;; esac
-  sleep 1
-done
-echo
-[ "$status" = succeeded ] || { echo "   the pipeline ended $status: $(json 'd["error"]' <"$out/pipeline.json")"; exit 1; }
-"$py" -c 'import json,sys
-for s in json.load(sys.stdin)["result"]["stages"]:
-    print("   %-44s %7.1f s%s" % (s["name"], s["seconds"], " (reused)" if s["reused"] else ""))' <"$out/pipeline.json"
+follow_job "$job" "$out/pipeline.json"
 clustering="$(json 'd["result"]["clustering_id"]' <"$out/pipeline.json")"
 model="$(json 'd["result"]["segmentation_model_id"]' <"$out/pipeline.json")"
 map="$(json 'd["result"]["map_id"]' <"$out/pipeline.json")"

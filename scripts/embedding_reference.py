@@ -66,6 +66,8 @@ def main():
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--epochs", type=int, default=8)
     ap.add_argument("--bands", type=int, default=64)
+    ap.add_argument("--reconstruct", choices=["anchors", "all"], default="anchors",
+                    help="which triplet members the decoder reconstructs (the Rust default: anchors)")
     args = ap.parse_args()
     global BANDS
     BANDS = args.bands
@@ -94,13 +96,14 @@ def main():
             z = net.encode(x)
             za, zp, zn = z[:b], z[b : 2 * b], z[2 * b :]
             lt = F.relu(((za - zp) ** 2).sum(1) - ((za - zn) ** 2).sum(1) + 1.0).mean()
-            lr = F.mse_loss(net.decode(z), x)
+            r = b if args.reconstruct == "anchors" else 3 * b
+            lr = F.mse_loss(net.decode(z[:r]), x[:r])
             loss = 0.5 * lt + 0.5 * lr
             opt.zero_grad()
             loss.backward()
             opt.step()
         rates.append(len(triplets) / (time.perf_counter() - start))
-    print(f"PyTorch eager SE-R {BANDS} bands, {args.threads} thread(s): triplets/s per epoch "
+    print(f"PyTorch eager SE-R {BANDS} bands, reconstructing {args.reconstruct}, {args.threads} thread(s): triplets/s per epoch "
           + ", ".join(f"{r:.1f}" for r in rates))
 
 

@@ -7,12 +7,13 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 use tch::Device;
-use terrasense::audio::Spectrogram;
+use terrasense::audio::{NormStats, Spectrogram};
 use terrasense::clustering::KMeansParams;
 use terrasense::embedding::triplets::{TripletFormer, TripletMechanism};
 use terrasense::embedding::{
     train, EmbeddingConfig, EmbeddingError, EpochLoss, EpochTriplets, InputFeatures, NetConfig,
-    NoProgress, SpectrumAugment, TrainConfig, TrainProgress, TrainedEmbedding, Triplet,
+    NoProgress, Reconstruct, SpectrumAugment, TrainConfig, TrainProgress, TrainedEmbedding,
+    Triplet,
 };
 
 const BANDS: usize = 24;
@@ -85,6 +86,22 @@ fn tiny_config(beta: f64, epochs: usize, seed: u64) -> EmbeddingConfig {
     }
 }
 
+/// Trains on one fixed triplet set on the CPU, with no progress reports.
+fn train_fixed(
+    clips: &[Spectrogram],
+    triplets: &[Triplet],
+    config: &EmbeddingConfig,
+) -> TrainedEmbedding {
+    train(
+        clips,
+        EpochTriplets::Fixed(triplets),
+        config,
+        Device::Cpu,
+        &NoProgress,
+    )
+    .unwrap()
+}
+
 fn distance2(a: &[f32], b: &[f32]) -> f32 {
     a.iter().zip(b).map(|(x, y)| (x - y).powi(2)).sum()
 }
@@ -124,14 +141,7 @@ fn se_r_separates_two_noise_colors() {
     tch::set_num_threads(1);
     let (clips, labels) = two_terrains(40, 1);
     let triplets = label_triplets(&labels, 320, 2);
-    let model = train(
-        &clips,
-        EpochTriplets::Fixed(&triplets),
-        &tiny_config(0.5, 20, 3),
-        Device::Cpu,
-        &NoProgress,
-    )
-    .unwrap();
+    let model = train_fixed(&clips, &triplets, &tiny_config(0.5, 20, 3));
     let curve = &model.curve.epochs;
     assert_eq!(curve.len(), 20);
     assert!(curve.iter().all(|e| e.reconstruction > 0.0));
@@ -157,22 +167,8 @@ fn the_same_seed_gives_the_same_weights() {
     let (clips, labels) = two_terrains(12, 5);
     let triplets = label_triplets(&labels, 48, 6);
     let config = tiny_config(0.5, 2, 7);
-    let a = train(
-        &clips,
-        EpochTriplets::Fixed(&triplets),
-        &config,
-        Device::Cpu,
-        &NoProgress,
-    )
-    .unwrap();
-    let b = train(
-        &clips,
-        EpochTriplets::Fixed(&triplets),
-        &config,
-        Device::Cpu,
-        &NoProgress,
-    )
-    .unwrap();
+    let a = train_fixed(&clips, &triplets, &config);
+    let b = train_fixed(&clips, &triplets, &config);
     let (va, vb) = (a.var_store().variables(), b.var_store().variables());
     assert_eq!(va.len(), vb.len());
     for (name, t) in &va {
@@ -180,14 +176,7 @@ fn the_same_seed_gives_the_same_weights() {
     }
     assert_eq!(a.curve, b.curve);
     // Another seed gives other weights (so the comparison above can fail).
-    let c = train(
-        &clips,
-        EpochTriplets::Fixed(&triplets),
-        &tiny_config(0.5, 2, 8),
-        Device::Cpu,
-        &NoProgress,
-    )
-    .unwrap();
+    let c = train_fixed(&clips, &triplets, &tiny_config(0.5, 2, 8));
     let vc = c.var_store().variables();
     assert!(va.iter().any(|(name, t)| !t.equal(&vc[name])));
 }
@@ -197,14 +186,7 @@ fn a_saved_version_embeds_identically() {
     tch::set_num_threads(1);
     let (clips, labels) = two_terrains(10, 11);
     let triplets = label_triplets(&labels, 30, 12);
-    let model = train(
-        &clips,
-        EpochTriplets::Fixed(&triplets),
-        &tiny_config(0.5, 2, 13),
-        Device::Cpu,
-        &NoProgress,
-    )
-    .unwrap();
+    let model = train_fixed(&clips, &triplets, &tiny_config(0.5, 2, 13));
     let dir = tempfile::tempdir().unwrap();
     let version = dir.path().join("v1");
     model.save(&version).unwrap();
@@ -286,14 +268,7 @@ fn redrawn_triplets_change_every_epoch_and_train_like_fixed_ones() {
     let fixed = former.form(20, 7).unwrap();
     let config = tiny_config(0.5, 3, 42);
     let a = train(&clips, redrawn, &config, Device::Cpu, &NoProgress).unwrap();
-    let b = train(
-        &clips,
-        EpochTriplets::Fixed(&fixed),
-        &config,
-        Device::Cpu,
-        &NoProgress,
-    )
-    .unwrap();
+    let b = train_fixed(&clips, &fixed, &config);
     // Epoch 0 draws with the base seed, so both runs start alike and then part.
     approx::assert_relative_eq!(
         a.curve.epochs[0].total,
@@ -308,30 +283,81 @@ fn se_trains_without_a_decoder_and_the_autoencoder_without_triplets() {
     tch::set_num_threads(1);
     let (clips, labels) = two_terrains(8, 21);
     let triplets = label_triplets(&labels, 16, 22);
-    let se = train(
-        &clips,
-        EpochTriplets::Fixed(&triplets),
-        &tiny_config(1.0, 2, 23),
-        Device::Cpu,
-        &NoProgress,
-    )
-    .unwrap();
+    let se = train_fixed(&clips, &triplets, &tiny_config(1.0, 2, 23));
     assert!(se.curve.epochs.iter().all(|e| e.reconstruction == 0.0));
     assert!(se.reconstruct(&clips).unwrap().is_none());
-    let ae = train(
-        &clips,
-        EpochTriplets::Fixed(&[]),
-        &tiny_config(0.0, 6, 24),
-        Device::Cpu,
-        &NoProgress,
-    )
-    .unwrap();
+    let ae = train_fixed(&clips, &[], &tiny_config(0.0, 6, 24));
     let curve = &ae.curve.epochs;
     assert!(curve.iter().all(|e| e.triplet == 0.0));
     assert!(
         curve[5].reconstruction < curve[0].reconstruction,
         "{curve:?}"
     );
+}
+
+/// Mean squared reconstruction error of `clips` in the encoder's normalised input units
+/// (the linear input view is the stored spectrogram, normalised by statistics fitted on
+/// `fitted`, the training set, as training fits them).
+fn reconstruction_error(
+    model: &TrainedEmbedding,
+    fitted: &[Spectrogram],
+    clips: &[Spectrogram],
+) -> f64 {
+    let norm = NormStats::fit(fitted).unwrap();
+    let decoded = model.reconstruct(clips).unwrap().unwrap();
+    let decoded: Vec<f32> = decoded.flatten(0, -1).try_into().unwrap();
+    let mut sum = 0.0f64;
+    for (i, clip) in clips.iter().enumerate() {
+        let mut x = clip.clone();
+        norm.apply(&mut x);
+        let out = &decoded[i * x.data.len()..(i + 1) * x.data.len()];
+        sum += x
+            .data
+            .iter()
+            .zip(out)
+            .map(|(a, b)| f64::from(a - b).powi(2))
+            .sum::<f64>();
+    }
+    sum / (clips.len() * clips[0].data.len()) as f64
+}
+
+#[test]
+fn se_r_reconstructs_the_anchors_by_default_or_every_triplet_member() {
+    tch::set_num_threads(1);
+    // Anchors of one color; positives and negatives of the other.
+    let (clips, labels) = two_terrains(16, 41);
+    let of =
+        |class: usize| -> Vec<usize> { (0..clips.len()).filter(|&i| labels[i] == class).collect() };
+    let (anchors, others) = (of(0), of(1));
+    let triplets: Vec<Triplet> = anchors
+        .iter()
+        .enumerate()
+        .map(|(k, &a)| Triplet {
+            anchor: a,
+            positive: others[k],
+            negative: others[(k + 1) % others.len()],
+        })
+        .collect();
+    let pick =
+        |idx: &[usize]| -> Vec<Spectrogram> { idx.iter().map(|&i| clips[i].clone()).collect() };
+    let (anchor_clips, other_clips) = (pick(&anchors), pick(&others));
+    let mut errors = Vec::new();
+    for reconstruct in [Reconstruct::Anchors, Reconstruct::All] {
+        let mut config = tiny_config(0.1, 40, 42);
+        config.train.reconstruct = reconstruct;
+        let model = train_fixed(&clips, &triplets, &config);
+        errors.push([
+            reconstruction_error(&model, &clips, &anchor_clips),
+            reconstruction_error(&model, &clips, &other_clips),
+        ]);
+    }
+    assert_eq!(TrainConfig::default().reconstruct, Reconstruct::Anchors);
+    let [[anchors_only_a, anchors_only_o], [all_a, all_o]] = [errors[0], errors[1]];
+    // Reconstructing only the anchors leaves the other color badly decoded; reconstructing
+    // every member decodes both alike.
+    assert!(anchors_only_o > 1.3 * anchors_only_a, "{errors:?}");
+    assert!(all_o < 0.8 * anchors_only_o, "{errors:?}");
+    assert!(all_o < 1.3 * all_a, "{errors:?}");
 }
 
 struct StopAfter {
@@ -550,7 +576,13 @@ fn default_size_training_speed() {
     {
         config.net.input = InputFeatures::Mel { bands: m };
     }
-    let input = format!("{:?} batch {}", config.net.input, config.train.batch_size);
+    if std::env::var("EMBED_BENCH_RECONSTRUCT").is_ok_and(|v| v == "all") {
+        config.train.reconstruct = Reconstruct::All;
+    }
+    let input = format!(
+        "{:?} batch {}, reconstructing {:?}",
+        config.net.input, config.train.batch_size, config.train.reconstruct
+    );
     let clock = EpochClock(RefCell::new(vec![std::time::Instant::now()]));
     train(
         &clips,

@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use anyhow::Context;
 use terrasense::device::DeviceChoice;
 use terrasense::embedding::triplets::TripletMechanism;
-use terrasense::embedding::SpectrumAugment;
+use terrasense::embedding::{Reconstruct, SpectrumAugment};
 use terrasense::experiment::clustering::{self, ClusteringExperiment};
 use terrasense::experiment::DriveSpec;
 use terrasense::simulate::Condition;
@@ -59,6 +59,9 @@ pub struct ClusteringArgs {
     /// Margin of the triplet loss (default: the pipeline's).
     #[arg(long)]
     pub margin: Option<f64>,
+    /// Which triplet members SE-R's decoder reconstructs (default: the pipeline's, anchors).
+    #[arg(long, value_enum)]
+    pub reconstruct: Option<ReconstructArg>,
     /// Seconds a nearest-neighbour positive lies at least from its anchor (default: the
     /// pipeline's; 0 is the paper's plain nearest neighbour).
     #[arg(long)]
@@ -166,6 +169,12 @@ fn experiment(args: &ClusteringArgs) -> anyhow::Result<ClusteringExperiment> {
     }
     exp.redraw_triplets = !args.fixed_triplets;
     exp.net.l2_normalize = !args.no_l2_normalize;
+    if let Some(r) = args.reconstruct {
+        exp.reconstruct = match r {
+            ReconstructArg::Anchors => Reconstruct::Anchors,
+            ReconstructArg::All => Reconstruct::All,
+        };
+    }
     if let Some(m) = args.margin {
         exp.margin = m;
     }
@@ -230,4 +239,10 @@ pub fn run(args: ClusteringArgs) -> anyhow::Result<()> {
     write(&report, true)?;
     println!("wrote {}", args.out.display());
     Ok(())
+}
+
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+pub enum ReconstructArg {
+    Anchors,
+    All,
 }

@@ -27,8 +27,8 @@ pub use baselines::{
 };
 pub use loss::{combined_loss, reconstruction_loss, triplet_loss};
 pub use model::{
-    EmbeddingConfig, InputFeatures, NetConfig, SeModel, SpectrogramDecoder, SpectrogramEncoder,
-    TrainConfig,
+    EmbeddingConfig, InputFeatures, NetConfig, Reconstruct, SeModel, SpectrogramDecoder,
+    SpectrogramEncoder, TrainConfig,
 };
 pub use train::{
     train, train_from_visual, EpochLoss, EpochTriplets, NoProgress, TrainProgress,

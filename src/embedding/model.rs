@@ -102,6 +102,22 @@ pub struct TrainConfig {
     pub optimiser: AdaDeltaConfig,
     /// Random frequency scale and gain of each training view.
     pub augment: SpectrumAugment,
+    /// Which members of a triplet SE-R's decoder reconstructs.
+    pub reconstruct: Reconstruct,
+}
+
+/// The spectrograms of a batch that SE-R's reconstruction loss is taken on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Reconstruct {
+    /// The anchors only. Every clip with a patch anchors one triplet per epoch, so each is
+    /// reconstructed once an epoch, as in an autoencoder's epoch; the decoder, about five
+    /// times the encoder's multiply-accumulates, runs on a third of the batch.
+    #[default]
+    Anchors,
+    /// Anchors, positives and negatives (before the nineteenth session): clips that are
+    /// often someone's nearest neighbour are reconstructed more often.
+    All,
 }
 
 impl Default for TrainConfig {
@@ -114,6 +130,7 @@ impl Default for TrainConfig {
             seed: 0,
             optimiser: AdaDeltaConfig::default(),
             augment: SpectrumAugment::default(),
+            reconstruct: Reconstruct::default(),
         }
     }
 }

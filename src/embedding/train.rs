@@ -4,9 +4,10 @@
 //! Inputs are normalised per band with [`NormStats`] fitted on the training spectrograms; the
 //! statistics are part of the model (saved in `config.json`) so inference normalises as
 //! training did. Each batch runs its anchors, positives and negatives through the encoder as
-//! one batch of 3 × B spectrograms (so batch norm sees all three), and for SE-R decodes all of
-//! them. On the CPU, with a fixed seed, training is deterministic: the weights come from
-//! `tch::manual_seed`, the batch order from a seeded ChaCha RNG.
+//! one batch of 3 × B spectrograms (so batch norm sees all three), and for SE-R decodes the
+//! anchors (or all three, [`Reconstruct::All`]). On the CPU, with a fixed seed, training is
+//! deterministic: the weights come from `tch::manual_seed`, the batch order from a seeded
+//! ChaCha RNG.
 
 use std::borrow::Cow;
 use std::path::{Path, PathBuf};
@@ -22,7 +23,7 @@ use super::adadelta::AdaDelta;
 use super::augment::{power_of, SpectrumAugmenter};
 use super::input::InputView;
 use super::loss::{combined_loss, reconstruction_loss, triplet_loss};
-use super::model::{EmbeddingConfig, NetConfig, SeModel};
+use super::model::{EmbeddingConfig, NetConfig, Reconstruct, SeModel};
 use super::EmbeddingError;
 use crate::audio::{NormStats, Spectrogram};
 pub use crate::training::{NoProgress, TrainProgress, TrainingCurve};
@@ -184,10 +185,12 @@ fn input_tensor(
 
 /// Where each batch's encoder inputs come from: the views computed once, or, with the spectrum
 /// augmentation on, views drawn afresh at a random frequency scale and gain.
-enum BatchInputs<'a> {
+enum BatchInputs {
     Fixed(Tensor),
     Augmented {
-        stored: &'a [Spectrogram],
+        /// Each stored spectrogram's power, its logarithm undone once rather than per batch.
+        powers: Vec<Vec<f32>>,
+        frames: usize,
         augmenter: SpectrumAugmenter,
         norm: NormStats,
         /// Its own stream, so the batch order is the same with and without augmentation
@@ -197,7 +200,7 @@ enum BatchInputs<'a> {
     },
 }
 
-impl BatchInputs<'_> {
+impl BatchInputs {
     /// The N × 1 × bands × frames inputs of the clips `index`.
     fn gather(&mut self, index: &[i64]) -> Result<Tensor, EmbeddingError> {
         match self {
@@ -206,7 +209,8 @@ impl BatchInputs<'_> {
                 Ok(inputs.f_index_select(0, &Tensor::f_from_slice(index)?.f_to_device(device)?)?)
             }
             BatchInputs::Augmented {
-                stored,
+                powers,
+                frames,
                 augmenter,
                 norm,
                 rng,
@@ -214,10 +218,7 @@ impl BatchInputs<'_> {
             } => {
                 let views: Vec<Spectrogram> = index
                     .iter()
-                    .map(|&i| {
-                        let clip = &stored[i as usize];
-                        augmenter.view(&power_of(clip), clip.frames, rng)
-                    })
+                    .map(|&i| augmenter.view(&powers[i as usize], *frames, rng))
                     .collect();
                 input_tensor(&views, norm, *device)
             }
@@ -296,10 +297,15 @@ fn batch_loss(
     } else {
         Tensor::zeros([], (Kind::Float, device))
     };
-    let lr = model
-        .decoder
-        .as_ref()
-        .map(|decoder| reconstruction_loss(&decoder.forward_t(&zs, true), &xs));
+    let reconstructed = match config.train.reconstruct {
+        // Without triplets (β = 0) the batch is all anchors.
+        Reconstruct::Anchors => batch[0].len() as i64,
+        Reconstruct::All => index.len() as i64,
+    };
+    let lr = model.decoder.as_ref().map(|decoder| {
+        let decoded = decoder.forward_t(&zs.narrow(0, 0, reconstructed), true);
+        reconstruction_loss(&decoded, &xs.narrow(0, 0, reconstructed))
+    });
     let total = combined_loss(&lt, lr.as_ref(), beta);
     let lr_value = match &lr {
         Some(t) => t.f_double_value(&[])?,
@@ -348,7 +354,8 @@ pub fn train(
     let norm = NormStats::fit(&viewed).ok_or(EmbeddingError::NoSpectrograms)?;
     let mut inputs = if config.train.augment.is_active() {
         BatchInputs::Augmented {
-            stored: spectrograms,
+            powers: spectrograms.iter().map(power_of).collect(),
+            frames: config.net.frames,
             augmenter: SpectrumAugmenter::new(&config.train.augment, &config.net),
             norm: norm.clone(),
             rng: Box::new(ChaCha8Rng::seed_from_u64(

@@ -36,7 +36,8 @@ use crate::embedding::triplets::{
 };
 use crate::embedding::{
     fine_tune, train, DeepClusteringConfig, DeepClusteringMethod, EmbeddingConfig, EmbeddingError,
-    EpochTriplets, NetConfig, NoProgress, SpectrumAugment, TrainConfig, TrainedEmbedding, Triplet,
+    EpochTriplets, NetConfig, NoProgress, Reconstruct, SpectrumAugment, TrainConfig,
+    TrainedEmbedding, Triplet,
 };
 use crate::evaluate::metrics::{score_clustering, MetricError};
 use crate::preprocess::{PreprocessError, PreprocessParams};
@@ -107,6 +108,8 @@ pub struct ClusteringExperiment {
     pub mechanism: TripletMechanism,
     /// Random frequency scale and gain of the training views (the pipeline's by default).
     pub spectrum_augment: SpectrumAugment,
+    /// Which triplet members SE-R reconstructs (the pipeline's by default).
+    pub reconstruct: Reconstruct,
     /// Cluster the audio embeddings by the Gaussian mixture instead of the pipeline's k-means.
     pub mixture_audio: bool,
     /// Run the triplet-mechanism ablation.
@@ -149,6 +152,7 @@ impl ClusteringExperiment {
             normalize_visual: TripletParams::default().normalize_visual,
             mechanism: TripletParams::default().mechanism,
             spectrum_augment: TrainConfig::default().augment,
+            reconstruct: TrainConfig::default().reconstruct,
             mixture_audio: false,
             ablation: true,
             triplet_fractions: vec![0.1, 0.25, 0.5, 1.0],
@@ -233,6 +237,7 @@ impl ClusteringExperiment {
                 } else {
                     SpectrumAugment::none()
                 },
+                reconstruct: self.reconstruct,
                 ..TrainConfig::default()
             },
         }
@@ -1341,7 +1346,7 @@ impl ClusteringReport {
         );
         push(&mut md, &format!("Written by `{command}` in {:.0} min on this 2-core machine (CPU, 1 torch thread).\n", total_s / 60.0));
         push(&mut md, &format!(
-            "Configuration: day drives of {} min on the {} ({} terrains), seeds {:?} (world, drive and training; one drive per seed; none of them used while tuning), {} epochs, {} triplets per epoch (one per scored clip × {}, mechanism {}), {}, positives at least {} s and {} m/s from their anchors, patch features {}, K = {}, net input {:?}, channels {:?}, embedding {} ({}), triplet margin {}, spectrum augmentation {:?}; DEC/IDEC/DCEC fine-tuning at most {} iterations.\n",
+            "Configuration: day drives of {} min on the {} ({} terrains), seeds {:?} (world, drive and training; one drive per seed; none of them used while tuning), {} epochs, {} triplets per epoch (one per scored clip × {}, mechanism {}), {}, positives at least {} s and {} m/s from their anchors, patch features {}, K = {}, net input {:?}, channels {:?}, embedding {} ({}), triplet margin {}, spectrum augmentation {:?}, SE-R reconstructs {:?}; DEC/IDEC/DCEC fine-tuning at most {} iterations.\n",
             exp.minutes, super::drives::campus_words(exp.campus), exp.terrains, exp.seeds, exp.epochs,
             self.triplets_per_epoch.iter().map(|c| c.to_string()).collect::<Vec<_>>().join("/"),
             exp.triplets_per_clip,
@@ -1352,7 +1357,7 @@ impl ClusteringReport {
             if exp.normalize_visual { "L2-normalised" } else { "raw" },
             exp.k, exp.net.input, exp.net.channels, exp.net.embedding_dim,
             if exp.net.l2_normalize { "L2-normalised for SE and SE-R" } else { "not normalised" },
-            exp.margin, exp.spectrum_augment, exp.dec_iterations));
+            exp.margin, exp.spectrum_augment, exp.reconstruct, exp.dec_iterations));
         let audio_clustering = if exp.mixture_audio {
             "Gaussian mixture (full covariances on principal components, restarts from k-means starts)".to_string()
         } else {

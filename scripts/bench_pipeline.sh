@@ -1,0 +1,85 @@
+#!/usr/bin/env bash
+# The `pipeline` job's benchmark (issue 12): a simulated day drive through the job with its
+# DEFAULT parameters (`"params": {}`, what a user gets), timed stage by stage, with the peak RSS
+# of the service process that ran it and the quality of the same run: clips, masks and map on
+# the training drive, masks on a held-out day drive of another world of the same campus, so that
+# speed is never bought with quality in silence.
+#
+#   BENCH_MINUTES=15 BENCH_SEED=1701 BENCH_CAMPUS=0 bash scripts/bench_pipeline.sh
+#
+# Writes $BENCH_OUT/summary.json (stages, peak RSS, scores) and prints a markdown table.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+bin="${BENCH_BIN:-target/release/terrasense}"
+minutes="${BENCH_MINUTES:-15}"
+seed="${BENCH_SEED:-1701}"
+campus="${BENCH_CAMPUS:-0}"
+out="${BENCH_OUT:-target/bench-pipeline-s$seed-c$campus-${minutes}min}"
+port="${BENCH_PORT:-8191}"
+params="${BENCH_PARAMS:-{\}}"
+url="http://127.0.0.1:$port"
+py=.venv/bin/python
+mkdir -p "$out"
+
+. scripts/service-lib.sh
+start_service "$port"
+trap 'kill "$(cat "$out/serve.pid")" 2>/dev/null || true' EXIT
+pid="$(cat "$out/serve.pid")"
+
+simulate train day "$seed" "$minutes" --campus "$campus"
+simulate heldout day "$((seed + 1))" "$minutes" --campus "$campus"
+upload train
+upload heldout
+train="$(json 'd["id"]' <"$out/recording-train.json")"
+heldout="$(json 'd["id"]' <"$out/recording-heldout.json")"
+rss_before_kib="$(awk '/^VmHWM:/ {print $2}' "/proc/$pid/status")"
+
+dataset="$(post /v1/datasets "{\"name\":\"bench\",\"recording_ids\":[\"$train\"],\"num_classes\":5}" | json 'd["id"]')"
+echo "== POST /v1/jobs pipeline, params $params"
+job="$(post /v1/jobs "{\"kind\":\"pipeline\",\"dataset_id\":\"$dataset\",\"params\":$params}" | json 'd["id"]')"
+follow_job "$job" "$out/pipeline.json"
+# Read before the scoring below asks the service for masks, which would raise it.
+rss_kib="$(awk '/^VmHWM:/ {print $2}' "/proc/$pid/status")"
+clustering="$(json 'd["result"]["clustering_id"]' <"$out/pipeline.json")"
+model="$(json 'd["result"]["segmentation_model_id"]' <"$out/pipeline.json")"
+map="$(json 'd["result"]["map_id"]' <"$out/pipeline.json")"
+
+echo "== scores against the simulator's ground truth"
+"$bin" evaluate --gt "$out/sim-train/gt" --url "$url" --recording-id "$train" --clustering-id "$clustering" \
+  --segmentation-model-id "$model" --map-id "$map" --json "$out/eval-train.json" >/dev/null
+"$bin" evaluate --gt "$out/sim-heldout/gt" --url "$url" --recording-id "$heldout" --clustering-id "$clustering" \
+  --matching-gt "$out/sim-train/gt" --matching-recording-id "$train" --segmentation-model-id "$model" \
+  --json "$out/eval-heldout.json" >/dev/null
+
+"$py" - "$out" "$minutes" "$seed" "$campus" "$rss_before_kib" "$rss_kib" "$(getconf _NPROCESSORS_ONLN)" "${OMP_NUM_THREADS:-unset}" <<'PY'
+import json, os, sys
+out, minutes, seed, campus, rss_before, rss, cores, omp = sys.argv[1:]
+job = json.load(open(f"{out}/pipeline.json"))
+train = json.load(open(f"{out}/eval-train.json"))
+held = json.load(open(f"{out}/eval-heldout.json"))
+stages = [(s["name"], s["seconds"]) for s in job["result"]["stages"]]
+total = sum(s for _, s in stages)
+summary = {
+    "minutes": float(minutes), "seed": int(seed), "campus": int(campus),
+    "cores": int(cores), "omp_num_threads": omp, "load_average_at_end": os.getloadavg(),
+    "stages": [{"name": n, "seconds": s} for n, s in stages], "total_seconds": total,
+    "peak_rss_mib": int(rss) / 1024, "peak_rss_mib_before_job": int(rss_before) / 1024,
+    "clip_accuracy": train["clips"]["all"]["accuracy"], "clip_nmi": train["clips"]["all"]["nmi"],
+    "train_miou": train["masks"]["miou"], "heldout_miou": held["masks"]["miou"],
+    "map_accuracy": train["map"]["accuracy"], "map_coverage": train["map"]["coverage"],
+}
+json.dump(summary, open(f"{out}/summary.json", "w"), indent=1)
+print(f"\n{minutes}-minute day drive, seed {seed}, campus {campus}; {cores} cores, "
+      f"OMP_NUM_THREADS={omp}, load average at the end {summary['load_average_at_end'][0]:.1f}\n")
+print("| stage | seconds |\n| --- | --- |")
+for n, s in stages:
+    print(f"| {n} | {s:.1f} |")
+print(f"| **total** | **{total:.1f}** ({total / 60 / float(minutes):.2f} x the drive) |")
+print(f"\npeak RSS of the service process: {summary['peak_rss_mib']:.0f} MiB "
+      f"({summary['peak_rss_mib_before_job']:.0f} MiB before the job)")
+print(f"quality: clips {100 * summary['clip_accuracy']:.1f} % / NMI {summary['clip_nmi']:.3f}; "
+      f"masks mIoU {100 * summary['train_miou']:.1f} (training drive), "
+      f"{100 * summary['heldout_miou']:.1f} (held-out drive); map {100 * summary['map_accuracy']:.1f} % "
+      f"of known cells, coverage {100 * summary['map_coverage']:.1f} %")
+PY
