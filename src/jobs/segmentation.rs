@@ -23,6 +23,7 @@ use crate::segmentation::{
     SegmentationConfig, SegmentationError, SegmentationModel, SelfTraining, TrainConfig,
 };
 use crate::store::models::{self, ModelKind, NewModel};
+use crate::training::EpochStep;
 
 pub const TRAIN_SEGMENTATION: &str = "train_segmentation";
 pub const FINETUNE: &str = "finetune";
@@ -101,6 +102,21 @@ impl segmentation::TrainProgress<segmentation::EpochStats> for EpochProgress<'_>
             &format!(
                 "epoch {done} of {epochs}: loss {:.4} ({:.1} s)",
                 stats.loss, stats.seconds
+            ),
+        );
+    }
+
+    fn step(&self, step: &EpochStep) {
+        self.ctx.progress(
+            self.offset + (1.0 - self.offset) * step.fraction(),
+            self.stage,
+            &format!(
+                "epoch {} of {}: {} of {} {}",
+                step.epoch,
+                step.epochs,
+                step.done,
+                step.total,
+                step.work.words()
             ),
         );
     }

@@ -15,7 +15,7 @@ use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
-pub use crate::training::{NoProgress, TrainProgress, TrainingCurve};
+pub use crate::training::{EpochStep, NoProgress, StepWork, TrainProgress, TrainingCurve};
 use image::RgbImage;
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
@@ -423,7 +423,8 @@ impl Trainer {
             order.shuffle(&mut self.rng);
             order.truncate(self.frames_per_epoch);
             let (mut loss_sum, mut labelled_sum) = (0f64, 0u64);
-            for batch in order.chunks(self.batch_size) {
+            let batches = order.len().div_ceil(self.batch_size);
+            for (b, batch) in order.chunks(self.batch_size).enumerate() {
                 if progress.cancelled() {
                     return Err(SegmentationError::Cancelled { epoch });
                 }
@@ -449,6 +450,13 @@ impl Trainer {
                 loss_sum += loss.f_double_value(&[])?;
                 labelled_sum += labelled;
                 self.step += 1;
+                progress.step(&EpochStep {
+                    epoch: epoch + 1,
+                    epochs: self.total_epochs,
+                    done: b + 1,
+                    total: batches,
+                    work: StepWork::Batches,
+                });
             }
             let stats = EpochStats {
                 epoch,
@@ -484,14 +492,22 @@ pub const CLASS_GAIN_ROUNDS: usize = 2;
 /// Frames predicted per batch when pseudo-labelling.
 const PSEUDO_LABEL_BATCH: usize = 8;
 
-/// Every sample's self-training labels from `model`'s predictions through `labeller`.
+/// Every sample's self-training labels from `model`'s predictions through `labeller`, told
+/// to `progress` as the start of epoch `step.epoch` (`step.done`/`total` are filled in).
 fn pseudo_label_all(
     model: &SegmentationModel,
     frames: &Frames,
     labeller: &mut dyn PseudoLabeller,
+    progress: &dyn TrainProgress<EpochStats>,
+    step: EpochStep,
 ) -> Result<Vec<Vec<u8>>, SegmentationError> {
     let indices: Vec<usize> = (0..frames.samples.len()).collect();
     for batch in indices.chunks(PSEUDO_LABEL_BATCH) {
+        if progress.cancelled() {
+            return Err(SegmentationError::Cancelled {
+                epoch: step.epoch - 1,
+            });
+        }
         let images: Vec<Cow<'_, RgbImage>> = batch.iter().map(|&i| frames.image(i)).collect();
         let chunk: Vec<&SegSample> = batch.iter().map(|&i| &frames.samples[i]).collect();
         let inputs: Vec<(&RgbImage, &[bool])> = images
@@ -502,6 +518,11 @@ fn pseudo_label_all(
         for ((&i, s), p) in batch.iter().zip(&chunk).zip(model.predict_batch(&inputs)?) {
             labeller.observe(i, s, &p)?;
         }
+        progress.step(&EpochStep {
+            done: batch[batch.len() - 1] + 1,
+            total: indices.len(),
+            ..step
+        });
     }
     indices
         .iter()
@@ -751,7 +772,14 @@ fn train_run(
         metrics: None,
     };
     if tc.self_training.epochs > 0 {
-        let pseudo = pseudo_label_all(&model, &frames, labeller)?;
+        let labelling = EpochStep {
+            epoch: tc.epochs + 1,
+            epochs: total_epochs,
+            done: 0,
+            total: frames.samples.len(),
+            work: StepWork::FramesPseudoLabelled,
+        };
+        let pseudo = pseudo_label_all(&model, &frames, labeller, progress, labelling)?;
         let (_, pseudo_w) = class_weight_tensor(&pseudo, k, tc.class_weight_c, device)?;
         let pseudo: Vec<&[u8]> = pseudo.iter().map(Vec::as_slice).collect();
         trainer.run(
@@ -1060,6 +1088,56 @@ mod tests {
             vec![5 * per_frame; 2]
         );
         assert_eq!(labelled_per_epoch(&samples, None), vec![5 * per_frame; 2]);
+    }
+
+    /// Keeps every step it is told.
+    #[derive(Default)]
+    struct Steps(std::cell::RefCell<Vec<EpochStep>>);
+
+    impl TrainProgress<EpochStats> for Steps {
+        fn epoch_done(&self, _: usize, _: usize, _: &EpochStats) {}
+        fn step(&self, step: &EpochStep) {
+            self.0.borrow_mut().push(*step);
+        }
+        fn cancelled(&self) -> bool {
+            false
+        }
+    }
+
+    #[test]
+    fn progress_moves_with_every_batch_and_the_self_training_labelling() {
+        let samples = frames(5, 32);
+        let mut config = config(Some(3));
+        config.train.self_training = SelfTraining {
+            epochs: 1,
+            min_confidence: 0.0,
+            labels: PseudoLabels::Confident,
+        };
+        let steps = Steps::default();
+        train(&samples, &config, None, Device::Cpu, &steps).unwrap();
+        let step = |epoch, done, total, work| EpochStep {
+            epoch,
+            epochs: 3,
+            done,
+            total,
+            work,
+        };
+        use StepWork::{Batches, FramesPseudoLabelled};
+        // 3 frames an epoch in batches of 2; the 5 frames labelled in one batch of at most 8.
+        let expected = vec![
+            step(1, 1, 2, Batches),
+            step(1, 2, 2, Batches),
+            step(2, 1, 2, Batches),
+            step(2, 2, 2, Batches),
+            step(3, 5, 5, FramesPseudoLabelled),
+            step(3, 1, 2, Batches),
+            step(3, 2, 2, Batches),
+        ];
+        let seen = steps.0.into_inner();
+        assert_eq!(seen, expected);
+        let fractions: Vec<f64> = seen.iter().map(EpochStep::fraction).collect();
+        assert!(fractions.windows(2).all(|w| w[0] <= w[1]), "{fractions:?}");
+        assert_eq!(fractions.last(), Some(&1.0));
     }
 
     /// The decoder's output weights after training with `ema_decay`.
