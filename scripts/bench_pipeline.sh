@@ -7,6 +7,7 @@
 #
 #   BENCH_MINUTES=15 BENCH_SEED=1701 BENCH_CAMPUS=0 bash scripts/bench_pipeline.sh
 #
+# BENCH_DEVICE (auto, cpu or cuda; default cpu) is the service's `--device`.
 # Writes $BENCH_OUT/summary.json (stages, peak RSS, scores) and prints a markdown table.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -18,6 +19,8 @@ campus="${BENCH_CAMPUS:-0}"
 out="${BENCH_OUT:-target/bench-pipeline-s$seed-c$campus-${minutes}min}"
 port="${BENCH_PORT:-8191}"
 params="${BENCH_PARAMS:-{\}}"
+device="${BENCH_DEVICE:-cpu}"
+export SERVE_ARGS="--device $device"
 url="http://127.0.0.1:$port"
 py=.venv/bin/python
 mkdir -p "$out"
@@ -52,9 +55,9 @@ echo "== scores against the simulator's ground truth"
   --matching-gt "$out/sim-train/gt" --matching-recording-id "$train" --segmentation-model-id "$model" \
   --json "$out/eval-heldout.json" >/dev/null
 
-"$py" - "$out" "$minutes" "$seed" "$campus" "$rss_before_kib" "$rss_kib" "$(getconf _NPROCESSORS_ONLN)" "${OMP_NUM_THREADS:-unset}" <<'PY'
+"$py" - "$out" "$minutes" "$seed" "$campus" "$rss_before_kib" "$rss_kib" "$(getconf _NPROCESSORS_ONLN)" "${OMP_NUM_THREADS:-unset}" "$device" <<'PY'
 import json, os, sys
-out, minutes, seed, campus, rss_before, rss, cores, omp = sys.argv[1:]
+out, minutes, seed, campus, rss_before, rss, cores, omp, device = sys.argv[1:]
 job = json.load(open(f"{out}/pipeline.json"))
 train = json.load(open(f"{out}/eval-train.json"))
 held = json.load(open(f"{out}/eval-heldout.json"))
@@ -62,7 +65,7 @@ stages = [(s["name"], s["seconds"]) for s in job["result"]["stages"]]
 total = sum(s for _, s in stages)
 summary = {
     "minutes": float(minutes), "seed": int(seed), "campus": int(campus),
-    "cores": int(cores), "omp_num_threads": omp, "load_average_at_end": os.getloadavg(),
+    "device": device, "cores": int(cores), "omp_num_threads": omp, "load_average_at_end": os.getloadavg(),
     "stages": [{"name": n, "seconds": s} for n, s in stages], "total_seconds": total,
     "peak_rss_mib": int(rss) / 1024, "peak_rss_mib_before_job": int(rss_before) / 1024,
     "clip_accuracy": train["clips"]["all"]["accuracy"], "clip_nmi": train["clips"]["all"]["nmi"],
@@ -70,7 +73,7 @@ summary = {
     "map_accuracy": train["map"]["accuracy"], "map_coverage": train["map"]["coverage"],
 }
 json.dump(summary, open(f"{out}/summary.json", "w"), indent=1)
-print(f"\n{minutes}-minute day drive, seed {seed}, campus {campus}; {cores} cores, "
+print(f"\n{minutes}-minute day drive, seed {seed}, campus {campus}; device {device}, {cores} cores, "
       f"OMP_NUM_THREADS={omp}, load average at the end {summary['load_average_at_end'][0]:.1f}\n")
 print("| stage | seconds |\n| --- | --- |")
 for n, s in stages:

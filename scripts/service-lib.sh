@@ -6,13 +6,14 @@ json() { "$py" -c "import json,sys; d=json.load(sys.stdin); print($1)"; }
 post() { curl -fsS -X POST -H 'content-type: application/json' -d "$2" "$url$1"; }
 
 # start_service PORT: a fresh data folder; a server left by an earlier run is stopped first.
+# SERVE_ARGS adds options to `serve` (e.g. "--device cuda").
 start_service() {
   if [ -f "$out/serve.pid" ] && kill -0 "$(cat "$out/serve.pid")" 2>/dev/null; then
     kill "$(cat "$out/serve.pid")"; sleep 1
   fi
   rm -rf "$out/data"
   echo "== starting terrasense serve on $url (auth off: loopback only; log in $out/serve.log)"
-  nohup "$bin" serve --data-dir "$out/data" --bind "127.0.0.1:$1" --auth off --workers 1 >"$out/serve.log" 2>&1 &
+  nohup "$bin" serve --data-dir "$out/data" --bind "127.0.0.1:$1" --auth off --workers 1 ${SERVE_ARGS:-} >"$out/serve.log" 2>&1 &
   echo $! >"$out/serve.pid"
   for _ in $(seq 100); do curl -fsS "$url/readyz" >/dev/null 2>&1 && break; sleep 0.2; done
   curl -fsS "$url/readyz" >/dev/null || { echo "the service did not start; see $out/serve.log"; exit 1; }
