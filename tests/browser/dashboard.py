@@ -33,6 +33,7 @@ system's Chromium (Debian's `chromium`); never downloads a browser.
 import argparse
 import io
 import json
+import math
 import os
 import tarfile
 import sys
@@ -212,15 +213,23 @@ def check_scatter(page, args, clustering):
     spectrogram load and its sound plays."""
     points = get_json(args.url, args.token, f"/v1/clusterings/{clustering}/points")
     assert points["items"], points
-    target = next((p for p in points["items"] if p["patch"]), None)
-    assert target, "no clip of the clustering has a terrain patch"
     canvas = page.locator("#scatter-canvas")
     canvas.scroll_into_view_if_needed()
     page.wait_for_function("() => document.getElementById('scatter-canvas').dataset.sx")
     box = canvas.bounding_box()
     d = page.evaluate("() => ({ ...document.getElementById('scatter-canvas').dataset })")
-    x = box["x"] + float(d["x0"]) + float(d["sx"]) * target["x"]
-    y = box["y"] + float(d["y0"]) + float(d["sy"]) * target["y"]
+    on_screen = lambda p: (box["x"] + float(d["x0"]) + float(d["sx"]) * p["x"],
+                           box["y"] + float(d["y0"]) + float(d["sy"]) * p["y"])
+    # The dot with a patch farthest from any other: the tip names the dot nearest the mouse,
+    # and a barely trained embedding can put two clips on one pixel.
+    def clearance(p):
+        px, py = on_screen(p)
+        return min((math.dist((px, py), on_screen(q)) for q in points["items"] if q is not p),
+                   default=math.inf)
+    with_patch = [p for p in points["items"] if p["patch"]]
+    assert with_patch, "no clip of the clustering has a terrain patch"
+    target = max(with_patch, key=clearance)
+    x, y = on_screen(target)
     page.mouse.move(x, y)
     page.wait_for_selector("#scatter-tip:not([hidden])")
     tip = page.evaluate("() => ({ ...document.getElementById('scatter-tip').dataset })")
