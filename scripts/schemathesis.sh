@@ -63,14 +63,29 @@ TOML
 
 echo "schemathesis: $url, $budget_s s budget"
 cd "$work" # its cache folder goes here, not into the checkout
-"$st" --config-file "$work/schemathesis.toml" run "$here/openapi.yaml" --url "$url" "${auth[@]}" \
-  --checks not_a_server_error,status_code_conformance,content_type_conformance,response_schema_conformance \
-  --phases coverage,fuzzing --max-examples 20 --workers 2 --max-time "$budget_s" --seed 1 \
-  --exclude-name "POST /v1/recordings" --exclude-name "PATCH /v1/uploads/{id}" \
-  --exclude-name "DELETE /v1/tokens/{id}" \
-  --no-color || {
-  status=$?
+run_schemathesis() {
+  "$st" --config-file "$work/schemathesis.toml" run "$here/openapi.yaml" --url "$url" "${auth[@]}" \
+    --checks not_a_server_error,status_code_conformance,content_type_conformance,response_schema_conformance \
+    --phases coverage,fuzzing --max-examples 20 --workers 2 --max-time "$budget_s" --seed 1 \
+    --exclude-name "POST /v1/recordings" --exclude-name "PATCH /v1/uploads/{id}" \
+    --exclude-name "DELETE /v1/tokens/{id}" \
+    --no-color 2>&1 | tee "$work/schemathesis.out"
+  return "${PIPESTATUS[0]}"
+}
+status=0
+run_schemathesis || status=$?
+# CPython 3.11's parser can fail inside hypothesis while it describes one of schemathesis's own
+# lambdas ("AST constructor recursion depth mismatch"; seen once in a fresh-clone CI, with every
+# generated case passing, and not on the rerun). That crash, and no failed check, is the only
+# case run once more.
+if [ "$status" -ne 0 ] && ! grep -q '^Failures:' "$work/schemathesis.out" &&
+  grep -q 'AST constructor recursion depth mismatch' "$work/schemathesis.out"; then
+  echo "schemathesis: crashed inside hypothesis (no check failed); running it once more" >&2
+  status=0
+  run_schemathesis || status=$?
+fi
+if [ "$status" -ne 0 ]; then
   echo "schemathesis: failures above; the last lines of the server log:" >&2
   tail -n 20 "$work/serve.log" >&2
   exit "$status"
-}
+fi
