@@ -61,7 +61,7 @@ pub struct ClusteringArgs {
     pub margin: Option<f64>,
     /// Which triplet members SE-R's decoder reconstructs (default: the pipeline's, anchors).
     #[arg(long, value_enum)]
-    pub reconstruct: Option<ReconstructArg>,
+    pub reconstruct: Option<Reconstruct>,
     /// Seconds a nearest-neighbour positive lies at least from its anchor (default: the
     /// pipeline's; 0 is the paper's plain nearest neighbour).
     #[arg(long)]
@@ -170,10 +170,7 @@ fn experiment(args: &ClusteringArgs) -> anyhow::Result<ClusteringExperiment> {
     exp.redraw_triplets = !args.fixed_triplets;
     exp.net.l2_normalize = !args.no_l2_normalize;
     if let Some(r) = args.reconstruct {
-        exp.reconstruct = match r {
-            ReconstructArg::Anchors => Reconstruct::Anchors,
-            ReconstructArg::All => Reconstruct::All,
-        };
+        exp.reconstruct = r;
     }
     if let Some(m) = args.margin {
         exp.margin = m;
@@ -239,10 +236,4 @@ pub fn run(args: ClusteringArgs) -> anyhow::Result<()> {
     write(&report, true)?;
     println!("wrote {}", args.out.display());
     Ok(())
-}
-
-#[derive(Debug, Clone, Copy, clap::ValueEnum)]
-pub enum ReconstructArg {
-    Anchors,
-    All,
 }

@@ -107,7 +107,7 @@ pub struct TrainConfig {
 }
 
 /// The spectrograms of a batch that SE-R's reconstruction loss is taken on.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "snake_case")]
 pub enum Reconstruct {
     /// The anchors only. Every clip with a patch anchors one triplet per epoch, so each is
