@@ -13,6 +13,10 @@
 //! merges themselves: when there were fewer cuts than extra clusters, the last merges must join
 //! terrains the camera tells apart, and their mixing says so (docs/embedding.md measures it).
 
+use std::collections::HashMap;
+
+use ndarray::Array2;
+
 use super::{fit_kmeans, ClusteringError, KMeansFit, KMeansParams};
 
 /// Whether the `cluster` job's k-means merges by look by default (`kmeans.merge_by_look`).
@@ -64,31 +68,45 @@ fn unit_mixing(
     if of_a.is_empty() || of_b.is_empty() {
         return None;
     }
-    let in_b = of_b.len();
-    let members: Vec<(bool, &[f32])> = of_a
-        .into_iter()
-        .map(|p| (false, p))
-        .chain(of_b.into_iter().map(|p| (true, p)))
-        .collect();
-    let neighbours = LOOK_NEIGHBOURS.min(members.len() - 1);
+    let (in_a, in_b) = (of_a.len(), of_b.len());
+    let members = stacked(of_a.into_iter().chain(of_b));
+    // Every cosine among the members in one matrix product: 10–20 × the pair-by-pair dot
+    // products, which took most of the `cluster` stage on 15-minute drives.
+    let cosines = members.dot(&members.t());
+    let neighbours = LOOK_NEIGHBOURS.min(in_a + in_b - 1);
+    let in_cluster_b = |j: usize| j >= in_a;
     let mut cross = [0.0f64; 2];
-    for (i, (is_b, p)) in members.iter().enumerate() {
-        let mut similar: Vec<(f32, bool)> = members
-            .iter()
-            .enumerate()
-            .filter(|&(j, _)| j != i)
-            .map(|(_, (other_b, q))| (dot(p, q), *other_b))
-            .collect();
-        // Most similar first; ties broken by cluster so the share does not hang on the sort.
-        similar.sort_by(|x, y| y.0.total_cmp(&x.0).then(x.1.cmp(&y.1)));
+    let mut similar: Vec<(f32, bool)> = Vec::with_capacity(in_a + in_b);
+    for (i, row) in cosines.outer_iter().enumerate() {
+        similar.clear();
+        similar.extend(
+            row.iter()
+                .enumerate()
+                .filter(|&(j, _)| j != i)
+                .map(|(j, &cosine)| (cosine, in_cluster_b(j))),
+        );
+        // Most similar first; ties broken by cluster so the share does not hang on the order.
+        // Only which ones are nearest matters, not their order among themselves.
+        similar.select_nth_unstable_by(neighbours - 1, |x, y| {
+            y.0.total_cmp(&x.0).then(x.1.cmp(&y.1))
+        });
+        let is_b = in_cluster_b(i);
         let other = similar[..neighbours]
             .iter()
-            .filter(|(_, other_b)| other_b != is_b)
+            .filter(|(_, other_b)| *other_b != is_b)
             .count();
-        cross[usize::from(*is_b)] += other as f64 / neighbours as f64;
+        cross[usize::from(is_b)] += other as f64 / neighbours as f64;
     }
-    let in_a = members.len() - in_b;
     Some(0.5 * (cross[0] / in_a as f64 + cross[1] / in_b as f64))
+}
+
+/// Rows of equal length as one matrix.
+fn stacked<'p>(rows: impl Iterator<Item = &'p [f32]>) -> Array2<f32> {
+    let rows: Vec<&[f32]> = rows.collect();
+    let dim = rows.first().map_or(0, |r| r.len());
+    Array2::from_shape_fn((rows.len(), dim), |(i, j)| {
+        rows[i].get(j).copied().unwrap_or(0.0)
+    })
 }
 
 /// The patches of `cluster`'s clips, at most [`MAX_MIXING_PATCHES`] of them evenly spread over
@@ -119,19 +137,19 @@ pub fn least_separable_pair(
     clusters: &[usize],
     k: usize,
 ) -> Option<(usize, usize, f64)> {
-    least_separable_unit_pair(&unit_patches(patches), clusters, k)
+    let unit = unit_patches(patches);
+    most_mixed_pair(k, |a, b| unit_mixing(&unit, clusters, a, b))
 }
 
-/// [`least_separable_pair`] of patches already of unit length.
-fn least_separable_unit_pair(
-    unit: &[Option<Vec<f32>>],
-    clusters: &[usize],
+/// The pair (`a < b`) of `k` clusters with the highest `mixing`, the first such pair on ties.
+fn most_mixed_pair(
     k: usize,
+    mut mixing: impl FnMut(usize, usize) -> Option<f64>,
 ) -> Option<(usize, usize, f64)> {
     let mut best: Option<(usize, usize, f64)> = None;
     for a in 0..k {
         for b in a + 1..k {
-            if let Some(m) = unit_mixing(unit, clusters, a, b) {
+            if let Some(m) = mixing(a, b) {
                 if best.is_none_or(|(_, _, top)| m > top) {
                     best = Some((a, b, m));
                 }
@@ -219,8 +237,20 @@ fn merge_down_by_look(
     let mut cluster_of: Vec<usize> = (0..fit.centroids.len()).collect();
     let mut assignments = fit.assignments;
     let mut mixings = Vec::new();
+    // A merge changes only the pairs with the merged cluster: the others' mixings are kept,
+    // keyed by the k-means clusters each side is made of.
+    let mut known: HashMap<(Vec<usize>, Vec<usize>), Option<f64>> = HashMap::new();
     for clusters in (k + 1..=fit.centroids.len()).rev() {
-        let (a, b, mixing) = least_separable_unit_pair(unit, &assignments, clusters)?;
+        let made_of = |c: usize| -> Vec<usize> {
+            (0..cluster_of.len())
+                .filter(|&o| cluster_of[o] == c)
+                .collect()
+        };
+        let (a, b, mixing) = most_mixed_pair(clusters, |a, b| {
+            *known
+                .entry((made_of(a), made_of(b)))
+                .or_insert_with(|| unit_mixing(unit, &assignments, a, b))
+        })?;
         // Cluster b joins a; the ones after b move down one.
         let joined = |c: usize| match c {
             c if c == b => a,
@@ -247,10 +277,6 @@ fn unit(v: &[f32]) -> Vec<f32> {
     } else {
         v.to_vec()
     }
-}
-
-fn dot(a: &[f32], b: &[f32]) -> f32 {
-    a.iter().zip(b).map(|(x, y)| x * y).sum()
 }
 
 #[cfg(test)]
