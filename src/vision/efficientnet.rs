@@ -381,7 +381,9 @@ impl EfficientNetLite0Net {
     /// [`FEATURE_CHANNELS`] channels; the last is the head's output the classifier pools.
     pub fn forward_features_t(&self, xs: &Tensor, train: bool) -> Vec<Tensor> {
         let mut maps = Vec::with_capacity(4);
-        let mut ys = self.stem.forward_t(xs, train);
+        let mut ys = self
+            .stem
+            .forward_t(&crate::device::channels_last(xs), train);
         for (index, block) in self.blocks.iter().enumerate() {
             ys = block.forward_t(&ys, train);
             if TAP_BLOCKS.contains(&index) {
