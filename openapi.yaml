@@ -1636,7 +1636,8 @@ components:
             its result holds `audio_model_id`, `clustering_id`, `segmentation_model_id`,
             `map_id` and `stages` (name, kind, job_id, seconds, reused). One stage's kind:
             `preprocess`, `embed_patches`, `train_audio`, `cluster`, `train_segmentation`,
-            `finetune`, `build_map` (`noop` checks that workers run). An unknown kind is a 422.
+            `finetune`, `build_map`; `update` folds new recordings into a trained dataset
+            (`noop` checks that workers run). An unknown kind is a 422.
         dataset_id: { type: string }
         params:
           type: object
@@ -1681,13 +1682,21 @@ components:
             ground's mean color matches the training recordings', in training and in every mask
             the model serves), `net` (`decoder_channels`, `skip_channels`),
             `label_share` (0.8: each cluster's most confident clips that label the path);
-            result `segmentation_model_id`. `finetune` (the dataset holds the new recordings):
-            `segmentation_model_id`, `clustering_id` (the model's), `epochs` (10, the whole
+            result `segmentation_model_id`. `finetune` (the dataset holds the new recordings,
+            or `recording_ids` names them): `segmentation_model_id`, `clustering_id` (the
+            model's), `epochs` (10, the whole
             fine-tuning: no self-training epochs follow), `train`, `label_share` (0.8);
             clips are labelled by the clustering's audio model and its clusters, the audio side
-            is not retrained. `build_map`: `segmentation_model_id` (the dataset's newest), `map`
+            is not retrained. `build_map`: `segmentation_model_id` (the dataset's newest),
+            `recording_ids` (the dataset's when absent), `map`
             (`resolution_m` 0.05, `fusion` majority|confidence|bayes, `margin_m`, `range_weight_half_m`
-            null (equal votes) or metres); result `map_id`.
+            null (equal votes) or metres); result `map_id`. `update` (needs the trained
+            `dataset_id`): `recording_ids` (the new recordings, required), `segmentation_model_id`
+            (the dataset's newest), `clustering_id`, `epochs` (5), `label_share`, `map` (as
+            `build_map`'s); runs `finetune` on the new recordings and `build_map` over the
+            dataset's and the new ones as child jobs; result `segmentation_model_id`,
+            `parent_id`, `clustering_id`, `map_id`, `recording_ids` (fused), `stages` (name, kind,
+            seconds, metrics), `seconds`.
         priority: { type: integer, default: 0 }
         max_attempts: { type: integer, minimum: 1, maximum: 100 }
     JobStatus:

@@ -8,6 +8,9 @@
 #   BENCH_MINUTES=15 BENCH_SEED=1701 BENCH_CAMPUS=0 bash scripts/bench_pipeline.sh
 #
 # BENCH_DEVICE (auto, cpu or cuda; default cpu) is the service's `--device`.
+# BENCH_UPDATE=1 then times the incremental `update` job (issue 12): the training world driven
+# again at dusk, folded into the trained dataset (fine-tuning and the map fused anew), scored on
+# a held-out dusk drive of the other world before and after, and on the day drives after.
 # Writes $BENCH_OUT/summary.json (stages, peak RSS, scores) and prints a markdown table.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -85,4 +88,52 @@ print(f"quality: clips {100 * summary['clip_accuracy']:.1f} % / NMI {summary['cl
       f"masks mIoU {100 * summary['train_miou']:.1f} (training drive), "
       f"{100 * summary['heldout_miou']:.1f} (held-out drive); map {100 * summary['map_accuracy']:.1f} % "
       f"of known cells, coverage {100 * summary['map_coverage']:.1f} %")
+PY
+
+[ "${BENCH_UPDATE:-0}" = 1 ] || exit 0
+simulate new dusk "$seed" "$minutes" --campus "$campus"
+simulate heldout-dusk dusk "$((seed + 1))" "$minutes" --campus "$campus"
+upload new
+upload heldout-dusk
+new="$(json 'd["id"]' <"$out/recording-new.json")"
+heldout_dusk="$(json 'd["id"]' <"$out/recording-heldout-dusk.json")"
+echo "== POST /v1/jobs update: the dusk drive into the trained dataset, default parameters"
+job="$(post /v1/jobs "{\"kind\":\"update\",\"dataset_id\":\"$dataset\",\"params\":{\"recording_ids\":[\"$new\"]}}" | json 'd["id"]')"
+follow_job "$job" "$out/update.json"
+updated="$(json 'd["result"]["segmentation_model_id"]' <"$out/update.json")"
+updated_map="$(json 'd["result"]["map_id"]' <"$out/update.json")"
+echo "== scores of the model before and after the update"
+score() { # score NAME GT RECORDING MODEL [evaluate options...]
+  local name="$1" gt="$2" recording="$3" scored_model="$4"
+  shift 4
+  "$bin" evaluate --gt "$out/$gt/gt" --url "$url" --recording-id "$recording" --clustering-id "$clustering" \
+    --matching-gt "$out/sim-train/gt" --matching-recording-id "$train" --segmentation-model-id "$scored_model" \
+    "$@" --json "$out/eval-$name.json" >/dev/null
+}
+score heldout-dusk-before sim-heldout-dusk "$heldout_dusk" "$model"
+score heldout-dusk-after sim-heldout-dusk "$heldout_dusk" "$updated"
+score heldout-after sim-heldout "$heldout" "$updated"
+score train-after sim-train "$train" "$updated" --map-id "$updated_map"
+"$py" - "$out" <<'PY'
+import json, sys
+out = sys.argv[1]
+load = lambda name: json.load(open(f"{out}/{name}.json"))
+job = load("update")["result"]
+before, after = load("eval-heldout-dusk-before"), load("eval-heldout-dusk-after")
+summary = {
+    "seconds": job["seconds"], "stages": job["stages"],
+    "heldout_dusk_miou_before": before["masks"]["miou"], "heldout_dusk_miou_after": after["masks"]["miou"],
+    "heldout_day_miou_after": load("eval-heldout-after")["masks"]["miou"],
+    "map_accuracy_after": load("eval-train-after")["map"]["accuracy"],
+    "map_coverage_after": load("eval-train-after")["map"]["coverage"],
+}
+json.dump(summary, open(f"{out}/update-summary.json", "w"), indent=1)
+print("\n| update stage | seconds |\n| --- | --- |")
+for s in job["stages"]:
+    print(f"| {s['name']} | {s['seconds']:.1f} |")
+print(f"| **total** | **{job['seconds']:.1f}** |")
+print(f"\nheld-out dusk mIoU {100 * summary['heldout_dusk_miou_before']:.1f} before, "
+      f"{100 * summary['heldout_dusk_miou_after']:.1f} after; held-out day mIoU after "
+      f"{100 * summary['heldout_day_miou_after']:.1f}; map after {100 * summary['map_accuracy_after']:.1f} % "
+      f"of known cells, coverage {100 * summary['map_coverage_after']:.1f} %")
 PY

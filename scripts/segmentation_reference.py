@@ -6,6 +6,11 @@ It loads the weights the Rust bench saved (`cargo bench --profile dev --bench se
 Rust prediction, then times one 200x200 frame at a time (normalise, network, softmax, max),
 median of --runs after a warm-up, on --threads threads:
     .venv/bin/python scripts/segmentation_reference.py --dir target/seg-bench --threads 1
+With --train it times training instead, as the Rust bench's `--train-frozen 3` does: batches of
+8 random 200x200 frames, the stem and the first 3 blocks frozen, batch statistics in every
+batch norm (tch's train mode), weighted cross-entropy, Adam at 1e-3; seconds per frame, median of
+--runs steps after a warm-up. --channels-last lays the input and kernels out NHWC (what the Rust
+side does since the twentieth session) instead of PyTorch's default NCHW.
 """
 import argparse
 import os
@@ -95,13 +100,63 @@ def predict(model, rgb_u8):
     return classes[0].to(torch.uint8), conf[0]
 
 
+FROZEN = ("encoder._conv_stem.", "encoder._bn0.") + tuple(f"encoder._blocks.{b}." for b in range(3))
+
+
+def bench_training(sd, args):
+    """Seconds per frame of training steps (see the module's docstring)."""
+    params = []
+    for name, value in sd.items():
+        if args.channels_last and value.dim() == 4:
+            value = value.contiguous(memory_format=torch.channels_last)
+        trainable = value.is_floating_point() and not name.endswith(("running_mean", "running_var"))
+        if trainable and not name.startswith(FROZEN):
+            value.requires_grad_(True)
+            params.append(value)
+        sd[name] = value
+    # The reference modules are written for inference (running statistics); training, as tch's
+    # train mode, normalises with each batch's statistics.
+    inference_batch_norm = F.batch_norm
+
+    def batch_statistics(x, mean, var, weight, bias, _training, _momentum, eps):
+        return inference_batch_norm(x, mean.clone(), var.clone(), weight, bias, True, 0.1, eps)
+
+    F.batch_norm = batch_statistics
+    model = SegNet(sd)
+    optimiser = torch.optim.Adam(params, lr=1e-3)
+    classes = sd["decoder.classifier.bias"].shape[0]
+    weights = torch.ones(classes)
+    x = torch.randn(8, 3, 200, 200)
+    if args.channels_last:
+        x = x.contiguous(memory_format=torch.channels_last)
+    y = torch.randint(0, classes, (8, 200, 200))
+    times = []
+    for step in range(args.runs + 2):
+        start = time.perf_counter()
+        loss = F.cross_entropy(model(x), y, weight=weights)
+        optimiser.zero_grad()
+        loss.backward()
+        optimiser.step()
+        if step >= 2:
+            times.append((time.perf_counter() - start) / len(x))
+    layout = "channels-last" if args.channels_last else "NCHW"
+    print(
+        f"torch segmentation training 200x200, 3 frozen blocks, {layout}, {args.threads} thread(s): "
+        f"median {float(np.median(times)):.3f} s per frame over {args.runs} batches of 8"
+    )
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--dir", default="target/seg-bench")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--runs", type=int, default=20)
+    ap.add_argument("--train", action="store_true")
+    ap.add_argument("--channels-last", action="store_true")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
+    if args.train:
+        return bench_training(load_file(os.path.join(args.dir, "weights.safetensors")), args)
     model = SegNet(load_file(os.path.join(args.dir, "weights.safetensors"))).eval()
     rgb = np.asarray(Image.open(os.path.join(args.dir, "input.png")).convert("RGB")).copy()
     side = rgb.shape[0]

@@ -57,5 +57,5 @@ follow_job() {
   [ "$status" = succeeded ] || { echo "   the job ended $status: $(json 'd["error"]' <"$file")"; exit 1; }
   "$py" -c 'import json,sys
 for s in json.load(sys.stdin)["result"]["stages"]:
-    print("   %-44s %7.1f s%s" % (s["name"], s["seconds"], " (reused)" if s["reused"] else ""))' <"$file"
+    print("   %-44s %7.1f s%s" % (s["name"], s["seconds"], " (reused)" if s.get("reused") else ""))' <"$file"
 }

@@ -338,6 +338,52 @@ async fn the_pipeline_runs_every_stage_and_its_results_are_served() {
     assert_eq!(tuned_model["clustering_id"], clustering_id.as_str());
     assert_eq!(tuned_model["curve"]["epochs"].as_array().unwrap().len(), 1);
 
+    // Incremental: the dusk recording folded into the trained dataset in one `update` job, the
+    // dataset's model fine-tuned on it and the map fused from both recordings.
+    let job = post_job(
+        &server,
+        json!({"kind": "update", "dataset_id": dataset_id,
+               "params": {"recording_ids": [dusk_id], "epochs": 1}}),
+    )
+    .await;
+    let updated = wait_for_job_within(&server, &job, 600).await;
+    assert_eq!(updated["status"], "succeeded", "{updated}");
+    let result = &updated["result"];
+    assert_eq!(result["parent_id"], model_id.as_str(), "{result}");
+    assert_eq!(result["recording_ids"], json!([recording_id, dusk_id]));
+    let updated_model = get_json(
+        &server,
+        &format!(
+            "/v1/segmentation-models/{}",
+            result["segmentation_model_id"].as_str().unwrap()
+        ),
+    )
+    .await;
+    assert_eq!(updated_model["parent_id"], model_id.as_str());
+    let fused = |map: &Value| map["metrics"]["frames_fused"].as_u64().unwrap();
+    let old_map = get_json(&server, &format!("/v1/maps/{map_id}")).await;
+    let new_map = get_json(
+        &server,
+        &format!("/v1/maps/{}", result["map_id"].as_str().unwrap()),
+    )
+    .await;
+    assert!(fused(&new_map) > fused(&old_map), "{new_map} {old_map}");
+    let job = post_job(
+        &server,
+        json!({"kind": "update", "dataset_id": dataset_id,
+               "params": {"recording_ids": ["no-such-recording"]}}),
+    )
+    .await;
+    let refused = wait_for_job_within(&server, &job, 60).await;
+    assert_eq!(refused["status"], "failed", "{refused}");
+    assert!(
+        refused["error"]
+            .as_str()
+            .unwrap()
+            .contains("no recording no-such-recording"),
+        "{refused}"
+    );
+
     // Again: every stage is reused, with the same results.
     let job = post_job(
         &server,

@@ -12,6 +12,7 @@ use super::pipeline;
 use super::registry::{JobError, JobRegistry};
 use super::segmentation;
 use super::stages::{self, StageEnv};
+use super::update;
 
 /// Every kind of this build; handlers that train or infer run on `env.device`.
 pub fn standard_registry(env: StageEnv) -> JobRegistry {
@@ -44,6 +45,10 @@ pub fn standard_registry(env: StageEnv) -> JobRegistry {
     let map_env = env.clone();
     registry.register(mapping::BUILD_MAP, move |ctx: &JobContext| {
         mapping::build_map_job(&map_env, ctx)
+    });
+    let update_env = env.clone();
+    registry.register(update::UPDATE, move |ctx: &JobContext| {
+        update::update_job(&update_env, ctx)
     });
     registry.register(pipeline::PIPELINE, move |ctx: &JobContext| {
         pipeline::pipeline_job(&env, ctx)

@@ -25,6 +25,8 @@ pub const BUILD_MAP: &str = "build_map";
 struct BuildMapRequest {
     /// The newest segmentation model of the job's dataset when absent.
     segmentation_model_id: Option<String>,
+    /// The recordings fused; the job's dataset's when absent.
+    recording_ids: Option<Vec<String>>,
     #[serde(default)]
     map: MapParams,
 }
@@ -98,7 +100,8 @@ pub fn build_map_job(env: &StageEnv, ctx: &JobContext) -> Result<serde_json::Val
     let model = SegmentationModel::load(&env.data_dir.root().join(&row.path), env.device)
         .map_err(|e| abort(e.to_string()))?;
     // The recordings only: preprocessing parameters do not matter to a map.
-    let (recording_ids, _) = resolve_recordings(env, ctx, None, PreprocessParams::default())?;
+    let (recording_ids, _) =
+        resolve_recordings(env, ctx, request.recording_ids, PreprocessParams::default())?;
     let mut builder: Option<MapBuilder> = None;
     let (mut fused, mut skipped) = (0usize, 0usize);
     for (r, recording_id) in recording_ids.iter().enumerate() {

@@ -15,6 +15,7 @@ pub mod pipeline;
 pub mod registry;
 pub mod segmentation;
 pub mod stages;
+pub mod update;
 pub mod worker;
 
 use std::sync::{Arc, OnceLock};

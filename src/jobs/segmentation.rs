@@ -385,6 +385,8 @@ struct FinetuneRequest {
     segmentation_model_id: String,
     /// Labels the new clips; the clustering that labelled the version when absent.
     clustering_id: Option<String>,
+    /// The new recordings; the job's dataset's when absent.
+    recording_ids: Option<Vec<String>>,
     #[serde(default = "default_finetune_epochs")]
     epochs: usize,
     /// Training settings other than the epochs; the version's own when absent.
@@ -430,7 +432,8 @@ pub fn finetune_job(env: &StageEnv, ctx: &JobContext) -> Result<serde_json::Valu
         )));
     }
     let preprocess = assigner.model.config.preprocess.clone();
-    let (recording_ids, preprocess) = resolve_recordings(env, ctx, None, preprocess)?;
+    let (recording_ids, preprocess) =
+        resolve_recordings(env, ctx, request.recording_ids, preprocess)?;
     let mut samples = Vec::new();
     let mut labelled_clips = 0usize;
     for (i, recording_id) in recording_ids.iter().enumerate() {

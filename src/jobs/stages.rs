@@ -44,8 +44,12 @@ pub fn params_key(format: &str, params: &impl serde::Serialize) -> String {
 
 pub fn preprocess_job(env: &StageEnv, ctx: &JobContext) -> Result<serde_json::Value, JobError> {
     let request: PreprocessRequest = ctx.params()?;
-    let (recording_ids, params) =
-        resolve_recordings(env, ctx, request.recording_id, request.params)?;
+    let (recording_ids, params) = resolve_recordings(
+        env,
+        ctx,
+        request.recording_id.map(|id| vec![id]),
+        request.params,
+    )?;
     let mut results = Vec::new();
     for (k, recording_id) in recording_ids.iter().enumerate() {
         let share = (
@@ -63,11 +67,17 @@ pub fn preprocess_job(env: &StageEnv, ctx: &JobContext) -> Result<serde_json::Va
 pub(super) fn resolve_recordings(
     env: &StageEnv,
     ctx: &JobContext,
-    recording_id: Option<String>,
+    recording_ids: Option<Vec<String>>,
     mut params: PreprocessParams,
 ) -> Result<(Vec<String>, PreprocessParams), JobError> {
-    let recording_ids = match (recording_id, &ctx.dataset_id) {
-        (Some(id), _) => vec![id],
+    let recording_ids = match (recording_ids, &ctx.dataset_id) {
+        (Some(ids), _) if ids.is_empty() => {
+            return Err(JobError::Abort(format!(
+                "invalid params for {}: recording_ids is empty",
+                ctx.kind
+            )))
+        }
+        (Some(ids), _) => known_recordings(env, ctx, ids)?,
         (None, Some(dataset_id)) => {
             let dataset = ctx
                 .block_on(datasets::get(&env.db, dataset_id))
@@ -87,6 +97,24 @@ pub(super) fn resolve_recordings(
         .validate()
         .map_err(|e| JobError::Abort(format!("invalid params: {e}")))?;
     Ok((recording_ids, params))
+}
+
+/// `ids` when every one is a stored recording, else an abort naming the first that is not.
+fn known_recordings(
+    env: &StageEnv,
+    ctx: &JobContext,
+    ids: Vec<String>,
+) -> Result<Vec<String>, JobError> {
+    for id in &ids {
+        if ctx
+            .block_on(crate::store::recordings::get(&env.db, id))
+            .map_err(retry)?
+            .is_none()
+        {
+            return Err(JobError::Abort(format!("no recording {id}")));
+        }
+    }
+    Ok(ids)
 }
 
 /// A stage's stored output for one recording.
@@ -321,8 +349,12 @@ pub fn embed_patches_job(env: &StageEnv, ctx: &JobContext) -> Result<serde_json:
             request.batch_size
         )));
     }
-    let (recording_ids, params) =
-        resolve_recordings(env, ctx, request.recording_id, request.preprocess)?;
+    let (recording_ids, params) = resolve_recordings(
+        env,
+        ctx,
+        request.recording_id.map(|id| vec![id]),
+        request.preprocess,
+    )?;
     let mut model = None;
     let mut results = Vec::new();
     for (k, recording_id) in recording_ids.iter().enumerate() {
