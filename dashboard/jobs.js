@@ -7,7 +7,7 @@ import { badge, bar, errorBox, every, fill, fmtSeconds, fmtTime, h, pager, short
 
 const PAGE = 25;
 const LIST_REFRESH_MS = 2000;
-const KINDS = ["pipeline", "preprocess", "embed_patches", "train_audio", "cluster", "train_segmentation", "finetune", "build_map"];
+const KINDS = ["pipeline", "preprocess", "embed_patches", "train_audio", "cluster", "train_segmentation", "finetune", "build_map", "update"];
 const FINAL = new Set(["succeeded", "failed", "cancelled"]);
 
 /** How long a job ran (or has been running). */
