@@ -1,6 +1,7 @@
-//! Segmentation inference speed: one 200 × 200 BEV frame at a time (normalise, network,
-//! softmax, argmax), the median of `--runs` timed frames after a warm-up, on `--threads`
-//! libtorch threads. `--out DIR` also writes the model's weights, the input frame and its
+//! Segmentation inference speed: 200 × 200 BEV frames one at a time and in batches of 8
+//! (normalise, network, softmax, argmax), in f32 and, where the CPU multiplies bf16 natively,
+//! in the bf16 the service infers in; the median of `--runs` timed batches after a warm-up,
+//! on `--threads` libtorch threads. `--out DIR` also writes the model's weights, the input frame and its
 //! prediction so `scripts/segmentation_reference.py` checks it runs the same network and times
 //! it in PyTorch eager (`scripts/bench_segmentation.sh` alternates the two).
 //!
@@ -119,6 +120,28 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
+/// Median milliseconds per frame of `runs` batches of `batch` copies of `image`, after 3
+/// warm-up batches.
+fn median_ms_per_frame(
+    model: &SegmentationModel,
+    image: &RgbImage,
+    visible: &[bool],
+    batch: usize,
+    runs: usize,
+) -> Result<f64, Box<dyn std::error::Error>> {
+    let inputs: Vec<(&RgbImage, &[bool])> = (0..batch).map(|_| (image, visible)).collect();
+    for _ in 0..3 {
+        model.predict_batch(&inputs)?;
+    }
+    let mut times = Vec::with_capacity(runs);
+    for _ in 0..runs {
+        let start = Instant::now();
+        std::hint::black_box(model.predict_batch(&inputs)?);
+        times.push(start.elapsed().as_secs_f64() * 1e3 / batch as f64);
+    }
+    Ok(median(times))
+}
+
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let args = parse_args();
     tch::set_num_threads(args.threads);
@@ -130,23 +153,33 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         return bench_training(&image, frozen_blocks, args.runs);
     }
     let visible = vec![true; (args.side * args.side) as usize];
-    for _ in 0..3 {
-        model.predict(&image, &visible)?;
+    let bf16 = model.inference_copy()?;
+    let mut nets = vec![("f32", &model)];
+    if let Some(m) = &bf16 {
+        nets.push(("bf16", m));
     }
-    let mut times = Vec::with_capacity(args.runs);
-    for _ in 0..args.runs {
-        let start = Instant::now();
-        let p = model.predict(&image, &visible)?;
-        times.push(start.elapsed().as_secs_f64() * 1e3);
-        std::hint::black_box(p);
+    let reference = model.predict(&image, &visible)?;
+    for (name, net) in nets {
+        for batch in [1, 8] {
+            let ms = median_ms_per_frame(net, &image, &visible, batch, args.runs)?;
+            let agree = net
+                .predict(&image, &visible)?
+                .classes
+                .iter()
+                .zip(&reference.classes)
+                .filter(|(a, b)| a == b)
+                .count() as f64
+                / reference.classes.len() as f64;
+            println!(
+                "tch segmentation inference {0}x{0}, {1} thread(s), {name}, batch {batch}: \
+                 median {ms:.1} ms per frame over {2} batches (classes as f32 on {3:.2} % of pixels)",
+                args.side,
+                args.threads,
+                args.runs,
+                agree * 100.0
+            );
+        }
     }
-    println!(
-        "tch segmentation inference {0}x{0}, {1} thread(s): median {2:.1} ms over {3} frames",
-        args.side,
-        args.threads,
-        median(times),
-        args.runs
-    );
     if let Some(out) = args.out {
         model.save(&out)?;
         image.save(out.join("input.png"))?;

@@ -9,6 +9,11 @@ src/embedding (the Rust side pools 513 bins into 64 mel bands once before traini
 training steps timed here see 64 x 42 on both sides); `--bands 513` the linear input.
 
     python scripts/embedding_reference.py --threads 1 --bands 64
+
+`--channels-last` lays the network and its input out NHWC; `--bf16` runs the forward passes
+under CPU autocast to bfloat16 (weights and optimiser stay f32): the fastest PyTorch itself
+trains this network on a CPU with native bf16, the ceiling of what the same kernels give
+(docs/benchmarks.md, "Audio embedding training").
 """
 
 import argparse
@@ -68,6 +73,8 @@ def main():
     ap.add_argument("--bands", type=int, default=64)
     ap.add_argument("--reconstruct", choices=["anchors", "all"], default="anchors",
                     help="which triplet members the decoder reconstructs (the Rust default: anchors)")
+    ap.add_argument("--channels-last", action="store_true")
+    ap.add_argument("--bf16", action="store_true", help="CPU autocast to bfloat16")
     args = ap.parse_args()
     global BANDS
     BANDS = args.bands
@@ -83,6 +90,9 @@ def main():
             triplets.append((a, p, n))
     triplets = torch.tensor(triplets)
     net = Net()
+    if args.channels_last:
+        net = net.to(memory_format=torch.channels_last)
+        clips = clips.contiguous(memory_format=torch.channels_last)
     opt = torch.optim.Adadelta(net.parameters(), lr=1.0, rho=0.9, eps=1e-6)
     net.train()
     rates = []
@@ -93,17 +103,21 @@ def main():
             t = triplets[chunk]
             b = len(t)
             x = clips[torch.cat([t[:, 0], t[:, 1], t[:, 2]])]
-            z = net.encode(x)
+            r = b if args.reconstruct == "anchors" else 3 * b
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=args.bf16):
+                z = net.encode(x)
+                decoded = net.decode(z[:r])
+            z = z.float()
             za, zp, zn = z[:b], z[b : 2 * b], z[2 * b :]
             lt = F.relu(((za - zp) ** 2).sum(1) - ((za - zn) ** 2).sum(1) + 1.0).mean()
-            r = b if args.reconstruct == "anchors" else 3 * b
-            lr = F.mse_loss(net.decode(z[:r]), x[:r])
+            lr = F.mse_loss(decoded.float(), x[:r])
             loss = 0.5 * lt + 0.5 * lr
             opt.zero_grad()
             loss.backward()
             opt.step()
         rates.append(len(triplets) / (time.perf_counter() - start))
-    print(f"PyTorch eager SE-R {BANDS} bands, reconstructing {args.reconstruct}, {args.threads} thread(s): triplets/s per epoch "
+    layout = ("channels-last" if args.channels_last else "NCHW") + (", bf16 autocast" if args.bf16 else "")
+    print(f"PyTorch eager SE-R {BANDS} bands, {layout}, reconstructing {args.reconstruct}, {args.threads} thread(s): triplets/s per epoch "
           + ", ".join(f"{r:.1f}" for r in rates))
 
 

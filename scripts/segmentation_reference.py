@@ -10,7 +10,9 @@ With --train it times training instead, as the Rust bench's `--train-frozen 3` d
 8 random 200x200 frames, the stem and the first 3 blocks frozen, batch statistics in every
 batch norm (tch's train mode), weighted cross-entropy, Adam at 1e-3; seconds per frame, median of
 --runs steps after a warm-up. --channels-last lays the input and kernels out NHWC (what the Rust
-side does since the twentieth session) instead of PyTorch's default NCHW.
+side does since the twentieth session) instead of PyTorch's default NCHW. The training line
+also gives the share of a step spent in the frozen layers' forward pass (the stem and 3 blocks,
+timed alone on the same batches): the most that caching their features across epochs could save.
 """
 import argparse
 import os
@@ -130,19 +132,31 @@ def bench_training(sd, args):
     if args.channels_last:
         x = x.contiguous(memory_format=torch.channels_last)
     y = torch.randint(0, classes, (8, 200, 200))
-    times = []
+    def frozen_forward():
+        with torch.no_grad():
+            z = model.encoder.stem(x)
+            for block in model.encoder.blocks[:3]:
+                z = block(z)
+        return z
+
+    times, frozen = [], []
     for step in range(args.runs + 2):
         start = time.perf_counter()
         loss = F.cross_entropy(model(x), y, weight=weights)
         optimiser.zero_grad()
         loss.backward()
         optimiser.step()
+        middle = time.perf_counter()
+        frozen_forward()
         if step >= 2:
-            times.append((time.perf_counter() - start) / len(x))
+            times.append((middle - start) / len(x))
+            frozen.append((time.perf_counter() - middle) / len(x))
     layout = "channels-last" if args.channels_last else "NCHW"
+    step_s, frozen_s = float(np.median(times)), float(np.median(frozen))
     print(
         f"torch segmentation training 200x200, 3 frozen blocks, {layout}, {args.threads} thread(s): "
-        f"median {float(np.median(times)):.3f} s per frame over {args.runs} batches of 8"
+        f"median {step_s:.3f} s per frame over {args.runs} batches of 8; the frozen layers' "
+        f"forward {frozen_s:.4f} s per frame ({frozen_s / step_s:.1%} of a step)"
     )
 
 

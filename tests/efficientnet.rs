@@ -6,6 +6,7 @@
 use std::path::Path;
 
 use tch::{Device, Kind, Tensor};
+use terrasense::device::Precision;
 use terrasense::vision::efficientnet::{
     preprocess_patch, weights_path, EfficientNetLite0, VisionError, FEATURE_CHANNELS, FEATURE_DIM,
 };
@@ -15,9 +16,10 @@ const CHELSEA: &str = "tests/fixtures/chelsea.png";
 /// ImageNet's domestic cats: tabby, tiger cat, Persian, Siamese, Egyptian cat.
 const CAT_CLASSES: std::ops::RangeInclusive<i64> = 281..=285;
 
-/// The model; the test fails, naming the file, when the weights are absent.
+/// The model in f32, as the reference computes; the test fails, naming the file, when the
+/// weights are absent.
 fn model() -> EfficientNetLite0 {
-    match EfficientNetLite0::load(weights_path(), Device::Cpu) {
+    match EfficientNetLite0::load_in(weights_path(), Device::Cpu, Precision::F32) {
         Ok(model) => model,
         // A missing prerequisite is a test failure, never a silent pass.
         Err(e @ VisionError::WeightsMissing { .. }) => {
@@ -159,6 +161,48 @@ fn embed_patches_matches_features_and_batches_agree() {
             height: 5
         })
     ));
+}
+
+/// bf16 inference (the default on CPUs that multiply bf16 natively) keeps the patch features
+/// the triplets and the merge by look compare: each patch's features point where the f32
+/// ones do, and the nearest patch stays the nearest. bf16 runs on any CPU (emulated where the
+/// instructions are missing), so this runs everywhere.
+#[test]
+fn bf16_patch_features_keep_their_direction_and_neighbours() {
+    let photo = chelsea();
+    let patches: Vec<image::RgbImage> = (0..12u32)
+        .map(|i| image::imageops::crop_imm(&photo, (i % 4) * 40, (i / 4) * 50, 60, 60).to_image())
+        .collect();
+    let f32_model = model();
+    let bf16_model =
+        EfficientNetLite0::load_in(weights_path(), Device::Cpu, Precision::Bf16).expect("weights");
+    assert_eq!(bf16_model.precision(), Precision::Bf16);
+    let exact = f32_model.embed_patches(&patches, 4).expect("f32 features");
+    let rounded = bf16_model
+        .embed_patches(&patches, 4)
+        .expect("bf16 features");
+    let cos = |a: &[f32], b: &[f32]| {
+        let dot: f32 = a.iter().zip(b).map(|(x, y)| x * y).sum();
+        let n = |v: &[f32]| v.iter().map(|x| x * x).sum::<f32>().sqrt();
+        dot / (n(a) * n(b))
+    };
+    let nearest = |all: &[[f32; FEATURE_DIM]], i: usize| {
+        (0..all.len())
+            .filter(|&j| j != i)
+            .max_by(|&a, &b| cos(&all[i], &all[a]).total_cmp(&cos(&all[i], &all[b])))
+    };
+    for i in 0..patches.len() {
+        let c = cos(&exact[i], &rounded[i]);
+        assert!(
+            c > 0.995,
+            "patch {i}: cosine between f32 and bf16 features {c}"
+        );
+        assert_eq!(nearest(&exact, i), nearest(&rounded, i), "patch {i}");
+    }
+    // The logits still see the cat.
+    let xs = preprocess_patch(&photo).unsqueeze(0);
+    let top1 = tch::no_grad(|| bf16_model.forward_logits(&xs)).argmax(1, false);
+    assert!(CAT_CLASSES.contains(&top1.int64_value(&[0])));
 }
 
 #[test]

@@ -8,25 +8,25 @@ use std::sync::Arc;
 
 use image::RgbImage;
 use tch::Device;
+use terrasense::device::Precision;
 use terrasense::experiment::{prepare_drive, DriveSpec, PreparedDrive};
 use terrasense::preprocess::PreprocessParams;
 use terrasense::segmentation::{
     mask_png, train, weak_label_image, AugmentConfig, ClipClusters, Lineage, NoProgress,
-    PseudoLabels, SegNetConfig, SegSample, SegmentationConfig, SegmentationModel, SelfTraining,
-    TrainConfig, IGNORE,
+    PseudoLabels, SegNetConfig, SegSample, SegmentationConfig, SegmentationError,
+    SegmentationModel, SelfTraining, TrainConfig, IGNORE,
 };
 use terrasense::simulate::gt::GroundTruth;
-use terrasense::vision::efficientnet::{weights_path, EfficientNetLite0};
+use terrasense::vision::efficientnet::weights_path;
 use terrasense::vision::{BevImage, ColorGains, GroundColor, LinearRgb};
 
 fn drive(seed: u64) -> PreparedDrive {
     let work = std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join("segmentation");
-    let mut net = || Ok(EfficientNetLite0::load(weights_path(), Device::Cpu)?);
     prepare_drive(
         &work,
         &DriveSpec::day(seed, 0.5),
         &PreprocessParams::default(),
-        &mut net,
+        Device::Cpu,
     )
     .expect("drive")
 }
@@ -223,6 +223,45 @@ fn a_short_training_on_weak_labels_beats_chance_and_reloads_identically() {
             assert_eq!(*c == IGNORE, !*v);
         }
     }
+
+    // bf16 inference (the default on CPUs with native bf16) masks as the f32 model does
+    // wherever the f32 model is sure; where it is not (this model trained for seconds), bf16's
+    // rounding flips near ties. Such a copy is never saved as a model version.
+    let bf16 = SegmentationModel::load(dir.path(), Device::Cpu)
+        .unwrap()
+        .in_precision(Precision::Bf16);
+    assert_eq!(bf16.precision(), Precision::Bf16);
+    let (mut same, mut seen, mut sure_same, mut sure) = (0usize, 0usize, 0usize, 0usize);
+    for (s, _) in &test_data {
+        let a = model.predict(&s.image, &s.visible).unwrap();
+        let b = bf16.predict(&s.image, &s.visible).unwrap();
+        for ((x, y), q) in a.classes.iter().zip(&b.classes).zip(&a.confidence) {
+            if *x == IGNORE {
+                continue;
+            }
+            seen += 1;
+            same += usize::from(x == y);
+            if *q >= 0.8 {
+                sure += 1;
+                sure_same += usize::from(x == y);
+            }
+        }
+    }
+    let agreement = same as f64 / seen as f64;
+    let sure_agreement = sure_same as f64 / sure.max(1) as f64;
+    eprintln!(
+        "bf16 masks agree with f32 on {agreement:.4} of seen pixels, {sure_agreement:.4} of \
+         the {sure} where f32 is at least 0.8 sure"
+    );
+    assert!(agreement > 0.9, "bf16 agreement {agreement:.4}");
+    assert!(
+        sure > 0 && sure_agreement > 0.995,
+        "bf16 agreement where sure {sure_agreement:.4}"
+    );
+    assert!(matches!(
+        bf16.save(tempfile::tempdir().unwrap().path()),
+        Err(SegmentationError::InferenceOnly)
+    ));
 
     // Color constancy: the reference is the mean ground color of the training frames, and a
     // recording under light three to five times dimmer and warmer is scaled back to it, so

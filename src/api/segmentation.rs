@@ -108,10 +108,12 @@ async fn loaded_model(
     }
     let dir = state.data_dir.root().join(&row.path);
     let device = state.device;
-    let model = tokio::task::spawn_blocking(move || SegmentationModel::load(&dir, device))
-        .await
-        .map_err(|e| ApiError::internal("model-join", e))?
-        .map_err(|e| ApiError::internal("model-load", e))?;
+    let model = tokio::task::spawn_blocking(move || {
+        SegmentationModel::load(&dir, device).map(SegmentationModel::into_inference)
+    })
+    .await
+    .map_err(|e| ApiError::internal("model-join", e))?
+    .map_err(|e| ApiError::internal("model-load", e))?;
     let model = Arc::new(Mutex::new(model));
     state.seg_models.0.put(&row.id, Arc::clone(&model));
     Ok(model)

@@ -77,7 +77,11 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Device(args) => {
             let device = args.device.resolve()?;
-            println!("{device:?} (cuda available: {})", tch::Cuda::is_available());
+            println!(
+                "{device:?} (cuda available: {}; inference in {})",
+                tch::Cuda::is_available(),
+                terrasense::device::Precision::for_inference(device).name()
+            );
             Ok(())
         }
         Command::Evaluate(args) => evaluate::run(*args),

@@ -42,7 +42,6 @@ use crate::embedding::{
 use crate::evaluate::metrics::{score_clustering, MetricError};
 use crate::preprocess::{PreprocessError, PreprocessParams};
 use crate::simulate::gt::{GroundTruth, GtError};
-use crate::vision::efficientnet::{weights_path, EfficientNetLite0};
 
 #[derive(Debug, thiserror::Error)]
 pub enum ClusteringExperimentError {
@@ -660,16 +659,10 @@ fn default_triplet_count(exp: &ClusteringExperiment, data: &DriveData) -> usize 
     ((data.scored().len() as f64 * exp.triplets_per_clip).round() as usize).max(1)
 }
 
-fn load_efficientnet(device: Device) -> std::result::Result<EfficientNetLite0, ExperimentError> {
-    Ok(EfficientNetLite0::load(weights_path(), device)?)
-}
-
 fn prepare(exp: &ClusteringExperiment, spec: &DriveSpec) -> Result<DriveData> {
     let started = Instant::now();
     let device = exp.device;
-    let drive = prepare_drive(&exp.work_dir, spec, &exp.preprocess, &mut || {
-        load_efficientnet(device)
-    })?;
+    let drive = prepare_drive(&exp.work_dir, spec, &exp.preprocess, device)?;
     let data = DriveData::load(drive)?;
     log(&format!(
         "drive {} ready: {} clips with spectrograms, {} scored ({:.0} s)",

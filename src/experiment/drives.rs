@@ -9,13 +9,15 @@
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
+use tch::Device;
 
+use crate::device::Precision;
 use crate::geometry::Trajectory;
 use crate::preprocess::{self, Artifacts, FrameFile, PreprocessParams, RecordingInput, Silent};
 use crate::recording::frames_index::parse_frames_csv;
 use crate::recording::Manifest;
 use crate::simulate::{self, Condition, SimParams};
-use crate::vision::efficientnet::{EfficientNetLite0, FEATURE_DIM};
+use crate::vision::efficientnet::{weights_path, EfficientNetLite0, FEATURE_DIM};
 
 #[derive(Debug, thiserror::Error)]
 pub enum ExperimentError {
@@ -189,20 +191,19 @@ impl PreparedDrive {
 }
 
 /// Simulates, preprocesses and embeds the patches of one drive under `work/drives/`, skipping
-/// the steps already done. `efficientnet` is needed only when the features are missing.
+/// the steps already done. The patch features are computed on `device` in its inference
+/// precision, as the `embed_patches` job computes them; stored features of another precision
+/// are computed again.
 pub fn prepare_drive(
     work: &Path,
     spec: &DriveSpec,
     params: &PreprocessParams,
-    efficientnet: &mut dyn FnMut() -> Result<EfficientNetLite0, ExperimentError>,
+    device: Device,
 ) -> Result<PreparedDrive, ExperimentError> {
     let drive = prepare_frames(work, spec, params)?;
-    if !drive
-        .features_dir()
-        .join(PatchFeatures::CLIPS_FILE)
-        .is_file()
-    {
-        let net = efficientnet()?;
+    let precision = Precision::for_inference(device);
+    if PatchFeatures::stored_precision(&drive.features_dir()) != Some(precision) {
+        let net = EfficientNetLite0::load_in(weights_path(), device, precision)?;
         let features = PatchFeatures::compute(&drive.artifacts()?, &net)?;
         features.write(&drive.features_dir())?;
     }
@@ -275,12 +276,21 @@ pub struct PatchFeatures {
     pub clips: Vec<usize>,
     pub dim: usize,
     pub rows: Vec<Vec<f32>>,
+    /// The precision the network inferred them in.
+    pub precision: Precision,
 }
 
 #[derive(Serialize, Deserialize)]
 struct ClipsFile {
     dim: usize,
     clips: Vec<usize>,
+    /// `bf16` or `f32`; files written before it was recorded are f32.
+    #[serde(default = "f32_name")]
+    precision: String,
+}
+
+fn f32_name() -> String {
+    "f32".into()
 }
 
 impl PatchFeatures {
@@ -314,7 +324,16 @@ impl PatchFeatures {
             clips,
             dim: FEATURE_DIM,
             rows,
+            precision: net.precision(),
         })
+    }
+
+    /// The precision of the features stored in `dir`; `None` when there are none (or their
+    /// index does not read).
+    pub fn stored_precision(dir: &Path) -> Option<Precision> {
+        let bytes = std::fs::read(dir.join(Self::CLIPS_FILE)).ok()?;
+        let file: ClipsFile = serde_json::from_slice(&bytes).ok()?;
+        Precision::parse(&file.precision).ok().flatten()
     }
 
     pub fn write(&self, dir: &Path) -> Result<(), ExperimentError> {
@@ -331,6 +350,7 @@ impl PatchFeatures {
         let text = serde_json::to_vec(&ClipsFile {
             dim: self.dim,
             clips: self.clips.clone(),
+            precision: self.precision.name().into(),
         })
         .map_err(|e| data(&clips, e))?;
         std::fs::write(&clips, text).map_err(io(&clips))
@@ -354,6 +374,15 @@ impl PatchFeatures {
                 ),
             ));
         }
+        let precision = match Precision::parse(&file.precision) {
+            Ok(Some(p)) => p,
+            _ => {
+                return Err(data(
+                    &clips_path,
+                    format!("precision {:?}: expected f32 or bf16", file.precision),
+                ))
+            }
+        };
         let values: Vec<f32> = bytes
             .chunks_exact(4)
             .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
@@ -362,6 +391,7 @@ impl PatchFeatures {
             rows: values.chunks(file.dim).map(<[f32]>::to_vec).collect(),
             clips: file.clips,
             dim: file.dim,
+            precision,
         })
     }
 }

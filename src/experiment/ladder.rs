@@ -73,7 +73,6 @@ use crate::segmentation::{
     self as seg, weak_label_image, ClipClusters, Lineage, SegNetConfig, SegSample,
     SegmentationConfig, SegmentationError, SegmentationModel, IGNORE,
 };
-use crate::vision::efficientnet::{weights_path, EfficientNetLite0};
 
 /// The ground-truth traversal costs of `scripts/demo.sh`, by class name.
 pub const GROUND_TRUTH_COSTS: [(&str, f64); 5] = [
@@ -476,7 +475,7 @@ fn prepare(config: &LadderConfig, spec: &DriveSpec) -> Result<PreparedDrive> {
         &config.work_dir,
         spec,
         &PreprocessParams::default(),
-        &mut || Ok(EfficientNetLite0::load(weights_path(), device)?),
+        device,
     )?)
 }
 
@@ -1394,6 +1393,9 @@ fn trajectory(drive: &PreparedDrive) -> Result<Trajectory> {
 
 /// The model's masks of the training drive's frames, fused.
 fn fuse_predictions(s: &SeedData, model: &SegmentationModel) -> Result<(FusedMap, Vec<FusedMap>)> {
+    // Fused as `build_map` fuses: in the device's inference precision.
+    let copy = model.inference_copy()?;
+    let model = copy.as_ref().unwrap_or(model);
     let artifacts = s.drive.artifacts()?;
     let visible = visibility(&artifacts)?;
     let bayes = s.config.map.fusion == Fusion::Bayes;

@@ -25,7 +25,6 @@ use crate::segmentation::{
     train_self_labelled_and_last_iterate, Lineage, SegNetConfig, SegmentationConfig,
     SegmentationModel, TrainConfig, IGNORE,
 };
-use crate::vision::efficientnet::{weights_path, EfficientNetLite0};
 
 /// Which labels the models train on.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize)]
@@ -128,7 +127,7 @@ pub fn run(
             &config.work_dir,
             &spec,
             &PreprocessParams::default(),
-            &mut || Ok(EfficientNetLite0::load(weights_path(), device)?),
+            device,
         )
     };
     let training = prepare(DriveSpec::day(config.seed, config.minutes))?;

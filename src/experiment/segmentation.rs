@@ -33,7 +33,6 @@ use crate::segmentation::{
 };
 use crate::simulate::gt::GroundTruth;
 use crate::simulate::Condition;
-use crate::vision::efficientnet::{weights_path, EfficientNetLite0};
 use crate::vision::{BevImage, ColorGains, GroundColor};
 
 /// Label methods the clustering experiment writes, in the order of the table.
@@ -155,7 +154,6 @@ fn prepare(
     condition: Condition,
 ) -> Result<Vec<PreparedDrive>, ExperimentError> {
     let params = PreprocessParams::default();
-    let mut net = || Ok(EfficientNetLite0::load(weights_path(), Device::Cpu)?);
     seeds
         .iter()
         .map(|&seed| {
@@ -163,7 +161,7 @@ fn prepare(
                 condition,
                 ..DriveSpec::day(seed, config.minutes)
             };
-            let drive = prepare_drive(&config.work_dir, &spec, &params, &mut net)?;
+            let drive = prepare_drive(&config.work_dir, &spec, &params, Device::Cpu)?;
             write_ground_truth_assignments(&drive)?;
             if let Some(other) = &config.assignments_from {
                 copy_assignments(other, &drive)?;
@@ -350,6 +348,9 @@ pub(crate) fn predict_drives(
     stride: usize,
     colors: FrameColors,
 ) -> Result<Evaluation, ExperimentError> {
+    // Scored as the service predicts: in the device's inference precision.
+    let copy = model.inference_copy().map_err(seg_err)?;
+    let model = copy.as_ref().unwrap_or(model);
     let k = model.num_classes();
     let mut eval = Evaluation {
         predictions: Vec::new(),

@@ -19,6 +19,8 @@ use crate::store::recordings;
 use crate::vision::ColorGains;
 
 pub const BUILD_MAP: &str = "build_map";
+/// Frames segmented per forward pass.
+const PREDICTION_BATCH: usize = 8;
 
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -98,7 +100,8 @@ pub fn build_map_job(env: &StageEnv, ctx: &JobContext) -> Result<serde_json::Val
         .map_err(retry)?
         .ok_or_else(|| abort(format!("no segmentation model {model_id}")))?;
     let model = SegmentationModel::load(&env.data_dir.root().join(&row.path), env.device)
-        .map_err(|e| abort(e.to_string()))?;
+        .map_err(|e| abort(e.to_string()))?
+        .into_inference();
     // The recordings only: preprocessing parameters do not matter to a map.
     let (recording_ids, _) =
         resolve_recordings(env, ctx, request.recording_ids, PreprocessParams::default())?;
@@ -113,42 +116,53 @@ pub fn build_map_job(env: &StageEnv, ctx: &JobContext) -> Result<serde_json::Val
         }
         let map = builder.as_mut().ok_or_else(|| abort("no map builder"))?;
         let gains = recording_gains(&model, &input)?;
-        for frame in &input.frames {
+        let posed: Vec<_> = input
+            .frames
+            .iter()
+            .filter(|f| trajectory.pose_at(f.timestamp).is_some())
+            .collect();
+        skipped += input.frames.len() - posed.len();
+        for batch in posed.chunks(PREDICTION_BATCH) {
             ctx.checkpoint()?;
-            if trajectory.pose_at(frame.timestamp).is_none() {
-                skipped += 1;
-                continue;
+            let bevs = batch
+                .iter()
+                .map(|frame| {
+                    let mut bev = warp_frame(&input, frame.index).map_err(abort)?;
+                    gains.apply(&mut bev.rgb);
+                    Ok(bev)
+                })
+                .collect::<Result<Vec<_>, JobError>>()?;
+            let inputs: Vec<_> = bevs.iter().map(|b| (&b.rgb, &b.visible[..])).collect();
+            let predictions = model.predict_batch(&inputs).map_err(abort)?;
+            for ((frame, bev), prediction) in batch.iter().zip(&bevs).zip(&predictions) {
+                let probabilities = match request.map.fusion {
+                    Fusion::Majority | Fusion::Confidence => None,
+                    Fusion::Bayes => Some(
+                        model
+                            .class_probabilities(&bev.rgb, &bev.visible)
+                            .map_err(abort)?,
+                    ),
+                };
+                map.add_frame_at(
+                    &trajectory,
+                    frame.timestamp,
+                    FrameLabels {
+                        mask: &prediction.classes,
+                        probabilities: probabilities.as_deref(),
+                        confidence: Some(&prediction.confidence),
+                    },
+                )
+                .map_err(|e| abort(format!("recording {recording_id}: {e}")))?;
             }
-            let mut bev = warp_frame(&input, frame.index).map_err(abort)?;
-            gains.apply(&mut bev.rgb);
-            let prediction = model.predict_bev(&bev).map_err(abort)?;
-            let probabilities = match request.map.fusion {
-                Fusion::Majority | Fusion::Confidence => None,
-                Fusion::Bayes => Some(
-                    model
-                        .class_probabilities(&bev.rgb, &bev.visible)
-                        .map_err(abort)?,
-                ),
-            };
-            map.add_frame_at(
-                &trajectory,
-                frame.timestamp,
-                FrameLabels {
-                    mask: &prediction.classes,
-                    probabilities: probabilities.as_deref(),
-                    confidence: Some(&prediction.confidence),
-                },
-            )
-            .map_err(|e| abort(format!("recording {recording_id}: {e}")))?;
-            fused += 1;
-            if fused % 20 == 0 {
-                let n = recording_ids.len() as f64;
-                ctx.progress(
-                    (r as f64 + frame.index as f64 / input.frames.len().max(1) as f64) / n * 0.95,
-                    BUILD_MAP,
-                    &format!("{fused} frames fused"),
-                );
-            }
+            fused += batch.len();
+            let done = batch.last().map_or(0, |f| f.index + 1);
+            ctx.progress(
+                (r as f64 + done as f64 / input.frames.len().max(1) as f64)
+                    / recording_ids.len() as f64
+                    * 0.95,
+                BUILD_MAP,
+                &format!("{fused} frames fused"),
+            );
         }
     }
     let map = builder

@@ -389,9 +389,15 @@ pub(super) fn ensure_patch_features(
     (offset, scale): (f64, f64),
 ) -> Result<(StageOutput, StageOutput), JobError> {
     let pre = preprocess_recording(env, ctx, recording_id, params, (offset, 0.5 * scale))?;
+    let precision = crate::device::Precision::for_inference(env.device);
+    // f32 features keep the key they had before bf16 inference existed.
+    let net_name = match precision {
+        crate::device::Precision::F32 => "efficientnet-lite0".to_string(),
+        other => format!("efficientnet-lite0-{}", other.name()),
+    };
     let key = params_key(
         FEATURES_FORMAT,
-        &(params_key(ARTIFACT_FORMAT, params), "efficientnet-lite0"),
+        &(params_key(ARTIFACT_FORMAT, params), net_name),
     );
     if let Some(output) = stored_output(env, ctx, EMBED_PATCHES, recording_id, &key, "clips.json")?
     {
@@ -400,7 +406,7 @@ pub(super) fn ensure_patch_features(
     if model.is_none() {
         let path = crate::vision::efficientnet::weights_path();
         *model = Some(
-            crate::vision::efficientnet::EfficientNetLite0::load(&path, env.device)
+            crate::vision::efficientnet::EfficientNetLite0::load_in(&path, env.device, precision)
                 .map_err(|e| JobError::Abort(e.to_string()))?,
         );
     }

@@ -89,6 +89,8 @@ pub enum SegmentationError {
         path: PathBuf,
         source: serde_json::Error,
     },
+    #[error("a segmentation model converted for inference cannot be trained, copied or saved")]
+    InferenceOnly,
     #[error("{}: {source}", path.display())]
     Weights {
         path: PathBuf,

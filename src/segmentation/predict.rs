@@ -82,9 +82,11 @@ impl SegmentationModel {
         }
         let n = inputs.len() as i64;
         let (confidence, classes) = tch::no_grad(|| -> Result<_, SegmentationError> {
-            let xs = Tensor::f_from_slice(&chw)?
-                .f_view([n, 3, h as i64, w as i64])?
-                .f_to_device(self.device())?;
+            let xs = self.input(
+                Tensor::f_from_slice(&chw)?
+                    .f_view([n, 3, h as i64, w as i64])?
+                    .f_to_device(self.device())?,
+            )?;
             let probs = self.net.forward_t(&xs, false).f_softmax(1, Kind::Float)?;
             let (conf, classes) = probs.f_max_dim(1, false)?;
             let conf: Vec<f32> = Vec::try_from(conf.f_to_device(Device::Cpu)?.f_flatten(0, -1)?)?;

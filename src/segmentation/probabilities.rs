@@ -30,9 +30,11 @@ impl SegmentationModel {
         }
         let chw = normalise_image(image, visible);
         tch::no_grad(|| {
-            let xs = Tensor::f_from_slice(&chw)?
-                .f_view([1, 3, h as i64, w as i64])?
-                .f_to_device(self.device())?;
+            let xs = self.input(
+                Tensor::f_from_slice(&chw)?
+                    .f_view([1, 3, h as i64, w as i64])?
+                    .f_to_device(self.device())?,
+            )?;
             let probs = self.net.forward_t(&xs, false).f_softmax(1, Kind::Float)?;
             Ok(Vec::try_from(
                 probs.f_to_device(Device::Cpu)?.f_flatten(0, -1)?,

@@ -30,6 +30,7 @@ use super::loss::weighted_cross_entropy;
 use super::model::{SegNet, SegNetConfig, ENCODER};
 use super::self_training::{ConfidentPredictions, PseudoLabeller, PseudoLabels, SelfTraining};
 use super::SegmentationError;
+use crate::device::Precision;
 use crate::geometry::Pose;
 use crate::vision::color::{ClassColors, ColorGains, GroundColor, LinearRgb};
 use crate::vision::efficientnet::weights_path;
@@ -217,6 +218,8 @@ pub struct EpochStats {
 pub struct SegmentationModel {
     pub(super) vs: nn::VarStore,
     pub(super) net: SegNet,
+    /// f32 for training and saving; an inference copy ([`Self::into_inference`]) may be bf16.
+    pub(super) precision: Precision,
     pub config: SegmentationConfig,
     pub curve: TrainingCurve<EpochStats>,
     /// Evaluation results the caller attaches (saved as `metrics.json`).
@@ -227,6 +230,7 @@ impl std::fmt::Debug for SegmentationModel {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("SegmentationModel")
             .field("device", &self.vs.device())
+            .field("precision", &self.precision)
             .field("config", &self.config)
             .finish()
     }
@@ -767,6 +771,7 @@ fn train_run(
     let mut model = SegmentationModel {
         vs,
         net,
+        precision: Precision::F32,
         config,
         curve: TrainingCurve::default(),
         metrics: None,
@@ -779,7 +784,9 @@ fn train_run(
             total: frames.samples.len(),
             work: StepWork::FramesPseudoLabelled,
         };
-        let pseudo = pseudo_label_all(&model, &frames, labeller, progress, labelling)?;
+        let copy = model.inference_copy()?;
+        let predictor = copy.as_ref().unwrap_or(&model);
+        let pseudo = pseudo_label_all(predictor, &frames, labeller, progress, labelling)?;
         let (_, pseudo_w) = class_weight_tensor(&pseudo, k, tc.class_weight_c, device)?;
         let pseudo: Vec<&[u8]> = pseudo.iter().map(Vec::as_slice).collect();
         trainer.run(
@@ -843,6 +850,7 @@ impl SegmentationModel {
         Ok(Self {
             vs,
             net: model,
+            precision: Precision::F32,
             config: SegmentationConfig {
                 net: net.clone(),
                 train,
@@ -942,13 +950,53 @@ impl SegmentationModel {
         Ok(ColorGains::toward_classes(reference, &seen).unwrap_or(gains))
     }
 
+    /// The model for inference only, in the device's inference precision
+    /// ([`Precision::for_inference`]; bf16 predicts a frame about 3 × as fast on CPUs with
+    /// native bf16, docs/benchmarks.md). It can no longer be trained or saved.
+    pub fn into_inference(self) -> Self {
+        let precision = Precision::for_inference(self.device());
+        self.in_precision(precision)
+    }
+
+    /// The model for inference in `precision` (a no-op for an f32 model asked for f32, and for
+    /// a model already converted, which keeps its precision).
+    pub fn in_precision(mut self, precision: Precision) -> Self {
+        if self.precision == Precision::F32 {
+            precision.apply(&mut self.vs);
+            self.precision = precision;
+        }
+        self
+    }
+
+    pub fn precision(&self) -> Precision {
+        self.precision
+    }
+
+    /// A copy for inference ([`Self::into_inference`]) when it would run in another precision
+    /// than this model; `None` when this model already predicts as fast.
+    pub fn inference_copy(&self) -> Result<Option<SegmentationModel>, SegmentationError> {
+        if Precision::for_inference(self.device()) == self.precision {
+            return Ok(None);
+        }
+        Ok(Some(self.duplicate()?.into_inference()))
+    }
+
+    /// `xs` (f32) in the weights' precision.
+    pub(super) fn input(&self, xs: Tensor) -> Result<Tensor, SegmentationError> {
+        Ok(xs.f_to_kind(self.precision.kind())?)
+    }
+
     /// A copy with its own weights.
     fn duplicate(&self) -> Result<SegmentationModel, SegmentationError> {
+        if self.precision != Precision::F32 {
+            return Err(SegmentationError::InferenceOnly);
+        }
         let (mut vs, net) = seeded_net(&self.config.net, self.config.train.seed, self.vs.device());
         tch::no_grad(|| vs.copy(&self.vs))?;
         Ok(SegmentationModel {
             vs,
             net,
+            precision: Precision::F32,
             config: self.config.clone(),
             curve: self.curve.clone(),
             metrics: self.metrics.clone(),
@@ -963,6 +1011,9 @@ impl SegmentationModel {
     /// Writes the version folder: `weights.safetensors`, `config.json`, `curve.json` and, when
     /// set, `metrics.json`. The folder is created if missing.
     pub fn save(&self, dir: &Path) -> Result<(), SegmentationError> {
+        if self.precision != Precision::F32 {
+            return Err(SegmentationError::InferenceOnly);
+        }
         std::fs::create_dir_all(dir).map_err(|source| SegmentationError::Io {
             path: dir.to_path_buf(),
             source,
@@ -1005,6 +1056,7 @@ impl SegmentationModel {
         Ok(Self {
             vs,
             net,
+            precision: Precision::F32,
             config,
             curve,
             metrics,

@@ -14,6 +14,8 @@ use std::path::{Path, PathBuf};
 use image::{imageops::FilterType, RgbImage};
 use tch::{nn, Device, Kind, TchError, Tensor};
 
+use crate::device::Precision;
+
 /// Environment variable naming the weights file (the Makefile exports it).
 pub const WEIGHTS_ENV: &str = "TERRASENSE_WEIGHTS";
 /// Where `make setup` writes the converted weights, relative to the repository root.
@@ -416,23 +418,48 @@ fn pool(map: &Tensor) -> Tensor {
     map.mean_dim([2i64, 3].as_slice(), false, Kind::Float)
 }
 
-/// EfficientNet-Lite0 with the ImageNet weights loaded, frozen, for inference.
+/// EfficientNet-Lite0 with the ImageNet weights loaded, frozen, for inference in its
+/// [`Precision`]; every method takes and returns f32 tensors whatever the precision.
 pub struct EfficientNetLite0 {
     vs: nn::VarStore,
     net: EfficientNetLite0Net,
+    precision: Precision,
 }
 
 impl std::fmt::Debug for EfficientNetLite0 {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("EfficientNetLite0")
             .field("device", &self.vs.device())
+            .field("precision", &self.precision)
             .finish()
     }
 }
 
 impl EfficientNetLite0 {
-    /// Loads the converted ImageNet weights (a `.safetensors` file; see [`weights_path`]).
+    /// Loads the converted ImageNet weights (a `.safetensors` file; see [`weights_path`]) in
+    /// the device's inference precision ([`Precision::for_inference`]).
     pub fn load(path: impl AsRef<Path>, device: Device) -> Result<Self, VisionError> {
+        Self::load_in(path, device, Precision::for_inference(device))
+    }
+
+    pub fn precision(&self) -> Precision {
+        self.precision
+    }
+
+    /// Loads the weights as stored (f32) and converts them once to `precision`.
+    pub fn load_in(
+        path: impl AsRef<Path>,
+        device: Device,
+        precision: Precision,
+    ) -> Result<Self, VisionError> {
+        let mut model = Self::load_f32(path, device)?;
+        precision.apply(&mut model.vs);
+        model.precision = precision;
+        Ok(model)
+    }
+
+    /// Loads the weights as stored, in f32.
+    fn load_f32(path: impl AsRef<Path>, device: Device) -> Result<Self, VisionError> {
         let path = path.as_ref();
         if !path.is_file() {
             return Err(VisionError::WeightsMissing {
@@ -446,7 +473,11 @@ impl EfficientNetLite0 {
             source,
         })?;
         vs.freeze();
-        Ok(Self { vs, net })
+        Ok(Self {
+            vs,
+            net,
+            precision: Precision::F32,
+        })
     }
 
     pub fn device(&self) -> Device {
@@ -459,17 +490,31 @@ impl EfficientNetLite0 {
 
     /// N×1000 logits of an N×3×H×W ImageNet-normalised batch (eval mode).
     pub fn forward_logits(&self, xs: &Tensor) -> Tensor {
-        self.net.forward_logits_t(xs, false)
+        let features = self.net.features_t(&self.input(xs), false);
+        self.net
+            .classify(&self.input(&features))
+            .to_kind(Kind::Float)
     }
 
     /// N×1280 pooled features, the classifier's input (eval mode).
     pub fn features(&self, xs: &Tensor) -> Tensor {
-        self.net.features_t(xs, false)
+        self.net
+            .features_t(&self.input(xs), false)
+            .to_kind(Kind::Float)
     }
 
     /// Feature maps at strides 4, 8, 16, 32 (eval mode); see [`FEATURE_CHANNELS`].
     pub fn forward_features(&self, xs: &Tensor) -> Vec<Tensor> {
-        self.net.forward_features_t(xs, false)
+        self.net
+            .forward_features_t(&self.input(xs), false)
+            .iter()
+            .map(|m| m.to_kind(Kind::Float))
+            .collect()
+    }
+
+    /// `xs` in the network's precision.
+    fn input(&self, xs: &Tensor) -> Tensor {
+        xs.to_kind(self.precision.kind())
     }
 
     /// Embeds terrain patches: each is resized to 224×224, normalised ([`preprocess_patch`])
