@@ -132,6 +132,7 @@ paths:
         - { name: robot_id, in: query, schema: { type: string }, description: "Bags: the robot id (default the bag's file name)." }
         - { name: footprint_radius_m, in: query, schema: { type: number }, description: "Bags: robot.footprint_radius_m." }
         - { name: audio_contact_point, in: query, schema: { type: string }, description: "Bags: robot.audio_contact_point as x,y." }
+        - { name: dataset_id, in: query, schema: { type: string }, description: "The trained dataset the drive comes to (beyond the contract): a new recording starts an `adapt` job on it when the dataset has a segmentation model and `auto_adapt` is on; its id is `adapt_job_id`. An unknown dataset is a 422 (`unknown-dataset`) before the body is read." }
       requestBody:
         required: true
         content:
@@ -190,6 +191,7 @@ paths:
             `bag-audio`, `bag-camera-model`, `bag-image`, `bag-transforms`, `bag-corrupt`,
             `bag-message-undecodable`, `bag-message-encoding`, `bag-parameter`,
             `bag-no-mcap-file`; `detail` lists the candidates the bag has (docs/rosbag.md).
+            `unknown-dataset` (`field` dataset_id): no such dataset.
           content:
             application/problem+json:
               schema: { $ref: "#/components/schemas/Problem" }
@@ -1542,6 +1544,9 @@ components:
                   color: { type: string, description: "#rrggbb, as in maps" }
                   clips: { type: integer, minimum: 0 }
                   share: { type: number, minimum: 0, maximum: 1 }
+        adapt_job_id:
+          type: string
+          description: The `adapt` job a new recording uploaded with `?dataset_id=` started (in the upload's 201 only).
     CreateDataset:
       type: object
       required: [name, recording_ids]
@@ -1561,6 +1566,10 @@ components:
           enum: [silhouette, prediction_strength]
           default: silhouette
         clip_seconds: { type: number, minimum: 0.05, maximum: 10.0, default: 0.5 }
+        auto_adapt:
+          type: boolean
+          default: true
+          description: Whether a recording uploaded with `?dataset_id=` starts an `adapt` job (issue 17).
     Dataset:
       type: object
       required: [id, name, recording_ids, num_classes, clip_seconds, created_at]
@@ -1574,6 +1583,7 @@ components:
             - { type: string, enum: [auto] }
         k_criterion: { type: string, enum: [silhouette, prediction_strength], description: 'Only when num_classes is "auto".' }
         clip_seconds: { type: number }
+        auto_adapt: { type: boolean }
         created_at: { type: string, format: date-time }
     ModelVersion:
       type: object
@@ -1636,7 +1646,8 @@ components:
             its result holds `audio_model_id`, `clustering_id`, `segmentation_model_id`,
             `map_id` and `stages` (name, kind, job_id, seconds, reused). One stage's kind:
             `preprocess`, `embed_patches`, `train_audio`, `cluster`, `train_segmentation`,
-            `finetune`, `build_map`; `update` folds new recordings into a trained dataset
+            `finetune`, `build_map`; `update` folds new recordings into a trained dataset;
+            `adapt` measures a new recording's drift and updates past a threshold
             (`noop` checks that workers run). An unknown kind is a 422.
         dataset_id: { type: string }
         params:
@@ -1696,7 +1707,14 @@ components:
             `build_map`'s); runs `finetune` on the new recordings and `build_map` over the
             dataset's and the new ones as child jobs; result `segmentation_model_id`,
             `parent_id`, `clustering_id`, `map_id`, `recording_ids` (fused), `stages` (name, kind,
-            seconds, metrics), `seconds`.
+            seconds, metrics), `seconds`. `adapt` (needs the trained `dataset_id`):
+            `recording_id` (required), `threshold` (0.04: the drop of mean confidence at which
+            to adapt), `force` (false: adapt whatever the drift), `epochs` (as `update`'s); result `drift` (`reference_confidence`: the
+            newest segmentation model's mean max-softmax confidence over 32 frames of each of
+            the dataset's first 4 recordings, `confidence`: the same on the new recording, both
+            with color constancy applied, `drop`, `threshold`, `frames_per_recording`),
+            `adapted`, and when adapted `parent_id`, `segmentation_model_id`, `map_id` and the
+            `update` child's result; `reason` when the dataset has no model yet.
         priority: { type: integer, default: 0 }
         max_attempts: { type: integer, minimum: 1, maximum: 100 }
     JobStatus:

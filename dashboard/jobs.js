@@ -7,7 +7,7 @@ import { badge, bar, errorBox, every, fill, fmtSeconds, fmtTime, h, pager, short
 
 const PAGE = 25;
 const LIST_REFRESH_MS = 2000;
-const KINDS = ["pipeline", "preprocess", "embed_patches", "train_audio", "cluster", "train_segmentation", "finetune", "build_map", "update"];
+const KINDS = ["pipeline", "preprocess", "embed_patches", "train_audio", "cluster", "train_segmentation", "finetune", "build_map", "update", "adapt"];
 const FINAL = new Set(["succeeded", "failed", "cancelled"]);
 
 /** How long a job ran (or has been running). */
@@ -180,8 +180,22 @@ function resultLinks(result) {
     "div",
     {},
     h("h3", {}, "Result"),
+    driftLine(result),
     ids.length ? h("dl", { class: "kv" }, ids.map((k) => [h("dt", {}, k.replace(/_id$/, "").replace(/_/g, " ")), h("dd", { class: "mono" }, RESULT_PAGES[k] ? h("a", { href: RESULT_PAGES[k](result[k]) }, shortId(result[k])) : shortId(result[k]))])) : h("pre", { class: "json" }, JSON.stringify(result, null, 2)),
     links.length ? h("div", { class: "actions" }, links) : null,
+  );
+}
+
+/** An `adapt` job's measurement and decision, in words. */
+function driftLine(result) {
+  const d = result.drift;
+  if (!d) return null;
+  const pct = (x) => `${(100 * x).toFixed(1)} %`;
+  const decision = result.adapted ? "adapted: the model was fine-tuned on the recording and the map fused again" : "not adapted: the model sees it about as surely as its training drives";
+  return h(
+    "p",
+    { id: "drift" },
+    `Mean confidence ${pct(d.confidence)} on the new recording against ${pct(d.reference_confidence)} on the dataset's drives: a drop of ${pct(d.drop)} (threshold ${pct(d.threshold)}); ${decision}.`,
   );
 }
 

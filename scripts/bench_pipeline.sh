@@ -11,6 +11,9 @@
 # BENCH_UPDATE=1 then times the incremental `update` job (issue 12): the training world driven
 # again at dusk, folded into the trained dataset (fine-tuning and the map fused anew), scored on
 # a held-out dusk drive of the other world before and after, and on the day drives after.
+# BENCH_ADAPT=1 does the same through adaptation as a service (issue 17): the dusk drive is
+# uploaded with `?dataset_id=`, the `adapt` job it starts measures the drift (and, first, that
+# of the held-out day drive, for comparison) and updates the model past the threshold.
 # Writes $BENCH_OUT/summary.json (stages, peak RSS, scores) and prints a markdown table.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -90,18 +93,44 @@ print(f"quality: clips {100 * summary['clip_accuracy']:.1f} % / NMI {summary['cl
       f"of known cells, coverage {100 * summary['map_coverage']:.1f} %")
 PY
 
-[ "${BENCH_UPDATE:-0}" = 1 ] || exit 0
+[ "${BENCH_UPDATE:-0}" = 1 ] || [ "${BENCH_ADAPT:-0}" = 1 ] || exit 0
 simulate new dusk "$seed" "$minutes" --campus "$campus"
 simulate heldout-dusk dusk "$((seed + 1))" "$minutes" --campus "$campus"
-upload new
 upload heldout-dusk
-new="$(json 'd["id"]' <"$out/recording-new.json")"
 heldout_dusk="$(json 'd["id"]' <"$out/recording-heldout-dusk.json")"
-echo "== POST /v1/jobs update: the dusk drive into the trained dataset, default parameters"
-job="$(post /v1/jobs "{\"kind\":\"update\",\"dataset_id\":\"$dataset\",\"params\":{\"recording_ids\":[\"$new\"]}}" | json 'd["id"]')"
-follow_job "$job" "$out/update.json"
-updated="$(json 'd["result"]["segmentation_model_id"]' <"$out/update.json")"
-updated_map="$(json 'd["result"]["map_id"]' <"$out/update.json")"
+if [ "${BENCH_ADAPT:-0}" = 1 ]; then
+  # Adaptation as the service's own behaviour: first what the drift measure says of a day
+  # drive of another world (threshold 1: measured, never adapted), then the dusk drive uploaded
+  # to the trained dataset, which starts the `adapt` job itself.
+  echo "== the drift of the held-out day drive (measured only)"
+  job="$(post /v1/jobs "{\"kind\":\"adapt\",\"dataset_id\":\"$dataset\",\"params\":{\"recording_id\":\"$heldout\",\"threshold\":1.0}}" | json 'd["id"]')"
+  follow_job "$job" "$out/drift-heldout-day.json"
+  echo "== POST /v1/recordings?dataset_id=: the dusk drive to the trained dataset"
+  curl -fsS -X POST -H 'content-type: application/x-tar' --data-binary @"$out/sim-new/bundle.tar" \
+    "$url/v1/recordings?dataset_id=$dataset" >"$out/recording-new.json"
+  job="$(json 'd["adapt_job_id"]' <"$out/recording-new.json")"
+  follow_job "$job" "$out/update.json"
+  "$py" - "$out" <<'PY'
+import json, sys
+out = sys.argv[1]
+for name, file in [("held-out day drive", "drift-heldout-day"), ("dusk drive", "update")]:
+    r = json.load(open(f"{out}/{file}.json"))["result"]
+    d = r["drift"]
+    print(f"   {name}: mean confidence {d['confidence']:.3f} against {d['reference_confidence']:.3f}, "
+          f"drop {d['drop']:.3f} (threshold {d['threshold']:.3f}): {'adapted' if r['adapted'] else 'not adapted'}")
+PY
+  updated="$(json 'd["result"].get("segmentation_model_id") or ""' <"$out/update.json")"
+  updated_map="$(json 'd["result"].get("map_id") or ""' <"$out/update.json")"
+  [ -n "$updated" ] || { updated="$model"; updated_map="$map"; }
+else
+  upload new
+  new="$(json 'd["id"]' <"$out/recording-new.json")"
+  echo "== POST /v1/jobs update: the dusk drive into the trained dataset, default parameters"
+  job="$(post /v1/jobs "{\"kind\":\"update\",\"dataset_id\":\"$dataset\",\"params\":{\"recording_ids\":[\"$new\"]}}" | json 'd["id"]')"
+  follow_job "$job" "$out/update.json"
+  updated="$(json 'd["result"]["segmentation_model_id"]' <"$out/update.json")"
+  updated_map="$(json 'd["result"]["map_id"]' <"$out/update.json")"
+fi
 echo "== scores of the model before and after the update"
 score() { # score NAME GT RECORDING MODEL [evaluate options...]
   local name="$1" gt="$2" recording="$3" scored_model="$4"

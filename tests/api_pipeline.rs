@@ -384,6 +384,116 @@ async fn the_pipeline_runs_every_stage_and_its_results_are_served() {
         "{refused}"
     );
 
+    // Adaptation as a service: a new recording uploaded to the trained dataset starts an
+    // `adapt` job, which measures how surely the model sees it and adapts past the threshold.
+    let sim = tempfile::tempdir().unwrap();
+    let summary = terrasense::simulate::simulate(
+        &SimParams {
+            seed: 6,
+            minutes: 0.25,
+            condition: Condition::Dusk,
+            dense_gt: false,
+            snr_db: 20.0,
+            campus: 0,
+            terrains: 5,
+        },
+        sim.path(),
+    )
+    .unwrap();
+    let bundle = std::fs::read(&summary.bundle_tar).unwrap();
+    let upload_to = |dataset: &str| {
+        server
+            .client
+            .post(server.url(&format!("/v1/recordings?dataset_id={dataset}")))
+            .bearer_auth(&server.upload_token)
+            .header("content-type", "application/x-tar")
+            .body(bundle.clone())
+            .send()
+    };
+    let refused = upload_to("no-such-dataset").await.unwrap();
+    assert_eq!(refused.status().as_u16(), 422);
+    let problem: Value = refused.json().await.unwrap();
+    assert!(
+        problem["detail"]
+            .as_str()
+            .unwrap()
+            .contains("no-such-dataset"),
+        "{problem}"
+    );
+    let created = upload_to(&dataset_id).await.unwrap();
+    assert_eq!(created.status().as_u16(), 201);
+    let created: Value = created.json().await.unwrap();
+    let new_id = created["id"].as_str().unwrap().to_string();
+    let adapt_job = created["adapt_job_id"]
+        .as_str()
+        .expect("adapt_job_id")
+        .to_string();
+    let adapted = wait_for_job_within(&server, &adapt_job, 600).await;
+    assert_eq!(adapted["status"], "succeeded", "{adapted}");
+    let drift = &adapted["result"]["drift"];
+    let (reference, confidence) = (
+        drift["reference_confidence"].as_f64().unwrap(),
+        drift["confidence"].as_f64().unwrap(),
+    );
+    assert!(
+        (0.0..=1.0).contains(&reference) && (0.0..=1.0).contains(&confidence),
+        "{drift}"
+    );
+    assert_eq!(
+        adapted["result"]["adapted"],
+        reference - confidence >= drift["threshold"].as_f64().unwrap(),
+        "{adapted}"
+    );
+    // The same body again is the stored recording, and no second job.
+    let again: Value = upload_to(&dataset_id).await.unwrap().json().await.unwrap();
+    assert!(again.get("adapt_job_id").is_none(), "{again}");
+    // Forced, it adapts whatever the drift: a child model of the newest, and a map.
+    let job = post_job(
+        &server,
+        json!({"kind": "adapt", "dataset_id": dataset_id,
+               "params": {"recording_id": new_id, "force": true, "epochs": 1}}),
+    )
+    .await;
+    let forced = wait_for_job_within(&server, &job, 600).await;
+    assert_eq!(forced["status"], "succeeded", "{forced}");
+    let result = &forced["result"];
+    assert_eq!(result["adapted"], true, "{result}");
+    let child = get_json(
+        &server,
+        &format!(
+            "/v1/segmentation-models/{}",
+            result["segmentation_model_id"].as_str().unwrap()
+        ),
+    )
+    .await;
+    assert_eq!(child["parent_id"], result["parent_id"], "{child}");
+    assert!(result["map_id"].is_string(), "{result}");
+    // With a threshold of 1 nothing is sure enough to need it.
+    let job = post_job(
+        &server,
+        json!({"kind": "adapt", "dataset_id": dataset_id,
+               "params": {"recording_id": new_id, "threshold": 1.0}}),
+    )
+    .await;
+    let kept = wait_for_job_within(&server, &job, 120).await;
+    assert_eq!(kept["result"]["adapted"], false, "{kept}");
+    // A dataset can turn it off at creation; the setting is stored and served.
+    let response = post_admin(
+        &server,
+        "/v1/datasets",
+        json!({"name": "no adapting", "recording_ids": [recording_id], "num_classes": 3,
+               "auto_adapt": false}),
+    )
+    .await;
+    assert_eq!(response.status().as_u16(), 201);
+    let quiet: Value = response.json().await.unwrap();
+    let quiet = get_json(
+        &server,
+        &format!("/v1/datasets/{}", quiet["id"].as_str().unwrap()),
+    )
+    .await;
+    assert_eq!(quiet["auto_adapt"], false, "{quiet}");
+
     // Again: every stage is reused, with the same results.
     let job = post_job(
         &server,

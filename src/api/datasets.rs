@@ -68,6 +68,8 @@ pub struct CreateDataset {
     /// With `"num_classes": "auto"`: `silhouette` (the default) or `prediction_strength`.
     pub k_criterion: Option<String>,
     pub clip_seconds: Option<f64>,
+    /// Whether recordings uploaded with `?dataset_id=` start an `adapt` job (default true).
+    pub auto_adapt: Option<bool>,
 }
 
 #[derive(Debug, Serialize, Deserialize)]
@@ -80,6 +82,7 @@ pub struct DatasetView {
     #[serde(skip_serializing_if = "Option::is_none")]
     pub k_criterion: Option<String>,
     pub clip_seconds: f64,
+    pub auto_adapt: bool,
     pub created_at: String,
 }
 
@@ -96,6 +99,7 @@ impl From<Dataset> for DatasetView {
             num_classes,
             k_criterion: d.row.k_criterion,
             clip_seconds: d.row.clip_seconds,
+            auto_adapt: d.row.auto_adapt,
             created_at: d.row.created_at,
         }
     }
@@ -146,6 +150,7 @@ fn check(request: CreateDataset) -> Result<NewDataset, ApiError> {
         num_classes,
         clip_seconds,
         k_criterion,
+        auto_adapt: request.auto_adapt.unwrap_or(true),
     })
 }
 

@@ -76,6 +76,10 @@ pub struct RecordingView {
     /// listings and `GET`); absent before one did.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub class_shares: Option<super::models::ClassShares>,
+    /// The `adapt` job a new recording uploaded with `?dataset_id=` started (in the upload's
+    /// answer only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub adapt_job_id: Option<String>,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -109,6 +113,7 @@ impl RecordingView {
             format: row.archive_format,
             created_at: row.created_at,
             class_shares: None,
+            adapt_job_id: None,
         })
     }
 }
@@ -510,15 +515,38 @@ async fn blocking<T: Send + 'static>(
         .map_err(|e| ApiError::internal("blocking-task", e))?
 }
 
+/// `?dataset_id=` of `POST /v1/recordings` (beyond the contract): the trained dataset the new
+/// recording comes to, for adaptation.
+#[derive(Debug, Deserialize)]
+struct UploadTarget {
+    dataset_id: Option<String>,
+}
+
 /// `POST /v1/recordings`: 201 with the new recording, 200 with the stored one for an archive
-/// uploaded before (same SHA-256).
+/// uploaded before (same SHA-256). With `?dataset_id=D` a new recording starts an `adapt` job
+/// on D when D has a segmentation model and its `auto_adapt` is on (`adapt_job_id`).
 async fn create(
     _: Authorized<Upload>,
     State(state): State<AppState>,
     AppQuery(options): AppQuery<BagOptions>,
+    AppQuery(target): AppQuery<UploadTarget>,
     headers: HeaderMap,
     body: Body,
 ) -> Result<(StatusCode, AppJson<RecordingView>), ApiError> {
+    let dataset = match &target.dataset_id {
+        None => None,
+        Some(id) => Some(
+            crate::store::datasets::get(&state.db, id)
+                .await?
+                .ok_or_else(|| {
+                    ApiError::unprocessable(
+                        "unknown-dataset",
+                        format!("no dataset with id {id:?}"),
+                        Location::field("dataset_id"),
+                    )
+                })?,
+        ),
+    };
     let format = declared_format(&headers)?;
     let request = IngestRequest {
         format,
@@ -540,8 +568,40 @@ async fn create(
     let upload = receive(&state, body).await?;
     let received_s = started.elapsed().as_secs_f64();
     tracing::debug!(received_s, bytes = upload.size, "upload received");
-    let (status, view) = ingest(&state, upload, request).await?;
+    let (status, mut view) = ingest(&state, upload, request).await?;
+    if let (StatusCode::CREATED, Some(dataset)) = (status, dataset) {
+        view.adapt_job_id = start_adaptation(&state, &dataset, &view.id).await?;
+    }
     Ok((status, AppJson(view)))
+}
+
+/// Enqueues the `adapt` job of a new recording of `dataset`, when the dataset wants one and
+/// has a model to adapt.
+async fn start_adaptation(
+    state: &AppState,
+    dataset: &crate::store::datasets::Dataset,
+    recording_id: &str,
+) -> Result<Option<String>, ApiError> {
+    use crate::store::models::{newest_model_id, ModelKind};
+    if !dataset.row.auto_adapt
+        || newest_model_id(&state.db, ModelKind::Segmentation, &dataset.row.id)
+            .await?
+            .is_none()
+    {
+        return Ok(None);
+    }
+    let mut job = crate::store::jobs::NewJob::new(
+        crate::jobs::adapt::ADAPT,
+        serde_json::json!({ "recording_id": recording_id }),
+    );
+    job.dataset_id = Some(dataset.row.id.clone());
+    let record = state
+        .queue
+        .enqueue(job)
+        .await
+        .map_err(|e| ApiError::internal("adapt-enqueue", e))?;
+    tracing::info!(recording = recording_id, dataset = %dataset.row.id, job = %record.id, "adaptation started");
+    Ok(Some(record.id))
 }
 
 /// How a body is to be read, as `POST /v1/recordings` is told: its format, the bag options of

@@ -5,6 +5,7 @@
 
 use serde_json::json;
 
+use super::adapt;
 use super::context::JobContext;
 use super::learning;
 use super::mapping;
@@ -45,6 +46,10 @@ pub fn standard_registry(env: StageEnv) -> JobRegistry {
     let map_env = env.clone();
     registry.register(mapping::BUILD_MAP, move |ctx: &JobContext| {
         mapping::build_map_job(&map_env, ctx)
+    });
+    let adapt_env = env.clone();
+    registry.register(adapt::ADAPT, move |ctx: &JobContext| {
+        adapt::adapt_job(&adapt_env, ctx)
     });
     let update_env = env.clone();
     registry.register(update::UPDATE, move |ctx: &JobContext| {

@@ -60,6 +60,27 @@ pub(super) fn recording_trajectory(
     Trajectory::parse_tum(&text).map_err(|e| abort(format!("recording {recording_id}: poses: {e}")))
 }
 
+/// A stored segmentation model version, converted for inference.
+pub(super) fn load_inference_model(
+    env: &StageEnv,
+    ctx: &JobContext,
+    model_id: &str,
+) -> Result<SegmentationModel, JobError> {
+    let row = ctx
+        .block_on(models::get_model(
+            &env.db,
+            ModelKind::Segmentation,
+            model_id,
+        ))
+        .map_err(retry)?
+        .ok_or_else(|| abort(format!("no segmentation model {model_id}")))?;
+    Ok(
+        SegmentationModel::load(&env.data_dir.root().join(&row.path), env.device)
+            .map_err(abort)?
+            .into_inference(),
+    )
+}
+
 /// The recording a job reads, or why not.
 pub(super) fn load_recording_input(
     env: &StageEnv,
@@ -91,17 +112,7 @@ pub fn build_map_job(env: &StageEnv, ctx: &JobContext) -> Result<serde_json::Val
             |d| async move { models::newest_model_id(&env.db, ModelKind::Segmentation, &d).await },
         )?,
     };
-    let row = ctx
-        .block_on(models::get_model(
-            &env.db,
-            ModelKind::Segmentation,
-            &model_id,
-        ))
-        .map_err(retry)?
-        .ok_or_else(|| abort(format!("no segmentation model {model_id}")))?;
-    let model = SegmentationModel::load(&env.data_dir.root().join(&row.path), env.device)
-        .map_err(|e| abort(e.to_string()))?
-        .into_inference();
+    let model = load_inference_model(env, ctx, &model_id)?;
     // The recordings only: preprocessing parameters do not matter to a map.
     let (recording_ids, _) =
         resolve_recordings(env, ctx, request.recording_ids, PreprocessParams::default())?;

@@ -6,6 +6,7 @@
 //! [`Queue`] is the handle the API and the workers share: it checks kinds against the
 //! [`JobRegistry`], wakes idle in-process workers on enqueue, and broadcasts [`JobEvent`]s.
 
+pub mod adapt;
 pub mod context;
 pub mod events;
 pub mod kinds;

@@ -12,6 +12,7 @@
 
 pub mod augment;
 mod averaging;
+pub mod drift;
 pub mod labels;
 pub mod loss;
 pub mod model;
@@ -23,6 +24,7 @@ pub mod train;
 use std::path::PathBuf;
 
 pub use augment::{AugmentConfig, Augmenter};
+pub use drift::Drift;
 pub use labels::{
     class_histogram, class_weights, dense_labels, pseudo_labels, weak_label_image, ClipClusters,
     IGNORE, WEIGHT_C,

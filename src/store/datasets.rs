@@ -16,6 +16,8 @@ pub struct DatasetRow {
     /// How K is chosen when the dataset leaves it to the data (`KCriterion`'s name); `None`
     /// when `num_classes` is the terrains' K.
     pub k_criterion: Option<String>,
+    /// Whether new recordings uploaded to the dataset start an `adapt` job.
+    pub auto_adapt: bool,
 }
 
 impl DatasetRow {
@@ -83,6 +85,7 @@ pub struct NewDataset {
     pub num_classes: u32,
     pub clip_seconds: f64,
     pub k_criterion: Option<KCriterion>,
+    pub auto_adapt: bool,
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -99,7 +102,8 @@ pub enum CreateOutcome {
 macro_rules! select_dataset {
     ($rest:literal) => {
         concat!(
-            "SELECT seq, id, name, num_classes, clip_seconds, created_at, k_criterion FROM datasets ",
+            "SELECT seq, id, name, num_classes, clip_seconds, created_at, k_criterion, auto_adapt \
+             FROM datasets ",
             $rest
         )
     };
@@ -133,13 +137,15 @@ pub async fn create(db: &Db, new: &NewDataset) -> Result<CreateOutcome, StoreErr
         }
     }
     sqlx::query(
-        "INSERT INTO datasets (id, name, num_classes, clip_seconds, k_criterion) VALUES (?, ?, ?, ?, ?)",
+        "INSERT INTO datasets (id, name, num_classes, clip_seconds, k_criterion, auto_adapt) \
+         VALUES (?, ?, ?, ?, ?, ?)",
     )
     .bind(&id)
     .bind(&new.name)
     .bind(i64::from(new.num_classes))
     .bind(new.clip_seconds)
     .bind(new.k_criterion.map(KCriterion::as_str))
+    .bind(new.auto_adapt)
     .execute(&mut *tx)
     .await?;
     for (position, recording_id) in new.recording_ids.iter().enumerate() {
