@@ -132,7 +132,7 @@ paths:
         - { name: robot_id, in: query, schema: { type: string }, description: "Bags: the robot id (default the bag's file name)." }
         - { name: footprint_radius_m, in: query, schema: { type: number }, description: "Bags: robot.footprint_radius_m." }
         - { name: audio_contact_point, in: query, schema: { type: string }, description: "Bags: robot.audio_contact_point as x,y." }
-        - { name: dataset_id, in: query, schema: { type: string }, description: "The trained dataset the drive comes to (beyond the contract): a new recording starts an `adapt` job on it when the dataset has a segmentation model and `auto_adapt` is on; its id is `adapt_job_id`. An unknown dataset is a 422 (`unknown-dataset`) before the body is read." }
+        - { name: dataset_id, in: query, schema: { type: string }, description: "The trained dataset the drive comes to (beyond the contract): a new recording starts an `adapt` job on it when the dataset has a segmentation model and `auto_adapt` is on; its id is `adapt_job_id`. An unknown dataset is a 422 (`unknown-dataset`) and nothing is stored." }
       requestBody:
         required: true
         content:
@@ -641,6 +641,30 @@ paths:
         "401": { $ref: "#/components/responses/Unauthorized" }
         "403": { $ref: "#/components/responses/Forbidden" }
         "404": { $ref: "#/components/responses/Problem" }
+    patch:
+      summary: Changes a dataset's settings (scope admin); its recordings and K stay.
+      requestBody:
+        required: true
+        content:
+          application/json:
+            schema:
+              type: object
+              required: [auto_adapt]
+              additionalProperties: false
+              properties:
+                auto_adapt: { type: boolean, description: "Whether recordings uploaded with `?dataset_id=` start an `adapt` job." }
+      responses:
+        "200":
+          description: The dataset with its new settings.
+          content:
+            application/json:
+              schema: { $ref: "#/components/schemas/Dataset" }
+        "400": { $ref: "#/components/responses/BadRequest" }
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "403": { $ref: "#/components/responses/Forbidden" }
+        "404": { $ref: "#/components/responses/Problem" }
+        "415": { $ref: "#/components/responses/UnsupportedMediaType" }
+        "422": { $ref: "#/components/responses/Problem" }
   /v1/jobs:
     post:
       summary: Enqueue a job (scope admin).
@@ -1708,11 +1732,14 @@ components:
             dataset's and the new ones as child jobs; result `segmentation_model_id`,
             `parent_id`, `clustering_id`, `map_id`, `recording_ids` (fused), `stages` (name, kind,
             seconds, metrics), `seconds`. `adapt` (needs the trained `dataset_id`):
-            `recording_id` (required), `threshold` (0.04: the drop of mean confidence at which
-            to adapt), `force` (false: adapt whatever the drift), `epochs` (as `update`'s); result `drift` (`reference_confidence`: the
+            `recording_id` (required), `threshold` (0.02: the drop of mean confidence at which
+            to adapt), `light_threshold` (2: the color constancy gain, either way, at which to
+            adapt), `force` (false: adapt whatever the drift), `epochs` (as `update`'s); result `drift` (`reference_confidence`: the
             newest segmentation model's mean max-softmax confidence over 32 frames of each of
             the dataset's first 4 recordings, `confidence`: the same on the new recording, both
-            with color constancy applied, `drop`, `threshold`, `frames_per_recording`),
+            with color constancy applied, `drop`, `threshold`, `light_change`: the largest
+            gray-world gain, either way, that brings the recording to the training light,
+            `light_threshold`, `frames_per_recording`),
             `adapted`, and when adapted `parent_id`, `segmentation_model_id`, `map_id` and the
             `update` child's result; `reason` when the dataset has no model yet.
         priority: { type: integer, default: 0 }

@@ -191,11 +191,11 @@ function driftLine(result) {
   const d = result.drift;
   if (!d) return null;
   const pct = (x) => `${(100 * x).toFixed(1)} %`;
-  const decision = result.adapted ? "adapted: the model was fine-tuned on the recording and the map fused again" : "not adapted: the model sees it about as surely as its training drives";
+  const decision = result.adapted ? "adapted: the model was fine-tuned on the recording and the map fused again" : "not adapted: the model sees it about as surely as its training drives, in their light";
   return h(
     "p",
     { id: "drift" },
-    `Mean confidence ${pct(d.confidence)} on the new recording against ${pct(d.reference_confidence)} on the dataset's drives: a drop of ${pct(d.drop)} (threshold ${pct(d.threshold)}); ${decision}.`,
+    `Mean confidence ${pct(d.confidence)} on the new recording against ${pct(d.reference_confidence)} on the dataset's drives: a drop of ${pct(d.drop)} (threshold ${pct(d.threshold)}); light ${d.light_change.toFixed(2)} × the training light's (threshold ${d.light_threshold.toFixed(1)} ×); ${decision}.`,
   );
 }
 

@@ -103,7 +103,7 @@ if [ "${BENCH_ADAPT:-0}" = 1 ]; then
   # drive of another world (threshold 1: measured, never adapted), then the dusk drive uploaded
   # to the trained dataset, which starts the `adapt` job itself.
   echo "== the drift of the held-out day drive (measured only)"
-  job="$(post /v1/jobs "{\"kind\":\"adapt\",\"dataset_id\":\"$dataset\",\"params\":{\"recording_id\":\"$heldout\",\"threshold\":1.0}}" | json 'd["id"]')"
+  job="$(post /v1/jobs "{\"kind\":\"adapt\",\"dataset_id\":\"$dataset\",\"params\":{\"recording_id\":\"$heldout\",\"threshold\":1.0,\"light_threshold\":1000.0}}" | json 'd["id"]')"
   follow_job "$job" "$out/drift-heldout-day.json"
   echo "== POST /v1/recordings?dataset_id=: the dusk drive to the trained dataset"
   curl -fsS -X POST -H 'content-type: application/x-tar' --data-binary @"$out/sim-new/bundle.tar" \
@@ -117,11 +117,15 @@ for name, file in [("held-out day drive", "drift-heldout-day"), ("dusk drive", "
     r = json.load(open(f"{out}/{file}.json"))["result"]
     d = r["drift"]
     print(f"   {name}: mean confidence {d['confidence']:.3f} against {d['reference_confidence']:.3f}, "
-          f"drop {d['drop']:.3f} (threshold {d['threshold']:.3f}): {'adapted' if r['adapted'] else 'not adapted'}")
+          f"drop {d['drop']:.3f} (threshold {d['threshold']:.3f}); light change {d['light_change']:.2f} "
+          f"(threshold {d['light_threshold']:.1f}): {'adapted' if r['adapted'] else 'not adapted'}")
 PY
-  updated="$(json 'd["result"].get("segmentation_model_id") or ""' <"$out/update.json")"
-  updated_map="$(json 'd["result"].get("map_id") or ""' <"$out/update.json")"
-  [ -n "$updated" ] || { updated="$model"; updated_map="$map"; }
+  if [ "$(json 'd["result"]["adapted"]' <"$out/update.json")" = True ]; then
+    updated="$(json 'd["result"]["segmentation_model_id"]' <"$out/update.json")"
+    updated_map="$(json 'd["result"]["map_id"]' <"$out/update.json")"
+  else
+    updated="$model"; updated_map="$map"
+  fi
 else
   upload new
   new="$(json 'd["id"]' <"$out/recording-new.json")"

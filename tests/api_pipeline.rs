@@ -39,6 +39,26 @@ async fn png(server: &TestServer, path: &str) -> image::DynamicImage {
     image::load_from_memory(&response.bytes().await.unwrap()).unwrap()
 }
 
+/// A simulated dusk drive's bundle (the folder holds its files while the test runs).
+fn dusk_bundle(seed: u64, minutes: f64) -> (tempfile::TempDir, Vec<u8>) {
+    let sim = tempfile::tempdir().unwrap();
+    let summary = terrasense::simulate::simulate(
+        &SimParams {
+            seed,
+            minutes,
+            condition: Condition::Dusk,
+            dense_gt: false,
+            snr_db: 20.0,
+            campus: 0,
+            terrains: 5,
+        },
+        sim.path(),
+    )
+    .unwrap();
+    let bundle = std::fs::read(&summary.bundle_tar).unwrap();
+    (sim, bundle)
+}
+
 async fn segment_form(
     server: &TestServer,
     model_id: &str,
@@ -386,21 +406,7 @@ async fn the_pipeline_runs_every_stage_and_its_results_are_served() {
 
     // Adaptation as a service: a new recording uploaded to the trained dataset starts an
     // `adapt` job, which measures how surely the model sees it and adapts past the threshold.
-    let sim = tempfile::tempdir().unwrap();
-    let summary = terrasense::simulate::simulate(
-        &SimParams {
-            seed: 6,
-            minutes: 0.25,
-            condition: Condition::Dusk,
-            dense_gt: false,
-            snr_db: 20.0,
-            campus: 0,
-            terrains: 5,
-        },
-        sim.path(),
-    )
-    .unwrap();
-    let bundle = std::fs::read(&summary.bundle_tar).unwrap();
+    let (_sim, bundle) = dusk_bundle(6, 0.25);
     let upload_to = |dataset: &str| {
         server
             .client
@@ -439,9 +445,11 @@ async fn the_pipeline_runs_every_stage_and_its_results_are_served() {
         (0.0..=1.0).contains(&reference) && (0.0..=1.0).contains(&confidence),
         "{drift}"
     );
+    let number = |field: &str| drift[field].as_f64().unwrap();
     assert_eq!(
         adapted["result"]["adapted"],
-        reference - confidence >= drift["threshold"].as_f64().unwrap(),
+        number("drop") >= number("threshold")
+            || number("light_change") >= number("light_threshold"),
         "{adapted}"
     );
     // The same body again is the stored recording, and no second job.
@@ -468,11 +476,11 @@ async fn the_pipeline_runs_every_stage_and_its_results_are_served() {
     .await;
     assert_eq!(child["parent_id"], result["parent_id"], "{child}");
     assert!(result["map_id"].is_string(), "{result}");
-    // With a threshold of 1 nothing is sure enough to need it.
+    // With thresholds nothing reaches, it measures and keeps the model.
     let job = post_job(
         &server,
         json!({"kind": "adapt", "dataset_id": dataset_id,
-               "params": {"recording_id": new_id, "threshold": 1.0}}),
+               "params": {"recording_id": new_id, "threshold": 1.0, "light_threshold": 1000.0}}),
     )
     .await;
     let kept = wait_for_job_within(&server, &job, 120).await;
@@ -493,6 +501,31 @@ async fn the_pipeline_runs_every_stage_and_its_results_are_served() {
     )
     .await;
     assert_eq!(quiet["auto_adapt"], false, "{quiet}");
+    // Turned off on the trained dataset, a new recording uploaded to it starts no job.
+    let off = server
+        .client
+        .patch(server.url(&format!("/v1/datasets/{dataset_id}")))
+        .bearer_auth(&server.admin_token)
+        .json(&json!({"auto_adapt": false}))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(off.status().as_u16(), 200);
+    let off: Value = off.json().await.unwrap();
+    assert_eq!(off["auto_adapt"], false, "{off}");
+    let (_quiet_sim, quiet_bundle) = dusk_bundle(7, 0.1);
+    let quiet_upload = server
+        .client
+        .post(server.url(&format!("/v1/recordings?dataset_id={dataset_id}")))
+        .bearer_auth(&server.upload_token)
+        .header("content-type", "application/x-tar")
+        .body(quiet_bundle)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(quiet_upload.status().as_u16(), 201);
+    let quiet_upload: Value = quiet_upload.json().await.unwrap();
+    assert!(quiet_upload.get("adapt_job_id").is_none(), "{quiet_upload}");
 
     // Again: every stage is reused, with the same results.
     let job = post_job(

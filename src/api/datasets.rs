@@ -36,7 +36,22 @@ pub const ROUTES: &[RouteSpec] = &[
         compute: Compute::Light,
         handler: |f| on(f, get),
     },
+    RouteSpec {
+        method: Method::PATCH,
+        path: "/v1/datasets/{id}",
+        body: BodyKind::Small,
+        compute: Compute::Light,
+        handler: |f| on(f, patch),
+    },
 ];
+
+/// `PATCH /v1/datasets/{id}`: the settings a dataset may change after creation (its
+/// recordings and K stay what its trainings were made with).
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PatchDataset {
+    pub auto_adapt: bool,
+}
 
 /// Defaults of the contract.
 pub const DEFAULT_NUM_CLASSES: u32 = 5;
@@ -233,16 +248,30 @@ async fn list(
     Ok(AppJson(Page::from_store(page.map(DatasetView::from))))
 }
 
+async fn patch(
+    _: Authorized<Admin>,
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+    AppJson(body): AppJson<PatchDataset>,
+) -> Result<AppJson<DatasetView>, ApiError> {
+    let dataset = store::set_auto_adapt(&state.db, &id, body.auto_adapt).await?;
+    found(dataset, id)
+}
+
+/// The dataset as served, or the 404 naming `id`.
+fn found(dataset: Option<Dataset>, id: String) -> Result<AppJson<DatasetView>, ApiError> {
+    let dataset = dataset.ok_or(ApiError::NotFound {
+        kind: "dataset",
+        id,
+    })?;
+    Ok(AppJson(dataset.into()))
+}
+
 async fn get(
     _: Authorized<Read>,
     State(state): State<AppState>,
     Path(id): Path<String>,
 ) -> Result<AppJson<DatasetView>, ApiError> {
-    let dataset = store::get(&state.db, &id)
-        .await?
-        .ok_or(ApiError::NotFound {
-            kind: "dataset",
-            id,
-        })?;
-    Ok(AppJson(dataset.into()))
+    let dataset = store::get(&state.db, &id).await?;
+    found(dataset, id)
 }

@@ -533,20 +533,6 @@ async fn create(
     headers: HeaderMap,
     body: Body,
 ) -> Result<(StatusCode, AppJson<RecordingView>), ApiError> {
-    let dataset = match &target.dataset_id {
-        None => None,
-        Some(id) => Some(
-            crate::store::datasets::get(&state.db, id)
-                .await?
-                .ok_or_else(|| {
-                    ApiError::unprocessable(
-                        "unknown-dataset",
-                        format!("no dataset with id {id:?}"),
-                        Location::field("dataset_id"),
-                    )
-                })?,
-        ),
-    };
     let format = declared_format(&headers)?;
     let request = IngestRequest {
         format,
@@ -567,6 +553,23 @@ async fn create(
     let started = std::time::Instant::now();
     let upload = receive(&state, body).await?;
     let received_s = started.elapsed().as_secs_f64();
+    // Checked once the body is read: answering before it would break the client's write off
+    // (a broken pipe instead of the 422); nothing is stored either way.
+    let dataset = match &target.dataset_id {
+        None => None,
+        Some(id) => Some(
+            crate::store::datasets::get(&state.db, id)
+                .await?
+                .ok_or_else(|| {
+                    ApiError::unprocessable(
+                        "unknown-dataset",
+                        format!("no dataset with id {id:?}"),
+                        Location::field("dataset_id"),
+                    )
+                })?,
+        ),
+    };
+
     tracing::debug!(received_s, bytes = upload.size, "upload received");
     let (status, mut view) = ingest(&state, upload, request).await?;
     if let (StatusCode::CREATED, Some(dataset)) = (status, dataset) {

@@ -16,15 +16,19 @@ use super::registry::JobError;
 use super::stages::{retry, StageEnv};
 use super::update::UPDATE;
 use crate::preprocess::views::recording_ground_sample;
+use crate::segmentation::drift::Sight;
 use crate::segmentation::{Drift, SegmentationModel};
 use crate::store::datasets;
 use crate::store::models::{self, ModelKind};
 
 pub const ADAPT: &str = "adapt";
 
-/// The drop in mean confidence past which a recording is adapted to; measured in
-/// docs/results/adaptation.md.
-pub const DEFAULT_DRIFT_THRESHOLD: f64 = 0.04;
+/// The drop in mean confidence past which a recording is adapted to (docs/results/adaptation.md:
+/// 0.008 for a day drive of another world, 0.026 for a dusk drive of the training world).
+pub const DEFAULT_DRIFT_THRESHOLD: f64 = 0.02;
+/// The change of light (the color constancy gain, either way) past which a recording is
+/// adapted to: dusk drives need 3–5 ×, day drives of other worlds little (docs/results/adaptation.md).
+pub const DEFAULT_LIGHT_THRESHOLD: f64 = 2.0;
 
 /// Frames sampled, evenly spread, from each recording measured.
 const SIGHT_FRAMES: usize = 32;
@@ -40,6 +44,8 @@ struct AdaptRequest {
     recording_id: String,
     /// Drop of mean confidence at which to adapt; [`DEFAULT_DRIFT_THRESHOLD`] when absent.
     threshold: Option<f64>,
+    /// Light change at which to adapt; [`DEFAULT_LIGHT_THRESHOLD`] when absent.
+    light_threshold: Option<f64>,
     /// Fine-tuning epochs, as `update`'s.
     epochs: Option<usize>,
     /// Adapt whatever the drift (it is still measured and reported).
@@ -58,6 +64,12 @@ pub fn adapt_job(env: &StageEnv, ctx: &JobContext) -> Result<Value, JobError> {
     if !(0.0..=1.0).contains(&threshold) {
         return Err(abort(format!(
             "invalid params: threshold must be in [0, 1], found {threshold}"
+        )));
+    }
+    let light_threshold = request.light_threshold.unwrap_or(DEFAULT_LIGHT_THRESHOLD);
+    if !(light_threshold >= 1.0 && light_threshold.is_finite()) {
+        return Err(abort(format!(
+            "invalid params: light_threshold must be at least 1, found {light_threshold}"
         )));
     }
     let dataset_id = ctx
@@ -87,15 +99,17 @@ pub fn adapt_job(env: &StageEnv, ctx: &JobContext) -> Result<Value, JobError> {
         ADAPT,
         "measuring how surely the model sees the recording",
     );
-    let confidence = sight(env, ctx, &model, &request.recording_id)?;
+    let new = sight(env, ctx, &model, &request.recording_id)?;
     let mut reference = Vec::new();
     for id in dataset.recording_ids.iter().take(REFERENCE_RECORDINGS) {
-        reference.push(sight(env, ctx, &model, id)?);
+        reference.push(sight(env, ctx, &model, id)?.confidence);
     }
     let drift = Drift {
         reference_confidence: reference.iter().sum::<f64>() / reference.len().max(1) as f64,
-        confidence,
+        confidence: new.confidence,
         threshold,
+        light_change: new.light_change,
+        light_threshold,
     };
     let measured = json!({
         "segmentation_model_id": model_id,
@@ -105,6 +119,8 @@ pub fn adapt_job(env: &StageEnv, ctx: &JobContext) -> Result<Value, JobError> {
             "confidence": drift.confidence,
             "drop": drift.drop(),
             "threshold": drift.threshold,
+            "light_change": drift.light_change,
+            "light_threshold": drift.light_threshold,
             "frames_per_recording": SIGHT_FRAMES,
         },
     });
@@ -145,24 +161,21 @@ pub fn adapt_job(env: &StageEnv, ctx: &JobContext) -> Result<Value, JobError> {
     ))
 }
 
-/// The model's mean confidence on frames spread over one recording.
+/// How the model sees frames spread over one recording.
 fn sight(
     env: &StageEnv,
     ctx: &JobContext,
     model: &SegmentationModel,
     recording_id: &str,
-) -> Result<f64, JobError> {
+) -> Result<Sight, JobError> {
     ctx.checkpoint()?;
     let input = load_recording_input(env, ctx, recording_id)?;
     let frames = recording_ground_sample(&input, SIGHT_FRAMES).map_err(abort)?;
-    model
-        .mean_confidence(&frames)
-        .map_err(abort)?
-        .ok_or_else(|| {
-            abort(format!(
-                "recording {recording_id}: no frame sees the ground"
-            ))
-        })
+    model.sight(&frames).map_err(abort)?.ok_or_else(|| {
+        abort(format!(
+            "recording {recording_id}: no frame sees the ground"
+        ))
+    })
 }
 
 /// `a`'s fields with `b`'s added (both objects).

@@ -165,6 +165,27 @@ pub async fn create(db: &Db, new: &NewDataset) -> Result<CreateOutcome, StoreErr
     Ok(CreateOutcome::Created(dataset))
 }
 
+/// Sets whether new recordings uploaded to the dataset start an `adapt` job; `None` when
+/// there is no such dataset.
+pub async fn set_auto_adapt(
+    db: &Db,
+    id: &str,
+    auto_adapt: bool,
+) -> Result<Option<Dataset>, StoreError> {
+    let mut tx = db.begin_write().await?;
+    let changed = sqlx::query("UPDATE datasets SET auto_adapt = ? WHERE id = ?")
+        .bind(auto_adapt)
+        .bind(id)
+        .execute(&mut *tx)
+        .await?
+        .rows_affected();
+    tx.commit().await?;
+    if changed == 0 {
+        return Ok(None);
+    }
+    get(db, id).await
+}
+
 pub async fn get(db: &Db, id: &str) -> Result<Option<Dataset>, StoreError> {
     let row = sqlx::query_as::<_, DatasetRow>(select_dataset!("WHERE id = ?"))
         .bind(id)
