@@ -46,6 +46,10 @@ pub struct BenchIngestArgs {
     /// default 8 MiB checksummed chunks) in every run, beside the plain upload.
     #[arg(long)]
     pub tus: bool,
+    /// The `terrasense` binary run as the server (default: this one), so that another
+    /// build's ingest is measured by the same client and figures.
+    #[arg(long)]
+    pub server_bin: Option<PathBuf>,
 }
 
 const WIDTH: u32 = 640;
@@ -272,13 +276,40 @@ fn vm_hwm_kib(pid: u32) -> anyhow::Result<u64> {
         .context("no VmHWM in /proc/<pid>/status")
 }
 
+/// CPU seconds process `pid` has used, user and system (fields 14 and 15 of
+/// `/proc/PID/stat`, in Linux's fixed USER_HZ of 100 ticks a second). On a loaded box the
+/// wall time of an upload depends on what else runs; its CPU time much less.
+fn cpu_seconds(pid: u32) -> anyhow::Result<f64> {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat"))?;
+    // The command name (field 2) may hold spaces; the fields after it are plain numbers.
+    let after_name = stat
+        .rsplit_once(')')
+        .map(|(_, rest)| rest)
+        .context("no command name in /proc/<pid>/stat")?;
+    let fields: Vec<&str> = after_name.split_whitespace().collect();
+    let ticks = |i: usize| -> anyhow::Result<f64> {
+        Ok(fields
+            .get(i)
+            .context("a short /proc/<pid>/stat")?
+            .parse::<u64>()? as f64)
+    };
+    // Field 3 (the state) is the first after the name, so field n is at n - 3.
+    Ok((ticks(14 - 3)? + ticks(15 - 3)?) / 100.0)
+}
+
+/// One timed ingest: throughput and the server's CPU seconds for it.
+struct Ingest {
+    mb_per_s: f64,
+    cpu_s: f64,
+}
+
 struct Server {
     child: Child,
 }
 
 impl Server {
-    fn start(data_dir: &Path, port: u16) -> anyhow::Result<Self> {
-        let child = Command::new(std::env::current_exe()?)
+    fn start(bin: &Path, data_dir: &Path, port: u16) -> anyhow::Result<Self> {
+        let child = Command::new(bin)
             .args([
                 "serve",
                 "--auth",
@@ -327,16 +358,18 @@ impl Drop for Server {
 const TAR: &str = "application/x-tar";
 const MCAP: &str = "application/x-mcap";
 
-/// Uploads `path`, checks the 201, deletes the recording again; returns MB/s.
+/// Uploads `path` to `server`, checks the 201, deletes the recording again.
 fn timed_upload(
+    server: &Server,
     port: u16,
     path: &Path,
     size: u64,
     content_type: &str,
     run: usize,
     what: &str,
-) -> anyhow::Result<f64> {
+) -> anyhow::Result<Ingest> {
     let mut file = std::fs::File::open(path)?;
+    let cpu_before = cpu_seconds(server.pid())?;
     let t = Instant::now();
     let (status, body) = http_typed(
         port,
@@ -346,11 +379,12 @@ fn timed_upload(
         content_type,
     )?;
     let seconds = t.elapsed().as_secs_f64();
+    let cpu_s = cpu_seconds(server.pid())? - cpu_before;
     anyhow::ensure!(status == 201, "{what} upload answered {status}: {body}");
     let created: serde_json::Value = serde_json::from_str(&body)?;
     let mb = size as f64 / 1e6;
     println!(
-        "run {run} {what}: {status} in {seconds:.2} s = {:.1} MB/s (clips {}, frames {})",
+        "run {run} {what}: {status} in {seconds:.2} s = {:.1} MB/s, server CPU {cpu_s:.2} s (clips {}, frames {})",
         mb / seconds,
         created["clips"],
         created["frames"]
@@ -358,7 +392,10 @@ fn timed_upload(
     let id = created["id"].as_str().context("no id")?;
     let (status, body) = http(port, "DELETE", &format!("/v1/recordings/{id}"), None)?;
     anyhow::ensure!(status == 204, "delete answered {status}: {body}");
-    Ok(mb / seconds)
+    Ok(Ingest {
+        mb_per_s: mb / seconds,
+        cpu_s,
+    })
 }
 
 /// The bundle through `terrasense upload`'s client; checks it was stored as a new recording,
@@ -405,6 +442,10 @@ fn median(mut values: Vec<f64>) -> f64 {
 
 pub fn run(args: BenchIngestArgs) -> anyhow::Result<()> {
     anyhow::ensure!(args.runs >= 1, "--runs must be at least 1");
+    let server_bin = match &args.server_bin {
+        Some(bin) => bin.clone(),
+        None => std::env::current_exe()?,
+    };
     let scratch = tempfile::tempdir()?;
     let work = args
         .work_dir
@@ -448,29 +489,36 @@ pub fn run(args: BenchIngestArgs) -> anyhow::Result<()> {
     };
 
     let data = work.join("data-ingest");
-    let server = Server::start(&data, args.port)?;
+    let server = Server::start(&server_bin, &data, args.port)?;
     let idle_kib = vm_hwm_kib(server.pid())?;
     let mut rates = Vec::new();
     let mut bag_rates = Vec::new();
+    let (mut cpu, mut bag_cpu) = (Vec::new(), Vec::new());
     let mut tus_rates = Vec::new();
     for run in 1..=args.runs {
         // Alternate which goes first, so neither always meets a warmer cache.
         let bag_first = run % 2 == 0;
         if bag_first {
             if let Some((path, size)) = &bag {
-                bag_rates.push(timed_upload(args.port, path, *size, MCAP, run, "bag")?);
+                let ingest = timed_upload(&server, args.port, path, *size, MCAP, run, "bag")?;
+                bag_rates.push(ingest.mb_per_s);
+                bag_cpu.push(ingest.cpu_s);
             }
             if args.tus {
                 tus_rates.push(timed_tus_upload(args.port, &bundle, size, run, &work)?);
             }
         }
-        rates.push(timed_upload(args.port, &bundle, size, TAR, run, "bundle")?);
+        let ingest = timed_upload(&server, args.port, &bundle, size, TAR, run, "bundle")?;
+        rates.push(ingest.mb_per_s);
+        cpu.push(ingest.cpu_s);
         if !bag_first && args.tus {
             tus_rates.push(timed_tus_upload(args.port, &bundle, size, run, &work)?);
         }
         if !bag_first {
             if let Some((path, size)) = &bag {
-                bag_rates.push(timed_upload(args.port, path, *size, MCAP, run, "bag")?);
+                let ingest = timed_upload(&server, args.port, path, *size, MCAP, run, "bag")?;
+                bag_rates.push(ingest.mb_per_s);
+                bag_cpu.push(ingest.cpu_s);
             }
         }
     }
@@ -511,10 +559,19 @@ pub fn run(args: BenchIngestArgs) -> anyhow::Result<()> {
             median(ratios.clone()),
             ratios.iter().map(|r| format!("{r:.2}")).collect::<Vec<_>>().join(", ")
         );
-        let server = Server::start(&work.join("data-bag"), args.port)?;
+        // Drives per CPU second: bundle CPU over bag CPU, run by run.
+        let cpu_ratios: Vec<f64> = cpu.iter().zip(&bag_cpu).map(|(b, g)| b / g).collect();
+        println!(
+            "server CPU per drive: bundle median {:.2} s, bag median {:.2} s; bag / bundle in drives per CPU second: median {:.2} (runs: {})",
+            median(cpu.clone()),
+            median(bag_cpu.clone()),
+            median(cpu_ratios.clone()),
+            cpu_ratios.iter().map(|r| format!("{r:.2}")).collect::<Vec<_>>().join(", ")
+        );
+        let server = Server::start(&server_bin, &work.join("data-bag"), args.port)?;
         let idle_kib = vm_hwm_kib(server.pid())?;
         for run in 1..=args.runs {
-            timed_upload(args.port, path, *bag_size, MCAP, run, "bag alone")?;
+            timed_upload(&server, args.port, path, *bag_size, MCAP, run, "bag alone")?;
         }
         println!(
             "bag alone: server peak RSS {:.0} MiB (idle {:.0} MiB) after {} ingests",
@@ -526,7 +583,7 @@ pub fn run(args: BenchIngestArgs) -> anyhow::Result<()> {
 
     if args.big_mib > 0 {
         let data = work.join("data-big");
-        let server = Server::start(&data, args.port)?;
+        let server = Server::start(&server_bin, &data, args.port)?;
         let before_kib = vm_hwm_kib(server.pid())?;
         let length = PaddingTar::len(args.big_mib);
         let mut body = PaddingTar::new(args.big_mib);

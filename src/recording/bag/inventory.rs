@@ -96,11 +96,11 @@ impl Inventory {
 
     fn add_messages(&mut self, file: &BagFile) -> Result<Option<u64>, BagError> {
         let mut first = None;
-        for message in file.messages()? {
-            let message = message.map_err(|e| file.corrupt(e))?;
+        file.for_each_message(|message| {
             first.get_or_insert(message.log_time);
             self.add_topic(&message.channel, 1);
-        }
+            Ok(())
+        })?;
         Ok(first)
     }
 

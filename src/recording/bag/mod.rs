@@ -10,12 +10,11 @@
 pub mod export;
 mod inventory;
 pub mod msgs;
+pub mod records;
 pub mod tf;
 mod write;
 
 use std::path::{Path, PathBuf};
-
-use mcap::read::Options as McapOptions;
 
 pub use inventory::{AudioKind, ImageKind, Inventory, Selection};
 pub use write::{write_bundle, BagReport};
@@ -132,6 +131,18 @@ impl BagError {
     }
 }
 
+/// Why reading a file's messages stopped: the file itself, or what a message held.
+enum ReadFailure {
+    Record(records::RecordError),
+    Bag(BagError),
+}
+
+impl From<records::RecordError> for ReadFailure {
+    fn from(e: records::RecordError) -> Self {
+        Self::Record(e)
+    }
+}
+
 /// One memory-mapped MCAP file of the bag.
 pub struct BagFile {
     /// The file's name, for errors.
@@ -164,13 +175,19 @@ impl BagFile {
             .filter(|s| s.stats.is_some() && !s.channels.is_empty())
     }
 
-    /// Every message in file order, chunks decompressed and their CRCs checked.
-    fn messages(&self) -> Result<mcap::MessageStream<'_>, BagError> {
-        if !self.map.starts_with(MCAP_MAGIC) {
-            return Err(self.corrupt("no MCAP magic at the start"));
-        }
-        mcap::MessageStream::new_with_options(&self.map, McapOptions::ValidateChunkCrcs.into())
-            .map_err(|e| self.corrupt(e))
+    /// Calls `visit` with every message in file order, chunks decompressed and their CRCs
+    /// checked; stops at the first error, `visit`'s or the file's.
+    fn for_each_message(
+        &self,
+        mut visit: impl FnMut(mcap::Message<'_>) -> Result<(), BagError>,
+    ) -> Result<(), BagError> {
+        records::for_each_message(&self.map, |message| {
+            visit(message).map_err(ReadFailure::Bag)
+        })
+        .map_err(|failure| match failure {
+            ReadFailure::Record(e) => self.corrupt(e),
+            ReadFailure::Bag(e) => e,
+        })
     }
 
     fn corrupt(&self, detail: impl std::fmt::Display) -> BagError {

@@ -348,8 +348,7 @@ pub fn write_bundle(
     let mut small = SmallMessages::default();
     let mut rows = Vec::new();
     for file in files {
-        for message in file.messages()? {
-            let message = message.map_err(|e| file.corrupt(e))?;
+        file.for_each_message(|message| {
             let topic = message.channel.topic.as_str();
             let schema_name = message
                 .channel
@@ -404,7 +403,8 @@ pub fn write_bundle(
             } else if topic == selection.audio_info_topic && small.audio_info.is_none() {
                 small.audio_info = Some(msgs::decode(&message.data).map_err(decode_error)?);
             }
-        }
+            Ok(())
+        })?;
     }
     let no_message = |what: &'static str, topic: &str| BagError::NoTopic {
         what,
