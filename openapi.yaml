@@ -1720,14 +1720,16 @@ components:
             result `segmentation_model_id`. `finetune` (the dataset holds the new recordings,
             or `recording_ids` names them): `segmentation_model_id`, `clustering_id` (the
             model's), `epochs` (10, the whole
-            fine-tuning: no self-training epochs follow), `train`, `label_share` (0.8);
+            fine-tuning: no self-training epochs follow), `train`, `label_share` (0.8),
+            `replay` (0: frames of the model's own dataset trained on per new frame),
+            `lr` (a tenth of the model's own learning rate);
             clips are labelled by the clustering's audio model and its clusters, the audio side
             is not retrained. `build_map`: `segmentation_model_id` (the dataset's newest),
             `recording_ids` (the dataset's when absent), `map`
             (`resolution_m` 0.05, `fusion` majority|confidence|bayes, `margin_m`, `range_weight_half_m`
             null (equal votes) or metres); result `map_id`. `update` (needs the trained
             `dataset_id`): `recording_ids` (the new recordings, required), `segmentation_model_id`
-            (the dataset's newest), `clustering_id`, `epochs` (5), `label_share`, `map` (as
+            (the dataset's newest), `clustering_id`, `epochs` (5), `label_share`, `replay`, `lr`, `map` (as
             `build_map`'s); runs `finetune` on the new recordings and `build_map` over the
             dataset's and the new ones as child jobs; result `segmentation_model_id`,
             `parent_id`, `clustering_id`, `map_id`, `recording_ids` (fused), `stages` (name, kind,

@@ -170,3 +170,24 @@ print(f"\nheld-out dusk mIoU {100 * summary['heldout_dusk_miou_before']:.1f} bef
       f"{100 * summary['heldout_day_miou_after']:.1f}; map after {100 * summary['map_accuracy_after']:.1f} % "
       f"of known cells, coverage {100 * summary['map_coverage_after']:.1f} %")
 PY
+
+# With BENCH_ADAPT=1, the same update again from the same model as updates ran before the
+# twenty-second session (no replay of the dataset's frames, the model's own learning rate
+# 0.001), so what the defaults buy is measured side by side.
+[ "${BENCH_ADAPT:-0}" = 1 ] && [ "$updated" != "$model" ] || exit 0
+new="$(json 'd["id"]' <"$out/recording-new.json")"
+echo "== POST /v1/jobs update without replay at the full learning rate, for comparison"
+job="$(post /v1/jobs "{\"kind\":\"update\",\"dataset_id\":\"$dataset\",\"params\":{\"recording_ids\":[\"$new\"],\"segmentation_model_id\":\"$model\",\"replay\":0,\"lr\":0.001}}" | json 'd["id"]')"
+follow_job "$job" "$out/update-no-replay.json"
+alone="$(json 'd["result"]["segmentation_model_id"]' <"$out/update-no-replay.json")"
+score heldout-dusk-no-replay sim-heldout-dusk "$heldout_dusk" "$alone"
+score heldout-no-replay sim-heldout "$heldout" "$alone"
+"$py" - "$out" <<'PY'
+import json, sys
+out = sys.argv[1]
+miou = lambda name: 100 * json.load(open(f"{out}/eval-{name}.json"))["masks"]["miou"]
+before_day = json.load(open(f"{out}/summary.json"))["heldout_miou"] * 100
+print("\n| held-out mIoU | before | adapted (defaults: lr a tenth, no replay) | adapted with replay 0, lr 0.001 (before) |\n| --- | --- | --- | --- |")
+print(f"| dusk drive | {miou('heldout-dusk-before'):.1f} | {miou('heldout-dusk-after'):.1f} | {miou('heldout-dusk-no-replay'):.1f} |")
+print(f"| day drive | {before_day:.1f} | {miou('heldout-after'):.1f} | {miou('heldout-no-replay'):.1f} |")
+PY

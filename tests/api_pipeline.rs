@@ -341,17 +341,15 @@ async fn the_pipeline_runs_every_stage_and_its_results_are_served() {
     let job = post_job(
         &server,
         json!({"kind": "finetune", "dataset_id": dusk_dataset,
-               "params": {"segmentation_model_id": model_id, "epochs": 1}}),
+               "params": {"segmentation_model_id": model_id, "epochs": 1, "replay": 0}}),
     )
     .await;
     let tuned = wait_for_job_within(&server, &job, 600).await;
     assert_eq!(tuned["status"], "succeeded", "{tuned}");
-    assert!(
-        tuned["result"]["metrics"]["clips_labelled"]
-            .as_u64()
-            .unwrap()
-            > 0
-    );
+    let metrics = &tuned["result"]["metrics"];
+    assert!(metrics["clips_labelled"].as_u64().unwrap() > 0);
+    assert_eq!(metrics["replay_frames"], 0, "{metrics}");
+    assert_eq!(metrics["frames"], metrics["new_frames"], "{metrics}");
     let tuned_id = tuned["result"]["segmentation_model_id"].as_str().unwrap();
     let tuned_model = get_json(&server, &format!("/v1/segmentation-models/{tuned_id}")).await;
     assert_eq!(tuned_model["parent_id"], model_id.as_str());
@@ -363,13 +361,21 @@ async fn the_pipeline_runs_every_stage_and_its_results_are_served() {
     let job = post_job(
         &server,
         json!({"kind": "update", "dataset_id": dataset_id,
-               "params": {"recording_ids": [dusk_id], "epochs": 1}}),
+               "params": {"recording_ids": [dusk_id], "epochs": 1, "replay": 1}}),
     )
     .await;
     let updated = wait_for_job_within(&server, &job, 600).await;
     assert_eq!(updated["status"], "succeeded", "{updated}");
     let result = &updated["result"];
     assert_eq!(result["parent_id"], model_id.as_str(), "{result}");
+    // With replay 1 the training recording's frames are replayed, one per new frame at most.
+    let tuning = &result["stages"][0]["metrics"];
+    let (new, replayed) = (
+        tuning["new_frames"].as_u64().unwrap(),
+        tuning["replay_frames"].as_u64().unwrap(),
+    );
+    assert!(replayed > 0 && replayed <= new, "{tuning}");
+    assert_eq!(tuning["frames"], new + replayed, "{tuning}");
     assert_eq!(result["recording_ids"], json!([recording_id, dusk_id]));
     let updated_model = get_json(
         &server,
@@ -388,21 +394,28 @@ async fn the_pipeline_runs_every_stage_and_its_results_are_served() {
     )
     .await;
     assert!(fused(&new_map) > fused(&old_map), "{new_map} {old_map}");
-    let job = post_job(
-        &server,
-        json!({"kind": "update", "dataset_id": dataset_id,
-               "params": {"recording_ids": ["no-such-recording"]}}),
-    )
-    .await;
-    let refused = wait_for_job_within(&server, &job, 60).await;
-    assert_eq!(refused["status"], "failed", "{refused}");
-    assert!(
-        refused["error"]
-            .as_str()
-            .unwrap()
-            .contains("no recording no-such-recording"),
-        "{refused}"
-    );
+    for (params, error) in [
+        (
+            json!({"recording_ids": [dusk_id], "replay": -1}),
+            "replay must be",
+        ),
+        (
+            json!({"recording_ids": ["no-such-recording"]}),
+            "no recording no-such-recording",
+        ),
+    ] {
+        let job = post_job(
+            &server,
+            json!({"kind": "update", "dataset_id": dataset_id, "params": params}),
+        )
+        .await;
+        let refused = wait_for_job_within(&server, &job, 60).await;
+        assert_eq!(refused["status"], "failed", "{refused}");
+        assert!(
+            refused["error"].as_str().unwrap().contains(error),
+            "{refused}"
+        );
+    }
 
     // Adaptation as a service: a new recording uploaded to the trained dataset starts an
     // `adapt` job, which measures how surely the model sees it and adapts past the threshold.

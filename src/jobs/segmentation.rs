@@ -22,6 +22,7 @@ use crate::segmentation::{
     self, weak_label_image, ClipClusters, EpochStats, Lineage, SegNetConfig, SegSample,
     SegmentationConfig, SegmentationError, SegmentationModel, SelfTraining, TrainConfig,
 };
+use crate::store::datasets;
 use crate::store::models::{self, ModelKind, NewModel};
 use crate::training::EpochStep;
 
@@ -51,15 +52,18 @@ fn visibility(artifacts: &Artifacts) -> Result<Arc<[bool]>, JobError> {
 
 /// The weakly labelled BEV images of one preprocessed recording (numbered `recording` in
 /// the training set): frames with at least one labelled path pixel, with their poses where
-/// `trajectory` is given.
+/// `trajectory` is given; at most `max_frames` of them, evenly spaced over the drive, when
+/// given.
 fn weak_samples(
     artifacts: &Artifacts,
     clusters: &ClipClusters,
     recording: usize,
     trajectory: Option<&Trajectory>,
+    max_frames: Option<usize>,
     out: &mut Vec<SegSample>,
 ) -> Result<(), JobError> {
     let visible = visibility(artifacts)?;
+    let mut labelled = Vec::new();
     for frame in artifacts
         .frames
         .iter()
@@ -69,9 +73,19 @@ fn weak_samples(
             &artifacts.labels(frame.index).map_err(stage_error)?,
             clusters,
         );
-        if labels.iter().all(|&l| l == segmentation::IGNORE) {
+        if labels.iter().any(|&l| l != segmentation::IGNORE) {
+            labelled.push((frame, labels));
+        }
+    }
+    let n = labelled.len();
+    let take = max_frames.map_or(n, |m| m.min(n));
+    // Indices k·n/take are increasing, so one pass picks them in order.
+    let mut wanted = (0..take).map(|k| k * n / take).peekable();
+    for (i, (frame, labels)) in labelled.into_iter().enumerate() {
+        if wanted.peek() != Some(&i) {
             continue;
         }
+        wanted.next();
         let path = artifacts.bev_path(frame.index);
         let image = image::open(&path)
             .map_err(|e| abort(format!("{}: {e}", path.display())))?
@@ -321,6 +335,7 @@ pub fn train_segmentation_job(
             recording_clusters,
             i,
             Some(&trajectory),
+            None,
             &mut samples,
         )?;
         bev = Some(input.bev);
@@ -391,13 +406,84 @@ struct FinetuneRequest {
     epochs: usize,
     /// Training settings other than the epochs; the version's own when absent.
     train: Option<TrainConfig>,
+    /// Adam's initial learning rate; [`FINETUNE_LR_SCALE`] times the version's own when
+    /// absent (also when `train` is given).
+    lr: Option<f64>,
     /// Share of each cluster's new clips, most confident first, that label the path.
     #[serde(default = "default_label_share")]
     label_share: f64,
+    /// Frames of the version's own dataset trained on beside the new ones, per new frame
+    /// ([`DEFAULT_REPLAY`]; 0: the new recordings alone).
+    #[serde(default = "default_replay")]
+    replay: f64,
 }
 
 fn default_finetune_epochs() -> usize {
     10
+}
+
+/// A fine-tuning's learning rate against the version's own when not given. A trained
+/// model restarted at its first learning rate leaves its optimum: on the dusk drives of two
+/// worlds (5 minutes) that lost 3–8 points of held-out day mIoU and up to 4 of dusk, where a
+/// tenth of it raised the dusk by 1.6–4.1 and kept the day within 1 point
+/// (docs/results/adaptation.md).
+pub const FINETUNE_LR_SCALE: f64 = 0.1;
+
+/// Replayed frames per new frame when not given: none. At a tenth of the learning rate the
+/// day is kept without them, and replaying as many old frames as new ones cost 4.3 points
+/// (mean of dusk and day) on one world and gained 0.6 on the other
+/// (docs/results/adaptation.md).
+pub const DEFAULT_REPLAY: f64 = 0.0;
+
+fn default_replay() -> f64 {
+    DEFAULT_REPLAY
+}
+
+/// `replay` as a checked ratio: finite and not negative.
+fn check_replay(replay: f64) -> Result<f64, JobError> {
+    if replay.is_finite() && replay >= 0.0 {
+        Ok(replay)
+    } else {
+        Err(abort(format!(
+            "replay must be a finite number >= 0, not {replay}"
+        )))
+    }
+}
+
+/// The recordings whose frames a fine-tuning replays: the parent version's dataset's, less
+/// the new ones.
+fn replay_recordings(
+    env: &StageEnv,
+    ctx: &JobContext,
+    dataset_id: Option<&str>,
+    new: &[String],
+) -> Result<Vec<String>, JobError> {
+    let Some(dataset_id) = dataset_id else {
+        return Ok(Vec::new());
+    };
+    let dataset = ctx
+        .block_on(datasets::get(&env.db, dataset_id))
+        .map_err(retry)?
+        .ok_or_else(|| abort(format!("no dataset {dataset_id}")))?;
+    Ok(dataset
+        .recording_ids
+        .into_iter()
+        .filter(|id| !new.contains(id))
+        .collect())
+}
+
+/// The clips of one preprocessed recording as the assigner labels them, each cluster's
+/// `label_share` most confident ones.
+fn assigned_clusters(
+    assigner: &ClusterAssigner,
+    artifacts: &Artifacts,
+    label_share: f64,
+) -> Result<(ClipClusters, usize), JobError> {
+    let assigned: HashMap<usize, u8> = assigner.assign(artifacts, label_share)?;
+    let count = assigned.len();
+    let clusters =
+        ClipClusters::from_pairs(assigned.into_iter().map(|(c, k)| (c, Some(k as usize))));
+    Ok((clusters, count))
 }
 
 pub fn finetune_job(env: &StageEnv, ctx: &JobContext) -> Result<serde_json::Value, JobError> {
@@ -423,6 +509,7 @@ pub fn finetune_job(env: &StageEnv, ctx: &JobContext) -> Result<serde_json::Valu
     let parent = SegmentationModel::load(&env.data_dir.root().join(&parent_row.path), env.device)
         .map_err(segmentation_error)?;
     let label_share = check_label_share(request.label_share)?;
+    let replay = check_replay(request.replay)?;
     let assigner = ClusterAssigner::load(env, ctx, &clustering_id)?;
     if assigner.num_classes() != parent.num_classes() {
         return Err(abort(format!(
@@ -443,17 +530,15 @@ pub fn finetune_job(env: &StageEnv, ctx: &JobContext) -> Result<serde_json::Valu
             ctx,
             recording_id,
             &preprocess,
-            (0.2 * i as f64 / n, 0.2 / n),
+            (0.15 * i as f64 / n, 0.15 / n),
         )?;
         let artifacts =
             Artifacts::open(&env.data_dir.root().join(&pre.path)).map_err(stage_error)?;
         // The audio side is not retrained: the new clips go to the nearest existing centroid.
-        let assigned: HashMap<usize, u8> = assigner.assign(&artifacts, label_share)?;
-        labelled_clips += assigned.len();
-        let clusters =
-            ClipClusters::from_pairs(assigned.into_iter().map(|(c, k)| (c, Some(k as usize))));
+        let (clusters, count) = assigned_clusters(&assigner, &artifacts, label_share)?;
+        labelled_clips += count;
         // No self-training follows, so no poses are needed.
-        weak_samples(&artifacts, &clusters, i, None, &mut samples)?;
+        weak_samples(&artifacts, &clusters, i, None, None, &mut samples)?;
         ctx.checkpoint()?;
     }
     if samples.is_empty() {
@@ -461,11 +546,46 @@ pub fn finetune_job(env: &StageEnv, ctx: &JobContext) -> Result<serde_json::Valu
             "no frame of the new recordings has a labelled path pixel",
         ));
     }
+    let new_frames = samples.len();
+    // Old frames, labelled the same way, so the model keeps what it saw before (the
+    // dataset's recordings are preprocessed already: their artifacts are reused).
+    let replayed = replay_recordings(env, ctx, parent_row.dataset_id.as_deref(), &recording_ids)?;
+    let budget = (replay * new_frames as f64).round() as usize;
+    if budget > 0 {
+        for (i, recording_id) in replayed.iter().enumerate() {
+            let n = replayed.len();
+            let pre = preprocess_recording(
+                env,
+                ctx,
+                recording_id,
+                &preprocess,
+                (0.15 + 0.05 * i as f64 / n as f64, 0.05 / n as f64),
+            )?;
+            let artifacts =
+                Artifacts::open(&env.data_dir.root().join(&pre.path)).map_err(stage_error)?;
+            let (clusters, _) = assigned_clusters(&assigner, &artifacts, label_share)?;
+            // Spread the budget over the recordings (the first ones take the remainder).
+            let share = budget / n + usize::from(i < budget % n);
+            let index = recording_ids.len() + i;
+            weak_samples(
+                &artifacts,
+                &clusters,
+                index,
+                None,
+                Some(share),
+                &mut samples,
+            )?;
+            ctx.checkpoint()?;
+        }
+    }
+    let replay_frames = samples.len() - new_frames;
     let mut config = parent.config.clone();
+    let lr = request.lr.unwrap_or(FINETUNE_LR_SCALE * config.train.lr);
     if let Some(train) = request.train {
         config.train = train;
     }
     config.train.epochs = request.epochs;
+    config.train.lr = lr;
     // `epochs` is the whole fine-tuning: the new recordings' clips are labelled by the
     // audio model, and no self-training epochs follow.
     config.train.self_training = SelfTraining::off();
@@ -476,7 +596,7 @@ pub fn finetune_job(env: &StageEnv, ctx: &JobContext) -> Result<serde_json::Valu
     ctx.progress(
         0.2,
         FINETUNE,
-        &format!("{} weakly labelled frames", samples.len()),
+        &format!("{new_frames} weakly labelled new frames, {replay_frames} replayed"),
     );
     let model = segmentation::train(
         &samples,
@@ -492,6 +612,9 @@ pub fn finetune_job(env: &StageEnv, ctx: &JobContext) -> Result<serde_json::Valu
     .map_err(segmentation_error)?;
     let metrics = json!({
         "frames": samples.len(),
+        "new_frames": new_frames,
+        "replay_frames": replay_frames,
+        "replay_recordings": replayed.len(),
         "clips_labelled": labelled_clips,
         "epochs": model.curve.epochs.len(),
         "final_loss": model.curve.epochs.last().map(|e| e.loss),

@@ -43,6 +43,10 @@ struct UpdateRequest {
     epochs: usize,
     /// As `finetune`'s.
     label_share: Option<f64>,
+    /// As `finetune`'s: frames of the dataset replayed per new frame.
+    replay: Option<f64>,
+    /// As `finetune`'s: the learning rate (a tenth of the version's when absent).
+    lr: Option<f64>,
     /// As `build_map`'s.
     #[serde(default)]
     map: Value,
@@ -89,6 +93,12 @@ pub fn update_job(env: &StageEnv, ctx: &JobContext) -> Result<Value, JobError> {
     }
     if let Some(share) = request.label_share {
         finetune["label_share"] = json!(share);
+    }
+    if let Some(replay) = request.replay {
+        finetune["replay"] = json!(replay);
+    }
+    if let Some(lr) = request.lr {
+        finetune["lr"] = json!(lr);
     }
     let clock = Instant::now();
     let tuned = ctx.run_child_scaled(FINETUNE, finetune, (0.0, FINETUNE_SHARE), "fine-tuning")?;
