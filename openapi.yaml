@@ -251,7 +251,7 @@ paths:
       parameters:
         - { $ref: "#/components/parameters/TusResumable" }
         - { name: Upload-Length, in: header, required: true, schema: { type: integer, minimum: 1 }, description: The body's total length, bytes. }
-        - { name: Upload-Metadata, in: header, required: true, schema: { type: string }, description: "`content_type <base64>`, optionally `,query <base64>` and `,filename <base64>`." }
+        - { name: Upload-Metadata, in: header, required: true, schema: { type: string }, description: "`content_type <base64>`, optionally `,query <base64>` (the query string `POST /v1/recordings` would take, `dataset_id` included) and `,filename <base64>`." }
       responses:
         "201":
           description: Created; `Location` is `/v1/uploads/{id}`.
@@ -280,6 +280,11 @@ paths:
               schema: { $ref: "#/components/schemas/Problem" }
         "415":
           description: The metadata's `content_type` is not one `POST /v1/recordings` takes.
+          content:
+            application/problem+json:
+              schema: { $ref: "#/components/schemas/Problem" }
+        "422":
+          description: The metadata's `query` names a `dataset_id` that does not exist (`unknown-dataset`).
           content:
             application/problem+json:
               schema: { $ref: "#/components/schemas/Problem" }

@@ -8,9 +8,10 @@ mod api_support;
 use std::time::Duration;
 
 use api_support::{
-    create_dataset, post_admin, post_job, problem, tiny_pipeline, upload_simulated,
+    create_dataset, post_admin, post_job, problem, refused_naming, tiny_pipeline, upload_simulated,
     wait_for_job_within, TestServer,
 };
+use base64::Engine;
 use serde_json::{json, Value};
 use terrasense::simulate::gt::UNSEEN;
 use terrasense::simulate::{Condition, SimParams};
@@ -429,16 +430,12 @@ async fn the_pipeline_runs_every_stage_and_its_results_are_served() {
             .body(bundle.clone())
             .send()
     };
-    let refused = upload_to("no-such-dataset").await.unwrap();
-    assert_eq!(refused.status().as_u16(), 422);
-    let problem: Value = refused.json().await.unwrap();
-    assert!(
-        problem["detail"]
-            .as_str()
-            .unwrap()
-            .contains("no-such-dataset"),
-        "{problem}"
-    );
+    refused_naming(
+        upload_to("no-such-dataset").await.unwrap(),
+        422,
+        "no-such-dataset",
+    )
+    .await;
     let created = upload_to(&dataset_id).await.unwrap();
     assert_eq!(created.status().as_u16(), 201);
     let created: Value = created.json().await.unwrap();
@@ -468,6 +465,54 @@ async fn the_pipeline_runs_every_stage_and_its_results_are_served() {
     // The same body again is the stored recording, and no second job.
     let again: Value = upload_to(&dataset_id).await.unwrap().json().await.unwrap();
     assert!(again.get("adapt_job_id").is_none(), "{again}");
+    // A resumable upload names its dataset in its query and starts the same job.
+    let (_sim, resumable) = dusk_bundle(7, 0.25);
+    let b64 = base64::engine::general_purpose::STANDARD;
+    let created = server
+        .client
+        .post(server.url("/v1/uploads"))
+        .bearer_auth(&server.upload_token)
+        .header("tus-resumable", "1.0.0")
+        .header("upload-length", resumable.len())
+        .header(
+            "upload-metadata",
+            format!(
+                "content_type {},query {}",
+                b64.encode("application/x-tar"),
+                b64.encode(format!("dataset_id={dataset_id}"))
+            ),
+        )
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(created.status().as_u16(), 201);
+    let location = created.headers()["location"].to_str().unwrap().to_string();
+    let patched = server
+        .client
+        .patch(server.url(&location))
+        .bearer_auth(&server.upload_token)
+        .header("tus-resumable", "1.0.0")
+        .header("content-type", "application/offset+octet-stream")
+        .header("upload-offset", 0)
+        .body(resumable)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(patched.status().as_u16(), 204);
+    // The upload's outcome is for the uploader (the `upload` scope).
+    let asked = server.client.get(server.url(&location));
+    let response = asked
+        .bearer_auth(&server.upload_token)
+        .header("tus-resumable", "1.0.0");
+    let outcome: Value = response.send().await.unwrap().json().await.unwrap();
+    assert_eq!(outcome["status"], "stored", "{outcome}");
+    let tus_job = outcome["recording"]["adapt_job_id"]
+        .as_str()
+        .unwrap_or_else(|| panic!("no adapt_job_id: {outcome}"));
+    let job = get_json(&server, &format!("/v1/jobs/{tus_job}")).await;
+    assert_eq!(job["kind"], "adapt", "{job}");
+    let cancelled = post_admin(&server, &format!("/v1/jobs/{tus_job}/cancel"), json!({})).await;
+    assert!(cancelled.status().is_success(), "{}", cancelled.status());
     // Forced, it adapts whatever the drift: a child model of the newest, and a map.
     let job = post_job(
         &server,

@@ -10,7 +10,7 @@ use std::net::SocketAddr;
 use std::path::Path;
 use std::time::Duration;
 
-use api_support::{Bundle, ServeProcess, TestServer};
+use api_support::{refused_naming, Bundle, ServeProcess, TestServer};
 use base64::Engine;
 use rand::{Rng, SeedableRng};
 use serde_json::Value;
@@ -310,6 +310,13 @@ async fn protocol_errors_have_their_tus_statuses() {
         b64("footprint_radius_m=wide")
     );
     assert_eq!(create(bad_query).await.unwrap().status().as_u16(), 400);
+    // A target dataset that does not exist, refused before any byte is sent.
+    let unknown = format!(
+        "content_type {},query {}",
+        b64(TAR),
+        b64("dataset_id=no-such-dataset")
+    );
+    refused_naming(create(unknown).await.unwrap(), 422, "no-such-dataset").await;
     let anonymous = server
         .client
         .post(server.url("/v1/uploads"))

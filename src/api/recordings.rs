@@ -515,11 +515,47 @@ async fn blocking<T: Send + 'static>(
         .map_err(|e| ApiError::internal("blocking-task", e))?
 }
 
-/// `?dataset_id=` of `POST /v1/recordings` (beyond the contract): the trained dataset the new
-/// recording comes to, for adaptation.
+/// `?dataset_id=` of `POST /v1/recordings` and of a resumable upload's `query` (beyond the
+/// contract): the trained dataset the new recording comes to, for adaptation.
 #[derive(Debug, Deserialize)]
-struct UploadTarget {
+pub(crate) struct UploadTarget {
     dataset_id: Option<String>,
+}
+
+impl UploadTarget {
+    /// The dataset named, or a 422 naming the field when there is none of that id.
+    pub(crate) async fn dataset(
+        &self,
+        state: &AppState,
+    ) -> Result<Option<crate::store::datasets::Dataset>, ApiError> {
+        let Some(id) = &self.dataset_id else {
+            return Ok(None);
+        };
+        let dataset = crate::store::datasets::get(&state.db, id)
+            .await?
+            .ok_or_else(|| {
+                ApiError::unprocessable(
+                    "unknown-dataset",
+                    format!("no dataset with id {id:?}"),
+                    Location::field("dataset_id"),
+                )
+            })?;
+        Ok(Some(dataset))
+    }
+}
+
+/// [`ingest`], then the adaptation of a new recording to `dataset` (`adapt_job_id`).
+pub(crate) async fn ingest_to(
+    state: &AppState,
+    upload: ReceivedUpload,
+    request: IngestRequest,
+    dataset: Option<crate::store::datasets::Dataset>,
+) -> Result<(StatusCode, RecordingView), ApiError> {
+    let (status, mut view) = ingest(state, upload, request).await?;
+    if let (StatusCode::CREATED, Some(dataset)) = (status, dataset) {
+        view.adapt_job_id = start_adaptation(state, &dataset, &view.id).await?;
+    }
+    Ok((status, view))
 }
 
 /// `POST /v1/recordings`: 201 with the new recording, 200 with the stored one for an archive
@@ -555,26 +591,9 @@ async fn create(
     let received_s = started.elapsed().as_secs_f64();
     // Checked once the body is read: answering before it would break the client's write off
     // (a broken pipe instead of the 422); nothing is stored either way.
-    let dataset = match &target.dataset_id {
-        None => None,
-        Some(id) => Some(
-            crate::store::datasets::get(&state.db, id)
-                .await?
-                .ok_or_else(|| {
-                    ApiError::unprocessable(
-                        "unknown-dataset",
-                        format!("no dataset with id {id:?}"),
-                        Location::field("dataset_id"),
-                    )
-                })?,
-        ),
-    };
-
+    let dataset = target.dataset(&state).await?;
     tracing::debug!(received_s, bytes = upload.size, "upload received");
-    let (status, mut view) = ingest(&state, upload, request).await?;
-    if let (StatusCode::CREATED, Some(dataset)) = (status, dataset) {
-        view.adapt_job_id = start_adaptation(&state, &dataset, &view.id).await?;
-    }
+    let (status, view) = ingest_to(&state, upload, request, dataset).await?;
     Ok((status, AppJson(view)))
 }
 

@@ -20,7 +20,7 @@ use tokio::io::{AsyncSeekExt, AsyncWriteExt};
 
 use super::auth::{Authorized, Upload};
 use super::limits::Compute;
-use super::recordings::{self, IngestRequest, ReceivedUpload, UploadFormat};
+use super::recordings::{self, IngestRequest, ReceivedUpload, UploadFormat, UploadTarget};
 use super::{ApiError, AppJson, BodyKind, Location, RouteSpec};
 use crate::recording::bag::BagOptions;
 use crate::service::AppState;
@@ -203,12 +203,13 @@ fn parse_metadata(text: &str) -> Result<Vec<(String, String)>, ApiError> {
         .collect()
 }
 
-/// The bag options of a stored query string, parsed as `POST /v1/recordings` parses its own.
-fn parse_query(query: &str) -> Result<BagOptions, ApiError> {
+/// What a stored query string asks (the bag options, the target dataset), parsed as
+/// `POST /v1/recordings` parses its own.
+fn parse_query<T: serde::de::DeserializeOwned>(query: &str) -> Result<T, ApiError> {
     let uri: axum::http::Uri = format!("/?{query}")
         .parse()
         .map_err(|e| bad_header(&UPLOAD_METADATA, format!("Upload-Metadata query: {e}")))?;
-    axum::extract::Query::<BagOptions>::try_from_uri(&uri)
+    axum::extract::Query::<T>::try_from_uri(&uri)
         .map(|q| q.0)
         .map_err(|e| ApiError::BadRequest {
             slug: "invalid-query",
@@ -264,7 +265,7 @@ fn new_upload(headers: &HeaderMap, max_bytes: u64) -> Result<NewUpload, ApiError
         });
     }
     let query = value("query").unwrap_or_default();
-    parse_query(&query)?;
+    parse_query::<BagOptions>(&query)?;
     Ok(NewUpload {
         length,
         content_type,
@@ -372,6 +373,10 @@ async fn create(
 ) -> Result<Response, ApiError> {
     check_version(&headers)?;
     let new = new_upload(&headers, state.ingest.max_upload_bytes)?;
+    // An unknown target dataset is refused now, before any byte is sent.
+    parse_query::<UploadTarget>(&new.query)?
+        .dataset(&state)
+        .await?;
     let upload = store::create(&state.db, &state.upload_files, new).await?;
     let location = format!("/v1/uploads/{}", upload.id);
     tracing::info!(id = %upload.id, length = upload.request.length, "upload created");
@@ -714,6 +719,9 @@ async fn ingest_body(
         options: parse_query(&upload.request.query)?,
         file_name: upload.request.file_name.clone(),
     };
+    let dataset = parse_query::<UploadTarget>(&upload.request.query)?
+        .dataset(state)
+        .await?;
     let received = {
         let (files, id, tmp) = (
             state.upload_files.clone(),
@@ -724,7 +732,7 @@ async fn ingest_body(
             .await
             .map_err(|e| ApiError::internal("blocking-task", e))??
     };
-    recordings::ingest(state, received, request).await
+    recordings::ingest_to(state, received, request, dataset).await
 }
 
 /// The complete body as the ingest takes it: a temp file in this process's temp folder,

@@ -216,6 +216,18 @@ pub async fn problem(response: reqwest::Response) -> serde_json::Value {
     body
 }
 
+/// A problem document of `status` whose `detail` names `named`.
+pub async fn refused_naming(
+    response: reqwest::Response,
+    status: u16,
+    named: &str,
+) -> serde_json::Value {
+    assert_eq!(response.status().as_u16(), status);
+    let body = problem(response).await;
+    assert!(body["detail"].as_str().unwrap().contains(named), "{body}");
+    body
+}
+
 pub const CAMERA_W: u32 = 64;
 pub const CAMERA_H: u32 = 48;
 pub const AUDIO_START: f64 = 100.0;
