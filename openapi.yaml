@@ -1726,7 +1726,7 @@ components:
             or `recording_ids` names them): `segmentation_model_id`, `clustering_id` (the
             model's), `epochs` (10, the whole
             fine-tuning: no self-training epochs follow), `train`, `label_share` (0.8),
-            `replay` (0: frames of the model's own dataset trained on per new frame),
+            `replay` (1: frames of the model's own dataset trained on per new frame, 0 none),
             `lr` (a tenth of the model's own learning rate);
             clips are labelled by the clustering's audio model and its clusters, the audio side
             is not retrained. `build_map`: `segmentation_model_id` (the dataset's newest),

@@ -187,7 +187,7 @@ import json, sys
 out = sys.argv[1]
 miou = lambda name: 100 * json.load(open(f"{out}/eval-{name}.json"))["masks"]["miou"]
 before_day = json.load(open(f"{out}/summary.json"))["heldout_miou"] * 100
-print("\n| held-out mIoU | before | adapted (defaults: lr a tenth, no replay) | adapted with replay 0, lr 0.001 (before) |\n| --- | --- | --- | --- |")
+print("\n| held-out mIoU | before | adapted (defaults: lr a tenth, replay 1) | adapted with replay 0, lr 0.001 (before) |\n| --- | --- | --- | --- |")
 print(f"| dusk drive | {miou('heldout-dusk-before'):.1f} | {miou('heldout-dusk-after'):.1f} | {miou('heldout-dusk-no-replay'):.1f} |")
 print(f"| day drive | {before_day:.1f} | {miou('heldout-after'):.1f} | {miou('heldout-no-replay'):.1f} |")
 PY

@@ -423,17 +423,16 @@ fn default_finetune_epochs() -> usize {
 }
 
 /// A fine-tuning's learning rate against the version's own when not given. A trained
-/// model restarted at its first learning rate leaves its optimum: on the dusk drives of two
-/// worlds (5 minutes) that lost 3–8 points of held-out day mIoU and up to 4 of dusk, where a
-/// tenth of it raised the dusk by 1.6–4.1 and kept the day within 1 point
-/// (docs/results/adaptation.md).
+/// model restarted at its first learning rate leaves its optimum: on the dusk drives of three
+/// worlds (5 minutes) that lost 5–10 points of held-out day mIoU, where a tenth of it, with
+/// replay, kept the day within 3 points (docs/results/adaptation.md).
 pub const FINETUNE_LR_SCALE: f64 = 0.1;
 
-/// Replayed frames per new frame when not given: none. At a tenth of the learning rate the
-/// day is kept without them, and replaying as many old frames as new ones cost 4.3 points
-/// (mean of dusk and day) on one world and gained 0.6 on the other
-/// (docs/results/adaptation.md).
-pub const DEFAULT_REPLAY: f64 = 0.0;
+/// Replayed frames per new frame when not given: as many old frames as new ones. At a tenth
+/// of the learning rate, fine-tuning on the new drive alone still lost 9.2 points of held-out
+/// day on one world of three; with replay no world lost more than 2.8, and the mean of dusk
+/// and day over the three was 88.3 against 87.5 (docs/results/adaptation.md).
+pub const DEFAULT_REPLAY: f64 = 1.0;
 
 fn default_replay() -> f64 {
     DEFAULT_REPLAY
