@@ -63,10 +63,14 @@ TOML
 
 echo "schemathesis: $url, $budget_s s budget"
 cd "$work" # its cache folder goes here, not into the checkout
+# One worker: CPython 3.11 keeps the AST constructor's recursion depth per interpreter, not per
+# thread (gh-106905), so two schemathesis workers describing lambdas at once through hypothesis
+# can fail with "AST constructor recursion depth mismatch" though every case passed (seen twice in
+# fresh-clone CI with --workers 2).
 run_schemathesis() {
   "$st" --config-file "$work/schemathesis.toml" run "$here/openapi.yaml" --url "$url" "${auth[@]}" \
     --checks not_a_server_error,status_code_conformance,content_type_conformance,response_schema_conformance \
-    --phases coverage,fuzzing --max-examples 20 --workers 2 --max-time "$budget_s" --seed 1 \
+    --phases coverage,fuzzing --max-examples 20 --workers 1 --max-time "$budget_s" --seed 1 \
     --exclude-name "POST /v1/recordings" --exclude-name "PATCH /v1/uploads/{id}" \
     --exclude-name "DELETE /v1/tokens/{id}" \
     --no-color 2>&1 | tee "$work/schemathesis.out"
@@ -74,10 +78,7 @@ run_schemathesis() {
 }
 status=0
 run_schemathesis || status=$?
-# CPython 3.11's parser can fail inside hypothesis while it describes one of schemathesis's own
-# lambdas ("AST constructor recursion depth mismatch"; seen once in a fresh-clone CI, with every
-# generated case passing, and not on the rerun). That crash, and no failed check, is the only
-# case run once more.
+# Should that crash still happen, with no failed check, it runs once more.
 if [ "$status" -ne 0 ] && ! grep -q '^Failures:' "$work/schemathesis.out" &&
   grep -q 'AST constructor recursion depth mismatch' "$work/schemathesis.out"; then
   echo "schemathesis: crashed inside hypothesis (no check failed); running it once more" >&2
