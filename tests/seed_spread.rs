@@ -1,10 +1,11 @@
-//! `experiment seg-seeds` on a tiny drive: one row per seed and served weights, the last
-//! iterate and the weight average of one run told apart, every score a fraction, and the
-//! report written. Needs the ImageNet weights (`make setup`); fails without them.
+//! `experiment seg-seeds` on a tiny drive: one row per architecture, seed and served weights,
+//! the last iterate and the weight average of one run told apart, every score a fraction, each
+//! architecture's size and speed, and the report written. Needs the ImageNet weights
+//! (`make setup`); fails without them.
 
 use tch::Device;
 use terrasense::experiment::seed_spread::{self, SeedSpreadConfig, SpreadLabels, Weights};
-use terrasense::segmentation::TrainConfig;
+use terrasense::segmentation::{Architecture, TrainConfig};
 use terrasense::vision::efficientnet::weights_path;
 
 #[test]
@@ -29,6 +30,7 @@ fn seed_spread_scores_both_weights_of_every_seed_and_writes_its_report() {
         held_out_seed: 212,
         labels: SpreadLabels::TrueClips,
         seg_seeds: vec![0, 1],
+        architectures: vec![Architecture::SkipDecoder, Architecture::FastScnn],
         train,
         eval_stride: 4,
         device: Device::Cpu,
@@ -36,20 +38,34 @@ fn seed_spread_scores_both_weights_of_every_seed_and_writes_its_report() {
     };
     let report = seed_spread::run(&config, &|line| eprintln!("{line}")).unwrap();
 
-    let weights: Vec<(u64, Weights)> = report
+    let weights: Vec<(Architecture, u64, Weights)> = report
         .rows
         .iter()
-        .map(|r| (r.seg_seed, r.weights))
+        .map(|r| (r.architecture, r.seg_seed, r.weights))
         .collect();
-    assert_eq!(
-        weights,
-        [
-            (0, Weights::LastIterate),
-            (0, Weights::Average),
-            (1, Weights::LastIterate),
-            (1, Weights::Average)
-        ]
-    );
+    let mut expected = Vec::new();
+    for architecture in [Architecture::SkipDecoder, Architecture::FastScnn] {
+        for seed in [0, 1] {
+            for weights in [Weights::LastIterate, Weights::Average] {
+                expected.push((architecture, seed, weights));
+            }
+        }
+    }
+    assert_eq!(weights, expected);
+    // Fast-SCNN is the small one: about 1.2 M parameters against the encoder's 3.4 M and more.
+    let costs: Vec<(Architecture, usize)> = report
+        .costs
+        .iter()
+        .map(|c| (c.architecture, c.parameters))
+        .collect();
+    assert_eq!(costs.len(), 2, "{costs:?}");
+    assert_eq!(costs[0].0, Architecture::SkipDecoder);
+    assert_eq!(costs[1].0, Architecture::FastScnn);
+    assert!(costs[1].1 < costs[0].1 / 2, "{costs:?}");
+    assert!(report
+        .costs
+        .iter()
+        .all(|c| c.inference_ms > 0.0 && c.inference_ms.is_finite()));
     for row in &report.rows {
         let s = &row.scores;
         for scores in [
@@ -88,6 +104,9 @@ fn seed_spread_scores_both_weights_of_every_seed_and_writes_its_report() {
     );
     let md = std::fs::read_to_string(&config.out).unwrap();
     for section in [
+        "## Segmentation architectures",
+        "Fast-SCNN (from scratch)",
+        "## Held-out day recall per class",
         "## Held-out mIoU (%) per segmentation seed",
         "## Over the seeds",
         "## Color gains per channel",

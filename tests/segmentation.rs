@@ -143,6 +143,7 @@ fn a_short_training_on_weak_labels_beats_chance_and_reloads_identically() {
             num_classes: 5,
             decoder_channels: 32,
             skip_channels: 16,
+            ..SegNetConfig::default()
         },
         train: TrainConfig {
             epochs: 5,

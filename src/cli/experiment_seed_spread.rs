@@ -4,7 +4,7 @@
 use std::path::PathBuf;
 
 use terrasense::experiment::seed_spread::{self, SeedSpreadConfig, SpreadLabels};
-use terrasense::segmentation::TrainConfig;
+use terrasense::segmentation::{Architecture, TrainConfig};
 
 #[derive(Debug, clap::Args)]
 pub struct SeedSpreadArgs {
@@ -27,6 +27,14 @@ pub struct SeedSpreadArgs {
     /// Segmentation seeds, one training each.
     #[arg(long, value_delimiter = ',', default_value = "0,1,2,3")]
     pub seg_seeds: Vec<u64>,
+    /// Networks, each trained under every seed (issue 17's architectures table).
+    #[arg(
+        long,
+        value_enum,
+        value_delimiter = ',',
+        default_value = "skip-decoder"
+    )]
+    pub architectures: Vec<Architecture>,
     /// Epochs on the labels (the job's default otherwise).
     #[arg(long)]
     pub epochs: Option<usize>,
@@ -89,6 +97,7 @@ pub fn run(args: SeedSpreadArgs) -> anyhow::Result<()> {
         held_out_seed: args.held_out_seed,
         labels: args.labels,
         seg_seeds: args.seg_seeds,
+        architectures: args.architectures,
         train,
         eval_stride: args.eval_stride,
         device: args.device.resolve()?,

@@ -5,6 +5,10 @@
 //! single training says little (issue 11: two seeds 10 points apart with dense supervision);
 //! this puts a mean, a spread and a worst seed on a configuration, so two configurations
 //! compare by more than one draw each.
+//!
+//! With several `architectures` the same grid runs for each network (issue 17's
+//! "segmentation architectures" table): the same labels and schedule, each model's held-out
+//! mIoU and recall per class, its inference time per frame and its parameters.
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -22,9 +26,12 @@ use crate::evaluate::Truth;
 use crate::mapping::self_training_labeller;
 use crate::preprocess::PreprocessParams;
 use crate::segmentation::{
-    train_self_labelled_and_last_iterate, Lineage, SegNetConfig, SegmentationConfig,
-    SegmentationModel, TrainConfig, IGNORE,
+    train_self_labelled_and_last_iterate, Architecture, Lineage, SegNetConfig, SegSample,
+    SegmentationConfig, SegmentationModel, TrainConfig, IGNORE,
 };
+
+/// Frames whose prediction is timed per architecture, after as many again to warm up.
+const TIMED_FRAMES: usize = 20;
 
 /// Which labels the models train on.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize)]
@@ -46,6 +53,8 @@ pub struct SeedSpreadConfig {
     pub held_out_seed: u64,
     pub labels: SpreadLabels,
     pub seg_seeds: Vec<u64>,
+    /// Networks, each trained under every seed.
+    pub architectures: Vec<Architecture>,
     /// The `train_segmentation` job's settings (its seed is replaced by each of `seg_seeds`).
     pub train: TrainConfig,
     pub eval_stride: usize,
@@ -92,6 +101,7 @@ pub struct RowScores {
 
 #[derive(Debug, Clone, Serialize)]
 pub struct SeedRow {
+    pub architecture: Architecture,
     pub seg_seed: u64,
     pub weights: Weights,
     pub scores: RowScores,
@@ -101,10 +111,20 @@ pub struct SeedRow {
     pub train_seconds: f64,
 }
 
+/// An architecture's size and speed, from its first served model.
+#[derive(Debug, Clone, Serialize)]
+pub struct ArchitectureCost {
+    pub architecture: Architecture,
+    pub parameters: usize,
+    /// Median wall time of one frame's prediction (batch of one, as `predict` serves it).
+    pub inference_ms: f64,
+}
+
 #[derive(Debug, Clone, Serialize)]
 pub struct SeedSpreadReport {
     pub classes: Vec<String>,
     pub rows: Vec<SeedRow>,
+    pub costs: Vec<ArchitectureCost>,
     pub seconds: f64,
 }
 
@@ -114,6 +134,9 @@ pub fn run(
 ) -> Result<SeedSpreadReport, ExperimentError> {
     if config.seg_seeds.is_empty() {
         return Err(ExperimentError::Other("no --seg-seeds given".into()));
+    }
+    if config.architectures.is_empty() {
+        return Err(ExperimentError::Other("no --architectures given".into()));
     }
     config
         .train
@@ -142,42 +165,81 @@ pub fn run(
     let mut report = SeedSpreadReport {
         classes,
         rows: Vec::new(),
+        costs: Vec::new(),
         seconds: 0.0,
     };
-    for &seg_seed in &config.seg_seeds {
-        log(&format!("segmentation seed {seg_seed}"));
-        let clock = Instant::now();
-        let (served, last_iterate) = train(
-            config,
-            &training,
-            &train_samples,
-            report.classes.len(),
-            seg_seed,
-            log,
-        )?;
-        let train_seconds = clock.elapsed().as_secs_f64();
-        let models = [
-            last_iterate.as_ref().map(|m| (Weights::LastIterate, m)),
-            Some((served_weights(&served), &served)),
-        ];
-        for (weights, model) in models.into_iter().flatten() {
-            let row = score_model(config, model, &day, &dusk, report.classes.len())?;
-            report.rows.push(SeedRow {
-                seg_seed,
-                weights,
-                train_seconds,
-                ..row
-            });
+    for &architecture in &config.architectures {
+        for &seg_seed in &config.seg_seeds {
+            log(&format!("{architecture:?}, segmentation seed {seg_seed}"));
+            let clock = Instant::now();
+            let (served, last_iterate) = train(
+                config,
+                &training,
+                &train_samples,
+                report.classes.len(),
+                (architecture, seg_seed),
+                log,
+            )?;
+            let train_seconds = clock.elapsed().as_secs_f64();
+            if !report.costs.iter().any(|c| c.architecture == architecture) {
+                report
+                    .costs
+                    .push(measure_cost(architecture, &served, &train_samples)?);
+            }
+            let models = [
+                last_iterate.as_ref().map(|m| (Weights::LastIterate, m)),
+                Some((served_weights(&served), &served)),
+            ];
+            for (weights, model) in models.into_iter().flatten() {
+                let row = score_model(config, model, &day, &dusk, report.classes.len())?;
+                report.rows.push(SeedRow {
+                    architecture,
+                    seg_seed,
+                    weights,
+                    train_seconds,
+                    ..row
+                });
+            }
+            report.seconds = started.elapsed().as_secs_f64();
+            write(config, &report)?;
+            log(&format!(
+                "{architecture:?}, seed {seg_seed}: day {:.1}, wrote {}",
+                100.0 * report.rows.last().map_or(0.0, |r| r.scores.day.miou),
+                config.out.display()
+            ));
         }
-        report.seconds = started.elapsed().as_secs_f64();
-        write(config, &report)?;
-        log(&format!(
-            "seed {seg_seed}: day {:.1}, wrote {}",
-            100.0 * report.rows.last().map_or(0.0, |r| r.scores.day.miou),
-            config.out.display()
-        ));
     }
     Ok(report)
+}
+
+/// Parameters and the median time of one frame's prediction, over [`TIMED_FRAMES`] training
+/// frames after as many to warm up (what is timed does not depend on what the frame shows).
+fn measure_cost(
+    architecture: Architecture,
+    model: &SegmentationModel,
+    samples: &[SegSample],
+) -> Result<ArchitectureCost, ExperimentError> {
+    let failed = |e: crate::segmentation::SegmentationError| ExperimentError::Other(e.to_string());
+    let frames: Vec<&SegSample> = samples.iter().cycle().take(2 * TIMED_FRAMES).collect();
+    let mut times_ms = Vec::with_capacity(TIMED_FRAMES);
+    for (i, sample) in frames.iter().enumerate() {
+        let clock = Instant::now();
+        model
+            .predict(&sample.image, &sample.visible)
+            .map_err(failed)?;
+        if i >= TIMED_FRAMES {
+            times_ms.push(1e3 * clock.elapsed().as_secs_f64());
+        }
+    }
+    times_ms.sort_by(f64::total_cmp);
+    Ok(ArchitectureCost {
+        architecture,
+        parameters: model.parameters(),
+        inference_ms: times_ms
+            .get(times_ms.len() / 2)
+            .copied()
+            .unwrap_or(f64::NAN),
+    })
 }
 
 /// `model` on the held-out drives under every way of coloring their frames.
@@ -209,6 +271,7 @@ fn score_model(
         gray_world_gains(model, dusk)?,
     ];
     Ok(SeedRow {
+        architecture: model.config.net.architecture,
         seg_seed: model.config.train.seed,
         weights: Weights::LastIterate,
         scores: RowScores {
@@ -229,7 +292,7 @@ fn training_samples(
     drive: &PreparedDrive,
     labels: SpreadLabels,
     num_classes: usize,
-) -> Result<Vec<crate::segmentation::SegSample>, ExperimentError> {
+) -> Result<Vec<SegSample>, ExperimentError> {
     let source = match labels {
         SpreadLabels::Dense => LabelSource::Dense,
         SpreadLabels::TrueClips => {
@@ -246,14 +309,15 @@ fn training_samples(
 fn train(
     config: &SeedSpreadConfig,
     drive: &PreparedDrive,
-    samples: &[crate::segmentation::SegSample],
+    samples: &[SegSample],
     num_classes: usize,
-    seg_seed: u64,
+    (architecture, seg_seed): (Architecture, u64),
     log: &dyn Fn(&str),
 ) -> Result<(SegmentationModel, Option<SegmentationModel>), ExperimentError> {
     let seg_config = SegmentationConfig {
         net: SegNetConfig {
             num_classes: num_classes as i64,
+            architecture,
             ..SegNetConfig::default()
         },
         train: TrainConfig {
@@ -306,7 +370,35 @@ fn spread(values: &[f64]) -> [f64; 4] {
 /// A column of the report: which of a row's scores it shows.
 type Column = fn(&RowScores) -> &SegmentationScores;
 
+/// An architecture as the report names it.
+fn architecture_words(architecture: Architecture) -> &'static str {
+    match architecture {
+        Architecture::SkipDecoder => "EfficientNet-Lite0 + skip decoder (default)",
+        Architecture::Deeplabv3Plus => "EfficientNet-Lite0 + DeepLabv3+ (ASPP)",
+        Architecture::FastScnn => "Fast-SCNN (from scratch)",
+    }
+}
+
 impl SeedSpreadReport {
+    /// The rows of one architecture and weights.
+    fn rows_of(&self, architecture: Architecture, weights: Weights) -> Vec<&SeedRow> {
+        self.rows
+            .iter()
+            .filter(|r| r.architecture == architecture && r.weights == weights)
+            .collect()
+    }
+
+    /// (architecture, weights) groups with rows, in the run's order.
+    fn groups(&self) -> Vec<(Architecture, Weights)> {
+        let mut out: Vec<(Architecture, Weights)> = Vec::new();
+        for row in &self.rows {
+            if !out.contains(&(row.architecture, row.weights)) {
+                out.push((row.architecture, row.weights));
+            }
+        }
+        out
+    }
+
     pub fn markdown(&self, config: &SeedSpreadConfig) -> String {
         let columns: [(&str, Column); 6] = [
             ("day, as served", |r| &r.day),
@@ -337,34 +429,40 @@ impl SeedSpreadReport {
             config.eval_stride,
             config.train,
         );
-        md.push_str("## Held-out mIoU (%) per segmentation seed\n\n| seed | weights |");
+        md.push_str(&self.architectures_markdown());
+        md.push_str(
+            "## Held-out mIoU (%) per segmentation seed\n\n| architecture | seed | weights |",
+        );
         for (name, _) in &columns {
             md.push_str(&format!(" {name} |"));
         }
         md.push_str(" training (s) |\n");
-        md.push_str(&"| --- ".repeat(columns.len() + 3));
+        md.push_str(&"| --- ".repeat(columns.len() + 4));
         md.push_str("|\n");
         for row in &self.rows {
-            md.push_str(&format!("| {} | {} |", row.seg_seed, row.weights.words()));
+            md.push_str(&format!(
+                "| {} | {} | {} |",
+                architecture_words(row.architecture),
+                row.seg_seed,
+                row.weights.words()
+            ));
             for (_, get) in &columns {
                 md.push_str(&format!(" {} |", pct(get(&row.scores).miou)));
             }
             md.push_str(&format!(" {:.0} |\n", row.train_seconds));
         }
         md.push_str(
-            "\n## Over the seeds\n\n| weights | held-out mIoU (%) | mean | sd | worst | best |\n\
-             | --- | --- | --- | --- | --- | --- |\n",
+            "\n## Over the seeds\n\n| architecture | weights | held-out mIoU (%) | mean | sd | \
+             worst | best |\n| --- | --- | --- | --- | --- | --- | --- |\n",
         );
-        for weights in [Weights::LastIterate, Weights::Average] {
-            let rows: Vec<&SeedRow> = self.rows.iter().filter(|r| r.weights == weights).collect();
-            if rows.is_empty() {
-                continue;
-            }
+        for (architecture, weights) in self.groups() {
+            let rows = self.rows_of(architecture, weights);
             for (name, get) in &columns {
                 let values: Vec<f64> = rows.iter().map(|r| get(&r.scores).miou).collect();
                 let [mean, sd, worst, best] = spread(&values);
                 md.push_str(&format!(
-                    "| {} | {name} | {} | {} | {} | {} |\n",
+                    "| {} | {} | {name} | {} | {} | {} | {} |\n",
+                    architecture_words(architecture),
                     weights.words(),
                     pct(mean),
                     pct(sd),
@@ -375,12 +473,13 @@ impl SeedSpreadReport {
         }
         md.push_str(
             "\n## Color gains per channel (R, G, B): as served (class by class) / gray world\n\n\
-             | seed | weights | day | dusk |\n| --- | --- | --- | --- |\n",
+             | architecture | seed | weights | day | dusk |\n| --- | --- | --- | --- | --- |\n",
         );
         let g = |g: [f32; 3]| format!("{:.2} {:.2} {:.2}", g[0], g[1], g[2]);
         for row in &self.rows {
             md.push_str(&format!(
-                "| {} | {} | {} / {} | {} / {} |\n",
+                "| {} | {} | {} | {} / {} | {} / {} |\n",
+                architecture_words(row.architecture),
                 row.seg_seed,
                 row.weights.words(),
                 g(row.served_gains[0]),
@@ -390,25 +489,39 @@ impl SeedSpreadReport {
             ));
         }
         md.push_str(
-            "\n## Held-out day IoU per class (%), as served: mean over the seeds (worst)\n\n\
-             | weights |",
+            &self.per_class_markdown("Held-out day IoU per class (%), as served", |scores, c| {
+                scores.per_class_iou.get(c).copied().flatten()
+            }),
         );
+        md
+    }
+
+    /// A table of one per-class figure of the served day scores: mean over the seeds (worst),
+    /// a row per architecture and weights.
+    fn per_class_markdown(
+        &self,
+        title: &str,
+        figure: fn(&SegmentationScores, usize) -> Option<f64>,
+    ) -> String {
+        let mut md =
+            format!("\n## {title}: mean over the seeds (worst)\n\n| architecture | weights |");
         for class in &self.classes {
             md.push_str(&format!(" {class} |"));
         }
         md.push('\n');
-        md.push_str(&"| --- ".repeat(self.classes.len() + 1));
+        md.push_str(&"| --- ".repeat(self.classes.len() + 2));
         md.push_str("|\n");
-        for weights in [Weights::LastIterate, Weights::Average] {
-            let rows: Vec<&SeedRow> = self.rows.iter().filter(|r| r.weights == weights).collect();
-            if rows.is_empty() {
-                continue;
-            }
-            md.push_str(&format!("| {} |", weights.words()));
+        for (architecture, weights) in self.groups() {
+            let rows = self.rows_of(architecture, weights);
+            md.push_str(&format!(
+                "| {} | {} |",
+                architecture_words(architecture),
+                weights.words()
+            ));
             for c in 0..self.classes.len() {
                 let values: Vec<f64> = rows
                     .iter()
-                    .filter_map(|r| r.scores.day.per_class_iou.get(c).copied().flatten())
+                    .filter_map(|r| figure(&r.scores.day, c))
                     .collect();
                 match values.is_empty() {
                     true => md.push_str(" – |"),
@@ -420,6 +533,54 @@ impl SeedSpreadReport {
             }
             md.push('\n');
         }
+        md
+    }
+
+    /// Issue 17's table: each architecture's served weights, mean over the seeds (worst), with
+    /// its size and speed; then its recall per class.
+    fn architectures_markdown(&self) -> String {
+        let mut md = String::from(
+            "## Segmentation architectures\n\nServed weights, held-out mIoU as served: mean over \
+             the seeds (worst seed). Inference: the median of one frame's `predict` (batch of \
+             one, f32, this run's device and threads) over 20 frames after 20 to warm up.\n\n\
+             | architecture | day mIoU (%) | dusk mIoU (%) | inference (ms / frame) | \
+             parameters | day mIoU per ms | training (s, mean) |\n\
+             | --- | --- | --- | --- | --- | --- | --- |\n",
+        );
+        for cost in &self.costs {
+            // The served weights: the average where the run kept one, else the last iterate.
+            let average = self.rows_of(cost.architecture, Weights::Average);
+            let served = match average.is_empty() {
+                true => self.rows_of(cost.architecture, Weights::LastIterate),
+                false => average,
+            };
+            let day: Vec<f64> = served.iter().map(|r| r.scores.day.miou).collect();
+            let dusk: Vec<f64> = served.iter().map(|r| r.scores.dusk.miou).collect();
+            let training: Vec<f64> = served.iter().map(|r| r.train_seconds).collect();
+            let [day_mean, _, day_worst, _] = spread(&day);
+            let [dusk_mean, _, dusk_worst, _] = spread(&dusk);
+            md.push_str(&format!(
+                "| {} | {} ({}) | {} ({}) | {:.1} | {} | {:.2} | {:.0} |\n",
+                architecture_words(cost.architecture),
+                pct(day_mean),
+                pct(day_worst),
+                pct(dusk_mean),
+                pct(dusk_worst),
+                cost.inference_ms,
+                cost.parameters,
+                100.0 * day_mean / cost.inference_ms,
+                spread(&training)[0],
+            ));
+        }
+        md.push_str(&self.per_class_markdown(
+            "Held-out day recall per class (%), as served",
+            |scores, c| {
+                scores
+                    .confusion_row_shares(c)
+                    .and_then(|row| row.get(c).copied())
+            },
+        ));
+        md.push('\n');
         md
     }
 }

@@ -19,8 +19,8 @@ use crate::geometry::Trajectory;
 use crate::mapping::self_training_labeller;
 use crate::preprocess::{Artifacts, PreprocessParams};
 use crate::segmentation::{
-    self, weak_label_image, ClipClusters, EpochStats, Lineage, SegNetConfig, SegSample,
-    SegmentationConfig, SegmentationError, SegmentationModel, SelfTraining, TrainConfig,
+    self, weak_label_image, Architecture, ClipClusters, EpochStats, Lineage, SegNetConfig,
+    SegSample, SegmentationConfig, SegmentationError, SegmentationModel, SelfTraining, TrainConfig,
 };
 use crate::store::datasets;
 use crate::store::models::{self, ModelKind, NewModel};
@@ -237,6 +237,7 @@ fn check_label_share(share: f64) -> Result<f64, JobError> {
 struct NetWidths {
     decoder_channels: i64,
     skip_channels: i64,
+    architecture: Architecture,
 }
 
 impl Default for NetWidths {
@@ -245,6 +246,7 @@ impl Default for NetWidths {
         Self {
             decoder_channels: d.decoder_channels,
             skip_channels: d.skip_channels,
+            architecture: d.architecture,
         }
     }
 }
@@ -354,6 +356,7 @@ pub fn train_segmentation_job(
             num_classes: clustering.num_classes,
             decoder_channels: request.net.decoder_channels,
             skip_channels: request.net.skip_channels,
+            architecture: request.net.architecture,
         },
         train: request.train,
         class_weights: Vec::new(),

@@ -12,7 +12,9 @@
 
 pub mod augment;
 mod averaging;
+mod deeplab;
 pub mod drift;
+mod fast_scnn;
 pub mod labels;
 pub mod loss;
 pub mod model;
@@ -30,7 +32,7 @@ pub use labels::{
     IGNORE, WEIGHT_C,
 };
 pub use loss::weighted_cross_entropy;
-pub use model::{SegNet, SegNetConfig};
+pub use model::{Architecture, SegNet, SegNetConfig};
 pub use predict::{color_png, confidence_png, mask_png, palette, Prediction};
 pub use self_training::{ConfidentPredictions, PseudoLabeller, PseudoLabels, SelfTraining};
 pub use train::{

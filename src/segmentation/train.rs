@@ -710,7 +710,8 @@ fn train_run(
             }
             tch::no_grad(|| vs.copy(&model.vs))?;
         }
-        None if tc.pretrained => {
+        // Fast-SCNN has no ImageNet encoder to load.
+        None if tc.pretrained && config.net.architecture.has_encoder() => {
             let path = tc.imagenet_weights.clone().unwrap_or_else(weights_path);
             load_imagenet(&vs, &path)?;
         }
@@ -827,6 +828,18 @@ fn read_json<T: for<'de> Deserialize<'de>>(path: PathBuf) -> Result<T, Segmentat
 }
 
 impl SegmentationModel {
+    /// The parameters segmentation uses (BatchNorm statistics included), frozen or not; the
+    /// ImageNet classifier the encoder's state dict carries is left out.
+    pub fn parameters(&self) -> usize {
+        let classifier = format!("{ENCODER}._fc.");
+        self.vs
+            .variables()
+            .iter()
+            .filter(|(name, _)| !name.starts_with(&classifier))
+            .map(|(_, t)| t.numel())
+            .sum()
+    }
+
     /// A model before training: the ImageNet encoder (`imagenet`: the weights file, `None` for
     /// random weights) and a decoder drawn from `seed`; for benchmarks and as a baseline.
     pub fn untrained(
@@ -1092,6 +1105,7 @@ mod tests {
                 num_classes: 2,
                 decoder_channels: 8,
                 skip_channels: 8,
+                ..SegNetConfig::default()
             },
             train: TrainConfig {
                 epochs: 2,

@@ -8,6 +8,7 @@
 //! stay the crate's (`mcap::read::parse_record`, `ChannelAccumulator`).
 
 use std::io::Read;
+use std::sync::mpsc::{channel, sync_channel, Receiver, SyncSender};
 
 use mcap::read::{parse_record, ChannelAccumulator};
 use mcap::records::{op, ChunkHeader, Record};
@@ -67,29 +68,60 @@ impl<'a> Iterator for Records<'a> {
     }
 }
 
-/// The decompressed records of chunks, one buffer kept for the whole file.
+/// A chunk's records: borrowed from the file when uncompressed, else decompressed.
+enum ChunkData<'f> {
+    Borrowed(&'f [u8]),
+    Owned(Vec<u8>),
+}
+
+impl ChunkData<'_> {
+    fn bytes(&self) -> &[u8] {
+        match self {
+            ChunkData::Borrowed(bytes) => bytes,
+            ChunkData::Owned(bytes) => bytes,
+        }
+    }
+}
+
+/// What the reading thread hands on, in file order.
+enum Item<'f> {
+    /// A record outside chunks (schemas and channels may stand there).
+    Record {
+        opcode: u8,
+        body: &'f [u8],
+        at: usize,
+    },
+    Chunk {
+        data: ChunkData<'f>,
+        at: usize,
+    },
+    /// The data section's end.
+    End,
+}
+
+/// Decompresses chunks; `spare` is a buffer handed back by the consumer, reused.
 #[derive(Default)]
-struct ChunkBuffer {
-    data: Vec<u8>,
+struct Decompression {
     zstd: Option<zstd::bulk::Decompressor<'static>>,
 }
 
-impl ChunkBuffer {
-    /// The chunk's records: borrowed from the file when uncompressed, else decompressed into
-    /// the buffer; sizes and (when written) the CRC checked.
-    fn records<'s, 'f: 's>(
-        &'s mut self,
+impl Decompression {
+    /// The chunk's records, decompressed into `buffer` when compressed; sizes and (when
+    /// written) the CRC checked.
+    fn chunk<'f>(
+        &mut self,
         header: &ChunkHeader,
         compressed: &'f [u8],
         at: usize,
-    ) -> Result<&'s [u8], RecordError> {
+        mut buffer: Vec<u8>,
+    ) -> Result<ChunkData<'f>, RecordError> {
         let size = usize::try_from(header.uncompressed_size)
             .map_err(|_| corrupt(format!("the chunk at byte {at} is too large")))?;
-        let data: &[u8] = match header.compression.as_str() {
-            "" => compressed,
+        buffer.clear();
+        let data = match header.compression.as_str() {
+            "" => ChunkData::Borrowed(compressed),
             "zstd" => {
-                self.data.clear();
-                self.data.reserve(size);
+                buffer.reserve(size);
                 let decompressor = match &mut self.zstd {
                     Some(d) => d,
                     None => self.zstd.insert(
@@ -98,17 +130,16 @@ impl ChunkBuffer {
                     ),
                 };
                 decompressor
-                    .decompress_to_buffer(compressed, &mut self.data)
+                    .decompress_to_buffer(compressed, &mut buffer)
                     .map_err(|e| corrupt(format!("the zstd chunk at byte {at}: {e}")))?;
-                &self.data
+                ChunkData::Owned(buffer)
             }
             "lz4" => {
-                self.data.clear();
-                self.data.reserve(size);
+                buffer.reserve(size);
                 lz4::Decoder::new(compressed)
-                    .and_then(|d| d.take(size as u64 + 1).read_to_end(&mut self.data))
+                    .and_then(|d| d.take(size as u64 + 1).read_to_end(&mut buffer))
                     .map_err(|e| corrupt(format!("the lz4 chunk at byte {at}: {e}")))?;
-                &self.data
+                ChunkData::Owned(buffer)
             }
             other => {
                 return Err(corrupt(format!(
@@ -116,14 +147,15 @@ impl ChunkBuffer {
                 )))
             }
         };
-        if data.len() != size {
+        let bytes = data.bytes();
+        if bytes.len() != size {
             return Err(corrupt(format!(
                 "the chunk at byte {at} holds {} bytes, its header says {size}",
-                data.len()
+                bytes.len()
             )));
         }
         // A CRC of 0 means none was written.
-        if header.uncompressed_crc != 0 && crc32fast::hash(data) != header.uncompressed_crc {
+        if header.uncompressed_crc != 0 && crc32fast::hash(bytes) != header.uncompressed_crc {
             return Err(corrupt(format!(
                 "the chunk at byte {at} fails its CRC check"
             )));
@@ -132,8 +164,75 @@ impl ChunkBuffer {
     }
 }
 
+/// Chunks read ahead: at most this many wait decompressed for the consumer.
+const CHUNKS_AHEAD: usize = 2;
+
+/// The reading thread: walks the file's top-level records, decompresses and checks chunks
+/// and sends them on, until the data section ends, an error (sent too) or the consumer hangs
+/// up.
+fn read_ahead<'f>(
+    body: &'f [u8],
+    items: SyncSender<Result<Item<'f>, RecordError>>,
+    spare: Receiver<Vec<u8>>,
+) {
+    let mut decompression = Decompression::default();
+    let top = Records {
+        buf: body,
+        offset: 0,
+        base: mcap::MAGIC.len(),
+        what: "the file",
+    };
+    let mut next = |record: Result<(u8, &'f [u8], usize), RecordError>| -> Result<
+        Option<Item<'f>>,
+        RecordError,
+    > {
+        let (opcode, body, at) = record?;
+        Ok(match opcode {
+            op::CHUNK => match parse(opcode, body, at)? {
+                Record::Chunk { header, data } => {
+                    // The records are a chunk's last field: the same bytes, borrowed from
+                    // the file for as long as the file lives, whatever `parse` gave back.
+                    let data = &body[body.len() - data.len()..];
+                    let buffer = spare.try_recv().unwrap_or_default();
+                    Some(Item::Chunk {
+                        data: decompression.chunk(&header, data, at, buffer)?,
+                        at,
+                    })
+                }
+                _ => None,
+            },
+            op::DATA_END | op::FOOTER => Some(Item::End),
+            op::SCHEMA | op::CHANNEL | op::MESSAGE => Some(Item::Record { opcode, body, at }),
+            // Indexes, attachments, metadata: not read.
+            _ => None,
+        })
+    };
+    for record in top {
+        match next(record) {
+            Ok(None) => continue,
+            Ok(Some(item)) => {
+                let end = matches!(item, Item::End);
+                if items.send(Ok(item)).is_err() || end {
+                    return;
+                }
+            }
+            Err(e) => {
+                let _ = items.send(Err(e));
+                return;
+            }
+        }
+    }
+    let _ = items.send(Err(corrupt(
+        "the file ends before its data section does (cut short?)",
+    )));
+}
+
 /// Calls `visit` with every message of the MCAP file `file` in file order, linked to its
 /// channel; stops at the first error, `visit`'s included (`E` carries both).
+///
+/// A second thread reads ahead: it decompresses and checks the next chunks while `visit`
+/// handles this one's messages, so a compressed bag costs the ingest little more wall time
+/// than an uncompressed one (docs/benchmarks.md).
 pub fn for_each_message<E: From<RecordError>>(
     file: &[u8],
     mut visit: impl FnMut(mcap::Message<'_>) -> Result<(), E>,
@@ -141,21 +240,20 @@ pub fn for_each_message<E: From<RecordError>>(
     let body = file
         .strip_prefix(mcap::MAGIC)
         .ok_or_else(|| corrupt("no MCAP magic at the start"))?;
-    let mut channels = ChannelAccumulator::default();
-    let mut chunk = ChunkBuffer::default();
-    let top = Records {
-        buf: body,
-        offset: 0,
-        base: mcap::MAGIC.len(),
-        what: "the file",
-    };
-    for record in top {
-        let (opcode, body, at) = record?;
-        match opcode {
-            op::CHUNK => {
-                if let Record::Chunk { header, data } = parse(opcode, body, at)? {
+    std::thread::scope(|scope| {
+        let (item_tx, items) = sync_channel(CHUNKS_AHEAD);
+        let (spare, spare_rx) = channel();
+        scope.spawn(move || read_ahead(body, item_tx, spare_rx));
+        let mut channels = ChannelAccumulator::default();
+        // Returning drops `items`, which stops the reading thread before the scope joins it.
+        for item in items {
+            match item? {
+                Item::Record { opcode, body, at } => {
+                    visit_record(&mut channels, opcode, body, at, &mut visit)?
+                }
+                Item::Chunk { data, at } => {
                     let records = Records {
-                        buf: chunk.records(&header, &data, at)?,
+                        buf: data.bytes(),
                         offset: 0,
                         base: 0,
                         what: "a chunk",
@@ -165,13 +263,17 @@ pub fn for_each_message<E: From<RecordError>>(
                             .map_err(|e| corrupt(format!("in the chunk at byte {at}: {e}")))?;
                         visit_record(&mut channels, opcode, body, inner_at, &mut visit)?;
                     }
+                    if let ChunkData::Owned(buffer) = data {
+                        let _ = spare.send(buffer);
+                    }
                 }
+                Item::End => return Ok(()),
             }
-            op::DATA_END | op::FOOTER => return Ok(()),
-            _ => visit_record(&mut channels, opcode, body, at, &mut visit)?,
         }
-    }
-    Err(corrupt("the file ends before its data section does (cut short?)").into())
+        // The reading thread always sends the end or an error first, unless it panicked (which
+        // the scope then raises).
+        Err(corrupt("the reading thread stopped early").into())
+    })
 }
 
 /// Links schemas and channels, and hands each message to `visit`; other records (indexes,
@@ -290,6 +392,34 @@ mod tests {
         }
         assert!(read_all(&file[..file.len() / 2]).is_err());
         assert!(read_all(b"not an mcap file").is_err());
+    }
+
+    #[derive(Debug, PartialEq)]
+    enum Stop {
+        At(u32),
+        Record(String),
+    }
+
+    impl From<RecordError> for Stop {
+        fn from(e: RecordError) -> Self {
+            Stop::Record(e.to_string())
+        }
+    }
+
+    #[test]
+    fn an_error_of_the_visitor_stops_the_reading_thread_and_is_returned() {
+        // Many small zstd chunks, so the reading thread is still ahead when the visitor stops.
+        let file = mcap_file(200, Some(mcap::Compression::Zstd));
+        let mut seen = 0;
+        let result = for_each_message(&file, |m: mcap::Message<'_>| {
+            seen += 1;
+            match m.sequence {
+                3 => Err(Stop::At(3)),
+                _ => Ok(()),
+            }
+        });
+        assert_eq!(result, Err(Stop::At(3)));
+        assert_eq!(seen, 4);
     }
 
     #[test]
