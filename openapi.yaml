@@ -1720,7 +1720,8 @@ components:
             least `min_confidence` sure),
             `color_constancy` true: each recording's frames scaled per channel so that its
             ground's mean color matches the training recordings', in training and in every mask
-            the model serves), `net` (`decoder_channels`, `skip_channels`),
+            the model serves), `net` (`decoder_channels`, `skip_channels`, `architecture`:
+            `skip_decoder` (default), `deeplabv3_plus` or `fast_scnn`, docs/segmentation.md),
             `label_share` (0.8: each cluster's most confident clips that label the path);
             result `segmentation_model_id`. `finetune` (the dataset holds the new recordings,
             or `recording_ids` names them): `segmentation_model_id`, `clustering_id` (the

@@ -6,17 +6,22 @@
 //! it in PyTorch eager (`scripts/bench_segmentation.sh` alternates the two).
 //!
 //!     cargo bench --profile dev --bench segmentation -- --threads 1 --runs 20 --out target/seg-bench
+//!
+//! `--architectures skip-decoder,deeplabv3-plus,fast-scnn` times each network side by side
+//! (issue 17's architectures table) and prints its parameters; `--out` and `--train-frozen`
+//! concern the first.
 
 use std::path::PathBuf;
 use std::time::Instant;
 
 use std::sync::Arc;
 
+use clap::ValueEnum;
 use image::{Rgb, RgbImage};
 use tch::Device;
 use terrasense::segmentation::{
-    train, Lineage, NoProgress, SegNetConfig, SegSample, SegmentationConfig, SegmentationModel,
-    SelfTraining, TrainConfig,
+    train, Architecture, Lineage, NoProgress, SegNetConfig, SegSample, SegmentationConfig,
+    SegmentationModel, SelfTraining, TrainConfig,
 };
 use terrasense::vision::efficientnet::weights_path;
 
@@ -27,6 +32,7 @@ struct Args {
     out: Option<PathBuf>,
     /// Time training steps (batch 8, this many frozen encoder blocks) instead of inference.
     train_frozen: Option<usize>,
+    architectures: Vec<Architecture>,
 }
 
 fn parse_args() -> Args {
@@ -36,6 +42,7 @@ fn parse_args() -> Args {
         side: 200,
         out: None,
         train_frozen: None,
+        architectures: vec![Architecture::default()],
     };
     let mut it = std::env::args().skip(1);
     while let Some(flag) = it.next() {
@@ -46,6 +53,12 @@ fn parse_args() -> Args {
             "--side" => args.side = value().parse().unwrap_or(200),
             "--out" => args.out = Some(PathBuf::from(value())),
             "--train-frozen" => args.train_frozen = value().parse().ok(),
+            "--architectures" => {
+                args.architectures = value()
+                    .split(',')
+                    .filter_map(|name| Architecture::from_str(name, true).ok())
+                    .collect()
+            }
             _ => {} // cargo bench passes --bench
         }
     }
@@ -145,25 +158,50 @@ fn median_ms_per_frame(
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let args = parse_args();
     tch::set_num_threads(args.threads);
-    let weights = weights_path();
-    let model =
-        SegmentationModel::untrained(&SegNetConfig::default(), Some(&weights), 7, Device::Cpu)?;
     let image = frame(args.side);
     if let Some(frozen_blocks) = args.train_frozen {
         return bench_training(&image, frozen_blocks, args.runs);
     }
+    let weights = weights_path();
+    for (index, &architecture) in args.architectures.iter().enumerate() {
+        let net = SegNetConfig {
+            architecture,
+            ..SegNetConfig::default()
+        };
+        let model = SegmentationModel::untrained(&net, Some(&weights), 7, Device::Cpu)?;
+        println!("{architecture:?}: {} parameters", model.parameters());
+        bench_inference(&model, &image, &args)?;
+        if let (0, Some(out)) = (index, &args.out) {
+            model.save(out)?;
+            image.save(out.join("input.png"))?;
+            let visible = vec![true; (args.side * args.side) as usize];
+            let p = model.predict(&image, &visible)?;
+            std::fs::write(out.join("classes.u8"), &p.classes)?;
+            let conf: Vec<u8> = p.confidence.iter().flat_map(|c| c.to_le_bytes()).collect();
+            std::fs::write(out.join("confidence.f32"), conf)?;
+        }
+    }
+    Ok(())
+}
+
+/// f32 and, where the CPU has it, bf16, in batches of 1 and 8.
+fn bench_inference(
+    model: &SegmentationModel,
+    image: &RgbImage,
+    args: &Args,
+) -> Result<(), Box<dyn std::error::Error>> {
     let visible = vec![true; (args.side * args.side) as usize];
     let bf16 = model.inference_copy()?;
-    let mut nets = vec![("f32", &model)];
+    let mut nets = vec![("f32", model)];
     if let Some(m) = &bf16 {
         nets.push(("bf16", m));
     }
-    let reference = model.predict(&image, &visible)?;
+    let reference = model.predict(image, &visible)?;
     for (name, net) in nets {
         for batch in [1, 8] {
-            let ms = median_ms_per_frame(net, &image, &visible, batch, args.runs)?;
+            let ms = median_ms_per_frame(net, image, &visible, batch, args.runs)?;
             let agree = net
-                .predict(&image, &visible)?
+                .predict(image, &visible)?
                 .classes
                 .iter()
                 .zip(&reference.classes)
@@ -179,14 +217,6 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 agree * 100.0
             );
         }
-    }
-    if let Some(out) = args.out {
-        model.save(&out)?;
-        image.save(out.join("input.png"))?;
-        let p = model.predict(&image, &visible)?;
-        std::fs::write(out.join("classes.u8"), &p.classes)?;
-        let conf: Vec<u8> = p.confidence.iter().flat_map(|c| c.to_le_bytes()).collect();
-        std::fs::write(out.join("confidence.f32"), conf)?;
     }
     Ok(())
 }

@@ -3,6 +3,7 @@
 # (docs/benchmarks.md, "Segmentation"). MODE=inference (default): one 200 × 200 frame at a
 # time, 1 and 2 threads. MODE=training: batches of 8 frames with the stem and 3 blocks frozen,
 # tch (channels-last) against PyTorch eager in its default NCHW and channels-last, 1 thread.
+# MODE=architectures: the three networks of docs/segmentation.md side by side, 1 thread.
 # ROUNDS rounds (5).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -25,6 +26,9 @@ for round in $(seq "$ROUNDS"); do
       "$BIN" --threads 1 --runs 6 --train-frozen 3
       python scripts/segmentation_reference.py --dir $OUT --threads 1 --runs 12 --train
       python scripts/segmentation_reference.py --dir $OUT --threads 1 --runs 12 --train --channels-last ;;
-    *) echo "MODE is inference or training, not $MODE" >&2; exit 2 ;;
+    architectures)
+      echo "round $round load $(cut -d' ' -f1 /proc/loadavg)"
+      "$BIN" --threads 1 --runs 20 --architectures skip-decoder,deeplabv3-plus,fast-scnn ;;
+    *) echo "MODE is inference, training or architectures, not $MODE" >&2; exit 2 ;;
   esac
 done

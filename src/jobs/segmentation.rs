@@ -554,6 +554,10 @@ pub fn finetune_job(env: &StageEnv, ctx: &JobContext) -> Result<serde_json::Valu
     let replayed = replay_recordings(env, ctx, parent_row.dataset_id.as_deref(), &recording_ids)?;
     let budget = (replay * new_frames as f64).round() as usize;
     if budget > 0 {
+        // The clustering's own labels where it has them (what the parent version learnt
+        // from); recordings added to the dataset after it are labelled by the assigner.
+        let mut stored =
+            stored_clusters(env, ctx, &clustering_id, parent.num_classes(), label_share)?;
         for (i, recording_id) in replayed.iter().enumerate() {
             let n = replayed.len();
             let pre = preprocess_recording(
@@ -565,7 +569,10 @@ pub fn finetune_job(env: &StageEnv, ctx: &JobContext) -> Result<serde_json::Valu
             )?;
             let artifacts =
                 Artifacts::open(&env.data_dir.root().join(&pre.path)).map_err(stage_error)?;
-            let (clusters, _) = assigned_clusters(&assigner, &artifacts, label_share)?;
+            let clusters = match stored.remove(recording_id) {
+                Some(clusters) => clusters,
+                None => assigned_clusters(&assigner, &artifacts, label_share)?.0,
+            };
             // Spread the budget over the recordings (the first ones take the remainder).
             let share = budget / n + usize::from(i < budget % n);
             let index = recording_ids.len() + i;
