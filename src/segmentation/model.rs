@@ -224,17 +224,20 @@ pub struct SegNet {
 
 impl SegNet {
     pub fn new(p: &nn::Path, config: &SegNetConfig) -> Self {
-        let encoded = |head| Body::Encoded {
-            encoder: Box::new(EfficientNetLite0Net::new(&(p / ENCODER))),
-            head,
-        };
+        // The encoder is drawn before its head, as before the choice existed: one seed gives
+        // the skip decoder the initial weights it always had.
+        let encoder = || Box::new(EfficientNetLite0Net::new(&(p / ENCODER)));
         let body = match config.architecture {
             Architecture::SkipDecoder => {
-                encoded(Head::Skip(Box::new(Decoder::new(p / "decoder", config))))
+                let encoder = encoder();
+                let head = Head::Skip(Box::new(Decoder::new(p / "decoder", config)));
+                Body::Encoded { encoder, head }
             }
-            Architecture::Deeplabv3Plus => encoded(Head::DeepLab(Box::new(
-                DeepLabV3PlusHead::new(p / "deeplab", config),
-            ))),
+            Architecture::Deeplabv3Plus => {
+                let encoder = encoder();
+                let head = Head::DeepLab(Box::new(DeepLabV3PlusHead::new(p / "deeplab", config)));
+                Body::Encoded { encoder, head }
+            }
             Architecture::FastScnn => {
                 Body::FastScnn(Box::new(FastScnn::new(p / "fast_scnn", config.num_classes)))
             }
