@@ -12,7 +12,6 @@
 //! concern the first.
 
 use std::path::PathBuf;
-use std::time::Instant;
 
 use std::sync::Arc;
 
@@ -133,28 +132,6 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
-/// Median milliseconds per frame of `runs` batches of `batch` copies of `image`, after 3
-/// warm-up batches.
-fn median_ms_per_frame(
-    model: &SegmentationModel,
-    image: &RgbImage,
-    visible: &[bool],
-    batch: usize,
-    runs: usize,
-) -> Result<f64, Box<dyn std::error::Error>> {
-    let inputs: Vec<(&RgbImage, &[bool])> = (0..batch).map(|_| (image, visible)).collect();
-    for _ in 0..3 {
-        model.predict_batch(&inputs)?;
-    }
-    let mut times = Vec::with_capacity(runs);
-    for _ in 0..runs {
-        let start = Instant::now();
-        std::hint::black_box(model.predict_batch(&inputs)?);
-        times.push(start.elapsed().as_secs_f64() * 1e3 / batch as f64);
-    }
-    Ok(median(times))
-}
-
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let args = parse_args();
     tch::set_num_threads(args.threads);
@@ -199,7 +176,7 @@ fn bench_inference(
     let reference = model.predict(image, &visible)?;
     for (name, net) in nets {
         for batch in [1, 8] {
-            let ms = median_ms_per_frame(net, image, &visible, batch, args.runs)?;
+            let ms = net.median_ms_per_frame(&[(image, &visible[..])], batch, (3, args.runs))?;
             let agree = net
                 .predict(image, &visible)?
                 .classes

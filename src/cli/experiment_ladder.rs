@@ -103,7 +103,7 @@ pub struct LadderArgs {
     pub device: DeviceChoice,
 }
 
-fn parse_pseudo_labels(name: &str) -> Result<PseudoLabels, String> {
+pub(crate) fn parse_pseudo_labels(name: &str) -> Result<PseudoLabels, String> {
     serde_json::from_value(serde_json::Value::String(name.to_string()))
         .map_err(|_| format!("`confident` or `map`, not `{name}`"))
 }

@@ -3,8 +3,11 @@
 
 use std::path::PathBuf;
 
+use terrasense::experiment::perspective::View;
 use terrasense::experiment::seed_spread::{self, SeedSpreadConfig, SpreadLabels};
-use terrasense::segmentation::{Architecture, TrainConfig};
+use terrasense::segmentation::{Architecture, PseudoLabels, TrainConfig};
+
+use super::experiment_ladder::parse_pseudo_labels;
 
 #[derive(Debug, clap::Args)]
 pub struct SeedSpreadArgs {
@@ -35,11 +38,19 @@ pub struct SeedSpreadArgs {
         default_value = "skip-decoder"
     )]
     pub architectures: Vec<Architecture>,
+    /// Views of the frames, each network trained in each (issue 17's "perspective vs
+    /// bird's-eye view": `bev,perspective`); every model is scored in the BEV grid.
+    #[arg(long, value_enum, value_delimiter = ',', default_value = "bev")]
+    pub views: Vec<View>,
     /// Epochs on the labels (the job's default otherwise).
     #[arg(long)]
     pub epochs: Option<usize>,
     #[arg(long)]
     pub self_training_epochs: Option<usize>,
+    /// Where self-training's labels come from: `confident` or `map` (default: the
+    /// pipeline's; the perspective view has no map).
+    #[arg(long, value_parser = parse_pseudo_labels)]
+    pub self_training_labels: Option<PseudoLabels>,
     /// Adam's initial learning rate.
     #[arg(long)]
     pub lr: Option<f64>,
@@ -73,6 +84,9 @@ pub fn run(args: SeedSpreadArgs) -> anyhow::Result<()> {
     if let Some(e) = args.self_training_epochs {
         train.self_training.epochs = e;
     }
+    if let Some(labels) = args.self_training_labels {
+        train.self_training.labels = labels;
+    }
     if let Some(lr) = args.lr {
         train.lr = lr;
     }
@@ -98,6 +112,7 @@ pub fn run(args: SeedSpreadArgs) -> anyhow::Result<()> {
         labels: args.labels,
         seg_seeds: args.seg_seeds,
         architectures: args.architectures,
+        views: args.views,
         train,
         eval_stride: args.eval_stride,
         device: args.device.resolve()?,

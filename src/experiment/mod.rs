@@ -10,6 +10,7 @@ pub mod clustering;
 pub mod costs_from_sound;
 pub mod drives;
 pub mod ladder;
+pub mod perspective;
 pub mod route_picture;
 pub mod seed_spread;
 pub mod segmentation;

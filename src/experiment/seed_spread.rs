@@ -8,7 +8,10 @@
 //!
 //! With several `architectures` the same grid runs for each network (issue 17's
 //! "segmentation architectures" table): the same labels and schedule, each model's held-out
-//! mIoU and recall per class, its inference time per frame and its parameters.
+//! mIoU and recall per class, its inference time per frame and its parameters. With several
+//! `views` it runs for each view of the frames (issue 17's "perspective vs bird's-eye view":
+//! the camera image against the BEV grid, `super::perspective`), every model scored in the
+//! BEV grid on the same truth.
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -17,8 +20,9 @@ use serde::Serialize;
 use tch::Device;
 
 use super::drives::{prepare_drive, DriveSpec, ExperimentError, PreparedDrive};
+use super::perspective::{View, PERSPECTIVE_DOWNSCALE};
 use super::segmentation::{
-    drive_gains, gray_world_gains, pixel_matching, predict_drives, samples, score,
+    drive_gains, gray_world_gains, pixel_matching, predict_drives_in_view, samples_in_view, score,
     write_ground_truth_assignments, FrameColors, LabelSource, Log, GROUND_TRUTH_METHOD,
 };
 use crate::evaluate::metrics::SegmentationScores;
@@ -26,8 +30,8 @@ use crate::evaluate::Truth;
 use crate::mapping::self_training_labeller;
 use crate::preprocess::PreprocessParams;
 use crate::segmentation::{
-    train_self_labelled_and_last_iterate, Architecture, Lineage, SegNetConfig, SegSample,
-    SegmentationConfig, SegmentationModel, TrainConfig, IGNORE,
+    train_self_labelled_and_last_iterate, Architecture, Lineage, PseudoLabels, SegNetConfig,
+    SegSample, SegmentationConfig, SegmentationModel, TrainConfig, IGNORE,
 };
 
 /// Frames whose prediction is timed per architecture, after as many again to warm up.
@@ -55,6 +59,8 @@ pub struct SeedSpreadConfig {
     pub seg_seeds: Vec<u64>,
     /// Networks, each trained under every seed.
     pub architectures: Vec<Architecture>,
+    /// Views of the frames, each network trained in each.
+    pub views: Vec<View>,
     /// The `train_segmentation` job's settings (its seed is replaced by each of `seg_seeds`).
     pub train: TrainConfig,
     pub eval_stride: usize,
@@ -102,6 +108,7 @@ pub struct RowScores {
 #[derive(Debug, Clone, Serialize)]
 pub struct SeedRow {
     pub architecture: Architecture,
+    pub view: View,
     pub seg_seed: u64,
     pub weights: Weights,
     pub scores: RowScores,
@@ -111,10 +118,11 @@ pub struct SeedRow {
     pub train_seconds: f64,
 }
 
-/// An architecture's size and speed, from its first served model.
+/// An architecture's size and speed in a view, from its first served model there.
 #[derive(Debug, Clone, Serialize)]
 pub struct ArchitectureCost {
     pub architecture: Architecture,
+    pub view: View,
     pub parameters: usize,
     /// Median wall time of one frame's prediction (batch of one, as `predict` serves it).
     pub inference_ms: f64,
@@ -138,6 +146,18 @@ pub fn run(
     if config.architectures.is_empty() {
         return Err(ExperimentError::Other("no --architectures given".into()));
     }
+    if config.views.is_empty() {
+        return Err(ExperimentError::Other("no --views given".into()));
+    }
+    let map_self_training = config.train.self_training.epochs > 0
+        && config.train.self_training.labels == PseudoLabels::Map;
+    if map_self_training && config.views.contains(&View::Perspective) {
+        return Err(ExperimentError::Other(
+            "the perspective view cannot self-train on map labels (the map is fused from BEV \
+             masks): pass --self-training-epochs 0 or --self-training-labels confident"
+                .into(),
+        ));
+    }
     config
         .train
         .validate()
@@ -160,85 +180,111 @@ pub fn run(
         .map_err(|e| ExperimentError::Other(e.to_string()))?
         .classes()
         .to_vec();
-    let train_samples = training_samples(&training, config.labels, classes.len())?;
-    log(&format!("{} training frames", train_samples.len()));
     let mut report = SeedSpreadReport {
         classes,
         rows: Vec::new(),
         costs: Vec::new(),
         seconds: 0.0,
     };
-    for &architecture in &config.architectures {
-        for &seg_seed in &config.seg_seeds {
-            log(&format!("{architecture:?}, segmentation seed {seg_seed}"));
-            let clock = Instant::now();
-            let (served, last_iterate) = train(
-                config,
-                &training,
-                &train_samples,
-                report.classes.len(),
-                (architecture, seg_seed),
-                log,
-            )?;
-            let train_seconds = clock.elapsed().as_secs_f64();
-            if !report.costs.iter().any(|c| c.architecture == architecture) {
-                report
-                    .costs
-                    .push(measure_cost(architecture, &served, &train_samples)?);
+    for &view in &config.views {
+        let train_samples = training_samples(&training, config.labels, report.classes.len(), view)?;
+        log(&format!(
+            "{} training frames in the {view:?} view",
+            train_samples.len()
+        ));
+        for &architecture in &config.architectures {
+            for &seg_seed in &config.seg_seeds {
+                run_one(
+                    config,
+                    (&training, &train_samples, &day, &dusk),
+                    (architecture, view, seg_seed),
+                    &mut report,
+                    log,
+                )?;
+                report.seconds = started.elapsed().as_secs_f64();
+                write(config, &report)?;
+                log(&format!(
+                    "{architecture:?}, {view:?}, seed {seg_seed}: day {:.1}, wrote {}",
+                    100.0 * report.rows.last().map_or(0.0, |r| r.scores.day.miou),
+                    config.out.display()
+                ));
             }
-            let models = [
-                last_iterate.as_ref().map(|m| (Weights::LastIterate, m)),
-                Some((served_weights(&served), &served)),
-            ];
-            for (weights, model) in models.into_iter().flatten() {
-                let row = score_model(config, model, &day, &dusk, report.classes.len())?;
-                report.rows.push(SeedRow {
-                    architecture,
-                    seg_seed,
-                    weights,
-                    train_seconds,
-                    ..row
-                });
-            }
-            report.seconds = started.elapsed().as_secs_f64();
-            write(config, &report)?;
-            log(&format!(
-                "{architecture:?}, seed {seg_seed}: day {:.1}, wrote {}",
-                100.0 * report.rows.last().map_or(0.0, |r| r.scores.day.miou),
-                config.out.display()
-            ));
         }
     }
     Ok(report)
 }
 
+/// The training drive, its samples in the view, and the held-out day and dusk drives.
+type Drives<'a> = (
+    &'a PreparedDrive,
+    &'a [SegSample],
+    &'a PreparedDrive,
+    &'a PreparedDrive,
+);
+
+/// Trains one (architecture, view, seed) and adds its rows (and its cost, the first time).
+fn run_one(
+    config: &SeedSpreadConfig,
+    (training, train_samples, day, dusk): Drives,
+    (architecture, view, seg_seed): (Architecture, View, u64),
+    report: &mut SeedSpreadReport,
+    log: &dyn Fn(&str),
+) -> Result<(), ExperimentError> {
+    log(&format!(
+        "{architecture:?}, {view:?}, segmentation seed {seg_seed}"
+    ));
+    let clock = Instant::now();
+    let (served, last_iterate) = train(
+        config,
+        training,
+        train_samples,
+        report.classes.len(),
+        (architecture, view, seg_seed),
+        log,
+    )?;
+    let train_seconds = clock.elapsed().as_secs_f64();
+    let measured = |c: &ArchitectureCost| c.architecture == architecture && c.view == view;
+    if !report.costs.iter().any(measured) {
+        let cost = measure_cost((architecture, view), &served, train_samples)?;
+        report.costs.push(cost);
+    }
+    let models = [
+        last_iterate.as_ref().map(|m| (Weights::LastIterate, m)),
+        Some((served_weights(&served), &served)),
+    ];
+    for (weights, model) in models.into_iter().flatten() {
+        let row = score_model(config, model, view, (day, dusk), report.classes.len())?;
+        report.rows.push(SeedRow {
+            architecture,
+            seg_seed,
+            weights,
+            train_seconds,
+            ..row
+        });
+    }
+    Ok(())
+}
+
 /// Parameters and the median time of one frame's prediction, over [`TIMED_FRAMES`] training
 /// frames after as many to warm up (what is timed does not depend on what the frame shows).
 fn measure_cost(
-    architecture: Architecture,
+    (architecture, view): (Architecture, View),
     model: &SegmentationModel,
     samples: &[SegSample],
 ) -> Result<ArchitectureCost, ExperimentError> {
-    let failed = |e: crate::segmentation::SegmentationError| ExperimentError::Other(e.to_string());
-    let frames: Vec<&SegSample> = samples.iter().cycle().take(2 * TIMED_FRAMES).collect();
-    let mut times_ms = Vec::with_capacity(TIMED_FRAMES);
-    for (i, sample) in frames.iter().enumerate() {
-        let clock = Instant::now();
-        model
-            .predict(&sample.image, &sample.visible)
-            .map_err(failed)?;
-        if i >= TIMED_FRAMES {
-            times_ms.push(1e3 * clock.elapsed().as_secs_f64());
-        }
-    }
-    times_ms.sort_by(f64::total_cmp);
+    let frames: Vec<(&image::RgbImage, &[bool])> = samples
+        .iter()
+        .take(TIMED_FRAMES)
+        .map(|s| (&s.image, &s.visible[..]))
+        .collect();
+    let inference_ms = model
+        .median_ms_per_frame(&frames, 1, (TIMED_FRAMES, TIMED_FRAMES))
+        .map_err(|e| ExperimentError::Other(e.to_string()))?;
     Ok(ArchitectureCost {
         architecture,
+        view,
         parameters: model.parameters(),
-        inference_ms: times_ms
-            .get(times_ms.len() / 2)
-            .copied()
-            .unwrap_or(f64::NAN),
+        inference_ms,
     })
 }
 
@@ -246,19 +292,20 @@ fn measure_cost(
 fn score_model(
     config: &SeedSpreadConfig,
     model: &SegmentationModel,
-    day: &PreparedDrive,
-    dusk: &PreparedDrive,
+    view: View,
+    (day, dusk): (&PreparedDrive, &PreparedDrive),
     num_classes: usize,
 ) -> Result<SeedRow, ExperimentError> {
     // Dense supervision trains class i on class i; clip labels are matched like clusters.
     let identity = config.labels == SpreadLabels::Dense;
     let on = |drive: &PreparedDrive, colors| -> Result<SegmentationScores, ExperimentError> {
-        let eval = predict_drives(
+        let eval = predict_drives_in_view(
             model,
             std::slice::from_ref(drive),
             None,
             config.eval_stride,
             colors,
+            view,
         )?;
         let matching = pixel_matching(&eval, model.num_classes(), num_classes, identity);
         Ok(score(&eval, &matching)?.0)
@@ -272,6 +319,7 @@ fn score_model(
     ];
     Ok(SeedRow {
         architecture: model.config.net.architecture,
+        view,
         seg_seed: model.config.train.seed,
         weights: Weights::LastIterate,
         scores: RowScores {
@@ -292,6 +340,7 @@ fn training_samples(
     drive: &PreparedDrive,
     labels: SpreadLabels,
     num_classes: usize,
+    view: View,
 ) -> Result<Vec<SegSample>, ExperimentError> {
     let source = match labels {
         SpreadLabels::Dense => LabelSource::Dense,
@@ -300,7 +349,7 @@ fn training_samples(
             LabelSource::Clips(GROUND_TRUTH_METHOD.into())
         }
     };
-    let mut out = samples(std::slice::from_ref(drive), &source, num_classes)?;
+    let mut out = samples_in_view(std::slice::from_ref(drive), &source, num_classes, view)?;
     // As the job forms its samples: frames with no labelled pixel teach nothing.
     out.retain(|s| s.labels.iter().any(|&l| l != IGNORE));
     Ok(out)
@@ -311,19 +360,26 @@ fn train(
     drive: &PreparedDrive,
     samples: &[SegSample],
     num_classes: usize,
-    (architecture, seg_seed): (Architecture, u64),
+    (architecture, view, seg_seed): (Architecture, View, u64),
     log: &dyn Fn(&str),
 ) -> Result<(SegmentationModel, Option<SegmentationModel>), ExperimentError> {
+    let mut train = TrainConfig {
+        seed: seg_seed,
+        ..config.train.clone()
+    };
+    if view == View::Perspective {
+        // A turned or upside-down camera image is no view the robot has: the sky would be
+        // below the ground. The BEV grid has no up, so it keeps both.
+        train.augment.rotate = false;
+        train.augment.flip = false;
+    }
     let seg_config = SegmentationConfig {
         net: SegNetConfig {
             num_classes: num_classes as i64,
             architecture,
             ..SegNetConfig::default()
         },
-        train: TrainConfig {
-            seed: seg_seed,
-            ..config.train.clone()
-        },
+        train,
         class_weights: Vec::new(),
         lineage: Lineage {
             labels: format!("{:?}", config.labels),
@@ -379,21 +435,48 @@ fn architecture_words(architecture: Architecture) -> &'static str {
     }
 }
 
-impl SeedSpreadReport {
-    /// The rows of one architecture and weights.
-    fn rows_of(&self, architecture: Architecture, weights: Weights) -> Vec<&SeedRow> {
-        self.rows
-            .iter()
-            .filter(|r| r.architecture == architecture && r.weights == weights)
-            .collect()
+/// A network in a view, as the report names it (the view only where it is not the BEV).
+fn net_words(architecture: Architecture, view: View) -> String {
+    match view {
+        View::Bev => architecture_words(architecture).to_string(),
+        View::Perspective => format!("{}, perspective", architecture_words(architecture)),
+    }
+}
+
+/// Rows trained alike: one network in one view, one kind of weights.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Group {
+    architecture: Architecture,
+    view: View,
+    weights: Weights,
+}
+
+impl Group {
+    fn of(row: &SeedRow) -> Self {
+        Self {
+            architecture: row.architecture,
+            view: row.view,
+            weights: row.weights,
+        }
     }
 
-    /// (architecture, weights) groups with rows, in the run's order.
-    fn groups(&self) -> Vec<(Architecture, Weights)> {
-        let mut out: Vec<(Architecture, Weights)> = Vec::new();
+    fn words(&self) -> String {
+        net_words(self.architecture, self.view)
+    }
+}
+
+impl SeedSpreadReport {
+    /// The rows of one group.
+    fn rows_of(&self, group: Group) -> Vec<&SeedRow> {
+        self.rows.iter().filter(|r| Group::of(r) == group).collect()
+    }
+
+    /// The groups with rows, in the run's order.
+    fn groups(&self) -> Vec<Group> {
+        let mut out: Vec<Group> = Vec::new();
         for row in &self.rows {
-            if !out.contains(&(row.architecture, row.weights)) {
-                out.push((row.architecture, row.weights));
+            if !out.contains(&Group::of(row)) {
+                out.push(Group::of(row));
             }
         }
         out
@@ -429,10 +512,15 @@ impl SeedSpreadReport {
             config.eval_stride,
             config.train,
         );
+        if config.views.contains(&View::Perspective) {
+            md.push_str(&format!(
+                "Perspective view: each camera frame downscaled by {PERSPECTIVE_DOWNSCALE} per \
+                 side, labelled where its ground falls in a labelled cell of the BEV grid, and \
+                 trained without the rotations and flips (a camera image has an up).\n\n"
+            ));
+        }
         md.push_str(&self.architectures_markdown());
-        md.push_str(
-            "## Held-out mIoU (%) per segmentation seed\n\n| architecture | seed | weights |",
-        );
+        md.push_str("## Held-out mIoU (%) per segmentation seed\n\n| network | seed | weights |");
         for (name, _) in &columns {
             md.push_str(&format!(" {name} |"));
         }
@@ -442,7 +530,7 @@ impl SeedSpreadReport {
         for row in &self.rows {
             md.push_str(&format!(
                 "| {} | {} | {} |",
-                architecture_words(row.architecture),
+                net_words(row.architecture, row.view),
                 row.seg_seed,
                 row.weights.words()
             ));
@@ -452,18 +540,18 @@ impl SeedSpreadReport {
             md.push_str(&format!(" {:.0} |\n", row.train_seconds));
         }
         md.push_str(
-            "\n## Over the seeds\n\n| architecture | weights | held-out mIoU (%) | mean | sd | \
+            "\n## Over the seeds\n\n| network | weights | held-out mIoU (%) | mean | sd | \
              worst | best |\n| --- | --- | --- | --- | --- | --- | --- |\n",
         );
-        for (architecture, weights) in self.groups() {
-            let rows = self.rows_of(architecture, weights);
+        for group in self.groups() {
+            let rows = self.rows_of(group);
             for (name, get) in &columns {
                 let values: Vec<f64> = rows.iter().map(|r| get(&r.scores).miou).collect();
                 let [mean, sd, worst, best] = spread(&values);
                 md.push_str(&format!(
                     "| {} | {} | {name} | {} | {} | {} | {} |\n",
-                    architecture_words(architecture),
-                    weights.words(),
+                    group.words(),
+                    group.weights.words(),
                     pct(mean),
                     pct(sd),
                     pct(worst),
@@ -473,13 +561,13 @@ impl SeedSpreadReport {
         }
         md.push_str(
             "\n## Color gains per channel (R, G, B): as served (class by class) / gray world\n\n\
-             | architecture | seed | weights | day | dusk |\n| --- | --- | --- | --- | --- |\n",
+             | network | seed | weights | day | dusk |\n| --- | --- | --- | --- | --- |\n",
         );
         let g = |g: [f32; 3]| format!("{:.2} {:.2} {:.2}", g[0], g[1], g[2]);
         for row in &self.rows {
             md.push_str(&format!(
                 "| {} | {} | {} | {} / {} | {} / {} |\n",
-                architecture_words(row.architecture),
+                net_words(row.architecture, row.view),
                 row.seg_seed,
                 row.weights.words(),
                 g(row.served_gains[0]),
@@ -503,20 +591,19 @@ impl SeedSpreadReport {
         title: &str,
         figure: fn(&SegmentationScores, usize) -> Option<f64>,
     ) -> String {
-        let mut md =
-            format!("\n## {title}: mean over the seeds (worst)\n\n| architecture | weights |");
+        let mut md = format!("\n## {title}: mean over the seeds (worst)\n\n| network | weights |");
         for class in &self.classes {
             md.push_str(&format!(" {class} |"));
         }
         md.push('\n');
         md.push_str(&"| --- ".repeat(self.classes.len() + 2));
         md.push_str("|\n");
-        for (architecture, weights) in self.groups() {
-            let rows = self.rows_of(architecture, weights);
+        for group in self.groups() {
+            let rows = self.rows_of(group);
             md.push_str(&format!(
                 "| {} | {} |",
-                architecture_words(architecture),
-                weights.words()
+                group.words(),
+                group.weights.words()
             ));
             for c in 0..self.classes.len() {
                 let values: Vec<f64> = rows
@@ -536,22 +623,37 @@ impl SeedSpreadReport {
         md
     }
 
-    /// Issue 17's table: each architecture's served weights, mean over the seeds (worst), with
-    /// its size and speed; then its recall per class.
+    /// Issue 17's tables: each network's served weights in each view, mean over the seeds
+    /// (worst), with its size and speed; then its recall per class. Titled by what the run
+    /// compares: views where it has several, else architectures.
     fn architectures_markdown(&self) -> String {
-        let mut md = String::from(
-            "## Segmentation architectures\n\nServed weights, held-out mIoU as served: mean over \
-             the seeds (worst seed). Inference: the median of one frame's `predict` (batch of \
-             one, f32, this run's device and threads) over 20 frames after 20 to warm up.\n\n\
-             | architecture | day mIoU (%) | dusk mIoU (%) | inference (ms / frame) | \
-             parameters | day mIoU per ms | training (s, mean) |\n\
+        let views = self.costs.iter().any(|c| c.view != View::Bev);
+        let (title, scored) = match views {
+            true => (
+                "Perspective vs bird's-eye view",
+                " Every model is scored in the BEV grid on the same truth: a perspective \
+                 prediction is read at the pixel holding each cell's centre.",
+            ),
+            false => ("Segmentation architectures", ""),
+        };
+        let mut md = format!(
+            "## {title}\n\nServed weights, held-out mIoU as served: mean over the seeds (worst \
+             seed).{scored} Inference: the median of one frame's `predict` (batch of one, f32, \
+             this run's device and threads) over 20 frames after 20 to warm up.\n\n\
+             | network | day mIoU (%) | dusk mIoU (%) | inference (ms / frame) | parameters | \
+             day mIoU per ms | training (s, mean) |\n\
              | --- | --- | --- | --- | --- | --- | --- |\n",
         );
         for cost in &self.costs {
             // The served weights: the average where the run kept one, else the last iterate.
-            let average = self.rows_of(cost.architecture, Weights::Average);
+            let group = |weights| Group {
+                architecture: cost.architecture,
+                view: cost.view,
+                weights,
+            };
+            let average = self.rows_of(group(Weights::Average));
             let served = match average.is_empty() {
-                true => self.rows_of(cost.architecture, Weights::LastIterate),
+                true => self.rows_of(group(Weights::LastIterate)),
                 false => average,
             };
             let day: Vec<f64> = served.iter().map(|r| r.scores.day.miou).collect();
@@ -561,7 +663,7 @@ impl SeedSpreadReport {
             let [dusk_mean, _, dusk_worst, _] = spread(&dusk);
             md.push_str(&format!(
                 "| {} | {} ({}) | {} ({}) | {:.1} | {} | {:.2} | {:.0} |\n",
-                architecture_words(cost.architecture),
+                net_words(cost.architecture, cost.view),
                 pct(day_mean),
                 pct(day_worst),
                 pct(dusk_mean),

@@ -20,6 +20,7 @@ use super::drives::{
     bundle_input, prepare_drive, read_assignments, write_assignments, ClipAssignment, DriveSpec,
     ExperimentError, PreparedDrive,
 };
+use super::perspective::{DriveView, View};
 use crate::evaluate::metrics::{
     hungarian_max, Matching, SegmentationAccumulator, SegmentationScores, WeakLabelScores,
 };
@@ -261,20 +262,32 @@ pub(crate) fn samples(
     source: &LabelSource,
     num_classes: usize,
 ) -> Result<Vec<SegSample>, ExperimentError> {
+    samples_in_view(drives, source, num_classes, View::Bev)
+}
+
+/// [`samples`] drawn in `view`: the labels of the same path cells, in the view's pixels.
+pub(crate) fn samples_in_view(
+    drives: &[PreparedDrive],
+    source: &LabelSource,
+    num_classes: usize,
+    view: View,
+) -> Result<Vec<SegSample>, ExperimentError> {
     let mut out = Vec::new();
     for (recording, drive) in drives.iter().enumerate() {
         let artifacts = drive.artifacts()?;
         let gt = GroundTruth::load(&drive.gt_dir()).map_err(gt_err)?;
-        let visible = visibility(&artifacts)?;
+        let view = DriveView::new(view, drive, &artifacts)?;
+        let visible = view.visible();
         let trajectory = drive.trajectory()?;
         let clips = match source {
             LabelSource::Clips(method) => Some(clusters(drive, method)?),
             LabelSource::Dense => None,
         };
         for frame in kept_frames(&artifacts, 1) {
+            let labels = frame_labels(&artifacts, &gt, clips.as_ref(), frame, num_classes)?;
             out.push(SegSample {
-                image: bev_image(&artifacts, frame)?,
-                labels: frame_labels(&artifacts, &gt, clips.as_ref(), frame, num_classes)?,
+                image: view.image(&artifacts, frame)?,
+                labels: view.labels(labels),
                 visible: visible.clone(),
                 recording,
                 pose: artifacts
@@ -348,6 +361,19 @@ pub(crate) fn predict_drives(
     stride: usize,
     colors: FrameColors,
 ) -> Result<Evaluation, ExperimentError> {
+    predict_drives_in_view(model, drives, weak_method, stride, colors, View::Bev)
+}
+
+/// [`predict_drives`] for a model of `view`: its predictions read back in the BEV grid, so
+/// that they are scored on the same truth.
+pub(crate) fn predict_drives_in_view(
+    model: &SegmentationModel,
+    drives: &[PreparedDrive],
+    weak_method: Option<&str>,
+    stride: usize,
+    colors: FrameColors,
+    view: View,
+) -> Result<Evaluation, ExperimentError> {
     // Scored as the service predicts: in the device's inference precision.
     let copy = model.inference_copy().map_err(seg_err)?;
     let model = copy.as_ref().unwrap_or(model);
@@ -361,7 +387,12 @@ pub(crate) fn predict_drives(
     for (d, drive) in drives.iter().enumerate() {
         let artifacts = drive.artifacts()?;
         let gt = GroundTruth::load(&drive.gt_dir()).map_err(gt_err)?;
-        let visible = visibility(&artifacts)?;
+        let view = DriveView::new(view, drive, &artifacts)?;
+        let visible = view.visible();
+        let bev_size = (
+            artifacts.manifest.bev.width() as u32,
+            artifacts.manifest.bev.height() as u32,
+        );
         let clips = match weak_method {
             Some(m) => Some(clusters(drive, m)?),
             None => None,
@@ -374,12 +405,13 @@ pub(crate) fn predict_drives(
         for group in kept_frames(&artifacts, stride).chunks(8) {
             let images = group
                 .iter()
-                .map(|&f| bev_image(&artifacts, f).map(|image| gains.applied(&image)))
+                .map(|&f| view.image(&artifacts, f).map(|image| gains.applied(&image)))
                 .collect::<Result<Vec<_>, _>>()?;
             let inputs: Vec<(&RgbImage, &[bool])> =
                 images.iter().map(|i| (i, &visible[..])).collect();
+            let predictions = model.predict_batch(&inputs).map_err(seg_err)?;
             eval.predictions
-                .extend(model.predict_batch(&inputs).map_err(seg_err)?);
+                .extend(predictions.into_iter().map(|p| view.to_bev(p, bev_size)));
             for &f in group {
                 eval.truths
                     .push(gt.mask(f).map_err(gt_err)?.unwrap_or_default());

@@ -135,6 +135,32 @@ impl BevGrid {
         out
     }
 
+    /// The inverse of [`BevGrid::pixel_lookup`] for an image of `width` × `height` pixels
+    /// resampled from the camera's: for each pixel, row-major, the index (row-major) of the
+    /// cell holding the ground point its centre sees; `None` at or above the horizon or off
+    /// the grid. Labels drawn in the grid reach the camera's own view through it.
+    pub fn cell_lookup(
+        &self,
+        camera: &CameraModel,
+        (width, height): (u32, u32),
+    ) -> Vec<Option<usize>> {
+        let scale_u = camera.width as f64 / width as f64;
+        let scale_v = camera.height as f64 / height as f64;
+        let mut out = Vec::with_capacity(width as usize * height as usize);
+        for row in 0..height {
+            for col in 0..width {
+                let u = (col as f64 + 0.5) * scale_u - 0.5;
+                let v = (row as f64 + 0.5) * scale_v - 0.5;
+                let cell = camera
+                    .pixel_to_ground(u, v)
+                    .and_then(|p| self.cell_at(p.x, p.y))
+                    .map(|c| c.row * self.width() + c.col);
+                out.push(cell);
+            }
+        }
+        out
+    }
+
     /// Derives a grid for a manifest without a `bev` block: the ground the camera sees, from
     /// the nearest visible ground to 4 m beyond it (the contract example's depth), as wide as the
     /// image's bottom corners reach there, at 2 cm cells. Bounds are snapped to the cell size.
@@ -200,6 +226,36 @@ mod tests {
             y_max_m: 2.0,
             resolution_m: 0.02,
         }
+    }
+
+    #[test]
+    fn cell_lookup_inverts_pixel_lookup() {
+        let (grid, camera) = (example_grid(), example_camera());
+        let size = (camera.width / 2, camera.height / 2);
+        let cells = grid.cell_lookup(&camera, size);
+        assert_eq!(cells.len(), (size.0 * size.1) as usize);
+        // The top row sees the ground about 10 m ahead (4.4° below the horizon), beyond the
+        // grid's 5 m.
+        assert!(cells[..size.0 as usize].iter().all(Option::is_none));
+        let w = grid.width();
+        let mut seen = 0;
+        for (index, pixel) in grid.pixel_lookup(&camera).into_iter().enumerate() {
+            let Some((u, v)) = pixel else { continue };
+            // The pixel of the halved image holding (u, v), and the cell that pixel sees: the
+            // same cell or a neighbour (a pixel spans up to about a cell at the far edge).
+            let col = (((u + 0.5) / 2.0) as u32).min(size.0 - 1);
+            let row = (((v + 0.5) / 2.0) as u32).min(size.1 - 1);
+            let Some(back) = cells[(row * size.0 + col) as usize] else {
+                continue;
+            };
+            let (dr, dc) = (
+                (back / w).abs_diff(index / w),
+                (back % w).abs_diff(index % w),
+            );
+            assert!(dr <= 2 && dc <= 2, "cell {index} came back as {back}");
+            seen += 1;
+        }
+        assert!(seen > 10_000, "only {seen} cells seen");
     }
 
     #[test]

@@ -56,6 +56,32 @@ impl SegmentationModel {
         self.predict(&bev.rgb, &bev.visible)
     }
 
+    /// The median wall time of one frame's prediction, in ms: `runs` timed batches of
+    /// `batch` frames each (taken in turn from `frames`) after `warmup` untimed ones. The
+    /// speed benchmark and the experiments time a net by this one rule.
+    pub fn median_ms_per_frame(
+        &self,
+        frames: &[(&RgbImage, &[bool])],
+        batch: usize,
+        (warmup, runs): (usize, usize),
+    ) -> Result<f64, SegmentationError> {
+        if frames.is_empty() || batch == 0 || runs == 0 {
+            return Err(SegmentationError::NoSamples);
+        }
+        let mut next = frames.iter().copied().cycle();
+        let mut times_ms = Vec::with_capacity(runs);
+        for run in 0..warmup + runs {
+            let inputs: Vec<(&RgbImage, &[bool])> = next.by_ref().take(batch).collect();
+            let start = std::time::Instant::now();
+            std::hint::black_box(self.predict_batch(&inputs)?);
+            if run >= warmup {
+                times_ms.push(start.elapsed().as_secs_f64() * 1e3 / batch as f64);
+            }
+        }
+        times_ms.sort_by(f64::total_cmp);
+        Ok(times_ms[times_ms.len() / 2])
+    }
+
     /// Masks of several images of one size, run as one batch.
     pub fn predict_batch(
         &self,

@@ -284,9 +284,15 @@ fn load_imagenet(vs: &nn::VarStore, path: &Path) -> Result<(), SegmentationError
     })
 }
 
+/// The variable-name prefix of the ImageNet classifier that the encoder's state dict carries
+/// and segmentation never uses.
+fn imagenet_classifier() -> String {
+    format!("{ENCODER}._fc.")
+}
+
 /// Stops gradients into the ImageNet classifier (unused) and the frozen stem and blocks.
 fn freeze_encoder_layers(vs: &nn::VarStore, frozen_blocks: usize) {
-    let mut frozen = vec![format!("{ENCODER}._fc.")];
+    let mut frozen = vec![imagenet_classifier()];
     if frozen_blocks > 0 {
         frozen.push(format!("{ENCODER}._conv_stem."));
         frozen.push(format!("{ENCODER}._bn0."));
@@ -831,7 +837,7 @@ impl SegmentationModel {
     /// The parameters segmentation uses (BatchNorm statistics included), frozen or not; the
     /// ImageNet classifier the encoder's state dict carries is left out.
     pub fn parameters(&self) -> usize {
-        let classifier = format!("{ENCODER}._fc.");
+        let classifier = imagenet_classifier();
         self.vs
             .variables()
             .iter()
