@@ -14,7 +14,7 @@ use std::time::{Duration, Instant};
 
 use serde_json::json;
 use terrasense::jobs::{JobContext, JobError, JobRegistry, Queue, QueueConfig, WorkerPool};
-use terrasense::store::jobs::{CancelOutcome, Finish, JobStatus, NewJob};
+use terrasense::store::jobs::{CancelOutcome, Finish, JobStatus, KindFilter, NewJob};
 use terrasense::store::Db;
 use tokio_util::sync::CancellationToken;
 
@@ -804,4 +804,81 @@ async fn a_parent_claimed_again_cancels_the_children_of_its_dead_attempt() {
         .await
         .unwrap()
         .is_none());
+}
+
+/// Issue 15: a worker started with `--kinds` claims only those kinds, a due job of another
+/// kind waits for a worker that takes it (whatever its priority), and an expired job of
+/// another kind is not taken over either.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_worker_taking_some_kinds_claims_only_those() {
+    let f = fixture().await;
+    let store = f.queue.store();
+    let lease = Duration::from_millis(200);
+    let mut urgent = NewJob::new("spin", json!({}));
+    urgent.priority = 10;
+    let spin = f.queue.enqueue(urgent).await.unwrap();
+    let record = f
+        .queue
+        .enqueue(NewJob::new("record", json!({ "n": 1 })))
+        .await
+        .unwrap();
+    let only_record = KindFilter::only(vec!["record".into()]);
+    let claimed = store.claim_kinds("gpu", lease, &only_record).await.unwrap();
+    assert_eq!(claimed.map(|j| j.id), Some(record.id.clone()));
+    assert!(store
+        .claim_kinds("gpu", lease, &only_record)
+        .await
+        .unwrap()
+        .is_none());
+    let any = store
+        .claim_kinds("cpu", lease, &KindFilter::Any)
+        .await
+        .unwrap();
+    assert_eq!(any.map(|j| j.id), Some(spin.id.clone()));
+    // Both leases run out: the `record` worker takes over its own kind's job only.
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let again = store
+        .claim_kinds("gpu-2", lease, &only_record)
+        .await
+        .unwrap()
+        .unwrap();
+    assert_eq!((again.id.as_str(), again.attempt), (record.id.as_str(), 2));
+    assert!(store
+        .claim_kinds("gpu-2", lease, &only_record)
+        .await
+        .unwrap()
+        .is_none());
+    assert_eq!(
+        f.queue.get(&spin.id).await.unwrap().status,
+        JobStatus::Running
+    );
+
+    // A pool started with the filter runs its kind and leaves the other queued.
+    let f = fixture().await;
+    let spin = f
+        .queue
+        .enqueue(NewJob::new("spin", json!({})))
+        .await
+        .unwrap();
+    let record = f
+        .queue
+        .enqueue(NewJob::new("record", json!({ "n": 2 })))
+        .await
+        .unwrap();
+    let shutdown = CancellationToken::new();
+    let pool = WorkerPool::start_taking(f.queue.clone(), 2, only_record, shutdown.clone());
+    wait_status(
+        &f.queue,
+        &record.id,
+        JobStatus::Succeeded,
+        Duration::from_secs(5),
+    )
+    .await;
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    assert_eq!(
+        f.queue.get(&spin.id).await.unwrap().status,
+        JobStatus::Queued
+    );
+    shutdown.cancel();
+    pool.join().await;
 }

@@ -7,8 +7,9 @@ use std::time::Duration;
 use anyhow::Context;
 use terrasense::device::DeviceChoice;
 use terrasense::jobs::stages::StageEnv;
-use terrasense::jobs::{standard_registry, Queue, QueueConfig, WorkerPool};
+use terrasense::jobs::{standard_registry, JobRegistry, Queue, QueueConfig, WorkerPool};
 use terrasense::service::shutdown_signal;
+use terrasense::store::jobs::KindFilter;
 use terrasense::store::DataDir;
 use tokio_util::sync::CancellationToken;
 
@@ -25,6 +26,11 @@ pub struct WorkerArgs {
     /// Torch device of the handlers: auto, cpu or cuda.
     #[arg(long, default_value = "auto", env = "TERRASENSE_DEVICE")]
     pub device: DeviceChoice,
+    /// Claim only jobs of these kinds (comma-separated, e.g. `train_audio,train_segmentation`
+    /// on a GPU host); every kind when absent. Stages a claimed pipeline runs inline stay in
+    /// its worker.
+    #[arg(long, value_delimiter = ',', env = "TERRASENSE_WORKER_KINDS")]
+    pub kinds: Vec<String>,
     #[command(flatten)]
     pub lease: LeaseArgs,
     /// Log lines as text or as JSON objects.
@@ -89,10 +95,12 @@ pub fn run(args: WorkerArgs) -> anyhow::Result<()> {
             db: db.clone(),
             blobs,
         };
-        let queue = Queue::new(db, standard_registry(env), config);
+        let registry = standard_registry(env);
+        let kinds = kind_filter(&registry, args.kinds)?;
+        let queue = Queue::new(db, registry, config);
         let shutdown = CancellationToken::new();
-        let pool = WorkerPool::start(queue, args.workers, shutdown.clone());
-        tracing::info!(workers = args.workers, ?device, "workers running");
+        let pool = WorkerPool::start_taking(queue, args.workers, kinds.clone(), shutdown.clone());
+        tracing::info!(workers = args.workers, ?device, ?kinds, "workers running");
         shutdown_signal().await;
         // Running jobs are handed back to the queue once their handlers stop.
         shutdown.cancel();
@@ -100,4 +108,50 @@ pub fn run(args: WorkerArgs) -> anyhow::Result<()> {
         tracing::info!("all workers stopped");
         anyhow::Ok(())
     })
+}
+
+/// The kinds a `--kinds` list names, each checked against the kinds this build handles.
+fn kind_filter(registry: &JobRegistry, kinds: Vec<String>) -> anyhow::Result<KindFilter> {
+    let kinds: Vec<String> = kinds
+        .into_iter()
+        .map(|k| k.trim().to_string())
+        .filter(|k| !k.is_empty())
+        .collect();
+    if let Some(unknown) = kinds.iter().find(|k| registry.get(k).is_none()) {
+        let mut known: Vec<&str> = registry.names().collect();
+        known.sort_unstable();
+        anyhow::bail!(
+            "--kinds: no job kind {unknown:?}; the kinds are {}",
+            known.join(", ")
+        );
+    }
+    Ok(KindFilter::only(kinds))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn kinds_are_checked_against_the_registry() {
+        let mut registry = JobRegistry::new();
+        registry.register("train_audio", |_: &terrasense::jobs::JobContext| {
+            Ok(serde_json::json!(null))
+        });
+        registry.register("pipeline", |_: &terrasense::jobs::JobContext| {
+            Ok(serde_json::json!(null))
+        });
+        assert_eq!(kind_filter(&registry, vec![]).unwrap(), KindFilter::Any);
+        assert_eq!(
+            kind_filter(&registry, vec![" train_audio".into(), String::new()]).unwrap(),
+            KindFilter::Only(vec!["train_audio".into()])
+        );
+        let refused = kind_filter(&registry, vec!["train_audoi".into()])
+            .unwrap_err()
+            .to_string();
+        assert_eq!(
+            refused,
+            "--kinds: no job kind \"train_audoi\"; the kinds are pipeline, train_audio"
+        );
+    }
 }

@@ -16,7 +16,7 @@ use tokio_util::sync::CancellationToken;
 use super::context::{JobContext, Progress};
 use super::registry::JobError;
 use super::Queue;
-use crate::store::jobs::{Finish, JobRecord, JobStoreError, Lease};
+use crate::store::jobs::{Finish, JobRecord, JobStoreError, KindFilter, Lease};
 
 /// `hostname-pid`: worker `n` of this process is `hostname-pid-n`.
 pub fn worker_id_prefix() -> String {
@@ -38,13 +38,25 @@ impl WorkerPool {
     /// Starts `workers` claim loops on the current runtime; they stop when `shutdown` is
     /// cancelled.
     pub fn start(queue: Queue, workers: usize, shutdown: CancellationToken) -> Self {
+        Self::start_taking(queue, workers, KindFilter::Any, shutdown)
+    }
+
+    /// [`WorkerPool::start`] claiming only the jobs of the kinds `kinds` takes. Children a
+    /// claimed job runs inline (a pipeline's stages) run in its worker whatever their kind.
+    pub fn start_taking(
+        queue: Queue,
+        workers: usize,
+        kinds: KindFilter,
+        shutdown: CancellationToken,
+    ) -> Self {
         let prefix = worker_id_prefix();
         let handles = (0..workers)
             .map(|n| {
                 let queue = queue.clone();
                 let shutdown = shutdown.clone();
                 let owner = format!("{prefix}-{n}");
-                tokio::spawn(async move { claim_loop(queue, owner, shutdown).await })
+                let kinds = kinds.clone();
+                tokio::spawn(async move { claim_loop(queue, owner, kinds, shutdown).await })
             })
             .collect();
         Self { handles, shutdown }
@@ -64,12 +76,12 @@ impl WorkerPool {
     }
 }
 
-async fn claim_loop(queue: Queue, owner: String, shutdown: CancellationToken) {
-    tracing::info!(worker = %owner, "worker started");
+async fn claim_loop(queue: Queue, owner: String, kinds: KindFilter, shutdown: CancellationToken) {
+    tracing::info!(worker = %owner, ?kinds, "worker started");
     let poll = queue.config().poll_interval;
     let lease = queue.config().lease;
     while !shutdown.is_cancelled() {
-        match queue.store().claim(&owner, lease).await {
+        match queue.store().claim_kinds(&owner, lease, &kinds).await {
             Ok(Some(job)) => {
                 queue.publish(&job);
                 run_claimed(&queue, job, &owner, &shutdown, None, OnShutdown::Release).await;

@@ -231,6 +231,40 @@ pub enum Finish {
     Cancelled,
 }
 
+/// Which job kinds a worker claims: every kind, or only some (a GPU host taking the training
+/// kinds, say). A list is never empty: [`KindFilter::only`] makes an empty one [`KindFilter::Any`].
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub enum KindFilter {
+    #[default]
+    Any,
+    Only(Vec<String>),
+}
+
+impl KindFilter {
+    /// Only `kinds`; every kind when there are none.
+    pub fn only(kinds: Vec<String>) -> Self {
+        match kinds.is_empty() {
+            true => Self::Any,
+            false => Self::Only(kinds),
+        }
+    }
+
+    pub fn takes(&self, kind: &str) -> bool {
+        match self {
+            Self::Any => true,
+            Self::Only(kinds) => kinds.iter().any(|k| k == kind),
+        }
+    }
+
+    /// The kinds as the JSON array `claim` binds (SQLite's `json_each`), `None` for any.
+    fn as_json(&self) -> Option<String> {
+        match self {
+            Self::Any => None,
+            Self::Only(kinds) => serde_json::to_string(kinds).ok(),
+        }
+    }
+}
+
 /// Filters and page of `list`; `None` filters match everything.
 #[derive(Debug, Clone, Default)]
 pub struct JobFilter {
@@ -448,6 +482,16 @@ impl JobStore {
         owner: &str,
         lease: Duration,
     ) -> Result<Option<JobRecord>, JobStoreError> {
+        self.claim_kinds(owner, lease, &KindFilter::Any).await
+    }
+
+    /// [`JobStore::claim`] among the jobs of the kinds `kinds` takes.
+    pub async fn claim_kinds(
+        &self,
+        owner: &str,
+        lease: Duration,
+        kinds: &KindFilter,
+    ) -> Result<Option<JobRecord>, JobStoreError> {
         let now = now_ms();
         let mut tx = self.db.begin_write().await?;
         settle_expired(&mut tx, now).await?;
@@ -456,8 +500,9 @@ impl JobStore {
                  lease_expires_at = ?3, heartbeat_at = ?2, started_at = ?2, updated_at = ?2
              WHERE id = (
                  SELECT id FROM jobs
-                 WHERE (status = 'queued' AND run_at <= ?2)
-                    OR (status = 'running' AND lease_expires_at < ?2)
+                 WHERE ((status = 'queued' AND run_at <= ?2)
+                        OR (status = 'running' AND lease_expires_at < ?2))
+                   AND (?4 IS NULL OR kind IN (SELECT value FROM json_each(?4)))
                  ORDER BY priority DESC, run_at, created_at, rowid
                  LIMIT 1)
              RETURNING *",
@@ -465,6 +510,7 @@ impl JobStore {
         .bind(owner.to_string())
         .bind(now)
         .bind(now + ms(lease))
+        .bind(kinds.as_json())
         .fetch_optional(&mut *tx)
         .await?;
         let job = row.as_ref().map(JobRecord::from_row).transpose()?;
