@@ -438,7 +438,11 @@ async fn retries_back_off_exponentially_then_fail_with_the_last_error() {
             assert!(after.finished_at_ms.is_some());
         }
     }
-    assert_eq!(delays, [100, 200], "base 50 ms · 2^attempt");
+    // Base 50 ms · 2^attempt, less up to a quarter of jitter.
+    assert!(
+        (75..=100).contains(&delays[0]) && (150..=200).contains(&delays[1]),
+        "{delays:?}"
+    );
 
     // And through a worker: the same end state.
     let shutdown = CancellationToken::new();

@@ -303,11 +303,18 @@ fn ms(d: Duration) -> i64 {
     i64::try_from(d.as_millis()).unwrap_or(i64::MAX)
 }
 
-/// The delay before retry number `attempt` + 1: `base · 2^attempt`, capped so it cannot
-/// overflow.
-pub fn backoff_ms(base: Duration, attempt: i64) -> i64 {
+/// The share of a retry's delay that jitter may take off: jobs that failed together (a
+/// store or a device down for a while) come back spread over the last quarter of their
+/// backoff instead of all in one millisecond.
+pub const BACKOFF_JITTER: f64 = 0.25;
+
+/// The delay before retry number `attempt` + 1: `base · 2^attempt` less up to
+/// [`BACKOFF_JITTER`] of it, `u` in [0, 1) drawing how much; capped so it cannot overflow.
+pub fn backoff_ms(base: Duration, attempt: i64, u: f64) -> i64 {
     let exponent = attempt.clamp(0, 30) as u32;
-    ms(base).saturating_mul(1i64 << exponent)
+    let full = ms(base).saturating_mul(1i64 << exponent);
+    let jitter = (full as f64 * BACKOFF_JITTER * u.clamp(0.0, 1.0)) as i64;
+    full - jitter
 }
 
 /// The queue's SQL over the shared database.
@@ -599,7 +606,11 @@ impl JobStore {
             .bind(now)
             .bind(id)
             .bind(error)
-            .bind(backoff_ms(self.backoff_base, lease.attempt)),
+            .bind(backoff_ms(
+                self.backoff_base,
+                lease.attempt,
+                rand::random::<f64>(),
+            )),
             Finish::Retry(error) | Finish::Failed(error) => sqlx::query(
                 "UPDATE jobs SET status = 'failed', last_error = ?3, lease_owner = NULL,
                      lease_expires_at = NULL, finished_at = ?1, updated_at = ?1
@@ -775,10 +786,15 @@ mod tests {
     #[test]
     fn backoff_doubles_per_attempt_and_saturates() {
         let base = Duration::from_millis(100);
-        assert_eq!(backoff_ms(base, 1), 200);
-        assert_eq!(backoff_ms(base, 2), 400);
-        assert_eq!(backoff_ms(base, 3), 800);
-        assert!(backoff_ms(Duration::from_secs(u64::MAX / 2), 40) == i64::MAX);
+        assert_eq!(backoff_ms(base, 1, 0.0), 200);
+        assert_eq!(backoff_ms(base, 2, 0.0), 400);
+        assert_eq!(backoff_ms(base, 3, 0.0), 800);
+        // Jitter takes up to a quarter off, never more.
+        assert_eq!(backoff_ms(base, 3, 0.5), 700);
+        assert_eq!(backoff_ms(base, 3, 0.999_999), 601);
+        assert_eq!(backoff_ms(base, 3, 7.0), 600);
+        let huge = backoff_ms(Duration::from_secs(u64::MAX / 2), 40, 0.0);
+        assert_eq!(huge, i64::MAX);
     }
 
     #[test]
