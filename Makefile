@@ -11,13 +11,17 @@ export OMP_NUM_THREADS ?= 1
 
 CARGO ?= cargo
 
-.PHONY: setup chromium build release test lint demo bench screenshots clean-venv
+.PHONY: setup chromium postgresql build release test lint demo bench screenshots clean-venv
 
-setup: .venv/.terrasense-ready chromium
+setup: .venv/.terrasense-ready chromium postgresql
 
 # Debian's chromium, for the dashboard's browser test; checked at every setup, installed once.
 chromium:
 	@bash scripts/install-chromium.sh
+
+# Debian's postgresql, for the store's tests on the PostgreSQL backend; installed once.
+postgresql:
+	@bash scripts/install-postgresql.sh
 
 .venv/.terrasense-ready: scripts/requirements.txt scripts/requirements-test.txt scripts/convert_weights.py scripts/setup-venv.sh
 	bash scripts/setup-venv.sh
@@ -32,8 +36,14 @@ lint: setup
 	$(CARGO) fmt --check
 	$(CARGO) clippy --all-targets -- -D warnings
 
+# The core API suites once more with the metadata on PostgreSQL (a throwaway cluster per
+# server, tests/pg_support); the queue's suite runs on both backends within `cargo test`.
+PG_SUITES := --test api_service --test api_uploads --test api_ingest --test api_maps \
+	--test queue_api --test api_pipeline
+
 test: setup lint
 	$(CARGO) test
+	TERRASENSE_TEST_BACKEND=postgres $(CARGO) test $(PG_SUITES)
 	bash scripts/schemathesis.sh target/debug/terrasense
 
 demo: release

@@ -18,7 +18,7 @@ use crate::jobs::worker::WorkerPool;
 use crate::jobs::{Queue, QueueConfig};
 use crate::store::maps::MapCache;
 use crate::store::uploads::UploadFiles;
-use crate::store::{BlobStore, DataDir, Db, StoreError};
+use crate::store::{BlobStore, DataDir, DatabaseUrl, Db, StoreError};
 
 /// `--auth on|off`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -61,6 +61,8 @@ impl Default for IngestLimits {
 #[derive(Debug, Clone)]
 pub struct ServeConfig {
     pub data_dir: PathBuf,
+    /// The metadata database; the data directory's SQLite file when `None`.
+    pub database: Option<DatabaseUrl>,
     pub bind: SocketAddr,
     /// In-process job workers.
     pub workers: usize,
@@ -79,6 +81,7 @@ impl ServeConfig {
     pub fn new(data_dir: impl Into<PathBuf>, bind: SocketAddr) -> Self {
         Self {
             data_dir: data_dir.into(),
+            database: None,
             bind,
             workers: 1,
             auth: AuthMode::On,
@@ -159,7 +162,7 @@ impl AppState {
     /// Opens the data directory (database with migrations, blob store) and the job queue.
     pub async fn open(config: &ServeConfig) -> Result<Self, ServiceError> {
         let data_dir = DataDir::new(&config.data_dir);
-        let (db, blobs) = data_dir.open().await?;
+        let (db, blobs) = data_dir.open_with(config.database.as_ref()).await?;
         spawn_garbage_collection(&data_dir, &db);
         let device = config.device.resolve()?;
         let env = StageEnv {

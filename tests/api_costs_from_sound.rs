@@ -13,7 +13,6 @@ use terrasense::store::maps::{save_map, MapLineage, MapRow};
 use terrasense::store::models::{
     insert_clustering, insert_model, ClusterRoughness, ModelKind, NewClustering, NewModel,
 };
-use terrasense::store::DataDir;
 
 const W: usize = 20;
 const H: usize = 10;
@@ -97,8 +96,7 @@ async fn map_of_clustering(
         job_id: None,
         metrics: json!({}),
     };
-    let data_dir = DataDir::new(server.data_dir.path());
-    let (db, blobs) = data_dir.open().await.unwrap();
+    let (data_dir, db, blobs) = server.open_store().await;
     save_map(&data_dir, &db, &blobs.tmp_dir(), &map, lineage)
         .await
         .unwrap()

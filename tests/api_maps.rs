@@ -12,7 +12,6 @@ use terrasense::planning::{
     path_cost, plan_route, Algorithm, ClassGrid, CostTable, GridGeoref, UNKNOWN_CLASS,
 };
 use terrasense::store::maps::{save_map, MapLineage, MapRow};
-use terrasense::store::DataDir;
 
 const W: usize = 20;
 const H: usize = 10;
@@ -77,8 +76,7 @@ fn given_map(grid: ClassGrid, evidence: CellEvidence) -> FusedMap {
 /// Stores `map` as the `build_map` job would, through a second handle on the server's
 /// database, as a separate worker process would have.
 async fn store(server: &TestServer, map: FusedMap, lineage: MapLineage) -> MapRow {
-    let data_dir = DataDir::new(server.data_dir.path());
-    let (db, blobs) = data_dir.open().await.unwrap();
+    let (data_dir, db, blobs) = server.open_store().await;
     save_map(&data_dir, &db, &blobs.tmp_dir(), &map, lineage)
         .await
         .unwrap()

@@ -490,7 +490,7 @@ async fn tokens_are_created_listed_revoked_and_expire_over_the_api() {
         status_with(&server, "/v1/recordings", Some(other_secret)).await,
         200
     );
-    sqlx::query("UPDATE tokens SET expires_at = '2020-01-01T00:00:00.000Z' WHERE id = ?")
+    sqlx::query("UPDATE tokens SET expires_at = '2020-01-01T00:00:00.000Z' WHERE id = $1")
         .bind(other["id"].as_str().unwrap())
         .execute(&server.db.writer)
         .await

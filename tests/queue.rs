@@ -1,6 +1,8 @@
-//! The persistent job queue against a real SQLite file: exactly-once over two processes,
+//! The persistent job queue on both backends, a real SQLite file and a real PostgreSQL
+//! server (a throwaway cluster per test, `pg_support`): exactly-once over two processes,
 //! reclaiming after a killed worker, cancellation, backoff and max_attempts, shutdown,
-//! child jobs, and status reads while CPU-bound jobs run.
+//! child jobs, and status reads while CPU-bound jobs run. Every test runs twice, as
+//! `sqlite::NAME` and `postgres::NAME`.
 //!
 //! The second worker process is this test binary itself, re-run with `--exact
 //! worker_process_entry --ignored`: the test job kinds then live only in the tests, and the
@@ -15,18 +17,25 @@ use std::time::{Duration, Instant};
 use serde_json::json;
 use terrasense::jobs::{JobContext, JobError, JobRegistry, Queue, QueueConfig, WorkerPool};
 use terrasense::store::jobs::{CancelOutcome, Finish, JobStatus, KindFilter, NewJob};
-use terrasense::store::Db;
+use terrasense::store::{DatabaseUrl, Db};
 use tokio_util::sync::CancellationToken;
+
+mod pg_support;
 
 const ENV_DB: &str = "TERRASENSE_QUEUE_TEST_DB";
 const ENV_DIR: &str = "TERRASENSE_QUEUE_TEST_DIR";
 const ENV_WORKERS: &str = "TERRASENSE_QUEUE_TEST_WORKERS";
+const ENV_POLL_MS: &str = "TERRASENSE_QUEUE_TEST_POLL_MS";
 
 fn config() -> QueueConfig {
+    let poll_ms = std::env::var(ENV_POLL_MS)
+        .ok()
+        .and_then(|ms| ms.parse().ok())
+        .unwrap_or(50);
     QueueConfig {
         lease: Duration::from_millis(1000),
         backoff_base: Duration::from_millis(50),
-        poll_interval: Duration::from_millis(50),
+        poll_interval: Duration::from_millis(poll_ms),
     }
 }
 
@@ -138,32 +147,77 @@ fn registry(dir: &Path) -> JobRegistry {
     r
 }
 
+#[derive(Debug, Clone, Copy)]
+enum Backend {
+    Sqlite,
+    Postgres,
+}
+
 struct Fixture {
     _tmp: tempfile::TempDir,
     dir: PathBuf,
-    db_path: PathBuf,
+    /// The database, as a child worker process opens it (a file path or a URL).
+    db_url: String,
     queue: Queue,
+    /// Dropped after the queue: the server outlives its connections.
+    _cluster: Option<pg_support::PgCluster>,
 }
 
-async fn fixture() -> Fixture {
+async fn fixture(backend: Backend) -> Fixture {
     let tmp = tempfile::tempdir().unwrap();
     let dir = tmp.path().to_path_buf();
-    let db_path = dir.join("terrasense.db");
-    let db = Db::open(&db_path).await.unwrap();
-    let queue = Queue::new(db, registry(&dir), config());
+    let (cluster, db_url) = match backend {
+        Backend::Sqlite => (None, dir.join("terrasense.db").display().to_string()),
+        Backend::Postgres => {
+            let cluster = pg_support::PgCluster::start();
+            let url = cluster.url();
+            (Some(cluster), url)
+        }
+    };
+    let queue = Queue::new(open(&db_url).await, registry(&dir), config());
     Fixture {
         _tmp: tmp,
         dir,
-        db_path,
+        db_url,
         queue,
+        _cluster: cluster,
     }
+}
+
+async fn open(db_url: &str) -> Db {
+    Db::connect(&DatabaseUrl::parse(db_url).unwrap())
+        .await
+        .unwrap()
+}
+
+/// Each named test body, `async fn NAME(backend: Backend)`, as `sqlite::NAME` and
+/// `postgres::NAME`.
+macro_rules! on_both_backends {
+    ($($name:ident),* $(,)?) => {
+        mod sqlite {
+            $(
+                #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+                async fn $name() {
+                    super::$name(super::Backend::Sqlite).await
+                }
+            )*
+        }
+        mod postgres {
+            $(
+                #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+                async fn $name() {
+                    super::$name(super::Backend::Postgres).await
+                }
+            )*
+        }
+    };
 }
 
 /// The second process: a WorkerPool on the same database until `stop` appears in the dir.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 #[ignore = "entry point of the child worker process of the queue tests"]
 async fn worker_process_entry() {
-    let (Ok(db_path), Ok(dir)) = (std::env::var(ENV_DB), std::env::var(ENV_DIR)) else {
+    let (Ok(db_url), Ok(dir)) = (std::env::var(ENV_DB), std::env::var(ENV_DIR)) else {
         return; // run by hand without the parent: nothing to do
     };
     let dir = PathBuf::from(dir);
@@ -171,8 +225,7 @@ async fn worker_process_entry() {
         .ok()
         .and_then(|w| w.parse().ok())
         .unwrap_or(2);
-    let db = Db::open(Path::new(&db_path)).await.unwrap();
-    let queue = Queue::new(db, registry(&dir), config());
+    let queue = Queue::new(open(&db_url).await, registry(&dir), config());
     let shutdown = CancellationToken::new();
     let pool = WorkerPool::start(queue, workers, shutdown.clone());
     std::fs::write(dir.join("child_ready"), b"").unwrap();
@@ -184,6 +237,10 @@ async fn worker_process_entry() {
 }
 
 fn spawn_child_worker(f: &Fixture, workers: usize) -> Child {
+    spawn_child_worker_polling(f, workers, config().poll_interval)
+}
+
+fn spawn_child_worker_polling(f: &Fixture, workers: usize, poll: Duration) -> Child {
     let child = Command::new(std::env::current_exe().unwrap())
         .args([
             "--exact",
@@ -191,9 +248,10 @@ fn spawn_child_worker(f: &Fixture, workers: usize) -> Child {
             "--ignored",
             "--nocapture",
         ])
-        .env(ENV_DB, &f.db_path)
+        .env(ENV_DB, &f.db_url)
         .env(ENV_DIR, &f.dir)
         .env(ENV_WORKERS, workers.to_string())
+        .env(ENV_POLL_MS, poll.as_millis().to_string())
         .spawn()
         .unwrap();
     let ready = f.dir.join("child_ready");
@@ -224,9 +282,10 @@ async fn wait_status(queue: &Queue, id: &str, want: JobStatus, within: Duration)
     }
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn two_hundred_jobs_over_four_workers_in_two_processes_each_succeed_exactly_once() {
-    let f = fixture().await;
+async fn two_hundred_jobs_over_four_workers_in_two_processes_each_succeed_exactly_once(
+    backend: Backend,
+) {
+    let f = fixture(backend).await;
     let mut child = spawn_child_worker(&f, 2);
     let shutdown = CancellationToken::new();
     let pool = WorkerPool::start(f.queue.clone(), 2, shutdown.clone());
@@ -282,9 +341,10 @@ async fn two_hundred_jobs_over_four_workers_in_two_processes_each_succeed_exactl
     }
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_killed_worker_process_loses_its_job_which_runs_again_after_the_lease_expires() {
-    let f = fixture().await;
+async fn a_killed_worker_process_loses_its_job_which_runs_again_after_the_lease_expires(
+    backend: Backend,
+) {
+    let f = fixture(backend).await;
     let mut child = spawn_child_worker(&f, 1);
     let job = f
         .queue
@@ -325,9 +385,10 @@ async fn a_killed_worker_process_loses_its_job_which_runs_again_after_the_lease_
     assert_ne!(runs[0].2, runs[1].2, "the second run is in another process");
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn cancelling_a_queued_job_is_immediate_and_a_running_one_stops_its_handler() {
-    let f = fixture().await;
+async fn cancelling_a_queued_job_is_immediate_and_a_running_one_stops_its_handler(
+    backend: Backend,
+) {
+    let f = fixture(backend).await;
     let queued = f
         .queue
         .enqueue(NewJob::new("until_cancelled", json!({})))
@@ -392,9 +453,8 @@ async fn cancelling_a_queued_job_is_immediate_and_a_running_one_stops_its_handle
     );
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn retries_back_off_exponentially_then_fail_with_the_last_error() {
-    let f = fixture().await;
+async fn retries_back_off_exponentially_then_fail_with_the_last_error(backend: Backend) {
+    let f = fixture(backend).await;
     let store = f.queue.store();
     // By hand first, so the timing is exact: attempts 1 and 2 are retried, 3 fails.
     let job = f
@@ -460,9 +520,8 @@ async fn retries_back_off_exponentially_then_fail_with_the_last_error() {
     pool.join().await;
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn shutdown_hands_a_running_job_back_without_counting_the_attempt() {
-    let f = fixture().await;
+async fn shutdown_hands_a_running_job_back_without_counting_the_attempt(backend: Backend) {
+    let f = fixture(backend).await;
     let shutdown = CancellationToken::new();
     let pool = WorkerPool::start(f.queue.clone(), 1, shutdown.clone());
     let job = f
@@ -487,9 +546,10 @@ async fn shutdown_hands_a_running_job_back_without_counting_the_attempt() {
     assert!(row.lease_owner.is_none());
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn unknown_kinds_are_refused_and_a_pipeline_runs_its_stages_as_child_jobs_on_one_worker() {
-    let f = fixture().await;
+async fn unknown_kinds_are_refused_and_a_pipeline_runs_its_stages_as_child_jobs_on_one_worker(
+    backend: Backend,
+) {
+    let f = fixture(backend).await;
     let err = f
         .queue
         .enqueue(NewJob::new("no_such_kind", json!({})))
@@ -531,9 +591,8 @@ async fn unknown_kinds_are_refused_and_a_pipeline_runs_its_stages_as_child_jobs_
     pool.join().await;
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn listing_filters_and_pages_with_a_cursor() {
-    let f = fixture().await;
+async fn listing_filters_and_pages_with_a_cursor(backend: Backend) {
+    let f = fixture(backend).await;
     for n in 0..7 {
         let mut job = NewJob::new(
             if n % 2 == 0 { "record" } else { "spin" },
@@ -574,9 +633,8 @@ async fn listing_filters_and_pages_with_a_cursor() {
     assert!(store.list(&all, Some("garbage"), 5).await.is_err());
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn status_reads_stay_fast_while_cpu_bound_jobs_run() {
-    let f = fixture().await;
+async fn status_reads_stay_fast_while_cpu_bound_jobs_run(backend: Backend) {
+    let f = fixture(backend).await;
     let shutdown = CancellationToken::new();
     // Two CPU-bound jobs on two workers: both cores of this machine busy.
     let pool = WorkerPool::start(f.queue.clone(), 2, shutdown.clone());
@@ -625,9 +683,10 @@ async fn status_reads_stay_fast_while_cpu_bound_jobs_run() {
     pool.join().await;
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_worker_whose_lease_expired_and_was_reclaimed_can_no_longer_touch_the_job() {
-    let f = fixture().await;
+async fn a_worker_whose_lease_expired_and_was_reclaimed_can_no_longer_touch_the_job(
+    backend: Backend,
+) {
+    let f = fixture(backend).await;
     let store = f.queue.store();
     let job = f
         .queue
@@ -676,9 +735,10 @@ async fn a_worker_whose_lease_expired_and_was_reclaimed_can_no_longer_touch_the_
     assert_eq!(done.status, JobStatus::Succeeded);
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn an_expired_job_on_its_last_attempt_fails_and_an_expired_cancel_is_honoured() {
-    let f = fixture().await;
+async fn an_expired_job_on_its_last_attempt_fails_and_an_expired_cancel_is_honoured(
+    backend: Backend,
+) {
+    let f = fixture(backend).await;
     let store = f.queue.store();
     let short = Duration::from_millis(50);
     let mut last = NewJob::new("record", json!({}));
@@ -707,9 +767,10 @@ async fn an_expired_job_on_its_last_attempt_fails_and_an_expired_cancel_is_honou
     );
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn spawned_children_run_on_other_workers_and_cancelling_a_parent_cancels_its_child() {
-    let f = fixture().await;
+async fn spawned_children_run_on_other_workers_and_cancelling_a_parent_cancels_its_child(
+    backend: Backend,
+) {
+    let f = fixture(backend).await;
     let shutdown = CancellationToken::new();
     let pool = WorkerPool::start(f.queue.clone(), 2, shutdown.clone());
     let fanout = f
@@ -773,9 +834,8 @@ async fn spawned_children_run_on_other_workers_and_cancelling_a_parent_cancels_i
 /// Issue 16: a parent whose worker died is claimed again and redoes its children, so the
 /// children of the dead attempt (one running under the dead lease, one queued) are cancelled
 /// in that claim and no worker takes them over as orphans.
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_parent_claimed_again_cancels_the_children_of_its_dead_attempt() {
-    let f = fixture().await;
+async fn a_parent_claimed_again_cancels_the_children_of_its_dead_attempt(backend: Backend) {
+    let f = fixture(backend).await;
     let store = f.queue.store();
     let short = Duration::from_millis(1);
     let parent = store
@@ -813,9 +873,8 @@ async fn a_parent_claimed_again_cancels_the_children_of_its_dead_attempt() {
 /// Issue 15: a worker started with `--kinds` claims only those kinds, a due job of another
 /// kind waits for a worker that takes it (whatever its priority), and an expired job of
 /// another kind is not taken over either.
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_worker_taking_some_kinds_claims_only_those() {
-    let f = fixture().await;
+async fn a_worker_taking_some_kinds_claims_only_those(backend: Backend) {
+    let f = fixture(backend).await;
     let store = f.queue.store();
     let lease = Duration::from_millis(200);
     let mut urgent = NewJob::new("spin", json!({}));
@@ -858,7 +917,7 @@ async fn a_worker_taking_some_kinds_claims_only_those() {
     );
 
     // A pool started with the filter runs its kind and leaves the other queued.
-    let f = fixture().await;
+    let f = fixture(backend).await;
     let spin = f
         .queue
         .enqueue(NewJob::new("spin", json!({})))
@@ -886,3 +945,60 @@ async fn a_worker_taking_some_kinds_claims_only_those() {
     shutdown.cancel();
     pool.join().await;
 }
+
+/// On PostgreSQL idle workers do not poll: a notification wakes a worker of another process
+/// polling once a minute, so a job enqueued here starts within seconds, and a delayed job
+/// starts when it falls due (the worker sleeps until then), not at the next poll.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn postgres_wakes_idle_workers_of_other_processes_by_notification() {
+    let f = fixture(Backend::Postgres).await;
+    let mut child = spawn_child_worker_polling(&f, 1, Duration::from_secs(60));
+    // The child's worker has looked at the empty queue and gone idle.
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let now = f
+        .queue
+        .enqueue(NewJob::new("record", json!({ "n": 1 })))
+        .await
+        .unwrap();
+    wait_status(
+        &f.queue,
+        &now.id,
+        JobStatus::Succeeded,
+        Duration::from_secs(5),
+    )
+    .await;
+    let mut delayed = NewJob::new("record", json!({ "n": 2 }));
+    delayed.delay = Duration::from_millis(1500);
+    let delayed = f.queue.enqueue(delayed).await.unwrap();
+    wait_status(
+        &f.queue,
+        &delayed.id,
+        JobStatus::Succeeded,
+        Duration::from_secs(6),
+    )
+    .await;
+    let job = f.queue.get(&delayed.id).await.unwrap();
+    let waited_ms = job.started_at_ms.unwrap() - job.created_at_ms;
+    assert!(
+        waited_ms >= 1500,
+        "started {waited_ms} ms after enqueue, before it was due"
+    );
+    std::fs::write(f.dir.join("stop"), b"").unwrap();
+    assert!(child.wait().unwrap().success());
+}
+
+on_both_backends!(
+    two_hundred_jobs_over_four_workers_in_two_processes_each_succeed_exactly_once,
+    a_killed_worker_process_loses_its_job_which_runs_again_after_the_lease_expires,
+    cancelling_a_queued_job_is_immediate_and_a_running_one_stops_its_handler,
+    retries_back_off_exponentially_then_fail_with_the_last_error,
+    shutdown_hands_a_running_job_back_without_counting_the_attempt,
+    unknown_kinds_are_refused_and_a_pipeline_runs_its_stages_as_child_jobs_on_one_worker,
+    listing_filters_and_pages_with_a_cursor,
+    status_reads_stay_fast_while_cpu_bound_jobs_run,
+    a_worker_whose_lease_expired_and_was_reclaimed_can_no_longer_touch_the_job,
+    an_expired_job_on_its_last_attempt_fails_and_an_expired_cancel_is_honoured,
+    spawned_children_run_on_other_workers_and_cancelling_a_parent_cancels_its_child,
+    a_parent_claimed_again_cancels_the_children_of_its_dead_attempt,
+    a_worker_taking_some_kinds_claims_only_those,
+);

@@ -277,15 +277,15 @@ pub fn is_storage_full(error: &std::io::Error) -> bool {
     )
 }
 
-/// SQLite's result code when the database cannot grow (SQLITE_FULL).
-const SQLITE_FULL: &str = "13";
+/// The database's code when it cannot grow: SQLite's SQLITE_FULL, PostgreSQL's disk_full.
+const STORAGE_FULL_CODES: [&str; 2] = ["13", "53100"];
 
 impl From<StoreError> for ApiError {
     fn from(e: StoreError) -> Self {
         let full = match &e {
             StoreError::Io { source, .. } => is_storage_full(source),
             StoreError::Sqlx(sqlx::Error::Database(db)) => {
-                db.code().as_deref() == Some(SQLITE_FULL)
+                matches!(db.code().as_deref(), Some(code) if STORAGE_FULL_CODES.contains(&code))
             }
             StoreError::Sqlx(sqlx::Error::Io(source)) => is_storage_full(source),
             _ => false,
@@ -299,6 +299,7 @@ impl From<StoreError> for ApiError {
             StoreError::Migrate(_) => "store-migrate",
             StoreError::Io { .. } => "store-io",
             StoreError::Corrupt(_) => "store-corrupt",
+            StoreError::Unsupported(..) => "store-unsupported",
         };
         Self::internal(code, e)
     }

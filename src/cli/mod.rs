@@ -7,6 +7,7 @@ pub mod token;
 pub mod worker;
 
 use clap::{Parser, Subcommand};
+use terrasense::store::DatabaseUrl;
 
 mod backup;
 mod bench;
@@ -64,6 +65,14 @@ pub enum Command {
     Restore(backup::RestoreArgs),
     /// Removes blobs and folders that no row references (also done at `serve` start).
     Gc(backup::GcArgs),
+}
+
+#[derive(Debug, clap::Args)]
+pub struct DatabaseArg {
+    /// The metadata database: `postgres://USER:PASSWORD@HOST/DB` (several hosts share it) or
+    /// a SQLite file [default: `terrasense.db` in the data directory].
+    #[arg(long, env = "TERRASENSE_DATABASE", value_parser = DatabaseUrl::parse)]
+    pub database: Option<DatabaseUrl>,
 }
 
 #[derive(Debug, clap::Args)]

@@ -24,6 +24,8 @@ pub struct ServeArgs {
     /// Data directory: `terrasense.db` and `blobs/`.
     #[arg(long, default_value = "./data", env = "TERRASENSE_DATA_DIR")]
     pub data_dir: PathBuf,
+    #[command(flatten)]
+    pub database: super::DatabaseArg,
     /// Address to listen on.
     #[arg(long, default_value = "127.0.0.1:8080", env = "TERRASENSE_BIND")]
     pub bind: SocketAddr,
@@ -91,6 +93,7 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
         super::worker::require_weights()?;
     }
     let mut config = ServeConfig::new(args.data_dir, args.bind);
+    config.database = args.database.database;
     config.workers = args.workers;
     config.queue.lease = args.lease.duration();
     config.device = args.device;

@@ -46,13 +46,16 @@ pub struct DataDirArg {
     /// Data directory: `terrasense.db` and `blobs/`.
     #[arg(long, default_value = "./data", env = "TERRASENSE_DATA_DIR")]
     data_dir: PathBuf,
+    #[command(flatten)]
+    database: super::DatabaseArg,
 }
 
 pub fn run(args: TokenArgs) -> anyhow::Result<()> {
     let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
     let open = |data: &DataDirArg| {
         let dir = data.data_dir.clone();
-        async move { anyhow::Ok(DataDir::new(&dir).open().await?.0) }
+        let database = data.database.database.clone();
+        async move { anyhow::Ok(DataDir::new(&dir).open_with(database.as_ref()).await?.0) }
     };
     match args.command {
         TokenCommand::Create {

@@ -20,6 +20,8 @@ pub struct WorkerArgs {
     /// Data directory: `terrasense.db` and `blobs/`, shared with `serve`.
     #[arg(long, default_value = "./data", env = "TERRASENSE_DATA_DIR")]
     pub data_dir: PathBuf,
+    #[command(flatten)]
+    pub database: super::DatabaseArg,
     /// Jobs run at the same time by this process.
     #[arg(long, default_value_t = 1, env = "TERRASENSE_WORKERS")]
     pub workers: usize,
@@ -86,7 +88,7 @@ pub fn run(args: WorkerArgs) -> anyhow::Result<()> {
     runtime.block_on(async move {
         let data_dir = DataDir::new(&args.data_dir);
         let (db, blobs) = data_dir
-            .open()
+            .open_with(args.database.database.as_ref())
             .await
             .with_context(|| format!("opening the data directory {}", args.data_dir.display()))?;
         let env = StageEnv {

@@ -141,6 +141,12 @@ impl Queue {
         self.inner.wake.notified().await;
     }
 
+    /// Wakes this process's idle workers (a job was enqueued here or, told by PostgreSQL,
+    /// elsewhere).
+    pub(crate) fn wake_workers(&self) {
+        self.inner.wake.notify_waiters();
+    }
+
     /// Checks the kind, fills in its default attempts, stores the job and wakes a worker.
     pub async fn enqueue(&self, mut job: NewJob) -> Result<JobRecord, QueueError> {
         self.prepare(&mut job)?;

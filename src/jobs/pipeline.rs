@@ -83,7 +83,7 @@ const STAGES: [Stage; 6] = [
 
 async fn stored_stage(db: &Db, key: &str) -> Result<Option<(String, Value)>, sqlx::Error> {
     let row: Option<(String, String)> =
-        sqlx::query_as("SELECT job_id, result_json FROM pipeline_stages WHERE stage_key = ?")
+        sqlx::query_as("SELECT job_id, result_json FROM pipeline_stages WHERE stage_key = $1")
             .bind(key)
             .fetch_optional(&db.reader)
             .await?;
@@ -99,7 +99,9 @@ async fn record_stage(
 ) -> Result<(), crate::store::StoreError> {
     let mut tx = db.begin_write().await?;
     sqlx::query(
-        "INSERT OR REPLACE INTO pipeline_stages (stage_key, kind, job_id, result_json) VALUES (?, ?, ?, ?)",
+        "INSERT INTO pipeline_stages (stage_key, kind, job_id, result_json) VALUES ($1, $2, $3, $4) \
+         ON CONFLICT (stage_key) DO UPDATE SET kind = excluded.kind, job_id = excluded.job_id, \
+         result_json = excluded.result_json, created_at = excluded.created_at",
     )
     .bind(key)
     .bind(kind)
@@ -115,10 +117,13 @@ async fn record_stage(
 /// Whether the rows a stored result names still exist (a deleted model is not reused).
 async fn result_still_valid(db: &Db, result: &Value) -> Result<bool, sqlx::Error> {
     for (field, sql) in [
-        ("audio_model_id", "SELECT 1 FROM models WHERE id = ?"),
-        ("clustering_id", "SELECT 1 FROM clusterings WHERE id = ?"),
-        ("segmentation_model_id", "SELECT 1 FROM models WHERE id = ?"),
-        ("map_id", "SELECT 1 FROM maps WHERE id = ?"),
+        ("audio_model_id", "SELECT 1 FROM models WHERE id = $1"),
+        ("clustering_id", "SELECT 1 FROM clusterings WHERE id = $1"),
+        (
+            "segmentation_model_id",
+            "SELECT 1 FROM models WHERE id = $1",
+        ),
+        ("map_id", "SELECT 1 FROM maps WHERE id = $1"),
     ] {
         if let Some(id) = result.get(field).and_then(Value::as_str) {
             let found: Option<(i64,)> = sqlx::query_as(sql)
@@ -237,7 +242,7 @@ fn result_job_id(env: &StageEnv, ctx: &JobContext, kind: &str) -> Result<String,
     let row: Option<(String,)> = ctx
         .block_on(
             sqlx::query_as(
-                "SELECT id FROM jobs WHERE parent_id = ? AND kind = ? ORDER BY created_at DESC, rowid DESC LIMIT 1",
+                "SELECT id FROM jobs WHERE parent_id = $1 AND kind = $2 ORDER BY created_at DESC, rowid DESC LIMIT 1",
             )
             .bind(&ctx.job_id)
             .bind(kind)

@@ -6,7 +6,14 @@
 //! the queue without counting the attempt; `join` returns when every worker has stopped. A
 //! worker that dies without that (its process killed) just stops heartbeating: its lease runs
 //! out and another worker reclaims the job.
+//!
+//! Idle workers wake when this process enqueues a job. On SQLite they also poll for other
+//! processes' jobs; on PostgreSQL a listener (`LISTEN`) wakes them when any process enqueues
+//! or hands back a job, and between notifications they sleep until the next job falls due
+//! by the clock (a retry, a lease running out).
 
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 use std::time::Duration;
 
 use tokio::sync::watch;
@@ -16,7 +23,13 @@ use tokio_util::sync::CancellationToken;
 use super::context::{JobContext, Progress};
 use super::registry::JobError;
 use super::Queue;
-use crate::store::jobs::{Finish, JobRecord, JobStoreError, KindFilter, Lease};
+use crate::store::jobs::{
+    now_ms, Finish, JobRecord, JobStoreError, KindFilter, Lease, JOBS_CHANNEL,
+};
+
+/// The longest an idle worker on PostgreSQL sleeps between looks at the queue while it
+/// listens: a guard against a lost notification, not the way jobs are found.
+const MAX_IDLE_WAIT: Duration = Duration::from_secs(30);
 
 /// `hostname-pid`: worker `n` of this process is `hostname-pid-n`.
 pub fn worker_id_prefix() -> String {
@@ -50,15 +63,25 @@ impl WorkerPool {
         shutdown: CancellationToken,
     ) -> Self {
         let prefix = worker_id_prefix();
-        let handles = (0..workers)
+        let listening = Arc::new(AtomicBool::new(false));
+        let mut handles: Vec<JoinHandle<()>> = (0..workers)
             .map(|n| {
                 let queue = queue.clone();
                 let shutdown = shutdown.clone();
                 let owner = format!("{prefix}-{n}");
                 let kinds = kinds.clone();
-                tokio::spawn(async move { claim_loop(queue, owner, kinds, shutdown).await })
+                let listening = Arc::clone(&listening);
+                tokio::spawn(
+                    async move { claim_loop(queue, owner, kinds, listening, shutdown).await },
+                )
             })
             .collect();
+        if let Some(url) = queue.store().db().postgres_url().map(str::to_string) {
+            let shutdown = shutdown.clone();
+            handles.push(tokio::spawn(async move {
+                listen_for_jobs(queue, url, listening, shutdown).await
+            }));
+        }
         Self { handles, shutdown }
     }
 
@@ -76,7 +99,85 @@ impl WorkerPool {
     }
 }
 
-async fn claim_loop(queue: Queue, owner: String, kinds: KindFilter, shutdown: CancellationToken) {
+/// Wakes the workers on every notification of [`JOBS_CHANNEL`]; `listening` says whether
+/// notifications arrive now (the workers poll while they do not).
+async fn listen_for_jobs(
+    queue: Queue,
+    url: String,
+    listening: Arc<AtomicBool>,
+    shutdown: CancellationToken,
+) {
+    while !shutdown.is_cancelled() {
+        let connected = async {
+            let mut listener = sqlx::postgres::PgListener::connect(&url).await?;
+            // Reconnecting is ours, with a pause: the listener's own retries without one
+            // spin a core while the server is away.
+            listener.eager_reconnect(false);
+            listener.listen(JOBS_CHANNEL).await?;
+            Ok::<_, sqlx::Error>(listener)
+        };
+        let mut listener = match connected.await {
+            Ok(listener) => listener,
+            Err(e) => {
+                tracing::warn!(error = %e, "listening for jobs failed; polling meanwhile");
+                tokio::select! {
+                    _ = shutdown.cancelled() => {}
+                    _ = tokio::time::sleep(Duration::from_secs(5)) => {}
+                }
+                continue;
+            }
+        };
+        listening.store(true, Ordering::Relaxed);
+        // A look at the queue first: notifications sent before LISTEN are not delivered.
+        queue.wake_workers();
+        loop {
+            tokio::select! {
+                _ = shutdown.cancelled() => break,
+                received = listener.try_recv() => match received {
+                    Ok(Some(_)) => queue.wake_workers(),
+                    Ok(None) => {
+                        tracing::warn!("the job listener lost its connection");
+                        break;
+                    }
+                    Err(e) => {
+                        tracing::warn!(error = %e, "the job listener failed");
+                        break;
+                    }
+                },
+            }
+        }
+        listening.store(false, Ordering::Relaxed);
+    }
+}
+
+/// How long an idle worker waits before it looks at the queue again, unless woken: the poll
+/// interval, or while notifications arrive, until the next job falls due by the clock (the
+/// poll interval when one is due already: a due job of a kind this worker does not take).
+async fn idle_wait(queue: &Queue, listening: &AtomicBool) -> Duration {
+    let poll = queue.config().poll_interval;
+    if !listening.load(Ordering::Relaxed) {
+        return poll;
+    }
+    match queue.store().next_due_ms().await {
+        Ok(Some(due)) => match u64::try_from(due - now_ms()) {
+            Ok(ms) if ms > 0 => Duration::from_millis(ms).min(MAX_IDLE_WAIT),
+            _ => poll,
+        },
+        Ok(None) => MAX_IDLE_WAIT,
+        Err(e) => {
+            tracing::warn!(error = %e, "reading when the next job is due failed");
+            poll
+        }
+    }
+}
+
+async fn claim_loop(
+    queue: Queue,
+    owner: String,
+    kinds: KindFilter,
+    listening: Arc<AtomicBool>,
+    shutdown: CancellationToken,
+) {
     tracing::info!(worker = %owner, ?kinds, "worker started");
     let poll = queue.config().poll_interval;
     let lease = queue.config().lease;
@@ -87,10 +188,11 @@ async fn claim_loop(queue: Queue, owner: String, kinds: KindFilter, shutdown: Ca
                 run_claimed(&queue, job, &owner, &shutdown, None, OnShutdown::Release).await;
             }
             Ok(None) => {
+                let idle = idle_wait(&queue, &listening).await;
                 tokio::select! {
                     _ = shutdown.cancelled() => {}
                     _ = queue.wait_for_work() => {}
-                    _ = tokio::time::sleep(poll) => {}
+                    _ = tokio::time::sleep(idle) => {}
                 }
             }
             Err(e) => {

@@ -22,7 +22,7 @@ pub async fn get(
     params_key: &str,
 ) -> Result<Option<ArtifactRow>, StoreError> {
     Ok(sqlx::query_as::<_, ArtifactRow>(
-        "SELECT * FROM artifacts WHERE recording_id = ? AND stage = ? AND params_key = ?",
+        "SELECT * FROM artifacts WHERE recording_id = $1 AND stage = $2 AND params_key = $3",
     )
     .bind(recording_id)
     .bind(stage)
@@ -34,7 +34,7 @@ pub async fn get(
 /// Every artifact of a recording, newest first.
 pub async fn list(db: &Db, recording_id: &str) -> Result<Vec<ArtifactRow>, StoreError> {
     Ok(sqlx::query_as::<_, ArtifactRow>(
-        "SELECT * FROM artifacts WHERE recording_id = ? ORDER BY created_at DESC",
+        "SELECT * FROM artifacts WHERE recording_id = $1 ORDER BY created_at DESC",
     )
     .bind(recording_id)
     .fetch_all(&db.reader)
@@ -45,7 +45,8 @@ pub async fn list(db: &Db, recording_id: &str) -> Result<Vec<ArtifactRow>, Store
 pub async fn insert(db: &Db, row: &ArtifactRow) -> Result<(), StoreError> {
     let mut tx = db.begin_write().await?;
     sqlx::query(
-        "INSERT OR IGNORE INTO artifacts (recording_id, stage, params_key, params_json, path, summary_json) VALUES (?, ?, ?, ?, ?, ?)",
+        "INSERT INTO artifacts (recording_id, stage, params_key, params_json, path, summary_json) \
+         VALUES ($1, $2, $3, $4, $5, $6) ON CONFLICT DO NOTHING",
     )
     .bind(&row.recording_id)
     .bind(&row.stage)

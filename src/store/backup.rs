@@ -15,14 +15,13 @@
 //! file arrived.
 
 use std::path::{Path, PathBuf};
-use std::str::FromStr;
 
 use serde::{Deserialize, Serialize};
-use sqlx::sqlite::{SqliteConnectOptions, SqlitePoolOptions};
-use sqlx::SqlitePool;
+use sqlx::any::AnyPoolOptions;
+use sqlx::AnyPool;
 
 use super::blobs::io_err as io;
-use super::db::{Db, StoreError};
+use super::db::{utc_timestamp, Backend, Db, StoreError};
 use super::DataDir;
 
 /// The file a backup describes itself in.
@@ -59,19 +58,18 @@ fn require_empty(dir: &Path) -> Result<(), StoreError> {
 }
 
 /// A read-only pool on a database file (the snapshot or the restored copy).
-async fn open_read_only(path: &Path) -> Result<SqlitePool, StoreError> {
-    let options =
-        SqliteConnectOptions::from_str(&format!("sqlite://{}", path.display()))?.read_only(true);
-    Ok(SqlitePoolOptions::new()
+async fn open_read_only(path: &Path) -> Result<AnyPool, StoreError> {
+    sqlx::any::install_default_drivers();
+    Ok(AnyPoolOptions::new()
         .max_connections(1)
-        .connect_with(options)
+        .connect(&format!("sqlite://{}?mode=ro", path.display()))
         .await?)
 }
 
 /// Every path, relative to the data directory, that a database's rows reference: the blobs
 /// (recordings' archives and files) and the folders (versions, maps, stage artifacts).
 pub(super) async fn referenced_paths(
-    pool: &SqlitePool,
+    pool: &AnyPool,
 ) -> Result<(Vec<PathBuf>, Vec<PathBuf>), StoreError> {
     let hashes: Vec<(String,)> = sqlx::query_as(
         "SELECT blob_sha256 FROM recording_files UNION SELECT archive_sha256 FROM recordings \
@@ -174,16 +172,17 @@ fn take_referenced(
 /// Writes a consistent backup of the live `data` directory (whose open database is `db`)
 /// into `dest`, which must be new or empty.
 pub async fn backup(data: &DataDir, db: &Db, dest: &Path) -> Result<BackupManifest, StoreError> {
+    if db.backend() != Backend::Sqlite {
+        return Err(StoreError::Unsupported("backup", db.backend()));
+    }
     require_empty(dest)?;
     std::fs::create_dir_all(dest).map_err(io(dest))?;
     let snapshot = DataDir::new(dest).db_path();
     let target = snapshot
         .to_str()
         .ok_or_else(|| StoreError::Corrupt(format!("{} is not UTF-8", snapshot.display())))?;
-    let (created_at,): (String,) = sqlx::query_as("SELECT strftime('%Y-%m-%dT%H:%M:%fZ', 'now')")
-        .fetch_one(&db.reader)
-        .await?;
-    sqlx::query("VACUUM INTO ?")
+    let created_at = utc_timestamp(time::Duration::ZERO);
+    sqlx::query("VACUUM INTO $1")
         .bind(target)
         .execute(&db.reader)
         .await?;
@@ -245,9 +244,11 @@ pub async fn restore(from: &Path, data: &DataDir) -> Result<BackupManifest, Stor
             data.db_path().display()
         )));
     }
-    let (blobs, folders) = referenced_paths(&db.reader).await?;
     db.writer.close().await;
     db.reader.close().await;
+    let pool = open_read_only(&data.db_path()).await?;
+    let (blobs, folders) = referenced_paths(&pool).await?;
+    pool.close().await;
     if let Some(missing) = blobs
         .iter()
         .chain(&folders)

@@ -1,7 +1,7 @@
 //! Datasets: a named list of recordings with the number of terrain classes (K of the
 //! clustering) and the audio clip length that the method's stages use.
 
-use super::db::{Db, StoreError};
+use super::db::{Db, IntFlag, StoreError};
 use super::{page_fetch_limit, SeqPage, Sequenced};
 use crate::clustering::k_choice::KCriterion;
 
@@ -17,6 +17,7 @@ pub struct DatasetRow {
     /// when `num_classes` is the terrains' K.
     pub k_criterion: Option<String>,
     /// Whether new recordings uploaded to the dataset start an `adapt` job.
+    #[sqlx(try_from = "IntFlag")]
     pub auto_adapt: bool,
 }
 
@@ -111,7 +112,7 @@ macro_rules! select_dataset {
 
 async fn recording_ids(db: &Db, dataset_id: &str) -> Result<Vec<String>, StoreError> {
     let rows: Vec<(String,)> = sqlx::query_as(
-        "SELECT recording_id FROM dataset_recordings WHERE dataset_id = ? ORDER BY position",
+        "SELECT recording_id FROM dataset_recordings WHERE dataset_id = $1 ORDER BY position",
     )
     .bind(dataset_id)
     .fetch_all(&db.reader)
@@ -125,7 +126,7 @@ pub async fn create(db: &Db, new: &NewDataset) -> Result<CreateOutcome, StoreErr
     let id = uuid::Uuid::new_v4().to_string();
     let mut tx = db.begin_write().await?;
     for (index, recording_id) in new.recording_ids.iter().enumerate() {
-        let exists: Option<(i64,)> = sqlx::query_as("SELECT 1 FROM recordings WHERE id = ?")
+        let exists: Option<(i64,)> = sqlx::query_as("SELECT 1 FROM recordings WHERE id = $1")
             .bind(recording_id)
             .fetch_optional(&mut *tx)
             .await?;
@@ -138,19 +139,19 @@ pub async fn create(db: &Db, new: &NewDataset) -> Result<CreateOutcome, StoreErr
     }
     sqlx::query(
         "INSERT INTO datasets (id, name, num_classes, clip_seconds, k_criterion, auto_adapt) \
-         VALUES (?, ?, ?, ?, ?, ?)",
+         VALUES ($1, $2, $3, $4, $5, $6)",
     )
     .bind(&id)
     .bind(&new.name)
     .bind(i64::from(new.num_classes))
     .bind(new.clip_seconds)
     .bind(new.k_criterion.map(KCriterion::as_str))
-    .bind(new.auto_adapt)
+    .bind(i64::from(new.auto_adapt))
     .execute(&mut *tx)
     .await?;
     for (position, recording_id) in new.recording_ids.iter().enumerate() {
         sqlx::query(
-            "INSERT INTO dataset_recordings (dataset_id, recording_id, position) VALUES (?, ?, ?)",
+            "INSERT INTO dataset_recordings (dataset_id, recording_id, position) VALUES ($1, $2, $3)",
         )
         .bind(&id)
         .bind(recording_id)
@@ -173,8 +174,8 @@ pub async fn set_auto_adapt(
     auto_adapt: bool,
 ) -> Result<Option<Dataset>, StoreError> {
     let mut tx = db.begin_write().await?;
-    let changed = sqlx::query("UPDATE datasets SET auto_adapt = ? WHERE id = ?")
-        .bind(auto_adapt)
+    let changed = sqlx::query("UPDATE datasets SET auto_adapt = $1 WHERE id = $2")
+        .bind(i64::from(auto_adapt))
         .bind(id)
         .execute(&mut *tx)
         .await?
@@ -187,7 +188,7 @@ pub async fn set_auto_adapt(
 }
 
 pub async fn get(db: &Db, id: &str) -> Result<Option<Dataset>, StoreError> {
-    let row = sqlx::query_as::<_, DatasetRow>(select_dataset!("WHERE id = ?"))
+    let row = sqlx::query_as::<_, DatasetRow>(select_dataset!("WHERE id = $1"))
         .bind(id)
         .fetch_optional(&db.reader)
         .await?;
@@ -203,7 +204,7 @@ pub async fn get(db: &Db, id: &str) -> Result<Option<Dataset>, StoreError> {
 /// A page of datasets in creation order after `after_seq`.
 pub async fn list(db: &Db, after_seq: i64, limit: u32) -> Result<SeqPage<Dataset>, StoreError> {
     let rows =
-        sqlx::query_as::<_, DatasetRow>(select_dataset!("WHERE seq > ? ORDER BY seq LIMIT ?"))
+        sqlx::query_as::<_, DatasetRow>(select_dataset!("WHERE seq > $1 ORDER BY seq LIMIT $2"))
             .bind(after_seq)
             .bind(page_fetch_limit(limit))
             .fetch_all(&db.reader)

@@ -1,4 +1,5 @@
-//! SQL for the persistent job queue: the `jobs` table of `migrations/0001_jobs.sql`.
+//! SQL for the persistent job queue: the `jobs` table of `migrations/sqlite/0001_jobs.sql`
+//! (and of `migrations/postgres/0001_schema.sql`).
 //!
 //! Every stage of the method (preprocessing, embedding training, clustering, labelling,
 //! segmentation training, mapping) runs as a job. Workers in any process claim a job with a
@@ -10,10 +11,10 @@
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
 use serde::{Deserialize, Serialize};
-use sqlx::sqlite::SqliteRow;
-use sqlx::{Row, Sqlite, Transaction};
+use sqlx::any::AnyRow;
+use sqlx::{Any, Row, Transaction};
 
-use super::db::{Db, StoreError};
+use super::db::{Backend, Db, StoreError};
 
 /// The states of a job; `succeeded`, `failed` and `cancelled` are final.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -129,7 +130,7 @@ impl JobRecord {
         }
     }
 
-    fn from_row(row: &SqliteRow) -> Result<Self, JobStoreError> {
+    fn from_row(row: &AnyRow) -> Result<Self, JobStoreError> {
         let id: String = row.try_get("id")?;
         let status_text: String = row.try_get("status")?;
         let status = JobStatus::parse(&status_text).ok_or_else(|| JobStoreError::Corrupt {
@@ -308,6 +309,41 @@ fn ms(d: Duration) -> i64 {
 /// backoff instead of all in one millisecond.
 pub const BACKOFF_JITTER: f64 = 0.25;
 
+/// The PostgreSQL notification channel on which new and released jobs wake idle workers.
+pub const JOBS_CHANNEL: &str = "terrasense_jobs";
+
+/// The claim: the due job of the highest priority (the oldest first) becomes running under a
+/// new lease. A running job is due when its lease has run out, unless settling would end it
+/// (cancel requested, or no attempt left): claimers that skip settling pass over those.
+/// `$4` is the kinds' JSON array or NULL for any; `$tail` what follows the subselect's LIMIT.
+macro_rules! claim_sql {
+    ($kinds:literal, $tail:literal) => {
+        concat!(
+            "UPDATE jobs SET status = 'running', attempt = attempt + 1, lease_owner = $1,
+                 lease_expires_at = $3, heartbeat_at = $2, started_at = $2, updated_at = $2
+             WHERE id = (
+                 SELECT id FROM jobs
+                 WHERE ((status = 'queued' AND run_at <= $2)
+                        OR (status = 'running' AND lease_expires_at < $2
+                            AND cancel_requested = 0 AND attempt < max_attempts))
+                   AND ($4 IS NULL OR kind IN (SELECT value FROM ",
+            $kinds,
+            "))
+                 ORDER BY priority DESC, run_at, created_at, rowid
+                 LIMIT 1",
+            $tail,
+            ")
+             RETURNING *"
+        )
+    };
+}
+
+const CLAIM_SQLITE: &str = claim_sql!("json_each($4)", "");
+const CLAIM_POSTGRES: &str = claim_sql!(
+    "json_array_elements_text($4::json)",
+    " FOR UPDATE SKIP LOCKED"
+);
+
 /// The delay before retry number `attempt` + 1: `base · 2^attempt` less up to
 /// [`BACKOFF_JITTER`] of it, `u` in [0, 1) drawing how much; capped so it cannot overflow.
 pub fn backoff_ms(base: Duration, attempt: i64, u: f64) -> i64 {
@@ -335,7 +371,34 @@ impl JobStore {
     }
 
     pub async fn enqueue(&self, job: &NewJob) -> Result<JobRecord, JobStoreError> {
-        self.insert(job, None).await
+        let record = self.insert(job, None).await?;
+        self.notify_workers().await?;
+        Ok(record)
+    }
+
+    /// Wakes the idle workers of every process listening on PostgreSQL (`NOTIFY` on
+    /// [`JOBS_CHANNEL`]); on SQLite other processes find new jobs by polling.
+    async fn notify_workers(&self) -> Result<(), JobStoreError> {
+        if self.db.backend() == Backend::Postgres {
+            sqlx::query("SELECT pg_notify($1, '')")
+                .bind(JOBS_CHANNEL)
+                .execute(&self.db.writer)
+                .await?;
+        }
+        Ok(())
+    }
+
+    /// When the next job falls due by the clock alone (a retry's or a delayed job's
+    /// `run_at`, a running job's lease running out): what an idle worker woken by
+    /// notifications still has to wait for. `None` when nothing is queued or running.
+    pub async fn next_due_ms(&self) -> Result<Option<i64>, JobStoreError> {
+        let (due,): (Option<i64>,) = sqlx::query_as(
+            "SELECT MIN(t) FROM (SELECT MIN(run_at) AS t FROM jobs WHERE status = 'queued' \
+             UNION ALL SELECT MIN(lease_expires_at) FROM jobs WHERE status = 'running') AS due",
+        )
+        .fetch_one(&self.db.reader)
+        .await?;
+        Ok(due)
     }
 
     /// Inserts a job already claimed by `owner`: a parent running a stage inline creates its
@@ -370,7 +433,7 @@ impl JobStore {
             "INSERT INTO jobs (id, kind, payload, dataset_id, status, priority, run_at, attempt,
                  max_attempts, lease_owner, lease_expires_at, heartbeat_at, parent_id,
                  created_at, started_at, updated_at)
-             VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13, ?14, ?15, ?14)
+             VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14, $15, $14)
              RETURNING *",
         )
         .bind(id)
@@ -394,7 +457,7 @@ impl JobStore {
     }
 
     pub async fn get(&self, id: &str) -> Result<JobRecord, JobStoreError> {
-        let row = sqlx::query("SELECT * FROM jobs WHERE id = ?1")
+        let row = sqlx::query("SELECT * FROM jobs WHERE id = $1")
             .bind(id.to_string())
             .fetch_optional(&self.db.reader)
             .await?
@@ -419,11 +482,11 @@ impl JobStore {
         };
         let rows = sqlx::query(
             "SELECT * FROM jobs
-             WHERE (?1 IS NULL OR status = ?1) AND (?2 IS NULL OR kind = ?2)
-               AND (?3 IS NULL OR dataset_id = ?3) AND (?4 IS NULL OR parent_id = ?4)
-               AND (?5 IS NULL OR created_at < ?5 OR (created_at = ?5 AND id < ?6))
+             WHERE ($1 IS NULL OR status = $1) AND ($2 IS NULL OR kind = $2)
+               AND ($3 IS NULL OR dataset_id = $3) AND ($4 IS NULL OR parent_id = $4)
+               AND ($5 IS NULL OR created_at < $5 OR (created_at = $5 AND id < $6))
              ORDER BY created_at DESC, id DESC
-             LIMIT ?7",
+             LIMIT $7",
         )
         .bind(filter.status.map(JobStatus::as_str))
         .bind(filter.kind.clone())
@@ -458,8 +521,8 @@ impl JobStore {
             JobStatus::Queued => {
                 sqlx::query(
                     "UPDATE jobs SET status = 'cancelled', cancel_requested = 1,
-                         finished_at = ?2, updated_at = ?2
-                     WHERE id = ?1",
+                         finished_at = $2, updated_at = $2
+                     WHERE id = $1",
                 )
                 .bind(id.to_string())
                 .bind(now)
@@ -468,7 +531,7 @@ impl JobStore {
                 CancelOutcome::Cancelled
             }
             JobStatus::Running => {
-                sqlx::query("UPDATE jobs SET cancel_requested = 1, updated_at = ?2 WHERE id = ?1")
+                sqlx::query("UPDATE jobs SET cancel_requested = 1, updated_at = $2 WHERE id = $1")
                     .bind(id.to_string())
                     .bind(now)
                     .execute(&mut *tx)
@@ -492,7 +555,11 @@ impl JobStore {
         self.claim_kinds(owner, lease, &KindFilter::Any).await
     }
 
-    /// [`JobStore::claim`] among the jobs of the kinds `kinds` takes.
+    /// [`JobStore::claim`] among the jobs of the kinds `kinds` takes. On PostgreSQL concurrent
+    /// claimers skip each other's locked rows (`FOR UPDATE SKIP LOCKED`) instead of queueing on
+    /// the writers' lock; a claimer that reclaims a job whose children it must supersede takes
+    /// that lock, and should a writer hold it while waiting for the same job's row, the
+    /// server's deadlock detection fails one of the two (the worker's loop claims again).
     pub async fn claim_kinds(
         &self,
         owner: &str,
@@ -500,28 +567,28 @@ impl JobStore {
         kinds: &KindFilter,
     ) -> Result<Option<JobRecord>, JobStoreError> {
         let now = now_ms();
-        let mut tx = self.db.begin_write().await?;
-        settle_expired(&mut tx, now).await?;
-        let row = sqlx::query(
-            "UPDATE jobs SET status = 'running', attempt = attempt + 1, lease_owner = ?1,
-                 lease_expires_at = ?3, heartbeat_at = ?2, started_at = ?2, updated_at = ?2
-             WHERE id = (
-                 SELECT id FROM jobs
-                 WHERE ((status = 'queued' AND run_at <= ?2)
-                        OR (status = 'running' AND lease_expires_at < ?2))
-                   AND (?4 IS NULL OR kind IN (SELECT value FROM json_each(?4)))
-                 ORDER BY priority DESC, run_at, created_at, rowid
-                 LIMIT 1)
-             RETURNING *",
-        )
-        .bind(owner.to_string())
-        .bind(now)
-        .bind(now + ms(lease))
-        .bind(kinds.as_json())
-        .fetch_optional(&mut *tx)
-        .await?;
+        let mut tx = self.db.begin_row_locking().await?;
+        // Settling is housekeeping any claimer may do; on PostgreSQL the one that finds the
+        // writers' lock free does it, the others claim without waiting (the claim passes
+        // over the jobs that settling would end).
+        if self.db.try_lock_writers(&mut tx).await? {
+            settle_expired(&mut tx, now).await?;
+        }
+        let claim = match self.db.backend() {
+            Backend::Sqlite => CLAIM_SQLITE,
+            Backend::Postgres => CLAIM_POSTGRES,
+        };
+        let row = sqlx::query(claim)
+            .bind(owner.to_string())
+            .bind(now)
+            .bind(now + ms(lease))
+            .bind(kinds.as_json())
+            .fetch_optional(&mut *tx)
+            .await?;
         let job = row.as_ref().map(JobRecord::from_row).transpose()?;
         if let Some(job) = job.as_ref().filter(|j| j.attempt > 1) {
+            // A child of a previous attempt may be written by any writer: take their lock.
+            self.db.lock_writers(&mut tx).await?;
             supersede_children(&mut tx, &job.id, now).await?;
         }
         tx.commit().await?;
@@ -532,8 +599,8 @@ impl JobStore {
     pub async fn heartbeat(&self, lease: &Lease, extend: Duration) -> Result<bool, JobStoreError> {
         let now = now_ms();
         let row = sqlx::query(
-            "UPDATE jobs SET lease_expires_at = ?4, heartbeat_at = ?5, updated_at = ?5
-             WHERE id = ?1 AND lease_owner = ?2 AND attempt = ?3 AND status = 'running'
+            "UPDATE jobs SET lease_expires_at = $4, heartbeat_at = $5, updated_at = $5
+             WHERE id = $1 AND lease_owner = $2 AND attempt = $3 AND status = 'running'
              RETURNING cancel_requested",
         )
         .bind(lease.job_id.clone())
@@ -558,8 +625,8 @@ impl JobStore {
             return Err(JobStoreError::BadProgress(progress));
         }
         let done = sqlx::query(
-            "UPDATE jobs SET progress = ?4, stage = ?5, message = ?6, updated_at = ?7
-             WHERE id = ?1 AND lease_owner = ?2 AND attempt = ?3 AND status = 'running'",
+            "UPDATE jobs SET progress = $4, stage = $5, message = $6, updated_at = $7
+             WHERE id = $1 AND lease_owner = $2 AND attempt = $3 AND status = 'running'",
         )
         .bind(lease.job_id.clone())
         .bind(lease.owner.clone())
@@ -579,7 +646,7 @@ impl JobStore {
         let mut tx = self.db.begin_write().await?;
         let max_attempts: i64 = sqlx::query_scalar(
             "SELECT max_attempts FROM jobs
-             WHERE id = ?1 AND lease_owner = ?2 AND attempt = ?3 AND status = 'running'",
+             WHERE id = $1 AND lease_owner = $2 AND attempt = $3 AND status = 'running'",
         )
         .bind(lease.job_id.clone())
         .bind(lease.owner.clone())
@@ -590,18 +657,18 @@ impl JobStore {
         let id = lease.job_id.clone();
         let query = match how {
             Finish::Succeeded(result) => sqlx::query(
-                "UPDATE jobs SET status = 'succeeded', progress = 1, result = ?3,
-                     lease_owner = NULL, lease_expires_at = NULL, finished_at = ?1,
-                     updated_at = ?1
-                 WHERE id = ?2 RETURNING *",
+                "UPDATE jobs SET status = 'succeeded', progress = 1, result = $3,
+                     lease_owner = NULL, lease_expires_at = NULL, finished_at = $1,
+                     updated_at = $1
+                 WHERE id = $2 RETURNING *",
             )
             .bind(now)
             .bind(id)
             .bind(result.to_string()),
             Finish::Retry(error) if lease.attempt < max_attempts => sqlx::query(
-                "UPDATE jobs SET status = 'queued', run_at = ?1 + ?4, last_error = ?3,
-                     lease_owner = NULL, lease_expires_at = NULL, updated_at = ?1
-                 WHERE id = ?2 RETURNING *",
+                "UPDATE jobs SET status = 'queued', run_at = $1 + $4, last_error = $3,
+                     lease_owner = NULL, lease_expires_at = NULL, updated_at = $1
+                 WHERE id = $2 RETURNING *",
             )
             .bind(now)
             .bind(id)
@@ -612,17 +679,17 @@ impl JobStore {
                 rand::random::<f64>(),
             )),
             Finish::Retry(error) | Finish::Failed(error) => sqlx::query(
-                "UPDATE jobs SET status = 'failed', last_error = ?3, lease_owner = NULL,
-                     lease_expires_at = NULL, finished_at = ?1, updated_at = ?1
-                 WHERE id = ?2 RETURNING *",
+                "UPDATE jobs SET status = 'failed', last_error = $3, lease_owner = NULL,
+                     lease_expires_at = NULL, finished_at = $1, updated_at = $1
+                 WHERE id = $2 RETURNING *",
             )
             .bind(now)
             .bind(id)
             .bind(error),
             Finish::Cancelled => sqlx::query(
                 "UPDATE jobs SET status = 'cancelled', lease_owner = NULL,
-                     lease_expires_at = NULL, finished_at = ?1, updated_at = ?1
-                 WHERE id = ?2 RETURNING *",
+                     lease_expires_at = NULL, finished_at = $1, updated_at = $1
+                 WHERE id = $2 RETURNING *",
             )
             .bind(now)
             .bind(id),
@@ -638,8 +705,8 @@ impl JobStore {
         let now = now_ms();
         let done = sqlx::query(
             "UPDATE jobs SET status = 'queued', attempt = attempt - 1, lease_owner = NULL,
-                 lease_expires_at = NULL, run_at = ?4, updated_at = ?4
-             WHERE id = ?1 AND lease_owner = ?2 AND attempt = ?3 AND status = 'running'",
+                 lease_expires_at = NULL, run_at = $4, updated_at = $4
+             WHERE id = $1 AND lease_owner = $2 AND attempt = $3 AND status = 'running'",
         )
         .bind(lease.job_id.clone())
         .bind(lease.owner.clone())
@@ -647,7 +714,8 @@ impl JobStore {
         .bind(now)
         .execute(&self.db.writer)
         .await?;
-        lease_held(done.rows_affected(), lease)
+        lease_held(done.rows_affected(), lease)?;
+        self.notify_workers().await
     }
 
     /// The number of jobs in each state (every state present, zeros included).
@@ -691,10 +759,10 @@ impl JobStore {
 }
 
 async fn status_in(
-    tx: &mut Transaction<'static, Sqlite>,
+    tx: &mut Transaction<'static, Any>,
     id: &str,
 ) -> Result<JobStatus, JobStoreError> {
-    let text: String = sqlx::query_scalar("SELECT status FROM jobs WHERE id = ?1")
+    let text: String = sqlx::query_scalar("SELECT status FROM jobs WHERE id = $1")
         .bind(id.to_string())
         .fetch_optional(&mut **tx)
         .await?
@@ -708,14 +776,11 @@ async fn status_in(
 
 /// Running jobs whose worker vanished: cancelled if a cancel was asked for, failed if they
 /// have used all their attempts. The rest stay running-expired and are reclaimable.
-async fn settle_expired(
-    tx: &mut Transaction<'static, Sqlite>,
-    now: i64,
-) -> Result<(), JobStoreError> {
+async fn settle_expired(tx: &mut Transaction<'static, Any>, now: i64) -> Result<(), JobStoreError> {
     sqlx::query(
         "UPDATE jobs SET status = 'cancelled', lease_owner = NULL, lease_expires_at = NULL,
-             finished_at = ?1, updated_at = ?1
-         WHERE status = 'running' AND lease_expires_at < ?1 AND cancel_requested = 1",
+             finished_at = $1, updated_at = $1
+         WHERE status = 'running' AND lease_expires_at < $1 AND cancel_requested = 1",
     )
     .bind(now)
     .execute(&mut **tx)
@@ -723,8 +788,8 @@ async fn settle_expired(
     sqlx::query(
         "UPDATE jobs SET status = 'failed', lease_owner = NULL, lease_expires_at = NULL,
              last_error = 'the lease expired (worker lost) on the last attempt',
-             finished_at = ?1, updated_at = ?1
-         WHERE status = 'running' AND lease_expires_at < ?1 AND attempt >= max_attempts",
+             finished_at = $1, updated_at = $1
+         WHERE status = 'running' AND lease_expires_at < $1 AND attempt >= max_attempts",
     )
     .bind(now)
     .execute(&mut **tx)
@@ -737,7 +802,7 @@ async fn settle_expired(
 /// expired ones at once, before any worker can take them over as orphans; running ones (on a
 /// live worker elsewhere) are asked to stop.
 async fn supersede_children(
-    tx: &mut Transaction<'static, Sqlite>,
+    tx: &mut Transaction<'static, Any>,
     parent_id: &str,
     now: i64,
 ) -> Result<(), JobStoreError> {
@@ -745,17 +810,17 @@ async fn supersede_children(
         "UPDATE jobs SET status = 'cancelled', lease_owner = NULL, lease_expires_at = NULL,
              cancel_requested = 1,
              last_error = 'superseded: its parent job started again after its worker was lost',
-             finished_at = ?2, updated_at = ?2
-         WHERE parent_id = ?1
-           AND (status = 'queued' OR (status = 'running' AND lease_expires_at < ?2))",
+             finished_at = $2, updated_at = $2
+         WHERE parent_id = $1
+           AND (status = 'queued' OR (status = 'running' AND lease_expires_at < $2))",
     )
     .bind(parent_id)
     .bind(now)
     .execute(&mut **tx)
     .await?;
     sqlx::query(
-        "UPDATE jobs SET cancel_requested = 1, updated_at = ?2
-         WHERE parent_id = ?1 AND status = 'running'",
+        "UPDATE jobs SET cancel_requested = 1, updated_at = $2
+         WHERE parent_id = $1 AND status = 'running'",
     )
     .bind(parent_id)
     .bind(now)

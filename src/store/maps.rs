@@ -174,7 +174,7 @@ async fn insert(
     sqlx::query(
         "INSERT INTO maps (id, dataset_id, segmentation_model_id, job_id, resolution, origin_x, \
          origin_y, width, height, num_classes, fusion, path, metrics_json) \
-         VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+         VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13)",
     )
     .bind(id)
     .bind(&lineage.dataset_id)
@@ -270,7 +270,7 @@ fn write_folder(
 }
 
 pub async fn get(db: &Db, id: &str) -> Result<Option<MapRow>, StoreError> {
-    Ok(sqlx::query_as::<_, MapRow>(select_map!("WHERE id = ?"))
+    Ok(sqlx::query_as::<_, MapRow>(select_map!("WHERE id = $1"))
         .bind(id)
         .fetch_optional(&db.reader)
         .await?)
@@ -278,7 +278,7 @@ pub async fn get(db: &Db, id: &str) -> Result<Option<MapRow>, StoreError> {
 
 /// A page of maps in creation order after `after_seq`.
 pub async fn list(db: &Db, after_seq: i64, limit: u32) -> Result<SeqPage<MapRow>, StoreError> {
-    let rows = sqlx::query_as::<_, MapRow>(select_map!("WHERE seq > ? ORDER BY seq LIMIT ?"))
+    let rows = sqlx::query_as::<_, MapRow>(select_map!("WHERE seq > $1 ORDER BY seq LIMIT $2"))
         .bind(after_seq)
         .bind(page_fetch_limit(limit))
         .fetch_all(&db.reader)

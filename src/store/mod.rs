@@ -17,7 +17,7 @@ pub mod uploads;
 use std::path::{Path, PathBuf};
 
 pub use blobs::BlobStore;
-pub use db::{Db, StoreError};
+pub use db::{Backend, DatabaseUrl, Db, StoreError};
 
 /// A row with a creation sequence number: the key every listing pages on.
 pub trait Sequenced {
@@ -99,11 +99,23 @@ impl DataDir {
     /// Creates the directory if needed, opens the database (applying migrations) and the
     /// blob store.
     pub async fn open(&self) -> Result<(Db, BlobStore), StoreError> {
+        self.open_with(None).await
+    }
+
+    /// [`DataDir::open`] with the metadata in `database` instead of the directory's own
+    /// SQLite file when one is given.
+    pub async fn open_with(
+        &self,
+        database: Option<&DatabaseUrl>,
+    ) -> Result<(Db, BlobStore), StoreError> {
         std::fs::create_dir_all(&self.root).map_err(|source| StoreError::Io {
             path: self.root.display().to_string(),
             source,
         })?;
-        let db = Db::open(&self.db_path()).await?;
+        let db = match database {
+            Some(url) => Db::connect(url).await?,
+            None => Db::open(&self.db_path()).await?,
+        };
         let blobs = BlobStore::open(&self.blobs_dir())?;
         Ok((db, blobs))
     }

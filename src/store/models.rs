@@ -6,7 +6,7 @@ use serde::Serialize;
 
 pub use crate::audio::roughness::ClusterRoughness;
 
-use super::db::{Db, StoreError};
+use super::db::{Backend, Db, StoreError};
 use super::{page_fetch_limit, SeqPage, Sequenced};
 
 /// What a model version is a version of.
@@ -64,7 +64,7 @@ pub struct NewModel {
 pub async fn insert_model(db: &Db, new: &NewModel) -> Result<ModelRow, StoreError> {
     let mut tx = db.begin_write().await?;
     sqlx::query(
-        "INSERT INTO models (id, kind, dataset_id, job_id, parent_id, clustering_id, path, config_json, metrics_json) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+        "INSERT INTO models (id, kind, dataset_id, job_id, parent_id, clustering_id, path, config_json, metrics_json) VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9)",
     )
     .bind(&new.id)
     .bind(new.kind.as_str())
@@ -86,7 +86,7 @@ pub async fn insert_model(db: &Db, new: &NewModel) -> Result<ModelRow, StoreErro
 /// The version `id` of this kind (a segmentation id asked as audio is not found).
 pub async fn get_model(db: &Db, kind: ModelKind, id: &str) -> Result<Option<ModelRow>, StoreError> {
     Ok(
-        sqlx::query_as::<_, ModelRow>("SELECT * FROM models WHERE id = ? AND kind = ?")
+        sqlx::query_as::<_, ModelRow>("SELECT * FROM models WHERE id = $1 AND kind = $2")
             .bind(id)
             .bind(kind.as_str())
             .fetch_optional(&db.reader)
@@ -103,7 +103,7 @@ pub async fn list_models(
     limit: u32,
 ) -> Result<SeqPage<ModelRow>, StoreError> {
     let rows = sqlx::query_as::<_, ModelRow>(
-        "SELECT * FROM models WHERE kind = ? AND (? IS NULL OR dataset_id = ?) AND seq > ? ORDER BY seq LIMIT ?",
+        "SELECT * FROM models WHERE kind = $1 AND ($2 IS NULL OR dataset_id = $3) AND seq > $4 ORDER BY seq LIMIT $5",
     )
     .bind(kind.as_str())
     .bind(dataset_id)
@@ -122,7 +122,7 @@ pub async fn newest_model_id(
     dataset_id: &str,
 ) -> Result<Option<String>, StoreError> {
     let row: Option<(String,)> = sqlx::query_as(
-        "SELECT id FROM models WHERE kind = ? AND dataset_id = ? ORDER BY seq DESC LIMIT 1",
+        "SELECT id FROM models WHERE kind = $1 AND dataset_id = $2 ORDER BY seq DESC LIMIT 1",
     )
     .bind(kind.as_str())
     .bind(dataset_id)
@@ -133,11 +133,12 @@ pub async fn newest_model_id(
 
 /// The id of the newest clustering of a dataset.
 pub async fn newest_clustering_id(db: &Db, dataset_id: &str) -> Result<Option<String>, StoreError> {
-    let row: Option<(String,)> =
-        sqlx::query_as("SELECT id FROM clusterings WHERE dataset_id = ? ORDER BY seq DESC LIMIT 1")
-            .bind(dataset_id)
-            .fetch_optional(&db.reader)
-            .await?;
+    let row: Option<(String,)> = sqlx::query_as(
+        "SELECT id FROM clusterings WHERE dataset_id = $1 ORDER BY seq DESC LIMIT 1",
+    )
+    .bind(dataset_id)
+    .fetch_optional(&db.reader)
+    .await?;
     Ok(row.map(|(id,)| id))
 }
 
@@ -230,7 +231,7 @@ pub async fn insert_clustering(db: &Db, new: &NewClustering) -> Result<Clusterin
         .map_err(|e| StoreError::Corrupt(e.to_string()))?;
     let mut tx = db.begin_write().await?;
     sqlx::query(
-        "INSERT INTO clusterings (id, dataset_id, audio_model_id, job_id, num_classes, names_json, path, metrics_json, roughness_json) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+        "INSERT INTO clusterings (id, dataset_id, audio_model_id, job_id, num_classes, names_json, path, metrics_json, roughness_json) VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9)",
     )
     .bind(&new.id)
     .bind(&new.dataset_id)
@@ -245,7 +246,7 @@ pub async fn insert_clustering(db: &Db, new: &NewClustering) -> Result<Clusterin
     .await?;
     for a in &new.assignments {
         sqlx::query(
-            "INSERT INTO cluster_assignments (clustering_id, recording_id, clip_index, t_start, t_end, cluster, confidence) VALUES (?, ?, ?, ?, ?, ?, ?)",
+            "INSERT INTO cluster_assignments (clustering_id, recording_id, clip_index, t_start, t_end, cluster, confidence) VALUES ($1, $2, $3, $4, $5, $6, $7)",
         )
         .bind(&new.id)
         .bind(&a.recording_id)
@@ -265,7 +266,7 @@ pub async fn insert_clustering(db: &Db, new: &NewClustering) -> Result<Clusterin
 
 pub async fn get_clustering(db: &Db, id: &str) -> Result<Option<ClusteringRow>, StoreError> {
     Ok(
-        sqlx::query_as::<_, ClusteringRow>("SELECT * FROM clusterings WHERE id = ?")
+        sqlx::query_as::<_, ClusteringRow>("SELECT * FROM clusterings WHERE id = $1")
             .bind(id)
             .fetch_optional(&db.reader)
             .await?,
@@ -279,7 +280,7 @@ pub async fn list_clusterings(
     limit: u32,
 ) -> Result<SeqPage<ClusteringRow>, StoreError> {
     let rows = sqlx::query_as::<_, ClusteringRow>(
-        "SELECT * FROM clusterings WHERE (? IS NULL OR dataset_id = ?) AND seq > ? ORDER BY seq LIMIT ?",
+        "SELECT * FROM clusterings WHERE ($1 IS NULL OR dataset_id = $2) AND seq > $3 ORDER BY seq LIMIT $4",
     )
     .bind(dataset_id)
     .bind(dataset_id)
@@ -296,7 +297,7 @@ pub async fn set_names(
     id: &str,
     names: &[Option<String>],
 ) -> Result<Option<ClusteringRow>, StoreError> {
-    let sql = "UPDATE clusterings SET names_json = ? WHERE id = ?";
+    let sql = "UPDATE clusterings SET names_json = $1 WHERE id = $2";
     update_clustering(db, id, sql, names).await
 }
 
@@ -329,7 +330,7 @@ pub async fn set_costs(
     id: &str,
     costs: &ClusterCosts,
 ) -> Result<Option<ClusteringRow>, StoreError> {
-    let sql = "UPDATE clusterings SET costs_json = ? WHERE id = ?";
+    let sql = "UPDATE clusterings SET costs_json = $1 WHERE id = $2";
     update_clustering(db, id, sql, costs).await
 }
 
@@ -344,7 +345,7 @@ pub async fn assignments(
         "SELECT a.recording_id, a.clip_index, a.t_start, a.t_end, a.cluster, a.confidence FROM cluster_assignments a \
          JOIN clusterings c ON c.id = a.clustering_id \
          LEFT JOIN dataset_recordings d ON d.dataset_id = c.dataset_id AND d.recording_id = a.recording_id \
-         WHERE a.clustering_id = ? AND (? IS NULL OR a.recording_id = ?) \
+         WHERE a.clustering_id = $1 AND ($2 IS NULL OR a.recording_id = $3) \
          ORDER BY d.position, a.recording_id, a.clip_index",
     )
     .bind(clustering_id)
@@ -357,7 +358,7 @@ pub async fn assignments(
 /// Cluster sizes of a clustering, by cluster index.
 pub async fn cluster_sizes(db: &Db, clustering: &ClusteringRow) -> Result<Vec<u64>, StoreError> {
     let rows: Vec<(i64, i64)> = sqlx::query_as(
-        "SELECT cluster, COUNT(*) FROM cluster_assignments WHERE clustering_id = ? GROUP BY cluster",
+        "SELECT cluster, COUNT(*) FROM cluster_assignments WHERE clustering_id = $1 GROUP BY cluster",
     )
     .bind(&clustering.id)
     .fetch_all(&db.reader)
@@ -410,19 +411,26 @@ pub async fn newest_cluster_counts(
         serde_json::to_string(recording_ids).map_err(|e| StoreError::Corrupt(e.to_string()))?;
     // Each (recording, clustering) pair is a seek on the assignments' primary key, which has
     // no index by recording alone; CROSS JOIN keeps that order.
-    let rows: Vec<(String, String, i64, i64)> = sqlx::query_as(
-        "WITH newest AS (SELECT r.value AS recording_id, MAX(c.seq) AS seq \
-             FROM json_each(?) r CROSS JOIN clusterings c WHERE EXISTS (SELECT 1 FROM \
-             cluster_assignments a WHERE a.clustering_id = c.id AND a.recording_id = r.value) \
-             GROUP BY r.value) \
-         SELECT n.recording_id, c.id, a.cluster, COUNT(*) FROM newest n \
-         CROSS JOIN clusterings c CROSS JOIN cluster_assignments a \
-         WHERE c.seq = n.seq AND a.clustering_id = c.id AND a.recording_id = n.recording_id \
-         GROUP BY n.recording_id, c.id, a.cluster",
-    )
-    .bind(ids)
-    .fetch_all(&db.reader)
-    .await?;
+    macro_rules! newest_counts {
+        ($ids:literal) => {
+            concat!(
+                "WITH newest AS (SELECT r.value AS recording_id, MAX(c.seq) AS seq FROM ",
+                $ids,
+                " CROSS JOIN clusterings c WHERE EXISTS (SELECT 1 FROM cluster_assignments a \
+                 WHERE a.clustering_id = c.id AND a.recording_id = r.value) GROUP BY r.value) \
+                 SELECT n.recording_id, c.id, a.cluster, COUNT(*) FROM newest n \
+                 CROSS JOIN clusterings c CROSS JOIN cluster_assignments a \
+                 WHERE c.seq = n.seq AND a.clustering_id = c.id \
+                 AND a.recording_id = n.recording_id GROUP BY n.recording_id, c.id, a.cluster"
+            )
+        };
+    }
+    let sql = match db.backend() {
+        Backend::Sqlite => newest_counts!("json_each($1) r"),
+        Backend::Postgres => newest_counts!("json_array_elements_text($1::json) AS r(value)"),
+    };
+    let rows: Vec<(String, String, i64, i64)> =
+        sqlx::query_as(sql).bind(ids).fetch_all(&db.reader).await?;
     let mut clusterings: std::collections::HashMap<String, ClusteringRow> = Default::default();
     let mut out: std::collections::HashMap<String, (ClusteringRow, Vec<u64>)> = Default::default();
     for (recording_id, clustering_id, cluster, count) in rows {
@@ -454,7 +462,7 @@ mod tests {
         sqlx::query(
             "INSERT INTO recordings (id, archive_sha256, archive_size, archive_format, robot_id, \
              manifest_json, bev_json, bev_source, clips, frames, skipped_clips, skipped_frames, \
-             summary_json) VALUES (?, ?, 1, 'tar', 'r', '{}', '{}', 'manifest', 4, 4, 0, 0, '{}')",
+             summary_json) VALUES ($1, $2, 1, 'tar', 'r', '{}', '{}', 'manifest', 4, 4, 0, 0, '{}')",
         )
         .bind(id)
         .bind(format!("sha-{id}"))

@@ -92,7 +92,7 @@ macro_rules! select_recording {
 
 pub async fn get(db: &Db, id: &str) -> Result<Option<RecordingRow>, StoreError> {
     Ok(
-        sqlx::query_as::<_, RecordingRow>(select_recording!("WHERE id = ?"))
+        sqlx::query_as::<_, RecordingRow>(select_recording!("WHERE id = $1"))
             .bind(id)
             .fetch_optional(&db.reader)
             .await?,
@@ -101,7 +101,7 @@ pub async fn get(db: &Db, id: &str) -> Result<Option<RecordingRow>, StoreError> 
 
 pub async fn find_by_archive(db: &Db, sha256: &str) -> Result<Option<RecordingRow>, StoreError> {
     Ok(
-        sqlx::query_as::<_, RecordingRow>(select_recording!("WHERE archive_sha256 = ?"))
+        sqlx::query_as::<_, RecordingRow>(select_recording!("WHERE archive_sha256 = $1"))
             .bind(sha256)
             .fetch_optional(&db.reader)
             .await?,
@@ -114,19 +114,20 @@ pub async fn list(
     after_seq: i64,
     limit: u32,
 ) -> Result<SeqPage<RecordingRow>, StoreError> {
-    let rows =
-        sqlx::query_as::<_, RecordingRow>(select_recording!("WHERE seq > ? ORDER BY seq LIMIT ?"))
-            .bind(after_seq)
-            .bind(page_fetch_limit(limit))
-            .fetch_all(&db.reader)
-            .await?;
+    let rows = sqlx::query_as::<_, RecordingRow>(select_recording!(
+        "WHERE seq > $1 ORDER BY seq LIMIT $2"
+    ))
+    .bind(after_seq)
+    .bind(page_fetch_limit(limit))
+    .fetch_all(&db.reader)
+    .await?;
     Ok(SeqPage::from_overfetch(rows, limit))
 }
 
 /// The files of a recording, by path.
 pub async fn files(db: &Db, id: &str) -> Result<Vec<RecordingFile>, StoreError> {
     Ok(sqlx::query_as::<_, RecordingFile>(
-        "SELECT path, blob_sha256, size FROM recording_files WHERE recording_id = ? ORDER BY path",
+        "SELECT path, blob_sha256, size FROM recording_files WHERE recording_id = $1 ORDER BY path",
     )
     .bind(id)
     .fetch_all(&db.reader)
@@ -229,8 +230,8 @@ fn remove_blobs(blobs: &BlobStore, hashes: &[BlobHash]) {
     }
 }
 
-fn is_unique_violation(e: &sqlx::Error) -> bool {
-    matches!(e, sqlx::Error::Database(db) if db.is_unique_violation())
+fn is_unique_violation(e: &StoreError) -> bool {
+    matches!(e, StoreError::Sqlx(sqlx::Error::Database(db)) if db.is_unique_violation())
 }
 
 async fn insert_rows(
@@ -238,12 +239,12 @@ async fn insert_rows(
     id: &str,
     new: &NewRecording,
     files: &[StoredFile],
-) -> Result<(), sqlx::Error> {
-    let mut tx = db.writer.begin_with("BEGIN IMMEDIATE").await?;
+) -> Result<(), StoreError> {
+    let mut tx = db.begin_write().await?;
     sqlx::query(
         "INSERT INTO recordings (id, archive_sha256, archive_size, archive_format, robot_id, \
          name, manifest_json, bev_json, bev_source, clips, frames, skipped_clips, \
-         skipped_frames, summary_json) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+         skipped_frames, summary_json) VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14)",
     )
     .bind(id)
     .bind(&new.archive_sha256)
@@ -263,7 +264,7 @@ async fn insert_rows(
     .await?;
     for (path, hash, size) in files {
         sqlx::query(
-            "INSERT INTO recording_files (recording_id, path, blob_sha256, size) VALUES (?, ?, ?, ?)",
+            "INSERT INTO recording_files (recording_id, path, blob_sha256, size) VALUES ($1, $2, $3, $4)",
         )
         .bind(id)
         .bind(path)
@@ -272,7 +273,7 @@ async fn insert_rows(
         .execute(&mut *tx)
         .await?;
     }
-    tx.commit().await
+    Ok(tx.commit().await?)
 }
 
 /// Stores a validated bundle: the archive (the upload's temp file) and every file under
@@ -314,7 +315,7 @@ pub async fn store(
                     return Ok(StoreOutcome::Existing(existing));
                 }
             }
-            return Err(e.into());
+            return Err(e);
         }
     }
     let row = get(db, &id)
@@ -342,7 +343,7 @@ pub async fn delete(
     let _guard = blob_lock.lock().await;
     let mut tx = db.begin_write().await?;
     let archive: Option<(String,)> =
-        sqlx::query_as("SELECT archive_sha256 FROM recordings WHERE id = ?")
+        sqlx::query_as("SELECT archive_sha256 FROM recordings WHERE id = $1")
             .bind(id)
             .fetch_optional(&mut *tx)
             .await?;
@@ -350,7 +351,7 @@ pub async fn delete(
         return Ok(DeleteOutcome::NotFound);
     };
     let datasets: Vec<(String,)> = sqlx::query_as(
-        "SELECT dataset_id FROM dataset_recordings WHERE recording_id = ? ORDER BY dataset_id",
+        "SELECT dataset_id FROM dataset_recordings WHERE recording_id = $1 ORDER BY dataset_id",
     )
     .bind(id)
     .fetch_all(&mut *tx)
@@ -361,7 +362,7 @@ pub async fn delete(
         ));
     }
     let mut hashes: Vec<String> = sqlx::query_as::<_, (String,)>(
-        "SELECT blob_sha256 FROM recording_files WHERE recording_id = ?",
+        "SELECT blob_sha256 FROM recording_files WHERE recording_id = $1",
     )
     .bind(id)
     .fetch_all(&mut *tx)
@@ -372,15 +373,15 @@ pub async fn delete(
     hashes.push(archive);
     hashes.sort();
     hashes.dedup();
-    sqlx::query("DELETE FROM recordings WHERE id = ?")
+    sqlx::query("DELETE FROM recordings WHERE id = $1")
         .bind(id)
         .execute(&mut *tx)
         .await?;
     let mut unreferenced = Vec::new();
     for hash in &hashes {
         let (uses,): (i64,) = sqlx::query_as(
-            "SELECT (SELECT COUNT(*) FROM recording_files WHERE blob_sha256 = ?1) \
-             + (SELECT COUNT(*) FROM recordings WHERE archive_sha256 = ?1)",
+            "SELECT (SELECT COUNT(*) FROM recording_files WHERE blob_sha256 = $1) \
+             + (SELECT COUNT(*) FROM recordings WHERE archive_sha256 = $1)",
         )
         .bind(hash)
         .fetch_one(&mut *tx)

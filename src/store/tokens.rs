@@ -7,7 +7,7 @@ use std::str::FromStr;
 use rand::RngCore;
 use sha2::{Digest, Sha256};
 
-use super::db::{Db, StoreError};
+use super::db::{utc_timestamp, Db, StoreError};
 
 /// What a token may do. Scopes are independent: `admin` does not imply `read` or `upload`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -120,16 +120,13 @@ pub async fn create_token_expiring(
     let id = uuid::Uuid::new_v4().to_string();
     let mut tx = db.begin_write().await?;
     let (expires_at,): (Option<String>,) = sqlx::query_as(
-        "INSERT INTO tokens (id, token_sha256, scopes, expires_at) VALUES (?, ?, ?, \
-         CASE WHEN ? IS NULL THEN NULL \
-         ELSE strftime('%Y-%m-%dT%H:%M:%fZ', 'now', '+' || ? || ' days') END) \
+        "INSERT INTO tokens (id, token_sha256, scopes, expires_at) VALUES ($1, $2, $3, $4) \
          RETURNING expires_at",
     )
     .bind(&id)
     .bind(token_sha256(&secret))
     .bind(join_scopes(scopes))
-    .bind(expires_in_days)
-    .bind(expires_in_days)
+    .bind(expires_in_days.map(|days| utc_timestamp(time::Duration::days(i64::from(days)))))
     .fetch_one(&mut *tx)
     .await?;
     tx.commit().await?;
@@ -181,9 +178,10 @@ pub async fn revoke_token(db: &Db, id: &str) -> Result<bool, StoreError> {
     let mut tx = db.begin_write().await?;
     let done = sqlx::query(
         "UPDATE tokens SET revoked_at = COALESCE(revoked_at, \
-         strftime('%Y-%m-%dT%H:%M:%fZ', 'now')) WHERE id = ?",
+         $2) WHERE id = $1",
     )
     .bind(id)
+    .bind(utc_timestamp(time::Duration::ZERO))
     .execute(&mut *tx)
     .await?;
     tx.commit().await?;
@@ -193,10 +191,11 @@ pub async fn revoke_token(db: &Db, id: &str) -> Result<bool, StoreError> {
 /// The scopes of a live token: `None` when no such token exists, or it is revoked or expired.
 pub async fn lookup_token(db: &Db, token: &str) -> Result<Option<Vec<Scope>>, StoreError> {
     let row: Option<(String,)> = sqlx::query_as(
-        "SELECT scopes FROM tokens WHERE token_sha256 = ? AND revoked_at IS NULL \
-         AND (expires_at IS NULL OR expires_at > strftime('%Y-%m-%dT%H:%M:%fZ', 'now'))",
+        "SELECT scopes FROM tokens WHERE token_sha256 = $1 AND revoked_at IS NULL \
+         AND (expires_at IS NULL OR expires_at > $2)",
     )
     .bind(token_sha256(token))
+    .bind(utc_timestamp(time::Duration::ZERO))
     .fetch_optional(&db.reader)
     .await?;
     match row {

@@ -11,7 +11,7 @@ use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use super::blobs::io_err;
-use super::db::{Db, StoreError};
+use super::db::{utc_timestamp, Db, StoreError};
 
 /// An upload's id: 32 lower-case hex digits, so that it is safe as a file name.
 #[derive(Debug, Clone, PartialEq, Eq, Hash)]
@@ -205,7 +205,7 @@ pub async fn create(db: &Db, files: &UploadFiles, new: NewUpload) -> Result<Uplo
     let path = files.path_of(&id);
     std::fs::File::create_new(&path).map_err(io_err(&path))?;
     let inserted = sqlx::query(
-        "INSERT INTO uploads (id, length, content_type, query, file_name) VALUES (?, ?, ?, ?, ?)",
+        "INSERT INTO uploads (id, length, content_type, query, file_name) VALUES ($1, $2, $3, $4, $5)",
     )
     .bind(id.as_str())
     .bind(to_i64(new.length)?)
@@ -228,7 +228,7 @@ pub async fn create(db: &Db, files: &UploadFiles, new: NewUpload) -> Result<Uplo
 }
 
 pub async fn get(db: &Db, id: &UploadId) -> Result<Option<Upload>, StoreError> {
-    let row: Option<UploadRow> = sqlx::query_as(select_uploads!("WHERE id = ?"))
+    let row: Option<UploadRow> = sqlx::query_as(select_uploads!("WHERE id = $1"))
         .bind(id.as_str())
         .fetch_optional(&db.reader)
         .await?;
@@ -240,14 +240,15 @@ pub async fn get(db: &Db, id: &UploadId) -> Result<Option<Upload>, StoreError> {
 /// row is no longer at `from` or not receiving (another request got there first).
 pub async fn advance(db: &Db, id: &UploadId, from: u64, to: u64) -> Result<bool, StoreError> {
     let updated = sqlx::query(
-        "UPDATE uploads SET received = ?1, \
-         status = CASE WHEN ?1 = length THEN 'ingesting' ELSE status END, \
-         touched_at = strftime('%Y-%m-%dT%H:%M:%fZ', 'now') \
-         WHERE id = ?2 AND received = ?3 AND status = 'receiving'",
+        "UPDATE uploads SET received = $1, \
+         status = CASE WHEN $1 = length THEN 'ingesting' ELSE status END, \
+         touched_at = $4 \
+         WHERE id = $2 AND received = $3 AND status = 'receiving'",
     )
     .bind(to_i64(to)?)
     .bind(id.as_str())
     .bind(to_i64(from)?)
+    .bind(utc_timestamp(time::Duration::ZERO))
     .execute(&db.writer)
     .await?;
     Ok(updated.rows_affected() == 1)
@@ -262,12 +263,13 @@ pub async fn finish(
     outcome_json: &str,
 ) -> Result<(), StoreError> {
     sqlx::query(
-        "UPDATE uploads SET status = ?, outcome_json = ?, \
-         touched_at = strftime('%Y-%m-%dT%H:%M:%fZ', 'now') WHERE id = ? AND status = 'ingesting'",
+        "UPDATE uploads SET status = $1, outcome_json = $2, \
+         touched_at = $4 WHERE id = $3 AND status = 'ingesting'",
     )
     .bind(status.as_str())
     .bind(outcome_json)
     .bind(id.as_str())
+    .bind(utc_timestamp(time::Duration::ZERO))
     .execute(&db.writer)
     .await?;
     files.remove(id)
@@ -288,7 +290,7 @@ pub async fn delete(
     files: &UploadFiles,
     id: &UploadId,
 ) -> Result<DeleteOutcome, StoreError> {
-    let deleted = sqlx::query("DELETE FROM uploads WHERE id = ? AND status != 'ingesting'")
+    let deleted = sqlx::query("DELETE FROM uploads WHERE id = $1 AND status != 'ingesting'")
         .bind(id.as_str())
         .execute(&db.writer)
         .await?;
@@ -319,12 +321,11 @@ pub async fn sweep_expired(
     files: &UploadFiles,
     max_idle: Duration,
 ) -> Result<usize, StoreError> {
-    let idle_s = format!("-{:.3} seconds", max_idle.as_secs_f64());
+    let idle = time::Duration::try_from(max_idle).unwrap_or(time::Duration::MAX);
     let expired: Vec<(String,)> = sqlx::query_as(
-        "DELETE FROM uploads WHERE status != 'ingesting' \
-         AND touched_at < strftime('%Y-%m-%dT%H:%M:%fZ', 'now', ?) RETURNING id",
+        "DELETE FROM uploads WHERE status != 'ingesting' AND touched_at < $1 RETURNING id",
     )
-    .bind(&idle_s)
+    .bind(utc_timestamp(-idle))
     .fetch_all(&db.writer)
     .await?;
     for (id,) in &expired {

@@ -1,6 +1,10 @@
 //! Shared fixtures of the API tests: a real server on an ephemeral port over a real SQLite
 //! file in a temp dir, tokens of each scope, a tiny synthetic recording bundle (64×48 camera,
 //! 3 s of 8 kHz audio, 6 frames, a straight trajectory) and archive writers.
+//!
+//! With `TERRASENSE_TEST_BACKEND=postgres` every server keeps its metadata in a throwaway
+//! PostgreSQL cluster of its own instead (`pg_support`); `make test` runs the core API suites
+//! so as well as on SQLite.
 
 #![allow(dead_code)]
 
@@ -11,6 +15,19 @@ use std::path::{Path, PathBuf};
 
 use terrasense::service::{BoundService, ServeConfig};
 use terrasense::store::tokens::{create_token, Scope};
+use terrasense::store::DatabaseUrl;
+
+#[path = "../pg_support/mod.rs"]
+mod pg_support;
+
+/// The metadata backend the servers of this run use (`TERRASENSE_TEST_BACKEND`).
+pub fn on_postgres() -> bool {
+    match std::env::var("TERRASENSE_TEST_BACKEND").as_deref() {
+        Ok("postgres") => true,
+        Ok("sqlite") | Err(_) => false,
+        Ok(other) => panic!("TERRASENSE_TEST_BACKEND={other:?}: expected sqlite or postgres"),
+    }
+}
 
 pub struct TestServer {
     pub addr: SocketAddr,
@@ -23,6 +40,8 @@ pub struct TestServer {
     pub db: terrasense::store::db::Db,
     shutdown: Option<tokio::sync::oneshot::Sender<()>>,
     task: Option<tokio::task::JoinHandle<()>>,
+    /// Last: the server outlives the service's connections.
+    _cluster: Option<pg_support::PgCluster>,
 }
 
 impl TestServer {
@@ -41,6 +60,10 @@ impl TestServer {
     ) -> Self {
         let mut config = ServeConfig::new(data_dir.path(), "127.0.0.1:0".parse().unwrap());
         config.workers = 0;
+        let cluster = on_postgres().then(pg_support::PgCluster::start);
+        if let Some(cluster) = &cluster {
+            config.database = Some(DatabaseUrl::parse(&cluster.url()).unwrap());
+        }
         configure(&mut config);
         let service = BoundService::bind(config).await.unwrap();
         let addr = service.local_addr().unwrap();
@@ -71,6 +94,7 @@ impl TestServer {
             db,
             shutdown: Some(tx),
             task: Some(task),
+            _cluster: cluster,
         }
     }
 
@@ -108,16 +132,31 @@ impl TestServer {
             .unwrap()
     }
 
+    /// A second handle on the server's store (data directory and database), as a separate
+    /// worker process would open it.
+    pub async fn open_store(
+        &self,
+    ) -> (
+        terrasense::store::DataDir,
+        terrasense::store::Db,
+        terrasense::store::BlobStore,
+    ) {
+        let data_dir = terrasense::store::DataDir::new(self.data_dir.path());
+        let database = self
+            ._cluster
+            .as_ref()
+            .map(|c| DatabaseUrl::parse(&c.url()).unwrap());
+        let (db, blobs) = data_dir.open_with(database.as_ref()).await.unwrap();
+        (data_dir, db, blobs)
+    }
+
     pub fn blobs_dir(&self) -> PathBuf {
         self.data_dir.path().join("blobs")
     }
 
     /// Rows, blob files and temp files: what a rejected upload must leave unchanged.
     pub async fn snapshot(&self) -> Snapshot {
-        let db_path = self.data_dir.path().join("terrasense.db");
-        let pool = sqlx::SqlitePool::connect(&format!("sqlite://{}?mode=ro", db_path.display()))
-            .await
-            .unwrap();
+        let pool = &self.db.reader;
         let mut rows = BTreeMap::new();
         for table in [
             "recordings",
@@ -127,12 +166,11 @@ impl TestServer {
         ] {
             let sql = format!("SELECT COUNT(*) FROM {table}");
             let (n,): (i64,) = sqlx::query_as(sqlx::AssertSqlSafe(sql))
-                .fetch_one(&pool)
+                .fetch_one(pool)
                 .await
                 .unwrap();
             rows.insert(table.to_string(), n);
         }
-        pool.close().await;
         let mut blobs = Vec::new();
         let mut tmp = Vec::new();
         walk(&self.blobs_dir(), &self.blobs_dir(), &mut blobs, &mut tmp);
