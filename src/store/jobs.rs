@@ -338,6 +338,12 @@ macro_rules! claim_sql {
     };
 }
 
+/// The attempts of the job `$1` if `$2` holds its lease for attempt `$3`.
+const LEASED_ATTEMPTS: &str = "SELECT max_attempts FROM jobs \
+     WHERE id = $1 AND lease_owner = $2 AND attempt = $3 AND status = 'running'";
+const LEASED_ATTEMPTS_LOCKED: &str = "SELECT max_attempts FROM jobs \
+     WHERE id = $1 AND lease_owner = $2 AND attempt = $3 AND status = 'running' FOR UPDATE";
+
 const CLAIM_SQLITE: &str = claim_sql!("json_each($4)", "");
 const CLAIM_POSTGRES: &str = claim_sql!(
     "json_array_elements_text($4::json)",
@@ -643,17 +649,20 @@ impl JobStore {
     /// Ends a claimed job; returns the row as it now stands.
     pub async fn finish(&self, lease: &Lease, how: Finish) -> Result<JobRecord, JobStoreError> {
         let now = now_ms();
-        let mut tx = self.db.begin_write().await?;
-        let max_attempts: i64 = sqlx::query_scalar(
-            "SELECT max_attempts FROM jobs
-             WHERE id = $1 AND lease_owner = $2 AND attempt = $3 AND status = 'running'",
-        )
-        .bind(lease.job_id.clone())
-        .bind(lease.owner.clone())
-        .bind(lease.attempt)
-        .fetch_optional(&mut *tx)
-        .await?
-        .ok_or_else(|| JobStoreError::LeaseLost(lease.job_id.clone()))?;
+        // Only the job's own row is read and written: its row lock is enough (PostgreSQL
+        // finishes of different jobs then run side by side).
+        let mut tx = self.db.begin_row_locking().await?;
+        let leased = match self.db.backend() {
+            Backend::Sqlite => LEASED_ATTEMPTS,
+            Backend::Postgres => LEASED_ATTEMPTS_LOCKED,
+        };
+        let max_attempts: i64 = sqlx::query_scalar(leased)
+            .bind(lease.job_id.clone())
+            .bind(lease.owner.clone())
+            .bind(lease.attempt)
+            .fetch_optional(&mut *tx)
+            .await?
+            .ok_or_else(|| JobStoreError::LeaseLost(lease.job_id.clone()))?;
         let id = lease.job_id.clone();
         let query = match how {
             Finish::Succeeded(result) => sqlx::query(
