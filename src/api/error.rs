@@ -300,6 +300,7 @@ impl From<StoreError> for ApiError {
             StoreError::Io { .. } => "store-io",
             StoreError::Corrupt(_) => "store-corrupt",
             StoreError::Unsupported(..) => "store-unsupported",
+            StoreError::WrongBackend { .. } => "store-wrong-backend",
         };
         Self::internal(code, e)
     }

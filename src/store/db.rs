@@ -25,6 +25,16 @@ pub enum StoreError {
     Corrupt(String),
     #[error("{0} is not supported on the {1} backend")]
     Unsupported(&'static str, Backend),
+    #[error(
+        "the data directory {dir} holds the files of a {recorded} store, not {asked}: open it \
+         with the --database (TERRASENSE_DATABASE) it was used with, none for its own SQLite \
+         file"
+    )]
+    WrongBackend {
+        dir: String,
+        recorded: String,
+        asked: &'static str,
+    },
 }
 
 /// Which engine holds the metadata.

@@ -96,6 +96,46 @@ impl DataDir {
         self.root.join("clusterings")
     }
 
+    /// `DIR/backend`: which metadata backend the directory's files belong to.
+    fn backend_marker(&self) -> PathBuf {
+        self.root.join("backend")
+    }
+
+    /// Refuses to open the directory with another backend than the one its files belong to:
+    /// a `serve` that forgot `--database` would otherwise start a new empty SQLite database
+    /// here, and its garbage collection would remove every file the real database references.
+    /// The first open writes the marker (an existing `terrasense.db` means SQLite).
+    fn claim_for(&self, backend: Backend) -> Result<(), StoreError> {
+        let marker = self.backend_marker();
+        let io = |source| StoreError::Io {
+            path: marker.display().to_string(),
+            source,
+        };
+        let recorded = match std::fs::read_to_string(&marker) {
+            Ok(text) => Some(text.trim().to_string()),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => None,
+            Err(e) => return Err(io(e)),
+        };
+        let name = backend_name(backend);
+        match recorded {
+            Some(recorded) if recorded == name => Ok(()),
+            Some(recorded) => Err(StoreError::WrongBackend {
+                dir: self.root.display().to_string(),
+                recorded,
+                asked: name,
+            }),
+            None => {
+                let existing = if self.db_path().exists() {
+                    Backend::Sqlite
+                } else {
+                    backend
+                };
+                std::fs::write(&marker, format!("{}\n", backend_name(existing))).map_err(io)?;
+                self.claim_for(backend)
+            }
+        }
+    }
+
     /// Creates the directory if needed, opens the database (applying migrations) and the
     /// blob store.
     pub async fn open(&self) -> Result<(Db, BlobStore), StoreError> {
@@ -112,6 +152,8 @@ impl DataDir {
             path: self.root.display().to_string(),
             source,
         })?;
+        let backend = database.map_or(Backend::Sqlite, DatabaseUrl::backend);
+        self.claim_for(backend)?;
         let db = match database {
             Some(url) => Db::connect(url).await?,
             None => Db::open(&self.db_path()).await?,
@@ -121,9 +163,35 @@ impl DataDir {
     }
 }
 
+fn backend_name(backend: Backend) -> &'static str {
+    match backend {
+        Backend::Sqlite => "sqlite",
+        Backend::Postgres => "postgres",
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_data_directory_opens_only_with_the_backend_its_files_belong_to() {
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = DataDir::new(tmp.path());
+        dir.claim_for(Backend::Postgres).unwrap();
+        dir.claim_for(Backend::Postgres).unwrap();
+        let refused = dir.claim_for(Backend::Sqlite).unwrap_err().to_string();
+        assert!(
+            refused.contains("postgres") && refused.contains("--database"),
+            "{refused}"
+        );
+        // A directory from before the marker, with its SQLite file, is SQLite's.
+        let old = tempfile::tempdir().unwrap();
+        std::fs::write(old.path().join("terrasense.db"), b"").unwrap();
+        let old = DataDir::new(old.path());
+        assert!(old.claim_for(Backend::Postgres).is_err());
+        old.claim_for(Backend::Sqlite).unwrap();
+    }
 
     struct Row(i64);
 
