@@ -838,8 +838,7 @@ async fn an_upload_in_flight_survives_a_worker_starting() {
         "the upload's temp file should be on disk"
     );
     // What `terrasense worker --data-dir` does first, in another process.
-    let worker = terrasense::store::DataDir::new(server.data_dir.path());
-    let (_db, _blobs) = worker.open().await.unwrap();
+    let (_data_dir, _db, _blobs) = server.open_store().await;
     for file in &in_flight {
         assert!(
             server.blobs_dir().join(file).exists(),
