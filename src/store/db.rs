@@ -44,6 +44,16 @@ pub enum Backend {
     Postgres,
 }
 
+impl Backend {
+    /// The backend's name in files (a data directory's `backend` marker).
+    pub fn key(self) -> &'static str {
+        match self {
+            Self::Sqlite => "sqlite",
+            Self::Postgres => "postgres",
+        }
+    }
+}
+
 impl std::fmt::Display for Backend {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.write_str(match self {

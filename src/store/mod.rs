@@ -116,7 +116,7 @@ impl DataDir {
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => None,
             Err(e) => return Err(io(e)),
         };
-        let name = backend_name(backend);
+        let name = backend.key();
         match recorded {
             Some(recorded) if recorded == name => Ok(()),
             Some(recorded) => Err(StoreError::WrongBackend {
@@ -130,7 +130,7 @@ impl DataDir {
                 } else {
                     backend
                 };
-                std::fs::write(&marker, format!("{}\n", backend_name(existing))).map_err(io)?;
+                std::fs::write(&marker, format!("{}\n", existing.key())).map_err(io)?;
                 self.claim_for(backend)
             }
         }
@@ -160,13 +160,6 @@ impl DataDir {
         };
         let blobs = BlobStore::open(&self.blobs_dir())?;
         Ok((db, blobs))
-    }
-}
-
-fn backend_name(backend: Backend) -> &'static str {
-    match backend {
-        Backend::Sqlite => "sqlite",
-        Backend::Postgres => "postgres",
     }
 }
 
